@@ -1,0 +1,104 @@
+"""The one table of numeric identifiers of wire protocol v1.
+
+Every id that appears on the wire is defined here and nowhere else:
+command ids, status codes, module ids, setpoint flags, parameter types and
+relay states (PROTOCOL.md sections 2, 3, 4 and 6).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum, IntFlag
+
+RESPONSE_BIT = 0x80
+"""Bit 7 of the cmd byte marks a response: response cmd = request cmd | 0x80."""
+
+RELAY_CMD_FIRST = 0x20
+RELAY_CMD_LAST = 0x2F
+"""Ids 0x20..0x2F are relay-level: never written to the serial link."""
+
+
+class Cmd(IntEnum):
+    """Command ids (PROTOCOL.md section 2), without the response bit."""
+
+    RESET = 0x01
+    ENABLE_DEVICE = 0x02
+    DISABLE_DEVICE = 0x03
+    SET_CONFIG = 0x04
+    LIST_ACTIVE = 0x05
+    LIST_SUPPORTED = 0x06
+    LIST_PARAM = 0x07
+    OUTPUT = 0x08
+    CURR_OUTPUT = 0x09
+    LIST_CHECKER = 0x0A
+    REQUEST_MEASUREMENT = 0x0B
+    SETPOINT = 0x10
+    RELAY_STATUS = 0x20
+    HELLO = 0x21
+
+
+class Status(IntEnum):
+    """Response status codes (PROTOCOL.md section 3)."""
+
+    OK = 0
+    UNKNOWN_CMD = 1
+    BAD_ARGS = 2
+    UNKNOWN_MODULE = 3
+    UNKNOWN_PARAM = 4
+    OUT_OF_RANGE = 5
+    NOT_ALLOWED = 6
+    MODULE_DISABLED = 7
+
+
+class Module(IntEnum):
+    """Firmware module ids (PROTOCOL.md section 4)."""
+
+    I2C = 1
+    MPU6050 = 2
+    QUATERNION = 3
+    IMU_HORIZON = 4
+    ATTITUDE_CTRL = 5
+    PWM_OUT = 6
+    CONNECTION = 7
+    CONFIG_PARAM = 8
+
+
+class SetpointFlag(IntFlag):
+    """SETPOINT flags byte. Bits other than these must be zero."""
+
+    NONE = 0
+    ARM = 0x01
+    FAILSAFE = 0x02
+
+
+SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+
+
+class ParamType(IntEnum):
+    """Type of a configuration parameter's 4-byte value (LIST_PARAM, SET_CONFIG)."""
+
+    F32 = 0
+    I32 = 1
+
+
+class RelayState(IntEnum):
+    """Relay link state, as reported in RELAY_STATUS (PROTOCOL.md section 6)."""
+
+    WAITING = 0
+    LINKED = 1
+    FAILSAFE = 2
+    LANDED = 3
+
+
+def is_response(cmd_byte: int) -> bool:
+    """True when the cmd byte has the response bit set."""
+    return bool(cmd_byte & RESPONSE_BIT)
+
+
+def base_cmd(cmd_byte: int) -> int:
+    """The command id without the response bit."""
+    return cmd_byte & ~RESPONSE_BIT & 0xFF
+
+
+def is_relay_level(cmd_byte: int) -> bool:
+    """True for relay-level commands (0x20..0x2F, either direction)."""
+    return RELAY_CMD_FIRST <= base_cmd(cmd_byte) <= RELAY_CMD_LAST

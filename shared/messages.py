@@ -1,0 +1,738 @@
+"""Typed messages of wire protocol v1, one frozen dataclass per command form.
+
+A message knows its command id and how to turn its fields into a frame's
+``args`` and back; :func:`to_frame` / :func:`encode` / :func:`from_frame`
+connect them to :mod:`shared.frame`. Decoding never trusts the sender: every
+length, count, string and float is checked, and a bad one raises
+:class:`~shared.frame.FrameError` with a :class:`~shared.frame.RejectKind`.
+
+Argument layouts (little-endian; f32 = IEEE-754 binary32)::
+
+    request                     args
+    RESET, LIST_ACTIVE,         (none)
+    LIST_SUPPORTED,
+    LIST_CHECKER, HELLO
+    ENABLE_DEVICE,              | module u8 |
+    DISABLE_DEVICE,
+    CURR_OUTPUT,
+    REQUEST_MEASUREMENT
+    SET_CONFIG                  | module u8 | param u8 | value f32|i32 |
+    LIST_PARAM                  | module u8 | [first u8, default 0] |
+    OUTPUT                      | module u8 | count u8 | f32 x count |
+    SETPOINT                    | power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |
+    RELAY_STATUS                | state u8 | serial_up u8 | uptime_ms u32 | rx_accepted u32 |
+                                | rx_rejected u32 | serial_tx_frames u32 | serial_rx_frames u32 |
+                                | failsafe_count u32 |
+
+    response (cmd | 0x80)       args
+    any, status != OK           (none)                       -> ErrorResponse
+    RESET, ENABLE_DEVICE,       (none)                       -> Ack
+    DISABLE_DEVICE,
+    SET_CONFIG, OUTPUT
+    LIST_ACTIVE                 | count u8 | module u8 x count |
+    LIST_SUPPORTED              | count u8 | { module u8 | name_len u8 | name } x count |
+    LIST_PARAM                  | count u8 | { param u8 | type u8 | value 4 |
+                                |            name_len u8 | name } x count |
+    CURR_OUTPUT                 | count u8 | f32 x count |
+    LIST_CHECKER                | count u8 | { time_ms u32 | module u8 | code u16 } x count |
+    REQUEST_MEASUREMENT         | module u8 | count u8 | f32 x count |
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import ClassVar, Self
+
+from shared.frame import MAX_ARGS_LEN, Frame, FrameError, RejectKind, decode_frame, encode_frame
+from shared.ids import (
+    RESPONSE_BIT,
+    SETPOINT_FLAGS_MASK,
+    Cmd,
+    ParamType,
+    RelayState,
+    SetpointFlag,
+    Status,
+)
+
+MAX_FLOATS = (MAX_ARGS_LEN - 2) // 4  # 124 f32 values after module and count
+MAX_NAME_BYTES = 255
+MAX_TILT_DEG = 90.0
+"""Largest |angle_x| / |angle_y| a SETPOINT may carry on the wire at all."""
+
+_F32 = struct.Struct("<f")
+_I32 = struct.Struct("<i")
+_SETPOINT = struct.Struct("<ffffB")
+_RELAY_STATUS = struct.Struct("<BBIIIIII")
+_CHECKER_ENTRY = struct.Struct("<IBH")
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _bad(kind: RejectKind, msg: str) -> FrameError:
+    return FrameError(kind, msg)
+
+
+def _expect_len(args: bytes, n: int, what: str) -> None:
+    if len(args) < n:
+        raise _bad(RejectKind.SHORT_ARGS, f"{what}: {len(args)} bytes of args, need {n}")
+    if len(args) > n:
+        raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args)} bytes of args, expected {n}")
+
+
+def _u8(v: int, what: str) -> int:
+    if not 0 <= v <= 0xFF:
+        raise ValueError(f"{what} {v} does not fit in u8")
+    return v
+
+
+def _u32(v: int, what: str) -> int:
+    if not 0 <= v <= 0xFFFFFFFF:
+        raise ValueError(f"{what} {v} does not fit in u32")
+    return v
+
+
+def f32(value: float) -> float:
+    """``value`` rounded to the nearest IEEE-754 binary32, as the wire carries it."""
+    return float(_F32.unpack(_F32.pack(value))[0])
+
+
+def _pack_floats(values: Sequence[float]) -> bytes:
+    return struct.pack(f"<{len(values)}f", *values)
+
+
+def _unpack_counted_floats(args: bytes, off: int, what: str) -> tuple[float, ...]:
+    if len(args) < off + 1:
+        raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing count")
+    count = args[off]
+    _expect_len(args, off + 1 + 4 * count, what)
+    return struct.unpack_from(f"<{count}f", args, off + 1)
+
+
+def _name_bytes(name: str) -> bytes:
+    raw = name.encode("utf-8")
+    if len(raw) > MAX_NAME_BYTES:
+        raise ValueError(f"name {name!r} longer than {MAX_NAME_BYTES} bytes")
+    return bytes([len(raw)]) + raw
+
+
+def _take_name(args: bytes, off: int, what: str) -> tuple[str, int]:
+    if off >= len(args):
+        raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing name length")
+    n = args[off]
+    end = off + 1 + n
+    if end > len(args):
+        raise _bad(RejectKind.SHORT_ARGS, f"{what}: name cut short")
+    try:
+        return args[off + 1 : end].decode("utf-8"), end
+    except UnicodeDecodeError:
+        raise _bad(RejectKind.BAD_VALUE, f"{what}: name is not UTF-8") from None
+
+
+def _check_count(args: bytes, what: str) -> int:
+    if not args:
+        raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing count")
+    return args[0]
+
+
+# --------------------------------------------------------------------------- base
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Base of every message. ``CMD`` is the cmd byte, response bit included."""
+
+    CMD: ClassVar[int]
+
+    @property
+    def cmd(self) -> int:
+        return self.CMD
+
+    @property
+    def status(self) -> int:
+        return int(Status.OK)
+
+    def encode_args(self) -> bytes:
+        return b""
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, 0, cls.__name__)
+        return cls()
+
+
+@dataclass(frozen=True, slots=True)
+class _ModuleArg(Message):
+    """A request whose only argument is ``| module u8 |``."""
+
+    module: int
+
+    def __post_init__(self) -> None:
+        _u8(self.module, "module")
+
+    def encode_args(self) -> bytes:
+        return bytes([self.module])
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, 1, cls.__name__)
+        return cls(args[0])
+
+
+# --------------------------------------------------------------------------- requests
+
+
+@dataclass(frozen=True, slots=True)
+class Reset(Message):
+    CMD = Cmd.RESET
+
+
+@dataclass(frozen=True, slots=True)
+class EnableDevice(_ModuleArg):
+    CMD = Cmd.ENABLE_DEVICE
+
+
+@dataclass(frozen=True, slots=True)
+class DisableDevice(_ModuleArg):
+    CMD = Cmd.DISABLE_DEVICE
+
+
+@dataclass(frozen=True, slots=True)
+class SetConfig(Message):
+    """``| module u8 | param u8 | value 4 bytes |``; the value's type is the parameter's."""
+
+    CMD = Cmd.SET_CONFIG
+    module: int
+    param: int
+    raw: bytes
+
+    def __post_init__(self) -> None:
+        _u8(self.module, "module")
+        _u8(self.param, "param")
+        if len(self.raw) != 4:
+            raise ValueError("SET_CONFIG value must be 4 bytes")
+
+    @classmethod
+    def f32(cls, module: int, param: int, value: float) -> SetConfig:
+        return cls(module, param, _F32.pack(value))
+
+    @classmethod
+    def i32(cls, module: int, param: int, value: int) -> SetConfig:
+        return cls(module, param, _I32.pack(value))
+
+    def value_as(self, ptype: ParamType) -> float | int:
+        """The value read as the given parameter type."""
+        if ptype == ParamType.F32:
+            return self.as_f32()
+        return self.as_i32()
+
+    def as_f32(self) -> float:
+        return float(_F32.unpack(self.raw)[0])
+
+    def as_i32(self) -> int:
+        return int(_I32.unpack(self.raw)[0])
+
+    def encode_args(self) -> bytes:
+        return bytes([self.module, self.param]) + self.raw
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, 6, "SET_CONFIG")
+        return cls(args[0], args[1], bytes(args[2:6]))
+
+
+@dataclass(frozen=True, slots=True)
+class ListActive(Message):
+    CMD = Cmd.LIST_ACTIVE
+
+
+@dataclass(frozen=True, slots=True)
+class ListSupported(Message):
+    CMD = Cmd.LIST_SUPPORTED
+
+
+@dataclass(frozen=True, slots=True)
+class ListParam(Message):
+    """``| module u8 | [first u8] |``: list parameters from id ``first`` on."""
+
+    CMD = Cmd.LIST_PARAM
+    module: int
+    first: int = 0
+
+    def __post_init__(self) -> None:
+        _u8(self.module, "module")
+        _u8(self.first, "first")
+
+    def encode_args(self) -> bytes:
+        return bytes([self.module, self.first]) if self.first else bytes([self.module])
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        if len(args) == 1:
+            return cls(args[0])
+        _expect_len(args, 2, "LIST_PARAM")
+        return cls(args[0], args[1])
+
+
+@dataclass(frozen=True, slots=True)
+class Output(Message):
+    """``| module u8 | count u8 | f32 x count |``: drive a module's outputs (bench tests)."""
+
+    CMD = Cmd.OUTPUT
+    module: int
+    values: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        _u8(self.module, "module")
+        if len(self.values) > MAX_FLOATS:
+            raise ValueError(f"at most {MAX_FLOATS} output values")
+        if not all(math.isfinite(v) for v in self.values):
+            raise ValueError("output values must be finite")
+
+    def encode_args(self) -> bytes:
+        return bytes([self.module, len(self.values)]) + _pack_floats(self.values)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        if not args:
+            raise _bad(RejectKind.SHORT_ARGS, "OUTPUT: missing module")
+        values = _unpack_counted_floats(args, 1, "OUTPUT")
+        try:
+            return cls(args[0], values)
+        except ValueError as exc:
+            raise _bad(RejectKind.BAD_VALUE, f"OUTPUT: {exc}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class CurrOutput(_ModuleArg):
+    CMD = Cmd.CURR_OUTPUT
+
+
+@dataclass(frozen=True, slots=True)
+class ListChecker(Message):
+    CMD = Cmd.LIST_CHECKER
+
+
+@dataclass(frozen=True, slots=True)
+class RequestMeasurement(_ModuleArg):
+    CMD = Cmd.REQUEST_MEASUREMENT
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint(Message):
+    """``| power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |`` (17 bytes).
+
+    power in 0..1, angles in degrees (|angle_x|, |angle_y| <= 90, angle_z in
+    -180..180), flags = :class:`~shared.ids.SetpointFlag`. Constructing or
+    decoding one with a non-finite or out-of-range value fails: a bad setpoint
+    never reaches a motor. A SETPOINT is never answered.
+    """
+
+    CMD = Cmd.SETPOINT
+    power: float
+    angle_x: float = 0.0
+    angle_y: float = 0.0
+    angle_z: float = 0.0
+    flags: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("power", "angle_x", "angle_y", "angle_z"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"setpoint {name} is not a finite number")
+        if not 0.0 <= self.power <= 1.0:
+            raise ValueError(f"setpoint power {self.power} outside 0..1")
+        for name in ("angle_x", "angle_y"):
+            if abs(getattr(self, name)) > MAX_TILT_DEG:
+                raise ValueError(f"setpoint {name} {getattr(self, name)} beyond ±{MAX_TILT_DEG}")
+        if not -180.0 <= self.angle_z <= 180.0:
+            raise ValueError(f"setpoint angle_z {self.angle_z} outside -180..180")
+        if self.flags & ~SETPOINT_FLAGS_MASK or self.flags < 0:
+            raise ValueError(f"setpoint flags {self.flags:#x} has reserved bits set")
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.flags & SetpointFlag.ARM)
+
+    @property
+    def failsafe(self) -> bool:
+        return bool(self.flags & SetpointFlag.FAILSAFE)
+
+    def encode_args(self) -> bytes:
+        return _SETPOINT.pack(self.power, self.angle_x, self.angle_y, self.angle_z, self.flags)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, _SETPOINT.size, "SETPOINT")
+        try:
+            return cls(*_SETPOINT.unpack(args))
+        except ValueError as exc:
+            raise _bad(RejectKind.BAD_VALUE, str(exc)) from None
+
+
+@dataclass(frozen=True, slots=True)
+class RelayStatus(Message):
+    """Relay -> ground station, twice a second (PROTOCOL.md section 6). 26 bytes."""
+
+    CMD = Cmd.RELAY_STATUS
+    state: RelayState
+    serial_up: bool
+    uptime_ms: int = 0
+    rx_accepted: int = 0
+    rx_rejected: int = 0
+    serial_tx_frames: int = 0
+    serial_rx_frames: int = 0
+    failsafe_count: int = 0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "uptime_ms",
+            "rx_accepted",
+            "rx_rejected",
+            "serial_tx_frames",
+            "serial_rx_frames",
+            "failsafe_count",
+        ):
+            _u32(getattr(self, name), name)
+
+    def encode_args(self) -> bytes:
+        return _RELAY_STATUS.pack(
+            int(self.state),
+            int(self.serial_up),
+            self.uptime_ms,
+            self.rx_accepted,
+            self.rx_rejected,
+            self.serial_tx_frames,
+            self.serial_rx_frames,
+            self.failsafe_count,
+        )
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, _RELAY_STATUS.size, "RELAY_STATUS")
+        state, up, *rest = _RELAY_STATUS.unpack(args)
+        if state not in RelayState._value2member_map_ or up > 1:
+            raise _bad(RejectKind.BAD_VALUE, f"RELAY_STATUS: state {state} / serial_up {up}")
+        return cls(RelayState(state), bool(up), *rest)
+
+
+@dataclass(frozen=True, slots=True)
+class Hello(Message):
+    """Ground station -> relay: please answer with RELAY_STATUS."""
+
+    CMD = Cmd.HELLO
+
+
+# --------------------------------------------------------------------------- responses
+
+
+@dataclass(frozen=True, slots=True)
+class Ack(Message):
+    """An OK response without arguments (RESET, ENABLE/DISABLE, SET_CONFIG, OUTPUT)."""
+
+    CMD = RESPONSE_BIT
+    request: Cmd
+
+    @property
+    def cmd(self) -> int:
+        return int(self.request) | RESPONSE_BIT
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorResponse(Message):
+    """A response with a non-OK status; error responses carry no arguments."""
+
+    CMD = RESPONSE_BIT
+    request: int
+    error: Status
+
+    def __post_init__(self) -> None:
+        _u8(self.request, "request")
+        if self.error == Status.OK:
+            raise ValueError("an ErrorResponse needs a non-OK status")
+
+    @property
+    def cmd(self) -> int:
+        return (self.request | RESPONSE_BIT) & 0xFF
+
+    @property
+    def status(self) -> int:
+        return int(self.error)
+
+
+@dataclass(frozen=True, slots=True)
+class ListActiveResponse(Message):
+    CMD = Cmd.LIST_ACTIVE | RESPONSE_BIT
+    modules: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        for m in self.modules:
+            _u8(m, "module")
+        if len(self.modules) > 255:
+            raise ValueError("at most 255 modules")
+
+    def encode_args(self) -> bytes:
+        return bytes([len(self.modules), *self.modules])
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        count = _check_count(args, "LIST_ACTIVE response")
+        _expect_len(args, 1 + count, "LIST_ACTIVE response")
+        return cls(tuple(args[1:]))
+
+
+@dataclass(frozen=True, slots=True)
+class ModuleInfo:
+    module: int
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
+class ListSupportedResponse(Message):
+    CMD = Cmd.LIST_SUPPORTED | RESPONSE_BIT
+    modules: tuple[ModuleInfo, ...]
+
+    def encode_args(self) -> bytes:
+        out = bytearray([len(self.modules)])
+        for m in self.modules:
+            out.append(_u8(m.module, "module"))
+            out += _name_bytes(m.name)
+        return bytes(out)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        what = "LIST_SUPPORTED response"
+        count = _check_count(args, what)
+        off = 1
+        mods: list[ModuleInfo] = []
+        for _ in range(count):
+            if off >= len(args):
+                raise _bad(RejectKind.SHORT_ARGS, f"{what}: entry cut short")
+            module = args[off]
+            name, off = _take_name(args, off + 1, what)
+            mods.append(ModuleInfo(module, name))
+        if off != len(args):
+            raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args) - off} bytes left over")
+        return cls(tuple(mods))
+
+
+@dataclass(frozen=True, slots=True)
+class ParamInfo:
+    """One parameter as LIST_PARAM reports it."""
+
+    param: int
+    type: ParamType
+    value: float | int
+    name: str
+
+    def encode(self) -> bytes:
+        raw = _F32.pack(self.value) if self.type == ParamType.F32 else _I32.pack(int(self.value))
+        return bytes([_u8(self.param, "param"), int(self.type)]) + raw + _name_bytes(self.name)
+
+
+@dataclass(frozen=True, slots=True)
+class ListParamResponse(Message):
+    CMD = Cmd.LIST_PARAM | RESPONSE_BIT
+    params: tuple[ParamInfo, ...]
+
+    @classmethod
+    def fill(cls, params: Iterable[ParamInfo]) -> ListParamResponse:
+        """As many of ``params`` (in order) as fit in one frame."""
+        taken: list[ParamInfo] = []
+        size = 1
+        for p in params:
+            n = len(p.encode())
+            if size + n > MAX_ARGS_LEN or len(taken) == 255:
+                break
+            taken.append(p)
+            size += n
+        return cls(tuple(taken))
+
+    def encode_args(self) -> bytes:
+        return bytes([len(self.params)]) + b"".join(p.encode() for p in self.params)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        what = "LIST_PARAM response"
+        count = _check_count(args, what)
+        off = 1
+        out: list[ParamInfo] = []
+        for _ in range(count):
+            if off + 6 > len(args):
+                raise _bad(RejectKind.SHORT_ARGS, f"{what}: entry cut short")
+            param, ptype = args[off], args[off + 1]
+            if ptype not in ParamType._value2member_map_:
+                raise _bad(RejectKind.BAD_VALUE, f"{what}: unknown parameter type {ptype}")
+            t = ParamType(ptype)
+            value: float | int
+            if t == ParamType.F32:
+                value = float(_F32.unpack_from(args, off + 2)[0])
+            else:
+                value = int(_I32.unpack_from(args, off + 2)[0])
+            name, off = _take_name(args, off + 6, what)
+            out.append(ParamInfo(param, t, value, name))
+        if off != len(args):
+            raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args) - off} bytes left over")
+        return cls(tuple(out))
+
+
+@dataclass(frozen=True, slots=True)
+class CurrOutputResponse(Message):
+    CMD = Cmd.CURR_OUTPUT | RESPONSE_BIT
+    values: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.values) > MAX_FLOATS:
+            raise ValueError(f"at most {MAX_FLOATS} values")
+
+    def encode_args(self) -> bytes:
+        return bytes([len(self.values)]) + _pack_floats(self.values)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        return cls(_unpack_counted_floats(args, 0, "CURR_OUTPUT response"))
+
+
+@dataclass(frozen=True, slots=True)
+class CheckerEntry:
+    """One LIST_CHECKER log entry: when (ms since controller start), which module, what."""
+
+    time_ms: int
+    module: int
+    code: int
+
+
+MAX_CHECKER_ENTRIES = (MAX_ARGS_LEN - 1) // _CHECKER_ENTRY.size  # 71
+
+
+@dataclass(frozen=True, slots=True)
+class ListCheckerResponse(Message):
+    CMD = Cmd.LIST_CHECKER | RESPONSE_BIT
+    entries: tuple[CheckerEntry, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.entries) > MAX_CHECKER_ENTRIES:
+            raise ValueError(f"at most {MAX_CHECKER_ENTRIES} checker entries")
+
+    def encode_args(self) -> bytes:
+        return bytes([len(self.entries)]) + b"".join(
+            _CHECKER_ENTRY.pack(e.time_ms, e.module, e.code) for e in self.entries
+        )
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        count = _check_count(args, "LIST_CHECKER response")
+        _expect_len(args, 1 + count * _CHECKER_ENTRY.size, "LIST_CHECKER response")
+        return cls(
+            tuple(
+                CheckerEntry(*_CHECKER_ENTRY.unpack_from(args, 1 + i * _CHECKER_ENTRY.size))
+                for i in range(count)
+            )
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class MeasurementResponse(Message):
+    CMD = Cmd.REQUEST_MEASUREMENT | RESPONSE_BIT
+    module: int
+    values: tuple[float, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        _u8(self.module, "module")
+        if len(self.values) > MAX_FLOATS:
+            raise ValueError(f"at most {MAX_FLOATS} values")
+
+    def encode_args(self) -> bytes:
+        return bytes([self.module, len(self.values)]) + _pack_floats(self.values)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        if not args:
+            raise _bad(RejectKind.SHORT_ARGS, "REQUEST_MEASUREMENT response: missing module")
+        return cls(args[0], _unpack_counted_floats(args, 1, "REQUEST_MEASUREMENT response"))
+
+
+# --------------------------------------------------------------------------- registry
+
+REQUESTS: dict[int, type[Message]] = {
+    cls.CMD: cls
+    for cls in (
+        Reset,
+        EnableDevice,
+        DisableDevice,
+        SetConfig,
+        ListActive,
+        ListSupported,
+        ListParam,
+        Output,
+        CurrOutput,
+        ListChecker,
+        RequestMeasurement,
+        Setpoint,
+        RelayStatus,
+        Hello,
+    )
+}
+"""Request classes by command id."""
+
+RESPONSES: dict[int, type[Message]] = {
+    cls.CMD: cls
+    for cls in (
+        ListActiveResponse,
+        ListSupportedResponse,
+        ListParamResponse,
+        CurrOutputResponse,
+        ListCheckerResponse,
+        MeasurementResponse,
+    )
+}
+"""OK-response classes with arguments, by response cmd byte."""
+
+ACK_COMMANDS = frozenset(
+    {Cmd.RESET, Cmd.ENABLE_DEVICE, Cmd.DISABLE_DEVICE, Cmd.SET_CONFIG, Cmd.OUTPUT}
+)
+"""Commands whose OK response has no arguments."""
+
+ANSWERED_COMMANDS = frozenset(ACK_COMMANDS | {c & ~RESPONSE_BIT for c in RESPONSES})
+"""Commands that the controller answers (everything but SETPOINT and relay-level ones)."""
+
+
+def to_frame(msg: Message, seq: int = 0) -> Frame:
+    return Frame(cmd=msg.cmd, seq=seq, status=msg.status, args=msg.encode_args())
+
+
+def encode(msg: Message, seq: int = 0) -> bytes:
+    """The wire bytes of ``msg`` as a frame with sequence number ``seq``."""
+    return encode_frame(to_frame(msg, seq))
+
+
+def from_frame(frame: Frame) -> Message:
+    """The typed message in ``frame``. Raises :class:`FrameError` with its kind."""
+    if not frame.is_response:
+        req = REQUESTS.get(frame.cmd)
+        if req is None:
+            raise _bad(RejectKind.UNKNOWN_CMD, f"unknown command {frame.cmd:#04x}")
+        if frame.status != 0:
+            raise _bad(
+                RejectKind.BAD_STATUS, f"request {frame.cmd:#04x} with status {frame.status}"
+            )
+        return req.decode_args(frame.args)
+    base = frame.base_cmd
+    if base not in ANSWERED_COMMANDS:
+        raise _bad(RejectKind.UNKNOWN_CMD, f"unknown response {frame.cmd:#04x}")
+    if frame.status != Status.OK:
+        if frame.status not in Status._value2member_map_:
+            raise _bad(RejectKind.BAD_STATUS, f"unknown status {frame.status}")
+        _expect_len(frame.args, 0, "error response")
+        return ErrorResponse(base, Status(frame.status))
+    if base in ACK_COMMANDS:
+        _expect_len(frame.args, 0, f"{Cmd(base).name} response")
+        return Ack(Cmd(base))
+    return RESPONSES[frame.cmd].decode_args(frame.args)
+
+
+def decode(data: bytes) -> Message:
+    """Decode one frame's bytes straight to a message (UDP payloads, tests)."""
+    return from_frame(decode_frame(data))
