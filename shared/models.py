@@ -13,7 +13,7 @@ from __future__ import annotations
 import ipaddress
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from shared.ids import SetpointFlag
 from shared.messages import MAX_TILT_DEG, Setpoint
@@ -23,7 +23,12 @@ DEFAULT_MAX_TILT_DEG = 30.0
 
 
 class SetpointCommand(BaseModel):
-    """A validated attitude setpoint: power 0..1, angles in degrees."""
+    """A validated attitude setpoint: power 0..1, angles in degrees.
+
+    The wire allows tilts up to ±90 deg; validate with
+    ``SetpointCommand.model_validate(data, context={"max_tilt_deg": 30})`` to
+    hold a setpoint to the configured maximum tilt.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -33,6 +38,15 @@ class SetpointCommand(BaseModel):
     angle_z: Annotated[float, Field(ge=-180.0, le=180.0)] = 0.0
     arm: bool = False
     failsafe: bool = False
+
+    @field_validator("angle_x", "angle_y")
+    @classmethod
+    def _within_configured_tilt(cls, v: float, info: ValidationInfo) -> float:
+        """With ``context={"max_tilt_deg": X}``, |angle_x| and |angle_y| must be <= X."""
+        limit = (info.context or {}).get("max_tilt_deg")
+        if limit is not None and abs(v) > float(limit):
+            raise ValueError(f"|{info.field_name}| must be <= the maximum tilt of {limit} deg")
+        return v
 
     @property
     def flags(self) -> int:
