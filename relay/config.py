@@ -1,0 +1,168 @@
+"""The relay's settings: ONE pydantic model, filled from four layers.
+
+Rising priority: the defaults below < the TOML ``--config`` file <
+``QUADLINK_RELAY_*`` environment variables < command-line options. Every
+layer goes through the same model, and a bad value becomes a one-line
+:class:`ConfigError` naming the setting and where the value came from::
+
+    relay: link_timeout: must be > 0, got -1.0 (from QUADLINK_RELAY_LINK_TIMEOUT)
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from shared.models import HostPort, parse_hostport
+
+ENV_PREFIX = "QUADLINK_RELAY_"
+DEFAULT_BAUD = 115200
+DEFAULT_LINK_TIMEOUT_S = 0.5
+DEFAULT_FAILSAFE_POWER = 0.3
+DEFAULT_FAILSAFE_DURATION_S = 10.0
+DEFAULT_STATE_DIR = Path("/var/lib/quadlink-relay")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+class ConfigError(Exception):
+    """A setting that cannot be used; ``str()`` is the one-line message (without 'relay: ')."""
+
+
+def _hostport(v: object) -> object:
+    if isinstance(v, str):
+        return parse_hostport(v)
+    return v
+
+
+class RelayConfig(BaseModel):
+    """Every relay setting, validated. Field names are the TOML keys and env suffixes."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    serial: Annotated[str, Field(min_length=1)]
+    """Serial device of the flight controller, e.g. /dev/quadlink-fc (may be absent at start)."""
+    baud: Annotated[int, Field(gt=0, le=4_000_000)] = DEFAULT_BAUD
+    listen: HostPort
+    """UDP address to receive the ground station's datagrams on."""
+    key: Path | None = None
+    """Key file (64 hex characters, mode 0600). Required unless ``insecure``."""
+    peer: HostPort | None = None
+    """Dial mode: also send RELAY_STATUS here from start-up (relay behind a carrier NAT)."""
+    link_timeout: Annotated[float, Field(gt=0, le=60)] = DEFAULT_LINK_TIMEOUT_S
+    failsafe_power: Annotated[float, Field(ge=0, le=1)] = DEFAULT_FAILSAFE_POWER
+    failsafe_duration: Annotated[float, Field(ge=0, le=600)] = DEFAULT_FAILSAFE_DURATION_S
+    http: HostPort | None = None
+    """Serve /healthz and /metrics here (off unless given)."""
+    state_dir: Path = DEFAULT_STATE_DIR
+    """Holds the replay high-water mark (``replay-counter``); created if missing."""
+    insecure: bool = False
+    """Bench use only: accept and send bare frames, no envelope."""
+    log_level: str = "INFO"
+
+    _hp = field_validator("listen", "peer", "http", mode="before")(_hostport)
+
+    @field_validator("log_level")
+    @classmethod
+    def _level(cls, v: str) -> str:
+        up = v.upper()
+        if up not in LOG_LEVELS:
+            raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}")
+        return up
+
+    @model_validator(mode="after")
+    def _key_needed(self) -> RelayConfig:
+        if self.key is None and not self.insecure:
+            raise ValueError(
+                "key: required (give --key, QUADLINK_RELAY_KEY or key in --config; "
+                "--insecure only for bench use)"
+            )
+        return self
+
+
+FIELDS = tuple(RelayConfig.model_fields)
+
+
+def env_name(field: str) -> str:
+    return ENV_PREFIX + field.upper()
+
+
+def flag_name(field: str) -> str:
+    return "--" + field.replace("_", "-")
+
+
+def _describe(err: Mapping[str, Any]) -> str:
+    kind = err.get("type", "")
+    ctx = err.get("ctx") or {}
+    ops = {
+        "greater_than": (">", "gt"),
+        "greater_than_equal": (">=", "ge"),
+        "less_than": ("<", "lt"),
+        "less_than_equal": ("<=", "le"),
+    }
+    if kind in ops:
+        sym, k = ops[kind]
+        return f"must be {sym} {ctx.get(k)}, got {err.get('input')!r}"
+    if kind == "missing":
+        return "required"
+    if kind == "extra_forbidden":
+        return "unknown setting"
+    msg = str(err.get("msg", "invalid"))
+    msg = msg.removeprefix("Value error, ")
+    return msg[:1].lower() + msg[1:]
+
+
+def load_config(
+    flags: Mapping[str, object],
+    env: Mapping[str, str] | None = None,
+    config_file: Path | None = None,
+) -> RelayConfig:
+    """Merge the four layers and validate them; raises :class:`ConfigError`.
+
+    ``flags`` holds only the options given on the command line (field -> value).
+    """
+    env = os.environ if env is None else env
+    values: dict[str, object] = {}
+    source: dict[str, str] = {}
+    if config_file is not None:
+        try:
+            with open(config_file, "rb") as f:
+                data = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"{config_file}: config file not found") from None
+        except OSError as exc:
+            raise ConfigError(f"{config_file}: cannot read: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{config_file}: {exc}") from None
+        for k, v in data.items():
+            if k not in FIELDS:
+                raise ConfigError(f"{config_file}: {k}: unknown setting")
+            values[k] = v
+            source[k] = str(config_file)
+    for field in FIELDS:
+        name = env_name(field)
+        if name in env:
+            values[field] = env[name]
+            source[field] = name
+    for field, v in flags.items():
+        values[field] = v
+        source[field] = flag_name(field)
+    try:
+        return RelayConfig(**values)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = err.get("loc") or ()
+        field = str(loc[0]) if loc else ""
+        text = _describe(err)
+        if not field and ":" in text:
+            field, _, text = text.partition(":")
+            text = text.strip()
+        where = source.get(field)
+        if field in FIELDS and where is None and text == "required":
+            where = f"give {flag_name(field)}, {env_name(field)} or {field} in --config"
+        suffix = f" (from {where})" if where else ""
+        raise ConfigError(f"{field}: {text}{suffix}") from None

@@ -1,0 +1,446 @@
+"""The relay itself: UDP <-> serial forwarding, watchdog driver, status, readiness.
+
+One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
+Uplink path of a datagram (cheapest checks first, so junk costs little)::
+
+    size, magic, length field, HMAC tag (shared.envelope.open_datagram)
+    -> counter above the high-water mark (replay)
+    -> frame crc (decode_frame) -> typed message (from_frame) -> request, not response
+    -> mark accepted (the disk covers the counter first, relay.replay)
+    -> relay-level (HELLO, ...): consumed;  SETPOINT: through the watchdog;  else: to serial
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import socket
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from aiohttp import web
+
+from relay.config import RelayConfig
+from relay.metrics import Metrics, render
+from relay.notify import Notifier, watchdog_period_s
+from relay.replay import ReplayMark
+from relay.serial_link import SerialLink
+from relay.watchdog import Watchdog, WatchdogConfig
+from shared.envelope import CounterSource, Direction, open_datagram, seal
+from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
+from shared.ids import Cmd, RelayState, is_relay_level
+from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
+
+log = logging.getLogger("relay")
+
+STATUS_RATE_HZ = 2.0
+STATUS_PERIOD_S = 1.0 / STATUS_RATE_HZ
+REJECT_LOG_INTERVAL_S = 5.0
+"""At most one warning line about rejected datagrams per this many seconds."""
+NETWORK_TIMEOUT_S = 2.0
+U32 = 0xFFFFFFFF
+
+Addr = tuple[Any, ...]
+
+# Relay-specific reject reasons (besides shared.frame.RejectKind).
+REJECT_RESPONSE = "unexpected_response"
+REJECT_STATE_WRITE = "state_write_failed"
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, relay: Relay) -> None:
+        self.relay = relay
+
+    def datagram_received(self, data: bytes, addr: Addr) -> None:
+        self.relay.on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("udp error: %s", exc)
+
+
+class Relay:
+    def __init__(self, cfg: RelayConfig, key: bytes | None, notifier: Notifier) -> None:
+        self.cfg = cfg
+        self.key = key
+        self.notifier = notifier
+        self.metrics = Metrics()
+        self.loop = asyncio.get_running_loop()
+        self.started = self.loop.time()
+        self.wd = Watchdog(
+            WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
+            self.started,
+        )
+        self.replay = ReplayMark(cfg.state_dir)
+        self.sender_counter = CounterSource()
+        self.serial = SerialLink(
+            cfg.serial,
+            cfg.baud,
+            on_frames=self._on_serial_frames,
+            on_state=self._on_serial_state,
+            on_written=self._on_written,
+        )
+        self.metrics.serial_rx_rejected = self.serial.decoder.rejects  # type: ignore[assignment]
+        self.metrics.serial_tx_dropped = self.serial.dropped
+        self.reply_addr: Addr | None = None
+        self.peer: Addr | None = None
+        self.udp: asyncio.DatagramTransport | None = None
+        self.listen_addr = ""
+        self.http_addr = ""
+        self._runner: web.AppRunner | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._wake = asyncio.Event()
+        self.stop = asyncio.Event()
+        self._pending_rejects: Counter[str] = Counter()
+        self._last_reject_log = -math.inf
+        self._status_seq = 0
+        self._refresh_scheduled = False
+
+    # ================================================================ start / stop
+
+    async def start(self) -> None:
+        """Bind sockets (raises OSError), then report READY and start the tasks."""
+        self.replay.write_exact()  # proves the state dir is writable; raises OSError
+        host, port = self.cfg.listen.pair
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        transport, _ = await self.loop.create_datagram_endpoint(
+            lambda: _Udp(self), local_addr=(host, port), family=family
+        )
+        self.udp = transport
+        sockname = transport.get_extra_info("sockname")
+        self.listen_addr = f"{sockname[0]}:{sockname[1]}"
+        if self.cfg.peer is not None:
+            infos = await asyncio.wait_for(
+                self.loop.getaddrinfo(*self.cfg.peer.pair, type=socket.SOCK_DGRAM, family=family),
+                NETWORK_TIMEOUT_S,
+            )
+            self.peer = infos[0][4]
+        if self.cfg.http is not None:
+            await self._start_http()
+        log.info("listening on %s", self.listen_addr)
+        if self.cfg.insecure:
+            log.warning(
+                "INSECURE: accepting and sending bare frames without authentication "
+                "(bench use only; never fly like this)"
+            )
+        if self.peer is not None:
+            log.info("dial mode: sending RELAY_STATUS to %s", self.cfg.peer)
+        ready = ["READY=1", f"STATUS=listening on {self.listen_addr}"]
+        ready.append(f"QUADLINK_LISTEN={self.listen_addr}")
+        if self.http_addr:
+            ready.append(f"QUADLINK_HTTP={self.http_addr}")
+        self.notifier.send(*ready)
+        self._spawn(self.serial.run(), "serial")
+        self._spawn(self._status_loop(), "status")
+        self._spawn(self._watchdog_loop(), "watchdog")
+        period = watchdog_period_s()
+        if period is not None:
+            self._spawn(self._notify_watchdog_loop(period), "sd-watchdog")
+
+    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+        async def guarded() -> None:
+            try:
+                await coro
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("task %s failed; shutting down", name)
+                self.stop.set()
+
+        self._tasks.append(asyncio.create_task(guarded(), name=name))
+
+    async def shutdown(self) -> None:
+        """Persist the mark, STOPPING=1, cancel every task, close serial and sockets."""
+        try:
+            self.replay.write_exact()
+        except OSError as exc:
+            log.error("cannot persist replay mark: %s", exc)
+        self.notifier.send("STOPPING=1")
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self.serial.close()
+        if self.udp is not None:
+            self.udp.close()
+        if self._runner is not None:
+            with contextlib.suppress(asyncio.TimeoutError, OSError):
+                await asyncio.wait_for(self._runner.cleanup(), 0.5)
+        await asyncio.sleep(0)  # let transports finish closing
+        log.info("stopped")
+
+    # ================================================================ uplink
+
+    def on_datagram(self, data: bytes, addr: Addr) -> None:
+        t_in = time.perf_counter()
+        counter: int | None = None
+        try:
+            if self.key is None:
+                frame_bytes = data
+            else:
+                frame_bytes, counter = open_datagram(self.key, Direction.UPLINK, data)
+                if not self.replay.fresh(counter):
+                    self._reject(RejectKind.REPLAY)
+                    return
+            frame = decode_frame(frame_bytes)
+            msg = from_frame(frame)
+        except FrameError as exc:
+            self._reject(exc.kind)
+            return
+        if frame.is_response:
+            self._reject(REJECT_RESPONSE)
+            return
+        if counter is not None:
+            try:
+                self.replay.accept(counter)
+            except OSError as exc:
+                log.error("cannot persist replay mark, dropping datagram: %s", exc)
+                self._reject(REJECT_STATE_WRITE)
+                return
+        self.metrics.rx_accepted += 1
+        self.reply_addr = addr
+        now = self.loop.time()
+        if isinstance(msg, Setpoint):
+            out = self.wd.setpoint(msg, now)
+            if out is None:
+                self.metrics.setpoints_held += 1
+            else:
+                self.serial.send(frame_bytes, setpoint=True, t_in=t_in)
+        else:
+            self.wd.heard(now)
+            if is_relay_level(frame.cmd):
+                self.metrics.relay_commands[_cmd_name(frame.cmd)] += 1
+                if isinstance(msg, Hello):
+                    self._send_status(addr)
+            else:
+                self.serial.send(frame_bytes, t_in=t_in)
+        self._take_events()
+        self._wake.set()
+        if self.replay.wants_refresh and not self._refresh_scheduled:
+            self._refresh_scheduled = True
+            self.loop.call_soon(self._refresh_mark)
+
+    def _refresh_mark(self) -> None:
+        self._refresh_scheduled = False
+        try:
+            self.replay.refresh()
+        except OSError as exc:
+            log.error("cannot persist replay mark: %s", exc)
+
+    def _reject(self, kind: str) -> None:
+        self.metrics.rx_rejected[str(kind)] += 1
+        self._pending_rejects[str(kind)] += 1
+        if self.loop.time() - self._last_reject_log >= REJECT_LOG_INTERVAL_S:
+            self._log_rejects()
+
+    def _log_rejects(self) -> None:
+        if not self._pending_rejects:
+            return
+        summary = ", ".join(f"{k}={v}" for k, v in sorted(self._pending_rejects.items()))
+        first = self._last_reject_log == -math.inf
+        log.warning(
+            "rejected datagrams%s: %s",
+            "" if first else f" in the last {REJECT_LOG_INTERVAL_S:g} s or more",
+            summary,
+        )
+        self._pending_rejects.clear()
+        self._last_reject_log = self.loop.time()
+
+    def _on_written(self, t_in: float | None) -> None:
+        self.metrics.serial_tx_frames += 1
+        if t_in is not None:
+            self.metrics.latency.observe(time.perf_counter() - t_in)
+
+    # ================================================================ downlink
+
+    def _on_serial_frames(self, frames: list[Frame]) -> None:
+        for frame in frames:
+            self.metrics.serial_rx_frames += 1
+            if is_relay_level(frame.cmd):
+                # A controller never produces relay-level frames; do not let one
+                # pose as the relay's own status.
+                self.metrics.downlink_dropped += 1
+                continue
+            addr = self.reply_addr or self.peer
+            if addr is None:
+                self.metrics.downlink_dropped += 1
+                continue
+            self._send_down(encode_frame(frame), addr)
+            self.metrics.downlink_frames += 1
+
+    def _send_down(self, frame_bytes: bytes, addr: Addr) -> None:
+        if self.udp is None or self.udp.is_closing():
+            return
+        if self.key is None:
+            data = frame_bytes
+        else:
+            data = seal(self.key, Direction.DOWNLINK, frame_bytes, self.sender_counter.next())
+        self.udp.sendto(data, addr)
+
+    def _on_serial_state(self, up: bool) -> None:
+        self.metrics.serial_opens = self.serial.opens
+        self.notifier.send(f"STATUS={self._status_text(up)}")
+
+    # ================================================================ status
+
+    def status_message(self) -> RelayStatus:
+        m = self.metrics
+        return RelayStatus(
+            state=self.wd.state,
+            serial_up=self.serial.up,
+            uptime_ms=int((self.loop.time() - self.started) * 1000) & U32,
+            rx_accepted=m.rx_accepted & U32,
+            rx_rejected=m.rx_rejected_total & U32,
+            serial_tx_frames=m.serial_tx_frames & U32,
+            serial_rx_frames=m.serial_rx_frames & U32,
+            failsafe_count=self.wd.failsafe_count & U32,
+        )
+
+    def _send_status(self, addr: Addr) -> None:
+        self._status_seq = (self._status_seq + 1) & 0xFFFF
+        self._send_down(encode(self.status_message(), self._status_seq), addr)
+        self.metrics.status_sent += 1
+
+    def _status_text(self, up: bool | None = None) -> str:
+        up = self.serial.up if up is None else up
+        return (
+            f"{self.wd.state.name} serial={'up' if up else 'down'} "
+            f"accepted={self.metrics.rx_accepted} rejected={self.metrics.rx_rejected_total}"
+        )
+
+    async def _status_loop(self) -> None:
+        start = self.loop.time()
+        k = 0
+        while True:
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * STATUS_PERIOD_S - self.loop.time()))
+            targets = []
+            if self.reply_addr is not None:
+                targets.append(self.reply_addr)
+            if self.peer is not None and self.peer != self.reply_addr:
+                targets.append(self.peer)
+            for addr in targets:
+                self._send_status(addr)
+            if self.loop.time() - self._last_reject_log >= REJECT_LOG_INTERVAL_S:
+                self._log_rejects()
+            # Catch up if the loop stalled, without bursting.
+            k = max(k, math.floor((self.loop.time() - start) / STATUS_PERIOD_S))
+
+    # ================================================================ watchdog
+
+    async def _watchdog_loop(self) -> None:
+        while True:
+            sp = self.wd.poll(self.loop.time())
+            self._take_events()
+            if sp is not None:
+                self.metrics.failsafe_frames += 1
+                self.serial.send(encode(sp), setpoint=True)
+            self._wake.clear()
+            deadline = self.wd.deadline()
+            timeout = None if math.isinf(deadline) else max(0.0, deadline - self.loop.time())
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), timeout)
+
+    def _take_events(self) -> None:
+        if not self.wd.events:
+            return
+        for ev in self.wd.events:
+            extra = ""
+            if ev.new == RelayState.FAILSAFE:
+                fs = self.wd.failsafe_setpoint
+                extra = f" (power {fs.power:.2f}, heading {fs.angle_z:.1f} deg)"
+            log.info("state %s -> %s: %s%s", ev.old.name, ev.new.name, ev.reason, extra)
+        self.wd.events.clear()
+        self.notifier.send(f"STATUS={self._status_text()}")
+
+    async def _notify_watchdog_loop(self, period: float) -> None:
+        start = self.loop.time()
+        k = 0
+        while True:
+            self.notifier.send("WATCHDOG=1")
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * period - self.loop.time()))
+
+    # ================================================================ http
+
+    async def _start_http(self) -> None:
+        assert self.cfg.http is not None
+        app = web.Application()
+        app.router.add_get("/healthz", self._healthz)
+        app.router.add_get("/metrics", self._metrics)
+        runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=0.2)
+        await runner.setup()
+        host, port = self.cfg.http.pair
+        site = web.TCPSite(runner, host, port, shutdown_timeout=0.2)
+        await site.start()
+        self._runner = runner
+        server = site._server
+        socks = getattr(server, "sockets", None) or []
+        if socks:
+            name = socks[0].getsockname()
+            self.http_addr = f"{name[0]}:{name[1]}"
+        else:
+            self.http_addr = f"{host}:{port}"
+        log.info("http on %s (/healthz, /metrics)", self.http_addr)
+
+    def health(self) -> dict[str, object]:
+        m = self.metrics
+        return {
+            "status": "ok" if self.serial.up else "serial_down",
+            "serial_up": self.serial.up,
+            "serial": self.cfg.serial,
+            "state": self.wd.state.name,
+            "uptime_s": round(self.loop.time() - self.started, 3),
+            "rx_accepted": m.rx_accepted,
+            "rx_rejected": dict(m.rx_rejected),
+            "serial_tx_frames": m.serial_tx_frames,
+            "serial_rx_frames": m.serial_rx_frames,
+            "failsafe_count": self.wd.failsafe_count,
+        }
+
+    async def _healthz(self, request: web.Request) -> web.Response:
+        return web.Response(
+            text=json.dumps(self.health()) + "\n",
+            status=200 if self.serial.up else 503,
+            content_type="application/json",
+        )
+
+    async def _metrics(self, request: web.Request) -> web.Response:
+        self.metrics.serial_opens = self.serial.opens
+        self.metrics.replay_persists = self.replay.writes
+        text = render(
+            self.metrics,
+            state=self.wd.state,
+            serial_up=self.serial.up,
+            uptime_s=self.loop.time() - self.started,
+            failsafe_count=self.wd.failsafe_count,
+            transitions=self.wd.transitions,
+        )
+        return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+def _cmd_name(cmd: int) -> str:
+    try:
+        return Cmd(cmd).name.lower()
+    except ValueError:
+        return f"{cmd:#04x}"
+
+
+async def run_relay(
+    cfg: RelayConfig,
+    key: bytes | None,
+    install_signals: Callable[[asyncio.Event], None],
+) -> None:
+    """Start, run until ``stop`` is set (signals), shut down. Raises OSError on bind failure."""
+    notifier = Notifier()
+    relay = Relay(cfg, key, notifier)
+    install_signals(relay.stop)
+    try:
+        await relay.start()
+        await relay.stop.wait()
+    finally:
+        await relay.shutdown()
+        notifier.close()

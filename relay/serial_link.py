@@ -1,0 +1,221 @@
+"""The serial side: a link that comes and goes, and writes that never block.
+
+* The device may be missing at start, vanish (USB replug, pty closed) and come
+  back: :meth:`SerialLink.run` retries every :data:`RETRY_INTERVAL_S` and
+  reports the link state through ``on_state``.
+* Outgoing frames wait in a small queue of our own; bytes go to the transport
+  only while its write buffer is below :data:`WRITE_HIGH_WATER_BYTES` (the
+  transport calls ``pause_writing`` above it and ``resume_writing`` when it
+  has drained). A newer SETPOINT replaces an older one that is still queued:
+  at 115200 baud a backlog of stale setpoints is worse than a drop.
+* Incoming bytes go through :class:`shared.stream.StreamDecoder`; after
+  :data:`QUIET_FLUSH_S` without bytes the decoder is flushed, so a corrupted
+  length field cannot hold good frames back.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import serial
+import serial_asyncio
+
+from shared.frame import Frame
+from shared.stream import StreamDecoder
+
+log = logging.getLogger(__name__)
+
+RETRY_INTERVAL_S = 0.2
+"""How often a missing device is tried again (the relay reopens within 1 s of its return)."""
+QUIET_FLUSH_S = 0.05
+WRITE_HIGH_WATER_BYTES = 256
+"""Transport buffer size above which no more bytes are handed over (~22 ms at 115200 baud)."""
+MAX_QUEUE_FRAMES = 32
+"""Our own queue; beyond it the oldest frame is dropped (and counted)."""
+
+
+@dataclass(slots=True)
+class _Out:
+    data: bytes
+    setpoint: bool
+    t_in: float | None
+
+
+class _Protocol(asyncio.Protocol):
+    def __init__(self, link: SerialLink) -> None:
+        self.link = link
+        self.lost = asyncio.Event()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        pass
+
+    def data_received(self, data: bytes) -> None:
+        self.link._on_bytes(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.lost.set()
+
+    def pause_writing(self) -> None:
+        self.link._paused = True
+
+    def resume_writing(self) -> None:
+        self.link._paused = False
+        self.link._pump()
+
+
+class SerialLink:
+    """Owns the serial device: reconnects, decodes, and writes without blocking."""
+
+    def __init__(
+        self,
+        path: str,
+        baud: int,
+        *,
+        on_frames: Callable[[list[Frame]], None],
+        on_state: Callable[[bool], None],
+        on_written: Callable[[float | None], None],
+    ) -> None:
+        self.path = path
+        self.baud = baud
+        self._on_frames = on_frames
+        self._on_state = on_state
+        self._on_written = on_written
+        self.decoder = StreamDecoder()
+        self.dropped: Counter[str] = Counter()
+        self.opens = 0
+        self._transport: asyncio.Transport | None = None
+        self._queue: deque[_Out] = deque()
+        self._paused = False
+        self._flush_handle: asyncio.TimerHandle | None = None
+
+    @property
+    def up(self) -> bool:
+        return self._transport is not None
+
+    # ---------------------------------------------------------------- writing
+
+    def send(self, data: bytes, *, setpoint: bool = False, t_in: float | None = None) -> bool:
+        """Queue one frame for the serial link; False (and counted) when the link is down."""
+        if self._transport is None:
+            self.dropped["serial_down"] += 1
+            return False
+        if setpoint:
+            for i, item in enumerate(self._queue):
+                if item.setpoint:
+                    del self._queue[i]
+                    self.dropped["superseded"] += 1
+                    break
+        if len(self._queue) >= MAX_QUEUE_FRAMES:
+            self._queue.popleft()
+            self.dropped["queue_full"] += 1
+        self._queue.append(_Out(data, setpoint, t_in))
+        self._pump()
+        return True
+
+    @property
+    def queued(self) -> int:
+        return len(self._queue)
+
+    def _pump(self) -> None:
+        tr = self._transport
+        while self._queue and tr is not None and not self._paused and not tr.is_closing():
+            item = self._queue.popleft()
+            tr.write(item.data)
+            self._on_written(item.t_in)
+
+    # ---------------------------------------------------------------- reading
+
+    def _on_bytes(self, data: bytes) -> None:
+        frames = self.decoder.feed(data)
+        loop = asyncio.get_running_loop()
+        if self._flush_handle is not None:
+            self._flush_handle.cancel()
+        self._flush_handle = (
+            loop.call_later(QUIET_FLUSH_S, self._quiet) if self.decoder.buffered else None
+        )
+        if frames:
+            self._on_frames(frames)
+
+    def _quiet(self) -> None:
+        self._flush_handle = None
+        frames = self.decoder.flush()
+        if frames:
+            self._on_frames(frames)
+
+    # ---------------------------------------------------------------- lifecycle
+
+    async def run(self) -> None:
+        """Open, wait for loss, reopen; forever (cancel to stop)."""
+        loop = asyncio.get_running_loop()
+        missing_since: float | None = None
+        while True:
+            proto = _Protocol(self)
+            try:
+                transport, _ = await serial_asyncio.create_serial_connection(
+                    loop, lambda p=proto: p, self.path, baudrate=self.baud, exclusive=True
+                )
+            except (serial.SerialException, OSError, ValueError) as exc:
+                if missing_since is None:
+                    missing_since = time.monotonic()
+                    log.warning(
+                        "serial %s: not available (%s); retrying every %.1f s",
+                        self.path,
+                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+                        RETRY_INTERVAL_S,
+                    )
+                await asyncio.sleep(RETRY_INTERVAL_S)
+                continue
+            if missing_since is not None:
+                log.info(
+                    "serial %s: open after %.1f s", self.path, time.monotonic() - missing_since
+                )
+            else:
+                log.info("serial %s: open at %d baud", self.path, self.baud)
+            missing_since = None
+            transport.set_write_buffer_limits(high=WRITE_HIGH_WATER_BYTES, low=0)
+            self._transport = transport
+            self._paused = False
+            self.decoder.reset()
+            self.opens += 1
+            self._on_state(True)
+            try:
+                await proto.lost.wait()
+            finally:
+                self._drop_transport()
+            log.warning("serial %s: lost; reopening", self.path)
+            self._on_state(False)
+            missing_since = time.monotonic()
+            await asyncio.sleep(RETRY_INTERVAL_S)
+
+    def _drop_transport(self) -> None:
+        tr = self._transport
+        self._transport = None
+        self._paused = False
+        if self._queue:
+            self.dropped["serial_down"] += len(self._queue)
+            self._queue.clear()
+        if self._flush_handle is not None:
+            self._flush_handle.cancel()
+            self._flush_handle = None
+        if tr is not None and not tr.is_closing():
+            self._abort(tr)
+
+    @staticmethod
+    def _abort(tr: asyncio.Transport) -> None:
+        # Discard unsent output first: the transport's close path calls tcdrain(),
+        # which would block on a device that stopped reading.
+        ser = tr.get_extra_info("serial")
+        if ser is not None:
+            with contextlib.suppress(Exception):
+                ser.reset_output_buffer()
+        tr.abort()
+
+    def close(self) -> None:
+        """Drop the link now (shutdown)."""
+        self._drop_transport()
