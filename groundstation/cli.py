@@ -1,13 +1,584 @@
-"""Console script `groundstation` (not yet implemented)."""
+"""Console script ``groundstation``: table and joystick flights, admin commands, logs.
+
+Exit codes: 0 done, 1 flight aborted (Ctrl-C, relay failsafe, lost device),
+2 bad input (usage, table, key file, value), 3 no usable link (relay silent,
+serial down, simulator did not start), 4 other error (controller refused, ...).
+"""
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import signal
 import sys
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NoReturn
+
+from groundstation import admin
+from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
+from groundstation.flight import (
+    DEFAULT_FAILSAFE_DURATION_S,
+    DEFAULT_FAILSAFE_POWER,
+    EXIT_ABORTED,
+    EXIT_ERROR,
+    EXIT_LINK,
+    EXIT_OK,
+    EXIT_USAGE,
+    FlightSession,
+    Pilot,
+)
+from groundstation.flightlog import FlightLog, Publisher
+from groundstation.sim import SimError, SimStack
+from groundstation.tables import Table, TableInvalid, load_table
+from shared.envelope import KeyFileError, read_key_file, write_key_file
+from shared.extras import MissingExtra
+from shared.ids import Module
+from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
+
+VERSION = "0.1.0"
+PROG = "groundstation"
+
+
+class UsageError(Exception):
+    """Bad command-line input: one line, exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _hostport(text: str) -> HostPort:
+    try:
+        return parse_hostport(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} outside 0..1")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text} must be > 0")
+    return v
+
+
+def _tilt(text: str) -> float:
+    v = _positive(text)
+    if v > 90:
+        raise argparse.ArgumentTypeError(f"{text} deg: maximum tilt is at most 90")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="quadlink ground station")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    link = _Parser(add_help=False)
+    g = link.add_argument_group("link")
+    g.add_argument("--relay", type=_hostport, metavar="HOST:PORT", help="the relay's UDP address")
+    g.add_argument("--key", type=Path, metavar="KEYFILE", help="the shared key file (mode 0600)")
+    g.add_argument(
+        "--sim", action="store_true", help="start a local simulator and relay, and stop them after"
+    )
+    g.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
+    g.add_argument(
+        "--hello-timeout", type=_positive, default=3.0, help="seconds to wait for the relay"
+    )
+
+    fly = _Parser(add_help=False)
+    g = fly.add_argument_group("flight")
+    g.add_argument("--log", type=Path, default=Path("flights"), metavar="DIR")
+    g.add_argument("--dashboard", type=_hostport, metavar="HOST:PORT", help="serve the dashboard")
+    g.add_argument("--max-tilt", type=_tilt, default=DEFAULT_MAX_TILT_DEG, metavar="DEG")
+    g.add_argument(
+        "--failsafe-power", type=_unit_float, default=DEFAULT_FAILSAFE_POWER, metavar="0..1"
+    )
+    g.add_argument(
+        "--failsafe-duration", type=_positive, default=DEFAULT_FAILSAFE_DURATION_S, metavar="S"
+    )
+    g.add_argument("--no-plot", action="store_true", help="do not draw the flight picture")
+
+    js = _Parser(add_help=False)
+    js.add_argument("--json", action="store_true", help="machine-readable output")
+
+    s = sub.add_parser("keygen", help="write a new key file")
+    s.add_argument("keyfile", type=Path)
+    s.add_argument("--force", action="store_true", help="replace an existing key file")
+
+    s = sub.add_parser("check", help="validate a setpoint table")
+    s.add_argument("table", type=Path)
+    s.add_argument("--max-tilt", type=_tilt, default=DEFAULT_MAX_TILT_DEG, metavar="DEG")
+
+    s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
+    s.add_argument("table", type=Path)
+
+    s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
+    s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
+    s.add_argument(
+        "--list-devices", action="store_true", help="show devices, axes and buttons live"
+    )
+
+    sub.add_parser("modules", parents=[link, js], help="list the controller's modules")
+    s = sub.add_parser("param", help="list, read and set controller parameters")
+    psub = s.add_subparsers(dest="param_cmd", required=True, parser_class=_Parser)
+    q = psub.add_parser("list", parents=[link, js])
+    q.add_argument("module")
+    q = psub.add_parser("get", parents=[link, js])
+    q.add_argument("module")
+    q.add_argument("name")
+    q = psub.add_parser("set", parents=[link, js])
+    q.add_argument("module")
+    q.add_argument("name")
+    q.add_argument("value")
+    sub.add_parser("errors", parents=[link, js], help="the controller's checker log")
+    sub.add_parser("reset", parents=[link, js], help="reset the controller")
+
+    s = sub.add_parser("plot", help="draw a flight log as a PNG")
+    s.add_argument("logfile", type=Path)
+    s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
+
+    s = sub.add_parser("replay", help="play a flight log back through the dashboard")
+    s.add_argument("logfile", type=Path)
+    s.add_argument("--dashboard", type=_hostport, required=True, metavar="HOST:PORT")
+    s.add_argument("--speed", type=_positive, default=1.0)
+    return p
+
+
+# ---------------------------------------------------------------------- link setup
+
+
+@dataclass
+class Link:
+    client: LinkClient
+    sim: SimStack | None
+    relay: HostPort
+
+
+def _check_link_args(args: argparse.Namespace) -> bytes | None:
+    if args.sim:
+        if args.relay is not None or args.key is not None:
+            raise UsageError("--sim starts its own relay: leave out --relay and --key")
+        return None
+    if args.relay is None or args.key is None:
+        raise UsageError("give --relay HOST:PORT and --key KEYFILE, or --sim")
+    try:
+        return read_key_file(args.key)
+    except KeyFileError as exc:
+        raise UsageError(str(exc)) from None
+
+
+@contextlib.asynccontextmanager
+async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterator[Link]:
+    """Start the simulator if asked, open the client, and check the link (link first)."""
+    async with contextlib.AsyncExitStack() as stack:
+        sim: SimStack | None = None
+        if args.sim:
+            sim = await stack.enter_async_context(SimStack(seed=args.seed))
+            assert sim.relay is not None and sim.key_path is not None
+            relay, key = sim.relay, read_key_file(sim.key_path)
+        else:
+            relay = args.relay
+        assert key is not None
+        client = await stack.enter_async_context(LinkClient(relay, key))
+        await client.check_link(args.hello_timeout)
+        yield Link(client, sim, relay)
+
+
+def _err(msg: str) -> None:
+    print(f"{PROG}: {msg}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------------- commands
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    try:
+        write_key_file(args.keyfile, force=args.force)
+    except KeyFileError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"{args.keyfile}: {exc.strerror}") from None
+    print(f"wrote a new key to {args.keyfile} (mode 0600); copy it to the relay over a safe way")
+    return EXIT_OK
+
+
+def _load(path: Path, max_tilt: float) -> Table:
+    try:
+        return load_table(path, max_tilt)
+    except TableInvalid as exc:
+        for e in exc.errors:
+            print(e, file=sys.stderr)
+        n = len(exc.errors)
+        _err(f"{path}: {n} error{'s' if n != 1 else ''}; nothing was sent")
+        raise SystemExit(EXIT_USAGE) from None
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    table = _load(args.table, args.max_tilt)
+    ex = table.extremes()
+    print(f"{args.table}: ok, {len(table.rows)} rows, {table.duration:g} s (+1 s arming)")
+    for col, (lo, hi) in ex.items():
+        unit = {"power": " %", "duration": " s"}.get(col, " deg")
+        print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
+    return EXIT_OK
+
+
+async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) -> Publisher | None:
+    if spec is None:
+        return None
+    try:
+        from groundstation.dashboard import Dashboard  # the dashboard engineer's package
+    except ImportError as exc:
+        raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
+    dash = Dashboard(host=spec.host, port=spec.port)
+    await dash.start()
+    stack.push_async_callback(dash.stop)
+    print(f"dashboard: {dash.url}", file=sys.stderr)
+    return dash
+
+
+def _install_abort(session: FlightSession) -> Callable[[], None]:
+    loop = asyncio.get_running_loop()
+
+    def on_sigint() -> None:
+        first = session.phase.value == "flying"
+        session.interrupt("Ctrl-C")
+        print(
+            "\nabort: levelling and descending; Ctrl-C again disarms at once"
+            if first
+            else "\nabort: disarming now",
+            file=sys.stderr,
+        )
+
+    loop.add_signal_handler(signal.SIGINT, on_sigint)
+    loop.add_signal_handler(signal.SIGTERM, lambda: session.interrupt("SIGTERM"))
+
+    def remove() -> None:
+        loop.remove_signal_handler(signal.SIGINT)
+        loop.remove_signal_handler(signal.SIGTERM)
+
+    return remove
+
+
+async def fly_session(
+    args: argparse.Namespace,
+    key: bytes | None,
+    mode: str,
+    make_pilot: Callable[[], Pilot],
+    table_name: str | None,
+    runner: Callable[[FlightSession], Awaitable[int]] | None = None,
+) -> int:
+    """Everything a flight needs: link, log, dashboard, session, report."""
+    from groundstation.progress import Progress
+    from groundstation.report import analyse
+
+    async with contextlib.AsyncExitStack() as stack:
+        link = await stack.enter_async_context(open_link(args, key))
+        baseline = link.client.status
+        dash = await _dashboard(args.dashboard, stack)
+        flog = FlightLog(args.log, mode, dash)
+        flog.write(
+            "start",
+            mode=mode,
+            table=table_name,
+            relay=str(link.relay),
+            sim=bool(args.sim),
+            version=VERSION,
+        )
+        progress = Progress()
+        pilot = make_pilot()
+        session = FlightSession(
+            link.client,
+            pilot,
+            flog,
+            failsafe_power=args.failsafe_power,
+            failsafe_duration=args.failsafe_duration,
+            baseline=baseline,
+            on_update=progress.update,
+        )
+        remove = _install_abort(session)
+        try:
+            code = await (runner(session) if runner is not None else session.run())
+        except BaseException as exc:
+            flog.write("error", message=str(exc) or type(exc).__name__)
+            session.result, session.exit_code = "error", EXIT_ERROR
+            raise
+        finally:
+            remove()
+            progress.finish()
+            session.end_record()
+            flog.close()
+        truth = None
+        if link.sim is not None:
+            truth = link.sim.keep_truth_log(flog.path.with_name(flog.path.stem + "-truth.jsonl"))
+    picture = None
+    if not args.no_plot:
+        try:
+            from groundstation.plot import plot_log
+
+            picture = plot_log(flog.path)
+        except MissingExtra as exc:
+            _err(f"no picture: {exc}")
+    if args.sim:
+        rep = analyse(flog.path, truth)
+        rep.picture = picture
+        print(rep.text())
+    else:
+        print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
+    if code == EXIT_ABORTED:
+        _err(f"flight aborted ({session.result}); see {flog.path}")
+    return code
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from groundstation.table_pilot import TablePilot
+
+    table = _load(args.table, args.max_tilt)  # the whole table, before anything is sent
+    key = _check_link_args(args)
+    return asyncio.run(fly_session(args, key, "table", lambda: TablePilot(table), str(args.table)))
+
+
+def cmd_joystick(args: argparse.Namespace) -> int:
+    raise UsageError("joystick flight is not implemented yet")
+
+
+# ---------------------------------------------------------------------- admin
+
+
+def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    cells = [[str(h) for h in headers]] + [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+    out = []
+    for n, r in enumerate(cells):
+        out.append("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        if n == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def _fmt_value(v: float | int) -> str:
+    return str(v) if isinstance(v, int) else f"{v:.6g}"
+
+
+def _module_name(mid: int) -> str:
+    return Module(mid).name if mid in Module._value2member_map_ else str(mid)
+
+
+async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
+    async with open_link(args, key) as link:
+        c = link.client
+        cmd = args.command if args.command != "param" else f"param {args.param_cmd}"
+        if cmd == "modules":
+            rows = await admin.modules(c)
+            if args.json:
+                print(
+                    json.dumps(
+                        [{"module": r.module, "name": r.name, "active": r.active} for r in rows]
+                    )
+                )
+            else:
+                print(
+                    _table(
+                        ["id", "module", "active"],
+                        [[r.module, r.name, "yes" if r.active else "no"] for r in rows],
+                    )
+                )
+        elif cmd == "param list":
+            mid, mname = await admin.resolve_module(c, args.module)
+            params = await admin.list_params(c, mid)
+            if args.json:
+                print(
+                    json.dumps(
+                        [
+                            {
+                                "module": mname,
+                                "id": p.param,
+                                "name": p.name,
+                                "type": p.type.name.lower(),
+                                "value": p.value,
+                            }
+                            for p in params
+                        ]
+                    )
+                )
+            else:
+                print(f"{mname} ({mid}): {len(params)} parameters")
+                print(
+                    _table(
+                        ["id", "name", "type", "value"],
+                        [
+                            [p.param, p.name, p.type.name.lower(), _fmt_value(p.value)]
+                            for p in params
+                        ],
+                    )
+                )
+        elif cmd == "param get":
+            mid, mname = await admin.resolve_module(c, args.module)
+            p = await admin.get_param(c, mid, args.name)
+            if args.json:
+                print(
+                    json.dumps(
+                        {
+                            "module": mname,
+                            "id": p.param,
+                            "name": p.name,
+                            "type": p.type.name.lower(),
+                            "value": p.value,
+                        }
+                    )
+                )
+            else:
+                print(f"{mname}.{p.name} = {_fmt_value(p.value)} ({p.type.name.lower()})")
+        elif cmd == "param set":
+            mid, mname = await admin.resolve_module(c, args.module)
+            old, new = await admin.set_param(c, mid, args.name, args.value)
+            if args.json:
+                print(
+                    json.dumps(
+                        {
+                            "module": mname,
+                            "name": new.name,
+                            "type": new.type.name.lower(),
+                            "old": old.value,
+                            "new": new.value,
+                        }
+                    )
+                )
+            else:
+                print(f"{mname}.{new.name}: {_fmt_value(old.value)} -> {_fmt_value(new.value)}")
+        elif cmd == "errors":
+            entries = await admin.errors(c)
+            if args.json:
+                print(
+                    json.dumps(
+                        [
+                            {"time_ms": e.time_ms, "module": _module_name(e.module), "code": e.code}
+                            for e in entries
+                        ]
+                    )
+                )
+            elif not entries:
+                print("no entries in the controller's checker log")
+            else:
+                print(
+                    _table(
+                        ["time (s)", "module", "code"],
+                        [
+                            [f"{e.time_ms / 1000:.3f}", _module_name(e.module), e.code]
+                            for e in entries
+                        ],
+                    )
+                )
+        elif cmd == "reset":
+            await admin.reset(c)
+            print(json.dumps({"reset": "ok"}) if args.json else "controller reset: ok")
+    return EXIT_OK
+
+
+def cmd_admin(args: argparse.Namespace) -> int:
+    key = _check_link_args(args)
+    return asyncio.run(_admin(args, key))
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from groundstation.plot import plot_log
+
+    if not args.logfile.is_file():
+        raise UsageError(f"{args.logfile}: no such log file")
+    out = plot_log(args.logfile, args.out)
+    print(out)
+    return EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    if not args.logfile.is_file():
+        raise UsageError(f"{args.logfile}: no such log file")
+    try:
+        from groundstation.dashboard import Dashboard, replay
+    except ImportError as exc:
+        raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
+
+    async def run() -> int:
+        dash = Dashboard(host=args.dashboard.host, port=args.dashboard.port)
+        await dash.start()
+        try:
+            print(f"dashboard: {dash.url}", file=sys.stderr)
+            await replay(args.logfile, dash, speed=args.speed)
+        finally:
+            await dash.stop()
+        return EXIT_OK
+
+    return asyncio.run(run())
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "keygen": cmd_keygen,
+    "check": cmd_check,
+    "fly": cmd_fly,
+    "joystick": cmd_joystick,
+    "modules": cmd_admin,
+    "param": cmd_admin,
+    "errors": cmd_admin,
+    "reset": cmd_admin,
+    "plot": cmd_plot,
+    "replay": cmd_replay,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("groundstation: not yet implemented", file=sys.stderr)
-    return 3
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(name)s: %(levelname)s: %(message)s",
+    )
+    try:
+        return COMMANDS[args.command](args)
+    except UsageError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    except MissingExtra as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    except (LinkError, SimError) as exc:
+        flying = args.command in ("fly", "joystick")
+        _err(f"{exc}{'; not arming' if flying else ''}")
+        return EXIT_LINK
+    except admin.AdminError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    except ControllerError as exc:
+        _err(f"the controller refused: {exc}")
+        return EXIT_ERROR
+    except RequestTimeout as exc:
+        _err(str(exc))
+        return EXIT_LINK
+    except KeyboardInterrupt:
+        _err("interrupted")
+        return 130
+    except OSError as exc:
+        _err(f"{exc}")
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

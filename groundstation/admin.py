@@ -1,0 +1,167 @@
+"""The controller's admin commands (the seed's Connection module), by name not by id.
+
+Module names come from LIST_SUPPORTED and parameter ids/names/types from LIST_PARAM,
+discovered at run time: nothing here hard-codes a parameter id. Reads are retried
+(idempotent); writes (SET_CONFIG, RESET) are sent once.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import TypeVar
+
+from groundstation.client import LinkClient
+from shared.ids import Module, ParamType
+from shared.messages import (
+    Ack,
+    CheckerEntry,
+    ListActive,
+    ListActiveResponse,
+    ListChecker,
+    ListCheckerResponse,
+    ListParam,
+    ListParamResponse,
+    ListSupported,
+    ListSupportedResponse,
+    Message,
+    ParamInfo,
+    Reset,
+    SetConfig,
+)
+
+T = TypeVar("T", bound=Message)
+
+ADMIN_TIMEOUT_S = 1.0
+READ_RETRIES = 2
+I32_MIN, I32_MAX = -(2**31), 2**31 - 1
+F32_MAX = 3.4028234663852886e38
+
+
+class AdminError(Exception):
+    """A bad name or value, or an unexpected answer; one line for the user."""
+
+
+@dataclass(frozen=True, slots=True)
+class ModuleRow:
+    module: int
+    name: str
+    active: bool
+
+
+def _expect(msg: Message, cls: type[T]) -> T:
+    if not isinstance(msg, cls):
+        raise AdminError(f"unexpected answer {type(msg).__name__}, expected {cls.__name__}")
+    return msg
+
+
+async def _read(client: LinkClient, msg: Message, cls: type[T]) -> T:
+    resp = await client.request(msg, ADMIN_TIMEOUT_S, retries=READ_RETRIES)
+    return _expect(resp, cls)
+
+
+async def modules(client: LinkClient) -> list[ModuleRow]:
+    sup = await _read(client, ListSupported(), ListSupportedResponse)
+    act = await _read(client, ListActive(), ListActiveResponse)
+    active = set(act.modules)
+    return [ModuleRow(m.module, m.name, m.module in active) for m in sup.modules]
+
+
+def _canon(name: str) -> str:
+    return name.strip().lower().replace("-", "_").replace(" ", "_")
+
+
+async def resolve_module(client: LinkClient, name: str) -> tuple[int, str]:
+    """Module id and name for ``name`` (a LIST_SUPPORTED name, a protocol name, or an id)."""
+    rows = await modules(client)
+    want = _canon(name)
+    for r in rows:
+        if _canon(r.name) == want or _canon(r.name).replace("_", "") == want.replace("_", ""):
+            return r.module, r.name
+    for m in Module:
+        if m.name.lower() == want:
+            return int(m), next((r.name for r in rows if r.module == m), m.name)
+    if want.isdigit():
+        mid = int(want)
+        for r in rows:
+            if r.module == mid:
+                return mid, r.name
+    known = ", ".join(r.name for r in rows)
+    raise AdminError(f"unknown module {name!r} (the controller has: {known})")
+
+
+async def list_params(client: LinkClient, module: int) -> list[ParamInfo]:
+    """Every parameter of ``module``, paging LIST_PARAM until an empty answer."""
+    out: list[ParamInfo] = []
+    first = 0
+    while first <= 255:
+        resp = await _read(client, ListParam(module, first), ListParamResponse)
+        if not resp.params:
+            break
+        out.extend(resp.params)
+        nxt = resp.params[-1].param + 1
+        if nxt <= first:
+            raise AdminError("LIST_PARAM answered parameters out of order")
+        first = nxt
+    return out
+
+
+async def get_param(client: LinkClient, module: int, name: str) -> ParamInfo:
+    params = await list_params(client, module)
+    want = _canon(name)
+    for p in params:
+        if _canon(p.name) == want:
+            return p
+    known = ", ".join(p.name for p in params) or "none"
+    raise AdminError(f"unknown parameter {name!r} (this module has: {known})")
+
+
+def parse_value(p: ParamInfo, text: str) -> float | int:
+    """``text`` as a value of ``p``'s type, checked client-side before anything is sent."""
+    s = text.strip()
+    if p.type == ParamType.I32:
+        try:
+            v = int(s, 0)
+        except ValueError:
+            try:
+                f = float(s)
+            except ValueError:
+                raise AdminError(f"{p.name}: {text!r} is not an integer") from None
+            if not f.is_integer():
+                raise AdminError(f"{p.name}: {text!r} is not an integer (type i32)") from None
+            v = int(f)
+        if not I32_MIN <= v <= I32_MAX:
+            raise AdminError(f"{p.name}: {v} does not fit in i32")
+        return v
+    try:
+        fv = float(s)
+    except ValueError:
+        raise AdminError(f"{p.name}: {text!r} is not a number") from None
+    if not math.isfinite(fv) or abs(fv) > F32_MAX:
+        raise AdminError(f"{p.name}: {text!r} is not a finite f32")
+    return float(struct.unpack("<f", struct.pack("<f", fv))[0])
+
+
+async def set_param(
+    client: LinkClient, module: int, name: str, text: str
+) -> tuple[ParamInfo, ParamInfo]:
+    """Set by name; returns (old, new) as the controller reports them before/after."""
+    old = await get_param(client, module, name)
+    value = parse_value(old, text)
+    msg = (
+        SetConfig.i32(module, old.param, int(value))
+        if old.type == ParamType.I32
+        else SetConfig.f32(module, old.param, float(value))
+    )
+    _expect(await client.request(msg, ADMIN_TIMEOUT_S), Ack)
+    new = await get_param(client, module, old.name)
+    return old, new
+
+
+async def errors(client: LinkClient) -> list[CheckerEntry]:
+    return list((await _read(client, ListChecker(), ListCheckerResponse)).entries)
+
+
+async def reset(client: LinkClient) -> None:
+    _expect(await client.request(Reset(), ADMIN_TIMEOUT_S), Ack)

@@ -1,0 +1,339 @@
+"""The ground station's UDP client: envelope, request/response matching, link statistics.
+
+Layers, bottom up:
+
+* :class:`_Protocol` (asyncio DatagramProtocol) hands every datagram to the client;
+* :class:`LinkClient` opens the envelope (``Receiver``, DOWNLINK, in-memory replay guard),
+  decodes the frame, and either resolves the pending request keyed on
+  ``(cmd | 0x80, seq)`` or, for RELAY_STATUS, records the relay's state. Junk is counted
+  in :attr:`LinkClient.rejects` and dropped;
+* :meth:`LinkClient.submit` returns a future with its own timeout (no task per request,
+  so a 10 Hz poller can keep several requests in flight: pipelining);
+  :meth:`LinkClient.request` awaits one, with retries for idempotent reads;
+* :class:`LinkStats` keeps round-trip times (p50 / p95) and loss over a sliding window.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
+from shared.frame import FrameError, RejectKind, decode_frame
+from shared.ids import RESPONSE_BIT, Cmd, RelayState, Status
+from shared.messages import ErrorResponse, Hello, Message, RelayStatus, Setpoint, encode, from_frame
+from shared.models import HostPort
+
+log = logging.getLogger(__name__)
+
+REQUEST_TIMEOUT_S = 0.5
+"""How long one request waits for its response before it counts as lost."""
+HELLO_TIMEOUT_S = 3.0
+"""How long the link check waits for a signed RELAY_STATUS."""
+HELLO_RETRY_S = 0.5
+STATUS_STALE_S = 1.6
+"""No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
+STATS_WINDOW = 200
+"""Requests kept in the sliding window for rtt percentiles and loss."""
+SEQ_MODULO = 0x10000
+
+
+class LinkError(Exception):
+    """The relay cannot be reached or refuses; the message is one line for the user."""
+
+
+class RequestTimeout(Exception):
+    """No response to a request within its timeout (after all retries)."""
+
+
+class ControllerError(Exception):
+    """The controller (or relay) answered with a non-OK status."""
+
+    def __init__(self, request: int, status: Status) -> None:
+        name = Cmd(request).name if request in Cmd._value2member_map_ else f"{request:#04x}"
+        super().__init__(f"{name} answered {status.name}")
+        self.request = request
+        self.status = status
+
+
+def percentile(values: list[float], q: float) -> float | None:
+    """Nearest-rank percentile of ``values`` (None when empty)."""
+    if not values:
+        return None
+    s = sorted(values)
+    k = max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))
+    return s[k]
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSnapshot:
+    rtt_p50_ms: float | None
+    rtt_p95_ms: float | None
+    loss_pct: float
+    requests: int
+    responses: int
+    timeouts: int
+
+
+class LinkStats:
+    """Round trips and losses: totals, and percentiles over the last requests."""
+
+    def __init__(self, window: int = STATS_WINDOW) -> None:
+        self.requests = 0
+        self.responses = 0
+        self.timeouts = 0
+        self._outcomes: deque[float | None] = deque(maxlen=window)  # rtt s, None = lost
+
+    def sent(self) -> None:
+        self.requests += 1
+
+    def answered(self, rtt_s: float) -> None:
+        self.responses += 1
+        self._outcomes.append(rtt_s)
+
+    def lost(self) -> None:
+        self.timeouts += 1
+        self._outcomes.append(None)
+
+    def snapshot(self) -> LinkSnapshot:
+        rtts = [r * 1000.0 for r in self._outcomes if r is not None]
+        n = len(self._outcomes)
+        loss = 100.0 * (n - len(rtts)) / n if n else 0.0
+        p50, p95 = percentile(rtts, 50), percentile(rtts, 95)
+        return LinkSnapshot(
+            rtt_p50_ms=None if p50 is None else round(p50, 2),
+            rtt_p95_ms=None if p95 is None else round(p95, 2),
+            loss_pct=round(loss, 1),
+            requests=self.requests,
+            responses=self.responses,
+            timeouts=self.timeouts,
+        )
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, client: LinkClient) -> None:
+        self._client = client
+
+    def datagram_received(self, data: bytes, addr: tuple[str | object, ...]) -> None:
+        self._client._on_datagram(data)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on loopback when nobody listens: just a lost datagram.
+        log.debug("udp error: %s", exc)
+
+
+@dataclass
+class _Pending:
+    future: asyncio.Future[Message]
+    sent_at: float
+    timer: asyncio.TimerHandle
+
+
+StatusCallback = Callable[[RelayStatus], None]
+
+
+class LinkClient:
+    """One signed UDP conversation with a relay."""
+
+    def __init__(self, relay: HostPort, key: bytes) -> None:
+        self.relay = relay
+        self._sender = Sender(key, Direction.UPLINK, CounterSource())
+        self._receiver = Receiver(key, Direction.DOWNLINK, ReplayGuard(None))
+        self._transport: asyncio.DatagramTransport | None = None
+        self._pending: dict[tuple[int, int], _Pending] = {}
+        self._seq = 0
+        self.stats = LinkStats()
+        self.rejects: Counter[str] = Counter()
+        self.status: RelayStatus | None = None
+        self.status_at: float | None = None
+        self.status_callbacks: list[StatusCallback] = []
+        self._status_event = asyncio.Event()
+        self.setpoints_sent = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self), remote_addr=self.relay.pair
+            )
+        except OSError as exc:
+            raise LinkError(f"cannot open UDP socket to {self.relay}: {exc.strerror}") from None
+        self._transport = transport
+
+    def close(self) -> None:
+        for key, p in list(self._pending.items()):
+            p.timer.cancel()
+            if not p.future.done():
+                p.future.cancel()
+            del self._pending[key]
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    async def __aenter__(self) -> LinkClient:
+        await self.open()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ sending
+
+    def _next_seq(self) -> int:
+        for _ in range(SEQ_MODULO):
+            self._seq = (self._seq + 1) % SEQ_MODULO
+            if not any(k[1] == self._seq for k in self._pending):
+                return self._seq
+        raise RuntimeError("no free sequence number")  # 65536 requests in flight
+
+    def _send(self, msg: Message, seq: int) -> None:
+        if self._transport is None:
+            raise LinkError("link is not open")
+        self._transport.sendto(self._sender.seal(encode(msg, seq)))
+
+    def send_setpoint(self, sp: Setpoint) -> int:
+        """Send one SETPOINT (never answered); returns its seq."""
+        seq = self._next_seq()
+        self._send(sp, seq)
+        self.setpoints_sent += 1
+        return seq
+
+    def send_hello(self) -> None:
+        self._send(Hello(), self._next_seq())
+
+    def submit(self, msg: Message, timeout: float = REQUEST_TIMEOUT_S) -> asyncio.Future[Message]:
+        """Send a request; the future resolves to its response message.
+
+        It fails with :class:`RequestTimeout` after ``timeout`` and with
+        :class:`ControllerError` for a non-OK status.
+        """
+        loop = asyncio.get_running_loop()
+        seq = self._next_seq()
+        key = ((int(msg.cmd) | RESPONSE_BIT) & 0xFF, seq)
+        fut: asyncio.Future[Message] = loop.create_future()
+        timer = loop.call_later(timeout, self._expire, key)
+        self._pending[key] = _Pending(fut, time.monotonic(), timer)
+        try:
+            self._send(msg, seq)
+        except BaseException:
+            timer.cancel()
+            del self._pending[key]
+            raise
+        self.stats.sent()
+        return fut
+
+    def _expire(self, key: tuple[int, int]) -> None:
+        p = self._pending.pop(key, None)
+        if p is None:
+            return
+        self.stats.lost()
+        if not p.future.done():
+            p.future.set_exception(RequestTimeout(f"no response within {key}"))
+            p.future.exception()  # mark retrieved: a poller may never await it
+
+    async def request(
+        self, msg: Message, timeout_s: float = REQUEST_TIMEOUT_S, retries: int = 0
+    ) -> Message:
+        """Send ``msg`` and await its response; ``retries`` only for idempotent requests."""
+        timeout = timeout_s
+        for attempt in range(retries + 1):
+            try:
+                return await self.submit(msg, timeout)
+            except RequestTimeout:
+                if attempt == retries:
+                    name = Cmd(msg.cmd).name if msg.cmd in Cmd._value2member_map_ else "request"
+                    raise RequestTimeout(
+                        f"{name}: no response from the controller via {self.relay} "
+                        f"({retries + 1} x {timeout:g} s)"
+                    ) from None
+        raise AssertionError("unreachable")
+
+    # ------------------------------------------------------------------ receiving
+
+    def _on_datagram(self, data: bytes) -> None:
+        frame_bytes = self._receiver.open(data)
+        if frame_bytes is None:
+            self.rejects["envelope"] += 1
+            return
+        try:
+            frame = decode_frame(frame_bytes)
+            msg = from_frame(frame)
+        except FrameError as exc:
+            self.rejects[str(exc.kind)] += 1
+            return
+        if isinstance(msg, RelayStatus):
+            self.status = msg
+            self.status_at = time.monotonic()
+            self._status_event.set()
+            for cb in list(self.status_callbacks):
+                cb(msg)
+            return
+        if not frame.is_response:
+            self.rejects[str(RejectKind.UNKNOWN_CMD)] += 1
+            return
+        p = self._pending.pop((frame.cmd, frame.seq), None)
+        if p is None:
+            self.rejects["unmatched"] += 1  # late (already timed out) or never asked
+            return
+        p.timer.cancel()
+        self.stats.answered(time.monotonic() - p.sent_at)
+        if p.future.done():
+            return
+        if isinstance(msg, ErrorResponse):
+            p.future.set_exception(ControllerError(msg.request, msg.error))
+            p.future.exception()
+        else:
+            p.future.set_result(msg)
+
+    @property
+    def status_age(self) -> float | None:
+        return None if self.status_at is None else time.monotonic() - self.status_at
+
+    @property
+    def link_up(self) -> bool:
+        age = self.status_age
+        return age is not None and age < STATUS_STALE_S
+
+    async def wait_status(self, timeout_s: float) -> RelayStatus | None:
+        """The next RELAY_STATUS to arrive, or None after ``timeout_s``."""
+        self._status_event.clear()
+        try:
+            await asyncio.wait_for(self._status_event.wait(), timeout_s)
+        except TimeoutError:
+            return None
+        return self.status
+
+    async def check_link(self, timeout_s: float = HELLO_TIMEOUT_S) -> RelayStatus:
+        """Link first: HELLO until a signed RELAY_STATUS arrives; refuse a bad link.
+
+        Raises :class:`LinkError` when the relay is silent within ``timeout_s`` or
+        reports its serial link to the flight controller down.
+        """
+        timeout = timeout_s
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        status: RelayStatus | None = None
+        while status is None:
+            left = deadline - loop.time()
+            if left <= 0:
+                raise LinkError(
+                    f"relay {self.relay} did not answer HELLO within {timeout:g} s "
+                    "(is it running? same key on both sides? UDP port open?)"
+                )
+            self.send_hello()
+            status = await self.wait_status(min(HELLO_RETRY_S, left))
+        if not status.serial_up:
+            raise LinkError(
+                f"relay {self.relay} reports the serial link to the flight controller is down"
+            )
+        if status.state == RelayState.FAILSAFE:
+            raise LinkError(
+                f"relay {self.relay} is in FAILSAFE (a vehicle is landing itself); wait for LANDED"
+            )
+        return status

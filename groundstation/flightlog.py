@@ -1,0 +1,138 @@
+"""Flight logs: JSON Lines, one record per event (docs/FLIGHTLOG.md is the schema).
+
+Every record carries ``t`` (s on the monotonic clock since the flight started),
+``utc`` (ISO 8601 with milliseconds, ``Z``) and ``type``. Each line is written to
+the OS at once (a killed process loses nothing already written) and the file is
+fsynced at least every :data:`FSYNC_INTERVAL_S`, so a power cut loses at most that.
+Every record written also goes to the live dashboard, when one is attached.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Iterator, Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+log = logging.getLogger(__name__)
+
+FSYNC_INTERVAL_S = 0.5
+"""fsync the log at least this often (the contract says: lose at most 1 s)."""
+RECORD_TYPES = frozenset(
+    {
+        "start",
+        "setpoint",
+        "attitude",
+        "quat",
+        "motors",
+        "relay_status",
+        "link",
+        "progress",
+        "sticks",
+        "event",
+        "error",
+        "end",
+    }
+)
+
+
+class Publisher(Protocol):
+    def publish(self, record: Mapping[str, Any]) -> None: ...
+
+
+def utc_stamp(ts: float | None = None) -> str:
+    dt = datetime.fromtimestamp(time.time() if ts is None else ts, UTC)
+    return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
+
+
+def log_name(mode: str, ts: float | None = None) -> str:
+    dt = datetime.fromtimestamp(time.time() if ts is None else ts, UTC)
+    return f"{dt.strftime('%Y%m%d-%H%M%S')}-{mode}.jsonl"
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float):
+        return round(v, 5)
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
+class FlightLog:
+    """Writer of one flight's log file (and feeder of the dashboard)."""
+
+    def __init__(
+        self,
+        directory: Path,
+        mode: str,
+        dashboard: Publisher | None = None,
+        t0: float | None = None,
+    ) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        name = log_name(mode)
+        path = directory / name
+        n = 1
+        while path.exists():
+            n += 1
+            path = directory / name.replace(".jsonl", f"-{n}.jsonl")
+        self.path = path
+        self._f: IO[str] | None = path.open("x", encoding="utf-8")
+        self._dashboard = dashboard
+        self.t0 = time.monotonic() if t0 is None else t0
+        self._last_sync = time.monotonic()
+        self.records = 0
+
+    def now(self) -> float:
+        return time.monotonic() - self.t0
+
+    def write(self, type_: str, **fields: Any) -> dict[str, Any]:
+        """Write one record (and publish it); returns the record."""
+        rec: dict[str, Any] = {"t": round(self.now(), 4), "utc": utc_stamp(), "type": type_}
+        rec.update({k: _clean(v) for k, v in fields.items()})
+        if self._f is not None:
+            self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
+            self._f.flush()
+            self.records += 1
+            if time.monotonic() - self._last_sync >= FSYNC_INTERVAL_S:
+                self.sync()
+        if self._dashboard is not None:
+            self._dashboard.publish(rec)
+        return rec
+
+    def event(self, name: str, detail: str = "") -> None:
+        self.write("event", name=name, detail=detail)
+
+    def sync(self) -> None:
+        if self._f is None:
+            return
+        self._f.flush()
+        try:
+            os.fsync(self._f.fileno())
+        except OSError as exc:  # a full disk must not crash a flight
+            log.warning("flight log fsync failed: %s", exc)
+        self._last_sync = time.monotonic()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self.sync()
+            self._f.close()
+            self._f = None
+
+
+def read_log(path: Path) -> Iterator[dict[str, Any]]:
+    """The records of a log file; a torn or bad line is skipped (a killed writer)."""
+    with path.open(encoding="utf-8", errors="replace") as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("type"), str):
+                yield rec

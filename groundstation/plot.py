@@ -1,0 +1,118 @@
+"""``groundstation plot LOG``: one PNG per flight log, drawn with matplotlib (Agg).
+
+Panels: setpoint vs measured angle for X, Y and Z; power and the four motors;
+link round trip (p50/p95) and loss. Failsafe spans (event "failsafe" to
+"control_back" / "landed" / end) are shaded orange, abort spans ("abort" to end)
+red, in every panel.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from groundstation.flightlog import read_log
+from shared.extras import require
+
+FAILSAFE_END = frozenset({"control_back", "landed"})
+
+
+def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...]:
+    """(failsafe spans, abort spans) in flight seconds."""
+    end_t = max((float(r.get("t", 0.0)) for r in records), default=0.0)
+    fs: list[tuple[float, float]] = []
+    ab: list[tuple[float, float]] = []
+    fs_start: float | None = None
+    ab_start: float | None = None
+    for r in records:
+        if r.get("type") != "event":
+            continue
+        name, t = r.get("name"), float(r.get("t", 0.0))
+        if name == "failsafe" and fs_start is None:
+            fs_start = t
+        elif name in FAILSAFE_END and fs_start is not None:
+            fs.append((fs_start, t))
+            fs_start = None
+        elif name == "abort" and ab_start is None:
+            ab_start = t
+    if fs_start is not None:
+        fs.append((fs_start, end_t))
+    if ab_start is not None:
+        ab.append((ab_start, end_t))
+    return fs, ab
+
+
+def plot_log(log: Path, out: Path | None = None) -> Path:
+    """Draw ``log``; returns the PNG path (default: the log's name with ``.png``)."""
+    matplotlib = require("matplotlib")
+    matplotlib.use("Agg")
+    plt = require("matplotlib.pyplot")
+    out = out or log.with_suffix(".png")
+    records = list(read_log(log))
+    series: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+    for r in records:
+        series[r["type"]].append((float(r.get("t", 0.0)), r))
+    fig, axes = plt.subplots(5, 1, figsize=(11, 13), sharex=True)
+    title = next((r for r in records if r["type"] == "start"), {})
+    fig.suptitle(
+        f"{log.name}  ({title.get('mode', '?')}"
+        + (f", {title.get('table')}" if title.get("table") else "")
+        + ")"
+    )
+
+    def xy(kind: str, field: str) -> tuple[list[float], list[float]]:
+        xs, ys = [], []
+        for t, r in series.get(kind, []):
+            v = r.get(field)
+            if isinstance(v, int | float):
+                xs.append(t)
+                ys.append(float(v))
+        return xs, ys
+
+    for ax, axis in zip(axes[:3], ("angle_x", "angle_y", "angle_z"), strict=True):
+        ax.step(*xy("setpoint", axis), where="post", label="setpoint", color="black", lw=1.2)
+        ax.plot(*xy("attitude", axis), label="measured", color="tab:blue", lw=1.0)
+        ax.set_ylabel(f"{axis} (deg)")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+
+    ax = axes[3]
+    ts, ps = xy("setpoint", "power")
+    ax.step(ts, ps, where="post", label="power setpoint", color="black", lw=1.2)
+    for i in range(4):
+        mt = [t for t, r in series.get("motors", []) if len(r.get("m") or []) == 4]
+        mv = [float(r["m"][i]) for _, r in series.get("motors", []) if len(r.get("m") or []) == 4]
+        ax.plot(mt, mv, label=f"motor {i + 1}", lw=0.8)
+    ax.set_ylabel("power / motors (0..1)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(loc="upper right", fontsize=8, ncol=5)
+    ax.grid(alpha=0.3)
+
+    ax = axes[4]
+    ax.plot(*xy("link", "rtt_p50_ms"), label="rtt p50", color="tab:green")
+    ax.plot(*xy("link", "rtt_p95_ms"), label="rtt p95", color="tab:olive")
+    ax.set_ylabel("round trip (ms)")
+    ax2 = ax.twinx()
+    ax2.plot(*xy("link", "loss_pct"), label="loss", color="tab:red", ls="--")
+    ax2.set_ylabel("loss (%)")
+    ax2.set_ylim(0, 100)
+    ax.legend(loc="upper left", fontsize=8)
+    ax2.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("flight time (s)")
+
+    fs, ab = spans(records)
+    for a in axes:
+        for t0, t1 in fs:
+            a.axvspan(t0, t1, color="orange", alpha=0.25, lw=0)
+        for t0, t1 in ab:
+            a.axvspan(t0, t1, color="red", alpha=0.15, lw=0)
+    if fs or ab:
+        axes[0].text(
+            0.01, 0.9, "orange: relay failsafe, red: abort", transform=axes[0].transAxes, fontsize=8
+        )
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

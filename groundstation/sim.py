@@ -1,0 +1,253 @@
+"""``--sim``: a local simulator and a real relay on loopback, started and always stopped.
+
+:class:`SimStack` (an async context manager):
+
+1. makes a private temporary folder (mode 0700) with a fresh key file;
+2. starts ``quad-sim --pty-link DIR/fc --truth-log DIR/truth.jsonl`` and waits for
+   its ``ready <PATH>`` line on stdout;
+3. picks a free loopback UDP port (bind port 0, read it, close), starts ``relay
+   --serial DIR/fc --listen 127.0.0.1:PORT --key DIR/key --state-dir DIR/state``
+   with ``NOTIFY_SOCKET`` pointing at a unix datagram socket of ours, and waits
+   for ``READY=1`` on it (no sleeping);
+4. on exit (normal, error, Ctrl-C or cancellation) sends SIGTERM to each process
+   group, waits, SIGKILLs what is left, and removes the folder.
+
+Both programs run in their own session so the terminal's Ctrl-C reaches only the
+ground station, which then lands the simulated vehicle through the relay.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from shared.envelope import write_key_file
+from shared.models import HostPort
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 15.0
+STOP_TIMEOUT_S = 3.0
+
+
+class SimError(Exception):
+    """The simulator or relay did not start; the message is one line."""
+
+
+def script(name: str) -> str:
+    """A console script of this installation (next to the running interpreter)."""
+    cand = Path(sys.executable).parent / name
+    if cand.exists():
+        return str(cand)
+    found = shutil.which(name)
+    if found is None:
+        raise SimError(f"cannot find the {name!r} program next to {sys.executable}")
+    return found
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+async def _read_ready(stream: asyncio.StreamReader, timeout_s: float) -> str:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        left = deadline - loop.time()
+        if left <= 0:
+            raise TimeoutError
+        line = await asyncio.wait_for(stream.readline(), left)
+        if not line:
+            raise EOFError
+        text = line.decode(errors="replace").strip()
+        if text.startswith("ready"):
+            return text.partition(" ")[2]
+
+
+class _NotifyProtocol(asyncio.DatagramProtocol):
+    def __init__(self) -> None:
+        self.ready: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def datagram_received(self, data: bytes, addr: object) -> None:
+        fields = data.decode(errors="replace").split("\n")
+        if "READY=1" in fields and not self.ready.done():
+            self.ready.set_result(None)
+
+
+class SimStack:
+    """quad-sim on a pty + relay on loopback, for one ground station command."""
+
+    def __init__(self, seed: int = 1, extra_sim_args: list[str] | None = None) -> None:
+        self.seed = seed
+        self.extra_sim_args = extra_sim_args or []
+        self.dir: Path | None = None
+        self.key_path: Path | None = None
+        self.relay: HostPort | None = None
+        self.truth_log: Path | None = None
+        self._procs: list[tuple[str, asyncio.subprocess.Process]] = []
+        self._drain: list[asyncio.Task[None]] = []
+        self.stderr_tail: dict[str, list[str]] = {}
+
+    async def __aenter__(self) -> SimStack:
+        try:
+            await self._start()
+        except BaseException:
+            await self.stop()
+            raise
+        return self
+
+    async def __aexit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.stop()
+
+    async def _spawn(self, name: str, args: list[str], env: dict[str, str] | None = None) -> None:
+        proc = await asyncio.create_subprocess_exec(
+            script(name),
+            *args,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+            start_new_session=True,
+            env=env,
+        )
+        self._procs.append((name, proc))
+        assert proc.stderr is not None
+        self._drain.append(asyncio.create_task(self._drain_stderr(name, proc.stderr)))
+
+    async def _drain_stderr(self, name: str, stream: asyncio.StreamReader) -> None:
+        tail = self.stderr_tail.setdefault(name, [])
+        while line := await stream.readline():
+            tail.append(line.decode(errors="replace").rstrip())
+            del tail[:-20]
+            log.debug("%s: %s", name, tail[-1])
+
+    def _why(self, name: str) -> str:
+        tail = self.stderr_tail.get(name) or []
+        return f": {tail[-1]}" if tail else ""
+
+    async def _start(self) -> None:
+        self.dir = Path(tempfile.mkdtemp(prefix="quadlink-sim-"))
+        os.chmod(self.dir, 0o700)
+        self.key_path = self.dir / "key"
+        write_key_file(self.key_path)
+        pty_link = self.dir / "fc"
+        self.truth_log = self.dir / "truth.jsonl"
+        await self._spawn(
+            "quad-sim",
+            [
+                "--pty-link",
+                str(pty_link),
+                "--seed",
+                str(self.seed),
+                "--truth-log",
+                str(self.truth_log),
+                *self.extra_sim_args,
+            ],
+        )
+        sim = self._procs[-1][1]
+        assert sim.stdout is not None
+        try:
+            await _read_ready(sim.stdout, START_TIMEOUT_S)
+        except TimeoutError:
+            raise SimError(f"quad-sim did not get ready within {START_TIMEOUT_S:g} s") from None
+        except EOFError:
+            await asyncio.sleep(0.05)  # let the stderr drain catch the reason
+            raise SimError(f"quad-sim exited before it was ready{self._why('quad-sim')}") from None
+        self._drain.append(asyncio.create_task(self._drain_stdout(sim.stdout)))
+
+        loop = asyncio.get_running_loop()
+        notify_path = self.dir / "notify"
+        nsock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        nsock.bind(str(notify_path))
+        transport, proto = await loop.create_datagram_endpoint(_NotifyProtocol, sock=nsock)
+        try:
+            port = free_udp_port()
+            self.relay = HostPort(host="127.0.0.1", port=port)
+            env = dict(os.environ, NOTIFY_SOCKET=str(notify_path))
+            state_dir = self.dir / "state"
+            state_dir.mkdir(mode=0o700)
+            await self._spawn(
+                "relay",
+                [
+                    "--serial",
+                    str(pty_link),
+                    "--listen",
+                    str(self.relay),
+                    "--key",
+                    str(self.key_path),
+                    "--state-dir",
+                    str(state_dir),
+                ],
+                env=env,
+            )
+            relay = self._procs[-1][1]
+            waiter: asyncio.Future[Any] = asyncio.ensure_future(relay.wait())
+            ready: asyncio.Future[Any] = proto.ready
+            try:
+                done, _ = await asyncio.wait(
+                    {ready, waiter},
+                    timeout=START_TIMEOUT_S,
+                    return_when=asyncio.FIRST_COMPLETED,
+                )
+            finally:
+                waiter.cancel()
+            if proto.ready not in done:
+                if waiter in done:
+                    await asyncio.sleep(0.05)
+                    raise SimError(f"relay exited before it was ready{self._why('relay')}")
+                raise SimError(f"relay did not report READY=1 within {START_TIMEOUT_S:g} s")
+        finally:
+            transport.close()
+        if relay.stdout is not None:
+            self._drain.append(asyncio.create_task(self._drain_stdout(relay.stdout)))
+
+    async def _drain_stdout(self, stream: asyncio.StreamReader) -> None:
+        while await stream.readline():
+            pass
+
+    async def stop(self) -> None:
+        """Stop both processes (SIGTERM, then SIGKILL the group) and remove the folder."""
+        for name, proc in reversed(self._procs):
+            if proc.returncode is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+                try:
+                    await asyncio.wait_for(proc.wait(), STOP_TIMEOUT_S)
+                except TimeoutError:
+                    log.warning("%s did not stop on SIGTERM; killing it", name)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)  # whatever it left behind in its group
+            if proc.returncode is None:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(proc.wait(), STOP_TIMEOUT_S)
+        self._procs.clear()
+        for task in self._drain:
+            task.cancel()
+        for task in self._drain:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._drain.clear()
+        if self.dir is not None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+            self.dir = None
+
+    def keep_truth_log(self, dest: Path) -> Path | None:
+        """Copy the truth log next to the flight log (call before the stack stops)."""
+        if self.truth_log is None or not self.truth_log.exists():
+            return None
+        shutil.copyfile(self.truth_log, dest)
+        return dest

@@ -1,0 +1,78 @@
+"""The table player: arm at power 0 for 1 s, then each row for its duration.
+
+At every 10 Hz tick it returns the row active at that moment (the seed's "repeat
+the current setpoint" rule: a 2 s row is sent 20 times). A relay that reports
+FAILSAFE or LANDED during the flight aborts the table for good (PROTOCOL.md
+section 7): the session lands the vehicle itself once the link is back.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from groundstation.flight import Command
+from groundstation.tables import Table
+from shared.ids import RelayState, SetpointFlag
+from shared.messages import RelayStatus, Setpoint
+
+if TYPE_CHECKING:
+    from groundstation.flight import FlightSession
+
+ARM_TIME_S = 1.0
+NEXT_ROWS_SHOWN = 3
+
+
+class TablePilot:
+    mode = "table"
+
+    def __init__(self, table: Table, arm_time_s: float = ARM_TIME_S) -> None:
+        self.table = table
+        self.arm_time_s = arm_time_s
+        self.row: int | None = None
+        self.aborted_by_relay = False
+
+    @property
+    def total_s(self) -> float:
+        return self.arm_time_s + self.table.duration
+
+    def time_left(self, t: float) -> float:
+        return max(0.0, self.total_s - t)
+
+    def command(self, t: float) -> Command | None:
+        arm = int(SetpointFlag.ARM)
+        if t < self.arm_time_s:
+            heading = self.table.rows[0].angle_z if self.table.rows else 0.0
+            return Command(Setpoint(0.0, 0.0, 0.0, heading, arm), "arm", None)
+        i = self.table.row_at(t - self.arm_time_s)
+        if i is None:
+            return None
+        r = self.table.rows[i]
+        self.row = i
+        return Command(Setpoint(r.power, r.angle_x, r.angle_y, r.angle_z, arm), "table", i)
+
+    def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
+        if not fresh or status.state not in (RelayState.FAILSAFE, RelayState.LANDED):
+            return
+        if not self.aborted_by_relay:
+            self.aborted_by_relay = True
+            session.start_abort(f"relay reported {status.state.name}")
+        if status.state == RelayState.LANDED:
+            session.interrupt("relay landed the vehicle")  # already disarmed: disarm now
+
+    def progress(self, t: float) -> dict[str, object]:
+        rows = self.table.rows
+        i = self.row
+        tt = t - self.arm_time_s
+        nxt = [] if i is None else rows[i + 1 : i + 1 + NEXT_ROWS_SHOWN]
+        return {
+            "row": i,
+            "rows": len(rows),
+            "row_time_left": 0.0 if i is None else round(self.table.row_time_left(i, tt), 2),
+            "time_left": round(self.time_left(t), 2),
+            "next_rows": [
+                [round(r.power_pct, 3), r.angle_x, r.angle_y, r.angle_z, r.duration] for r in nxt
+            ],
+        }
+
+    def housekeeping(self, session: FlightSession, t: float) -> None:
+        session.flog.write("progress", **self.progress(t))

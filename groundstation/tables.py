@@ -1,0 +1,244 @@
+"""Setpoint tables (CSV): parse, validate every row, and look up the active row.
+
+Format (INTERFACES.md, "Setpoint tables")::
+
+    # lines starting with # are comments
+    power,angle_x,angle_y,angle_z,duration
+    20%,0,0,0,2
+    40,0,5,0,1
+
+* the header row is required; the five names in any order, any case, spaces allowed;
+* ``power`` in percent 0..100 (``%`` optional); ``|angle_x|``, ``|angle_y|`` <= the
+  maximum tilt (default 30 deg); ``angle_z`` in -180..180; ``duration`` > 0 s;
+* a trailing ``°`` / ``deg`` on angles and ``s`` on durations is accepted (the seed's
+  table prints them), nothing else.
+
+:func:`parse_table` never stops at the first problem: it returns every error as a
+:class:`TableError` (``FILE:LINE: column: message``), and :func:`load_table` raises
+:class:`TableInvalid` carrying all of them. Nothing is sent for a table that has any.
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared.models import DEFAULT_MAX_TILT_DEG
+
+COLUMNS = ("power", "angle_x", "angle_y", "angle_z", "duration")
+MAX_HEADING_DEG = 180.0
+MAX_POWER_PCT = 100.0
+MAX_ROW_DURATION_S = 3600.0
+"""One row may hold for at most an hour; a longer one is almost surely a typo."""
+MAX_TABLE_BYTES = 4 * 1024 * 1024
+
+
+@dataclass(frozen=True, slots=True)
+class TableError:
+    """One problem in a table file, printed as ``FILE:LINE: column: message``."""
+
+    path: str
+    line: int
+    column: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}: {self.column}: {self.message}"
+
+
+class TableInvalid(Exception):
+    """A table with at least one error; ``errors`` lists all of them."""
+
+    def __init__(self, errors: list[TableError]) -> None:
+        super().__init__("\n".join(str(e) for e in errors))
+        self.errors = errors
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    """One validated row: power 0..1, angles in degrees, duration in seconds."""
+
+    line: int
+    power: float
+    angle_x: float
+    angle_y: float
+    angle_z: float
+    duration: float
+
+    @property
+    def power_pct(self) -> float:
+        return self.power * 100.0
+
+
+@dataclass(frozen=True)
+class Table:
+    """A validated table; rows play back to back from t = 0."""
+
+    path: str
+    rows: tuple[Row, ...]
+    starts: tuple[float, ...] = field(init=False)
+    duration: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        starts: list[float] = []
+        t = 0.0
+        for r in self.rows:
+            starts.append(t)
+            t += r.duration
+        object.__setattr__(self, "starts", tuple(starts))
+        object.__setattr__(self, "duration", t)
+
+    def row_at(self, t: float) -> int | None:
+        """Index of the row active at ``t`` seconds after the first row began, or None."""
+        if t < 0.0 or t >= self.duration or not self.rows:
+            return None
+        return bisect.bisect_right(self.starts, t) - 1
+
+    def row_time_left(self, index: int, t: float) -> float:
+        return max(0.0, self.starts[index] + self.rows[index].duration - t)
+
+    def extremes(self) -> dict[str, tuple[float, float]]:
+        """(min, max) per column; power in percent."""
+        out: dict[str, tuple[float, float]] = {}
+        for col in COLUMNS:
+            vals = [r.power_pct if col == "power" else getattr(r, col) for r in self.rows]
+            out[col] = (min(vals), max(vals))
+        return out
+
+
+def _norm_header(name: str) -> str:
+    return "_".join(name.strip().lower().replace("-", " ").replace("_", " ").split())
+
+
+def _number(text: str, suffixes: tuple[str, ...]) -> float:
+    s = text.strip()
+    low = s.lower()
+    for suf in suffixes:
+        if low.endswith(suf):
+            s = s[: -len(suf)].strip()
+            break
+    if not s:
+        raise ValueError("empty")
+    v = float(s)  # ValueError on junk
+    if not math.isfinite(v):
+        raise ValueError("not a finite number")
+    return v
+
+
+def parse_table(
+    text: str, path: str = "<table>", max_tilt: float = DEFAULT_MAX_TILT_DEG
+) -> tuple[Table | None, list[TableError]]:
+    """Parse and validate ``text``; return the table (None on any error) and every error."""
+    errors: list[TableError] = []
+
+    def err(line: int, column: str, message: str) -> None:
+        errors.append(TableError(path, line, column, message))
+
+    header: dict[str, int] | None = None
+    rows: list[Row] = []
+    lines = text.splitlines()
+    for lineno, raw in enumerate(lines, start=1):
+        if not raw.strip() or raw.lstrip().startswith("#"):
+            continue
+        try:
+            cells = next(csv.reader(io.StringIO(raw), skipinitialspace=True))
+        except (csv.Error, StopIteration) as exc:
+            err(lineno, "row", f"cannot read CSV: {exc}")
+            continue
+        if header is None:
+            names = [_norm_header(c) for c in cells]
+            idx: dict[str, int] = {}
+            ok = True
+            for i, n in enumerate(names):
+                if n not in COLUMNS:
+                    err(lineno, n or f"column {i + 1}", f"unknown column (expected {COLUMNS})")
+                    ok = False
+                elif n in idx:
+                    err(lineno, n, "column appears twice")
+                    ok = False
+                else:
+                    idx[n] = i
+            for c in COLUMNS:
+                if c not in names:
+                    err(lineno, c, "missing column in header")
+                    ok = False
+            if not ok and not any(n in COLUMNS for n in names):
+                err(lineno, "header", "the first non-comment line must be the header row")
+            header = idx if ok else {}
+            continue
+        if not header:
+            continue  # header broken: its errors are reported, rows cannot be mapped
+        if len(cells) != len(COLUMNS):
+            err(lineno, "row", f"{len(cells)} cells, expected {len(COLUMNS)}")
+            continue
+        values: dict[str, float] = {}
+        for col in COLUMNS:
+            cell = cells[header[col]]
+            sufs = {"power": ("%",), "duration": ("s",)}.get(col, ("°", "deg"))
+            try:
+                values[col] = _number(cell, sufs)
+            except ValueError:
+                err(lineno, col, f"{cell.strip()!r} is not a number")
+        bad = False
+        if "power" in values and not 0.0 <= values["power"] <= MAX_POWER_PCT:
+            err(lineno, "power", f"{values['power']:g} % outside 0..100")
+            bad = True
+        for col in ("angle_x", "angle_y"):
+            if col in values and abs(values[col]) > max_tilt:
+                err(lineno, col, f"{values[col]:g} deg beyond the maximum tilt ±{max_tilt:g}")
+                bad = True
+        if "angle_z" in values and not -MAX_HEADING_DEG <= values["angle_z"] <= MAX_HEADING_DEG:
+            err(lineno, "angle_z", f"{values['angle_z']:g} deg outside -180..180")
+            bad = True
+        if "duration" in values:
+            d = values["duration"]
+            if d <= 0.0:
+                err(lineno, "duration", f"{d:g} s must be > 0")
+                bad = True
+            elif d > MAX_ROW_DURATION_S:
+                err(lineno, "duration", f"{d:g} s longer than {MAX_ROW_DURATION_S:g} s")
+                bad = True
+        if bad or len(values) != len(COLUMNS):
+            continue
+        rows.append(
+            Row(
+                line=lineno,
+                power=values["power"] / 100.0,
+                angle_x=values["angle_x"],
+                angle_y=values["angle_y"],
+                angle_z=values["angle_z"],
+                duration=values["duration"],
+            )
+        )
+    if header is None:
+        err(max(1, len(lines)), "header", "no header row (power,angle_x,angle_y,angle_z,duration)")
+    elif header and not rows and not errors:
+        err(max(1, len(lines)), "row", "the table has no rows")
+    if errors:
+        return None, errors
+    return Table(path, tuple(rows)), errors
+
+
+def load_table(path: Path, max_tilt: float = DEFAULT_MAX_TILT_DEG) -> Table:
+    """Read and validate a table file; raises :class:`TableInvalid` with every error."""
+    name = str(path)
+    try:
+        with path.open("rb") as f:
+            data = f.read(MAX_TABLE_BYTES + 1)
+    except OSError as exc:
+        raise TableInvalid([TableError(name, 0, "file", exc.strerror or str(exc))]) from None
+    if len(data) > MAX_TABLE_BYTES:
+        raise TableInvalid([TableError(name, 0, "file", "larger than 4 MiB")])
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise TableInvalid([TableError(name, line, "file", "not UTF-8 text")]) from None
+    table, errors = parse_table(text, name, max_tilt)
+    if table is None:
+        raise TableInvalid(errors)
+    return table

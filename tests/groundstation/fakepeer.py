@@ -1,0 +1,111 @@
+"""A small loopback UDP peer that speaks the envelope like a relay + controller.
+
+Only for tests that need to see or shape exactly what the ground station sends
+(cadence, refusal, SIGKILL); end-to-end tests use the real ``relay`` and ``quad-sim``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+
+from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
+from shared.frame import FrameError, decode_frame
+from shared.ids import Cmd, Module, RelayState
+from shared.messages import (
+    CurrOutputResponse,
+    MeasurementResponse,
+    Message,
+    RelayStatus,
+    Setpoint,
+    encode,
+    from_frame,
+)
+
+
+@dataclass
+class FakePeer(asyncio.DatagramProtocol):
+    key: bytes
+    serial_up: bool = True
+    state: RelayState = RelayState.LINKED
+    answer: bool = True
+    setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
+    requests: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.rx = Receiver(self.key, Direction.UPLINK, ReplayGuard(None))
+        self.tx = Sender(self.key, Direction.DOWNLINK, CounterSource())
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peer: tuple[str, int] | None = None
+        self.got_setpoint = asyncio.Event()
+        self.failsafe_count = 0
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    @property
+    def port(self) -> int:
+        assert self.transport is not None
+        return int(self.transport.get_extra_info("sockname")[1])
+
+    def send(self, msg: Message, seq: int = 0) -> None:
+        if self.transport is not None and self.peer is not None:
+            self.transport.sendto(self.tx.seal(encode(msg, seq)), self.peer)
+
+    def status(self) -> None:
+        self.send(
+            RelayStatus(
+                self.state,
+                self.serial_up,
+                int(time.monotonic() * 1000) & 0xFFFFFFFF,
+                failsafe_count=self.failsafe_count,
+            )
+        )
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        frame_bytes = self.rx.open(data)
+        if frame_bytes is None:
+            return
+        try:
+            frame = decode_frame(frame_bytes)
+            msg = from_frame(frame)
+        except FrameError:
+            return
+        self.peer = addr
+        if isinstance(msg, Setpoint):
+            self.setpoints.append((time.monotonic(), msg))
+            self.got_setpoint.set()
+            return
+        self.requests.append(frame.cmd)
+        if frame.cmd == Cmd.HELLO:
+            self.status()
+            return
+        if not self.answer:
+            return
+        if frame.cmd == Cmd.REQUEST_MEASUREMENT:
+            mod = frame.args[0]
+            vals = (1.0, 0.0, 0.0, 0.0) if mod == Module.IMU_HORIZON else (0.0,) * 6
+            self.send(MeasurementResponse(mod, vals), frame.seq)
+        elif frame.cmd == Cmd.CURR_OUTPUT:
+            self.send(CurrOutputResponse((0.1, 0.2, 0.3, 0.4)), frame.seq)
+
+
+async def start_peer(key: bytes, **kw: object) -> tuple[FakePeer, asyncio.Task[None]]:
+    """Bind a FakePeer on 127.0.0.1 (free port); the task sends RELAY_STATUS at 2 Hz."""
+    loop = asyncio.get_running_loop()
+    _, peer = await loop.create_datagram_endpoint(
+        lambda: FakePeer(key, **kw),  # type: ignore[arg-type]
+        local_addr=("127.0.0.1", 0),
+    )
+
+    async def beat() -> None:
+        start = loop.time()
+        k = 0
+        while True:
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * 0.5 - loop.time()))
+            if peer.peer is not None:
+                peer.status()
+
+    return peer, asyncio.create_task(beat())
