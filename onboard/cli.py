@@ -1,13 +1,102 @@
-"""Console script `quad-sim` (not yet implemented)."""
+"""Console script ``quad-sim``: the simulated flight controller on a serial link.
+
+    quad-sim (--pty-link PATH | --serial PATH) [--baud N] [--seed N]
+             [--truth-log FILE] [--config FILE] [-v]
+    quad-sim estimate IMU.csv [...]     (the estimator alone over recorded data)
+
+Prints exactly one line ``ready <PATH>`` on stdout once the link is up; logs go
+to stderr. SIGINT/SIGTERM stop it within a second (the pty symlink is removed).
+Exit status: 0 after a signal, 1 when the serial device went away, 2 for bad
+usage or configuration.
+"""
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+import logging
 import sys
+from pathlib import Path
+from typing import IO
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="quad-sim",
+        description="Simulated quadlink flight controller (the seed's firmware + a physical "
+        "plant) serving the Connection protocol on a serial link in real time. "
+        "'quad-sim estimate IMU.csv' runs the estimator alone over recorded data.",
+    )
+    link = p.add_mutually_exclusive_group(required=True)
+    link.add_argument("--pty-link", metavar="PATH", help="create a pty; symlink PATH to it")
+    link.add_argument("--serial", metavar="PATH", help="open an existing serial device")
+    p.add_argument("--baud", type=int, default=115200, help="baud rate for --serial")
+    p.add_argument("--seed", type=int, default=0, help="random seed (deterministic run)")
+    p.add_argument("--truth-log", metavar="FILE", help="write JSON lines of truth at 50 Hz")
+    p.add_argument("--config", metavar="FILE", help="TOML replacing the default config")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("quad-sim: not yet implemented", file=sys.stderr)
-    return 3
+    args_list = sys.argv[1:] if argv is None else argv
+    if args_list and args_list[0] == "estimate":
+        from onboard.estimate import estimate_main
+
+        return estimate_main(args_list[1:])
+    args = _parser().parse_args(args_list)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="quad-sim %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    from onboard.config import ConfigError, load_config
+    from onboard.configparam import ParamError
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return 2
+    from onboard.realtime import LinkError, serve
+    from onboard.sim import Simulation
+
+    try:
+        sim = Simulation(config, seed=args.seed)
+    except ParamError as exc:
+        print(f"quad-sim: {args.config or 'config'}: controller: {exc}", file=sys.stderr)
+        return 2
+    truth: IO[str] | None = None
+    if args.truth_log:
+        try:
+            truth = open(args.truth_log, "w", encoding="utf-8")  # noqa: SIM115
+        except OSError as exc:
+            print(f"quad-sim: {args.truth_log}: {exc.strerror}", file=sys.stderr)
+            return 2
+
+    def ready(name: str) -> None:
+        print(f"ready {name}", flush=True)
+
+    try:
+        asyncio.run(
+            serve(
+                sim,
+                pty_path=Path(args.pty_link) if args.pty_link else None,
+                serial_path=args.serial,
+                baud=args.baud,
+                truth_log=truth,
+                on_ready=ready,
+            )
+        )
+    except LinkError as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if truth is not None:
+            truth.close()
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,239 @@
+"""AttitudeCtrl: cascaded angle -> rate PIDs per tilt axis, yaw heading loop, and the mixer.
+
+Seed section 4 (fig. 6, eq. 50-53, 63, 69-70) with what a real controller
+needs (docs/ONBOARD.md "Controller"):
+
+* per tilt axis an angle PID whose output, limited to ``±rate_limit``, is the
+  rate setpoint of a rate PID fed by the gyro (the seed differentiates the
+  angle, eq. 64; the gyro is the same signal without the noise of a
+  difference quotient); the rate PID's output is a differential thrust, as a
+  fraction of one rotor's full thrust;
+* yaw: heading error (setpoint - heading, wrapped to ±180°, seed eq. 69-70)
+  times ``yaw_kp`` is a yaw-rate setpoint for a PI on the gyro's z rate;
+* integrators limited, conditional anti-windup, derivative on measurement,
+  output limits; integrators hold while power is below ``i_min_power`` (on the
+  ground); all state is cleared on arming (:meth:`AttitudeCtrl.reset`).
+
+Mixer (seed geometry, NOTES.md): motor 1 on +X, 2 on +Y, 3 on -Y, 4 on -X;
+1 and 4 turn CCW, 2 and 3 CW. Thrust is ∝ command² (ESC linear in speed, thrust
+∝ speed², eq. 50), so the mixer adds the controllers' differential thrusts to
+the collective thrust ``power²`` and takes the square root (eq. 51-53)::
+
+    X output ox: +motor 2, -motor 3         (τx = L (T2 - T3))
+    Y output oy: +motor 4, -motor 1         (τy = L (T4 - T1): motor 1 on +X pushes
+                                             +X up, a negative rotation about Y)
+    yaw output oz: +motors 2, 3 (CW), -motors 1, 4 (CCW)
+
+When a motor would leave ``[motor_min, motor_max]`` the collective is shifted
+(attitude before altitude) and, if the differential alone does not fit, it is
+scaled down.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+from onboard.params import Tunable
+from onboard.pid import Pid
+from shared.quaternion import Quat, Vec3
+
+Motors = tuple[float, float, float, float]
+
+_RAD2DEG = 180.0 / math.pi
+
+
+def mix(
+    power: float,
+    ox: float,
+    oy: float,
+    oz: float,
+    motor_min: float = 0.0,
+    motor_max: float = 1.0,
+) -> Motors:
+    """Motor commands 1..4 (0..1) from collective ``power`` and the axis outputs."""
+    d1 = -oy - oz
+    d2 = ox + oz
+    d3 = -ox + oz
+    d4 = oy - oz
+    lo = motor_min * motor_min
+    hi = motor_max * motor_max
+    dmax = max(d1, d2, d3, d4)
+    dmin = min(d1, d2, d3, d4)
+    span = dmax - dmin
+    room = hi - lo
+    if span > room:
+        k = room / span if span > 0.0 else 0.0
+        d1 *= k
+        d2 *= k
+        d3 *= k
+        d4 *= k
+        dmax *= k
+        dmin *= k
+    base = power * power
+    if base + dmax > hi:
+        base = hi - dmax
+    if base + dmin < lo:
+        base = lo - dmin
+    sqrt = math.sqrt
+    return (
+        sqrt(max(0.0, base + d1)),
+        sqrt(max(0.0, base + d2)),
+        sqrt(max(0.0, base + d3)),
+        sqrt(max(0.0, base + d4)),
+    )
+
+
+def _wrap(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+class AttitudeCtrl:
+    """Attitude controller (module ATTITUDE_CTRL). Tunables are plain attributes."""
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = (
+        Tunable("angle_kp", 6.0, 0.0, 100.0, "1/s", "tilt angle P: deg/s of rate per deg"),
+        Tunable("angle_ki", 0.0, 0.0, 100.0, "1/s^2", "tilt angle I"),
+        Tunable("angle_kd", 0.0, 0.0, 5.0, "", "tilt angle D (on measurement)"),
+        Tunable("angle_i_limit", 20.0, 0.0, 500.0, "deg/s", "tilt angle integrator limit"),
+        Tunable("rate_limit", 250.0, 1.0, 2000.0, "deg/s", "tilt rate setpoint limit"),
+        Tunable("rate_kp", 0.0012, 0.0, 0.1, "1/(deg/s)", "tilt rate P: thrust per deg/s"),
+        Tunable("rate_ki", 0.01, 0.0, 1.0, "1/deg", "tilt rate I"),
+        Tunable("rate_kd", 0.0, 0.0, 0.01, "s/deg", "tilt rate D (on measurement)"),
+        Tunable("rate_i_limit", 0.05, 0.0, 0.5, "", "tilt rate integrator limit (thrust)"),
+        Tunable("rate_d_lpf_hz", 40.0, 0.0, 250.0, "Hz", "rate D low-pass; 0 = off"),
+        Tunable("tilt_out_limit", 0.25, 0.0, 1.0, "", "tilt rate PID output limit (thrust)"),
+        Tunable("yaw_kp", 3.0, 0.0, 50.0, "1/s", "heading P: deg/s of yaw rate per deg"),
+        Tunable("yaw_rate_limit", 90.0, 1.0, 1000.0, "deg/s", "yaw rate setpoint limit"),
+        Tunable("yaw_rate_kp", 0.005, 0.0, 0.1, "1/(deg/s)", "yaw rate P"),
+        Tunable("yaw_rate_ki", 0.005, 0.0, 1.0, "1/deg", "yaw rate I"),
+        Tunable("yaw_i_limit", 0.03, 0.0, 0.5, "", "yaw rate integrator limit (thrust)"),
+        Tunable("yaw_out_limit", 0.1, 0.0, 0.5, "", "yaw output limit (thrust)"),
+        Tunable("max_tilt", 30.0, 1.0, 60.0, "deg", "setpoint angle_x/angle_y clamp"),
+        Tunable("min_power", 0.05, 0.0, 0.5, "", "below: motors idle, controllers reset"),
+        Tunable("i_min_power", 0.15, 0.0, 1.0, "", "below: integrators hold"),
+    )
+
+    def __init__(self) -> None:
+        self.angle_kp = 0.0
+        self.angle_ki = 0.0
+        self.angle_kd = 0.0
+        self.angle_i_limit = 0.0
+        self.rate_limit = 0.0
+        self.rate_kp = 0.0
+        self.rate_ki = 0.0
+        self.rate_kd = 0.0
+        self.rate_i_limit = 0.0
+        self.rate_d_lpf_hz = 0.0
+        self.tilt_out_limit = 0.0
+        self.yaw_kp = 0.0
+        self.yaw_rate_limit = 0.0
+        self.yaw_rate_kp = 0.0
+        self.yaw_rate_ki = 0.0
+        self.yaw_i_limit = 0.0
+        self.yaw_out_limit = 0.0
+        self.max_tilt = 0.0
+        self.min_power = 0.0
+        self.i_min_power = 0.0
+        for t in self.TUNABLES:
+            setattr(self, t.name, t.default)
+        self.angle_x_pid = Pid()
+        self.angle_y_pid = Pid()
+        self.rate_x_pid = Pid()
+        self.rate_y_pid = Pid()
+        self.yaw_rate_pid = Pid()
+        self.params_changed()
+        self.angles: Vec3 = (0.0, 0.0, 0.0)
+        """Measured angle_x, angle_y, heading (deg), last step."""
+        self.rates: Vec3 = (0.0, 0.0, 0.0)
+        """Measured body rates (deg/s), last step."""
+        self.rate_sp: Vec3 = (0.0, 0.0, 0.0)
+        self.outputs: Vec3 = (0.0, 0.0, 0.0)
+        """The axis controllers' outputs ox, oy, oz (differential thrust), last step."""
+
+    def params_changed(self) -> None:
+        """Copy the flat tunables into the PID objects (after SET_CONFIG)."""
+        for pid in (self.angle_x_pid, self.angle_y_pid):
+            pid.kp = self.angle_kp
+            pid.ki = self.angle_ki
+            pid.kd = self.angle_kd
+            pid.i_limit = self.angle_i_limit
+            pid.out_limit = self.rate_limit
+            pid.d_lpf_hz = 0.0
+        for pid in (self.rate_x_pid, self.rate_y_pid):
+            pid.kp = self.rate_kp
+            pid.ki = self.rate_ki
+            pid.kd = self.rate_kd
+            pid.i_limit = self.rate_i_limit
+            pid.out_limit = self.tilt_out_limit
+            pid.d_lpf_hz = self.rate_d_lpf_hz
+        y = self.yaw_rate_pid
+        y.kp = self.yaw_rate_kp
+        y.ki = self.yaw_rate_ki
+        y.kd = 0.0
+        y.i_limit = self.yaw_i_limit
+        y.out_limit = self.yaw_out_limit
+
+    def reset(self) -> None:
+        """Clear integrators and derivative memories (on arming)."""
+        for pid in (
+            self.angle_x_pid,
+            self.angle_y_pid,
+            self.rate_x_pid,
+            self.rate_y_pid,
+            self.yaw_rate_pid,
+        ):
+            pid.reset()
+        self.rate_sp = (0.0, 0.0, 0.0)
+        self.outputs = (0.0, 0.0, 0.0)
+
+    def measure(self, q: Quat, gyro: Vec3) -> None:
+        """Update the measured angles (seed eq. 63, 69) and rates without control."""
+        w, x, y, z = q
+        yz = 2.0 * (y * z + w * x)
+        xz = 2.0 * (x * z - w * y)
+        yz = 1.0 if yz > 1.0 else (-1.0 if yz < -1.0 else yz)
+        xz = 1.0 if xz > 1.0 else (-1.0 if xz < -1.0 else xz)
+        heading = math.atan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (y * y + z * z))
+        self.angles = (
+            math.asin(yz) * _RAD2DEG,
+            -math.asin(xz) * _RAD2DEG,
+            heading * _RAD2DEG,
+        )
+        self.rates = (gyro[0] * _RAD2DEG, gyro[1] * _RAD2DEG, gyro[2] * _RAD2DEG)
+
+    def update(
+        self,
+        q: Quat,
+        gyro: Vec3,
+        power: float,
+        sp_x: float,
+        sp_y: float,
+        sp_z: float,
+        dt: float,
+        motor_min: float = 0.0,
+        motor_max: float = 1.0,
+    ) -> Motors | None:
+        """One control step. Returns motor commands, or None when power < min_power
+        (the caller then idles the motors); the controllers are reset in that case."""
+        self.measure(q, gyro)
+        if power < self.min_power:
+            self.reset()
+            return None
+        ax, ay, heading = self.angles
+        rx, ry, rz = self.rates
+        lim = self.max_tilt
+        sp_x = lim if sp_x > lim else (-lim if sp_x < -lim else sp_x)
+        sp_y = lim if sp_y > lim else (-lim if sp_y < -lim else sp_y)
+        integ = power >= self.i_min_power
+        rsx = self.angle_x_pid.update(sp_x, ax, dt, integ, rx)
+        rsy = self.angle_y_pid.update(sp_y, ay, dt, integ, ry)
+        ox = self.rate_x_pid.update(rsx, rx, dt, integ)
+        oy = self.rate_y_pid.update(rsy, ry, dt, integ)
+        ylim = self.yaw_rate_limit
+        rsz = self.yaw_kp * _wrap(sp_z - heading)
+        rsz = ylim if rsz > ylim else (-ylim if rsz < -ylim else rsz)
+        oz = self.yaw_rate_pid.update(rsz, rz, dt, integ)
+        self.rate_sp = (rsx, rsy, rsz)
+        self.outputs = (ox, oy, oz)
+        return mix(power, ox, oy, oz, motor_min, motor_max)

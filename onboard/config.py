@@ -1,0 +1,118 @@
+"""quad-sim configuration: plant, MPU6050 model, loop rates and controller defaults.
+
+Loaded from the TOML shipped in the package (``onboard/default.toml``) or from
+the file given to ``quad-sim --config``, which replaces it (keys it leaves out
+keep the built-in defaults). Every value is range checked by pydantic; a bad one
+raises :class:`ConfigError` with a one-line message naming the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+_STRICT = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+Pos = Annotated[float, Field(gt=0.0)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; ``str()`` is one line naming file and key."""
+
+
+class RatesConfig(BaseModel):
+    model_config = _STRICT
+    control_hz: Annotated[int, Field(ge=50, le=2000)] = 500
+    plant_hz: Annotated[int, Field(ge=100, le=20000)] = 1000
+
+    @model_validator(mode="after")
+    def _multiple(self) -> RatesConfig:
+        if self.plant_hz % self.control_hz:
+            raise ValueError("plant_hz must be a whole multiple of control_hz")
+        return self
+
+
+class PlantConfig(BaseModel):
+    model_config = _STRICT
+    mass_kg: Annotated[float, Field(gt=0.05, le=50.0)] = 1.0
+    arm_m: Annotated[float, Field(gt=0.01, le=5.0)] = 0.30
+    ixx: Pos = 0.017
+    iyy: Pos = 0.017
+    izz: Pos = 0.032
+    k_t: Pos = 5.8e-6
+    k_q_over_k_t: NonNeg = 0.016
+    motor_tau_s: Annotated[float, Field(gt=0.0, le=1.0)] = 0.030
+    omega_max_rad_s: Pos = 1300.6
+    gravity: Pos = 9.80665
+    linear_drag: NonNeg = 0.25
+    angular_drag: NonNeg = 0.002
+    start_heading_deg: Annotated[float, Field(ge=-180.0, le=180.0)] = 0.0
+
+    @property
+    def hover_command(self) -> float:
+        """The motor command (0..1) at which four rotors carry the weight."""
+        omega = math.sqrt(self.mass_kg * self.gravity / (4.0 * self.k_t))
+        return omega / self.omega_max_rad_s
+
+
+class SensorConfig(BaseModel):
+    model_config = _STRICT
+    gyro_range_dps: Annotated[float, Field(gt=0.0, le=10000.0)] = 2000.0
+    accel_range_g: Annotated[float, Field(gt=0.0, le=64.0)] = 8.0
+    gyro_noise_dps_rthz: NonNeg = 0.005
+    accel_noise_ug_rthz: NonNeg = 400.0
+    gyro_bias_dps: NonNeg = 0.3
+    accel_bias_mg: NonNeg = 15.0
+    dlpf_hz: NonNeg = 42.0
+    adc_bits: Annotated[int, Field(ge=0, le=32)] = 16
+    vib_accel_g: NonNeg = 0.4
+    vib_gyro_dps: NonNeg = 3.0
+
+
+class SimConfig(BaseModel):
+    model_config = _STRICT
+    rates: RatesConfig = RatesConfig()
+    plant: PlantConfig = PlantConfig()
+    sensor: SensorConfig = SensorConfig()
+    controller: dict[str, dict[str, float]] = {}
+    """Overrides of firmware tunables: ``{MODULE_NAME: {param_name: value}}``."""
+
+
+def _format_error(source: str, exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    return f"{source}: {key}: {err['msg']}"
+
+
+def parse_config(data: dict[str, object], source: str = "config") -> SimConfig:
+    """Validate a TOML table; raises ConfigError naming the first bad key."""
+    try:
+        return SimConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(source, exc)) from None
+
+
+def load_config(path: str | Path | None = None) -> SimConfig:
+    """The default configuration, or the one in ``path`` (which replaces it)."""
+    if path is None:
+        text = resources.files("onboard").joinpath("default.toml").read_text("utf-8")
+        source = "onboard/default.toml"
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text("utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{source}: cannot read: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{source}: not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return parse_config(data, source)

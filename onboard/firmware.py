@@ -1,0 +1,452 @@
+"""The flight controller: the seed's firmware modules wired together, without I/O.
+
+:class:`FlightController` is what runs on the vehicle. It is driven from
+outside by two calls, in lockstep simulation and in real time alike:
+
+* :meth:`FlightController.step` at the control rate (500 Hz) with the latest
+  MPU6050 sample and the time; it runs IMU_HORIZON, the controller watchdog,
+  ATTITUDE_CTRL and PWM_OUT and returns the four motor commands;
+* :meth:`FlightController.handle_frame` for every frame that arrived on the
+  serial link (the Connection module); it returns the response frame, or None
+  (SETPOINT, relay-level commands and responses are never answered).
+
+Module enable/disable, the parameter table (ConfigParam) and the
+LIST_CHECKER event log live here too. docs/ONBOARD.md describes the rules.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from typing import ClassVar
+
+from onboard.attitude import AttitudeCtrl
+from onboard.checker import Checker, Event
+from onboard.configparam import ConfigParam, ParamError
+from onboard.imu_horizon import ImuHorizon
+from onboard.params import Tunable
+from shared.frame import Frame, FrameError, RejectKind
+from shared.ids import Cmd, Module, SetpointFlag, Status, is_relay_level
+from shared.messages import (
+    Ack,
+    CheckerEntry,
+    CurrOutput,
+    CurrOutputResponse,
+    DisableDevice,
+    EnableDevice,
+    ErrorResponse,
+    ListActive,
+    ListActiveResponse,
+    ListChecker,
+    ListCheckerResponse,
+    ListParam,
+    ListParamResponse,
+    ListSupported,
+    ListSupportedResponse,
+    MeasurementResponse,
+    Message,
+    ModuleInfo,
+    Output,
+    RequestMeasurement,
+    Reset,
+    SetConfig,
+    Setpoint,
+    from_frame,
+    to_frame,
+)
+from shared.quaternion import IDENTITY, Vec3
+
+log = logging.getLogger(__name__)
+
+Motors = tuple[float, float, float, float]
+OFF: Motors = (0.0, 0.0, 0.0, 0.0)
+
+ARM_MAX_POWER = 0.05
+"""A controller arms only on an ARM setpoint with power below this (PROTOCOL.md 2)."""
+SATURATION_FRACTION = 0.98
+"""A sensor axis at or beyond this fraction of full scale counts as saturated."""
+
+ALWAYS_ON = frozenset({Module.I2C, Module.QUATERNION, Module.CONNECTION, Module.CONFIG_PARAM})
+"""Modules that can never be disabled (the controller cannot work or talk without them)."""
+NEEDED_TO_ARM = (Module.MPU6050, Module.IMU_HORIZON, Module.ATTITUDE_CTRL, Module.PWM_OUT)
+
+
+class PwmOut:
+    """PWM_OUT: motor output clamps and the bench-test OUTPUT."""
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = (
+        Tunable("motor_idle", 0.0, 0.0, 0.3, "", "command while armed below min_power"),
+        Tunable("motor_min", 0.05, 0.0, 0.5, "", "lowest command in flight (rotors keep turning)"),
+        Tunable("motor_max", 1.0, 0.5, 1.0, "", "highest command"),
+    )
+
+    def __init__(self) -> None:
+        self.motor_idle = 0.0
+        self.motor_min = 0.0
+        self.motor_max = 1.0
+        for t in self.TUNABLES:
+            setattr(self, t.name, t.default)
+        self.motors: Motors = OFF
+        self.bench: Motors | None = None
+        self.bench_t = 0.0
+
+
+class ConnectionCfg:
+    """CONNECTION's tunables: the controller watchdog (PROTOCOL.md section 7)."""
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = (
+        Tunable("watchdog_timeout", 1.0, 0.1, 10.0, "s", "no SETPOINT this long: failsafe"),
+        Tunable("failsafe_power", 0.3, 0.0, 1.0, "", "failsafe descent power (at most)"),
+        Tunable("failsafe_duration", 10.0, 0.0, 600.0, "s", "failsafe descent, then disarm"),
+    )
+
+    def __init__(self) -> None:
+        self.watchdog_timeout = 0.0
+        self.failsafe_power = 0.0
+        self.failsafe_duration = 0.0
+        for t in self.TUNABLES:
+            setattr(self, t.name, t.default)
+
+
+class Mpu6050Driver:
+    """MPU6050: the latest sample and saturation detection (no tunables)."""
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = ()
+
+    def __init__(self, gyro_range: float, accel_range: float) -> None:
+        self.gyro: Vec3 = (0.0, 0.0, 0.0)
+        self.accel: Vec3 = (0.0, 0.0, 1.0)
+        self.gyro_sat = gyro_range * SATURATION_FRACTION
+        self.accel_sat = accel_range * SATURATION_FRACTION
+
+
+_NAMES = {m: m.name for m in Module}
+
+
+class FlightController:
+    """The controller firmware. Times ``t`` are seconds of the caller's clock."""
+
+    def __init__(
+        self,
+        control_hz: float = 500.0,
+        gyro_range: float = math.radians(2000.0),
+        accel_range: float = 8.0,
+        overrides: Mapping[str, Mapping[str, float]] | None = None,
+    ) -> None:
+        self.dt = 1.0 / control_hz
+        self.mpu = Mpu6050Driver(gyro_range, accel_range)
+        self.imu = ImuHorizon()
+        self.att = AttitudeCtrl()
+        self.pwm = PwmOut()
+        self.conn = ConnectionCfg()
+        self.params = ConfigParam(
+            {
+                Module.I2C: object(),
+                Module.MPU6050: self.mpu,
+                Module.QUATERNION: object(),
+                Module.IMU_HORIZON: self.imu,
+                Module.ATTITUDE_CTRL: self.att,
+                Module.PWM_OUT: self.pwm,
+                Module.CONNECTION: self.conn,
+                Module.CONFIG_PARAM: object(),
+            }
+        )
+        for mod_name, values in (overrides or {}).items():
+            try:
+                mod = Module[mod_name.upper()]
+            except KeyError:
+                raise ParamError(Status.UNKNOWN_MODULE, f"unknown module {mod_name!r}") from None
+            try:
+                self.params.set_defaults(mod, values)
+            except ParamError as exc:
+                raise ParamError(exc.status, f"{mod.name}: {exc}") from None
+        self.checker = Checker()
+        self.enabled: set[Module] = set(Module)
+        self.armed = False
+        self.failsafe = False
+        self.failsafe_t = 0.0
+        self.last_sp_t = 0.0
+        self.setpoint: tuple[float, float, float, float, int] = (0.0, 0.0, 0.0, 0.0, 0)
+        """The setpoint being flown: power, angle_x, angle_y, angle_z, flags."""
+        self._arm_refused = False
+        self._gyro_sat = False
+        self._accel_sat = False
+        self.t = 0.0
+        self.counters: dict[str, int] = {
+            "relay_ignored": 0,
+            "responses_ignored": 0,
+            "bad_requests": 0,
+            "bad_setpoints": 0,
+            "setpoints": 0,
+            "requests": 0,
+        }
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def motors(self) -> Motors:
+        return self.pwm.motors
+
+    def _disarm(self, t: float, event: Event) -> None:
+        self.armed = False
+        self.failsafe = False
+        self.pwm.motors = OFF
+        self.setpoint = (0.0, 0.0, 0.0, self.setpoint[3], 0)
+        self.checker.log(
+            t, Module.ATTITUDE_CTRL if event == Event.DISARMED else Module.CONNECTION, event
+        )
+        log.info("disarmed (%s)", event.name)
+
+    def _arm_blocker(self, sp: Setpoint) -> str | None:
+        if sp.failsafe:
+            return "FAILSAFE setpoint"
+        if sp.power >= ARM_MAX_POWER:
+            return f"power {sp.power:.3f} >= {ARM_MAX_POWER}"
+        for m in NEEDED_TO_ARM:
+            if m not in self.enabled:
+                return f"{m.name} disabled"
+        return None
+
+    def on_setpoint(self, sp: Setpoint, t: float) -> None:
+        """A SETPOINT arrived over serial (the Connection module's only unanswered command)."""
+        self.counters["setpoints"] += 1
+        self.last_sp_t = t
+        if self.failsafe:
+            self.failsafe = False
+            self.checker.log(t, Module.CONNECTION, Event.WATCHDOG_CLEARED)
+            log.info("watchdog cleared: setpoints are back")
+        values = (sp.power, sp.angle_x, sp.angle_y, sp.angle_z, sp.flags)
+        if self.armed:
+            if not sp.armed:
+                self._disarm(t, Event.DISARMED)
+                return
+            self.setpoint = values
+            return
+        if not sp.armed:
+            self._arm_refused = False
+            self.setpoint = (0.0, 0.0, 0.0, sp.angle_z, 0)
+            return
+        blocker = self._arm_blocker(sp)
+        if blocker is not None:
+            if not self._arm_refused:
+                self._arm_refused = True
+                self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARM_REFUSED)
+                log.warning("arm refused: %s", blocker)
+            return
+        self._arm_refused = False
+        self.armed = True
+        self.pwm.bench = None
+        self.att.reset()
+        self.setpoint = values
+        self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARMED)
+        log.info("armed")
+
+    # ------------------------------------------------------------------ loop
+
+    def step(self, t: float, gyro: Vec3, accel: Vec3) -> Motors:
+        """One control period: estimator, watchdog, attitude control, motor outputs."""
+        self.t = t
+        dt = self.dt
+        enabled = self.enabled
+        mpu = self.mpu
+        if Module.MPU6050 in enabled:
+            mpu.gyro = gyro
+            mpu.accel = accel
+            gs = mpu.gyro_sat
+            sat = abs(gyro[0]) >= gs or abs(gyro[1]) >= gs or abs(gyro[2]) >= gs
+            if sat and not self._gyro_sat:
+                self.checker.log(t, Module.MPU6050, Event.GYRO_SATURATED)
+            self._gyro_sat = sat
+            asat = mpu.accel_sat
+            sat = abs(accel[0]) >= asat or abs(accel[1]) >= asat or abs(accel[2]) >= asat
+            if sat and not self._accel_sat:
+                self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)
+            self._accel_sat = sat
+            if Module.IMU_HORIZON in enabled:
+                self.imu.update(gyro, accel, dt)
+        pwm = self.pwm
+        if not self.armed:
+            bench = pwm.bench
+            if bench is not None and Module.PWM_OUT in enabled:
+                if t - pwm.bench_t > self.conn.watchdog_timeout:
+                    pwm.bench = None
+                    pwm.motors = OFF
+                    self.checker.log(t, Module.PWM_OUT, Event.BENCH_OUTPUT_TIMEOUT)
+                else:
+                    pwm.motors = bench
+            else:
+                pwm.motors = OFF
+            self.att.measure(self.imu.q, mpu.gyro)
+            return pwm.motors
+        # controller watchdog (PROTOCOL.md section 7)
+        conn = self.conn
+        if self.failsafe:
+            if t - self.failsafe_t >= conn.failsafe_duration:
+                self._disarm(t, Event.WATCHDOG_DISARMED)
+                self.att.measure(self.imu.q, mpu.gyro)
+                return OFF
+        elif t - self.last_sp_t > conn.watchdog_timeout:
+            self.failsafe = True
+            self.failsafe_t = t
+            p, _, _, heading, flags = self.setpoint
+            self.setpoint = (
+                min(p, conn.failsafe_power),
+                0.0,
+                0.0,
+                heading,
+                flags | int(SetpointFlag.FAILSAFE),
+            )
+            self.checker.log(t, Module.CONNECTION, Event.WATCHDOG_FIRED)
+            log.warning("watchdog: no SETPOINT for %.2f s: failsafe descent", t - self.last_sp_t)
+        power, sx, sy, sz, _ = self.setpoint
+        out = self.att.update(
+            self.imu.q, mpu.gyro, power, sx, sy, sz, dt, pwm.motor_min, pwm.motor_max
+        )
+        if out is None:
+            idle = pwm.motor_idle
+            out = (idle, idle, idle, idle)
+        pwm.motors = out
+        return out
+
+    # ------------------------------------------------------------------ connection
+
+    def note_bad_frames(self, t: float, count: int) -> None:
+        """The serial decoder rejected ``count`` candidates (bad length/crc, truncated)."""
+        if count > 0:
+            self.checker.log(t, Module.CONNECTION, Event.BAD_FRAME)
+
+    def handle_frame(self, frame: Frame, t: float) -> Frame | None:
+        """Serve one received frame; the response frame, or None when none is due."""
+        if frame.is_response:
+            self.counters["responses_ignored"] += 1
+            return None
+        if is_relay_level(frame.cmd):
+            self.counters["relay_ignored"] += 1
+            self.checker.log(t, Module.CONNECTION, Event.RELAY_CMD_IGNORED)
+            return None
+        try:
+            msg = from_frame(frame)
+        except FrameError as exc:
+            self.checker.log(t, Module.CONNECTION, Event.BAD_REQUEST)
+            if frame.cmd == Cmd.SETPOINT:
+                self.counters["bad_setpoints"] += 1
+                log.warning("bad SETPOINT dropped: %s", exc)
+                return None
+            self.counters["bad_requests"] += 1
+            status = Status.UNKNOWN_CMD if exc.kind == RejectKind.UNKNOWN_CMD else Status.BAD_ARGS
+            return to_frame(ErrorResponse(frame.cmd, status), frame.seq)
+        if isinstance(msg, Setpoint):
+            self.on_setpoint(msg, t)
+            return None
+        self.counters["requests"] += 1
+        reply = self._serve(msg, t)
+        if isinstance(reply, ErrorResponse) and reply.error in (
+            Status.NOT_ALLOWED,
+            Status.MODULE_DISABLED,
+        ):
+            self.checker.log(t, Module.CONNECTION, Event.REFUSED_COMMAND)
+        return to_frame(reply, frame.seq)
+
+    def _module(self, m: int) -> Module | None:
+        return Module(m) if m in Module._value2member_map_ else None
+
+    def _serve(self, msg: Message, t: float) -> Message:
+        cmd = msg.cmd
+
+        def err(status: Status) -> ErrorResponse:
+            return ErrorResponse(cmd, status)
+
+        if isinstance(msg, Reset):
+            if self.armed:
+                return err(Status.NOT_ALLOWED)
+            self.reset(t)
+            return Ack(Cmd.RESET)
+        if isinstance(msg, ListActive):
+            return ListActiveResponse(tuple(sorted(int(m) for m in self.enabled)))
+        if isinstance(msg, ListSupported):
+            return ListSupportedResponse(tuple(ModuleInfo(int(m), _NAMES[m]) for m in Module))
+        if isinstance(msg, ListChecker):
+            return ListCheckerResponse(tuple(CheckerEntry(*e) for e in self.checker.entries))
+        if isinstance(msg, SetConfig):
+            try:
+                ptype = self.params.param_type(msg.module, msg.param)
+                t_ = self.params.set(msg.module, msg.param, msg.value_as(ptype))
+            except ParamError as exc:
+                return err(exc.status)
+            log.info("SET_CONFIG %s.%s = %s", Module(msg.module).name, t_.name, msg.value_as(ptype))
+            self.checker.log(t, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
+            return Ack(Cmd.SET_CONFIG)
+        if isinstance(msg, ListParam):
+            try:
+                return ListParamResponse.fill(self.params.infos(msg.module, msg.first))
+            except ParamError as exc:
+                return err(exc.status)
+        # the rest address a module
+        assert isinstance(
+            msg, EnableDevice | DisableDevice | Output | CurrOutput | RequestMeasurement
+        )
+        mod = self._module(msg.module)
+        if mod is None:
+            return err(Status.UNKNOWN_MODULE)
+        if isinstance(msg, EnableDevice):
+            if mod not in self.enabled:
+                self.enabled.add(mod)
+                if mod == Module.IMU_HORIZON:
+                    self.imu.reset()
+            return Ack(Cmd.ENABLE_DEVICE)
+        if isinstance(msg, DisableDevice):
+            if mod in ALWAYS_ON or self.armed:
+                return err(Status.NOT_ALLOWED)
+            self.enabled.discard(mod)
+            if mod == Module.PWM_OUT:
+                self.pwm.bench = None
+                self.pwm.motors = OFF
+            return Ack(Cmd.DISABLE_DEVICE)
+        if mod not in self.enabled:
+            return err(Status.MODULE_DISABLED)
+        if isinstance(msg, Output):
+            if mod != Module.PWM_OUT or self.armed:
+                return err(Status.NOT_ALLOWED)
+            if len(msg.values) != 4:
+                return err(Status.BAD_ARGS)
+            if not all(0.0 <= v <= 1.0 for v in msg.values):
+                return err(Status.OUT_OF_RANGE)
+            v = msg.values
+            self.pwm.bench = (v[0], v[1], v[2], v[3])
+            self.pwm.bench_t = t
+            self.pwm.motors = self.pwm.bench
+            return Ack(Cmd.OUTPUT)
+        if isinstance(msg, CurrOutput):
+            return self._curr_output(mod)
+        return MeasurementResponse(int(mod), self._measurement(mod))
+
+    def _curr_output(self, mod: Module) -> Message:
+        if mod == Module.ATTITUDE_CTRL:
+            return CurrOutputResponse(self.att.outputs)
+        if mod == Module.PWM_OUT:
+            return CurrOutputResponse(self.pwm.motors)
+        return CurrOutputResponse(())
+
+    def _measurement(self, mod: Module) -> tuple[float, ...]:
+        if mod == Module.MPU6050:
+            return self.mpu.gyro + self.mpu.accel
+        if mod == Module.IMU_HORIZON:
+            return self.imu.q
+        if mod == Module.ATTITUDE_CTRL:
+            return self.att.angles + self.att.rates
+        return ()
+
+    def reset(self, t: float) -> None:
+        """RESET (disarmed only): the state of a fresh boot, with the configured defaults."""
+        self.params.restore_defaults()
+        self.enabled = set(Module)
+        self.imu.reset(IDENTITY)
+        self.att.reset()
+        self.pwm.bench = None
+        self.pwm.motors = OFF
+        self.failsafe = False
+        self._arm_refused = False
+        self.checker.clear()
+        self.checker.log(t, Module.CONNECTION, Event.RESET)
+        log.info("reset")

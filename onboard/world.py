@@ -1,0 +1,305 @@
+"""The world quad-sim flies in: a 6-DOF quadcopter plant and an MPU6050 model.
+
+Frames (the conventions of :mod:`shared.quaternion`): world Z up, gravity along
+-Z; the attitude ``q`` rotates body vectors into the world frame; body X points
+along the arm to motor 1, body Y along the arm to motor 2, body Z up through
+the rotor discs. Motors 1 (+X) and 4 (-X) turn counter-clockwise seen from
+above, motors 2 (+Y) and 3 (-Y) clockwise (seed, NOTES.md "Geometry").
+
+Plant, per step ``dt`` (semi-implicit Euler; docs/ONBOARD.md):
+
+* rotor speed: first-order lag ``Ω += (Ω_cmd - Ω)(1 - e^(-dt/τ))`` with the
+  ESC map ``Ω_cmd = omega_max * command`` (linear, seed section 4.2);
+* thrust ``T_i = k_t Ω_i²`` along body +Z only; torques from differential
+  thrust about the arms, ``τx = L (T2 - T3)``, ``τy = L (T4 - T1)``, and rotor
+  drag ``τz = (k_q/k_t) (T2 + T3 - T1 - T4)`` (a CW rotor pushes the frame
+  CCW, i.e. +Z); rotational air drag; Euler's equations with the gyroscopic
+  term ``ω × Iω``;
+* translation: ``m a = q (0, 0, ΣT) - c_d v - m g ẑ``;
+* ground at z = 0: a perfectly inelastic, no-slip plane. A vehicle on it stays
+  put (level, at rest) until the vertical thrust exceeds its weight; a vehicle
+  that reaches it stops there (touch-down speed is recorded), so nothing falls
+  forever and nothing bounces.
+
+MPU6050 model (InvenSense PS-MPU-6000A), per plant step (the chip's internal
+1 kHz): true body rate / specific force, plus a per-run bias, white noise of the
+datasheet density (σ = ρ·sqrt(fs/2)), motor vibration (per rotor a sinusoid at
+its rotation frequency, amplitude ∝ Ω²), clipping at the full-scale range, then
+a first-order low-pass standing in for the DLPF; the firmware reads the latest
+sample, quantised to ``adc_bits``.
+
+Written on plain float locals: this is the inner loop of the lockstep
+simulator and must run much faster than real time in pure Python.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+from onboard.config import PlantConfig, SensorConfig
+from shared.quaternion import Quat, Vec3
+
+Motors = tuple[float, float, float, float]
+
+_DEG = math.pi / 180.0
+
+
+class World:
+    """Plant + MPU6050 model. ``advance(commands, n)`` then ``read_imu()``."""
+
+    def __init__(
+        self, plant: PlantConfig, sensor: SensorConfig, dt: float, rng: random.Random
+    ) -> None:
+        self.plant = plant
+        self.sensor = sensor
+        self.dt = dt
+        self.rng = rng
+        self.t = 0.0
+        # --- state (world position/velocity, attitude, body rate, rotor speeds)
+        self.pos: Vec3 = (0.0, 0.0, 0.0)
+        self.vel: Vec3 = (0.0, 0.0, 0.0)
+        h = math.radians(plant.start_heading_deg) * 0.5
+        self.q: Quat = (math.cos(h), 0.0, 0.0, math.sin(h))
+        self.omega: Vec3 = (0.0, 0.0, 0.0)
+        self.rotors: Motors = (0.0, 0.0, 0.0, 0.0)
+        self.on_ground = True
+        self.touchdown_speed = 0.0
+        """Vertical speed (m/s) of the last arrival on the ground."""
+        self.spec_force: Vec3 = (0.0, 0.0, 1.0)
+        """True specific force in the body frame (g), last step."""
+        self._phase = [rng.uniform(0.0, 2.0 * math.pi) for _ in range(4)]
+        # --- sensor state
+        gb = sensor.gyro_bias_dps * _DEG
+        ab = sensor.accel_bias_mg * 1e-3
+        self.gyro_bias: Vec3 = (rng.gauss(0.0, gb), rng.gauss(0.0, gb), rng.gauss(0.0, gb))
+        self.accel_bias: Vec3 = (rng.gauss(0.0, ab), rng.gauss(0.0, ab), rng.gauss(0.0, ab))
+        self._gf = list(self.gyro_bias)
+        self._af = [self.accel_bias[0], self.accel_bias[1], 1.0 + self.accel_bias[2]]
+        fs = 1.0 / dt
+        self._gyro_sigma = sensor.gyro_noise_dps_rthz * _DEG * math.sqrt(fs / 2.0)
+        self._accel_sigma = sensor.accel_noise_ug_rthz * 1e-6 * math.sqrt(fs / 2.0)
+        fc = sensor.dlpf_hz
+        self._lpf = 1.0 - math.exp(-2.0 * math.pi * fc * dt) if fc > 0.0 else 1.0
+        self._gyro_range = sensor.gyro_range_dps * _DEG
+        self._accel_range = sensor.accel_range_g
+        if sensor.adc_bits > 0:
+            self._gyro_lsb = self._gyro_range / (1 << (sensor.adc_bits - 1))
+            self._accel_lsb = self._accel_range / (1 << (sensor.adc_bits - 1))
+        else:
+            self._gyro_lsb = 0.0
+            self._accel_lsb = 0.0
+        self._motor_a = 1.0 - math.exp(-dt / plant.motor_tau_s)
+
+    # ------------------------------------------------------------------ plant
+
+    def hover_command(self) -> float:
+        return self.plant.hover_command
+
+    def advance(self, commands: Motors, n: int) -> None:
+        """Integrate ``n`` steps with the motor ``commands`` (0..1) held constant."""
+        p = self.plant
+        s = self.sensor
+        dt = self.dt
+        m = p.mass_kg
+        g = p.gravity
+        kt = p.k_t
+        kq = p.k_q_over_k_t
+        arm = p.arm_m
+        ixx, iyy, izz = p.ixx, p.iyy, p.izz
+        cd = p.linear_drag
+        ad = p.angular_drag
+        om = p.omega_max_rad_s
+        inv_om2 = 1.0 / (om * om)
+        ma = self._motor_a
+        c1, c2, c3, c4 = (min(1.0, max(0.0, c)) * om for c in commands)
+        r1, r2, r3, r4 = self.rotors
+        px, py, pz = self.pos
+        vx, vy, vz = self.vel
+        qw, qx, qy, qz = self.q
+        wx, wy, wz = self.omega
+        on_ground = self.on_ground
+        ph = self._phase
+        f1, f2, f3, f4 = ph
+        gauss = self.rng.gauss
+        gsig = self._gyro_sigma
+        asig = self._accel_sigma
+        gvib = s.vib_gyro_dps * _DEG * inv_om2
+        avib = s.vib_accel_g * inv_om2
+        gbx, gby, gbz = self.gyro_bias
+        abx, aby, abz = self.accel_bias
+        grange = self._gyro_range
+        arange = self._accel_range
+        lpf = self._lpf
+        gf = self._gf
+        af = self._af
+        gfx, gfy, gfz = gf
+        afx, afy, afz = af
+        inv_g = 1.0 / g
+        fbx = fby = 0.0
+        fbz = 1.0
+        cos = math.cos
+        sin = math.sin
+        sqrt = math.sqrt
+        for _ in range(n):
+            # rotors (first-order lag) and forces
+            r1 += (c1 - r1) * ma
+            r2 += (c2 - r2) * ma
+            r3 += (c3 - r3) * ma
+            r4 += (c4 - r4) * ma
+            s1 = r1 * r1
+            s2 = r2 * r2
+            s3 = r3 * r3
+            s4 = r4 * r4
+            t1 = kt * s1
+            t2 = kt * s2
+            t3 = kt * s3
+            t4 = kt * s4
+            thrust = t1 + t2 + t3 + t4
+            tx = arm * (t2 - t3) - ad * wx
+            ty = arm * (t4 - t1) - ad * wy
+            tz = kq * (t2 + t3 - t1 - t4) - ad * wz
+            # body Z axis in the world frame
+            zx = 2.0 * (qx * qz + qw * qy)
+            zy = 2.0 * (qy * qz - qw * qx)
+            zz = 1.0 - 2.0 * (qx * qx + qy * qy)
+            if on_ground:
+                if thrust * zz > m * g:
+                    on_ground = False
+                else:
+                    ax = ay = az = 0.0
+            if not on_ground:
+                # rotation: Euler's equations, then q <- q ⊗ exp(ω dt / 2)
+                wx += (tx - (izz - iyy) * wy * wz) / ixx * dt
+                wy += (ty - (ixx - izz) * wz * wx) / iyy * dt
+                wz += (tz - (iyy - ixx) * wx * wy) / izz * dt
+                hx = 0.5 * wx * dt
+                hy = 0.5 * wy * dt
+                hz = 0.5 * wz * dt
+                nw = qw - qx * hx - qy * hy - qz * hz
+                nx = qx + qw * hx + qy * hz - qz * hy
+                ny = qy + qw * hy - qx * hz + qz * hx
+                nz = qz + qw * hz + qx * hy - qy * hx
+                inv = 1.0 / sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+                qw = nw * inv
+                qx = nx * inv
+                qy = ny * inv
+                qz = nz * inv
+                # translation
+                tm = thrust / m
+                ax = tm * zx - cd * vx / m
+                ay = tm * zy - cd * vy / m
+                az = tm * zz - cd * vz / m - g
+                vx += ax * dt
+                vy += ay * dt
+                vz += az * dt
+                px += vx * dt
+                py += vy * dt
+                pz += vz * dt
+                if pz <= 0.0:
+                    # touch down: inelastic, no slip; the ground levels the frame
+                    self.touchdown_speed = -vz
+                    pz = 0.0
+                    vx = vy = vz = 0.0
+                    wx = wy = wz = 0.0
+                    ax = ay = az = 0.0
+                    hn = sqrt(qw * qw + qz * qz)
+                    if hn > 1e-9:
+                        qw, qx, qy, qz = qw / hn, 0.0, 0.0, qz / hn
+                    else:
+                        qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+                    on_ground = True
+            # specific force (a - g) in the body frame, in g: rotate_inv(q, .)
+            ux = ax * inv_g
+            uy = ay * inv_g
+            uz = az * inv_g + 1.0
+            # R^T u with R the rotation matrix of q
+            fbx = (
+                (1.0 - 2.0 * (qy * qy + qz * qz)) * ux
+                + 2.0 * (qx * qy + qw * qz) * uy
+                + 2.0 * (qx * qz - qw * qy) * uz
+            )
+            fby = (
+                2.0 * (qx * qy - qw * qz) * ux
+                + (1.0 - 2.0 * (qx * qx + qz * qz)) * uy
+                + 2.0 * (qy * qz + qw * qx) * uz
+            )
+            fbz = (
+                2.0 * (qx * qz + qw * qy) * ux
+                + 2.0 * (qy * qz - qw * qx) * uy
+                + (1.0 - 2.0 * (qx * qx + qy * qy)) * uz
+            )
+            # MPU6050: vibration from each rotor (1,4 CCW: +; 2,3 CW: -)
+            f1 += r1 * dt
+            f2 += r2 * dt
+            f3 += r3 * dt
+            f4 += r4 * dt
+            k1c = s1 * cos(f1)
+            k1s = s1 * sin(f1)
+            k2c = s2 * cos(f2)
+            k2s = s2 * sin(f2)
+            k3c = s3 * cos(f3)
+            k3s = s3 * sin(f3)
+            k4c = s4 * cos(f4)
+            k4s = s4 * sin(f4)
+            vcx = k1c + k2c + k3c + k4c
+            vsy = k1s - k2s - k3s + k4s
+            vzz = k1s + k2c - k3s - k4c
+            gx = wx + gbx + gsig * gauss(0.0, 1.0) + gvib * vsy
+            gy = wy + gby + gsig * gauss(0.0, 1.0) + gvib * vcx
+            gz = wz + gbz + gsig * gauss(0.0, 1.0) + 0.2 * gvib * vzz
+            ax_ = fbx + abx + asig * gauss(0.0, 1.0) + avib * vcx
+            ay_ = fby + aby + asig * gauss(0.0, 1.0) + avib * vsy
+            az_ = fbz + abz + asig * gauss(0.0, 1.0) + avib * vzz
+            # clip at full scale, then the low-pass (DLPF)
+            gx = grange if gx > grange else (-grange if gx < -grange else gx)
+            gy = grange if gy > grange else (-grange if gy < -grange else gy)
+            gz = grange if gz > grange else (-grange if gz < -grange else gz)
+            ax_ = arange if ax_ > arange else (-arange if ax_ < -arange else ax_)
+            ay_ = arange if ay_ > arange else (-arange if ay_ < -arange else ay_)
+            az_ = arange if az_ > arange else (-arange if az_ < -arange else az_)
+            gfx += (gx - gfx) * lpf
+            gfy += (gy - gfy) * lpf
+            gfz += (gz - gfz) * lpf
+            afx += (ax_ - afx) * lpf
+            afy += (ay_ - afy) * lpf
+            afz += (az_ - afz) * lpf
+        two_pi = 2.0 * math.pi
+        ph[0] = f1 % two_pi
+        ph[1] = f2 % two_pi
+        ph[2] = f3 % two_pi
+        ph[3] = f4 % two_pi
+        gf[0], gf[1], gf[2] = gfx, gfy, gfz
+        af[0], af[1], af[2] = afx, afy, afz
+        self.rotors = (r1, r2, r3, r4)
+        self.pos = (px, py, pz)
+        self.vel = (vx, vy, vz)
+        self.q = (qw, qx, qy, qz)
+        self.omega = (wx, wy, wz)
+        self.on_ground = on_ground
+        self.spec_force = (fbx, fby, fbz)
+        self.t += n * dt
+
+    # ------------------------------------------------------------------ sensor
+
+    def read_imu(self) -> tuple[Vec3, Vec3]:
+        """The MPU6050's latest sample: gyro (rad/s), accel (g), quantised."""
+        gf = self._gf
+        af = self._af
+        gl = self._gyro_lsb
+        al = self._accel_lsb
+        if gl > 0.0:
+            gyro = (round(gf[0] / gl) * gl, round(gf[1] / gl) * gl, round(gf[2] / gl) * gl)
+            accel = (round(af[0] / al) * al, round(af[1] / al) * al, round(af[2] / al) * al)
+            return gyro, accel
+        return (gf[0], gf[1], gf[2]), (af[0], af[1], af[2])
+
+    @property
+    def gyro_range(self) -> float:
+        """Full scale of the gyro (rad/s)."""
+        return self._gyro_range
+
+    @property
+    def accel_range(self) -> float:
+        """Full scale of the accelerometer (g)."""
+        return self._accel_range
