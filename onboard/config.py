@@ -50,7 +50,8 @@ class PlantConfig(BaseModel):
     motor_tau_s: Annotated[float, Field(gt=0.0, le=1.0)] = 0.030
     omega_max_rad_s: Pos = 1300.6
     gravity: Pos = 9.80665
-    linear_drag: NonNeg = 0.25
+    linear_drag: NonNeg = 0.1
+    rotor_drag: NonNeg = 0.4
     angular_drag: NonNeg = 0.002
     start_heading_deg: Annotated[float, Field(ge=-180.0, le=180.0)] = 0.0
 
@@ -67,8 +68,8 @@ class SensorConfig(BaseModel):
     accel_range_g: Annotated[float, Field(gt=0.0, le=64.0)] = 8.0
     gyro_noise_dps_rthz: NonNeg = 0.005
     accel_noise_ug_rthz: NonNeg = 400.0
-    gyro_bias_dps: NonNeg = 0.3
-    accel_bias_mg: NonNeg = 15.0
+    gyro_bias_dps: NonNeg = 2.0
+    accel_bias_mg: NonNeg = 8.0
     dlpf_hz: NonNeg = 42.0
     adc_bits: Annotated[int, Field(ge=0, le=32)] = 16
     vib_accel_g: NonNeg = 0.4

@@ -110,15 +110,56 @@ class ConnectionCfg:
 
 
 class Mpu6050Driver:
-    """MPU6050: the latest sample and saturation detection (no tunables)."""
+    """MPU6050 driver: gyro start-up calibration, the latest sample, saturation detection.
 
-    TUNABLES: ClassVar[tuple[Tunable, ...]] = ()
+    While disarmed during the first ``gyro_cal_s`` seconds after start (or RESET)
+    it averages the gyro (the vehicle stands still on the ground) and from then
+    on subtracts that mean: the chip's zero-rate offset (datasheet: up to
+    ±20 °/s) is removed before the estimator sees the rate. Arming ends the
+    calibration early with what it has.
+    """
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = (
+        Tunable("gyro_cal_s", 1.0, 0.0, 10.0, "s", "start-up gyro calibration time; 0 = off"),
+    )
 
     def __init__(self, gyro_range: float, accel_range: float) -> None:
+        self.gyro_cal_s = 1.0
+        for t in self.TUNABLES:
+            setattr(self, t.name, t.default)
         self.gyro: Vec3 = (0.0, 0.0, 0.0)
         self.accel: Vec3 = (0.0, 0.0, 1.0)
         self.gyro_sat = gyro_range * SATURATION_FRACTION
         self.accel_sat = accel_range * SATURATION_FRACTION
+        self.offset: Vec3 = (0.0, 0.0, 0.0)
+        self.restart_calibration(0.0)
+
+    def restart_calibration(self, t: float) -> None:
+        self.cal_start = t
+        self.calibrating = self.gyro_cal_s > 0.0
+        self._sum = [0.0, 0.0, 0.0]
+        self._n = 0
+        self.offset = (0.0, 0.0, 0.0)
+
+    def finish_calibration(self) -> None:
+        if self.calibrating and self._n > 0:
+            n = self._n
+            self.offset = (self._sum[0] / n, self._sum[1] / n, self._sum[2] / n)
+        self.calibrating = False
+
+    def sample(self, t: float, gyro: Vec3) -> Vec3:
+        """The calibrated rate of one raw sample."""
+        if self.calibrating:
+            if t - self.cal_start >= self.gyro_cal_s:
+                self.finish_calibration()
+            else:
+                s = self._sum
+                s[0] += gyro[0]
+                s[1] += gyro[1]
+                s[2] += gyro[2]
+                self._n += 1
+        o = self.offset
+        return (gyro[0] - o[0], gyro[1] - o[1], gyro[2] - o[2])
 
 
 _NAMES = {m: m.name for m in Module}
@@ -235,6 +276,7 @@ class FlightController:
                 log.warning("arm refused: %s", blocker)
             return
         self._arm_refused = False
+        self.mpu.finish_calibration()
         self.armed = True
         self.pwm.bench = None
         self.att.reset()
@@ -251,10 +293,13 @@ class FlightController:
         enabled = self.enabled
         mpu = self.mpu
         if Module.MPU6050 in enabled:
+            raw = gyro
+            gyro = mpu.sample(t, raw)
             mpu.gyro = gyro
             mpu.accel = accel
             gs = mpu.gyro_sat
-            sat = abs(gyro[0]) >= gs or abs(gyro[1]) >= gs or abs(gyro[2]) >= gs
+            gyro_r = raw
+            sat = abs(gyro_r[0]) >= gs or abs(gyro_r[1]) >= gs or abs(gyro_r[2]) >= gs
             if sat and not self._gyro_sat:
                 self.checker.log(t, Module.MPU6050, Event.GYRO_SATURATED)
             self._gyro_sat = sat
@@ -442,6 +487,7 @@ class FlightController:
         self.params.restore_defaults()
         self.enabled = set(Module)
         self.imu.reset(IDENTITY)
+        self.mpu.restart_calibration(t)
         self.att.reset()
         self.pwm.bench = None
         self.pwm.motors = OFF

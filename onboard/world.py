@@ -15,7 +15,9 @@ Plant, per step ``dt`` (semi-implicit Euler; docs/ONBOARD.md):
   drag ``τz = (k_q/k_t) (T2 + T3 - T1 - T4)`` (a CW rotor pushes the frame
   CCW, i.e. +Z); rotational air drag; Euler's equations with the gyroscopic
   term ``ω × Iω``;
-* translation: ``m a = q (0, 0, ΣT) - c_d v - m g ẑ``;
+* translation: ``m a = q (0, 0, ΣT) - c_d v - k_r v_⊥ - m g ẑ``, with ``v_⊥``
+  the velocity in the rotor plane (rotor drag / blade flapping, the force that
+  lets an accelerometer see tilt in flight; Martin & Salaün 2010);
 * ground at z = 0: a perfectly inelastic, no-slip plane. A vehicle on it stays
   put (level, at rest) until the vertical thrust exceeds its weight; a vehicle
   that reaches it stops there (touch-down speed is recorded), so nothing falls
@@ -108,6 +110,7 @@ class World:
         arm = p.arm_m
         ixx, iyy, izz = p.ixx, p.iyy, p.izz
         cd = p.linear_drag
+        rd = p.rotor_drag
         ad = p.angular_drag
         om = p.omega_max_rad_s
         inv_om2 = 1.0 / (om * om)
@@ -187,9 +190,11 @@ class World:
                 qz = nz * inv
                 # translation
                 tm = thrust / m
-                ax = tm * zx - cd * vx / m
-                ay = tm * zy - cd * vy / m
-                az = tm * zz - cd * vz / m - g
+                # rotor drag: -k_r times the velocity component in the rotor plane
+                vn = vx * zx + vy * zy + vz * zz
+                ax = tm * zx - (cd * vx + rd * (vx - vn * zx)) / m
+                ay = tm * zy - (cd * vy + rd * (vy - vn * zy)) / m
+                az = tm * zz - (cd * vz + rd * (vz - vn * zz)) / m - g
                 vx += ax * dt
                 vy += ay * dt
                 vz += az * dt

@@ -1,0 +1,209 @@
+"""`quad-sim estimate IMU.csv [-o OUT.csv] [--param NAME=VALUE ...]`.
+
+Runs :class:`onboard.imu_horizon.ImuHorizon` alone over a recorded IMU log, so
+users can judge the filter on their own sensor data. Input: CSV with a header
+row; the first 7 columns are ``t`` [s], gyro x/y/z [rad/s], accel x/y/z [g]
+(body-frame specific force, about (0, 0, +1) level at rest); further columns
+are ignored (the BROAD files work as they are). Output: CSV ``t,qw,qx,qy,qz``,
+one row per input row, ``q`` rotating body vectors into the world frame (world
+Z up; the initial heading is arbitrary).
+
+The file is streamed row by row. Bad input gives one line
+``FILE:LINE: column: message`` on stderr and exit status 2; usage errors give
+one ``quad-sim estimate: error: ...`` line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from typing import NoReturn, TextIO
+
+from onboard.imu_horizon import ImuHorizon
+
+PROG = "quad-sim estimate"
+COLUMNS = ("t", "gx", "gy", "gz", "ax", "ay", "az")
+"""Names used in error messages for the first 7 columns (the input's own names are not checked)."""
+EXIT_OK = 0
+EXIT_USAGE = 2
+
+
+class InputError(Exception):
+    """A problem in the input file, already formatted as ``FILE:LINE: column: message``."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise InputError(f"{PROG}: error: {message}")
+
+
+def _parser() -> _Parser:
+    names = ", ".join(t.name for t in ImuHorizon.TUNABLES)
+    p = _Parser(
+        prog=PROG,
+        description="Run the IMU_Horizon attitude estimator over a recorded IMU CSV log.",
+        epilog=f"Estimator parameters (--param): {names}. See docs/ESTIMATOR.md.",
+    )
+    p.add_argument("imu", metavar="IMU.csv", help="t [s], gyro x/y/z [rad/s], accel x/y/z [g]")
+    p.add_argument("-o", "--output", metavar="OUT.csv", help="write here instead of stdout")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set an estimator parameter (repeatable)",
+    )
+    return p
+
+
+def _apply_params(est: ImuHorizon, specs: list[str]) -> None:
+    known = {t.name: t for t in ImuHorizon.TUNABLES}
+    for spec in specs:
+        name, sep, text = spec.partition("=")
+        name = name.strip()
+        if not sep:
+            raise InputError(f"{PROG}: error: --param {spec!r}: expected NAME=VALUE")
+        tunable = known.get(name)
+        if tunable is None:
+            raise InputError(
+                f"{PROG}: error: --param {name!r}: unknown parameter (known: {', '.join(known)})"
+            )
+        try:
+            value = float(text)
+        except ValueError:
+            raise InputError(f"{PROG}: error: --param {name}: not a number: {text!r}") from None
+        if not tunable.check(value):
+            raise InputError(
+                f"{PROG}: error: --param {name}: {value:g} outside {tunable.lo:g}..{tunable.hi:g}"
+            )
+        setattr(est, name, value)
+
+
+def read_imu_rows(path: str, stream: TextIO) -> Iterator[tuple[str, list[float]]]:
+    """Yield ``(t_text, [t, gx, gy, gz, ax, ay, az])`` per data row; raise :class:`InputError`."""
+    reader = csv.reader(stream)
+    try:
+        header = next(reader, None)
+        if header is None:
+            raise InputError(f"{path}:1: header: empty file (expected a header row)")
+        names = [h.strip() for h in header]
+        if len(names) < len(COLUMNS) or not all(names[: len(COLUMNS)]):
+            raise InputError(
+                f"{path}:1: header: expected at least {len(COLUMNS)} named columns "
+                f"({', '.join(COLUMNS)}), got {len(names)}"
+            )
+        if _looks_numeric(names[0]):
+            raise InputError(
+                f"{path}:1: header: missing header row (first cell {names[0]!r} is a number)"
+            )
+        prev_t = -math.inf
+        for row in reader:
+            line = reader.line_num
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue
+            if len(row) < len(COLUMNS):
+                col = COLUMNS[len(row)]
+                raise InputError(
+                    f"{path}:{line}: {col}: missing (row has {len(row)} of {len(COLUMNS)} columns)"
+                )
+            values: list[float] = []
+            for i, col in enumerate(COLUMNS):
+                cell = row[i].strip()
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise InputError(f"{path}:{line}: {col}: not a number: {cell!r}") from None
+                if not math.isfinite(v):
+                    raise InputError(f"{path}:{line}: {col}: not finite: {cell!r}")
+                values.append(v)
+            t = values[0]
+            if t <= prev_t:
+                raise InputError(f"{path}:{line}: t: not increasing ({t:.9g} after {prev_t:.9g})")
+            prev_t = t
+            yield row[0].strip(), values
+    except csv.Error as exc:
+        raise InputError(f"{path}:{reader.line_num}: csv: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}:{reader.line_num + 1}: csv: not UTF-8 text ({exc.reason})"
+        ) from None
+
+
+def _looks_numeric(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def run(est: ImuHorizon, path: str, stream: TextIO, out: TextIO) -> int:
+    """Estimate over ``stream`` (named ``path`` in errors), writing CSV to ``out``; rows done."""
+    out.write("t,qw,qx,qy,qz\n")
+    prev_t: float | None = None
+    update = est.update
+    n = 0
+    for t_text, (t, gx, gy, gz, ax, ay, az) in read_imu_rows(path, stream):
+        dt = 0.0 if prev_t is None else t - prev_t
+        prev_t = t
+        qw, qx, qy, qz = update((gx, gy, gz), (ax, ay, az), dt)
+        out.write(f"{t_text},{qw:.9f},{qx:.9f},{qy:.9f},{qz:.9f}\n")
+        n += 1
+    return n
+
+
+def estimate_main(argv: list[str]) -> int:
+    """Entry point of ``quad-sim estimate`` (``argv`` without the subcommand); exit status."""
+    try:
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as exc:  # --help
+            return int(exc.code or 0)
+        est = ImuHorizon()
+        _apply_params(est, args.param)
+        path: str = args.imu
+        try:
+            stream = open(path, encoding="utf-8", newline="")  # noqa: SIM115
+        except OSError as exc:
+            raise InputError(f"{path}:0: file: cannot open: {exc.strerror or exc}") from None
+        with stream:
+            if args.output is None:
+                run(est, path, stream, sys.stdout)
+                sys.stdout.flush()
+            else:
+                _run_to_file(est, path, stream, args.output)
+    except InputError as exc:
+        sys.stdout.flush()
+        sys.stderr.write(f"{exc}\n")
+        return EXIT_USAGE
+    return EXIT_OK
+
+
+def _run_to_file(est: ImuHorizon, path: str, stream: TextIO, out_path: str) -> None:
+    """Write through a temporary file renamed into place, so errors leave no half file."""
+    out_dir = os.path.dirname(os.path.abspath(out_path))
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".estimate-", suffix=".csv", dir=out_dir)
+    except OSError as exc:
+        raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
+            run(est, path, stream, out)
+        try:
+            os.replace(tmp, out_path)
+        except OSError as exc:
+            raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+if __name__ == "__main__":
+    raise SystemExit(estimate_main(sys.argv[1:]))

@@ -1,0 +1,266 @@
+"""IMU_Horizon: the seed's quaternion complementary filter (thesis section 3).
+
+One update per IMU sample, in the conventions of :mod:`shared.quaternion`:
+``q`` rotates body vectors into the world frame, world Z is up, and a body
+rate ``ω`` advances ``q ← q ⊗ from_rate(ω, dt)``. docs/ESTIMATOR.md derives
+every step; in short:
+
+1. **Gyro step** (eq. 35-36): ``q_pg = normalise(q ⊗ from_rate(ω - b̂, dt))``,
+   ``b̂`` the gyro bias estimate (zero when ``bias_gain`` is 0).
+2. **Accelerometer correction** (eq. 37-40): the world "up" seen from the
+   body, ``v_up = q_pg* ⊗ (0,0,1) ⊗ q_pg``, against the measured specific force
+   ``a`` (reads +1 g along body "up" at rest). ``q_acc_diff =
+   from_two_vectors(a, v_up)`` is the body-frame rotation that, applied as
+   ``q_pg ⊗ q_acc_diff``, makes the estimate's "up" agree with ``a``.
+3. **Weight** (eq. 43-44, whose printed ``C_cutoff² - 1`` is garbled):
+   ``W_ref = acc_weight · max(0, 1 - | |a| - 1 g | / acc_cutoff)``: full
+   weight at exactly 1 g, falling linearly to 0 at a deviation of
+   ``acc_cutoff`` g and beyond. ``acc_weight`` is the seed's C_max, defined
+   per sample at the seed's 500 Hz loop; at another sample period the weight
+   applied is ``W = 1 - (1 - W_ref)^(dt / 2 ms)`` so the filter's time
+   constant (about ``2 ms / acc_weight``) is the same at any rate.
+4. **Blend** (eq. 45-46): ``q_diff = nlerp(identity, q_acc_diff, W)``,
+   ``q = normalise(q_pg ⊗ q_diff)``.
+
+Added to the seed (each a tunable, documented in docs/ESTIMATOR.md):
+
+* gyro bias estimation, an integral of the accelerometer correction
+  (``b̂ ← b̂ - bias_gain · f · e · dt``, ``e`` the correction's rotation vector,
+  ``f`` the 1 g falloff factor), clamped to ``bias_max``; the bias about world
+  "up" is unobservable without a magnetometer and is left alone by construction
+  (``e`` is perpendicular to ``v_up``);
+* start-up fast convergence: for ``startup_s`` seconds after construction or
+  :meth:`ImuHorizon.reset` the weight is ``startup_weight`` (if larger) and the
+  bias is not integrated, so a filter started level on a tilted vehicle agrees
+  with gravity within a fraction of a second;
+* robustness: a sample with a non-finite value or negative ``dt`` is ignored
+  (the estimate is kept; :attr:`ImuHorizon.rejected` counts them); zero
+  acceleration gives no correction; a vehicle upside down is corrected by a
+  half turn, never a NaN.
+
+The code is written out on plain floats (no temporaries beyond tuples) because
+it runs at 500 Hz inside the pure-Python lockstep simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+from onboard.params import Tunable
+from shared.quaternion import IDENTITY, Quat, Vec3, from_two_vectors, normalize
+
+REF_DT_S = 0.002
+"""Sample period at which ``acc_weight`` is the per-sample weight (the seed's 500 Hz)."""
+
+_TINY = 1e-12
+
+
+class ImuHorizon:
+    """Attitude estimator: gyro integration corrected towards the accelerometer's "up"."""
+
+    TUNABLES: ClassVar[tuple[Tunable, ...]] = (
+        Tunable(
+            "acc_weight",
+            0.002,
+            0.0,
+            1.0,
+            "",
+            "accelerometer weight C_max per 2 ms sample at |a| = 1 g "
+            "(time constant ~ 2 ms / acc_weight)",
+        ),
+        Tunable(
+            "acc_cutoff",
+            0.25,
+            0.001,
+            2.0,
+            "g",
+            "deviation of |a| from 1 g at which the accelerometer weight reaches 0",
+        ),
+        Tunable(
+            "bias_gain",
+            0.02,
+            0.0,
+            10.0,
+            "1/s^2",
+            "gyro bias estimation gain (integral of the correction); 0 disables",
+        ),
+        Tunable(
+            "rate_cutoff",
+            0.0,
+            0.0,
+            100.0,
+            "rad/s",
+            "body rate at which the accelerometer weight reaches 0 (0: no rate gate)",
+        ),
+        Tunable(
+            "max_corr_rate",
+            0.0,
+            0.0,
+            100.0,
+            "rad/s",
+            "limit of the accelerometer correction's angular rate (0: no limit)",
+        ),
+        Tunable(
+            "bias_rate_cutoff",
+            0.0,
+            0.0,
+            100.0,
+            "rad/s",
+            "body rate at which bias estimation stops (0: no rate gate)",
+        ),
+        Tunable("bias_max", 0.1, 0.0, 1.0, "rad/s", "limit of each gyro bias estimate"),
+        Tunable(
+            "startup_s",
+            1.0,
+            0.0,
+            60.0,
+            "s",
+            "fast-convergence period after start or reset",
+        ),
+        Tunable(
+            "startup_weight",
+            0.05,
+            0.0,
+            1.0,
+            "",
+            "accelerometer weight per 2 ms sample during the start-up period",
+        ),
+    )
+
+    def __init__(self, q0: Quat = IDENTITY) -> None:
+        self.acc_weight = 0.0
+        self.acc_cutoff = 0.0
+        self.bias_gain = 0.0
+        self.bias_max = 0.0
+        self.rate_cutoff = 0.0
+        self.bias_rate_cutoff = 0.0
+        self.max_corr_rate = 0.0
+        self.startup_s = 0.0
+        self.startup_weight = 0.0
+        for t in self.TUNABLES:
+            setattr(self, t.name, t.default)
+        self.rejected = 0
+        """Samples ignored because a value was not finite or ``dt`` was negative."""
+        self._q: Quat = IDENTITY
+        self._bias: Vec3 = (0.0, 0.0, 0.0)
+        self._age_s = 0.0
+        self.reset(q0)
+
+    def reset(self, q: Quat = IDENTITY) -> None:
+        """Restart from attitude ``q`` (normalised), zero bias, start-up period anew."""
+        self._q = normalize(q)
+        self._bias = (0.0, 0.0, 0.0)
+        self._age_s = 0.0
+
+    @property
+    def q(self) -> Quat:
+        """The attitude: a unit quaternion rotating body vectors into the world frame."""
+        return self._q
+
+    @property
+    def bias(self) -> Vec3:
+        """The current gyro bias estimate (rad/s, body frame)."""
+        return self._bias
+
+    def update(self, gyro: Vec3, accel: Vec3, dt: float) -> Quat:
+        """Advance by one sample: body rate ``gyro`` (rad/s), specific force ``accel`` (g)."""
+        bx, by, bz = self._bias
+        wx = gyro[0] - bx
+        wy = gyro[1] - by
+        wz = gyro[2] - bz
+        ax, ay, az = accel
+        rate2 = wx * wx + wy * wy + wz * wz
+        a2 = ax * ax + ay * ay + az * az
+        if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
+            self.rejected += 1
+            return self._q
+        qw, qx, qy, qz = self._q
+
+        # 1. gyro step: q_pg = q ⊗ from_rate(ω, dt)
+        rate = math.sqrt(rate2)
+        half = 0.5 * rate * dt
+        if half < 1e-6:
+            s = 0.5 * dt * (1.0 - half * half / 6.0)
+            c = 1.0 - 0.5 * half * half
+        else:
+            s = math.sin(half) / rate
+            c = math.cos(half)
+        rx = wx * s
+        ry = wy * s
+        rz = wz * s
+        pw = qw * c - qx * rx - qy * ry - qz * rz
+        px = qw * rx + qx * c + qy * rz - qz * ry
+        py = qw * ry - qx * rz + qy * c + qz * rx
+        pz = qw * rz + qx * ry - qy * rx + qz * c
+
+        # 2./3. accelerometer correction with the 1 g weight
+        age = self._age_s
+        self._age_s = age + dt
+        anorm = math.sqrt(a2)
+        cutoff = self.acc_cutoff
+        falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
+        rc = self.rate_cutoff
+        if rc > 0.0:
+            falloff *= max(0.0, 1.0 - rate / rc)
+        startup = age < self.startup_s
+        c_max = max(self.acc_weight, self.startup_weight) if startup else self.acc_weight
+        w_ref = c_max * falloff
+        if w_ref > 0.0 and anorm > _TINY and dt > 0.0:
+            weight = 1.0 if w_ref >= 1.0 else 1.0 - (1.0 - w_ref) ** (dt / REF_DT_S)
+            # v_up = q_pg* ⊗ (0,0,1) ⊗ q_pg: third row of the rotation matrix (not
+            # yet normalised: use |p|² for the unit-length quaternion's 1)
+            n2 = pw * pw + px * px + py * py + pz * pz
+            vx = 2.0 * (px * pz - pw * py)
+            vy = 2.0 * (py * pz + pw * px)
+            vz = n2 - 2.0 * (px * px + py * py)
+            vnorm = n2
+            # q_acc_diff = from_two_vectors(a, v_up): w = |a||v| + a·v, xyz = a × v
+            dw = anorm * vnorm + ax * vx + ay * vy + az * vz
+            dx = ay * vz - az * vy
+            dy = az * vx - ax * vz
+            dz = ax * vy - ay * vx
+            dn = math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
+            if dw < 1e-9 * anorm * vnorm or dn < _TINY:
+                # upside down (a opposite to v_up): a half turn about a horizontal axis
+                dw, dx, dy, dz = from_two_vectors((ax, ay, az), (vx, vy, vz))
+            else:
+                dw /= dn
+                dx /= dn
+                dy /= dn
+                dz /= dn
+            # gyro bias: integrate the correction's rotation vector (≈ 2·xyz)
+            kb = self.bias_gain
+            brc = self.bias_rate_cutoff
+            if brc > 0.0:
+                kb *= max(0.0, 1.0 - rate / brc)
+            if kb > 0.0 and not startup:
+                k = 2.0 * kb * falloff * dt
+                lim = self.bias_max
+                bx = min(lim, max(-lim, bx - k * dx))
+                by = min(lim, max(-lim, by - k * dy))
+                bz = min(lim, max(-lim, bz - k * dz))
+                self._bias = (bx, by, bz)
+            mcr = self.max_corr_rate
+            if mcr > 0.0 and not startup:
+                ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
+                if weight * ang > mcr * dt:
+                    weight = mcr * dt / ang
+            # 4. q_diff = nlerp(identity, q_acc_diff, W) (dw >= 0: already the short way)
+            ew = 1.0 - weight + weight * dw
+            ex = weight * dx
+            ey = weight * dy
+            ez = weight * dz
+            pw, px, py, pz = (
+                pw * ew - px * ex - py * ey - pz * ez,
+                pw * ex + px * ew + py * ez - pz * ey,
+                pw * ey - px * ez + py * ew + pz * ex,
+                pw * ez + px * ey - py * ex + pz * ew,
+            )
+        n = math.sqrt(pw * pw + px * px + py * py + pz * pz)
+        if not (n > _TINY and math.isfinite(n)):
+            self.rejected += 1
+            return self._q
+        q = (pw / n, px / n, py / n, pz / n)
+        self._q = q
+        return q
