@@ -39,6 +39,50 @@ I32_MIN, I32_MAX = -(2**31), 2**31 - 1
 F32_MAX = 3.4028234663852886e38
 
 
+@dataclass(frozen=True, slots=True)
+class KnownRange:
+    lo: float
+    hi: float
+    unit: str
+
+
+def known_ranges() -> dict[tuple[str, str], KnownRange]:
+    """Ranges of the reference firmware's parameters, by (MODULE_NAME, param name).
+
+    The protocol does not carry ranges; when the reference firmware (the ``onboard``
+    package of this distribution, which ``quad-sim`` runs) is importable, its
+    ranges are checked client-side too. The controller checks again and has the
+    last word (OUT_OF_RANGE). Anything unusual here just means "unknown".
+    """
+    out: dict[tuple[str, str], KnownRange] = {}
+    try:
+        import importlib
+
+        for modname in ("onboard.attitude", "onboard.imu_horizon", "onboard.firmware"):
+            mod = importlib.import_module(modname)
+            for attr, obj in vars(mod).items():
+                rows = getattr(obj, "TUNABLES", None)
+                if not isinstance(obj, type) or not isinstance(rows, tuple):
+                    continue
+                snake = "".join("_" + c if c.isupper() else c for c in attr).lstrip("_").upper()
+                snake = snake.replace("_CFG", "").replace("_DRIVER", "")
+                for t in rows:
+                    out[(snake, str(t.name))] = KnownRange(float(t.lo), float(t.hi), str(t.unit))
+    except Exception:  # the reference firmware is optional knowledge
+        return out
+    return out
+
+
+def checker_event_name(code: int) -> str:
+    """The reference firmware's name for a LIST_CHECKER code, or the number."""
+    try:
+        from onboard.checker import Event
+
+        return Event(code).name
+    except Exception:
+        return str(code)
+
+
 class AdminError(Exception):
     """A bad name or value, or an unexpected answer; one line for the user."""
 
@@ -149,6 +193,13 @@ async def set_param(
     """Set by name; returns (old, new) as the controller reports them before/after."""
     old = await get_param(client, module, name)
     value = parse_value(old, text)
+    mname = Module(module).name if module in Module._value2member_map_ else str(module)
+    rng = known_ranges().get((mname, old.name))
+    if rng is not None and not rng.lo <= value <= rng.hi:
+        unit = f" {rng.unit}" if rng.unit else ""
+        raise AdminError(
+            f"{mname}.{old.name}: {text} outside {rng.lo:g} .. {rng.hi:g}{unit}; nothing was sent"
+        )
     msg = (
         SetConfig.i32(module, old.param, int(value))
         if old.type == ParamType.I32

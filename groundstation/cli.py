@@ -473,7 +473,12 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
                 print(
                     json.dumps(
                         [
-                            {"time_ms": e.time_ms, "module": _module_name(e.module), "code": e.code}
+                            {
+                                "time_ms": e.time_ms,
+                                "module": _module_name(e.module),
+                                "code": e.code,
+                                "event": admin.checker_event_name(e.code),
+                            }
                             for e in entries
                         ]
                     )

@@ -1,0 +1,47 @@
+"""Shared helpers: run the real ``groundstation`` console script as a subprocess."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+GS = str(Path(sys.executable).parent / "groundstation")
+REPO = Path(__file__).resolve().parents[2]
+TABLES = REPO / "tables"
+
+
+@dataclass
+class Result:
+    rc: int
+    out: str
+    err: str
+
+
+async def start_gs(*args: str, cwd: Path | None = None) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        GS,
+        *args,
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        cwd=cwd,
+    )
+
+
+async def run_gs(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -> Result:
+    proc = await start_gs(*args, cwd=cwd)
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), timeout_s)
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
+        raise
+    assert proc.returncode is not None
+    return Result(proc.returncode, out.decode(), err.decode())
+
+
+def write_table(path: Path, body: str) -> Path:
+    path.write_text("power,angle_x,angle_y,angle_z,duration\n" + body, encoding="utf-8")
+    return path

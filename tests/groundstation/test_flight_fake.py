@@ -1,0 +1,243 @@
+"""The real ``groundstation`` process against a loopback peer that records the UDP stream.
+
+The peer speaks the real envelope over real UDP; it lets these tests see exactly what
+the ground station sends (cadence, refusal to arm, the abort procedure) and make the
+"relay" misbehave on purpose. End-to-end flights with the real relay are in test_sim.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import os
+import signal
+import socket
+import statistics
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from shared.envelope import Direction, Receiver, ReplayGuard, write_key_file
+from shared.frame import decode_frame
+from shared.ids import Cmd, RelayState, SetpointFlag
+from shared.messages import Setpoint
+
+from .fakepeer import FakePeer, start_peer
+from .helpers import run_gs, start_gs, write_table
+
+ARM = int(SetpointFlag.ARM)
+
+
+@pytest.fixture
+def keyfile(tmp_path: Path) -> Path:
+    write_key_file(tmp_path / "key")
+    return tmp_path / "key"
+
+
+@pytest.fixture
+async def peer(keyfile: Path) -> AsyncIterator[FakePeer]:
+    from shared.envelope import read_key_file
+
+    p, beat = await start_peer(read_key_file(keyfile))
+    yield p
+    beat.cancel()
+    assert p.transport is not None
+    p.transport.close()
+
+
+def link_args(peer: FakePeer, keyfile: Path, tmp_path: Path) -> list[str]:
+    return [
+        "--relay",
+        f"127.0.0.1:{peer.port}",
+        "--key",
+        str(keyfile),
+        "--log",
+        str(tmp_path / "logs"),
+        "--no-plot",
+    ]
+
+
+def records(tmp_path: Path) -> list[dict[str, object]]:
+    (log,) = (tmp_path / "logs").glob("*.jsonl")
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+async def test_cadence_and_drift_of_the_10hz_stream(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,3\n40,2,0,0,2\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 0, res.err
+    sps = peer.setpoints
+    # 1 s arming + 5 s of rows = 60 ticks, then 5 disarm setpoints
+    assert len(sps) == 65
+    assert [sp.flags for _, sp in sps[:60]] == [ARM] * 60
+    assert all(sp.power == 0 for _, sp in sps[:10])
+    assert all(sp.flags == 0 and sp.power == 0 for _, sp in sps[60:])
+    assert sum(1 for _, sp in sps if abs(sp.power - 0.3) < 1e-6) == 30  # repeated 30 times
+    ts = [t for t, _ in sps]
+    iv = [b - a for a, b in itertools.pairwise(ts)]
+    mean = (ts[-1] - ts[0]) / (len(ts) - 1)
+    assert abs(mean - 0.1) < 0.003, f"drift: mean period {mean:.5f} s"
+    assert min(iv) > 0.04, "no bursts"
+    assert max(iv) < 0.3
+    assert statistics.pstdev(iv) < 0.03
+    recs = records(tmp_path)
+    assert recs[0]["type"] == "start" and recs[-1] == {**recs[-1], "type": "end", "exit_code": 0}
+    kinds = {r["type"] for r in recs}
+    assert {"setpoint", "attitude", "quat", "motors", "relay_status", "link", "progress"} <= kinds
+    # telemetry was polled at ~10 Hz, pipelined
+    assert peer.requests.count(Cmd.REQUEST_MEASUREMENT) >= 2 * 50
+    assert peer.requests.count(Cmd.CURR_OUTPUT) >= 50
+
+
+async def test_refuses_to_arm_without_a_relay(keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    silent.setblocking(False)
+    port = silent.getsockname()[1]
+    try:
+        res = await run_gs(
+            "fly",
+            str(table),
+            "--relay",
+            f"127.0.0.1:{port}",
+            "--key",
+            str(keyfile),
+            "--log",
+            str(tmp_path / "logs"),
+            "--hello-timeout",
+            "1",
+        )
+        got = []
+        while True:
+            try:
+                got.append(silent.recv(2048))
+            except BlockingIOError:
+                break
+    finally:
+        silent.close()
+    assert res.rc == 3
+    assert "did not answer HELLO" in res.err and "not arming" in res.err
+    assert len(res.err.strip().splitlines()) == 1 and "Traceback" not in res.err
+    from shared.envelope import read_key_file
+
+    rx = Receiver(read_key_file(keyfile), Direction.UPLINK, ReplayGuard(None))
+    cmds = {decode_frame(rx.open(d) or b"").cmd for d in got}
+    assert cmds == {Cmd.HELLO}, "nothing but HELLO was sent"
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
+
+
+async def test_refuses_when_serial_is_down(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    peer.serial_up = False
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 3
+    assert "serial link to the flight controller is down" in res.err
+    assert peer.setpoints == []
+
+
+async def test_bad_table_sends_nothing(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n30,99,0,0,1\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 2
+    assert f"{table}:3: angle_x:" in res.err
+    assert peer.requests == [] and peer.setpoints == []
+
+
+async def _wait_setpoints(peer: FakePeer, n: int, timeout_s: float = 20.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        while len(peer.setpoints) < n:
+            peer.got_setpoint.clear()
+            await peer.got_setpoint.wait()
+
+
+async def test_ctrl_c_levels_descends_then_disarms(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    table = write_table(tmp_path / "t.csv", "50,5,-5,20,30\n")
+    proc = await start_gs(
+        "fly",
+        str(table),
+        *link_args(peer, keyfile, tmp_path),
+        "--failsafe-power",
+        "0.3",
+        "--failsafe-duration",
+        "1",
+    )
+    await _wait_setpoints(peer, 20)  # flying row 0
+    proc.send_signal(signal.SIGINT)
+    _, err = await asyncio.wait_for(proc.communicate(), 20)
+    assert proc.returncode == 1, err
+    sps = [sp for _, sp in peer.setpoints]
+    flying = [sp for sp in sps if sp.power == 0.5]
+    assert flying and all(sp.flags == ARM and sp.angle_x == 5 for sp in flying)
+    abort = [sp for sp in sps if sp.power == pytest.approx(0.3)]
+    assert 8 <= len(abort) <= 12  # 1 s at 10 Hz
+    assert all(
+        sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and sp.flags == ARM for sp in abort
+    )
+    assert sps[-1] == Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+    assert sps.index(abort[-1]) < len(sps) - 1
+    names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
+    assert "abort" in names and names[-1] == "disarmed"
+    assert records(tmp_path)[-1]["result"] == "aborted"
+
+
+async def test_second_ctrl_c_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
+    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    await _wait_setpoints(peer, 15)
+    proc.send_signal(signal.SIGINT)
+    n = len(peer.setpoints)
+    await _wait_setpoints(peer, n + 2)
+    proc.send_signal(signal.SIGINT)
+    await asyncio.wait_for(proc.wait(), 10)
+    assert proc.returncode == 1
+    sps = [sp for _, sp in peer.setpoints]
+    abort = [sp for sp in sps if sp.power == pytest.approx(0.3)]
+    assert 1 <= len(abort) <= 5  # far less than the 10 s failsafe duration
+    assert sps[-5:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
+    names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
+    assert names.count("abort") == 1 and "abort_disarm" in names
+
+
+async def test_relay_failsafe_aborts_the_table_for_good(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
+    proc = await start_gs(
+        "fly", str(table), *link_args(peer, keyfile, tmp_path), "--failsafe-duration", "1"
+    )
+    await _wait_setpoints(peer, 15)
+    peer.state = RelayState.FAILSAFE
+    peer.failsafe_count = 1
+    peer.status()
+    n = len(peer.setpoints)
+    await _wait_setpoints(peer, n + 3)
+    peer.state = RelayState.LINKED  # the relay hands control back: the table must not resume
+    await asyncio.wait_for(proc.communicate(), 20)
+    assert proc.returncode == 1
+    after = [sp for _, sp in peer.setpoints[n:]]
+    assert all(sp.power <= 0.3 + 1e-6 for sp in after)
+    assert after[-1].flags == 0
+    names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
+    assert "failsafe" in names and "abort" in names and "control_back" in names
+
+
+async def test_log_survives_sigkill(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,60\n")
+    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    await _wait_setpoints(peer, 30)
+    last_seq_sent = len(peer.setpoints)
+    os.kill(proc.pid, signal.SIGKILL)
+    await proc.wait()
+    (log,) = (tmp_path / "logs").glob("*.jsonl")
+    lines = log.read_text().splitlines()
+    recs = [json.loads(line) for line in lines]  # every line is valid JSON
+    sps = [r for r in recs if r["type"] == "setpoint"]
+    assert recs[0]["type"] == "start"
+    assert len(sps) >= last_seq_sent - 10, "at most ~1 s of records lost"

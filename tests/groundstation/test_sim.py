@@ -1,0 +1,194 @@
+"""End to end with the real programs: groundstation -> UDP -> relay -> pty -> quad-sim."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from groundstation.flightlog import FlightLog
+from groundstation.sim import SimStack
+
+from .helpers import GS, run_gs, write_table
+
+
+def sim_env(tmp_path: Path) -> dict[str, str]:
+    return dict(os.environ, TMPDIR=str(tmp_path))
+
+
+async def run_in(tmp_path: Path, *args: str, timeout_s: float = 60) -> tuple[int, str, str]:
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        *args,
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    out, err = await asyncio.wait_for(proc.communicate(), timeout_s)
+    assert proc.returncode is not None
+    return proc.returncode, out.decode(), err.decode()
+
+
+def leftovers(tmp_path: Path) -> list[Path]:
+    return list(tmp_path.glob("quadlink-sim-*"))
+
+
+async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n40,0,5,0,1\n")
+    logs = tmp_path / "logs"
+    rc, out, err = await run_in(tmp_path, "fly", str(table), "--sim", "--log", str(logs))
+    assert rc == 0, err
+    assert "flight report: completed (exit 0)" in out
+    for word in ("angle_x", "angle_y", "angle_z", "max tilt", "estimator error", "rtt p50"):
+        assert word in out
+    (log,) = logs.glob("*-table.jsonl")
+    assert (logs / (log.stem + ".png")).read_bytes()[:4] == b"\x89PNG"
+    assert (logs / (log.stem + "-truth.jsonl")).exists()
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert recs[0]["type"] == "start" and recs[0]["sim"] is True
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"
+    kinds = {r["type"] for r in recs}
+    assert {"attitude", "quat", "motors", "relay_status", "link"} <= kinds
+    states = {r["state"] for r in recs if r["type"] == "relay_status"}
+    assert "LINKED" in states and "FAILSAFE" not in states
+    sps = [r for r in recs if r["type"] == "setpoint"]
+    assert len(sps) == 30 + 5
+    assert leftovers(tmp_path) == [], "temporary folder removed"
+
+
+async def test_ctrl_c_during_sim_flight_lands_and_cleans_up(tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "40,0,0,0,30\n")
+    logs = tmp_path / "logs"
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "fly",
+        str(table),
+        "--sim",
+        "--log",
+        str(logs),
+        "--no-plot",
+        "--failsafe-duration",
+        "0.5",
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stderr is not None
+    async with asyncio.timeout(30):  # the progress lines say when the table row is flying
+        while b"row 1/1" not in await proc.stderr.readline():
+            pass
+    proc.send_signal(signal.SIGINT)
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    assert proc.returncode == 1, err.decode()
+    assert "flight report: aborted" in out.decode()
+    assert leftovers(tmp_path) == []
+
+
+@pytest.fixture
+async def stack() -> AsyncIterator[SimStack]:
+    async with SimStack() as s:
+        yield s
+
+
+async def test_admin_commands_against_quad_sim(stack: SimStack, tmp_path: Path) -> None:
+    link = ["--relay", str(stack.relay), "--key", str(stack.key_path)]
+    r = await run_gs("modules", *link, "--json")
+    assert r.rc == 0, r.err
+    mods = {m["name"].upper(): m for m in json.loads(r.out)}
+    assert {"IMU_HORIZON", "ATTITUDE_CTRL", "PWM_OUT"} <= set(mods)
+    r = await run_gs("modules", *link)
+    assert r.rc == 0 and "ATTITUDE_CTRL" in r.out and "active" in r.out
+
+    r = await run_gs("param", "list", "attitude_ctrl", *link, "--json")
+    assert r.rc == 0, r.err
+    params = json.loads(r.out)
+    assert params and all({"id", "name", "type", "value"} <= set(p) for p in params)
+    p = next(p for p in params if p["type"] == "f32")
+    name, old = p["name"], p["value"]
+
+    r = await run_gs("param", "get", "ATTITUDE_CTRL", name, *link)
+    assert r.rc == 0 and name in r.out
+
+    new = round(old * 0.5 + 0.01, 3) if old else 0.01
+    r = await run_gs("param", "set", "ATTITUDE_CTRL", name, str(new), *link, "--json")
+    assert r.rc == 0, r.err
+    res = json.loads(r.out)
+    assert res["old"] == pytest.approx(old) and res["new"] == pytest.approx(new, rel=1e-6)
+    r = await run_gs("param", "set", "ATTITUDE_CTRL", name, str(old), *link)
+    assert r.rc == 0 and "->" in r.out
+
+    r = await run_gs("param", "set", "ATTITUDE_CTRL", name, "banana", *link)
+    assert r.rc == 2 and "not a number" in r.err
+    r = await run_gs("param", "set", "ATTITUDE_CTRL", name, "1e30", *link)
+    assert r.rc != 0 and ("outside" in r.err or "OUT_OF_RANGE" in r.err)
+    r = await run_gs("param", "get", "ATTITUDE_CTRL", "no_such_param", *link)
+    assert r.rc == 2 and "unknown parameter" in r.err
+    r = await run_gs("param", "list", "NO_SUCH_MODULE", *link)
+    assert r.rc == 2 and "unknown module" in r.err
+
+    r = await run_gs("errors", *link, "--json")
+    assert r.rc == 0, r.err
+    assert isinstance(json.loads(r.out), list)
+    r = await run_gs("reset", *link)
+    assert r.rc == 0 and "ok" in r.out
+    r = await run_gs("errors", *link)
+    assert r.rc == 0
+
+
+async def test_admin_with_sim_flag(tmp_path: Path) -> None:
+    rc, out, err = await run_in(tmp_path, "modules", "--sim", "--json")
+    assert rc == 0, err
+    assert any(m["name"].upper() == "PWM_OUT" for m in json.loads(out))
+    assert leftovers(tmp_path) == []
+
+
+async def test_plot_draws_a_recorded_log(tmp_path: Path) -> None:
+    flog = FlightLog(tmp_path, "table")
+    flog.write("start", mode="table", table="x.csv", relay="127.0.0.1:1", sim=True, version="t")
+    for k in range(50):
+        flog.write(
+            "setpoint",
+            seq=k,
+            power=0.3,
+            angle_x=5.0,
+            angle_y=0.0,
+            angle_z=0.0,
+            flags=1,
+            source="table",
+            row=0,
+        )
+        flog.write(
+            "attitude", angle_x=4.0, angle_y=0.1, angle_z=0.0, rate_x=0.0, rate_y=0.0, rate_z=0.0
+        )
+        flog.write("motors", m=[0.3, 0.3, 0.3, 0.3])
+        if k % 10 == 0:
+            flog.write(
+                "link",
+                rtt_p50_ms=2.0,
+                rtt_p95_ms=4.0,
+                loss_pct=0.0,
+                requests=k,
+                responses=k,
+                timeouts=0,
+            )
+        if k == 20:
+            flog.event("failsafe", "test")
+        if k == 30:
+            flog.event("control_back", "test")
+        if k == 40:
+            flog.event("abort", "test")
+    flog.write("end", result="aborted", exit_code=1)
+    flog.close()
+    with flog.path.open("a") as f:
+        f.write('{"torn line')  # a killed writer's last line is skipped
+    r = await run_gs("plot", str(flog.path))
+    assert r.rc == 0, r.err
+    png = flog.path.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    r = await run_gs("plot", str(tmp_path / "missing.jsonl"))
+    assert r.rc == 2 and "no such log file" in r.err
