@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.async_api import Browser, async_playwright
 
 from groundstation.dashboard import Dashboard
 from tests.dashboard.synth import RATE_HZ, start_record, tick_records
@@ -93,3 +94,15 @@ async def flight(dash: Dashboard) -> AsyncIterator[Flight]:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+@pytest.fixture
+async def browser() -> AsyncIterator[Browser]:
+    """A real headless Debian Chromium driven by Playwright (never `playwright install`)."""
+    require_chromium()
+    async with async_playwright() as pw:
+        b = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            await b.close()

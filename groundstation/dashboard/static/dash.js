@@ -178,7 +178,7 @@
       for (let k = 0; k <= WINDOW_S; k += 5) {
         const x = Math.round(X(t0 + k)) + 0.5;
         g.beginPath(); g.moveTo(x, T); g.lineTo(x, T + ph); g.stroke();
-        if (k < WINDOW_S) g.fillText(`-${WINDOW_S - k}s`, x, T + ph + 3);
+        if (k > 0 && k < WINDOW_S) g.fillText(`-${WINDOW_S - k}s`, x, T + ph + 3);
       }
       // lines
       g.save();
