@@ -111,7 +111,7 @@ class AttitudeCtrl:
         Tunable("yaw_out_limit", 0.1, 0.0, 0.5, "", "yaw output limit (thrust)"),
         Tunable("max_tilt", 30.0, 1.0, 60.0, "deg", "setpoint angle_x/angle_y clamp"),
         Tunable("min_power", 0.05, 0.0, 0.5, "", "below: motors idle, controllers reset"),
-        Tunable("i_min_power", 0.15, 0.0, 1.0, "", "below: integrators hold"),
+        Tunable("i_min_power", 0.35, 0.0, 1.0, "", "below: integrators hold (ground)"),
     )
 
     def __init__(self) -> None:

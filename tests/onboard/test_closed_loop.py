@@ -1,0 +1,182 @@
+"""Lockstep closed loop: the controller flying the plant in virtual time."""
+
+from __future__ import annotations
+
+import statistics
+
+import pytest
+
+from onboard.checker import Event
+from onboard.sim import Simulation
+from shared.ids import SetpointFlag
+from shared.messages import Setpoint
+from shared.quaternion import attitude_angles, tilt_deg
+
+ARM = int(SetpointFlag.ARM)
+FS = int(SetpointFlag.FAILSAFE)
+
+
+def airborne(seed: int = 3) -> Simulation:
+    """Armed after the 1 s start-up, climbed for 1 s, hovering for 1 s."""
+    sim = Simulation(seed=seed)
+    sim.step_until(1.0)
+    sim.send_setpoint(0.0, flags=ARM)
+    assert sim.fc.armed
+    for _ in sim.run(1.0, lambda t: Setpoint(0.56, 0, 0, 0, ARM)):
+        pass
+    for _ in sim.run(1.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM)):
+        pass
+    assert not sim.world.on_ground
+    return sim
+
+
+def test_hover_is_still() -> None:
+    sim = airborne()
+    ax, ay, rx, ry = [], [], [], []
+    for r in sim.run(3.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM)):
+        a = sim.fc.att.angles
+        ax.append(a[0])
+        ay.append(a[1])
+        rx.append(r.omega[0] * 57.3)
+        ry.append(r.omega[1] * 57.3)
+    for series in (ax, ay):
+        assert statistics.pstdev(series) < 0.3
+        assert max(abs(v) for v in series) < 1.0
+    for series in (rx, ry):
+        assert statistics.pstdev(series) < 3.0  # deg/s: no sustained oscillation
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_five_degree_step_is_tracked(axis: int) -> None:
+    sim = airborne()
+    sp = [0.0, 0.0]
+    sp[axis] = 5.0
+    est, true = [], []
+    base = attitude_angles(sim.world.q)[axis]
+    for r in sim.run(2.0, lambda t: Setpoint(0.5, sp[0], sp[1], 0, ARM)):
+        est.append(sim.fc.att.angles[axis])
+        true.append(attitude_angles(r.true_q)[axis] - base)
+    n = len(est)
+    assert max(est) < 5.0 * 1.15  # overshoot bound (generous)
+    late = est[n // 2 :]
+    assert abs(statistics.fmean(late) - 5.0) < 0.5
+    assert 3.5 < statistics.fmean(true[n // 4 : n // 2]) < 7.0  # the vehicle really tilted
+
+
+def test_heading_setpoint_is_followed() -> None:
+    sim = airborne()
+    for _ in sim.run(4.0, lambda t: Setpoint(0.5, 0, 0, 30.0, ARM)):
+        pass
+    assert abs(sim.fc.att.angles[2] - 30.0) < 3.0
+    assert abs(attitude_angles(sim.world.q)[2] - 30.0) < 5.0
+
+
+def test_watchdog_levels_descends_then_disarms() -> None:
+    sim = airborne()
+    for _ in sim.run(0.5, lambda t: Setpoint(0.5, 10.0, 0, 0, ARM)):
+        pass
+    t_lost = sim.fc.last_sp_t
+    tilts, est_tilts = [], []
+    for r in sim.run(12.0, None):  # no more setpoints: link lost
+        if sim.fc.failsafe and r.t > t_lost + 2.0:
+            tilts.append(tilt_deg(r.true_q))
+            est_tilts.append(tilt_deg(r.est_q))
+    fc = sim.fc
+    kinds = [e[2] for e in fc.checker.entries]
+    assert Event.WATCHDOG_FIRED in kinds and Event.WATCHDOG_DISARMED in kinds
+    fired = next(e for e in fc.checker.entries if e[2] == Event.WATCHDOG_FIRED)
+    assert fired[0] / 1000.0 == pytest.approx(t_lost + 1.0, abs=0.05)
+    disarmed = next(e for e in fc.checker.entries if e[2] == Event.WATCHDOG_DISARMED)
+    assert disarmed[0] / 1000.0 == pytest.approx(t_lost + 11.0, abs=0.05)
+    # levelled: the controller holds its estimate level; the truth differs by the
+    # estimator's error (no accelerometer reference while descending at 0.36 g)
+    assert est_tilts and max(est_tilts) < 1.0
+    assert max(tilts) < 10.0
+    assert not fc.armed and fc.motors == (0.0, 0.0, 0.0, 0.0)
+    assert sim.world.on_ground and sim.world.pos[2] == 0.0
+
+
+def test_setpoints_back_during_failsafe_return_control() -> None:
+    sim = airborne()
+    for _ in sim.run(1.5, None):
+        pass
+    assert sim.fc.failsafe
+    for _ in sim.run(0.5, lambda t: Setpoint(0.5, 0, 0, 0, ARM)):
+        pass
+    assert sim.fc.armed and not sim.fc.failsafe
+    assert sim.fc.setpoint[0] == pytest.approx(0.5)
+
+
+def test_arming_rules() -> None:
+    sim = Simulation(seed=1)
+    sim.step_until(0.5)
+    sim.send_setpoint(0.3, flags=ARM)  # too much power
+    sim.step_until(0.6)
+    assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
+    sim.send_setpoint(0.0, flags=ARM | FS)  # a failsafe setpoint never arms
+    assert not sim.fc.armed
+    sim.send_setpoint(0.0, flags=ARM)
+    assert sim.fc.armed
+    sim.send_setpoint(0.4, flags=ARM | FS)  # but keeps an armed vehicle flying
+    sim.step_until(0.7)
+    assert sim.fc.armed and min(sim.fc.motors) > 0.3
+    sim.send_setpoint(0.4, flags=0)  # ARM clear: motors off at once
+    sim.step_until(0.72)
+    assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
+    assert [e[2] for e in sim.fc.checker.entries] == [
+        Event.ARM_REFUSED,
+        Event.ARMED,
+        Event.DISARMED,
+    ]
+
+
+def test_armed_at_low_power_idles_and_stays_on_the_ground() -> None:
+    sim = Simulation(seed=2)
+    sim.step_until(1.0)
+    sim.send_setpoint(0.0, flags=ARM)
+    for _ in sim.run(1.0, lambda t: Setpoint(0.02, 0, 0, 0, ARM)):
+        pass
+    assert sim.fc.motors == (0.0, 0.0, 0.0, 0.0)  # below min_power: idle (0)
+    for _ in sim.run(2.0, lambda t: Setpoint(0.3, 0, 0, 0, ARM)):
+        pass
+    assert sim.world.on_ground and sim.world.pos == (0.0, 0.0, 0.0)
+    assert min(sim.fc.motors) > 0.2
+
+
+def test_ground_contact_no_falling_no_bouncing() -> None:
+    sim = airborne()
+    peak = 0.0
+    for r in sim.run(1.0, lambda t: Setpoint(0.6, 0, 0, 0, ARM)):
+        peak = max(peak, r.position[2])
+    assert peak > 0.5
+    heights = []
+    for r in sim.run(6.0, lambda t: Setpoint(0.1, 0, 0, 0, ARM)):
+        heights.append(r.position[2])
+    first_touch = next(i for i, z in enumerate(heights) if z == 0.0)
+    assert all(z == 0.0 for z in heights[first_touch:])  # stays down
+    assert min(heights) >= 0.0
+    assert sim.world.touchdown_speed > 0.0
+
+
+def test_deterministic_by_seed() -> None:
+    def trace(seed: int) -> list[tuple[float, ...]]:
+        sim = Simulation(seed=seed)
+        sim.step_until(1.0)
+        sim.send_setpoint(0.0, flags=ARM)
+        return [
+            r.true_q + r.est_q + r.motors
+            for r in sim.run(1.0, lambda t: Setpoint(0.55, 2.0, -1.0, 0, ARM), every=50)
+        ]
+
+    assert trace(5) == trace(5)
+    assert trace(5) != trace(6)
+
+
+def test_run_records_feed_the_estimator_samples() -> None:
+    sim = Simulation(seed=4)
+    recs = list(sim.run(0.1))
+    assert len(recs) == 50
+    r = recs[-1]
+    assert len(r.gyro) == 3 and len(r.accel) == 3
+    assert r.accel[2] == pytest.approx(1.0, abs=0.1)
+    assert r.t == pytest.approx(0.098)
