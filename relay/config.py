@@ -106,7 +106,9 @@ def _describe(err: Mapping[str, Any]) -> str:
     }
     if kind in ops:
         sym, k = ops[kind]
-        return f"must be {sym} {ctx.get(k)}, got {err.get('input')!r}"
+        bound = ctx.get(k)
+        shown = f"{bound:g}" if isinstance(bound, int | float) else str(bound)
+        return f"must be {sym} {shown}, got {err.get('input')}"
     if kind == "missing":
         return "required"
     if kind == "extra_forbidden":

@@ -1,0 +1,108 @@
+"""Fuzz of the relay's datagram path, in process: it never raises, and nothing reaches
+the serial link that was not sealed with the key and is not a valid request frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from relay.config import RelayConfig
+from relay.daemon import Relay
+from relay.notify import Notifier
+from shared.envelope import Direction, generate_key, seal, write_key_file
+from shared.frame import decode_frame
+from shared.ids import Module
+from shared.messages import (
+    Hello,
+    ListParam,
+    Output,
+    RequestMeasurement,
+    SetConfig,
+    Setpoint,
+    encode,
+    from_frame,
+)
+from tests.fuzzing import fuzz_examples
+
+VALID = [
+    encode(Setpoint(0.25, 1.0, -1.0, 30.0, 1), 1),
+    encode(Setpoint(0.0), 2),
+    encode(RequestMeasurement(Module.MPU6050), 3),
+    encode(SetConfig.i32(Module.CONFIG_PARAM, 1, 7), 4),
+    encode(ListParam(Module.ATTITUDE_CTRL), 5),
+    encode(Output(Module.PWM_OUT, (0.1, 0.2, 0.3, 0.4)), 6),
+    encode(Hello(), 7),
+]
+
+
+def _mutate(data: bytes, pos: int, value: int, cut: int) -> bytes:
+    b = bytearray(data)
+    b[pos % len(b)] ^= value or 1
+    return bytes(b[: len(b) - cut]) if cut else bytes(b)
+
+
+async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) -> None:
+    key_path = tmp_path / "k"
+    key = write_key_file(key_path)
+    cfg = RelayConfig(
+        serial=str(tmp_path / "absent"),
+        listen="127.0.0.1:0",  # type: ignore[arg-type]
+        key=key_path,
+        state_dir=tmp_path,
+    )
+    relay = Relay(cfg, key, Notifier({}))
+    forwarded: list[bytes] = []
+
+    def fake_send(data: bytes, *, setpoint: bool = False, t_in: float | None = None) -> bool:
+        forwarded.append(data)
+        return True
+
+    relay.serial.send = fake_send  # type: ignore[method-assign]
+    sealed_with_key: set[bytes] = {VALID[2]}  # also sealed below, with old counters
+    counter = [10_000]
+
+    def next_counter() -> int:
+        counter[0] += 1
+        return counter[0]
+
+    other_key = generate_key()
+    datagrams = st.one_of(
+        st.binary(max_size=700),
+        st.builds(
+            lambda f: seal(other_key, Direction.UPLINK, f, next_counter()), st.sampled_from(VALID)
+        ),
+        st.builds(
+            lambda f: seal(key, Direction.DOWNLINK, f, next_counter()), st.sampled_from(VALID)
+        ),
+        st.tuples(
+            st.sampled_from(VALID), st.integers(0, 600), st.integers(0, 255), st.integers(0, 30)
+        ).map(lambda t: _mutate(seal(key, Direction.UPLINK, t[0], next_counter()), *t[1:])),
+        st.tuples(st.booleans(), st.binary(min_size=12, max_size=520)).map(
+            lambda t: (t[1], seal(key, Direction.UPLINK, t[1], next_counter()))
+        ),
+        st.sampled_from(VALID).map(lambda f: (f, seal(key, Direction.UPLINK, f, next_counter()))),
+        st.integers(0, 2000).map(  # old counters: replays
+            lambda c: seal(key, Direction.UPLINK, VALID[2], c)
+        ),
+    )
+
+    @settings(max_examples=fuzz_examples(5_000))
+    @given(datagrams)
+    def check(item: bytes | tuple[bytes, bytes]) -> None:
+        if isinstance(item, tuple):
+            frame, data = item
+            sealed_with_key.add(frame)
+        else:
+            data = item
+        before = len(forwarded)
+        relay.on_datagram(data, ("127.0.0.1", 40000))
+        for out in forwarded[before:]:
+            assert out in sealed_with_key
+            from_frame(decode_frame(out))  # a valid request frame, or this raises
+
+    check()
+    assert relay.metrics.rx_rejected_total > 0
+    assert relay.metrics.rx_accepted > 0
+    assert forwarded

@@ -1,0 +1,254 @@
+"""End to end: the `relay` script, a real pty and real UDP on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import struct
+import time
+from pathlib import Path
+
+from shared.envelope import Direction, generate_key, seal
+from shared.frame import MAGIC_BYTES, Frame, encode_frame
+from shared.ids import Cmd, Module, RelayState
+from shared.messages import (
+    CurrOutput,
+    Hello,
+    ListParam,
+    MeasurementResponse,
+    RelayStatus,
+    RequestMeasurement,
+    SetConfig,
+    Setpoint,
+    encode,
+)
+from tests.relay.conftest import Rig, base_args
+from tests.relay.helpers import Ground, Pty, RelayProc, http_get, make_key
+
+
+def metric(text: str, name: str) -> float:
+    m = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.M)
+    assert m, f"{name} not in metrics"
+    return float(m.group(1))
+
+
+async def serial_up(rig: Rig) -> None:
+    await rig.relay.notify.wait_status("serial=up")
+
+
+async def test_forwarding_is_byte_exact(rig: Rig) -> None:
+    await serial_up(rig)
+    frames = [
+        rig.ground.send(Setpoint(0.0, 0.0, 0.0, 12.5, 1), seq=1),
+        rig.ground.send(RequestMeasurement(Module.MPU6050), seq=2),
+        rig.ground.send(SetConfig.f32(Module.ATTITUDE_CTRL, 3, 1.25), seq=3),
+        rig.ground.send(ListParam(Module.ATTITUDE_CTRL, 4), seq=4),
+        rig.ground.send(CurrOutput(Module.PWM_OUT), seq=65535),
+    ]
+    want = b"".join(frames)
+    got = await rig.pty.wait_bytes(len(want))
+    assert got == want
+
+
+async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
+    await serial_up(rig)
+    g = rig.ground
+    good = encode(RequestMeasurement(Module.IMU_HORIZON), 9)
+    sealed = g.sealed(good)
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    bad_len = bytearray(sealed)
+    bad_len[4] += 1
+    bad_magic = bytearray(sealed)
+    bad_magic[0] ^= 0x01
+    bad_tag = bytearray(sealed)
+    bad_tag[-1] ^= 0x01
+    power_too_high = encode_frame(
+        Frame(int(Cmd.SETPOINT), 0, 0, struct.pack("<ffffB", 2.0, 0, 0, 0, 1))
+    )
+    junk = [
+        (b"\x00" * 5, "bad_size"),
+        (b"\x00" * 2000, "bad_size"),
+        (bytes(bad_magic), "bad_magic"),
+        (bytes(bad_len), "bad_length"),
+        (bytes(bad_tag), "bad_tag"),
+        (seal(rig.key, Direction.DOWNLINK, good, g.counter.next()), "bad_tag"),  # direction
+        (seal(generate_key(), Direction.UPLINK, good, g.counter.next()), "bad_tag"),  # key
+        (g.sealed(bytes(bad_crc)), "bad_crc"),
+        (g.sealed(encode_frame(Frame(0x33))), "unknown_cmd"),
+        (g.sealed(encode_frame(Frame(int(Cmd.RESET), 0, 1))), "bad_status"),
+        (g.sealed(encode_frame(Frame(int(Cmd.CURR_OUTPUT)))), "short_args"),
+        (g.sealed(power_too_high), "bad_value"),
+        (g.sealed(encode(MeasurementResponse(2, (1.0,)))), "unexpected_response"),
+    ]
+    g.send_raw(sealed)  # the only good one
+    g.send_raw(sealed)  # replay of it
+    g.send_raw(g.sealed(good, counter=5))  # old counter
+    for data, _ in junk:
+        g.send_raw(data)
+    g.send(Hello())
+    await g.wait(lambda: len(g.statuses()) >= 1)
+    expected: dict[str, int] = {"replay": 2}
+    for _, kind in junk:
+        expected[kind] = expected.get(kind, 0) + 1
+    async with asyncio.timeout(5):
+        while True:
+            _, text = await http_get(rig.relay.http, "/metrics")
+            total = sum(
+                metric(text, f'quadlink_relay_datagrams_rejected_total{{reason="{k}"}}')
+                for k in expected
+                if f'reason="{k}"' in text
+            )
+            if total >= sum(expected.values()):
+                break
+            await asyncio.sleep(0.05)
+    for kind, n in expected.items():
+        assert metric(text, f'quadlink_relay_datagrams_rejected_total{{reason="{kind}"}}') == n
+    assert metric(text, "quadlink_relay_datagrams_accepted_total") == 2  # good + HELLO
+    status = await g.next_status()
+    assert status.rx_rejected == sum(expected.values())
+    assert bytes(rig.pty.raw) == good
+    # The flood of warnings is one summary line, not one per datagram.
+    assert rig.relay.log().count("rejected datagrams") == 1
+
+
+async def test_downlink_is_sealed_and_byte_exact(rig: Rig) -> None:
+    await serial_up(rig)
+    g = rig.ground
+    g.send(RequestMeasurement(Module.MPU6050), seq=77)  # the relay learns our address
+    await rig.pty.wait_frames(1)
+    answer = encode(MeasurementResponse(Module.MPU6050, (0.1, 0.2, 0.3, 0.0, 0.0, 1.0)), 77)
+    # Garbage and a corrupted frame on the serial side do not hide the good ones.
+    corrupt = bytearray(answer)
+    corrupt[12] ^= 0xFF
+    spoofed_status = encode(RelayStatus(RelayState.LINKED, True))
+    rig.pty.write(b"\x00\xff" + MAGIC_BYTES + bytes(corrupt) + answer + b"noise" + spoofed_status)
+    rig.pty.write(answer)
+
+    def answers() -> list[Frame]:
+        return [f for _, f in g.frames() if f.cmd != Cmd.RELAY_STATUS]
+
+    await g.wait(lambda: len(answers()) >= 2)
+    assert [encode_frame(f) for f in answers()] == [answer, answer]
+    assert g.bad == 0
+    assert g.down_counters == sorted(set(g.down_counters))  # strictly rising
+    # The spoofed RELAY_STATUS from the serial side never reaches the ground station.
+    await asyncio.sleep(0.1)
+    assert all(s.serial_rx_frames <= 3 for _, s in g.statuses())
+
+
+async def test_hello_answered_at_once_and_status_twice_a_second(rig: Rig) -> None:
+    g = rig.ground
+    t0 = time.monotonic()
+    g.send(Hello())
+    await g.wait(lambda: len(g.statuses()) >= 1, within=2)
+    assert time.monotonic() - t0 < 0.3
+    first = g.statuses()[0][1]
+    assert first.state == RelayState.LINKED
+    await asyncio.sleep(2.2)
+    times = [t for t, _ in g.statuses() if t > t0 + 0.05]
+    assert 3 <= len(times) <= 6, times
+    # Silence while disarmed: back to WAITING.
+    assert g.statuses()[-1][1].state == RelayState.WAITING
+    assert rig.pty.raw == b""
+
+
+async def test_dial_mode_sends_status_to_peer_from_start(tmp_path: Path) -> None:
+    key_path, key = make_key(tmp_path)
+    pty = Pty(tmp_path / "fc")
+    peer = await Ground.open(key)
+    relay = await RelayProc.start(
+        tmp_path, *base_args(tmp_path, key_path), "--peer", f"127.0.0.1:{peer.addr[1]}"
+    )
+    try:
+        t0 = time.monotonic()
+        await peer.wait(lambda: len(peer.statuses()) >= 3, within=5)
+        assert time.monotonic() - t0 < 2.5
+        assert peer.statuses()[0][1].state == RelayState.WAITING
+        # The peer answers from the address it was dialled at: it is the ground station.
+        peer.relay = relay.listen
+        peer.send(Hello())
+        await peer.wait(lambda: peer.statuses()[-1][1].state == RelayState.LINKED, within=3)
+        assert relay.log().count("dial mode") == 1
+    finally:
+        await relay.stop()
+        peer.close()
+        pty.close()
+
+
+async def test_healthz_and_metrics(tmp_path: Path) -> None:
+    key_path, key = make_key(tmp_path)
+    relay = await RelayProc.start(tmp_path, *base_args(tmp_path, key_path))
+    try:
+        code, body = await http_get(relay.http, "/healthz")  # no device yet
+        assert code == 503 and '"serial_up": false' in body
+        pty = Pty(tmp_path / "fc")
+        await relay.notify.wait_status("serial=up", within=3)
+        code, body = await http_get(relay.http, "/healthz")
+        assert code == 200 and '"serial_up": true' in body
+        g = await Ground.open(key, relay.listen)
+        g.send(Setpoint(0.0, flags=1))
+        await pty.wait_frames(1)
+        _, text = await http_get(relay.http, "/metrics")
+        for name in (
+            "quadlink_relay_datagrams_accepted_total 1",
+            "quadlink_relay_serial_up 1",
+            "quadlink_relay_state 1",
+            'quadlink_relay_serial_frames_total{direction="uplink"} 1',
+            "quadlink_relay_failsafe_total 0",
+            'quadlink_relay_forward_latency_seconds_bucket{le="+Inf"} 1',
+        ):
+            assert name in text, name
+        g.close()
+        pty.close()
+    finally:
+        await relay.stop()
+
+
+async def test_insecure_accepts_bare_frames_with_a_warning(tmp_path: Path) -> None:
+    pty = Pty(tmp_path / "fc")
+    relay = await RelayProc.start(
+        tmp_path,
+        "--serial",
+        str(tmp_path / "fc"),
+        "--listen",
+        "127.0.0.1:0",
+        "--insecure",
+        "--state-dir",
+        str(tmp_path / "state"),
+    )
+    try:
+        await relay.notify.wait_status("serial=up")
+        g = await Ground.open(None, relay.listen)
+        frame = g.send(Setpoint(0.0, flags=0))
+        assert await pty.wait_bytes(len(frame)) == frame
+        g.send(Hello())
+        await g.wait(lambda: len(g.statuses()) >= 1)
+        assert "WARNING" in relay.log() and "INSECURE" in relay.log()
+        g.close()
+    finally:
+        await relay.stop()
+        pty.close()
+
+
+async def test_garbage_flood_does_not_stop_valid_setpoints(rig: Rig) -> None:
+    await serial_up(rig)
+    g = rig.ground
+    loop = asyncio.get_running_loop()
+    junk = [b"\x57\xc9\xb7\xa5" + bytes(40), bytes(range(64)), b"x" * 600]
+    sent: list[bytes] = []
+    start = loop.time()
+    for k in range(25):  # 2.5 s of 10 Hz setpoints, ~2000 junk datagrams between each
+        sent.append(g.send(Setpoint(0.2, 0.0, 0.0, float(k), 1), seq=k))
+        for i in range(200):
+            g.send_raw(junk[i % 3])
+            if i % 50 == 0:
+                await asyncio.sleep(0)
+        await asyncio.sleep(max(0.0, start + (k + 1) * 0.1 - loop.time()))
+    sent.append(g.send(Setpoint(0.0), seq=99))  # disarm: no failsafe afterwards
+    await rig.pty.wait_frames(len(sent))
+    assert [encode_frame(f) for _, f in rig.pty.frames] == sent
+    g.send(Hello())
+    status = await g.next_status()
+    assert status.failsafe_count == 0
+    assert status.rx_rejected >= 4000
