@@ -22,6 +22,7 @@ $(STAMP_PC): pyproject.toml | $(BIN)/python
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/hadolint Dockerfile
 
 typecheck: $(STAMP_TEST)
 	$(BIN)/mypy --strict .

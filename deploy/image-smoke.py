@@ -1,0 +1,121 @@
+"""Forwarding smoke test that runs INSIDE the relay image (deploy/image-test.sh).
+
+Standard library plus the image's own ``shared`` package: starts the image's
+``relay`` on a pty, sends a sealed SETPOINT and a HELLO over loopback UDP,
+checks the bytes on the serial side and the sealed RELAY_STATUS, runs the
+image's health-check command while the serial link is up (exit 0) and after
+it vanished (exit 1), then SIGTERM (clean exit 0 within a second).
+"""
+
+# ruff: noqa: T201
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tty
+from pathlib import Path
+
+from shared.envelope import Direction, open_datagram, seal, write_key_file
+from shared.messages import Hello, RelayStatus, Setpoint, decode, encode
+
+TIMEOUT_S = 10.0
+
+
+def fail(msg: str) -> None:
+    print(f"image smoke test: FAILED: {msg}", file=sys.stderr)
+    raise SystemExit(1)
+
+
+def wait_line(proc: subprocess.Popen[str], needle: str) -> str:
+    assert proc.stderr is not None
+    end = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < end:
+        ready, _, _ = select.select([proc.stderr], [], [], end - time.monotonic())
+        if not ready:
+            break
+        line = proc.stderr.readline()
+        if not line:
+            break
+        sys.stderr.write("  relay| " + line)
+        if needle in line:
+            return line.strip()
+    fail(f"no {needle!r} from the relay")
+    return ""
+
+
+def healthcheck(http: str) -> int:
+    env = dict(os.environ, QUADLINK_RELAY_HTTP=http)
+    return subprocess.run(
+        [sys.executable, "-m", "relay.healthcheck"], env=env, timeout=TIMEOUT_S, check=False
+    ).returncode
+
+
+def main() -> None:
+    work = Path(tempfile.mkdtemp(prefix="quadlink-smoke-"))
+    key = write_key_file(work / "relay.key")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    (work / "fc").symlink_to(os.ttyname(slave))
+    env = dict(
+        os.environ,
+        QUADLINK_RELAY_SERIAL=str(work / "fc"),
+        QUADLINK_RELAY_KEY=str(work / "relay.key"),
+        QUADLINK_RELAY_LISTEN="127.0.0.1:0",
+        QUADLINK_RELAY_HTTP="127.0.0.1:0",
+        QUADLINK_RELAY_STATE_DIR=str(work / "state"),
+    )
+    proc = subprocess.Popen(["relay"], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        http = wait_line(proc, "http on ").split("http on ")[1].split()[0]
+        port = int(wait_line(proc, "listening on").rsplit(":", 1)[1])
+        wait_line(proc, "open at")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.settimeout(TIMEOUT_S)
+        frame = encode(Setpoint(0.0, 0.0, 0.0, 90.0, 1), 42)
+        sock.sendto(seal(key, Direction.UPLINK, frame, time.time_ns() // 1000), ("127.0.0.1", port))
+        got = b""
+        end = time.monotonic() + TIMEOUT_S
+        while len(got) < len(frame) and time.monotonic() < end:
+            if select.select([master], [], [], end - time.monotonic())[0]:
+                got += os.read(master, 4096)
+        if got[: len(frame)] != frame:
+            fail(f"serial got {got.hex()} instead of {frame.hex()}")
+        print("image smoke test: sealed SETPOINT forwarded byte for byte")
+        sock.sendto(
+            seal(key, Direction.UPLINK, encode(Hello()), time.time_ns() // 1000 + 1),
+            ("127.0.0.1", port),
+        )
+        data, _ = sock.recvfrom(1024)
+        status = decode(open_datagram(key, Direction.DOWNLINK, data)[0])
+        if not isinstance(status, RelayStatus) or not status.serial_up:
+            fail(f"unexpected answer to HELLO: {status}")
+        print(f"image smoke test: HELLO answered: {status}")
+        if healthcheck(http) != 0:
+            fail("health check failed while the serial link is up")
+        print("image smoke test: health check 0 with the serial link up")
+        os.close(master)
+        os.close(slave)
+        wait_line(proc, "lost")
+        if healthcheck(http) == 0:
+            fail("health check passed without a serial link")
+        print("image smoke test: health check 1 without the serial link")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=5)
+        took = time.monotonic() - t0
+        if rc != 0 or took > 1.0:
+            fail(f"SIGTERM: exit {rc} after {took:.2f} s")
+        print(f"image smoke test: ok (SIGTERM exit 0 in {took:.2f} s)")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+if __name__ == "__main__":
+    main()
