@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--list-devices", action="store_true", help="show devices, axes and buttons live"
     )
+    s.add_argument(
+        "--list-duration", type=_positive, metavar="S", help="stop --list-devices after S seconds"
+    )
 
     sub.add_parser("modules", parents=[link, js], help="list the controller's modules")
     s = sub.add_parser("param", help="list, read and set controller parameters")
@@ -360,7 +363,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 def cmd_joystick(args: argparse.Namespace) -> int:
-    raise UsageError("joystick flight is not implemented yet")
+    from groundstation import joystick_flight
+
+    if args.list_devices:
+        return asyncio.run(joystick_flight.list_devices(args.list_duration))
+    mapping = joystick_flight.load_mapping_arg(args.mapping, args.max_tilt)
+    key = _check_link_args(args)
+    return asyncio.run(joystick_flight.fly(args, key, mapping))
 
 
 # ---------------------------------------------------------------------- admin

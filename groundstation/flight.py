@@ -149,10 +149,13 @@ class FlightSession:
     def start_abort(self, reason: str) -> None:
         if self.phase != Phase.FLYING:
             return
+        if not self.last_sp.armed:
+            self._start_disarm()  # joystick flight, disarmed: a plain end of the session
+            return
         self.result = "aborted"
         self.exit_code = EXIT_ABORTED
         self.flog.event("abort", reason)
-        if not self.last_sp.armed or self.last_sp.power <= IDLE_POWER:
+        if self.last_sp.power <= IDLE_POWER:
             self._start_disarm()  # on the ground: nothing to descend from
             return
         self.phase = Phase.ABORT

@@ -1,0 +1,307 @@
+"""Joystick flight: the thin pygame layer around :class:`~groundstation.joystick.StickPilot`.
+
+:class:`JoystickInput` polls pygame's event queue at :data:`INPUT_RATE_HZ` (absolute
+schedule), turns JOYDEVICEADDED / JOYDEVICEREMOVED / JOYAXISMOTION / JOYBUTTONDOWN into
+StickPilot calls and acts on the outcome (kill -> disarm now; a device that vanished
+while armed -> the abort procedure). :class:`JoystickPilot` is the session's pilot:
+at each 10 Hz tick it sends the shaped sticks and logs a ``sticks`` record.
+
+pygame runs headless: ``SDL_VIDEODRIVER=dummy`` (no window is ever opened) and
+``SDL_JOYSTICK_ALLOW_BACKGROUND_EVENTS=1`` (events without window focus), unless
+the user set them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from groundstation.flight import Command, FlightSession
+from groundstation.flightlog import FlightLog
+from groundstation.joystick import (
+    Action,
+    Mapping,
+    MappingError,
+    Outcome,
+    StickPilot,
+    load_mapping,
+    mapping_for,
+)
+from groundstation.schedule import Periodic
+from shared.extras import require
+from shared.ids import RelayState
+from shared.messages import RelayStatus
+
+INPUT_RATE_HZ = 100.0
+"""pygame events are polled this often (the setpoints still go out at 10 Hz)."""
+AXIS_SCALE = 32767.0
+
+
+def init_pygame() -> ModuleType:
+    """Import and initialise pygame's event and joystick subsystems, headless."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("SDL_JOYSTICK_ALLOW_BACKGROUND_EVENTS", "1")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    pg = require("pygame")
+    pg.display.init()
+    pg.joystick.init()
+    return pg
+
+
+class JoystickPilot:
+    """The FlightSession pilot for joystick flights."""
+
+    mode = "joystick"
+
+    def __init__(self, sticks: StickPilot) -> None:
+        self.sticks = sticks
+        self.flog: FlightLog | None = None
+
+    def command(self, t: float) -> Command | None:
+        s = self.sticks.sticks(t)
+        if self.flog is not None:
+            self.flog.write(
+                "sticks",
+                power=s.power,
+                angle_x=s.angle_x,
+                angle_y=s.angle_y,
+                yaw_rate=s.yaw_rate,
+                angle_z=s.angle_z,
+                armed=s.armed,
+            )
+        return Command(self.sticks.setpoint(s), "joystick", None)
+
+    def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
+        # FAILSAFE: keep sending the sticks; the relay hands control back after 3 setpoints.
+        if fresh and status.state == RelayState.LANDED and self.sticks.armed:
+            self.sticks.relay_landed()
+
+    def housekeeping(self, session: FlightSession, t: float) -> None:
+        pass
+
+
+Notify = Callable[[str], None]
+
+
+class JoystickInput:
+    """pygame events -> StickPilot, and outcomes -> the session and the log."""
+
+    def __init__(
+        self,
+        pg: ModuleType,
+        sticks: StickPilot,
+        session: FlightSession | None,
+        *,
+        fixed_mapping: bool,
+        max_tilt: float | None = None,
+        notify: Notify | None = None,
+    ) -> None:
+        self.pg = pg
+        self.sticks = sticks
+        self.session = session
+        self.fixed_mapping = fixed_mapping
+        self.max_tilt = max_tilt
+        self.notify = notify or (lambda _msg: None)
+        self.joysticks: dict[int, Any] = {}
+        self.polls = 0
+        self.polled = asyncio.Event()
+        self.outcomes: list[Outcome] = []
+
+    def _open(self, device_index: int) -> None:
+        js = self.pg.joystick.Joystick(device_index)
+        js.init()
+        inst = int(js.get_instance_id())
+        self.joysticks[inst] = js
+        name = str(js.get_name())
+        axes = {i: float(js.get_axis(i)) for i in range(js.get_numaxes())}
+        if not self.fixed_mapping and self.sticks.device is None and not self.sticks.armed:
+            self.sticks.mapping = mapping_for(name, self.max_tilt)
+        self._outcome(self.sticks.added(inst, name, axes))
+
+    def _outcome(self, oc: Outcome) -> None:
+        self.outcomes.append(oc)
+        s, flog = self.session, self.session.flog if self.session else None
+        a = oc.action
+        if a == Action.NONE:
+            return
+        if a in (Action.DEVICE_ADDED, Action.DEVICE_IGNORED):
+            if flog:
+                flog.event("device_added", oc.detail)
+            extra = f" (mapping: {self.sticks.mapping.name})" if a == Action.DEVICE_ADDED else ""
+            self.notify(f"joystick: {oc.detail}{extra}")
+        elif a == Action.DEVICE_REMOVED:
+            if flog:
+                flog.event("device_removed", oc.detail)
+            self.notify(f"joystick: {oc.detail} removed; plug a device in to continue")
+        elif a == Action.ABORT:
+            if flog:
+                flog.event("device_removed", oc.detail)
+            if s:
+                s.start_abort(oc.detail)
+            self.notify(f"joystick: {oc.detail}: ABORT, levelling and descending")
+        elif a == Action.KILL:
+            if s:
+                s.kill(oc.detail)
+            self.notify("joystick: KILL: disarmed")
+        elif a in (Action.ARM_REFUSED, Action.DISARM_REFUSED):
+            verb = "arm" if a == Action.ARM_REFUSED else "disarm"
+            if flog:
+                flog.write("error", message=f"{verb} refused: {oc.detail}")
+            self.notify(f"joystick: {verb} refused: {oc.detail}")
+        elif a in (Action.ARMED, Action.DISARMED):
+            self.notify(f"joystick: {a.value}")
+
+    def poll(self, _k: int = 0) -> bool:
+        pg = self.pg
+        events = pg.event.get()
+        # SDL recentres a vanishing device's axes to 0.0 just before JOYDEVICEREMOVED:
+        # drop every axis value of such a device in this batch, never fly on them.
+        gone = {int(e.instance_id) for e in events if e.type == pg.JOYDEVICEREMOVED}
+        for ev in events:
+            t = ev.type
+            if t == pg.JOYAXISMOTION and int(ev.instance_id) in gone:
+                continue
+            if t == pg.JOYDEVICEADDED:
+                self._open(ev.device_index)
+            elif t == pg.JOYDEVICEREMOVED:
+                inst = int(ev.instance_id)
+                js = self.joysticks.pop(inst, None)
+                self._outcome(self.sticks.removed(inst))
+                if js is not None:
+                    with contextlib.suppress(Exception):
+                        js.quit()
+            elif t == pg.JOYAXISMOTION:
+                self.sticks.axis(int(ev.instance_id), int(ev.axis), float(ev.value))
+            elif t == pg.JOYBUTTONDOWN:
+                self._outcome(self.sticks.button(int(ev.instance_id), int(ev.button)))
+        self.polls += 1
+        self.polled.set()
+        return True
+
+    async def wait_for(self, pred: Callable[[], bool], timeout_s: float = 10.0) -> None:
+        """Wait (polls, not sleeps) until ``pred()`` holds after a poll."""
+        async with asyncio.timeout(timeout_s):
+            while not pred():
+                self.polled.clear()
+                await self.polled.wait()
+
+
+async def run_with_input(session: FlightSession, inp: JoystickInput) -> int:
+    """Run the session with the input poller beside it; both stop together."""
+    pilot = session.pilot
+    if isinstance(pilot, JoystickPilot):
+        pilot.flog = session.flog
+    poller = Periodic(1.0 / INPUT_RATE_HZ, inp.poll)
+    task = asyncio.create_task(poller.run(), name="joystick-input")
+    try:
+        return await session.run()
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+def load_mapping_arg(path: Path | None, max_tilt: float) -> Mapping | None:
+    if path is None:
+        return None
+    from groundstation.cli import UsageError
+
+    try:
+        return load_mapping(path, max_tilt)
+    except MappingError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _say(msg: str) -> None:
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()
+
+
+async def fly(args: argparse.Namespace, key: bytes | None, mapping: Mapping | None) -> int:
+    from groundstation.cli import fly_session
+
+    pg = init_pygame()
+    sticks = StickPilot(mapping or mapping_for("", args.max_tilt))
+    holder: dict[str, JoystickInput] = {}
+
+    async def runner(session: FlightSession) -> int:
+        inp = JoystickInput(
+            pg,
+            sticks,
+            session,
+            fixed_mapping=mapping is not None,
+            max_tilt=args.max_tilt,
+            notify=_say,
+        )
+        holder["inp"] = inp
+        if pg.joystick.get_count() == 0:
+            _say("joystick: no device yet; plug one in (Ctrl-C quits)")
+        b = sticks.mapping.buttons
+        _say(
+            f"joystick: arm = button {b.arm} (power at zero, sticks centred), "
+            f"disarm = {b.disarm}, KILL = {b.kill}; Ctrl-C lands"
+        )
+        return await run_with_input(session, inp)
+
+    try:
+        return await fly_session(
+            args, key, "joystick", lambda: JoystickPilot(sticks), None, runner=runner
+        )
+    finally:
+        pg.quit()
+
+
+async def list_devices(duration_s: float | None = None) -> int:
+    """Show every device with its axes, buttons and hats, live, until Ctrl-C."""
+    pg = init_pygame()
+    tty = sys.stdout.isatty()
+    sticks: dict[int, Any] = {}
+    last = ""
+    loop = asyncio.get_running_loop()
+    end = None if duration_s is None else loop.time() + duration_s
+    sys.stdout.write("joystick devices (Ctrl-C to stop); move every stick and press every button\n")
+
+    def tick(_k: int) -> bool:
+        nonlocal last
+        for ev in pg.event.get():
+            if ev.type == pg.JOYDEVICEADDED:
+                js = pg.joystick.Joystick(ev.device_index)
+                js.init()
+                sticks[int(js.get_instance_id())] = js
+            elif ev.type == pg.JOYDEVICEREMOVED:
+                sticks.pop(int(ev.instance_id), None)
+        lines = []
+        for inst, js in sorted(sticks.items()):
+            axes = " ".join(f"{i}:{js.get_axis(i):+.2f}" for i in range(js.get_numaxes()))
+            btn = "".join(str(int(js.get_button(i))) for i in range(js.get_numbuttons()))
+            hats = " ".join(str(js.get_hat(i)) for i in range(js.get_numhats()))
+            lines.append(
+                f"[{inst}] {js.get_name()!r}  axes {axes}  buttons {btn or '-'}  hats {hats or '-'}"
+            )
+        text = "\n".join(lines) if lines else "(no devices)"
+        if text != last:
+            if tty:
+                up = f"\x1b[{len(lines) - 1}A" if len(lines) > 1 else ""
+                sys.stdout.write("\x1b[J" + text + "\r" + up)
+            else:
+                sys.stdout.write(text + "\n")
+            sys.stdout.flush()
+            last = text
+        return end is None or loop.time() < end
+
+    try:
+        await Periodic(1.0 / 20.0, tick).run()
+    except asyncio.CancelledError:
+        pass
+    finally:
+        if tty:
+            sys.stdout.write("\x1b[J" + last + "\n")
+        pg.quit()
+    return 0

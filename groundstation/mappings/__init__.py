@@ -1,0 +1,1 @@
+"""Shipped joystick mappings (TOML), one per device layout."""
