@@ -61,6 +61,8 @@ WS_HEARTBEAT_S = 10.0
 WS_MAX_CLIENT_MSG_BYTES = 4096
 """Clients have nothing to say; anything they send is capped and discarded."""
 CLOSE_TIMEOUT_S = 1.0
+FLUSH_TIMEOUT_S = 0.5
+"""On stop, how long the last batch may take to reach the clients."""
 SHUTDOWN_TIMEOUT_S = 2.0
 T_BACKWARDS_RESET_S = 1.0
 """A record whose ``t`` is this much older than the newest starts a new history."""
@@ -231,6 +233,17 @@ class Dashboard:
                 await self._broadcaster
             self._broadcaster = None
         clients = list(self._clients)
+        # The last records (typically the flight's `end`) still go out, briefly.
+        if self._pending:
+            text = _batch_text(self._pending)
+            self._pending = []
+            for client in clients:
+                self._offer(client, text)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(FLUSH_TIMEOUT_S):
+                for client in clients:
+                    if client.task is not None and not client.task.done():
+                        await client.queue.join()
         for client in clients:
             if client.task is not None:
                 client.task.cancel()
@@ -383,6 +396,7 @@ class Dashboard:
         if client.queue.full():
             with contextlib.suppress(asyncio.QueueEmpty):
                 client.queue.get_nowait()
+                client.queue.task_done()
             client.dropped += 1
             self.frames_dropped += 1
         client.queue.put_nowait(text)
@@ -391,7 +405,10 @@ class Dashboard:
         try:
             while True:
                 text = await client.queue.get()
-                await asyncio.wait_for(client.ws.send_str(text), self._client_send_timeout_s)
+                try:
+                    await asyncio.wait_for(client.ws.send_str(text), self._client_send_timeout_s)
+                finally:
+                    client.queue.task_done()
                 client.sent += 1
         except TimeoutError:
             self.clients_kicked += 1

@@ -13,6 +13,7 @@ import aiohttp
 import pytest
 
 from groundstation.dashboard import Dashboard, replay
+from groundstation.dashboard.cli import main as cli_main
 from groundstation.dashboard.replay import replay_with_stats
 from tests.dashboard.synth import event, start_record, tick_records
 
@@ -160,7 +161,10 @@ async def test_module_cli_replay_serves_the_log(tmp_path: Path) -> None:
             await proc.wait()
 
 
-async def test_module_cli_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
+def test_module_cli_bad_input_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # In-process (main() is the whole CLI); the real subprocess is exercised above.
     log = tmp_path / "f.jsonl"
     _write_log(log, 0.1)
     cases = [
@@ -168,9 +172,11 @@ async def test_module_cli_bad_input_is_one_line_exit_2(tmp_path: Path) -> None:
         (["replay", str(log), "--dashboard", "localhost"], "--dashboard"),
         (["replay", str(log), "--dashboard", "127.0.0.1:99999"], "--dashboard"),
         (["replay", str(log), "--speed", "0"], "--speed"),
+        (["replay", str(log), "--speed", "inf"], "--speed"),
     ]
-    results = await asyncio.gather(*(_run_cli(*args) for args, _ in cases))
-    for (args, needle), (code, _out, err) in zip(cases, results, strict=True):
+    for args, needle in cases:
+        code = cli_main(args)
+        err = capsys.readouterr().err
         assert code == 2, (args, err)
         assert needle in err and len(err.strip().splitlines()) == 1, err
         assert "Traceback" not in err

@@ -339,3 +339,14 @@ async def test_healthz_and_stop_closes_everything(dash: Dashboard, flight: Fligh
                 pass
         # publish after stop still never raises
         dash.publish({"t": 1.0, "type": "attitude"})
+
+
+async def test_records_published_just_before_stop_still_reach_clients(dash: Dashboard) -> None:
+    async with aiohttp.ClientSession() as s, s.ws_connect(dash.url + "ws") as ws:
+        await _recv(ws)
+        dash.publish({"t": 9.0, "utc": "", "type": "end", "result": "completed", "exit_code": 0})
+        await dash.stop()  # before the broadcaster's next tick
+        msg = await _recv(ws)
+        assert msg["type"] == "batch" and msg["records"][0]["type"] == "end"
+        closing = await asyncio.wait_for(ws.receive(), NET_TIMEOUT_S)
+        assert closing.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
