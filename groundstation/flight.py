@@ -128,13 +128,19 @@ class FlightSession:
         self.streamer = Periodic(SETPOINT_PERIOD_S, self._setpoint_tick)
         self.poller = Periodic(SETPOINT_PERIOD_S, self._poll_tick, offset_s=SETPOINT_PERIOD_S / 2)
         self.house = Periodic(HOUSEKEEPING_PERIOD_S, self._house_tick, offset_s=0.25)
-        self.armed_logged = False
+        self._start: float | None = None
 
     # ------------------------------------------------------------------ control
 
     @property
     def t(self) -> float:
         return self._t
+
+    def _clock(self) -> float:
+        """Seconds since the stream started, now (a status may arrive between ticks)."""
+        if self._start is None:
+            return self._t
+        return asyncio.get_running_loop().time() - self._start
 
     def interrupt(self, reason: str = "Ctrl-C") -> None:
         """First call: abort (level + descend); second: disarm at once."""
@@ -159,7 +165,7 @@ class FlightSession:
             self._start_disarm()  # on the ground: nothing to descend from
             return
         self.phase = Phase.ABORT
-        self._abort_t = self._t
+        self._abort_t = max(self._t, self._clock())
 
     def kill(self, reason: str = "kill") -> None:
         """Disarm at once (joystick kill button), and send one disarm right now."""
@@ -324,7 +330,7 @@ class FlightSession:
         """Fly until the pilot is done or the abort finished; returns the exit code."""
         self.client.status_callbacks.append(self._on_status)
         loop = asyncio.get_running_loop()
-        start = loop.time()
+        start = self._start = loop.time()
         tasks = [
             asyncio.create_task(self.poller.run(start), name="telemetry"),
             asyncio.create_task(self.house.run(start), name="housekeeping"),

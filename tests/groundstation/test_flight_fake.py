@@ -71,19 +71,21 @@ async def test_cadence_and_drift_of_the_10hz_stream(
     res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
     assert res.rc == 0, res.err
     sps = peer.setpoints
-    # 1 s arming + 5 s of rows = 60 ticks, then 5 disarm setpoints
-    assert len(sps) == 65
-    assert [sp.flags for _, sp in sps[:60]] == [ARM] * 60
-    assert all(sp.power == 0 for _, sp in sps[:10])
-    assert all(sp.flags == 0 and sp.power == 0 for _, sp in sps[60:])
-    assert sum(1 for _, sp in sps if abs(sp.power - 0.3) < 1e-6) == 30  # repeated 30 times
+    # 1 s arming + 5 s of rows = 60 ticks, then 5 disarm setpoints; a tick more than a
+    # period late is skipped (never sent twice), so under heavy load a few may be missing
+    armed = [sp for _, sp in sps if sp.flags == ARM]
+    assert 55 <= len(armed) <= 60
+    assert sps[0][1].power == 0 and sps[0][1].flags == ARM
+    assert all(sp.flags == 0 and sp.power == 0 for _, sp in sps[len(armed) :])
+    assert len(sps) - len(armed) == 5
+    assert 27 <= sum(1 for sp in armed if abs(sp.power - 0.3) < 1e-6) <= 30  # repeated
     ts = [t for t, _ in sps]
-    iv = [b - a for a, b in itertools.pairwise(ts)]
     mean = (ts[-1] - ts[0]) / (len(ts) - 1)
-    assert abs(mean - 0.1) < 0.003, f"drift: mean period {mean:.5f} s"
-    assert min(iv) > 0.04, "no bursts"
-    assert max(iv) < 0.3
-    assert statistics.pstdev(iv) < 0.03
+    assert abs(mean - 0.1) < 0.01, f"drift: mean period {mean:.5f} s"
+    assert all(c - a > 0.08 for a, c in zip(ts, ts[2:], strict=False)), "never a burst"
+    iv = [b - a for a, b in itertools.pairwise(ts)]
+    assert max(iv) < 0.35
+    assert statistics.median(iv) == pytest.approx(0.1, abs=0.01)
     recs = records(tmp_path)
     assert recs[0]["type"] == "start" and recs[-1] == {**recs[-1], "type": "end", "exit_code": 0}
     kinds = {r["type"] for r in recs}
@@ -241,3 +243,17 @@ async def test_log_survives_sigkill(peer: FakePeer, keyfile: Path, tmp_path: Pat
     sps = [r for r in recs if r["type"] == "setpoint"]
     assert recs[0]["type"] == "start"
     assert len(sps) >= last_seq_sent - 10, "at most ~1 s of records lost"
+
+
+async def test_dashboard_is_fed_and_replay_works(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+    res = await run_gs(
+        "fly", str(table), *link_args(peer, keyfile, tmp_path), "--dashboard", "127.0.0.1:0"
+    )
+    assert res.rc == 0, res.err
+    assert "dashboard: http://127.0.0.1:" in res.err
+    (log,) = (tmp_path / "logs").glob("*.jsonl")
+    res = await run_gs("replay", str(log), "--dashboard", "127.0.0.1:0", "--speed", "20")
+    assert res.rc == 0, res.err

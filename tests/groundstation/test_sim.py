@@ -192,3 +192,45 @@ async def test_plot_draws_a_recorded_log(tmp_path: Path) -> None:
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     r = await run_gs("plot", str(tmp_path / "missing.jsonl"))
     assert r.rc == 2 and "no such log file" in r.err
+
+
+async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Path) -> None:
+    """Freeze the ground station (SIGSTOP) until the real relay's watchdog fires."""
+    table = write_table(tmp_path / "t.csv", "40,0,0,0,30\n")
+    logs = tmp_path / "logs"
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "fly",
+        str(table),
+        "--sim",
+        "--log",
+        str(logs),
+        "--no-plot",
+        "--failsafe-duration",
+        "1",
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stderr is not None
+    async with asyncio.timeout(30):
+        while b"row 1/1" not in await proc.stderr.readline():
+            pass
+    proc.send_signal(signal.SIGSTOP)
+    await asyncio.sleep(1.5)  # the stimulus: 1.5 s of silence (relay link timeout 0.5 s)
+    proc.send_signal(signal.SIGCONT)
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    assert proc.returncode == 1, err.decode()
+    (log,) = logs.glob("*-table.jsonl")
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    ev = [(r["t"], r["name"]) for r in recs if r["type"] == "event"]
+    names = [n for _, n in ev]
+    assert "failsafe" in names and "abort" in names
+    t_fs = next(t for t, n in ev if n == "failsafe")
+    late = [r for r in recs if r["type"] == "setpoint" and r["t"] > t_fs]
+    assert late and all(r["source"] in ("abort", "disarm") for r in late), "never resumes"
+    assert all(r["power"] <= 0.3 + 1e-6 for r in late)
+    assert late[-1]["flags"] == 0
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "aborted"
+    assert "flight report: aborted" in out.decode()
+    assert leftovers(tmp_path) == []
