@@ -58,8 +58,16 @@ def mix(
     d4 = oy - oz
     lo = motor_min * motor_min
     hi = motor_max * motor_max
-    dmax = max(d1, d2, d3, d4)
-    dmin = min(d1, d2, d3, d4)
+    dmax = d1 if d1 > d2 else d2
+    if d3 > dmax:
+        dmax = d3
+    if d4 > dmax:
+        dmax = d4
+    dmin = d1 if d1 < d2 else d2
+    if d3 < dmin:
+        dmin = d3
+    if d4 < dmin:
+        dmin = d4
     span = dmax - dmin
     room = hi - lo
     if span > room:
@@ -76,11 +84,15 @@ def mix(
     if base + dmin < lo:
         base = lo - dmin
     sqrt = math.sqrt
+    t1 = base + d1
+    t2 = base + d2
+    t3 = base + d3
+    t4 = base + d4
     return (
-        sqrt(max(0.0, base + d1)),
-        sqrt(max(0.0, base + d2)),
-        sqrt(max(0.0, base + d3)),
-        sqrt(max(0.0, base + d4)),
+        sqrt(t1) if t1 > 0.0 else 0.0,
+        sqrt(t2) if t2 > 0.0 else 0.0,
+        sqrt(t3) if t3 > 0.0 else 0.0,
+        sqrt(t4) if t4 > 0.0 else 0.0,
     )
 
 
@@ -92,21 +104,21 @@ class AttitudeCtrl:
     """Attitude controller (module ATTITUDE_CTRL). Tunables are plain attributes."""
 
     TUNABLES: ClassVar[tuple[Tunable, ...]] = (
-        Tunable("angle_kp", 6.0, 0.0, 100.0, "1/s", "tilt angle P: deg/s of rate per deg"),
+        Tunable("angle_kp", 10.0, 0.0, 100.0, "1/s", "tilt angle P: deg/s of rate per deg"),
         Tunable("angle_ki", 0.0, 0.0, 100.0, "1/s^2", "tilt angle I"),
         Tunable("angle_kd", 0.0, 0.0, 5.0, "", "tilt angle D (on measurement)"),
         Tunable("angle_i_limit", 20.0, 0.0, 500.0, "deg/s", "tilt angle integrator limit"),
         Tunable("rate_limit", 250.0, 1.0, 2000.0, "deg/s", "tilt rate setpoint limit"),
-        Tunable("rate_kp", 0.0012, 0.0, 0.1, "1/(deg/s)", "tilt rate P: thrust per deg/s"),
-        Tunable("rate_ki", 0.01, 0.0, 1.0, "1/deg", "tilt rate I"),
-        Tunable("rate_kd", 0.0, 0.0, 0.01, "s/deg", "tilt rate D (on measurement)"),
+        Tunable("rate_kp", 0.002, 0.0, 0.1, "1/(deg/s)", "tilt rate P: thrust per deg/s"),
+        Tunable("rate_ki", 0.005, 0.0, 1.0, "1/deg", "tilt rate I"),
+        Tunable("rate_kd", 2e-5, 0.0, 0.01, "s/deg", "tilt rate D (on measurement)"),
         Tunable("rate_i_limit", 0.05, 0.0, 0.5, "", "tilt rate integrator limit (thrust)"),
         Tunable("rate_d_lpf_hz", 40.0, 0.0, 250.0, "Hz", "rate D low-pass; 0 = off"),
         Tunable("tilt_out_limit", 0.25, 0.0, 1.0, "", "tilt rate PID output limit (thrust)"),
         Tunable("yaw_kp", 3.0, 0.0, 50.0, "1/s", "heading P: deg/s of yaw rate per deg"),
         Tunable("yaw_rate_limit", 90.0, 1.0, 1000.0, "deg/s", "yaw rate setpoint limit"),
-        Tunable("yaw_rate_kp", 0.005, 0.0, 0.1, "1/(deg/s)", "yaw rate P"),
-        Tunable("yaw_rate_ki", 0.005, 0.0, 1.0, "1/deg", "yaw rate I"),
+        Tunable("yaw_rate_kp", 0.008, 0.0, 0.1, "1/(deg/s)", "yaw rate P"),
+        Tunable("yaw_rate_ki", 0.02, 0.0, 1.0, "1/deg", "yaw rate I"),
         Tunable("yaw_i_limit", 0.03, 0.0, 0.5, "", "yaw rate integrator limit (thrust)"),
         Tunable("yaw_out_limit", 0.1, 0.0, 0.5, "", "yaw output limit (thrust)"),
         Tunable("max_tilt", 30.0, 1.0, 60.0, "deg", "setpoint angle_x/angle_y clamp"),

@@ -203,7 +203,9 @@ class FlightController:
             except ParamError as exc:
                 raise ParamError(exc.status, f"{mod.name}: {exc}") from None
         self.checker = Checker()
-        self.enabled: set[Module] = set(Module)
+        self._enabled: set[Module] = set(Module)
+        self._mpu_on = True
+        self._imu_on = True
         self.armed = False
         self.failsafe = False
         self.failsafe_t = 0.0
@@ -228,6 +230,19 @@ class FlightController:
     @property
     def motors(self) -> Motors:
         return self.pwm.motors
+
+    @property
+    def enabled(self) -> frozenset[Module]:
+        """The modules currently enabled (LIST_ACTIVE)."""
+        return frozenset(self._enabled)
+
+    def set_enabled(self, module: Module, on: bool) -> None:
+        if on:
+            self._enabled.add(module)
+        else:
+            self._enabled.discard(module)
+        self._mpu_on = Module.MPU6050 in self._enabled
+        self._imu_on = Module.IMU_HORIZON in self._enabled
 
     def _disarm(self, t: float, event: Event) -> None:
         self.armed = False
@@ -290,30 +305,34 @@ class FlightController:
         """One control period: estimator, watchdog, attitude control, motor outputs."""
         self.t = t
         dt = self.dt
-        enabled = self.enabled
         mpu = self.mpu
-        if Module.MPU6050 in enabled:
-            raw = gyro
-            gyro = mpu.sample(t, raw)
+        if self._mpu_on:
+            gx, gy, gz = gyro
+            if mpu.calibrating:
+                mpu.sample(t, gyro)
+            ox, oy, oz = mpu.offset
+            gyro = (gx - ox, gy - oy, gz - oz)
             mpu.gyro = gyro
             mpu.accel = accel
             gs = mpu.gyro_sat
-            gyro_r = raw
-            sat = abs(gyro_r[0]) >= gs or abs(gyro_r[1]) >= gs or abs(gyro_r[2]) >= gs
-            if sat and not self._gyro_sat:
-                self.checker.log(t, Module.MPU6050, Event.GYRO_SATURATED)
-            self._gyro_sat = sat
-            asat = mpu.accel_sat
-            sat = abs(accel[0]) >= asat or abs(accel[1]) >= asat or abs(accel[2]) >= asat
-            if sat and not self._accel_sat:
-                self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)
-            self._accel_sat = sat
-            if Module.IMU_HORIZON in enabled:
+            sat = gx >= gs or gx <= -gs or gy >= gs or gy <= -gs or gz >= gs or gz <= -gs
+            if sat is not self._gyro_sat:
+                if sat:
+                    self.checker.log(t, Module.MPU6050, Event.GYRO_SATURATED)
+                self._gyro_sat = sat
+            ax, ay, az = accel
+            s_ = mpu.accel_sat
+            sat = ax >= s_ or ax <= -s_ or ay >= s_ or ay <= -s_ or az >= s_ or az <= -s_
+            if sat is not self._accel_sat:
+                if sat:
+                    self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)
+                self._accel_sat = sat
+            if self._imu_on:
                 self.imu.update(gyro, accel, dt)
         pwm = self.pwm
         if not self.armed:
             bench = pwm.bench
-            if bench is not None and Module.PWM_OUT in enabled:
+            if bench is not None and Module.PWM_OUT in self._enabled:
                 if t - pwm.bench_t > self.conn.watchdog_timeout:
                     pwm.bench = None
                     pwm.motors = OFF
@@ -435,20 +454,20 @@ class FlightController:
         if mod is None:
             return err(Status.UNKNOWN_MODULE)
         if isinstance(msg, EnableDevice):
-            if mod not in self.enabled:
-                self.enabled.add(mod)
+            if mod not in self._enabled:
+                self.set_enabled(mod, True)
                 if mod == Module.IMU_HORIZON:
                     self.imu.reset()
             return Ack(Cmd.ENABLE_DEVICE)
         if isinstance(msg, DisableDevice):
             if mod in ALWAYS_ON or self.armed:
                 return err(Status.NOT_ALLOWED)
-            self.enabled.discard(mod)
+            self.set_enabled(mod, False)
             if mod == Module.PWM_OUT:
                 self.pwm.bench = None
                 self.pwm.motors = OFF
             return Ack(Cmd.DISABLE_DEVICE)
-        if mod not in self.enabled:
+        if mod not in self._enabled:
             return err(Status.MODULE_DISABLED)
         if isinstance(msg, Output):
             if mod != Module.PWM_OUT or self.armed:
@@ -485,7 +504,8 @@ class FlightController:
     def reset(self, t: float) -> None:
         """RESET (disarmed only): the state of a fresh boot, with the configured defaults."""
         self.params.restore_defaults()
-        self.enabled = set(Module)
+        for m in Module:
+            self.set_enabled(m, True)
         self.imu.reset(IDENTITY)
         self.mpu.restart_calibration(t)
         self.att.reset()

@@ -19,7 +19,8 @@ import math
 class Pid:
     __slots__ = (
         "_alpha",
-        "_alpha_key",
+        "_alpha_dt",
+        "_alpha_fc",
         "_d",
         "_has_prev",
         "_prev",
@@ -52,7 +53,8 @@ class Pid:
         self._d = 0.0
         self._has_prev = False
         self._alpha = 1.0
-        self._alpha_key = (-1.0, -1.0)
+        self._alpha_dt = -1.0
+        self._alpha_fc = -1.0
 
     def reset(self) -> None:
         self.integ = 0.0
@@ -79,8 +81,9 @@ class Pid:
         self._has_prev = True
         fc = self.d_lpf_hz
         if fc > 0.0 and dt > 0.0:
-            if self._alpha_key != (fc, dt):
-                self._alpha_key = (fc, dt)
+            if fc != self._alpha_fc or dt != self._alpha_dt:
+                self._alpha_fc = fc
+                self._alpha_dt = dt
                 self._alpha = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
             self._d += (raw - self._d) * self._alpha
         else:

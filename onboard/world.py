@@ -46,6 +46,19 @@ Motors = tuple[float, float, float, float]
 
 _DEG = math.pi / 180.0
 
+NOISE_TABLE_BITS = 16
+"""Standard normal deviates are drawn from a table of 2**16 (speed: a table read is
+~6x cheaper than ``random.gauss``); each World starts at a random place in it and
+jumps to a new random place, from its own seeded generator, after every pass."""
+_NOISE_TABLE: list[float] = []
+
+
+def _noise_table() -> list[float]:
+    if not _NOISE_TABLE:
+        r = random.Random(0x5EED)
+        _NOISE_TABLE.extend(r.gauss(0.0, 1.0) for _ in range(1 << NOISE_TABLE_BITS))
+    return _NOISE_TABLE
+
 
 class World:
     """Plant + MPU6050 model. ``advance(commands, n)`` then ``read_imu()``."""
@@ -92,6 +105,8 @@ class World:
             self._gyro_lsb = 0.0
             self._accel_lsb = 0.0
         self._motor_a = 1.0 - math.exp(-dt / plant.motor_tau_s)
+        self._noise = _noise_table()
+        self._ni = rng.randrange(len(self._noise))
 
     # ------------------------------------------------------------------ plant
 
@@ -109,13 +124,19 @@ class World:
         kq = p.k_q_over_k_t
         arm = p.arm_m
         ixx, iyy, izz = p.ixx, p.iyy, p.izz
+        gxx, gyy, gzz = izz - iyy, ixx - izz, iyy - ixx
+        dxx, dyy, dzz = dt / ixx, dt / iyy, dt / izz
         cd = p.linear_drag
         rd = p.rotor_drag
         ad = p.angular_drag
         om = p.omega_max_rad_s
         inv_om2 = 1.0 / (om * om)
         ma = self._motor_a
-        c1, c2, c3, c4 = (min(1.0, max(0.0, c)) * om for c in commands)
+        c1, c2, c3, c4 = commands
+        c1 = (1.0 if c1 > 1.0 else (c1 if c1 > 0.0 else 0.0)) * om
+        c2 = (1.0 if c2 > 1.0 else (c2 if c2 > 0.0 else 0.0)) * om
+        c3 = (1.0 if c3 > 1.0 else (c3 if c3 > 0.0 else 0.0)) * om
+        c4 = (1.0 if c4 > 1.0 else (c4 if c4 > 0.0 else 0.0)) * om
         r1, r2, r3, r4 = self.rotors
         px, py, pz = self.pos
         vx, vy, vz = self.vel
@@ -124,7 +145,10 @@ class World:
         on_ground = self.on_ground
         ph = self._phase
         f1, f2, f3, f4 = ph
-        gauss = self.rng.gauss
+        tab = self._noise
+        ntab = len(tab) - 6
+        ni = self._ni
+        rng = self.rng
         gsig = self._gyro_sigma
         asig = self._accel_sigma
         gvib = s.vib_gyro_dps * _DEG * inv_om2
@@ -173,9 +197,9 @@ class World:
                     ax = ay = az = 0.0
             if not on_ground:
                 # rotation: Euler's equations, then q <- q ⊗ exp(ω dt / 2)
-                wx += (tx - (izz - iyy) * wy * wz) / ixx * dt
-                wy += (ty - (ixx - izz) * wz * wx) / iyy * dt
-                wz += (tz - (iyy - ixx) * wx * wy) / izz * dt
+                wx += (tx - gxx * wy * wz) * dxx
+                wy += (ty - gyy * wz * wx) * dyy
+                wz += (tz - gzz * wx * wy) * dzz
                 hx = 0.5 * wx * dt
                 hy = 0.5 * wy * dt
                 hz = 0.5 * wz * dt
@@ -250,12 +274,15 @@ class World:
             vcx = k1c + k2c + k3c + k4c
             vsy = k1s - k2s - k3s + k4s
             vzz = k1s + k2c - k3s - k4c
-            gx = wx + gbx + gsig * gauss(0.0, 1.0) + gvib * vsy
-            gy = wy + gby + gsig * gauss(0.0, 1.0) + gvib * vcx
-            gz = wz + gbz + gsig * gauss(0.0, 1.0) + 0.2 * gvib * vzz
-            ax_ = fbx + abx + asig * gauss(0.0, 1.0) + avib * vcx
-            ay_ = fby + aby + asig * gauss(0.0, 1.0) + avib * vsy
-            az_ = fbz + abz + asig * gauss(0.0, 1.0) + avib * vzz
+            if ni >= ntab:
+                ni = rng.randrange(ntab)
+            gx = wx + gbx + gsig * tab[ni] + gvib * vsy
+            gy = wy + gby + gsig * tab[ni + 1] + gvib * vcx
+            gz = wz + gbz + gsig * tab[ni + 2] + 0.2 * gvib * vzz
+            ax_ = fbx + abx + asig * tab[ni + 3] + avib * vcx
+            ay_ = fby + aby + asig * tab[ni + 4] + avib * vsy
+            az_ = fbz + abz + asig * tab[ni + 5] + avib * vzz
+            ni += 6
             # clip at full scale, then the low-pass (DLPF)
             gx = grange if gx > grange else (-grange if gx < -grange else gx)
             gy = grange if gy > grange else (-grange if gy < -grange else gy)
@@ -274,6 +301,7 @@ class World:
         ph[1] = f2 % two_pi
         ph[2] = f3 % two_pi
         ph[3] = f4 % two_pi
+        self._ni = ni
         gf[0], gf[1], gf[2] = gfx, gfy, gfz
         af[0], af[1], af[2] = afx, afy, afz
         self.rotors = (r1, r2, r3, r4)

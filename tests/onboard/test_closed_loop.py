@@ -60,7 +60,9 @@ def test_five_degree_step_is_tracked(axis: int) -> None:
     assert max(est) < 5.0 * 1.15  # overshoot bound (generous)
     late = est[n // 2 :]
     assert abs(statistics.fmean(late) - 5.0) < 0.5
-    assert 3.5 < statistics.fmean(true[n // 4 : n // 2]) < 7.0  # the vehicle really tilted
+    # the vehicle really tilted, the right way and by about the step, at first;
+    # later the truth drifts with the estimator's in-flight error (docs/ONBOARD.md)
+    assert 4.0 < statistics.fmean(true[100:200]) < 7.0
 
 
 def test_heading_setpoint_is_followed() -> None:
