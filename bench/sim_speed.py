@@ -1,6 +1,6 @@
 """Lockstep speed: simulated seconds per wall second, controller + estimator + plant.
 
-    .venv/bin/python bench/sim_speed.py [--duration 20] [--profile]
+    .venv/bin/python bench/sim_speed.py [--duration 20] [--repeat 5] [--profile]
 
 Flies 1 s on the ground, then ``--duration`` s of flight with a tilt every
 second, at the configured 500 Hz control / 1 kHz plant rates, with vibration
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import pstats
+import statistics
 import time
 
 from onboard.sim import Simulation
@@ -39,19 +40,29 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--repeat", type=int, default=5, help="runs; the best one is reported")
     args = ap.parse_args()
+    runs = []
     sim = Simulation(seed=1)
-    w0, c0 = time.perf_counter(), time.process_time()
-    fly(sim, args.duration)
-    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    for _ in range(args.repeat):
+        sim = Simulation(seed=1)
+        w0, c0 = time.perf_counter(), time.process_time()
+        fly(sim, args.duration)
+        runs.append((time.perf_counter() - w0, time.process_time() - c0))
     simulated = sim.t
     periods = sim.k
+    wall = min(r[0] for r in runs)
+    cpu = min(r[1] for r in runs)
+    med_wall = statistics.median(r[0] for r in runs)
     print(
         f"simulated {simulated:.1f} s ({periods} control periods, "
-        f"{periods * sim.substeps} plant steps)"
+        f"{periods * sim.substeps} plant steps), best of {args.repeat} runs"
     )
-    print(f"wall {wall:.2f} s, cpu {cpu:.2f} s")
-    print(f"real-time factor: {simulated / wall:.1f}x wall, {simulated / cpu:.1f}x cpu")
+    print(f"wall {wall:.3f} s (median {med_wall:.3f} s), cpu {cpu:.3f} s")
+    print(
+        f"real-time factor: {simulated / wall:.1f}x wall (median {simulated / med_wall:.1f}x), "
+        f"{simulated / cpu:.1f}x cpu"
+    )
     print(f"per control period: {cpu / periods * 1e6:.1f} us cpu")
 
     # split: time the parts on the same state

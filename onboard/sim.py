@@ -79,12 +79,13 @@ class Simulation:
     def step(self) -> Motors:
         """One control period; returns the motor commands it applied."""
         world = self.world
-        gyro, accel = world.read_imu()
+        gyro, accel = world.imu_sample
         self.last_gyro = gyro
         self.last_accel = accel
-        motors = self.fc.step(self.k * self.dt, gyro, accel)
+        k = self.k
+        motors = self.fc.step(k * self.dt, gyro, accel)
         world.advance(motors, self.substeps)
-        self.k += 1
+        self.k = k + 1
         return motors
 
     def step_until(self, t: float) -> None:

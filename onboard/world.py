@@ -106,6 +106,8 @@ class World:
             self._accel_lsb = 0.0
         self._motor_a = 1.0 - math.exp(-dt / plant.motor_tau_s)
         self._noise = _noise_table()
+        self.imu_sample: tuple[Vec3, Vec3] = ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+        """The latest MPU6050 output (quantised), updated by :meth:`advance`."""
         self._ni = rng.randrange(len(self._noise))
 
     # ------------------------------------------------------------------ plant
@@ -304,6 +306,15 @@ class World:
         self._ni = ni
         gf[0], gf[1], gf[2] = gfx, gfy, gfz
         af[0], af[1], af[2] = afx, afy, afz
+        gl = self._gyro_lsb
+        if gl > 0.0:
+            al = self._accel_lsb
+            self.imu_sample = (
+                (round(gfx / gl) * gl, round(gfy / gl) * gl, round(gfz / gl) * gl),
+                (round(afx / al) * al, round(afy / al) * al, round(afz / al) * al),
+            )
+        else:
+            self.imu_sample = ((gfx, gfy, gfz), (afx, afy, afz))
         self.rotors = (r1, r2, r3, r4)
         self.pos = (px, py, pz)
         self.vel = (vx, vy, vz)
@@ -317,15 +328,7 @@ class World:
 
     def read_imu(self) -> tuple[Vec3, Vec3]:
         """The MPU6050's latest sample: gyro (rad/s), accel (g), quantised."""
-        gf = self._gf
-        af = self._af
-        gl = self._gyro_lsb
-        al = self._accel_lsb
-        if gl > 0.0:
-            gyro = (round(gf[0] / gl) * gl, round(gf[1] / gl) * gl, round(gf[2] / gl) * gl)
-            accel = (round(af[0] / al) * al, round(af[1] / al) * al, round(af[2] / al) * al)
-            return gyro, accel
-        return (gf[0], gf[1], gf[2]), (af[0], af[1], af[2])
+        return self.imu_sample
 
     @property
     def gyro_range(self) -> float:

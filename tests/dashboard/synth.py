@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import math
+import os
+import socket
 from typing import Any
 
 RATE_HZ = 20.0
+HANDSHAKE_TIMEOUT_S = 5.0
 
 
 def _utc(t: float) -> str:
@@ -110,3 +115,25 @@ def tick_records(k: int, rate_hz: float = RATE_HZ, state: str = "LINKED") -> lis
 
 def event(t: float, name: str, detail: str = "") -> dict[str, Any]:
     return {"t": t, "utc": _utc(t), "type": "event", "name": name, "detail": detail}
+
+
+async def stalled_ws_client(url_host: str, port: int) -> socket.socket:
+    """A WebSocket client that completes the handshake and then never reads a byte."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.setblocking(False)
+    loop = asyncio.get_running_loop()
+    await asyncio.wait_for(loop.sock_connect(sock, (url_host, port)), HANDSHAKE_TIMEOUT_S)
+    key = base64.b64encode(os.urandom(16)).decode()
+    req = (
+        f"GET /ws HTTP/1.1\r\nHost: {url_host}:{port}\r\nUpgrade: websocket\r\n"
+        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
+    await loop.sock_sendall(sock, req.encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        chunk = await asyncio.wait_for(loop.sock_recv(sock, 1), HANDSHAKE_TIMEOUT_S)
+        assert chunk, "server closed during handshake"
+        head += chunk
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return sock

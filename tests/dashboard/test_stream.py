@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import base64
 import contextlib
 import itertools
 import json
-import os
-import socket
 import statistics
 from typing import Any
 
@@ -18,7 +15,7 @@ import pytest
 from groundstation.dashboard import Dashboard
 from groundstation.dashboard.server import HISTORY_S
 from tests.dashboard.conftest import Flight
-from tests.dashboard.synth import event, start_record, tick_records
+from tests.dashboard.synth import event, stalled_ws_client, start_record, tick_records
 
 NET_TIMEOUT_S = 5.0
 
@@ -109,28 +106,6 @@ async def test_several_clients_each_get_everything(flight: Flight, dash: Dashboa
                 await ws.close()
 
 
-async def _stalled_ws_client(url_host: str, port: int) -> socket.socket:
-    """A WebSocket client that completes the handshake and then never reads a byte."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.setblocking(False)
-    loop = asyncio.get_running_loop()
-    await asyncio.wait_for(loop.sock_connect(sock, (url_host, port)), NET_TIMEOUT_S)
-    key = base64.b64encode(os.urandom(16)).decode()
-    req = (
-        f"GET /ws HTTP/1.1\r\nHost: {url_host}:{port}\r\nUpgrade: websocket\r\n"
-        f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-    )
-    await loop.sock_sendall(sock, req.encode())
-    head = b""
-    while b"\r\n\r\n" not in head:
-        chunk = await asyncio.wait_for(loop.sock_recv(sock, 1), NET_TIMEOUT_S)
-        assert chunk, "server closed during handshake"
-        head += chunk
-    assert head.startswith(b"HTTP/1.1 101"), head
-    return sock
-
-
 def _fat(k: int) -> dict[str, Any]:
     # 100 kB of padding per tick fills a stalled client's socket buffers within a second or two.
     return {"t": k / 20, "utc": "", "type": "debug_padding", "pad": "x" * 100_000}
@@ -140,7 +115,7 @@ async def test_stalled_client_does_not_slow_publish_and_its_frames_are_dropped(
     dash: Dashboard,
 ) -> None:
     port = int(dash.url.rsplit(":", 1)[1].strip("/"))
-    stalled = await _stalled_ws_client("127.0.0.1", port)
+    stalled = await stalled_ws_client("127.0.0.1", port)
     try:
         async with aiohttp.ClientSession() as s, s.ws_connect(dash.url + "ws") as ws:
             assert (await _recv(ws))["type"] == "state"
@@ -176,7 +151,7 @@ async def test_client_stuck_too_long_is_disconnected() -> None:
     d = Dashboard("127.0.0.1", 0, client_send_timeout_s=0.3, client_queue_frames=4)
     await d.start()
     port = int(d.url.rsplit(":", 1)[1].strip("/"))
-    stalled = await _stalled_ws_client("127.0.0.1", port)
+    stalled = await stalled_ws_client("127.0.0.1", port)
     try:
         fl = Flight(d, extra=lambda k: [_fat(k), _fat(k), _fat(k)])
         pub = asyncio.create_task(fl.run(None))

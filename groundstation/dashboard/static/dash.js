@@ -27,8 +27,8 @@
 
   // ------------------------------------------------------------------ formatting
   const num = (v) => typeof v === "number" && isFinite(v);
-  const f1 = (v, unit = "") => (num(v) ? v.toFixed(1) + unit : "—");
-  const f0 = (v, unit = "") => (num(v) ? Math.round(v) + unit : "—");
+  const f1 = (v, unit = "") => (num(v) ? (Math.round(v * 10) / 10 || 0).toFixed(1) + unit : "—");
+  const f0 = (v, unit = "") => (num(v) ? (Math.round(v) || 0) + unit : "—");
   const pct = (v) => (num(v) ? (v * 100).toFixed(0) + " %" : "—");
   const int = (v) => (num(v) ? String(Math.round(v)) : "—");
   function dur(s) {
@@ -362,7 +362,7 @@
     }
     if (a && num(a.angle_z)) {
       $("compass-card").setAttribute("transform", `rotate(${a.angle_z.toFixed(2)})`);
-      setText("heading-text", a.angle_z.toFixed(0) + "°");
+      setText("heading-text", f0(a.angle_z, "°"));
     }
     if (sp && num(sp.angle_x) && num(sp.angle_y)) {
       // The setpoint horizon: where the horizon line would be at the commanded attitude
