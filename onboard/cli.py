@@ -77,8 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     def ready(name: str) -> None:
         print(f"ready {name}", flush=True)
 
+    rc = 0
     try:
-        asyncio.run(
+        rc = asyncio.run(
             serve(
                 sim,
                 pty_path=Path(args.pty_link) if args.pty_link else None,
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if truth is not None:
             truth.close()
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

@@ -136,6 +136,7 @@ class _SerialProtocol(asyncio.Protocol):
     def __init__(self, on_data: Callable[[bytes], None], lost: asyncio.Event) -> None:
         self.on_data = on_data
         self.lost = lost
+        self.was_lost = False
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -146,7 +147,9 @@ class _SerialProtocol(asyncio.Protocol):
         self.on_data(data)
 
     def connection_lost(self, exc: Exception | None) -> None:
-        log.warning("serial link lost: %s", exc)
+        if not self.lost.is_set():
+            log.warning("serial link lost: %s", exc)
+            self.was_lost = True
         self.lost.set()
 
 
@@ -263,20 +266,22 @@ async def serve(
     baud: int = 115200,
     truth_log: IO[str] | None = None,
     on_ready: Callable[[str], None] | None = None,
-) -> None:
-    """Run until SIGINT/SIGTERM (or the serial device goes away)."""
+) -> int:
+    """Run until SIGINT/SIGTERM (exit status 0) or until the serial device goes away (1)."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     runner = Runner(sim, truth_log)
     link: Link
+    serial: SerialLink | None = None
     if pty_path is not None:
         link = PtyLink(pty_path, loop, runner.on_data)
         name = str(pty_path)
     else:
         assert serial_path is not None
-        link = await SerialLink.open(serial_path, baud, runner.on_data, stop)
+        serial = await SerialLink.open(serial_path, baud, runner.on_data, stop)
+        link = serial
         name = serial_path
     runner.link = link
     try:
@@ -294,3 +299,4 @@ async def serve(
             dict(runner.decoder.rejects),
             sim.fc.counters,
         )
+    return 1 if serial is not None and serial.proto.was_lost else 0

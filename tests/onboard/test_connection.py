@@ -5,6 +5,8 @@ from __future__ import annotations
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.checker import CHECKER_CAPACITY, Event
 from onboard.firmware import FlightController
@@ -267,3 +269,20 @@ def test_list_checker_bounded_and_ordered(fc: FlightController) -> None:
     times = [e.time_ms for e in r.entries]
     assert times == sorted(times)
     assert {e.code for e in r.entries} == {Event.ARMED, Event.DISARMED}
+
+
+@settings(max_examples=2000)
+@given(
+    cmd=st.integers(0, 255),
+    status=st.integers(0, 255),
+    seq=st.integers(0, 0xFFFF),
+    args=st.binary(max_size=64),
+)
+def test_fuzz_any_frame_is_answered_or_dropped_never_raises(
+    cmd: int, status: int, seq: int, args: bytes
+) -> None:
+    fc = FlightController()
+    reply = fc.handle_frame(Frame(cmd=cmd, seq=seq, status=status, args=args), 0.0)
+    if reply is not None:
+        assert reply.seq == seq and reply.cmd == (cmd | 0x80)
+    assert not fc.armed or cmd == Cmd.SETPOINT

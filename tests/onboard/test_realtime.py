@@ -198,3 +198,47 @@ async def test_bad_config_is_one_line_exit_2(tmp_path: Path) -> None:
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and "plant.mass_kg" in lines[0]
     assert not _present(tmp_path / "l")
+
+
+async def test_serial_mode_on_an_existing_device(tmp_path: Path) -> None:
+    """--serial opens a device by path (here the slave end of a pty this test owns)."""
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    proc = await asyncio.create_subprocess_exec(
+        QUAD_SIM,
+        "--serial",
+        name,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(30.0):
+            line = await proc.stdout.readline()
+        assert line.decode().strip() == f"ready {name}"
+        loop = asyncio.get_running_loop()
+        got = asyncio.Queue[bytes]()
+        os.set_blocking(master, False)
+        loop.add_reader(master, lambda: got.put_nowait(os.read(master, 4096)))
+        os.write(master, encode(ListSupported(), 42))
+        dec = StreamDecoder()
+        async with asyncio.timeout(TIMEOUT_S):
+            frames: list[Frame] = []
+            while not frames:
+                frames = dec.feed(await got.get())
+        loop.remove_reader(master)
+        r = from_frame(frames[0])
+        assert isinstance(r, ListSupportedResponse) and frames[0].seq == 42
+        proc.send_signal(signal.SIGTERM)
+        async with asyncio.timeout(5.0):
+            assert await proc.wait() == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        os.close(master)
+        os.close(slave)
