@@ -254,6 +254,12 @@ class LinkClient:
                     ) from None
         raise AssertionError("unreachable")
 
+    async def drain(self, timeout_s: float = REQUEST_TIMEOUT_S) -> None:
+        """Wait (at most ``timeout_s``) for the requests still in flight to finish."""
+        futs = [p.future for p in self._pending.values()]
+        if futs:
+            await asyncio.wait(futs, timeout=timeout_s)
+
     # ------------------------------------------------------------------ receiving
 
     def _on_datagram(self, data: bytes) -> None:

@@ -343,6 +343,7 @@ class FlightSession:
             for task in tasks:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
+            await self.client.drain(TELEMETRY_TIMEOUT_S)  # the last answers, for the log
             self.client.status_callbacks.remove(self._on_status)
         return self.exit_code
 
