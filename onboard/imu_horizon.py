@@ -22,17 +22,27 @@ every step; in short:
 4. **Blend** (eq. 45-46): ``q_diff = nlerp(identity, q_acc_diff, W)``,
    ``q = normalise(q_pg ⊗ q_diff)``.
 
-Added to the seed (each a tunable, documented in docs/ESTIMATOR.md):
+Added to the seed (each a tunable; docs/ESTIMATOR.md has the reasons and the
+search that chose the defaults):
 
+* a limit on the correction's angular rate, ``max_corr_rate``: ``W`` is
+  reduced so that one sample never turns the estimate faster than that towards
+  the accelerometer. Small errors are corrected linearly as in the seed; a
+  large apparent error (an accelerometer disturbed by centripetal or linear
+  acceleration that the 1 g test does not catch) moves the estimate only
+  slowly, which is what keeps fast rotations accurate (Madgwick's filter has
+  the same property through its normalised gradient step);
 * gyro bias estimation, an integral of the accelerometer correction
   (``b̂ ← b̂ - bias_gain · f · e · dt``, ``e`` the correction's rotation vector,
-  ``f`` the 1 g falloff factor), clamped to ``bias_max``; the bias about world
-  "up" is unobservable without a magnetometer and is left alone by construction
-  (``e`` is perpendicular to ``v_up``);
+  ``f`` the 1 g falloff factor), learnt only while the correction is not
+  rate-limited and the body rate is below ``bias_rate_cutoff`` (linearly less
+  towards it), and clamped to ``bias_max``;
+  the bias about world "up" is unobservable without a magnetometer and is left
+  alone by construction (``e`` is perpendicular to ``v_up``);
 * start-up fast convergence: for ``startup_s`` seconds after construction or
-  :meth:`ImuHorizon.reset` the weight is ``startup_weight`` (if larger) and the
-  bias is not integrated, so a filter started level on a tilted vehicle agrees
-  with gravity within a fraction of a second;
+  :meth:`ImuHorizon.reset` the weight is ``startup_weight`` (if larger), without
+  the rate limit and without bias learning, so a filter started level on a
+  tilted vehicle agrees with gravity within a fraction of a second;
 * robustness: a sample with a non-finite value or negative ``dt`` is ignored
   (the estimate is kept; :attr:`ImuHorizon.rejected` counts them); zero
   acceleration gives no correction; a vehicle upside down is corrected by a
@@ -71,39 +81,31 @@ class ImuHorizon:
         ),
         Tunable(
             "acc_cutoff",
-            0.25,
-            0.001,
+            1.0,
+            0.01,
             2.0,
             "g",
             "deviation of |a| from 1 g at which the accelerometer weight reaches 0",
         ),
         Tunable(
+            "max_corr_rate",
+            0.1,
+            0.0,
+            10.0,
+            "rad/s",
+            "limit of the accelerometer correction's angular rate (0: no limit)",
+        ),
+        Tunable(
             "bias_gain",
-            0.02,
+            0.1,
             0.0,
             10.0,
             "1/s^2",
             "gyro bias estimation gain (integral of the correction); 0 disables",
         ),
         Tunable(
-            "rate_cutoff",
-            0.0,
-            0.0,
-            100.0,
-            "rad/s",
-            "body rate at which the accelerometer weight reaches 0 (0: no rate gate)",
-        ),
-        Tunable(
-            "max_corr_rate",
-            0.0,
-            0.0,
-            100.0,
-            "rad/s",
-            "limit of the accelerometer correction's angular rate (0: no limit)",
-        ),
-        Tunable(
             "bias_rate_cutoff",
-            0.0,
+            4.0,
             0.0,
             100.0,
             "rad/s",
@@ -116,7 +118,7 @@ class ImuHorizon:
             0.0,
             60.0,
             "s",
-            "fast-convergence period after start or reset",
+            "fast-convergence period after start or reset (no rate limit, no bias estimation)",
         ),
         Tunable(
             "startup_weight",
@@ -131,11 +133,10 @@ class ImuHorizon:
     def __init__(self, q0: Quat = IDENTITY) -> None:
         self.acc_weight = 0.0
         self.acc_cutoff = 0.0
-        self.bias_gain = 0.0
-        self.bias_max = 0.0
-        self.rate_cutoff = 0.0
-        self.bias_rate_cutoff = 0.0
         self.max_corr_rate = 0.0
+        self.bias_gain = 0.0
+        self.bias_rate_cutoff = 0.0
+        self.bias_max = 0.0
         self.startup_s = 0.0
         self.startup_weight = 0.0
         for t in self.TUNABLES:
@@ -200,9 +201,6 @@ class ImuHorizon:
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
-        rc = self.rate_cutoff
-        if rc > 0.0:
-            falloff *= max(0.0, 1.0 - rate / rc)
         startup = age < self.startup_s
         c_max = max(self.acc_weight, self.startup_weight) if startup else self.acc_weight
         w_ref = c_max * falloff
@@ -229,23 +227,28 @@ class ImuHorizon:
                 dx /= dn
                 dy /= dn
                 dz /= dn
-            # gyro bias: integrate the correction's rotation vector (≈ 2·xyz)
+            # rate limit: nlerp turns by about W · 2|xyz| (= W · 2 sin(θ/2))
+            limited = False
+            mcr = self.max_corr_rate
+            if mcr > 0.0 and not startup:
+                ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
+                if weight * ang > mcr * dt:
+                    weight = mcr * dt / ang
+                    limited = True
+            # gyro bias: integrate the correction's rotation vector (≈ 2·xyz), only in
+            # the linear regime: a rate-limited correction means "far off or disturbed",
+            # and learning from it would wind the integrator up
             kb = self.bias_gain
             brc = self.bias_rate_cutoff
             if brc > 0.0:
                 kb *= max(0.0, 1.0 - rate / brc)
-            if kb > 0.0 and not startup:
+            if kb > 0.0 and not (limited or startup):
                 k = 2.0 * kb * falloff * dt
                 lim = self.bias_max
                 bx = min(lim, max(-lim, bx - k * dx))
                 by = min(lim, max(-lim, by - k * dy))
                 bz = min(lim, max(-lim, bz - k * dz))
                 self._bias = (bx, by, bz)
-            mcr = self.max_corr_rate
-            if mcr > 0.0 and not startup:
-                ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
-                if weight * ang > mcr * dt:
-                    weight = mcr * dt / ang
             # 4. q_diff = nlerp(identity, q_acc_diff, W) (dw >= 0: already the short way)
             ew = 1.0 - weight + weight * dw
             ex = weight * dx

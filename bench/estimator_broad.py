@@ -1,0 +1,204 @@
+"""Estimator on real data: IMU_Horizon vs imufusion and ahrs Madgwick on two BROAD trials.
+
+    .venv/bin/python bench/estimator_broad.py /work/shared/data/broad [--grid]
+
+Ours runs through ``quad-sim estimate`` (``onboard.estimate.estimate_main``, the
+path users take) with its default parameters; the peers (the ``bench`` extra)
+run in-process on the same rows. Scoring is the BROAD paper's, as the data's
+README says: e = q_est ⊗ q_true⁻¹, inclination error 2·acos(sqrt(e_w² + e_z²)),
+RMS over rows with movement = 1 and a finite reference, in degrees. Heading
+is unobservable and the inclination error ignores it, so no alignment of the
+world frames (ours: Z up, arbitrary heading; BROAD: ENU) is needed.
+
+``--grid`` also runs the joint parameter search documented in docs/ESTIMATOR.md
+(every combination over both trials, in-process, same code as the CLI).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from onboard.estimate import estimate_main
+from onboard.imu_horizon import ImuHorizon
+
+TRIALS = ("01_undisturbed_slow_rotation_A.csv", "07_undisturbed_fast_rotation_B.csv")
+PUBLISHED = {  # the data README's peer table, degrees
+    TRIALS[0]: {"imufusion": 0.82, "ahrs Madgwick": 0.72, "ahrs Mahony": 0.59},
+    TRIALS[1]: {"imufusion": 3.32, "ahrs Madgwick": 2.05, "ahrs Mahony": 4.02},
+}
+BEST_PEER = tuple(min(PUBLISHED[t].values()) for t in TRIALS)
+Array = npt.NDArray[np.float64]
+
+
+def load(path: Path) -> dict[str, Array]:
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        data = np.array([[float(c) for c in row] for row in reader], dtype=np.float64)
+    cols = {name: i for i, name in enumerate(header)}
+    return {
+        "t": data[:, cols["t"]],
+        "gyr": data[:, [cols["gx"], cols["gy"], cols["gz"]]],
+        "acc": data[:, [cols["ax"], cols["ay"], cols["az"]]],
+        "q_true": data[:, [cols["true_qw"], cols["true_qx"], cols["true_qy"], cols["true_qz"]]],
+        "movement": data[:, cols["movement"]],
+    }
+
+
+def inclination_rms_deg(q_est: Array, q_true: Array, movement: Array) -> float:
+    """RMS of 2·acos(sqrt(e_w² + e_z²)), e = q_est ⊗ q_true⁻¹, over scored rows."""
+    ok = (movement == 1) & np.all(np.isfinite(q_true), axis=1)
+    a = q_est[ok]
+    b = q_true[ok] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    ew = aw * bw - ax * bx - ay * by - az * bz
+    ez = aw * bz + ax * by - ay * bx + az * bw
+    norm2 = np.sum(a * a, axis=1) * np.sum(b * b, axis=1)
+    c = np.sqrt(np.clip((ew * ew + ez * ez) / norm2, 0.0, 1.0))
+    err = np.degrees(2.0 * np.arccos(c))
+    return float(np.sqrt(np.mean(err * err)))
+
+
+def run_ours_cli(path: Path) -> Array:
+    """Our estimator through estimate_main (the `quad-sim estimate` path)."""
+    fd, out = tempfile.mkstemp(suffix=".csv")
+    os.close(fd)
+    try:
+        rc = estimate_main([str(path), "-o", out])
+        if rc != 0:
+            raise SystemExit(f"quad-sim estimate failed on {path} (exit {rc})")
+        with open(out, newline="") as f:
+            reader = csv.reader(f)
+            next(reader)
+            return np.array([[float(c) for c in row[1:5]] for row in reader], dtype=np.float64)
+    finally:
+        os.unlink(out)
+
+
+def run_ours_direct(d: dict[str, Array], params: dict[str, float]) -> Array:
+    est = ImuHorizon()
+    for k, v in params.items():
+        setattr(est, k, v)
+    t = d["t"].tolist()
+    gyr = [tuple(r) for r in d["gyr"].tolist()]
+    acc = [tuple(r) for r in d["acc"].tolist()]
+    out = np.empty((len(t), 4))
+    prev = t[0]
+    update = est.update
+    for i, (ti, g, a) in enumerate(zip(t, gyr, acc, strict=True)):
+        out[i] = update(g, a, ti - prev)
+        prev = ti
+    return out
+
+
+def run_imufusion(d: dict[str, Array]) -> Array:
+    import imufusion
+
+    dt = float(np.median(np.diff(d["t"])))
+    ahrs = imufusion.Ahrs()
+    # The README's defaults: gain 0.5, acceleration rejection 10°; 6-axis, NWU (Z up).
+    ahrs.set_settings(
+        imufusion.AhrsSettings(
+            sample_rate=1.0 / dt,
+            convention=imufusion.CONVENTION_NWU,
+            gain=0.5,
+            gyroscope_range=2000.0,
+            acceleration_rejection=10.0,
+            magnetic_rejection=10.0,
+            rejection_timeout=5.0,
+        )
+    )
+    gyr_dps = np.degrees(d["gyr"])
+    acc = d["acc"]
+    t = d["t"]
+    out = np.empty((len(t), 4))
+    prev = t[0]
+    for i in range(len(t)):
+        ahrs.set_sample_period(float(t[i] - prev) if i else dt)
+        prev = t[i]
+        ahrs.update_no_magnetometer(gyr_dps[i], acc[i])
+        out[i] = ahrs.get_quaternion()
+    return out
+
+
+def run_madgwick(d: dict[str, Array]) -> Array:
+    from ahrs.filters import Madgwick
+
+    # ahrs: q = (w, x, y, z), Hamilton, body -> world (q̇ = ½ q ⊗ ω), as ours; it
+    # normalises the accelerometer, so g units are fine; default gain 0.033.
+    dt = float(np.median(np.diff(d["t"])))
+    f = Madgwick(gyr=d["gyr"], acc=d["acc"], frequency=1.0 / dt)
+    return np.asarray(f.Q, dtype=np.float64)
+
+
+def grid(datasets: dict[str, dict[str, Array]]) -> None:
+    space = {
+        "acc_weight": [0.001, 0.002, 0.005],
+        "max_corr_rate": [0.05, 0.1, 0.2],
+        "acc_cutoff": [0.5, 1.0],
+        "bias_gain": [0.05, 0.1, 0.2],
+        "bias_rate_cutoff": [2.0, 4.0, 8.0],
+    }
+    print("grid: " + ", ".join(f"{k} in {v}" for k, v in space.items()))
+    rows = []
+    for combo in itertools.product(*space.values()):
+        params = dict(zip(space, combo, strict=True))
+        scores = [
+            inclination_rms_deg(run_ours_direct(d, params), d["q_true"], d["movement"])
+            for d in datasets.values()
+        ]
+        # score: the worse of the two trials relative to its best published peer
+        rows.append((max(s / b for s, b in zip(scores, BEST_PEER, strict=True)), scores, params))
+        print(f"  {params}: " + "  ".join(f"{s:.3f}" for s in scores), flush=True)
+    rows.sort(key=lambda r: r[0])
+    print("best 10 by worst ratio to the best published peer:")
+    for worst, scores, params in rows[:10]:
+        print(f"  {worst:.3f}  {params}  " + "  ".join(f"{s:.3f}" for s in scores))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0] if __doc__ else None)
+    ap.add_argument("data", type=Path, help="directory holding the BROAD trial CSVs")
+    ap.add_argument("--grid", action="store_true", help="also run the parameter search")
+    args = ap.parse_args(argv)
+    datasets = {}
+    for name in TRIALS:
+        p = args.data / name
+        if not p.is_file():
+            print(f"{p}: not found", file=sys.stderr)
+            return 2
+        datasets[name] = load(p)
+
+    defaults = ", ".join(f"{t.name}={t.default:g}" for t in ImuHorizon.TUNABLES)
+    print(f"IMU_Horizon defaults: {defaults}")
+    print(f"{'trial':40s} {'ours':>8s} {'imufusion':>10s} {'Madgwick':>9s}   published best peer")
+    for name, d in datasets.items():
+        t0 = time.perf_counter()
+        ours = inclination_rms_deg(run_ours_cli(args.data / name), d["q_true"], d["movement"])
+        t_ours = time.perf_counter() - t0
+        fus = inclination_rms_deg(run_imufusion(d), d["q_true"], d["movement"])
+        mad = inclination_rms_deg(run_madgwick(d), d["q_true"], d["movement"])
+        pub = PUBLISHED[name]
+        best = min(pub, key=lambda k: pub[k])
+        print(
+            f"{name:40s} {ours:7.3f}° {fus:9.3f}° {mad:8.3f}°   {best} {pub[best]:.2f}°"
+            f"  (ours: {len(d['t'])} rows in {t_ours:.2f} s)"
+        )
+    if args.grid:
+        grid(datasets)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

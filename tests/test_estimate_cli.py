@@ -1,0 +1,154 @@
+"""`quad-sim estimate`: output format, parameters, and one-line errors for bad input."""
+
+from __future__ import annotations
+
+import csv
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from onboard.estimate import estimate_main
+from shared import quaternion as Q
+
+HEADER = "t,gx,gy,gz,ax,ay,az,extra\n"
+
+
+def write_log(path: Path, rows: int = 50, tilt_deg: float = 10.0) -> Path:
+    """A resting IMU tilted about X, sampled at 100 Hz, with an extra ignored column."""
+    a = Q.rotate_inv(Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(tilt_deg)), (0, 0, 1))
+    lines = [HEADER]
+    for k in range(rows):
+        lines.append(f"{k * 0.01:.2f},0,0,0,{a[0]:.6f},{a[1]:.6f},{a[2]:.6f},junk\n")
+    path.write_text("".join(lines))
+    return path
+
+
+def run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = estimate_main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_output_format_to_stdout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = write_log(tmp_path / "imu.csv", rows=200)
+    rc, out, err = run_main([str(log)], capsys)
+    assert rc == 0 and err == ""
+    rows = list(csv.reader(out.splitlines()))
+    assert rows[0] == ["t", "qw", "qx", "qy", "qz"]
+    assert len(rows) == 201
+    assert rows[1][0] == "0.00" and rows[-1][0] == "1.99"  # t echoed as written
+    for r in rows[1:]:
+        q = tuple(float(c) for c in r[1:])
+        assert abs(math.sqrt(sum(c * c for c in q)) - 1.0) < 1e-6
+    last = (float(rows[-1][1]), float(rows[-1][2]), float(rows[-1][3]), float(rows[-1][4]))
+    assert Q.attitude_angles(last)[0] == pytest.approx(10.0, abs=0.2)  # start-up converged
+
+
+def test_output_file_and_params(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = write_log(tmp_path / "imu.csv", rows=100)
+    out_path = tmp_path / "q.csv"
+    argv = [str(log), "-o", str(out_path), "--param", "acc_weight=0", "--param=startup_weight=0"]
+    rc, out, err = run_main(argv, capsys)
+    assert (rc, out, err) == (0, "", "")
+    rows = out_path.read_text().splitlines()
+    assert rows[0] == "t,qw,qx,qy,qz"
+    assert rows[-1] == "0.99,1.000000000,0.000000000,0.000000000,0.000000000"  # no correction
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        ("", "1: header: empty file (expected a header row)"),
+        ("t,gx,gy\n0,0,0\n", "1: header: expected at least 7 named columns"),
+        ("0,0,0,0,0,0,1\n", "1: header: missing header row (first cell '0' is a number)"),
+        (HEADER + "0,0,0,0,0,0,1\n0.01,0,x,0,0,0,1\n", "3: gy: not a number: 'x'"),
+        (HEADER + "0,0,0,0,0,0,1\n0.01,0,0,0,0,0,\n", "3: az: not a number: ''"),
+        (HEADER + "0,0,0,0,0,0,1\n0.01,0,0,0,nan,0,1\n", "3: ax: not finite: 'nan'"),
+        (HEADER + "0,0,0,0,0,0,1\n0.01,0,0,0\n", "3: ax: missing (row has 4 of 7 columns)"),
+        (
+            HEADER + "0,0,0,0,0,0,1\n0.01,0,0,0,0,0,1\n0.01,0,0,0,0,0,1\n",
+            "4: t: not increasing (0.01 after 0.01)",
+        ),
+        (HEADER + "0.5,0,0,0,0,0,1\n0.2,0,0,0,0,0,1\n", "3: t: not increasing (0.2 after 0.5)"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str, expected: str
+) -> None:
+    log = tmp_path / "bad.csv"
+    log.write_text(content)
+    out_path = tmp_path / "out.csv"
+    rc, _out, err = run_main([str(log), "-o", str(out_path)], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"{log}:{expected}"), err
+    assert not out_path.exists()  # no half-written output
+    assert list(tmp_path.glob(".estimate-*")) == []
+
+
+def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nope.csv"
+    rc, _out, err = run_main([str(missing)], capsys)
+    assert rc == 2
+    assert err == f"{missing}:0: file: cannot open: No such file or directory\n"
+
+
+def test_not_utf8(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "bin.csv"
+    log.write_bytes(HEADER.encode() + b"0,0,0,0,0,0,\xff\n")
+    rc, _out, err = run_main([str(log)], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith(f"{log}:") and "not UTF-8" in err
+
+
+@pytest.mark.parametrize(
+    ("param", "expected"),
+    [
+        ("nope=1", "--param 'nope': unknown parameter"),
+        ("acc_weight", "--param 'acc_weight': expected NAME=VALUE"),
+        ("acc_weight=abc", "--param acc_weight: not a number: 'abc'"),
+        ("acc_weight=5", "--param acc_weight: 5 outside 0..1"),
+    ],
+)
+def test_bad_param(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], param: str, expected: str
+) -> None:
+    log = write_log(tmp_path / "imu.csv")
+    rc, out, err = run_main([str(log), "--param", param], capsys)
+    assert rc == 2 and out == ""
+    assert err.startswith(f"quad-sim estimate: error: {expected}") and err.count("\n") == 1
+
+
+def test_usage_error_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _out, err = run_main([], capsys)
+    assert rc == 2
+    assert err.startswith("quad-sim estimate: error: ") and err.count("\n") == 1
+
+
+def test_help_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _err = run_main(["--help"], capsys)
+    assert rc == 0 and "acc_weight" in out
+
+
+def test_python_dash_m_entry(tmp_path: Path) -> None:
+    log = write_log(tmp_path / "imu.csv", rows=20)
+    ok = subprocess.run(
+        [sys.executable, "-m", "onboard.estimate", str(log)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.startswith("t,qw,qx,qy,qz\n") and ok.stdout.count("\n") == 21
+    bad = subprocess.run(
+        [sys.executable, "-m", "onboard.estimate", str(tmp_path / "missing.csv")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stdout == ""

@@ -1,0 +1,359 @@
+"""IMU_Horizon: frame convention against known rotations, convergence, weight, robustness."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import random
+import time
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.imu_horizon import REF_DT_S, ImuHorizon
+from shared import quaternion as Q
+
+UP = (0.0, 0.0, 1.0)
+ZERO = (0.0, 0.0, 0.0)
+DT = 0.002
+
+
+def accel_for(q: Q.Quat) -> Q.Vec3:
+    """What a resting accelerometer reads (g, body frame) at attitude ``q``."""
+    return Q.rotate_inv(q, UP)
+
+
+def tilt_error_deg(a: Q.Quat, b: Q.Quat) -> float:
+    """Angle between the "up" directions two attitudes see in the body (heading ignored)."""
+    ua = Q.rotate_inv(a, UP)
+    ub = Q.rotate_inv(b, UP)
+    dot = sum(x * y for x, y in zip(ua, ub, strict=True))
+    return math.degrees(math.acos(max(-1.0, min(1.0, dot))))
+
+
+def gyro_only() -> ImuHorizon:
+    est = ImuHorizon()
+    est.acc_weight = 0.0
+    est.startup_weight = 0.0
+    return est
+
+
+def no_startup() -> ImuHorizon:
+    est = ImuHorizon()
+    est.startup_s = 0.0
+    return est
+
+
+def test_tunables_are_attributes_with_sane_ranges() -> None:
+    est = ImuHorizon()
+    names = [t.name for t in ImuHorizon.TUNABLES]
+    assert len(set(names)) == len(names)
+    for t in ImuHorizon.TUNABLES:
+        assert len(t.name) <= 32 and t.name.isascii()
+        assert getattr(est, t.name) == t.default
+        assert isinstance(getattr(est, t.name), float)
+        assert t.check(t.default), t.name
+        assert t.doc
+
+
+@pytest.mark.parametrize(
+    ("axis", "angle_deg"),
+    [((1.0, 0.0, 0.0), 20.0), ((0.0, 1.0, 0.0), -35.0), ((1.0, 1.0, 0.0), 60.0)],
+)
+def test_static_tilt_converges_to_the_right_attitude(axis: Q.Vec3, angle_deg: float) -> None:
+    truth = Q.from_axis_angle(axis, math.radians(angle_deg))
+    est = ImuHorizon()
+    a = accel_for(truth)
+    for _ in range(int(3.0 / DT)):
+        est.update(ZERO, a, DT)
+    assert tilt_error_deg(est.q, truth) < 0.05
+    # the frame convention: a rotation about +X raises the body Y axis (angle_x > 0)
+    ax_deg, ay_deg, _ = Q.attitude_angles(est.q)
+    ax_true, ay_true, _ = Q.attitude_angles(truth)
+    assert ax_deg == pytest.approx(ax_true, abs=0.1)
+    assert ay_deg == pytest.approx(ay_true, abs=0.1)
+
+
+def test_tilt_about_x_reads_as_positive_angle_x() -> None:
+    # body rotated +20° about X: the accelerometer sees "up" tilted towards body +Y... no:
+    # up in the body frame is R^T z = (0, sin 20°, cos 20°)
+    a = (0.0, math.sin(math.radians(20.0)), math.cos(math.radians(20.0)))
+    est = ImuHorizon()
+    for _ in range(int(3.0 / DT)):
+        est.update(ZERO, a, DT)
+    assert Q.attitude_angles(est.q)[0] == pytest.approx(20.0, abs=0.05)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_pure_gyro_rotation_integrates_to_the_right_quaternion(axis: int) -> None:
+    est = gyro_only()
+    rate = [0.0, 0.0, 0.0]
+    rate[axis] = 1.0  # rad/s for pi/2 s -> a quarter turn
+    n = 785
+    dt = (math.pi / 2.0) / n
+    for _ in range(n):
+        est.update((rate[0], rate[1], rate[2]), UP, dt)
+    unit = [0.0, 0.0, 0.0]
+    unit[axis] = 1.0
+    expected = Q.from_axis_angle((unit[0], unit[1], unit[2]), math.pi / 2.0)
+    assert math.degrees(Q.angle_between(est.q, expected)) < 1e-6
+    # and body X rotated by +90° about world Z points along world +Y (q: body -> world)
+    if axis == 2:
+        x_world = Q.rotate(est.q, (1.0, 0.0, 0.0))
+        assert x_world == pytest.approx((0.0, 1.0, 0.0), abs=1e-9)
+
+
+def test_rotation_with_consistent_accel_tracks_truth() -> None:
+    """Rotating about body X at 1 rad/s with the matching accelerometer: no lag, no error."""
+    est = ImuHorizon()
+    truth = Q.IDENTITY
+    w = (1.0, 0.3, -0.2)
+    worst = 0.0
+    for _ in range(int(2.0 / DT)):
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        est.update(w, accel_for(truth), DT)
+        worst = max(worst, math.degrees(Q.angle_between(est.q, truth)))
+    assert worst < 0.01
+
+
+def test_heading_stays_put_without_yaw_rate() -> None:
+    rng = random.Random(3)
+    truth = Q.mul(Q.from_axis_angle(UP, math.radians(40.0)), Q.from_axis_angle((1, 0, 0), 0.3))
+    est = ImuHorizon(truth)
+    h0 = Q.heading_deg(est.q)
+    for _ in range(int(10.0 / DT)):
+        a = accel_for(truth)
+        noisy = (a[0] + rng.gauss(0, 0.01), a[1] + rng.gauss(0, 0.01), a[2] + rng.gauss(0, 0.01))
+        est.update(ZERO, noisy, DT)
+    assert abs(Q.wrap_deg(Q.heading_deg(est.q) - h0)) < 0.5
+    assert tilt_error_deg(est.q, truth) < 0.5
+
+
+def test_converges_from_a_wrong_start_at_the_normal_gain() -> None:
+    """Without the start-up boost: rate-limited while far off, then first-order."""
+    truth = Q.from_axis_angle((1.0, -0.5, 0.0), math.radians(30.0))
+    est = no_startup()
+    est.reset(Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(-25.0)))
+    a = accel_for(truth)
+    errs = []
+    for _ in range(int(12.0 / DT)):
+        est.update(ZERO, a, DT)
+        errs.append(tilt_error_deg(est.q, truth))
+    assert errs[0] > 20.0
+    limit_deg_s = math.degrees(est.max_corr_rate)
+    # far off: the correction runs at (about) the rate limit, never faster
+    assert errs[int(1.0 / DT)] == pytest.approx(errs[0] - limit_deg_s, abs=0.3)
+    assert max(abs(b) for b in est.bias) < 0.03  # the bias integrator winds up only a little
+    first_in = next(i for i, e in enumerate(errs) if e < 1.0)
+    assert all(e1 <= e0 + 1e-9 for e0, e1 in itertools.pairwise(errs[:first_in]))  # monotonic
+    assert max(errs[first_in:]) < 1.5  # the bias integrator overshoots only a little...
+    assert errs[-1] < 0.5  # ...and settles
+
+
+def test_converges_first_order_without_the_rate_limit() -> None:
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(10.0))
+    est = no_startup()
+    est.max_corr_rate = 0.0
+    est.bias_gain = 0.0  # the seed's filter alone: first order, time constant 2 ms / C_max
+    tau = REF_DT_S / est.acc_weight
+    a = accel_for(truth)
+    errs = []
+    for _ in range(int(5.0 * tau / DT)):
+        est.update(ZERO, a, DT)
+        errs.append(tilt_error_deg(est.q, truth))
+    assert errs[int(tau / DT)] == pytest.approx(errs[0] / math.e, rel=0.05)
+    assert errs[-1] < errs[0] * 0.01
+
+
+def test_startup_period_converges_fast() -> None:
+    truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(25.0))
+    est = ImuHorizon()  # starts level; default start-up period
+    a = accel_for(truth)
+    for _ in range(int(0.25 / DT)):
+        est.update(ZERO, a, DT)
+    assert tilt_error_deg(est.q, truth) < 0.5
+    # after a reset the start-up period begins again
+    est.reset()
+    for _ in range(int(0.25 / DT)):
+        est.update(ZERO, a, DT)
+    assert tilt_error_deg(est.q, truth) < 0.5
+
+
+def test_weight_full_at_1g_falls_linearly_and_is_zero_beyond_cutoff() -> None:
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(10.0))
+    up_body = accel_for(truth)
+
+    def one_step_correction(g: float) -> float:
+        est = no_startup()
+        est.acc_weight = 0.5
+        est.max_corr_rate = 0.0
+        est.update(ZERO, (up_body[0] * g, up_body[1] * g, up_body[2] * g), REF_DT_S)
+        return math.degrees(Q.angle_between(est.q, Q.IDENTITY))
+
+    full = one_step_correction(1.0)
+    assert full == pytest.approx(5.0, abs=0.1)  # half of 10° at W = 0.5 (nlerp, nearly linear)
+    cut = ImuHorizon.TUNABLES[[t.name for t in ImuHorizon.TUNABLES].index("acc_cutoff")].default
+    assert one_step_correction(1.0 + cut / 2.0) == pytest.approx(full / 2.0, rel=0.05)
+    assert one_step_correction(1.0 - cut / 2.0) == pytest.approx(full / 2.0, rel=0.05)
+    assert one_step_correction(1.0 + cut * 1.01) == 0.0
+    assert one_step_correction(0.0) == 0.0
+
+
+def test_correction_rate_is_limited() -> None:
+    truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(40.0))
+    est = no_startup()
+    est.acc_weight = 1.0  # would snap in one step without the limit
+    est.update(ZERO, accel_for(truth), DT)
+    moved = Q.angle_between(est.q, Q.IDENTITY)
+    assert moved == pytest.approx(est.max_corr_rate * DT, rel=0.25)
+
+
+def test_a_3g_acceleration_does_not_yank_the_estimate() -> None:
+    est = ImuHorizon()  # even during the start-up period
+    level = est.q
+    sideways_3g = (3.0, 0.0, 0.3)
+    for _ in range(int(1.0 / DT)):
+        est.update(ZERO, sideways_3g, DT)
+    assert est.q == level
+
+
+def test_gain_is_sample_rate_independent() -> None:
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(20.0))
+    a = accel_for(truth)
+    errs = {}
+    for hz in (100.0, 500.0, 2000.0):
+        est = no_startup()
+        dt = 1.0 / hz
+        for _ in range(round(1.0 * hz)):
+            est.update(ZERO, a, dt)
+        errs[hz] = tilt_error_deg(est.q, truth)
+    assert errs[100.0] == pytest.approx(errs[500.0], rel=0.03)
+    assert errs[2000.0] == pytest.approx(errs[500.0], rel=0.03)
+    assert 2.0 < errs[500.0] < 18.0  # it did move, and did not finish (1 s ~ 1 time constant)
+
+
+def test_gyro_bias_is_estimated_and_removed() -> None:
+    bias = (0.02, -0.015, 0.0)  # rad/s, about 1 deg/s
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
+    a = accel_for(truth)
+    with_bias = ImuHorizon(truth)
+    without = ImuHorizon(truth)
+    without.bias_gain = 0.0
+    for _ in range(int(120.0 / DT)):
+        with_bias.update(bias, a, DT)
+        without.update(bias, a, DT)
+    assert with_bias.bias[0] == pytest.approx(bias[0], abs=0.002)
+    assert with_bias.bias[1] == pytest.approx(bias[1], abs=0.002)
+    assert tilt_error_deg(with_bias.q, truth) < 0.05
+    assert tilt_error_deg(without.q, truth) > 0.3  # the plain seed filter lags a biased gyro
+
+
+def test_bias_estimate_is_limited() -> None:
+    est = ImuHorizon()
+    est.startup_s = 0.0
+    est.bias_gain = 10.0
+    for _ in range(int(20.0 / DT)):
+        est.update((3.0, 0.0, 0.0), UP, DT)
+    assert all(abs(b) <= est.bias_max + 1e-12 for b in est.bias)
+    assert all(math.isfinite(c) for c in est.q)
+
+
+@pytest.mark.parametrize(
+    ("gyro", "accel", "dt"),
+    [
+        ((math.nan, 0.0, 0.0), UP, DT),
+        (ZERO, (0.0, math.inf, 1.0), DT),
+        (ZERO, UP, math.nan),
+        (ZERO, UP, -DT),
+        ((1e200, 1e200, 0.0), UP, DT),
+    ],
+)
+def test_non_finite_or_negative_dt_sample_is_ignored(
+    gyro: Q.Vec3, accel: Q.Vec3, dt: float
+) -> None:
+    est = ImuHorizon(Q.from_axis_angle((0.0, 1.0, 0.0), 0.2))
+    before = est.q
+    assert est.update(gyro, accel, dt) == before
+    assert est.rejected == 1
+    est.update((0.1, 0.0, 0.0), UP, DT)  # and it carries on
+    assert est.q != before
+
+
+def test_zero_accel_and_huge_gyro_stay_finite() -> None:
+    est = ImuHorizon()
+    est.update(ZERO, ZERO, DT)
+    assert est.q == Q.IDENTITY
+    for _ in range(100):
+        est.update((1e6, -3e5, 2e4), (0.0, 0.0, 0.0), DT)
+        est.update((1e6, -3e5, 2e4), (1e3, 0.0, 0.0), DT)
+    assert abs(Q.norm(est.q) - 1.0) < 1e-12
+    assert est.rejected == 0
+
+
+def test_upside_down_is_recovered_without_nan() -> None:
+    est = ImuHorizon()
+    for _ in range(int(2.0 / DT)):
+        est.update(ZERO, (0.0, 0.0, -1.0), DT)
+    assert all(math.isfinite(c) for c in est.q)
+    assert Q.tilt_deg(est.q) == pytest.approx(180.0, abs=0.5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rates=st.lists(st.tuples(*[st.floats(-40.0, 40.0)] * 3), min_size=1, max_size=30),
+    gravity=st.tuples(*[st.floats(-3.0, 3.0)] * 3),
+    dt=st.floats(0.0, 0.05),
+    q0=st.tuples(*[st.floats(-1.0, 1.0)] * 4),
+)
+def test_property_q_stays_unit_and_finite(
+    rates: list[Q.Vec3], gravity: Q.Vec3, dt: float, q0: Q.Quat
+) -> None:
+    est = ImuHorizon(q0)
+    for w in rates:
+        q = est.update(w, gravity, dt)
+        assert all(math.isfinite(c) for c in q)
+        assert abs(Q.norm(q) - 1.0) < 1e-9
+    assert est.rejected == 0
+
+
+def test_regression_synthetic_flight_tilt_rms() -> None:
+    """Smooth attitude motion, gyro noise + bias, accel noise + vibration: tilt RMS bound."""
+    rng = random.Random(7)
+    hz = 500.0
+    dt = 1.0 / hz
+    bias = (0.01, -0.008, 0.005)
+    truth = Q.IDENTITY
+    est = ImuHorizon()
+    sq = 0.0
+    n = int(20.0 * hz)
+    for k in range(n):
+        t = k * dt
+        w = (
+            0.6 * math.sin(2.0 * math.pi * 0.3 * t),
+            0.5 * math.sin(2.0 * math.pi * 0.21 * t + 1.0),
+            0.3 * math.sin(2.0 * math.pi * 0.1 * t),
+        )
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, dt)))
+        g = (w[0] + bias[0] + rng.gauss(0, 0.003), w[1] + bias[1] + rng.gauss(0, 0.003),
+             w[2] + bias[2] + rng.gauss(0, 0.003))  # fmt: skip
+        up = accel_for(truth)
+        vib = 0.3 * math.sin(2.0 * math.pi * 87.0 * t)
+        a = (up[0] + rng.gauss(0, 0.02), up[1] + rng.gauss(0, 0.02),
+             up[2] + vib + rng.gauss(0, 0.02))  # fmt: skip
+        est.update(g, a, dt)
+        if t > 2.0:
+            sq += tilt_error_deg(est.q, truth) ** 2
+    rms = math.sqrt(sq / (n - int(2.0 * hz) - 1))
+    assert rms < 2.0  # measured 1.26° (0.54° without the vibration)
+
+
+def test_update_is_fast_enough_for_the_lockstep_simulator() -> None:
+    est = ImuHorizon()
+    w = (0.1, -0.2, 0.05)
+    a = (0.01, 0.02, 0.99)
+    t0 = time.perf_counter()
+    for _ in range(20_000):
+        est.update(w, a, DT)
+    per_call = (time.perf_counter() - t0) / 20_000
+    assert per_call < 100e-6  # generous (measured ~5 µs, see docs/PERFORMANCE.md)
