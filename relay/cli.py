@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import json
 import logging
 import os
 import signal
 import sys
+from collections.abc import Callable, Coroutine
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from relay.config import (
     DEFAULT_BAUD,
@@ -128,11 +130,22 @@ def main(argv: list[str] | None = None) -> int:
     return _run(cfg, key)
 
 
+def _event_loop_runner() -> Callable[[Coroutine[Any, Any, None]], None]:
+    """uvloop's runner when uvloop is installed (optional, never required), else asyncio's."""
+    try:
+        uvloop = importlib.import_module("uvloop")
+    except ImportError:
+        return asyncio.run
+    logging.getLogger("relay").info("event loop: uvloop %s", getattr(uvloop, "__version__", ""))
+    run: Callable[[Coroutine[Any, Any, None]], None] = uvloop.run
+    return run
+
+
 def _run(cfg: RelayConfig, key: bytes | None) -> int:
     from relay.daemon import run_relay  # the event-loop part; keeps --help fast
 
     try:
-        asyncio.run(run_relay(cfg, key, _install_signals))
+        _event_loop_runner()(run_relay(cfg, key, _install_signals))
     except ValueError as exc:  # an unreadable replay mark file
         print(f"relay: state_dir: {exc}", file=sys.stderr)
         return 2

@@ -93,7 +93,7 @@ class Relay:
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._wake = asyncio.Event()
+        self._wd_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
         self._pending_rejects: Counter[str] = Counter()
         self._last_reject_log = -math.inf
@@ -136,7 +136,6 @@ class Relay:
         self.notifier.send(*ready)
         self._spawn(self.serial.run(), "serial")
         self._spawn(self._status_loop(), "status")
-        self._spawn(self._watchdog_loop(), "watchdog")
         period = watchdog_period_s()
         if period is not None:
             self._spawn(self._notify_watchdog_loop(period), "sd-watchdog")
@@ -160,6 +159,9 @@ class Relay:
         except OSError as exc:
             log.error("cannot persist replay mark: %s", exc)
         self.notifier.send("STOPPING=1")
+        if self._wd_timer is not None:
+            self._wd_timer.cancel()
+            self._wd_timer = None
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -218,7 +220,7 @@ class Relay:
             else:
                 self.serial.send(frame_bytes, t_in=t_in)
         self._take_events()
-        self._wake.set()
+        self._arm_watchdog()
         if self.replay.wants_refresh and not self._refresh_scheduled:
             self._refresh_scheduled = True
             self.loop.call_soon(self._refresh_mark)
@@ -331,18 +333,30 @@ class Relay:
 
     # ================================================================ watchdog
 
-    async def _watchdog_loop(self) -> None:
-        while True:
-            sp = self.wd.poll(self.loop.time())
-            self._take_events()
-            if sp is not None:
-                self.metrics.failsafe_frames += 1
-                self.serial.send(encode(sp), setpoint=True)
-            self._wake.clear()
-            deadline = self.wd.deadline()
-            timeout = None if math.isinf(deadline) else max(0.0, deadline - self.loop.time())
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), timeout)
+    def _watchdog_poll(self) -> None:
+        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm."""
+        self._wd_timer = None
+        sp = self.wd.poll(self.loop.time())
+        self._take_events()
+        if sp is not None:
+            self.metrics.failsafe_frames += 1
+            self.serial.send(encode(sp), setpoint=True)
+        self._arm_watchdog()
+
+    def _arm_watchdog(self) -> None:
+        """Make sure a timer fires at the watchdog's deadline (an earlier one re-arms it).
+
+        A later deadline (the usual case: a new SETPOINT) needs no work: the timer
+        fires early, polls (nothing to do) and re-arms, so the hot path stays cheap.
+        """
+        deadline = self.wd.deadline()
+        if self._wd_timer is not None:
+            if self._wd_timer.when() <= deadline:
+                return
+            self._wd_timer.cancel()
+            self._wd_timer = None
+        if not math.isinf(deadline) and not self.stop.is_set():
+            self._wd_timer = self.loop.call_at(deadline, self._watchdog_poll)
 
     def _take_events(self) -> None:
         if not self.wd.events:

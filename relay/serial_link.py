@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -93,6 +94,7 @@ class SerialLink:
         self._queue: deque[_Out] = deque()
         self._paused = False
         self._flush_handle: asyncio.TimerHandle | None = None
+        self._fd = -1
 
     @property
     def up(self) -> bool:
@@ -126,7 +128,18 @@ class SerialLink:
         tr = self._transport
         while self._queue and tr is not None and not self._paused and not tr.is_closing():
             item = self._queue.popleft()
-            tr.write(item.data)
+            data = item.data
+            if self._fd >= 0 and tr.get_write_buffer_size() == 0:
+                # Nothing buffered: write now (non-blocking) instead of one loop turn later,
+                # as asyncio's own transports do; the transport takes any remainder.
+                try:
+                    data = data[os.write(self._fd, data) :]
+                except BlockingIOError:
+                    pass
+                except OSError:
+                    self._fd = -1  # the transport's own write reports the error
+            if data:
+                tr.write(data)
             self._on_written(item.t_in)
 
     # ---------------------------------------------------------------- reading
@@ -179,6 +192,10 @@ class SerialLink:
                 log.info("serial %s: open at %d baud", self.path, self.baud)
             missing_since = None
             transport.set_write_buffer_limits(high=WRITE_HIGH_WATER_BYTES, low=0)
+            ser = transport.get_extra_info("serial")
+            self._fd = ser.fd if ser is not None and isinstance(ser.fd, int) else -1
+            if self._fd >= 0:
+                os.set_blocking(self._fd, False)
             self._transport = transport
             self._paused = False
             self.decoder.reset()
@@ -196,6 +213,7 @@ class SerialLink:
     def _drop_transport(self) -> None:
         tr = self._transport
         self._transport = None
+        self._fd = -1
         self._paused = False
         if self._queue:
             self.dropped["serial_down"] += len(self._queue)

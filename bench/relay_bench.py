@@ -1,0 +1,387 @@
+"""Relay benchmarks (docs/PERFORMANCE.md, "Relay"). One command per scenario:
+
+    .venv/bin/python bench/relay_bench.py latency [--samples 500]
+    .venv/bin/python bench/relay_bench.py flood   [--seconds 10 --junk-rate 20000]
+    .venv/bin/python bench/relay_bench.py idle    [--seconds 30]
+
+latency: added latency UDP in -> bytes out of a pty, for the real `relay` (sealed
+         datagrams: HMAC, replay mark, frame and message validation, watchdog) and
+         for `socat -u UDP4-RECV:... OPEN:pty,raw` doing plain forwarding, in the
+         same run, alternating sample by sample; p50/p99 and the ratios. `relay
+         --insecure` is measured too, to show what authentication itself costs.
+flood:   junk datagrams at --junk-rate per second plus valid armed SETPOINTs at
+         10 Hz: every valid one must arrive, no failsafe may fire; p99 of the valid.
+idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
+
+Every process is real: the `relay` console script next to sys.executable, socat
+from PATH (apt-get install socat), ptys from os.openpty, UDP on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import random
+import shutil
+import socket
+import statistics
+import sys
+import tempfile
+import time
+import tty
+from collections.abc import Callable
+from pathlib import Path
+
+from shared.envelope import CounterSource, Direction, seal, write_key_file
+from shared.messages import Hello, RelayStatus, Setpoint, decode, encode
+from shared.stream import StreamDecoder
+
+RELAY = str(Path(sys.executable).parent / "relay")
+STARTUP_TIMEOUT_S = 10.0
+SAMPLE_TIMEOUT_S = 2.0
+
+
+# --------------------------------------------------------------------------- parts
+
+
+class PtyReader:
+    """A pty whose master we read; calls ``on_bytes(t, data)`` from the event loop."""
+
+    def __init__(self, on_bytes: Callable[[float, bytes], None]) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.on_bytes = on_bytes
+        asyncio.get_running_loop().add_reader(self.master, self._readable)
+
+    def _readable(self) -> None:
+        data = os.read(self.master, 65536)
+        self.on_bytes(time.perf_counter(), data)
+
+    def close(self) -> None:
+        asyncio.get_running_loop().remove_reader(self.master)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+async def start_relay(
+    tmp: Path, serial: str, key_path: Path | None, *extra: str
+) -> tuple[asyncio.subprocess.Process, int]:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    name = f"quadlink-bench-{os.getpid()}-{random.getrandbits(32):x}"
+    sock.bind("\0" + name)
+    sock.setblocking(False)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("QUADLINK_RELAY_")}
+    env["NOTIFY_SOCKET"] = "@" + name
+    args = ["--serial", serial, "--listen", "127.0.0.1:0", "--state-dir", str(tmp / "state")]
+    args += ["--key", str(key_path)] if key_path else ["--insecure"]
+    args += ["--log-level", "WARNING", *extra]
+    proc = await asyncio.create_subprocess_exec(
+        RELAY, *args, env=env, stderr=asyncio.subprocess.DEVNULL
+    )
+    loop = asyncio.get_running_loop()
+    try:
+        async with asyncio.timeout(STARTUP_TIMEOUT_S):
+            while True:
+                msg = (await loop.sock_recv(sock, 4096)).decode()
+                fields = dict(line.split("=", 1) for line in msg.splitlines() if "=" in line)
+                if "READY" in fields:
+                    port = int(fields["QUADLINK_LISTEN"].rsplit(":", 1)[1])
+                    break
+            while "serial=up" not in fields.get("STATUS", ""):
+                msg = (await loop.sock_recv(sock, 4096)).decode()
+                fields = dict(line.split("=", 1) for line in msg.splitlines() if "=" in line)
+    finally:
+        sock.close()
+    return proc, port
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def start_socat(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
+    exe = shutil.which("socat")
+    if exe is None:
+        raise SystemExit("relay_bench: socat not found (apt-get install socat)")
+    port = free_udp_port()
+    proc = await asyncio.create_subprocess_exec(
+        exe, "-u", f"UDP4-RECV:{port},bind=127.0.0.1", f"OPEN:{pty_path},raw,echo=0"
+    )
+    return proc, port
+
+
+async def stop(proc: asyncio.subprocess.Process) -> None:
+    if proc.returncode is None:
+        proc.terminate()
+        try:
+            await asyncio.wait_for(proc.wait(), 3)
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+
+
+def pct(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))]
+
+
+class Arrivals:
+    """Collects frames arriving on one pty, by seq, with their arrival time."""
+
+    def __init__(self) -> None:
+        self.decoder = StreamDecoder()
+        self.by_seq: dict[int, float] = {}
+        self.event = asyncio.Event()
+        self.count = 0
+
+    def __call__(self, t: float, data: bytes) -> None:
+        for f in self.decoder.feed(data):
+            self.by_seq.setdefault(f.seq, t)
+            self.count += 1
+        self.event.set()
+
+    async def wait_seq(self, seq: int) -> float:
+        async with asyncio.timeout(SAMPLE_TIMEOUT_S):
+            while seq not in self.by_seq:
+                self.event.clear()
+                await self.event.wait()
+        return self.by_seq.pop(seq)
+
+
+def udp_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.setblocking(False)
+    return s
+
+
+# --------------------------------------------------------------------------- latency
+
+
+async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
+    tmp = Path(tempfile.mkdtemp(prefix="relay-bench-"))
+    key_path = tmp / "k"
+    key = write_key_file(key_path)
+    counter = CounterSource()
+    targets: dict[str, tuple[PtyReader, Arrivals, asyncio.subprocess.Process, int, bool]] = {}
+    procs = []
+    try:
+        for name, sealed in (("relay", True), ("relay-insecure", False), ("socat", False)):
+            arr = Arrivals()
+            pty = PtyReader(arr)
+            if name == "socat":
+                proc, port = await start_socat(pty.path)
+            else:
+                link = tmp / f"{name}.pty"
+                link.symlink_to(pty.path)
+                proc, port = await start_relay(tmp / name, str(link), key_path if sealed else None)
+            procs.append(proc)
+            targets[name] = (pty, arr, proc, port, sealed)
+        sock = udp_socket()
+        # socat opens its pty when it starts: probe until a frame comes through.
+        _, s_arr, _, s_port, _ = targets["socat"]
+        probe = encode(Setpoint(0.0), 65000)
+        async with asyncio.timeout(STARTUP_TIMEOUT_S):
+            while 65000 not in s_arr.by_seq:
+                sock.sendto(probe, ("127.0.0.1", s_port))
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(s_arr.event.wait(), 0.05)
+                s_arr.event.clear()
+        s_arr.by_seq.clear()
+        lat: dict[str, list[float]] = {k: [] for k in targets}
+        names = list(targets)
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        for i in range(args.samples + 20):
+            order = names if i % 2 == 0 else names[::-1]
+            for name in order:
+                pty, arr, _, port, sealed = targets[name]
+                seq = i & 0xFFFF
+                frame = encode(Setpoint(0.0, 0.0, 0.0, float(i % 180), 0), seq)
+                data = seal(key, Direction.UPLINK, frame, counter.next()) if sealed else frame
+                t0 = time.perf_counter()
+                sock.sendto(data, ("127.0.0.1", port))
+                t1 = await arr.wait_seq(seq)
+                if i >= 20:  # warm-up
+                    lat[name].append(t1 - t0)
+            # 100 Hz pacing on an absolute schedule: the link is never backed up.
+            await asyncio.sleep(max(0.0, start + (i + 1) * args.interval - loop.time()))
+        sock.close()
+    finally:
+        for proc in procs:
+            await stop(proc)
+        for pty, *_ in targets.values():
+            pty.close()
+    out: dict[str, object] = {"samples": args.samples}
+    for name, v in lat.items():
+        out[name] = {
+            "p50_us": round(pct(v, 50) * 1e6, 1),
+            "p99_us": round(pct(v, 99) * 1e6, 1),
+            "mean_us": round(statistics.fmean(v) * 1e6, 1),
+        }
+    base = lat["socat"]
+    for name in ("relay", "relay-insecure"):
+        out[f"{name}/socat"] = {
+            "p50": round(pct(lat[name], 50) / pct(base, 50), 2),
+            "p99": round(pct(lat[name], 99) / pct(base, 99), 2),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- flood
+
+
+def junk_datagrams(key: bytes, n: int) -> list[bytes]:
+    """A mix: random bytes, oversize, and well-formed datagrams with a bad tag (the
+    expensive kind: they pass the cheap checks and cost an HMAC each)."""
+    rnd = random.Random(1)
+    out = []
+    frame = encode(Setpoint(0.9, 0.0, 0.0, 0.0, 1), 7)
+    for i in range(n):
+        kind = i % 3
+        if kind == 0:
+            out.append(rnd.randbytes(rnd.randint(1, 600)))
+        elif kind == 1:
+            out.append(rnd.randbytes(1500))
+        else:
+            good = seal(key, Direction.UPLINK, frame, 10**18 + i)
+            out.append(good[:-1] + bytes([good[-1] ^ 0x5A]))
+    return out
+
+
+async def read_status(sock: socket.socket, key: bytes, port: int) -> RelayStatus:
+    from shared.envelope import open_datagram
+
+    loop = asyncio.get_running_loop()
+    sock.sendto(
+        seal(key, Direction.UPLINK, encode(Hello()), time.time_ns() // 1000), ("127.0.0.1", port)
+    )
+    async with asyncio.timeout(5):
+        while True:
+            data = await loop.sock_recv(sock, 2048)
+            with contextlib.suppress(ValueError):
+                msg = decode(open_datagram(key, Direction.DOWNLINK, data)[0])
+                if isinstance(msg, RelayStatus):
+                    return msg
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, object]:
+    tmp = Path(tempfile.mkdtemp(prefix="relay-bench-"))
+    key_path = tmp / "k"
+    key = write_key_file(key_path)
+    arr = Arrivals()
+    pty = PtyReader(arr)
+    (tmp / "fc").symlink_to(pty.path)
+    proc, port = await start_relay(tmp, str(tmp / "fc"), key_path)
+    sock = udp_socket()
+    junk_sock = udp_socket()
+    counter = CounterSource()
+    loop = asyncio.get_running_loop()
+    junk = junk_datagrams(key, 3000) if junk_rate else []
+    sent: dict[int, float] = {}
+    lat: list[float] = []
+    junk_sent = 0
+    dest = ("127.0.0.1", port)
+
+    async def junk_task() -> None:
+        nonlocal junk_sent
+        tick = 0.005
+        start = loop.time()
+        k = 0
+        while True:
+            k += 1
+            due = round(junk_rate * k * tick) - junk_sent
+            for _ in range(due):
+                with contextlib.suppress(BlockingIOError):
+                    junk_sock.sendto(junk[junk_sent % len(junk)], dest)
+                junk_sent += 1
+            await asyncio.sleep(max(0.0, start + k * tick - loop.time()))
+
+    jt = asyncio.create_task(junk_task()) if junk_rate else None
+    try:
+        cpu0, t0 = cpu_seconds(proc.pid or 0), time.monotonic()
+        start = loop.time()
+        n = round(args.seconds * 10)
+        for k in range(n):
+            seq = k & 0xFFFF
+            frame = encode(Setpoint(0.3, 0.0, 0.0, 10.0, 1), seq)
+            sent[seq] = time.perf_counter()
+            sock.sendto(seal(key, Direction.UPLINK, frame, counter.next()), dest)
+            await asyncio.sleep(max(0.0, start + (k + 1) * 0.1 - loop.time()))
+            for s in [s for s in list(sent) if s in arr.by_seq]:
+                lat.append(arr.by_seq.pop(s) - sent.pop(s))
+        cpu1, t1 = cpu_seconds(proc.pid or 0), time.monotonic()
+        rss = rss_kib(proc.pid or 0)
+        if jt is not None:
+            jt.cancel()
+            await asyncio.gather(jt, return_exceptions=True)
+        await asyncio.sleep(0.05)
+        for s in [s for s in list(sent) if s in arr.by_seq]:
+            lat.append(arr.by_seq.pop(s) - sent.pop(s))
+        # Disarm, then ask for the counters.
+        sock.sendto(seal(key, Direction.UPLINK, encode(Setpoint(0.0), 60000), counter.next()), dest)
+        status = await read_status(sock, key, port)
+    finally:
+        sock.close()
+        junk_sock.close()
+        await stop(proc)
+        pty.close()
+    return {
+        "seconds": args.seconds,
+        "junk_rate_requested": junk_rate,
+        "junk_rate_sent": round(junk_sent / (t1 - t0)),
+        "valid_sent": n,
+        "valid_lost": len(sent),
+        "failsafe_count": status.failsafe_count,
+        "rx_rejected": status.rx_rejected,
+        "valid_p50_us": round(pct(lat, 50) * 1e6, 1) if lat else None,
+        "valid_p99_us": round(pct(lat, 99) * 1e6, 1) if lat else None,
+        "relay_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 2),
+        "relay_rss_mib": round(rss / 1024, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="scenario", required=True)
+    lat = sub.add_parser("latency")
+    lat.add_argument("--samples", type=int, default=500)
+    lat.add_argument("--interval", type=float, default=0.01, help="seconds between samples")
+    fl = sub.add_parser("flood")
+    fl.add_argument("--seconds", type=float, default=10.0)
+    fl.add_argument("--junk-rate", type=int, default=20000)
+    idle = sub.add_parser("idle")
+    idle.add_argument("--seconds", type=float, default=30.0)
+    for sp in (lat, fl, idle):
+        sp.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    if args.scenario == "latency":
+        result = asyncio.run(bench_latency(args))
+    elif args.scenario == "flood":
+        result = asyncio.run(bench_stream(args, args.junk_rate))
+    else:
+        result = asyncio.run(bench_stream(args, 0))
+    print(json.dumps(result, indent=None if args.json else 2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
