@@ -25,16 +25,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import ipaddress
 import json
 import logging
 import math
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
@@ -128,6 +130,25 @@ def _dumps(record: Mapping[str, Any]) -> str:
         return json.dumps(_finite(record), allow_nan=False, separators=(",", ":"), default=str)
 
 
+_Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
+
+
+def _hostname(host_header: str) -> str:
+    """The host part of a Host header (``[::1]:8765`` -> ``::1``)."""
+    if host_header.startswith("["):
+        return host_header[1:].partition("]")[0]
+    return host_header.rpartition(":")[0] if host_header.count(":") == 1 else host_header
+
+
+def _is_loopback_name(host: str) -> bool:
+    if host.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _batch_text(batch: list[_Entry]) -> str:
     return '{"type":"batch","records":[' + ",".join(e.text for e in batch) + "]}"
 
@@ -149,6 +170,8 @@ class Dashboard:
             raise ValueError("dashboard: rates, history and queue size must be positive")
         self.host = host
         self.port = port
+        # Bound to loopback: only loopback Host names are served (defeats DNS rebinding).
+        self._loopback_only = _is_loopback_name(host)
         self._period_s = 1.0 / send_rate_hz
         self._history_s = history_s
         self._client_queue_frames = client_queue_frames
@@ -194,7 +217,7 @@ class Dashboard:
         """Bind and serve. Port 0 picks a free port (see ``url``)."""
         if self._runner is not None:
             return
-        app = web.Application()
+        app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._handle_index)
         app.router.add_get("/ws", self._handle_ws)
         app.router.add_get("/healthz", self._handle_healthz)
@@ -419,6 +442,16 @@ class Dashboard:
             log.debug("dashboard: client %s gone: %s", client.peer, exc)
 
     # ------------------------------------------------------------------ handlers
+
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: _Handler) -> web.StreamResponse:
+        """Refuse DNS-rebinding and cross-site WebSocket reads (see docs/DASHBOARD.md)."""
+        if self._loopback_only and not _is_loopback_name(_hostname(request.host)):
+            raise web.HTTPMisdirectedRequest(text="dashboard: unexpected Host header\n")
+        origin = request.headers.get("Origin")
+        if origin is not None and urlsplit(origin).netloc.lower() != request.host.lower():
+            raise web.HTTPForbidden(text="dashboard: cross-origin request refused\n")
+        return await handler(request)
 
     async def _handle_ws(self, request: web.Request) -> web.StreamResponse:
         ws = web.WebSocketResponse(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ from pathlib import Path
 from playwright.async_api import Browser
 
 from tests.dashboard.conftest import ARTIFACTS
+from tests.dashboard.synth import event, start_record, tick_records
 from tests.dashboard.test_browser import COUNT_MEAS_PIXELS
 
 GS = str(Path(sys.executable).parent / "groundstation")
@@ -112,3 +114,62 @@ async def test_fly_sim_with_dashboard_in_chromium(browser: Browser, tmp_path: Pa
             drain.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await drain
+
+
+async def _url_from_stderr(proc: asyncio.subprocess.Process, lines: list[str]) -> str:
+    assert proc.stderr is not None
+    while True:
+        raw = await asyncio.wait_for(proc.stderr.readline(), 30)
+        assert raw, f"groundstation ended before serving the dashboard: {lines}"
+        line = raw.decode().strip()
+        lines.append(line)
+        if line.startswith("dashboard: http://"):
+            return line.split(" ", 1)[1]
+
+
+async def test_groundstation_replay_plays_a_log_through_the_page(
+    browser: Browser, tmp_path: Path
+) -> None:
+    """`groundstation replay LOG --dashboard` (the ground station's command) into Chromium."""
+    log = tmp_path / "flight.jsonl"
+    recs = [start_record()]
+    for k in range(0, 60):  # 6 s at 10 Hz
+        recs += tick_records(k, 10.0, "FAILSAFE" if 30 <= k < 45 else "LINKED")
+        if k == 30:
+            recs.append(event(3.0, "failsafe", "relay: link lost"))
+        if k == 45:
+            recs.append(event(4.5, "control_back"))
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + "{broken line\n")
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "replay",
+        str(log),
+        "--dashboard",
+        "127.0.0.1:0",
+        "--speed",
+        "1",
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    lines: list[str] = []
+    try:
+        url = await _url_from_stderr(proc, lines)
+        page = await browser.new_page(viewport={"width": 1400, "height": 900})
+        await page.goto(url, timeout=WAIT_MS)
+        await page.wait_for_function(
+            "() => window.__dash && __dash.connected && __dash.byType.attitude > 5",
+            timeout=WAIT_MS,
+        )
+        t0 = await page.evaluate("() => __dash.lastT")
+        await page.locator("#banner").wait_for(state="visible", timeout=WAIT_MS)
+        assert "FAILSAFE" in (await page.text_content("#banner-title") or "")
+        await page.locator("#banner").wait_for(state="hidden", timeout=WAIT_MS)
+        assert await page.evaluate("() => __dash.lastT") > t0
+        assert await page.evaluate(COUNT_MEAS_PIXELS, "chart-x") > 100
+        await page.close()
+        assert await asyncio.wait_for(proc.wait(), 30) == 0, lines
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()

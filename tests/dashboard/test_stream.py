@@ -325,3 +325,23 @@ async def test_records_published_just_before_stop_still_reach_clients(dash: Dash
         assert msg["type"] == "batch" and msg["records"][0]["type"] == "end"
         closing = await asyncio.wait_for(ws.receive(), NET_TIMEOUT_S)
         assert closing.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
+
+
+async def test_cross_site_websocket_and_dns_rebinding_are_refused(dash: Dashboard) -> None:
+    host = dash.url.split("//", 1)[1].strip("/")
+    async with aiohttp.ClientSession() as s:
+        # a web page from elsewhere, open in the operator's browser, tries to read the flight
+        for origin in ("http://evil.example", "null", f"http://{host}.evil.example"):
+            with pytest.raises(aiohttp.WSServerHandshakeError) as exc:
+                await s.ws_connect(dash.url + "ws", headers={"Origin": origin})
+            assert exc.value.status == 403, origin
+        # a DNS name rebound to 127.0.0.1
+        async with s.get(dash.url + "state.json", headers={"Host": "evil.example"}) as r:
+            assert r.status == 421
+        # the page's own origin, and the names an SSH tunnel gives, are fine
+        port = host.rsplit(":", 1)[1]
+        async with s.ws_connect(dash.url + "ws", headers={"Origin": f"http://{host}"}) as ws:
+            assert (await _recv(ws))["type"] == "state"
+        for name in (f"localhost:{port}", "127.0.0.1"):
+            async with s.get(dash.url + "healthz", headers={"Host": name}) as r:
+                assert r.status == 200, name

@@ -92,6 +92,7 @@
   class Series {
     constructor(label, color, opts = {}) {
       this.label = label; this.color = color; this.dash = opts.dash || null;
+      this.wrap = opts.wrap || null; // e.g. 360 for headings: no line across the ±180 seam
       this.width = opts.width || 1.6; this.t = []; this.v = [];
     }
     push(t, v) {
@@ -186,10 +187,12 @@
       for (const s of this.series) {
         g.strokeStyle = s.color; g.lineWidth = s.width; g.setLineDash(s.dash || []);
         g.beginPath();
-        let pen = false;
+        let pen = false, prev = null;
         for (let i = 0; i < s.t.length; i++) {
           const v = s.v[i];
           if (v === null) { pen = false; continue; }
+          if (s.wrap && prev !== null && Math.abs(v - prev) > s.wrap / 2) pen = false;
+          prev = v;
           const x = X(s.t[i]), y = Y(v);
           if (pen) g.lineTo(x, y); else { g.moveTo(x, y); pen = true; }
         }
@@ -223,7 +226,7 @@
   const S = {
     spX: new Series("sp", "#ff4fd8", { dash: [6, 3], width: 2 }), mX: new Series("meas", "#39c5ff", { width: 2 }),
     spY: new Series("sp", "#ff4fd8", { dash: [6, 3], width: 2 }), mY: new Series("meas", "#39c5ff", { width: 2 }),
-    spZ: new Series("sp", "#ff4fd8", { dash: [6, 3], width: 2 }), mZ: new Series("meas", "#39c5ff", { width: 2 }),
+    spZ: new Series("sp", "#ff4fd8", { dash: [6, 3], width: 2, wrap: 360 }), mZ: new Series("meas", "#39c5ff", { width: 2, wrap: 360 }),
     power: new Series("power", "#e6edf3", { width: 2.2, dash: [6, 3] }),
     m: MOTOR_COLORS.map((c, i) => new Series(`m${i + 1}`, c, { width: 1.4 })),
     rtt50: new Series("p50", "#39c5ff", { width: 2 }), rtt95: new Series("p95", "#d29922", { width: 1.5 }),
