@@ -266,13 +266,15 @@ def _install_abort(session: FlightSession) -> Callable[[], None]:
 
     def on_sigint() -> None:
         first = session.phase.value == "flying"
+        armed = session.last_sp.armed
         session.interrupt("Ctrl-C")
-        print(
-            "\nabort: levelling and descending; Ctrl-C again disarms at once"
-            if first
-            else "\nabort: disarming now",
-            file=sys.stderr,
-        )
+        if not armed:
+            msg = "\nCtrl-C: not armed, ending the session"
+        elif first and session.phase.value == "abort":
+            msg = "\nabort: levelling and descending; Ctrl-C again disarms at once"
+        else:
+            msg = "\nabort: disarming now"
+        print(msg, file=sys.stderr)
 
     loop.add_signal_handler(signal.SIGINT, on_sigint)
     loop.add_signal_handler(signal.SIGTERM, lambda: session.interrupt("SIGTERM"))
@@ -332,9 +334,9 @@ async def fly_session(
             progress.finish()
             session.end_record()
             flog.close()
-        truth = None
+        truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
         if link.sim is not None:
-            truth = link.sim.keep_truth_log(flog.path.with_name(flog.path.stem + "-truth.jsonl"))
+            link.sim.keep_truth_log(truth)  # copied once quad-sim has stopped and flushed it
     picture = None
     if not args.no_plot:
         try:
@@ -344,7 +346,7 @@ async def fly_session(
         except MissingExtra as exc:
             _err(f"no picture: {exc}")
     if args.sim:
-        rep = analyse(flog.path, truth)
+        rep = analyse(flog.path, truth if truth.exists() else None)
         rep.picture = picture
         print(rep.text())
     else:

@@ -276,16 +276,7 @@ class FlightSession:
             self.flog.write("motors", m=list(msg.values[:4]))
 
     def _house_tick(self, k: int) -> bool:
-        s = self.client.stats.snapshot()
-        self.flog.write(
-            "link",
-            rtt_p50_ms=s.rtt_p50_ms,
-            rtt_p95_ms=s.rtt_p95_ms,
-            loss_pct=s.loss_pct,
-            requests=s.requests,
-            responses=s.responses,
-            timeouts=s.timeouts,
-        )
+        self._write_link()
         up = self.client.link_up
         if up != self._link_up:
             self._link_up = up
@@ -297,6 +288,18 @@ class FlightSession:
         self.pilot.housekeeping(self, self._t)
         self.flog.sync()
         return True
+
+    def _write_link(self) -> None:
+        s = self.client.stats.snapshot()
+        self.flog.write(
+            "link",
+            rtt_p50_ms=s.rtt_p50_ms,
+            rtt_p95_ms=s.rtt_p95_ms,
+            loss_pct=s.loss_pct,
+            requests=s.requests,
+            responses=s.responses,
+            timeouts=s.timeouts,
+        )
 
     def _on_status(self, st: RelayStatus) -> None:
         self.flog.write(
@@ -344,6 +347,7 @@ class FlightSession:
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
             await self.client.drain(TELEMETRY_TIMEOUT_S)  # the last answers, for the log
+            self._write_link()
             self.client.status_callbacks.remove(self._on_status)
         return self.exit_code
 

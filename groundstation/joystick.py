@@ -36,6 +36,9 @@ from shared.quaternion import wrap_deg
 
 POWER_ZERO = 0.02
 """Arming needs the power stick at or below this (0..1)."""
+ARM_HOLD_S = 0.5
+"""After arming, power is held at 0 this long: the controller arms only on an ARM setpoint
+with power < 0.05, so the first ones must go out at zero whatever the stick does."""
 DISARM_POWER_MAX = 0.05
 """The disarm button works only with the power this low (landed); kill always works."""
 
@@ -230,6 +233,7 @@ class StickPilot:
         self.lost = False
         """The active device disappeared: never take its (recentred) values again."""
         self._last_t: float | None = None
+        self._armed_t: float | None = None
 
     # -------------------------------------------------------------- events
 
@@ -312,6 +316,7 @@ class StickPilot:
             return Outcome(Action.ARM_REFUSED, "sticks are not centred")
         self.armed = True
         self.power = 0.0
+        self._armed_t = None  # set at the next tick: the hold at zero power starts there
         return Outcome(Action.ARMED, self.device_name)
 
     def sticks(self, t: float) -> Sticks:
@@ -328,7 +333,14 @@ class StickPilot:
             yaw = self._shaped("yaw") * lim.max_yaw_rate_dps
             target = self.target_power()
         if self.armed:
-            self.power = slew(self.power, target, dt, lim.power_rise_per_s, lim.power_fall_per_s)
+            if self._armed_t is None:
+                self._armed_t = t
+            if t - self._armed_t < ARM_HOLD_S:
+                self.power = 0.0
+            else:
+                self.power = slew(
+                    self.power, target, dt, lim.power_rise_per_s, lim.power_fall_per_s
+                )
             self.heading = wrap_deg(self.heading + yaw * dt)
         else:
             self.power = 0.0

@@ -81,7 +81,7 @@ class FlightReport:
         lines = [
             f"flight report: {self.result} (exit {self.exit_code}), "
             f"{self.duration_s:.1f} s, {self.setpoints} setpoints",
-            "  tracking error (measured - setpoint, while flying rows):",
+            "  tracking error (measured - setpoint, armed, table rows / sticks):",
         ]
         for a, e in self.tracking.items():
             lines.append(f"    {a:8s} rms {f(e.rms)}  max {f(e.max_abs if e.n else None)}  n={e.n}")
@@ -124,7 +124,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 continue
             have_att = True
             tilt_att = max(tilt_att, math.hypot(ax, ay))
-            if sp is not None and sp.get("source") in FLYING_SOURCES:
+            flying = sp is not None and sp.get("source") in FLYING_SOURCES
+            if sp is not None and flying and int(sp.get("flags", 0)) & 1:
                 for a in AXES:
                     try:
                         e = float(rec[a]) - float(sp[a])

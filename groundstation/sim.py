@@ -100,6 +100,7 @@ class SimStack:
         self._procs: list[tuple[str, asyncio.subprocess.Process]] = []
         self._drain: list[asyncio.Task[None]] = []
         self.stderr_tail: dict[str, list[str]] = {}
+        self._truth_dest: Path | None = None
 
     async def __aenter__(self) -> SimStack:
         try:
@@ -241,13 +242,20 @@ class SimStack:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
         self._drain.clear()
+        self._copy_truth()
         if self.dir is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
             self.dir = None
 
-    def keep_truth_log(self, dest: Path) -> Path | None:
-        """Copy the truth log next to the flight log (call before the stack stops)."""
-        if self.truth_log is None or not self.truth_log.exists():
-            return None
-        shutil.copyfile(self.truth_log, dest)
-        return dest
+    def keep_truth_log(self, dest: Path) -> None:
+        """Copy the truth log to ``dest`` when the stack stops (after quad-sim flushed it)."""
+        self._truth_dest = dest
+
+    def _copy_truth(self) -> None:
+        dest, src = self._truth_dest, self.truth_log
+        if dest is None or src is None or not src.exists():
+            return
+        try:
+            shutil.copyfile(src, dest)
+        except OSError as exc:
+            log.warning("cannot keep the truth log: %s", exc)

@@ -365,3 +365,66 @@ async def test_virtual_joystick_flight(
         assert n in names
     assert any(r["type"] == "sticks" for r in recs)
     assert any("arm refused" in r.get("message", "") for r in recs if r["type"] == "error")
+
+
+async def test_virtual_joystick_against_real_relay_and_quad_sim(pg: object, tmp_path: Path) -> None:
+    """The same pygame path, flying the real simulator through a real relay."""
+    from groundstation.sim import SimStack
+    from shared.envelope import read_key_file
+
+    truth_copy = tmp_path / "truth.jsonl"
+    async with SimStack() as stack:
+        assert stack.relay is not None and stack.key_path is not None
+        stack.keep_truth_log(truth_copy)
+        client = LinkClient(stack.relay, read_key_file(stack.key_path))
+        await client.open()
+        try:
+            status = await client.check_link(5.0)
+            mpath = tmp_path / "pad.toml"
+            mpath.write_text(TEST_MAPPING)
+            sticks = StickPilot(load_mapping(mpath))
+            flog = FlightLog(tmp_path / "logs", "joystick")
+            session = FlightSession(client, JoystickPilot(sticks), flog, baseline=status)
+            inp = JoystickInput(pg, sticks, session, fixed_mapping=True)  # type: ignore[arg-type]
+            pad = VirtualPad(pg)
+            task = asyncio.create_task(run_with_input(session, inp))
+            pad.attach()
+            try:
+                await inp.wait_for(lambda: sticks.device is not None)
+                pad.button(0, True)
+                await inp.wait_for(lambda: sticks.armed)
+                pad.button(0, False)
+                pad.axis(5, 0.0)  # half trigger: ~40 % power after the slew
+                await inp.wait_for(lambda: sticks.power > 0.3)
+                n = inp.polls
+                await inp.wait_for(lambda: inp.polls > n + 50)  # fly ~0.5 s
+                pad.button(3, True)  # kill
+                await inp.wait_for(lambda: not sticks.armed)
+                pad.button(3, False)
+                n = inp.polls
+                await inp.wait_for(lambda: inp.polls > n + 30)
+                session.interrupt("test over")  # disarmed: a plain end
+                assert await asyncio.wait_for(task, 10) == 0
+            finally:
+                pad.detach()
+            flog.close()
+        finally:
+            client.close()
+    truth = [json.loads(x) for x in truth_copy.read_text().splitlines() if x.strip()]
+    armed = [r["armed"] for r in truth]
+    assert True in armed, "the simulated controller armed from the pad"
+    first = armed.index(True)
+    assert False in armed[first:], "and the kill disarmed it"
+    assert max(r["setpoint"][0] for r in truth) > 0.3
+
+
+def test_power_held_at_zero_right_after_arming() -> None:
+    """The controller arms only below 5 %: the first ARM setpoints must be at zero power."""
+    m = mapping_from_dict(__import__("tomllib").loads(TEST_MAPPING), "t", None)
+    p = StickPilot(m)
+    p.added(1, "pad", {0: 0.0, 2: 0.0, 3: 0.0, 5: -1.0})
+    assert p.button(1, 0).action == Action.ARMED
+    p.axis(1, 5, 1.0)  # full power straight away
+    sps = [p.setpoint(p.sticks(k * 0.1)) for k in range(10)]
+    assert all(sp.power == 0.0 and sp.flags == ARM for sp in sps[:5])
+    assert 0.0 < sps[6].power <= 0.2 + 1e-9
