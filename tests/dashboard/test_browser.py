@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import AsyncIterator
 from typing import Any
 
+import pytest
 from playwright.async_api import Browser, Page
 
 from groundstation.dashboard import Dashboard
 from tests.dashboard.conftest import ARTIFACTS, Flight
-from tests.dashboard.synth import start_record
+from tests.dashboard.synth import event, start_record, tick_records
 
 WAIT_MS = 8000
 LAPTOP = {"width": 1400, "height": 900}
@@ -45,9 +47,29 @@ async def _dash(page: Page) -> dict[str, Any]:
     return d
 
 
+@pytest.fixture
+async def flight_with_history(dash: Dashboard) -> AsyncIterator[Flight]:
+    """25 s of flight already published (the page's snapshot), then live at 20 Hz."""
+    dash.publish(start_record())
+    dash.publish(event(0.0, "armed", "arm"))
+    fl = Flight(dash)
+    for k in range(500):
+        for r in tick_records(k):
+            dash.publish(r)
+    fl.k = 500
+    task = asyncio.create_task(fl.run())
+    try:
+        yield fl
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
 async def test_page_updates_live_shows_failsafe_banner_and_survives_reload(
-    browser: Browser, dash: Dashboard, flight: Flight
+    browser: Browser, dash: Dashboard, flight_with_history: Flight
 ) -> None:
+    flight = flight_with_history
     page, errors = await _open(browser, dash.url, LAPTOP)
     d0 = await _dash(page)
     horizon0 = await page.get_attribute("#horizon-world", "transform")
