@@ -1,6 +1,6 @@
 """5 deg step response on each tilt axis, in lockstep simulation, with plots.
 
-    .venv/bin/python bench/sim_step.py [--seed 1] [--acc-weight W] [--out docs/img]
+    .venv/bin/python bench/sim_step.py [--seed 1] [--est NAME=VALUE ...] [--out docs/img]
 
 Arms, climbs, hovers 2 s (hover statistics), then commands a 5 deg step on
 angle_x, and in a second run on angle_y, for 3 s. Prints rise time (10-90 %),
@@ -33,10 +33,20 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--amplitude", type=float, default=5.0)
     ap.add_argument("--acc-weight", type=float, default=None, help="IMU_HORIZON acc_weight")
+    ap.add_argument(
+        "--est",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="any IMU_HORIZON parameter for the run (repeatable)",
+    )
     ap.add_argument("--out", type=Path, default=Path("docs/img"))
     ap.add_argument("--suffix", default="", help="appended to the PNG names")
     args = ap.parse_args()
     est = {} if args.acc_weight is None else {"acc_weight": args.acc_weight}
+    for item in args.est:
+        name, _, value = item.partition("=")
+        est[name.strip()] = float(value)
     args.out.mkdir(parents=True, exist_ok=True)
     print(
         "| axis | signal | rise (s) | overshoot (%) | settling 5 % (s) | steady-state error (deg) |"
@@ -51,6 +61,11 @@ def main() -> int:
                 f"| angle_{name} | {label} | {fmt(m.rise_s, '')} | {m.overshoot_pct:.1f} | "
                 f"{fmt(m.settling_s, '')} | {m.ss_error_deg:.3f} |"
             )
+        n05 = sum(1 for ti in r.t if ti < 0.5)
+        peak = (max(r.true[:n05]) - r.amplitude) / r.amplitude * 100.0
+        hover_lines.append(
+            f"angle_{name}: true overshoot within the first 0.5 s (the loop's own): {peak:.1f} %"
+        )
         h = hover_stats(r)
         hover_lines.append(
             f"hover before the angle_{name} step: measured angle std "
@@ -65,7 +80,7 @@ def main() -> int:
         ax1.legend(loc="lower right")
         title = f"{r.amplitude:g} deg step on angle_{name}, seed {args.seed}"
         if est:
-            title += f", acc_weight {args.acc_weight:g}"
+            title += ", " + ", ".join(f"{k} {v:g}" for k, v in est.items())
         ax1.set_title(title)
         ax2.plot(r.t, r.rate, label="true body rate")
         ax2.set_ylabel("rate (deg/s)")

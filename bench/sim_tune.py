@@ -1,14 +1,16 @@
 """Gain search for ATTITUDE_CTRL in lockstep simulation (one command).
 
-    .venv/bin/python bench/sim_tune.py [--seeds 1 2] [--quick]
+    .venv/bin/python bench/sim_tune.py [--seeds 1 2] [--est NAME=VALUE ...] [--quick]
+
+(the documented search: ``--est acc_weight=0.0002 --est bias_gain=0``)
 
 A grid over the tilt gains (angle_kp, rate_kp, rate_kd, rate_ki); each set flies
 the 5 deg step of onboard.steptest on the X and Y axes for every seed. A set is
 admissible when, on every run, the measured angle overshoots < 8 %, its
 steady-state error is < 0.2 deg, the true body rate in hover has a std
-< 1 deg/s and the true angle overshoots < 10 % in the first second (which the
-estimator's accelerometer weight dominates: see docs/ONBOARD.md "Estimator in
-flight"; ``--acc-weight`` sets it for the search). Among the
+< 1 deg/s and the true angle overshoots < 10 % within the first 0.5 s (later
+the truth drifts with the estimator's in-flight error, see docs/ONBOARD.md
+"Estimator in flight"; ``--est`` sets the estimator for the search). Among the
 admissible sets the one with the smallest worst-case settling time (5 % band)
 wins; ties go to the smaller rise time. Prints a table of the best ten.
 """
@@ -32,7 +34,7 @@ def evaluate(gains: dict[str, float], seeds: list[int], est: dict[str, float]) -
                 seed=seed, axis=axis, duration=3.0, hover_s=1.0, gains=gains, estimator=est
             )
             m = step_metrics(r.t, r.est, r.amplitude)
-            n1 = min(len(r.t), 500)
+            n1 = sum(1 for ti in r.t if ti < 0.5)
             mt = step_metrics(r.t[:n1], r.true[:n1], r.amplitude)
             h = hover_stats(r)
             worst["settle"] = max(worst["settle"], m.settling_s)
@@ -53,10 +55,11 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--quick", action="store_true", help="a small grid (smoke test)")
     ap.add_argument(
-        "--acc-weight",
-        type=float,
-        default=None,
-        help="IMU_HORIZON acc_weight for the search (default: the estimator's default)",
+        "--est",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="IMU_HORIZON parameter for the search (repeatable; default: its defaults)",
     )
     args = ap.parse_args()
     if args.quick:
@@ -73,7 +76,10 @@ def main() -> int:
             "rate_kd": [0.0, 1e-5, 2e-5],
             "rate_ki": [0.005, 0.02],
         }
-    est = {} if args.acc_weight is None else {"acc_weight": args.acc_weight}
+    est = {}
+    for item in args.est:
+        name, _, value = item.partition("=")
+        est[name.strip()] = float(value)
     names = list(grid)
     rows = []
     t0 = time.perf_counter()

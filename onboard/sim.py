@@ -36,17 +36,20 @@ class SimRecord(NamedTuple):
     t: float
     """Time (s) at the start of the period."""
     true_q: Quat
+    """The plant's attitude at the END of the period (t + dt), after the motors acted."""
     est_q: Quat
-    """The estimate after this period's IMU sample."""
+    """The estimate after this period's IMU sample (taken at t)."""
     gyro: Vec3
-    """The IMU sample fed to the estimator: rad/s, body."""
+    """The gyro sample the estimator got: rad/s, body, after the driver's calibration."""
     accel: Vec3
     """g, body specific force (+1 on Z level at rest)."""
     motors: Motors
     setpoint: tuple[float, float, float, float, int]
     position: Vec3
     omega: Vec3
-    """True body rate (rad/s)."""
+    """True body rate (rad/s) at the end of the period."""
+    raw_gyro: Vec3
+    """The MPU6050's raw gyro output (before the start-up calibration offset)."""
 
 
 class Simulation:
@@ -146,12 +149,13 @@ class Simulation:
                     t,
                     world.q,
                     fc.imu.q,
-                    self.last_gyro,
+                    fc.mpu.gyro,
                     self.last_accel,
                     motors,
                     fc.setpoint,
                     world.pos,
                     world.omega,
+                    self.last_gyro,
                 )
 
     def truth(self) -> dict[str, object]:
