@@ -259,6 +259,9 @@ async def read_status(sock: socket.socket, key: bytes, port: int) -> RelayStatus
     from shared.envelope import open_datagram
 
     loop = asyncio.get_running_loop()
+    with contextlib.suppress(BlockingIOError):
+        while True:  # drop the statuses queued during the run: we want a fresh one
+            sock.recv(2048)
     sock.sendto(
         seal(key, Direction.UPLINK, encode(Hello()), time.time_ns() // 1000), ("127.0.0.1", port)
     )
@@ -269,6 +272,20 @@ async def read_status(sock: socket.socket, key: bytes, port: int) -> RelayStatus
                 msg = decode(open_datagram(key, Direction.DOWNLINK, data)[0])
                 if isinstance(msg, RelayStatus):
                     return msg
+
+
+async def rejected_by_reason(http_port: int) -> dict[str, int]:
+    async with asyncio.timeout(5):
+        reader, writer = await asyncio.open_connection("127.0.0.1", http_port)
+        writer.write(b"GET /metrics HTTP/1.0\r\n\r\n")
+        text = (await reader.read()).decode()
+        writer.close()
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("quadlink_relay_datagrams_rejected_total{"):
+            reason = line.split('"')[1]
+            out[reason] = int(float(line.rsplit(" ", 1)[1]))
+    return out
 
 
 def cpu_seconds(pid: int) -> float:
@@ -290,32 +307,34 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
     arr = Arrivals()
     pty = PtyReader(arr)
     (tmp / "fc").symlink_to(pty.path)
-    proc, port = await start_relay(tmp, str(tmp / "fc"), key_path)
+    http_port = free_udp_port()
+    proc, port = await start_relay(
+        tmp, str(tmp / "fc"), key_path, "--http", f"127.0.0.1:{http_port}"
+    )
     sock = udp_socket()
-    junk_sock = udp_socket()
     counter = CounterSource()
     loop = asyncio.get_running_loop()
-    junk = junk_datagrams(key, 3000) if junk_rate else []
     sent: dict[int, float] = {}
     lat: list[float] = []
     junk_sent = 0
+    junk_secs = 1.0
     dest = ("127.0.0.1", port)
 
-    async def junk_task() -> None:
-        nonlocal junk_sent
-        tick = 0.005
-        start = loop.time()
-        k = 0
-        while True:
-            k += 1
-            due = round(junk_rate * k * tick) - junk_sent
-            for _ in range(due):
-                with contextlib.suppress(BlockingIOError):
-                    junk_sock.sendto(junk[junk_sent % len(junk)], dest)
-                junk_sent += 1
-            await asyncio.sleep(max(0.0, start + k * tick - loop.time()))
+    junk_proc = None
+    if junk_rate:
+        # A separate process, so that the flood does not slow down our own measuring loop.
+        junk_proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            __file__,
+            "junk",
+            str(port),
+            str(junk_rate),
+            str(args.seconds + 1.0),
+            str(key_path),
+            stdout=asyncio.subprocess.PIPE,
+        )
+        await asyncio.sleep(0.5)  # let the flood reach its rate first
 
-    jt = asyncio.create_task(junk_task()) if junk_rate else None
     try:
         cpu0, t0 = cpu_seconds(proc.pid or 0), time.monotonic()
         start = loop.time()
@@ -329,34 +348,60 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
             for s in [s for s in list(sent) if s in arr.by_seq]:
                 lat.append(arr.by_seq.pop(s) - sent.pop(s))
         cpu1, t1 = cpu_seconds(proc.pid or 0), time.monotonic()
+        # Disarm at once (the next 10 Hz slot), so that the watchdog has no reason to fire.
+        sock.sendto(seal(key, Direction.UPLINK, encode(Setpoint(0.0), 60000), counter.next()), dest)
         rss = rss_kib(proc.pid or 0)
-        if jt is not None:
-            jt.cancel()
-            await asyncio.gather(jt, return_exceptions=True)
+        if junk_proc is not None:
+            out, _ = await asyncio.wait_for(junk_proc.communicate(), 10)
+            junk_sent, junk_secs = json.loads(out)
         await asyncio.sleep(0.05)
         for s in [s for s in list(sent) if s in arr.by_seq]:
             lat.append(arr.by_seq.pop(s) - sent.pop(s))
-        # Disarm, then ask for the counters.
-        sock.sendto(seal(key, Direction.UPLINK, encode(Setpoint(0.0), 60000), counter.next()), dest)
         status = await read_status(sock, key, port)
+        rejected = await rejected_by_reason(http_port)
     finally:
         sock.close()
-        junk_sock.close()
         await stop(proc)
         pty.close()
     return {
         "seconds": args.seconds,
         "junk_rate_requested": junk_rate,
-        "junk_rate_sent": round(junk_sent / (t1 - t0)),
+        "junk_rate_sent": round(junk_sent / junk_secs),
+        "junk_sent": junk_sent,
         "valid_sent": n,
         "valid_lost": len(sent),
         "failsafe_count": status.failsafe_count,
-        "rx_rejected": status.rx_rejected,
+        "junk_seen_by_relay": status.rx_rejected,
+        "status_uptime_s": status.uptime_ms / 1000,
+        "rejected_by_reason": rejected,
         "valid_p50_us": round(pct(lat, 50) * 1e6, 1) if lat else None,
+        "valid_p90_us": round(pct(lat, 90) * 1e6, 1) if lat else None,
         "valid_p99_us": round(pct(lat, 99) * 1e6, 1) if lat else None,
+        "valid_max_us": round(max(lat) * 1e6, 1) if lat else None,
         "relay_cpu_percent": round(100 * (cpu1 - cpu0) / (t1 - t0), 2),
         "relay_rss_mib": round(rss / 1024, 1),
     }
+
+
+async def send_junk(port: int, rate: int, seconds: float, key_path: Path) -> None:
+    """The flood: ``rate`` junk datagrams per second on a 1 ms absolute schedule."""
+    from shared.envelope import read_key_file
+
+    junk = junk_datagrams(read_key_file(key_path), 3000)
+    sock = udp_socket()
+    loop = asyncio.get_running_loop()
+    tick = 0.001
+    start = loop.time()
+    sent = 0
+    k = 0
+    while loop.time() - start < seconds:
+        k += 1
+        for _ in range(round(rate * k * tick) - sent):
+            with contextlib.suppress(BlockingIOError):
+                sock.sendto(junk[sent % len(junk)], ("127.0.0.1", port))
+            sent += 1
+        await asyncio.sleep(max(0.0, start + k * tick - loop.time()))
+    print(json.dumps([sent, loop.time() - start]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -370,9 +415,17 @@ def main(argv: list[str] | None = None) -> int:
     fl.add_argument("--junk-rate", type=int, default=20000)
     idle = sub.add_parser("idle")
     idle.add_argument("--seconds", type=float, default=30.0)
+    junk = sub.add_parser("junk", help="(internal) the flood sender of 'flood'")
+    junk.add_argument("port", type=int)
+    junk.add_argument("rate", type=int)
+    junk.add_argument("seconds", type=float)
+    junk.add_argument("key", type=Path)
     for sp in (lat, fl, idle):
         sp.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
+    if args.scenario == "junk":
+        asyncio.run(send_junk(args.port, args.rate, args.seconds, args.key))
+        return 0
     if args.scenario == "latency":
         result = asyncio.run(bench_latency(args))
     elif args.scenario == "flood":

@@ -31,7 +31,7 @@ from relay.notify import Notifier, watchdog_period_s
 from relay.replay import ReplayMark
 from relay.serial_link import SerialLink
 from relay.watchdog import Watchdog, WatchdogConfig
-from shared.envelope import CounterSource, Direction, open_datagram, seal
+from shared.envelope import MAX_DATAGRAM_BYTES, CounterSource, Direction, open_datagram, seal
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import Cmd, RelayState, is_relay_level
 from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
@@ -43,6 +43,9 @@ STATUS_PERIOD_S = 1.0 / STATUS_RATE_HZ
 REJECT_LOG_INTERVAL_S = 5.0
 """At most one warning line about rejected datagrams per this many seconds."""
 NETWORK_TIMEOUT_S = 2.0
+UDP_RCVBUF_BYTES = 1 << 20
+UDP_BATCH = 64
+"""Datagrams read per wake-up of the event loop, at most (then other work gets a turn)."""
 U32 = 0xFFFFFFFF
 
 Addr = tuple[Any, ...]
@@ -50,17 +53,6 @@ Addr = tuple[Any, ...]
 # Relay-specific reject reasons (besides shared.frame.RejectKind).
 REJECT_RESPONSE = "unexpected_response"
 REJECT_STATE_WRITE = "state_write_failed"
-
-
-class _Udp(asyncio.DatagramProtocol):
-    def __init__(self, relay: Relay) -> None:
-        self.relay = relay
-
-    def datagram_received(self, data: bytes, addr: Addr) -> None:
-        self.relay.on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("udp error: %s", exc)
 
 
 class Relay:
@@ -88,7 +80,7 @@ class Relay:
         self.metrics.serial_tx_dropped = self.serial.dropped
         self.reply_addr: Addr | None = None
         self.peer: Addr | None = None
-        self.udp: asyncio.DatagramTransport | None = None
+        self.udp: socket.socket | None = None
         self.listen_addr = ""
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
@@ -106,12 +98,24 @@ class Relay:
         """Bind sockets (raises OSError), then report READY and start the tasks."""
         self.replay.write_exact()  # proves the state dir is writable; raises OSError
         host, port = self.cfg.listen.pair
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        transport, _ = await self.loop.create_datagram_endpoint(
-            lambda: _Udp(self), local_addr=(host, port), family=family
+        infos = await asyncio.wait_for(
+            self.loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE),
+            NETWORK_TIMEOUT_S,
         )
-        self.udp = transport
-        sockname = transport.get_extra_info("sockname")
+        family, _, _, _, bind_addr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.setblocking(False)
+            # Room for a burst (best effort: the kernel caps it at net.core.rmem_max).
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            sock.bind(bind_addr)
+        except OSError as exc:
+            sock.close()
+            raise OSError(exc.errno, f"cannot bind UDP {self.cfg.listen}: {exc.strerror}") from None
+        self.udp = sock
+        self.loop.add_reader(sock.fileno(), self._udp_readable)
+        sockname = sock.getsockname()
         self.listen_addr = f"{sockname[0]}:{sockname[1]}"
         if self.cfg.peer is not None:
             infos = await asyncio.wait_for(
@@ -167,7 +171,9 @@ class Relay:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self.serial.close()
         if self.udp is not None:
+            self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
+            self.udp = None
         if self._runner is not None:
             with contextlib.suppress(asyncio.TimeoutError, OSError):
                 await asyncio.wait_for(self._runner.cleanup(), 0.5)
@@ -175,6 +181,22 @@ class Relay:
         log.info("stopped")
 
     # ================================================================ uplink
+
+    def _udp_readable(self) -> None:
+        """Read what is waiting, up to a batch per wake-up (one syscall per datagram,
+        into a right-sized buffer: asyncio's transport asks for 256 KiB each time)."""
+        sock = self.udp
+        for _ in range(UDP_BATCH):
+            if sock is None:
+                return
+            try:
+                data, addr = sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                log.debug("udp receive: %s", exc)
+                return
+            self.on_datagram(data, addr)
 
     def on_datagram(self, data: bytes, addr: Addr) -> None:
         t_in = time.perf_counter()
@@ -274,13 +296,19 @@ class Relay:
             self.metrics.downlink_frames += 1
 
     def _send_down(self, frame_bytes: bytes, addr: Addr) -> None:
-        if self.udp is None or self.udp.is_closing():
+        if self.udp is None:
             return
         if self.key is None:
             data = frame_bytes
         else:
             data = seal(self.key, Direction.DOWNLINK, frame_bytes, self.sender_counter.next())
-        self.udp.sendto(data, addr)
+        try:
+            self.udp.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            self.metrics.downlink_dropped += 1  # a full socket buffer: drop, never wait
+        except OSError as exc:
+            self.metrics.downlink_dropped += 1
+            log.debug("udp send to %s: %s", addr, exc)
 
     def _on_serial_state(self, up: bool) -> None:
         self.metrics.serial_opens = self.serial.opens
