@@ -51,6 +51,8 @@ HISTORY_S = 30.0
 """Seconds of records (flight time ``t``) kept for the snapshot a new client gets."""
 HISTORY_MAX_RECORDS = 20_000
 """Hard cap on the history, whatever the record rate."""
+LAST_BY_TYPE_MAX = 64
+"""Distinct record types remembered for the snapshot (the schema has 12)."""
 EVENTS_KEPT = 50
 """Event/error records kept for the snapshot regardless of their age."""
 PENDING_MAX_RECORDS = 5_000
@@ -334,7 +336,8 @@ class Dashboard:
                 self._latest_t = t
         self._history.append(entry)
         self._trim_history()
-        self._last_by_type[rtype] = entry
+        if rtype in self._last_by_type or len(self._last_by_type) < LAST_BY_TYPE_MAX:
+            self._last_by_type[rtype] = entry
         if rtype in ("event", "error", "start", "end"):
             self._events.append(entry)
 
