@@ -230,11 +230,10 @@ class Runner:
             k += 1
             deadline = start + k * period
             delay = deadline - loop.time()
-            if delay > 0:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), delay)
-                if stop.is_set():
-                    break
+            # a tick is short (5 ms), so a signal is noticed within one: plain sleep
+            await asyncio.sleep(delay if delay > 0 else 0)
+            if stop.is_set():
+                break
             now = loop.time()
             target = offset + (now - start)
             if target - sim.t > MAX_CATCH_UP_S:

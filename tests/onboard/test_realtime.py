@@ -141,6 +141,7 @@ async def test_pty_link_serves_the_protocol_and_flies(
                     break
                 await asyncio.sleep(0.2)
         assert Event.ARMED in codes
+        assert Event.BAD_FRAME in codes  # the junk written above
         fired = next(e for e in chk.entries if e.code == Event.WATCHDOG_FIRED)
         armed = next(e for e in chk.entries if e.code == Event.ARMED)
         assert 1.2 <= (fired.time_ms - armed.time_ms) / 1000.0 <= 4.0
@@ -148,6 +149,14 @@ async def test_pty_link_serves_the_protocol_and_flies(
         assert isinstance(r, CurrOutputResponse) and max(r.values) < 0.45  # descending
         # relay-level commands are ignored (no answer); the link still answers after
         link.writer.write(encode_frame(Frame(cmd=Cmd.HELLO, seq=1)))
+        r = await link.ask(ListSupported())
+        assert isinstance(r, ListSupportedResponse)
+    finally:
+        link.writer.close()
+
+    # a client may close the link and come back (a relay restart)
+    link = await open_link(path)
+    try:
         r = await link.ask(ListSupported())
         assert isinstance(r, ListSupportedResponse)
     finally:
