@@ -41,7 +41,17 @@ from shared.extras import MissingExtra
 from shared.ids import Module
 from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
 
-VERSION = "0.1.0"
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("quadlink")
+    except Exception:
+        return "unknown"
+
+
+VERSION = _version()
 PROG = "groundstation"
 
 
@@ -594,6 +604,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except OSError as exc:
         _err(f"{exc}")
+        return EXIT_ERROR
+    except Exception as exc:  # a bug: still one line for the user, details with -v
+        logging.getLogger(PROG).debug("internal error", exc_info=True)
+        _err(f"internal error: {type(exc).__name__}: {exc} (run with -v for details)")
         return EXIT_ERROR
 
 

@@ -13,7 +13,9 @@
    group, waits, SIGKILLs what is left, and removes the folder.
 
 Both programs run in their own session so the terminal's Ctrl-C reaches only the
-ground station, which then lands the simulated vehicle through the relay.
+ground station, which then lands the simulated vehicle through the relay. On Linux they
+also get SIGTERM if the ground station dies without cleaning up (SIGKILL): prctl
+PR_SET_PDEATHSIG.
 """
 
 from __future__ import annotations
@@ -38,6 +40,16 @@ log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 15.0
 STOP_TIMEOUT_S = 3.0
+
+
+def _die_with_parent() -> None:
+    """Child side, before exec: get SIGTERM when the ground station dies (even SIGKILLed)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
 
 
 class SimError(Exception):
@@ -124,6 +136,7 @@ class SimStack:
             stderr=asyncio.subprocess.PIPE,
             start_new_session=True,
             env=env,
+            preexec_fn=_die_with_parent,
         )
         self._procs.append((name, proc))
         assert proc.stderr is not None

@@ -12,6 +12,7 @@ from groundstation.dashboard.server import (
     DEFAULT_HOST,
     DEFAULT_PORT,
     Dashboard,
+    DashboardBindError,
 )
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "Dashboard", "replay"]
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "Dashboard", "DashboardBindError", "replay"]

@@ -90,6 +90,13 @@ _STATIC_TYPES = {
 }
 
 
+class DashboardBindError(OSError):
+    """The dashboard's port cannot be bound; ``str()`` is the one-line message alone."""
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
+
+
 @dataclass(frozen=True, slots=True)
 class _Entry:
     """One published record, serialised once."""
@@ -237,7 +244,7 @@ class Dashboard:
             reason = exc.strerror or str(exc)
             if exc.errno == errno.EADDRINUSE:
                 reason = "address already in use (another dashboard or program has that port)"
-            raise OSError(
+            raise DashboardBindError(
                 exc.errno, f"dashboard: cannot listen on {self.host}:{self.port}: {reason}"
             ) from exc
         self._runner = runner

@@ -428,3 +428,19 @@ def test_power_held_at_zero_right_after_arming() -> None:
     sps = [p.setpoint(p.sticks(k * 0.1)) for k in range(10)]
     assert all(sp.power == 0.0 and sp.flags == ARM for sp in sps[:5])
     assert 0.0 < sps[6].power <= 0.2 + 1e-9
+
+
+async def test_list_devices_shows_the_virtual_pad_live(
+    pg: object, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from groundstation.joystick_flight import list_devices
+
+    pad = VirtualPad(pg)
+    task = asyncio.create_task(list_devices(1.0))
+    pad.attach()
+    pad.axis(2, 0.5)
+    pad.button(4, True)
+    assert await asyncio.wait_for(task, 10) == 0
+    pad.index = pad.handle = None  # pygame.quit() shut SDL's joysticks down with it
+    out = capsys.readouterr().out
+    assert "Virtual" in out and "2:+0.50" in out and "buttons 000010000000" in out

@@ -234,3 +234,60 @@ async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Pa
     assert recs[-1]["type"] == "end" and recs[-1]["result"] == "aborted"
     assert "flight report: aborted" in out.decode()
     assert leftovers(tmp_path) == []
+
+
+async def test_sigkilled_ground_station_leaves_no_simulator_behind(tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,30\n")
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "fly",
+        str(table),
+        "--sim",
+        "--log",
+        str(tmp_path / "logs"),
+        "--no-plot",
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stderr is not None
+    async with asyncio.timeout(30):
+        while b"row 1/1" not in await proc.stderr.readline():
+            pass
+    (simdir,) = leftovers(tmp_path)
+    pids = _pids_mentioning(str(simdir))
+    assert len(pids) == 2  # quad-sim and relay
+    fds = [os.pidfd_open(pid) for pid in pids]  # readable once the process has exited
+    proc.kill()
+    await proc.wait()
+    loop = asyncio.get_running_loop()
+    try:
+        for fd in fds:
+            gone: asyncio.Future[None] = loop.create_future()
+
+            def done(f: asyncio.Future[None] = gone) -> None:
+                if not f.done():
+                    f.set_result(None)
+
+            loop.add_reader(fd, done)
+            try:
+                await asyncio.wait_for(gone, 15)
+            finally:
+                loop.remove_reader(fd)
+    finally:
+        for fd in fds:
+            os.close(fd)
+
+
+def _pids_mentioning(text: str) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            out.append(int(p.name))
+    return out
