@@ -164,7 +164,11 @@ class World:
         af = self._af
         gfx, gfy, gfz = gf
         afx, afy, afz = af
-        inv_g = 1.0 / g
+        inv_g2 = 2.0 / g
+        inv_m = 1.0 / m
+        cdm = cd / m
+        rdm = rd / m
+        hdt = 0.5 * dt
         fbx = fby = 0.0
         fbz = 1.0
         cos = math.cos
@@ -202,9 +206,9 @@ class World:
                 wx += (tx - gxx * wy * wz) * dxx
                 wy += (ty - gyy * wz * wx) * dyy
                 wz += (tz - gzz * wx * wy) * dzz
-                hx = 0.5 * wx * dt
-                hy = 0.5 * wy * dt
-                hz = 0.5 * wz * dt
+                hx = wx * hdt
+                hy = wy * hdt
+                hz = wz * hdt
                 nw = qw - qx * hx - qy * hy - qz * hz
                 nx = qx + qw * hx + qy * hz - qz * hy
                 ny = qy + qw * hy - qx * hz + qz * hx
@@ -215,12 +219,12 @@ class World:
                 qy = ny * inv
                 qz = nz * inv
                 # translation
-                tm = thrust / m
+                tm = thrust * inv_m
                 # rotor drag: -k_r times the velocity component in the rotor plane
                 vn = vx * zx + vy * zy + vz * zz
-                ax = tm * zx - (cd * vx + rd * (vx - vn * zx)) / m
-                ay = tm * zy - (cd * vy + rd * (vy - vn * zy)) / m
-                az = tm * zz - (cd * vz + rd * (vz - vn * zz)) / m - g
+                ax = tm * zx - cdm * vx - rdm * (vx - vn * zx)
+                ay = tm * zy - cdm * vy - rdm * (vy - vn * zy)
+                az = tm * zz - cdm * vz - rdm * (vz - vn * zz) - g
                 vx += ax * dt
                 vy += ay * dt
                 vz += az * dt
@@ -240,26 +244,22 @@ class World:
                     else:
                         qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
                     on_ground = True
-            # specific force (a - g) in the body frame, in g: rotate_inv(q, .)
-            ux = ax * inv_g
-            uy = ay * inv_g
-            uz = az * inv_g + 1.0
-            # R^T u with R the rotation matrix of q
-            fbx = (
-                (1.0 - 2.0 * (qy * qy + qz * qz)) * ux
-                + 2.0 * (qx * qy + qw * qz) * uy
-                + 2.0 * (qx * qz - qw * qy) * uz
-            )
-            fby = (
-                2.0 * (qx * qy - qw * qz) * ux
-                + (1.0 - 2.0 * (qx * qx + qz * qz)) * uy
-                + 2.0 * (qy * qz + qw * qx) * uz
-            )
-            fbz = (
-                2.0 * (qx * qz + qw * qy) * ux
-                + 2.0 * (qy * qz - qw * qx) * uy
-                + (1.0 - 2.0 * (qx * qx + qy * qy)) * uz
-            )
+            # specific force (a - g) in the body frame, in g: R^T u, R the matrix of q
+            ux = ax * inv_g2
+            uy = ay * inv_g2
+            uz = az * inv_g2 + 2.0
+            xx = qx * qx
+            yy = qy * qy
+            zq = qz * qz
+            xy = qx * qy
+            xz = qx * qz
+            yz = qy * qz
+            wxq = qw * qx
+            wyq = qw * qy
+            wzq = qw * qz
+            fbx = (0.5 - yy - zq) * ux + (xy + wzq) * uy + (xz - wyq) * uz
+            fby = (xy - wzq) * ux + (0.5 - xx - zq) * uy + (yz + wxq) * uz
+            fbz = (xz + wyq) * ux + (yz - wxq) * uy + (0.5 - xx - yy) * uz
             # MPU6050: vibration from each rotor (1,4 CCW: +; 2,3 CW: -)
             f1 += r1 * dt
             f2 += r2 * dt
