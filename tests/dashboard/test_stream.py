@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import itertools
 import json
 import statistics
@@ -292,8 +293,12 @@ async def test_new_flight_start_resets_history(dash: Dashboard) -> None:
 async def test_busy_port_raises_clear_oserror(dash: Dashboard) -> None:
     port = int(dash.url.rsplit(":", 1)[1].strip("/"))
     other = Dashboard("127.0.0.1", port)
-    with pytest.raises(OSError, match=r"dashboard: cannot listen on 127\.0\.0\.1:\d+: address"):
+    with pytest.raises(
+        OSError, match=r"dashboard: cannot listen on 127\.0\.0\.1:\d+: address"
+    ) as e:
         await other.start()
+    assert str(e.value).startswith("dashboard: cannot listen on 127.0.0.1:")  # one clean line
+    assert e.value.errno == errno.EADDRINUSE
     assert not other.running
 
 
