@@ -178,7 +178,8 @@ class Relay:
             with contextlib.suppress(asyncio.TimeoutError, OSError):
                 await asyncio.wait_for(self._runner.cleanup(), 0.5)
         await asyncio.sleep(0)  # let transports finish closing
-        log.info("stopped")
+        if self.listen_addr:
+            log.info("stopped")
 
     # ================================================================ uplink
 
