@@ -142,15 +142,44 @@ def run_madgwick(d: dict[str, Array]) -> Array:
     return np.asarray(f.Q, dtype=np.float64)
 
 
-def grid(datasets: dict[str, dict[str, Array]]) -> None:
+def sim_tilt_rms(
+    flight: tuple[Array, Array, Array, Array, float], params: dict[str, float]
+) -> float:
+    """Our tilt RMS on a recorded simulated flight (bench/estimator_sim.py)."""
+    import estimator_sim
+
+    ts, gyr, acc, qt, _wall = flight
+    est = ImuHorizon()
+    for k, v in params.items():
+        setattr(est, k, v)
+    dt = float(ts[1] - ts[0])
+    out = np.empty((len(ts), 4))
+    update = est.update
+    for i, (g, a) in enumerate(zip(gyr.tolist(), acc.tolist(), strict=True)):
+        out[i] = update((g[0], g[1], g[2]), (a[0], a[1], a[2]), dt)
+    e = estimator_sim.tilt_errors_deg(out, qt)[ts >= estimator_sim.SKIP_S]
+    return float(np.sqrt(np.mean(e * e)))
+
+
+def grid(datasets: dict[str, dict[str, Array]], sim_seeds: list[int]) -> None:
+    """The joint search of docs/ESTIMATOR.md: both BROAD trials (+ simulated flights)."""
     space = {
         "acc_weight": [0.001, 0.002, 0.005],
-        "max_corr_rate": [0.05, 0.1, 0.2],
-        "acc_cutoff": [0.5, 1.0],
-        "bias_gain": [0.05, 0.1, 0.2],
-        "bias_rate_cutoff": [2.0, 4.0, 8.0],
+        "corr_rate_min": [0.01, 0.02],
+        "corr_per_rad": [0.05, 0.1, 0.2],
+        "max_corr_rate": [0.07, 0.1, 0.15],
+        "bias_gain": [0.05, 0.1],
     }
+    flights = []
+    if sim_seeds:
+        import estimator_sim
+
+        from onboard.config import load_config
+
+        cfg = load_config()
+        flights = [estimator_sim.fly(cfg, seed, 60.0) for seed in sim_seeds]
     print("grid: " + ", ".join(f"{k} in {v}" for k, v in space.items()))
+    print(f"  (other tunables at their defaults; simulated flights: seeds {sim_seeds})")
     rows = []
     for combo in itertools.product(*space.values()):
         params = dict(zip(space, combo, strict=True))
@@ -158,19 +187,36 @@ def grid(datasets: dict[str, dict[str, Array]]) -> None:
             inclination_rms_deg(run_ours_direct(d, params), d["q_true"], d["movement"])
             for d in datasets.values()
         ]
+        sims = [sim_tilt_rms(f, params) for f in flights]
         # score: the worse of the two trials relative to its best published peer
-        rows.append((max(s / b for s, b in zip(scores, BEST_PEER, strict=True)), scores, params))
-        print(f"  {params}: " + "  ".join(f"{s:.3f}" for s in scores), flush=True)
-    rows.sort(key=lambda r: r[0])
-    print("best 10 by worst ratio to the best published peer:")
-    for worst, scores, params in rows[:10]:
-        print(f"  {worst:.3f}  {params}  " + "  ".join(f"{s:.3f}" for s in scores))
+        worst = max(s / b for s, b in zip(scores, BEST_PEER, strict=True))
+        rows.append((worst, scores, sims, params))
+        print(
+            f"  {params}: BROAD " + "  ".join(f"{s:.3f}" for s in scores) + "  sim "
+            + "  ".join(f"{s:.2f}" for s in sims),
+            flush=True,
+        )  # fmt: skip
+    ok = [r for r in rows if all(s < 1.0 for s in r[2])] if flights else rows
+    ok.sort(key=lambda r: r[0])
+    print("best 10 by worst BROAD ratio to the best published peer (sim < 1° where flown):")
+    for worst, scores, sims, params in ok[:10]:
+        print(
+            f"  {worst:.3f}  {params}  BROAD " + "  ".join(f"{s:.3f}" for s in scores)
+            + "  sim " + "  ".join(f"{s:.2f}" for s in sims)
+        )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0] if __doc__ else None)
     ap.add_argument("data", type=Path, help="directory holding the BROAD trial CSVs")
     ap.add_argument("--grid", action="store_true", help="also run the parameter search")
+    ap.add_argument(
+        "--sim-seeds",
+        type=int,
+        nargs="*",
+        default=[1, 2],
+        help="simulated flights the --grid search also scores (default: 1 2)",
+    )
     args = ap.parse_args(argv)
     datasets = {}
     for name in TRIALS:
@@ -196,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  (ours: {len(d['t'])} rows in {t_ours:.2f} s)"
         )
     if args.grid:
-        grid(datasets)
+        grid(datasets, args.sim_seeds)
     return 0
 
 

@@ -25,20 +25,27 @@ every step; in short:
 Added to the seed (each a tunable; docs/ESTIMATOR.md has the reasons and the
 search that chose the defaults):
 
-* a limit on the correction's angular rate, ``max_corr_rate``: ``W`` is
-  reduced so that one sample never turns the estimate faster than that towards
-  the accelerometer. Small errors are corrected linearly as in the seed; a
-  large apparent error (an accelerometer disturbed by centripetal or linear
-  acceleration that the 1 g test does not catch) moves the estimate only
-  slowly, which is what keeps fast rotations accurate (Madgwick's filter has
-  the same property through its normalised gradient step);
+* a limit on the correction's angular rate: ``W`` is reduced so that one
+  sample never turns the estimate towards the accelerometer faster than
+  ``min(max_corr_rate, corr_rate_min + corr_per_rad · |ω|)``. Small errors are
+  corrected linearly as in the seed; a large apparent error moves the estimate
+  only slowly. The limit is small while the body does not rotate (a multirotor
+  holding a tilt accelerates, and its accelerometer then reads "level": the
+  disagreement is the accelerometer's fault) and grows with the body rate
+  (gyro scale-factor and misalignment errors grow with rotation), up to a cap
+  that keeps centripetal disturbances during fast rotations small (Madgwick's
+  filter bounds its correction rate the same way, through its normalised
+  gradient step);
 * gyro bias estimation, an integral of the accelerometer correction
-  (``b̂ ← b̂ - bias_gain · f · e · dt``, ``e`` the correction's rotation vector,
-  ``f`` the 1 g falloff factor), learnt only while the correction is not
-  rate-limited and the body rate is below ``bias_rate_cutoff`` (linearly less
-  towards it), and clamped to ``bias_max``;
-  the bias about world "up" is unobservable without a magnetometer and is left
-  alone by construction (``e`` is perpendicular to ``v_up``);
+  (``b̂ ← b̂ - bias_gain · f · s · e · dt``, ``e`` the correction's rotation
+  vector, ``f`` the 1 g falloff factor, ``s`` the share of the correction the
+  rate limit let through, so a limited error teaches the bias only at a bounded
+  rate), learnt only while the error is below ``bias_err_max`` (a large one is
+  "far off or disturbed", and would wind the integrator up) and the body rate
+  is below ``bias_rate_cutoff`` (linearly less towards it), and clamped to
+  ``bias_max``; the bias about world "up" is unobservable without a
+  magnetometer and is left alone by construction (``e`` is perpendicular to
+  ``v_up``);
 * start-up fast convergence: for ``startup_s`` seconds after construction or
   :meth:`ImuHorizon.reset` the weight is ``startup_weight`` (if larger), without
   the rate limit and without bias learning, so a filter started level on a
@@ -88,12 +95,28 @@ class ImuHorizon:
             "deviation of |a| from 1 g at which the accelerometer weight reaches 0",
         ),
         Tunable(
+            "corr_rate_min",
+            0.01,
+            0.0,
+            10.0,
+            "rad/s",
+            "limit of the correction's angular rate while the body does not rotate",
+        ),
+        Tunable(
+            "corr_per_rad",
+            0.1,
+            0.0,
+            10.0,
+            "",
+            "the limit grows by this many rad/s per rad/s of body rate (gyro error budget)",
+        ),
+        Tunable(
             "max_corr_rate",
             0.1,
             0.0,
             10.0,
             "rad/s",
-            "limit of the accelerometer correction's angular rate (0: no limit)",
+            "the limit never exceeds this (0: no rate limit at all)",
         ),
         Tunable(
             "bias_gain",
@@ -110,6 +133,14 @@ class ImuHorizon:
             100.0,
             "rad/s",
             "body rate at which bias estimation stops (0: no rate gate)",
+        ),
+        Tunable(
+            "bias_err_max",
+            0.1,
+            0.0,
+            3.2,
+            "rad",
+            "bias estimation stops while the accelerometer disagrees by more than this",
         ),
         Tunable("bias_max", 0.1, 0.0, 1.0, "rad/s", "limit of each gyro bias estimate"),
         Tunable(
@@ -133,9 +164,12 @@ class ImuHorizon:
     def __init__(self, q0: Quat = IDENTITY) -> None:
         self.acc_weight = 0.0
         self.acc_cutoff = 0.0
+        self.corr_rate_min = 0.0
+        self.corr_per_rad = 0.0
         self.max_corr_rate = 0.0
         self.bias_gain = 0.0
         self.bias_rate_cutoff = 0.0
+        self.bias_err_max = 0.0
         self.bias_max = 0.0
         self.startup_s = 0.0
         self.startup_weight = 0.0
@@ -228,22 +262,23 @@ class ImuHorizon:
                 dy /= dn
                 dz /= dn
             # rate limit: nlerp turns by about W · 2|xyz| (= W · 2 sin(θ/2))
-            limited = False
+            ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
+            share = 1.0
             mcr = self.max_corr_rate
             if mcr > 0.0 and not startup:
-                ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
+                mcr = min(mcr, self.corr_rate_min + self.corr_per_rad * rate)
                 if weight * ang > mcr * dt:
-                    weight = mcr * dt / ang
-                    limited = True
-            # gyro bias: integrate the correction's rotation vector (≈ 2·xyz), only in
-            # the linear regime: a rate-limited correction means "far off or disturbed",
-            # and learning from it would wind the integrator up
+                    share = mcr * dt / (weight * ang)
+                    weight *= share
+            # gyro bias: integrate the correction's rotation vector (≈ 2·xyz) times the
+            # share the rate limit let through, only while the error is small: a large
+            # one means "far off or disturbed", and would wind the integrator up
             kb = self.bias_gain
             brc = self.bias_rate_cutoff
             if brc > 0.0:
                 kb *= max(0.0, 1.0 - rate / brc)
-            if kb > 0.0 and not (limited or startup):
-                k = 2.0 * kb * falloff * dt
+            if kb > 0.0 and ang < self.bias_err_max and not startup:
+                k = 2.0 * kb * falloff * share * dt
                 lim = self.bias_max
                 bx = min(lim, max(-lim, bx - k * dx))
                 by = min(lim, max(-lim, by - k * dy))

@@ -131,24 +131,24 @@ def test_heading_stays_put_without_yaw_rate() -> None:
 
 
 def test_converges_from_a_wrong_start_at_the_normal_gain() -> None:
-    """Without the start-up boost: rate-limited while far off, then first-order."""
+    """Without the start-up boost, at rest: rate-limited while far off, then first-order."""
     truth = Q.from_axis_angle((1.0, -0.5, 0.0), math.radians(30.0))
     est = no_startup()
     est.reset(Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(-25.0)))
     a = accel_for(truth)
     errs = []
-    for _ in range(int(12.0 / DT)):
+    for _ in range(int(60.0 / DT)):
         est.update(ZERO, a, DT)
         errs.append(tilt_error_deg(est.q, truth))
     assert errs[0] > 20.0
-    limit_deg_s = math.degrees(est.max_corr_rate)
+    limit_deg_s = math.degrees(est.corr_rate_min)  # the limit at rest
     # far off: the correction runs at (about) the rate limit, never faster
-    assert errs[int(1.0 / DT)] == pytest.approx(errs[0] - limit_deg_s, abs=0.3)
-    assert max(abs(b) for b in est.bias) < 0.03  # the bias integrator winds up only a little
-    first_in = next(i for i, e in enumerate(errs) if e < 1.0)
-    assert all(e1 <= e0 + 1e-9 for e0, e1 in itertools.pairwise(errs[:first_in]))  # monotonic
-    assert max(errs[first_in:]) < 1.5  # the bias integrator overshoots only a little...
-    assert errs[-1] < 0.5  # ...and settles
+    assert errs[int(10.0 / DT)] == pytest.approx(errs[0] - 10.0 * limit_deg_s, abs=0.5)
+    first_in = next(i for i, e in enumerate(errs) if e < 0.5)
+    assert all(e1 <= e0 + 1e-6 for e0, e1 in itertools.pairwise(errs[:first_in]))  # monotonic
+    assert max(errs[first_in:]) < 1.0  # the bias integrator overshoots only a little...
+    assert errs[-1] < 0.3  # ...and settles
+    assert max(abs(b) for b in est.bias) < 0.01  # bias learning wound up only a little
 
 
 def test_converges_first_order_without_the_rate_limit() -> None:
@@ -200,13 +200,24 @@ def test_weight_full_at_1g_falls_linearly_and_is_zero_beyond_cutoff() -> None:
     assert one_step_correction(0.0) == 0.0
 
 
-def test_correction_rate_is_limited() -> None:
+def test_correction_rate_limit_grows_with_the_body_rate() -> None:
     truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(40.0))
-    est = no_startup()
-    est.acc_weight = 1.0  # would snap in one step without the limit
-    est.update(ZERO, accel_for(truth), DT)
-    moved = Q.angle_between(est.q, Q.IDENTITY)
-    assert moved == pytest.approx(est.max_corr_rate * DT, rel=0.25)
+    a = accel_for(truth)
+
+    def tilt_step_deg(yaw_rate: float) -> float:
+        est = no_startup()
+        est.acc_weight = 1.0  # would snap in one step without the limit
+        est.update((0.0, 0.0, yaw_rate), a, DT)  # a yaw rate does not change the tilt
+        return tilt_error_deg(Q.IDENTITY, truth) - tilt_error_deg(est.q, truth)
+
+    est = ImuHorizon()
+    at_rest = tilt_step_deg(0.0)
+    assert at_rest == pytest.approx(math.degrees(est.corr_rate_min * DT), rel=0.1)
+    turning = tilt_step_deg(0.5)
+    expected = min(est.max_corr_rate, est.corr_rate_min + est.corr_per_rad * 0.5)
+    assert turning == pytest.approx(math.degrees(expected * DT), rel=0.1)
+    fast = tilt_step_deg(20.0)
+    assert fast == pytest.approx(math.degrees(est.max_corr_rate * DT), rel=0.1)
 
 
 def test_a_3g_acceleration_does_not_yank_the_estimate() -> None:
@@ -224,6 +235,8 @@ def test_gain_is_sample_rate_independent() -> None:
     errs = {}
     for hz in (100.0, 500.0, 2000.0):
         est = no_startup()
+        est.max_corr_rate = 0.0  # the seed's weight alone (the rate limit is per second anyway)
+        est.bias_gain = 0.0
         dt = 1.0 / hz
         for _ in range(round(1.0 * hz)):
             est.update(ZERO, a, dt)
