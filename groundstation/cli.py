@@ -22,9 +22,8 @@ from typing import Any, NoReturn
 
 from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
+from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import (
-    DEFAULT_FAILSAFE_DURATION_S,
-    DEFAULT_FAILSAFE_POWER,
     EXIT_ABORTED,
     EXIT_ERROR,
     EXIT_LINK,
@@ -39,7 +38,7 @@ from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 from shared.extras import MissingExtra
 from shared.ids import Module
-from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
+from shared.models import HostPort, parse_hostport
 
 
 def _version() -> str:
@@ -102,6 +101,9 @@ def _tilt(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="quadlink ground station")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    p.add_argument(
+        "--config", type=Path, metavar="FILE", help=f"settings file (TOML; or ${CONFIG_ENV})"
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     link = _Parser(add_help=False)
@@ -112,21 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim", action="store_true", help="start a local simulator and relay, and stop them after"
     )
     g.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
-    g.add_argument(
-        "--hello-timeout", type=_positive, default=3.0, help="seconds to wait for the relay"
-    )
+    g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
 
     fly = _Parser(add_help=False)
     g = fly.add_argument_group("flight")
-    g.add_argument("--log", type=Path, default=Path("flights"), metavar="DIR")
+    g.add_argument("--log", type=Path, metavar="DIR", help="flight logs (./flights)")
     g.add_argument("--dashboard", type=_hostport, metavar="HOST:PORT", help="serve the dashboard")
-    g.add_argument("--max-tilt", type=_tilt, default=DEFAULT_MAX_TILT_DEG, metavar="DEG")
-    g.add_argument(
-        "--failsafe-power", type=_unit_float, default=DEFAULT_FAILSAFE_POWER, metavar="0..1"
-    )
-    g.add_argument(
-        "--failsafe-duration", type=_positive, default=DEFAULT_FAILSAFE_DURATION_S, metavar="S"
-    )
+    g.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
+    g.add_argument("--failsafe-power", type=_unit_float, metavar="0..1", help="abort power (0.3)")
+    g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort descent (10)")
     g.add_argument("--no-plot", action="store_true", help="do not draw the flight picture")
 
     js = _Parser(add_help=False)
@@ -138,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("check", help="validate a setpoint table")
     s.add_argument("table", type=Path)
-    s.add_argument("--max-tilt", type=_tilt, default=DEFAULT_MAX_TILT_DEG, metavar="DEG")
+    s.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
 
     s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
     s.add_argument("table", type=Path)
@@ -207,7 +203,13 @@ async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterato
     async with contextlib.AsyncExitStack() as stack:
         sim: SimStack | None = None
         if args.sim:
-            sim = await stack.enter_async_context(SimStack(seed=args.seed))
+            relay_args: list[str] = []
+            if getattr(args, "failsafe_power", None) is not None:  # the same on both sides
+                relay_args += ["--failsafe-power", str(args.failsafe_power)]
+                relay_args += ["--failsafe-duration", str(args.failsafe_duration)]
+            sim = await stack.enter_async_context(
+                SimStack(seed=args.seed, extra_relay_args=relay_args)
+            )
             assert sim.relay is not None and sim.key_path is not None
             relay, key = sim.relay, read_key_file(sim.key_path)
         else:
@@ -572,8 +574,24 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 }
 
 
+def apply_config(args: argparse.Namespace) -> None:
+    """Fill the options not given on the command line from the file / environment."""
+    cfg = load_config(args.config)
+    for name in FIELDS:
+        if not hasattr(args, name) or getattr(args, name) is not None:
+            continue
+        if getattr(args, "sim", False) and name in ("relay", "key"):
+            continue  # --sim brings its own relay and key
+        setattr(args, name, getattr(cfg, name))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        apply_config(args)
+    except ConfigError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(name)s: %(levelname)s: %(message)s",

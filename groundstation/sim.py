@@ -102,9 +102,15 @@ class _NotifyProtocol(asyncio.DatagramProtocol):
 class SimStack:
     """quad-sim on a pty + relay on loopback, for one ground station command."""
 
-    def __init__(self, seed: int = 1, extra_sim_args: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        seed: int = 1,
+        extra_sim_args: list[str] | None = None,
+        extra_relay_args: list[str] | None = None,
+    ) -> None:
         self.seed = seed
         self.extra_sim_args = extra_sim_args or []
+        self.extra_relay_args = extra_relay_args or []
         self.dir: Path | None = None
         self.key_path: Path | None = None
         self.relay: HostPort | None = None
@@ -205,6 +211,7 @@ class SimStack:
                     str(self.key_path),
                     "--state-dir",
                     str(state_dir),
+                    *self.extra_relay_args,
                 ],
                 env=env,
             )

@@ -1,0 +1,107 @@
+"""Ground station settings: defaults < TOML file < ``QUADLINK_GS_*`` environment < options.
+
+The file is given with ``--config FILE`` (or ``QUADLINK_GS_CONFIG``); every key is
+optional::
+
+    relay = "203.0.113.7:14650"
+    key = "~/.config/quadlink/relay.key"
+    log = "~/flights"
+    max_tilt = 15.0
+    failsafe_power = 0.35
+    failsafe_duration = 10.0
+    hello_timeout = 3.0
+    dashboard = "127.0.0.1:8765"
+    mapping = "~/.config/quadlink/my-pad.toml"
+
+Environment variables use the same names, upper case: ``QUADLINK_GS_RELAY``,
+``QUADLINK_GS_MAX_TILT`` ... With ``--sim`` a configured relay and key are ignored.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from groundstation.flight import DEFAULT_FAILSAFE_DURATION_S, DEFAULT_FAILSAFE_POWER
+from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
+
+ENV_PREFIX = "QUADLINK_GS_"
+CONFIG_ENV = ENV_PREFIX + "CONFIG"
+DEFAULT_HELLO_TIMEOUT_S = 3.0
+
+
+class ConfigError(Exception):
+    """A bad setting; one line naming the file or variable and the field."""
+
+
+class GroundConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    relay: HostPort | None = None
+    key: Path | None = None
+    log: Path = Path("flights")
+    max_tilt: Annotated[float, Field(gt=0.0, le=90.0)] = DEFAULT_MAX_TILT_DEG
+    failsafe_power: Annotated[float, Field(ge=0.0, le=1.0)] = DEFAULT_FAILSAFE_POWER
+    failsafe_duration: Annotated[float, Field(gt=0.0)] = DEFAULT_FAILSAFE_DURATION_S
+    hello_timeout: Annotated[float, Field(gt=0.0)] = DEFAULT_HELLO_TIMEOUT_S
+    dashboard: HostPort | None = None
+    mapping: Path | None = None
+
+    @field_validator("relay", "dashboard", mode="before")
+    @classmethod
+    def _hostport(cls, v: Any) -> Any:
+        return parse_hostport(v) if isinstance(v, str) else v
+
+    @field_validator("key", "log", "mapping", mode="before")
+    @classmethod
+    def _path(cls, v: Any) -> Any:
+        return Path(v).expanduser() if isinstance(v, str) else v
+
+
+FIELDS = tuple(GroundConfig.model_fields)
+
+
+def _validate(data: dict[str, Any], where: str) -> GroundConfig:
+    try:
+        return GroundConfig.model_validate(data)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        loc = ".".join(str(x) for x in e["loc"]) or "settings"
+        raise ConfigError(f"{where}: {loc}: {e['msg']}") from None
+
+
+def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> GroundConfig:
+    """Defaults, then the TOML file (if any), then the environment."""
+    env = os.environ if env is None else env
+    data: dict[str, Any] = {}
+    where = "defaults"
+    if path is None and env.get(CONFIG_ENV):
+        path = Path(env[CONFIG_ENV]).expanduser()
+    if path is not None:
+        where = str(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not UTF-8 text") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+        _validate(data, where)  # the file's own errors name the file
+    for name in FIELDS:
+        var = ENV_PREFIX + name.upper()
+        if var in env:
+            value: Any = env[var]
+            if name in ("max_tilt", "failsafe_power", "failsafe_duration", "hello_timeout"):
+                try:
+                    value = float(value)
+                except ValueError:
+                    raise ConfigError(f"{var}: {value!r} is not a number") from None
+            data[name] = value
+            where = var if where == "defaults" else f"{where} / {var}"
+    return _validate(data, where)
