@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import re
 import struct
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +32,14 @@ def metric(text: str, name: str) -> float:
     m = re.search(rf"^{re.escape(name)} ([0-9.e+-]+)$", text, re.M)
     assert m, f"{name} not in metrics"
     return float(m.group(1))
+
+
+async def healthcheck(hostport: str) -> int:
+    env = dict(os.environ, QUADLINK_RELAY_HTTP=hostport)
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "relay.healthcheck", env=env, stderr=asyncio.subprocess.DEVNULL
+    )
+    return await asyncio.wait_for(proc.wait(), 10)
 
 
 async def serial_up(rig: Rig) -> None:
@@ -182,10 +192,12 @@ async def test_healthz_and_metrics(tmp_path: Path) -> None:
     try:
         code, body = await http_get(relay.http, "/healthz")  # no device yet
         assert code == 503 and '"serial_up": false' in body
+        assert await healthcheck(relay.http) == 1  # the container's HEALTHCHECK command
         pty = Pty(tmp_path / "fc")
         await relay.notify.wait_status("serial=up", within=3)
         code, body = await http_get(relay.http, "/healthz")
         assert code == 200 and '"serial_up": true' in body
+        assert await healthcheck(relay.http) == 0
         g = await Ground.open(key, relay.listen)
         g.send(Setpoint(0.0, flags=1))
         await pty.wait_frames(1)
