@@ -3,7 +3,8 @@
 At every 10 Hz tick it returns the row active at that moment (the seed's "repeat
 the current setpoint" rule: a 2 s row is sent 20 times). A relay that reports
 FAILSAFE or LANDED during the flight aborts the table for good (PROTOCOL.md
-section 7): the session lands the vehicle itself once the link is back.
+section 7): the session lands the vehicle itself once the link is back. So does a link
+that stays silent (no RELAY_STATUS for 1.6 s): the table is not played on blind.
 """
 
 from __future__ import annotations
@@ -76,3 +77,7 @@ class TablePilot:
 
     def housekeeping(self, session: FlightSession, t: float) -> None:
         session.flog.write("progress", **self.progress(t))
+        if not session.client.link_up:
+            # No RELAY_STATUS for STATUS_STALE_S: the relay's watchdog has most likely fired
+            # (or will); never play on blind. If the uplink still works, we land it ourselves.
+            session.start_abort("link lost: no relay status")

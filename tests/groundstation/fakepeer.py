@@ -30,6 +30,8 @@ class FakePeer(asyncio.DatagramProtocol):
     serial_up: bool = True
     state: RelayState = RelayState.LINKED
     answer: bool = True
+    mute: bool = False
+    """Send nothing at all (a dead downlink)."""
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     requests: list[int] = field(default_factory=list)
 
@@ -50,7 +52,7 @@ class FakePeer(asyncio.DatagramProtocol):
         return int(self.transport.get_extra_info("sockname")[1])
 
     def send(self, msg: Message, seq: int = 0) -> None:
-        if self.transport is not None and self.peer is not None:
+        if self.transport is not None and self.peer is not None and not self.mute:
             self.transport.sendto(self.tx.seal(encode(msg, seq)), self.peer)
 
     def status(self) -> None:

@@ -16,6 +16,7 @@ import socket
 import statistics
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -59,7 +60,7 @@ def link_args(peer: FakePeer, keyfile: Path, tmp_path: Path) -> list[str]:
     ]
 
 
-def records(tmp_path: Path) -> list[dict[str, object]]:
+def records(tmp_path: Path) -> list[dict[str, Any]]:
     (log,) = (tmp_path / "logs").glob("*.jsonl")
     return [json.loads(line) for line in log.read_text().splitlines()]
 
@@ -257,3 +258,36 @@ async def test_dashboard_is_fed_and_replay_works(
     (log,) = (tmp_path / "logs").glob("*.jsonl")
     res = await run_gs("replay", str(log), "--dashboard", "127.0.0.1:0", "--speed", "20")
     assert res.rc == 0, res.err
+
+
+async def test_relay_landed_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
+    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    await _wait_setpoints(peer, 15)
+    peer.state = RelayState.LANDED
+    peer.failsafe_count = 1
+    peer.status()
+    n = len(peer.setpoints)
+    await asyncio.wait_for(proc.communicate(), 10)
+    assert proc.returncode == 1
+    after = [sp for _, sp in peer.setpoints[n:]]
+    assert 5 <= len(after) <= 7 and after[-5:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
+    names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
+    assert "landed" in names and "abort" in names
+
+
+async def test_silent_link_aborts_the_table(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
+    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
+    proc = await start_gs(
+        "fly", str(table), *link_args(peer, keyfile, tmp_path), "--failsafe-duration", "1"
+    )
+    await _wait_setpoints(peer, 15)
+    peer.mute = True  # the downlink goes silent (no status, no answers); the uplink still works
+    _, err = await asyncio.wait_for(proc.communicate(), 20)
+    assert proc.returncode == 1, err
+    recs = records(tmp_path)
+    ev = [(r["t"], r["name"]) for r in recs if r["type"] == "event"]
+    assert [n for _, n in ev if n in ("link_lost", "abort")] == ["link_lost", "abort"]
+    t_abort = next(t for t, n in ev if n == "abort")
+    late = [r for r in recs if r["type"] == "setpoint" and r["t"] > t_abort]
+    assert late and all(r["source"] in ("abort", "disarm") for r in late)
