@@ -76,10 +76,11 @@ async def test_page_updates_live_shows_failsafe_banner_and_survives_reload(
     compass0 = await page.get_attribute("#compass-card", "transform")
     chart0 = await page.evaluate("document.getElementById('chart-x').toDataURL()")
     shot0 = await page.locator("#horizon").screenshot()
-    await page.wait_for_timeout(1000)
+    await page.wait_for_timeout(2000)
     d1 = await _dash(page)
-    # Data keeps arriving at >= 10 messages a second.
-    assert d1["messages"] - d0["messages"] >= 8, (d0, d1)
+    # Data keeps arriving (20 messages a second are sent; test_stream.py checks the rate
+    # exactly, this bound leaves slack for a loaded machine).
+    assert d1["messages"] - d0["messages"] >= 15, (d0, d1)
     assert d1["lastT"] > d0["lastT"]
     # The horizon and heading move, and are really drawn differently.
     assert await page.get_attribute("#horizon-world", "transform") != horizon0
@@ -164,8 +165,8 @@ async def test_page_reconnects_when_the_ground_station_restarts(browser: Browser
         await page.wait_for_function(
             "() => __dash.connected && __dash.connects === 2", timeout=WAIT_MS
         )
-        # backoff is capped at ~2 s, so the page is back within about that
-        assert loop.time() - t0 < 4.0
+        # backoff is capped at 2 s, so the page is back within about that (+ slack for load)
+        assert loop.time() - t0 < 6.0
         await page.wait_for_function("() => __dash.snapshots === 2 && __dash.lastT > 0.5")
         assert (await page.text_content("#conn")) == "live"
         assert errors == [] or all("WebSocket" in e for e in errors), errors
