@@ -115,8 +115,11 @@ class Mpu6050Driver:
     While disarmed during the first ``gyro_cal_s`` seconds after start (or RESET)
     it averages the gyro (the vehicle stands still on the ground) and from then
     on subtracts that mean: the chip's zero-rate offset (datasheet: up to
-    ±20 °/s) is removed before the estimator sees the rate. Arming ends the
-    calibration early with what it has.
+    ±20 °/s) is removed before the estimator sees the rate. The estimator runs
+    meanwhile (its start-up convergence levels it on the ground); the heading it
+    integrates from the uncalibrated rate in that time (offset × ``gyro_cal_s``,
+    a degree or two) stays, so the vehicle turns by that much when it arms with
+    heading setpoint 0. Arming ends the calibration early with what it has.
     """
 
     TUNABLES: ClassVar[tuple[Tunable, ...]] = (

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import statistics
 
 import pytest
@@ -182,3 +183,18 @@ def test_run_records_feed_the_estimator_samples() -> None:
     assert len(r.gyro) == 3 and len(r.accel) == 3
     assert r.accel[2] == pytest.approx(1.0, abs=0.1)
     assert r.t == pytest.approx(0.098)
+
+
+def test_gyro_calibration_keeps_the_heading() -> None:
+    """The chip's zero-rate offset (2 deg/s std) is calibrated out in the first second:
+    after take-off the heading no longer drifts (it keeps the offset x 1 s it
+    integrated before the calibration ended)."""
+    sim = airborne(seed=7)
+    bias_dps = math.degrees(sim.world.gyro_bias[2])
+    assert abs(bias_dps) > 0.5  # this seed has a sizeable offset
+    assert sim.fc.mpu.offset[2] == pytest.approx(sim.world.gyro_bias[2], abs=0.002)
+    h0 = attitude_angles(sim.world.q)[2]
+    assert abs(h0) < abs(bias_dps) * 1.0 + 0.5
+    for _ in sim.run(3.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM)):
+        pass
+    assert abs(attitude_angles(sim.world.q)[2] - h0) < 0.2
