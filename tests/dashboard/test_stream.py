@@ -350,3 +350,22 @@ async def test_cross_site_websocket_and_dns_rebinding_are_refused(dash: Dashboar
         for name in (f"localhost:{port}", "127.0.0.1"):
             async with s.get(dash.url + "healthz", headers={"Host": name}) as r:
                 assert r.status == 200, name
+
+
+async def test_oversized_client_message_closes_only_that_client(
+    dash: Dashboard, flight: Flight
+) -> None:
+    async with aiohttp.ClientSession() as s:
+        good = await s.ws_connect(dash.url + "ws")
+        bad = await s.ws_connect(dash.url + "ws")
+        await _recv(good)
+        await _recv(bad)
+        await bad.send_str("x" * 10_000)
+        for _ in range(100):  # the server closes it; batches may arrive before the close
+            msg = await asyncio.wait_for(bad.receive(), NET_TIMEOUT_S)
+            if msg.type != aiohttp.WSMsgType.TEXT:
+                break
+        assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
+        assert (await _recv(good))["type"] == "batch"
+        await good.close()
+        await bad.close()
