@@ -67,4 +67,5 @@ say "forwarding smoke test inside the image"
 buildah copy "$ctr" deploy/image-smoke.py /tmp/image-smoke.py >/dev/null
 buildah run --isolation chroot "$ctr" -- python3 /tmp/image-smoke.py
 
+podman image prune -f >/dev/null 2>&1 || true  # layers of earlier builds
 say "done"

@@ -125,6 +125,17 @@ class Relay:
             self.peer = infos[0][4]
         if self.cfg.http is not None:
             await self._start_http()
+        c = self.cfg
+        log.info(
+            "relay: serial %s at %d baud, link_timeout %g s, failsafe_power %g, "
+            "failsafe_duration %g s, state in %s",
+            c.serial,
+            c.baud,
+            c.link_timeout,
+            c.failsafe_power,
+            c.failsafe_duration,
+            c.state_dir,
+        )
         log.info("listening on %s", self.listen_addr)
         if self.cfg.insecure:
             log.warning(
