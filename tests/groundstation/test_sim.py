@@ -291,3 +291,55 @@ def _pids_mentioning(text: str) -> list[int]:
         if text in cmd:
             out.append(int(p.name))
     return out
+
+
+async def test_refuses_to_arm_when_the_real_relay_has_no_serial_link(tmp_path: Path) -> None:
+    """A real relay whose flight controller is absent reports serial down: no arming."""
+    import socket
+
+    from groundstation.sim import _NotifyProtocol, free_udp_port, script
+    from shared.envelope import write_key_file
+
+    key = tmp_path / "key"
+    write_key_file(key)
+    (tmp_path / "state").mkdir()
+    notify = tmp_path / "notify"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(notify))
+    loop = asyncio.get_running_loop()
+    transport, proto = await loop.create_datagram_endpoint(_NotifyProtocol, sock=sock)
+    port = free_udp_port()
+    relay = await asyncio.create_subprocess_exec(
+        script("relay"),
+        "--serial",
+        str(tmp_path / "no-such-tty"),
+        "--listen",
+        f"127.0.0.1:{port}",
+        "--key",
+        str(key),
+        "--state-dir",
+        str(tmp_path / "state"),
+        env=dict(os.environ, NOTIFY_SOCKET=str(notify)),
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.DEVNULL,
+    )
+    try:
+        await asyncio.wait_for(proto.ready, 15)
+        table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+        r = await run_gs(
+            "fly",
+            str(table),
+            "--relay",
+            f"127.0.0.1:{port}",
+            "--key",
+            str(key),
+            "--log",
+            str(tmp_path / "logs"),
+        )
+        assert r.rc == 3, r.err
+        assert "serial link to the flight controller is down" in r.err and "not arming" in r.err
+        assert not list((tmp_path / "logs").glob("*")) if (tmp_path / "logs").exists() else True
+    finally:
+        transport.close()
+        relay.terminate()
+        await relay.wait()
