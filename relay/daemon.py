@@ -116,7 +116,7 @@ class Relay:
         self.udp = sock
         self.loop.add_reader(sock.fileno(), self._udp_readable)
         sockname = sock.getsockname()
-        self.listen_addr = f"{sockname[0]}:{sockname[1]}"
+        self.listen_addr = _hostport(sockname[0], sockname[1])
         if self.cfg.peer is not None:
             infos = await asyncio.wait_for(
                 self.loop.getaddrinfo(*self.cfg.peer.pair, type=socket.SOCK_DGRAM, family=family),
@@ -127,7 +127,7 @@ class Relay:
             await self._start_http()
         c = self.cfg
         log.info(
-            "relay: serial %s at %d baud, link_timeout %g s, failsafe_power %g, "
+            "settings: serial %s at %d baud, link_timeout %g s, failsafe_power %g, "
             "failsafe_duration %g s, state in %s",
             c.serial,
             c.baud,
@@ -435,7 +435,7 @@ class Relay:
         socks = getattr(server, "sockets", None) or []
         if socks:
             name = socks[0].getsockname()
-            self.http_addr = f"{name[0]}:{name[1]}"
+            self.http_addr = _hostport(name[0], name[1])
         else:
             self.http_addr = f"{host}:{port}"
         log.info("http on %s (/healthz, /metrics)", self.http_addr)
@@ -474,6 +474,10 @@ class Relay:
             transitions=self.wd.transitions,
         )
         return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+def _hostport(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
 def _cmd_name(cmd: int) -> str:
