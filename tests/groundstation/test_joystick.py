@@ -18,6 +18,8 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from groundstation.client import LinkClient
 from groundstation.flight import FlightSession
@@ -444,3 +446,34 @@ async def test_list_devices_shows_the_virtual_pad_live(
     pad.index = pad.handle = None  # pygame.quit() shut SDL's joysticks down with it
     out = capsys.readouterr().out
     assert "Virtual" in out and "2:+0.50" in out and "buttons 000010000000" in out
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(0.0, 0.5),
+    st.floats(0.0, 1.0),
+)
+def test_shape_is_bounded_and_odd(x: float, dz: float, expo: float) -> None:
+    y = shape(x, dz, expo)
+    assert -1.0 <= y <= 1.0
+    if x == x and abs(x) != float("inf"):
+        assert shape(-x, dz, expo) == -y
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(["name", "match", "axes", "buttons", "limits", "x"]),
+        st.one_of(
+            st.integers(),
+            st.text(max_size=5),
+            st.dictionaries(st.text(max_size=8), st.integers(-2, 200), max_size=4),
+        ),
+    )
+)
+def test_mapping_validation_never_raises_anything_else(data: dict[str, object]) -> None:
+    try:
+        mapping_from_dict(data, "fuzz.toml", 30.0)
+    except MappingError as exc:
+        assert str(exc).startswith("fuzz.toml: ") and "\n" not in str(exc)
