@@ -170,13 +170,13 @@ class FlightSession:
     def kill(self, reason: str = "kill") -> None:
         """Disarm at once (joystick kill button), and send one disarm right now."""
         self.flog.event("kill", reason)
-        self._start_disarm(final=False)
+        if self.phase == Phase.ABORT:
+            self._start_disarm()  # the descent ends too: nothing armed is sent after a kill
         self._send(Command(DISARM, "disarm"))
 
-    def _start_disarm(self, final: bool = True) -> None:
-        if final:
-            self.phase = Phase.DISARM
-            self._disarm_left = DISARM_SETPOINTS
+    def _start_disarm(self) -> None:
+        self.phase = Phase.DISARM
+        self._disarm_left = DISARM_SETPOINTS
 
     # ------------------------------------------------------------------ ticks
 
