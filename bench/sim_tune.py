@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/sim_tune.py [--seeds 1 2] [--est NAME=VALUE ...] [--quick]
 
-(the documented search: ``--est acc_weight=0.0002 --est bias_gain=0``)
+(the documented search: ``--seeds 1 2 --est acc_weight=0 --est bias_gain=0``)
 
 A grid over the tilt gains (angle_kp, rate_kp, rate_kd, rate_ki); each set flies
 the 5 deg step of onboard.steptest on the X and Y axes for every seed. A set is
