@@ -288,12 +288,16 @@ def _install_abort(session: FlightSession) -> Callable[[], None]:
             msg = "\nabort: disarming now"
         print(msg, file=sys.stderr)
 
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     loop.add_signal_handler(signal.SIGINT, on_sigint)
     loop.add_signal_handler(signal.SIGTERM, lambda: session.interrupt("SIGTERM"))
 
     def remove() -> None:
-        loop.remove_signal_handler(signal.SIGINT)
-        loop.remove_signal_handler(signal.SIGTERM)
+        # back to asyncio.run's own handler (it cancels the main task: clean-up still runs)
+        for sig, handler in previous.items():
+            loop.remove_signal_handler(sig)
+            if handler is not None:
+                signal.signal(sig, handler)
 
     return remove
 
@@ -364,7 +368,7 @@ async def fly_session(
     else:
         print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
     if code == EXIT_ABORTED:
-        _err(f"flight aborted ({session.result}); see {flog.path}")
+        _err(f"flight aborted; see {flog.path}")
     return code
 
 
