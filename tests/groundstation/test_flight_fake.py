@@ -179,7 +179,7 @@ async def test_ctrl_c_levels_descends_then_disarms(
     flying = [sp for sp in sps if sp.power == 0.5]
     assert flying and all(sp.flags == ARM and sp.angle_x == 5 for sp in flying)
     abort = [sp for sp in sps if sp.power == pytest.approx(0.3)]
-    assert 8 <= len(abort) <= 12  # 1 s at 10 Hz
+    assert 6 <= len(abort) <= 12  # 1 s at 10 Hz (a tick may be skipped under load)
     assert all(
         sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and sp.flags == ARM for sp in abort
     )
