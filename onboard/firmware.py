@@ -168,6 +168,22 @@ class Mpu6050Driver:
 _NAMES = {m: m.name for m in Module}
 
 
+def module_tunables() -> dict[Module, tuple[Tunable, ...]]:
+    """Every module's parameters in id order (what LIST_PARAM serves), by module.
+
+    For clients that want names, ranges and units without a controller (e.g. the
+    ground station's client-side range check). Modules without parameters are
+    left out.
+    """
+    return {
+        Module.MPU6050: Mpu6050Driver.TUNABLES,
+        Module.IMU_HORIZON: ImuHorizon.TUNABLES,
+        Module.ATTITUDE_CTRL: AttitudeCtrl.TUNABLES,
+        Module.PWM_OUT: PwmOut.TUNABLES,
+        Module.CONNECTION: ConnectionCfg.TUNABLES,
+    }
+
+
 class FlightController:
     """The controller firmware. Times ``t`` are seconds of the caller's clock."""
 

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.config import ConfigError, load_config
 from onboard.configparam import ParamError
@@ -61,3 +65,45 @@ def test_bad_controller_override(tmp_path: Path) -> None:
 def test_missing_file() -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         load_config("/nonexistent/quad.toml")
+
+
+@settings(max_examples=300)
+@given(st.binary(max_size=300))
+def test_fuzz_config_file_is_loaded_or_refused_in_one_line(data: bytes) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "c.toml"
+        p.write_bytes(data)
+        try:
+            cfg = load_config(p)
+        except ConfigError as exc:
+            assert "\n" not in str(exc)
+            return
+        with contextlib.suppress(ParamError):
+            Simulation(cfg)
+
+
+@settings(max_examples=300)
+@given(
+    st.dictionaries(
+        st.sampled_from(["rates", "plant", "sensor", "controller", "x"]),
+        st.dictionaries(
+            st.sampled_from(["mass_kg", "control_hz", "plant_hz", "dlpf_hz", "ATTITUDE_CTRL"]),
+            st.one_of(
+                st.floats(allow_nan=True),
+                st.integers(),
+                st.text(max_size=3),
+                st.dictionaries(st.sampled_from(["rate_kp", "zz"]), st.floats()),
+            ),
+        ),
+    )
+)
+def test_fuzz_config_tables(data: dict[str, object]) -> None:
+    from onboard.config import parse_config
+
+    try:
+        cfg = parse_config(data)
+    except ConfigError as exc:
+        assert "\n" not in str(exc)
+        return
+    with contextlib.suppress(ParamError):
+        Simulation(cfg)

@@ -286,3 +286,11 @@ def test_fuzz_any_frame_is_answered_or_dropped_never_raises(
     if reply is not None:
         assert reply.seq == seq and reply.cmd == (cmd | 0x80)
     assert not fc.armed or cmd == Cmd.SETPOINT
+
+
+def test_module_tunables_matches_what_list_param_serves(fc: FlightController) -> None:
+    from onboard.firmware import module_tunables
+
+    table = module_tunables()
+    for mod in Module:
+        assert tuple(table.get(mod, ())) == fc.params.tunables(mod)

@@ -6,6 +6,7 @@ import asyncio
 import itertools
 import json
 import os
+import random
 import signal
 import sys
 from collections.abc import AsyncIterator
@@ -117,6 +118,7 @@ async def test_pty_link_serves_the_protocol_and_flies(
         assert isinstance(bad, ErrorResponse) and bad.error == Status.OUT_OF_RANGE
         # garbage in front of a frame does not hide it
         link.writer.write(b"\x00\x57\xc9\xb7\xa5\xff\xff junk")
+        link.writer.write(random.Random(5).randbytes(8192))
         r = await link.ask(ListSupported())
         assert isinstance(r, ListSupportedResponse)
 
