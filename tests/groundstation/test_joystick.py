@@ -338,6 +338,18 @@ async def test_virtual_joystick_flight(
     await _next_setpoints(peer, 2)
     assert all(sp.flags == 0 and sp.power == 0 for _, sp in peer.setpoints[n0:])
 
+    # hot-plug: a second pad is noticed (logged) but not used; unplugging it changes nothing
+    pad2 = VirtualPad(inp.pg)
+    pad2.attach()
+    await inp.wait_for(lambda: inp.outcomes[-1].action == Action.DEVICE_IGNORED)
+    assert "already flying with" in inp.outcomes[-1].detail
+    pad2.detach()
+    n = len(inp.outcomes)
+    await settle()
+    await settle()
+    assert sticks.device is not None and session.phase.value == "flying"
+    assert all(o.action == Action.NONE for o in inp.outcomes[n:])
+
     # arm again (power to zero first), climb, then unplug: abort, not the recentred values
     pad.axis(5, -1.0)
     await settle()
