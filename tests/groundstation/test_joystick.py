@@ -37,7 +37,7 @@ from groundstation.joystick import (
 )
 from groundstation.joystick_flight import JoystickInput, JoystickPilot, init_pygame, run_with_input
 from shared.envelope import generate_key
-from shared.ids import SetpointFlag
+from shared.ids import RelayState, SetpointFlag
 from shared.models import HostPort
 
 from .fakepeer import FakePeer, start_peer
@@ -331,6 +331,16 @@ async def test_virtual_joystick_flight(
     steps = [b - a for a, b in itertools.pairwise(powers)]
     assert max(powers) > 0.2 and max(steps) <= 0.1 + 0.03
 
+    # the relay reports FAILSAFE, then hands control back: the pilot keeps the sticks
+    peer.state, peer.failsafe_count = RelayState.FAILSAFE, 1
+    peer.status()
+    await _next_setpoints(peer, 2)
+    peer.state = RelayState.LINKED
+    peer.status()
+    await _next_setpoints(peer, 2)
+    assert sticks.armed and session.phase.value == "flying"
+    assert peer.setpoints[-1][1].flags == ARM and peer.setpoints[-1][1].power > 0.2
+
     # kill: disarms at once (one setpoint out of schedule), then stays disarmed
     n0 = len(peer.setpoints)
     await press(3)
@@ -375,7 +385,16 @@ async def test_virtual_joystick_flight(
     session.flog.close()
     recs = [json.loads(x) for x in session.flog.path.read_text().splitlines()]
     names = [r["name"] for r in recs if r["type"] == "event"]
-    for n in ("device_added", "armed", "kill", "device_removed", "abort", "disarmed"):
+    for n in (
+        "device_added",
+        "armed",
+        "failsafe",
+        "control_back",
+        "kill",
+        "device_removed",
+        "abort",
+        "disarmed",
+    ):
         assert n in names
     assert any(r["type"] == "sticks" for r in recs)
     assert any("arm refused" in r.get("message", "") for r in recs if r["type"] == "error")
