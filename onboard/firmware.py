@@ -67,6 +67,19 @@ ARM_MAX_POWER = 0.05
 SATURATION_FRACTION = 0.98
 """A sensor axis at or beyond this fraction of full scale counts as saturated."""
 
+LOCKED_WHILE_ARMED = frozenset(
+    {
+        (Module.PWM_OUT, "motor_idle"),
+        (Module.PWM_OUT, "motor_min"),
+        (Module.PWM_OUT, "motor_max"),
+        (Module.ATTITUDE_CTRL, "min_power"),
+        (Module.MPU6050, "gyro_cal_s"),
+    }
+)
+"""Parameters SET_CONFIG refuses (NOT_ALLOWED) while armed: they decide whether the
+motors turn at all (a raised min_power or a lowered motor_max in flight would drop
+the vehicle). Gains stay settable in flight (range-checked), as in the seed."""
+
 ALWAYS_ON = frozenset({Module.I2C, Module.QUATERNION, Module.CONNECTION, Module.CONFIG_PARAM})
 """Modules that can never be disabled (the controller cannot work or talk without them)."""
 NEEDED_TO_ARM = (Module.MPU6050, Module.IMU_HORIZON, Module.ATTITUDE_CTRL, Module.PWM_OUT)
@@ -454,6 +467,9 @@ class FlightController:
         if isinstance(msg, SetConfig):
             try:
                 ptype = self.params.param_type(msg.module, msg.param)
+                name = self.params.tunables(msg.module)[msg.param].name
+                if self.armed and (Module(msg.module), name) in LOCKED_WHILE_ARMED:
+                    return err(Status.NOT_ALLOWED)
                 t_ = self.params.set(msg.module, msg.param, msg.value_as(ptype))
             except ParamError as exc:
                 return err(exc.status)

@@ -294,3 +294,17 @@ def test_module_tunables_matches_what_list_param_serves(fc: FlightController) ->
     table = module_tunables()
     for mod in Module:
         assert tuple(table.get(mod, ())) == fc.params.tunables(mod)
+
+
+def test_motor_gating_parameters_are_locked_while_armed(fc: FlightController) -> None:
+    from onboard.firmware import LOCKED_WHILE_ARMED
+
+    arm(fc)
+    for mod, name in LOCKED_WHILE_ARMED:
+        pid, _ = fc.params.find(mod, name)
+        assert status(ask(fc, SetConfig.f32(mod, pid, 0.1))) == Status.NOT_ALLOWED
+    kp, _ = fc.params.find(Module.ATTITUDE_CTRL, "rate_kp")
+    assert status(ask(fc, SetConfig.f32(Module.ATTITUDE_CTRL, kp, 0.0025))) == Status.OK
+    fc.on_setpoint(Setpoint(0.0), 0.1)
+    pid, _ = fc.params.find(Module.PWM_OUT, "motor_min")
+    assert status(ask(fc, SetConfig.f32(Module.PWM_OUT, pid, 0.1))) == Status.OK
