@@ -36,6 +36,7 @@ QUIET_FLUSH_S = 0.05
 MAX_CATCH_UP_S = 0.5
 """When the simulation lags the wall clock by more than this, it slips instead of racing."""
 TRUTH_FLUSH_S = 1.0
+SERIAL_OPEN_TIMEOUT_S = 5.0
 
 
 class LinkError(OSError):
@@ -168,9 +169,12 @@ class SerialLink:
         loop = asyncio.get_running_loop()
         proto = _SerialProtocol(on_data, lost)
         try:
-            await serial_asyncio.create_serial_connection(
-                loop, lambda: proto, url=path, baudrate=baud
-            )
+            async with asyncio.timeout(SERIAL_OPEN_TIMEOUT_S):
+                await serial_asyncio.create_serial_connection(
+                    loop, lambda: proto, url=path, baudrate=baud
+                )
+        except TimeoutError:
+            raise LinkError(f"{path}: opening the serial device timed out") from None
         except Exception as exc:  # pyserial raises SerialException (an OSError subclass)
             raise LinkError(f"{path}: cannot open serial device: {exc}") from None
         return cls(proto)
