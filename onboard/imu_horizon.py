@@ -104,7 +104,7 @@ class ImuHorizon:
         ),
         Tunable(
             "corr_per_rad",
-            0.1,
+            0.05,
             0.0,
             10.0,
             "",

@@ -358,7 +358,7 @@ def test_regression_synthetic_flight_tilt_rms() -> None:
         if t > 2.0:
             sq += tilt_error_deg(est.q, truth) ** 2
     rms = math.sqrt(sq / (n - int(2.0 * hz) - 1))
-    assert rms < 2.0  # measured 1.26° (0.54° without the vibration)
+    assert rms < 2.0  # measured 1.53° (0.48° without the unfiltered ±0.3 g vibration)
 
 
 def test_update_is_fast_enough_for_the_lockstep_simulator() -> None:
