@@ -152,3 +152,28 @@ def test_python_dash_m_entry(tmp_path: Path) -> None:
         check=False,
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stdout == ""
+
+
+def test_quad_sim_console_script(tmp_path: Path) -> None:
+    """The real entry point users run: `quad-sim estimate` (onboard/cli.py dispatches)."""
+    exe = Path(sys.executable).with_name("quad-sim")
+    if not exe.exists():
+        pytest.skip("quad-sim console script not installed next to the interpreter")
+    log = write_log(tmp_path / "imu.csv", rows=30)
+    out_path = tmp_path / "q.csv"
+    ok = subprocess.run(
+        [str(exe), "estimate", str(log), "-o", str(out_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert out_path.read_text().splitlines()[0] == "t,qw,qx,qy,qz"
+    bad = tmp_path / "bad.csv"
+    bad.write_text(HEADER + "0,0,0,0,0,0,1\n0,0,0,0,0,0,1\n")
+    res = subprocess.run(
+        [str(exe), "estimate", str(bad)], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert res.returncode == 2
+    assert res.stderr == f"{bad}:3: t: not increasing (0 after 0)\n"
