@@ -32,6 +32,7 @@ COLUMNS = ("t", "gx", "gy", "gz", "ax", "ay", "az")
 """Names used in error messages for the first 7 columns (the input's own names are not checked)."""
 EXIT_OK = 0
 EXIT_USAGE = 2
+EXIT_BROKEN_PIPE = 1
 
 
 class InputError(Exception):
@@ -169,13 +170,20 @@ def estimate_main(argv: list[str]) -> int:
         _apply_params(est, args.param)
         path: str = args.imu
         try:
-            stream = open(path, encoding="utf-8", newline="")  # noqa: SIM115
+            stream = open(path, encoding="utf-8-sig", newline="")  # noqa: SIM115
         except OSError as exc:
             raise InputError(f"{path}:0: file: cannot open: {exc.strerror or exc}") from None
         with stream:
             if args.output is None:
-                run(est, path, stream, sys.stdout)
-                sys.stdout.flush()
+                try:
+                    run(est, path, stream, sys.stdout)
+                    sys.stdout.flush()
+                except BrokenPipeError:
+                    # the reader went away (`| head`): stop quietly, like other filters
+                    devnull = os.open(os.devnull, os.O_WRONLY)
+                    os.dup2(devnull, sys.stdout.fileno())
+                    os.close(devnull)
+                    return EXIT_BROKEN_PIPE
             else:
                 _run_to_file(est, path, stream, args.output)
     except InputError as exc:

@@ -6,9 +6,12 @@ import csv
 import math
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.estimate import estimate_main
 from shared import quaternion as Q
@@ -177,3 +180,56 @@ def test_quad_sim_console_script(tmp_path: Path) -> None:
     )
     assert res.returncode == 2
     assert res.stderr == f"{bad}:3: t: not increasing (0 after 0)\n"
+
+
+def test_stdout_closed_early_is_quiet(tmp_path: Path) -> None:
+    log = write_log(tmp_path / "imu.csv", rows=20000)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "onboard.estimate", str(log)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.read(100)
+    proc.stdout.close()  # like `| head -c 100`
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 1
+    assert "Traceback" not in err and err == ""
+
+
+def test_utf8_bom_header_is_accepted(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "bom.csv"
+    log.write_bytes(b"\xef\xbb\xbf" + (HEADER + "0,0,0,0,0,0,1\n").encode())
+    rc, out, err = run_main([str(log)], capsys)
+    assert (rc, err) == (0, "") and out.count("\n") == 2
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    body=st.lists(
+        st.lists(
+            st.one_of(
+                st.floats(allow_nan=True, allow_infinity=True).map(repr),
+                st.text(alphabet='0123456789.-+eEnaif x,"\n', max_size=8),
+            ),
+            max_size=9,
+        ),
+        max_size=12,
+    ),
+    header=st.booleans(),
+)
+def test_fuzz_any_csv_gives_output_or_one_line_error(body: list[list[str]], header: bool) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "fuzz.csv"
+        text = (HEADER if header else "") + "".join(",".join(r) + "\n" for r in body)
+        log.write_text(text)
+        out_path = Path(d) / "out.csv"
+        rc = estimate_main([str(log), "-o", str(out_path)])
+        assert rc in (0, 2)
+        if rc == 0:
+            rows = out_path.read_text().splitlines()
+            assert rows[0] == "t,qw,qx,qy,qz"
+            for r in rows[1:]:
+                assert all(math.isfinite(float(c)) for c in r.split(",")[1:])
+        else:
+            assert not out_path.exists()
