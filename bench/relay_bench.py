@@ -7,8 +7,9 @@
 latency: added latency UDP in -> bytes out of a pty, for the real `relay` (sealed
          datagrams: HMAC, replay mark, frame and message validation, watchdog) and
          for `socat -u UDP4-RECV:... OPEN:pty,raw` doing plain forwarding, in the
-         same run, alternating sample by sample; p50/p99 and the ratios. `relay
-         --insecure` is measured too, to show what authentication itself costs.
+         same run, in rotating order sample by sample; p50/p99 and the ratios. `relay
+         --insecure` is measured too, to show what authentication itself costs,
+         and a ten-line asyncio forwarder, the floor for any CPython program.
 flood:   junk datagrams at --junk-rate per second plus valid armed SETPOINTs at
          10 Hz: every valid one must arrive, no failsafe may fire; p99 of the valid.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
@@ -116,6 +117,29 @@ async def start_socat(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
     return proc, port
 
 
+PYTHON_FORWARDER = """
+import asyncio, os, sys
+async def main():
+    fd = os.open(sys.argv[2], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    class P(asyncio.DatagramProtocol):
+        def datagram_received(self, data, addr):
+            os.write(fd, data)
+    loop = asyncio.get_running_loop()
+    await loop.create_datagram_endpoint(P, local_addr=("127.0.0.1", int(sys.argv[1])))
+    await asyncio.Event().wait()
+asyncio.run(main())
+"""
+"""The floor for any CPython asyncio program: UDP -> os.write, nothing else."""
+
+
+async def start_python_forwarder(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
+    port = free_udp_port()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", PYTHON_FORWARDER, str(port), pty_path
+    )
+    return proc, port
+
+
 async def stop(proc: asyncio.subprocess.Process) -> None:
     if proc.returncode is None:
         proc.terminate()
@@ -172,11 +196,14 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
     targets: dict[str, tuple[PtyReader, Arrivals, asyncio.subprocess.Process, int, bool]] = {}
     procs = []
     try:
-        for name, sealed in (("relay", True), ("relay-insecure", False), ("socat", False)):
+        kinds = ("relay", "relay-insecure", "asyncio-forwarder", "socat")
+        for name, sealed in zip(kinds, (True, False, False, False), strict=True):
             arr = Arrivals()
             pty = PtyReader(arr)
             if name == "socat":
                 proc, port = await start_socat(pty.path)
+            elif name == "asyncio-forwarder":
+                proc, port = await start_python_forwarder(pty.path)
             else:
                 link = tmp / f"{name}.pty"
                 link.symlink_to(pty.path)
@@ -184,22 +211,25 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             procs.append(proc)
             targets[name] = (pty, arr, proc, port, sealed)
         sock = udp_socket()
-        # socat opens its pty when it starts: probe until a frame comes through.
-        _, s_arr, _, s_port, _ = targets["socat"]
+        # socat and the forwarder open their pty when they start: probe until a frame
+        # comes through.
         probe = encode(Setpoint(0.0), 65000)
-        async with asyncio.timeout(STARTUP_TIMEOUT_S):
-            while 65000 not in s_arr.by_seq:
-                sock.sendto(probe, ("127.0.0.1", s_port))
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(s_arr.event.wait(), 0.05)
-                s_arr.event.clear()
-        s_arr.by_seq.clear()
+        for plain in ("socat", "asyncio-forwarder"):
+            _, s_arr, _, s_port, _ = targets[plain]
+            async with asyncio.timeout(STARTUP_TIMEOUT_S):
+                while 65000 not in s_arr.by_seq:
+                    sock.sendto(probe, ("127.0.0.1", s_port))
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(s_arr.event.wait(), 0.05)
+                    s_arr.event.clear()
+            s_arr.by_seq.clear()
         lat: dict[str, list[float]] = {k: [] for k in targets}
         names = list(targets)
         loop = asyncio.get_running_loop()
         start = loop.time()
         for i in range(args.samples + 20):
-            order = names if i % 2 == 0 else names[::-1]
+            k = i % len(names)  # rotate: every target takes every position equally often
+            order = names[k:] + names[:k]
             for name in order:
                 pty, arr, _, port, sealed = targets[name]
                 seq = i & 0xFFFF
@@ -226,7 +256,7 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             "mean_us": round(statistics.fmean(v) * 1e6, 1),
         }
     base = lat["socat"]
-    for name in ("relay", "relay-insecure"):
+    for name in ("relay", "relay-insecure", "asyncio-forwarder"):
         out[f"{name}/socat"] = {
             "p50": round(pct(lat[name], 50) / pct(base, 50), 2),
             "p99": round(pct(lat[name], 99) / pct(base, 99), 2),
