@@ -37,6 +37,8 @@ RETRY_INTERVAL_S = 0.2
 QUIET_FLUSH_S = 0.05
 WRITE_HIGH_WATER_BYTES = 256
 """Transport buffer size above which no more bytes are handed over (~22 ms at 115200 baud)."""
+FLAP_LOG_INTERVAL_S = 10.0
+"""A device that keeps vanishing is reported at most once per this many seconds."""
 MAX_QUEUE_FRAMES = 32
 """Our own queue; beyond it the oldest frame is dropped (and counted)."""
 
@@ -95,6 +97,8 @@ class SerialLink:
         self._paused = False
         self._flush_handle: asyncio.TimerHandle | None = None
         self._fd = -1
+        self._losses = 0
+        self._last_loss_log = -FLAP_LOG_INTERVAL_S
 
     @property
     def up(self) -> bool:
@@ -185,8 +189,11 @@ class SerialLink:
                 await asyncio.sleep(RETRY_INTERVAL_S)
                 continue
             if missing_since is not None:
-                log.info(
-                    "serial %s: open after %.1f s", self.path, time.monotonic() - missing_since
+                log.log(
+                    logging.INFO if self._losses == 0 else logging.DEBUG,  # quiet when flapping
+                    "serial %s: open after %.1f s",
+                    self.path,
+                    time.monotonic() - missing_since,
                 )
             else:
                 log.info("serial %s: open at %d baud", self.path, self.baud)
@@ -205,10 +212,28 @@ class SerialLink:
                 await proto.lost.wait()
             finally:
                 self._drop_transport()
-            log.warning("serial %s: lost; reopening", self.path)
+            self._losses += 1
+            if self._flap_level() == logging.WARNING:
+                more = self._losses - 1
+                log.warning(
+                    "serial %s: lost; reopening%s",
+                    self.path,
+                    f" ({more} more losses since the last report)" if more else "",
+                )
+                self._losses = 0
+                self._last_loss_log = time.monotonic()
+            else:
+                log.debug("serial %s: lost; reopening", self.path)
             self._on_state(False)
             missing_since = time.monotonic()
             await asyncio.sleep(RETRY_INTERVAL_S)
+
+    def _flap_level(self) -> int:
+        """WARNING/INFO normally; DEBUG while the device flaps (a line per outage at most
+        every FLAP_LOG_INTERVAL_S), so a bad cable cannot fill the disk with logs."""
+        if time.monotonic() - self._last_loss_log < FLAP_LOG_INTERVAL_S:
+            return logging.DEBUG
+        return logging.WARNING
 
     def _drop_transport(self) -> None:
         tr = self._transport

@@ -94,12 +94,13 @@ async def test_clean_restart_locks_nobody_out(tmp_path: Path) -> None:
         await close_rig(rig)
 
 
-async def test_sigterm_shuts_down_cleanly_within_a_second(rig: Rig) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+async def test_signal_shuts_down_cleanly_within_a_second(rig: Rig, sig: int) -> None:
     await rig.relay.notify.wait_status("serial=up")
     rig.ground.send(Setpoint(0.3, flags=1))  # armed and linked: tasks are busy
     await rig.pty.wait_frames(1)
     t0 = time.monotonic()
-    rc = await rig.relay.stop(signal.SIGTERM)
+    rc = await rig.relay.stop(sig)
     assert time.monotonic() - t0 < 1.0
     assert rc == 0
     assert rig.relay.notify.count("STOPPING") == 1
@@ -239,3 +240,18 @@ async def test_missing_device_at_start_keeps_running(tmp_path: Path) -> None:
         g.close()
     finally:
         await relay.stop()
+
+
+async def test_flapping_device_does_not_flood_the_log(rig: Rig) -> None:
+    notify, pty = rig.relay.notify, rig.pty
+    await notify.wait_status("serial=up")
+    for _ in range(5):
+        n = len(notify.messages)
+        pty.close()
+        await notify.wait_status("serial=down", since=n, within=3)
+        n = len(notify.messages)
+        pty.open()
+        await notify.wait_status("serial=up", since=n, within=3)
+    log = rig.relay.log()
+    assert log.count("lost; reopening") == 1, log  # the first; the rest within 10 s are DEBUG
+    assert rig.relay.proc.returncode is None
