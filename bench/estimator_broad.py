@@ -164,11 +164,11 @@ def sim_tilt_rms(
 def grid(datasets: dict[str, dict[str, Array]], sim_seeds: list[int]) -> None:
     """The joint search of docs/ESTIMATOR.md: both BROAD trials (+ simulated flights)."""
     space = {
-        "acc_weight": [0.001, 0.002, 0.005],
-        "corr_rate_min": [0.01, 0.02],
-        "corr_per_rad": [0.05, 0.1, 0.2],
-        "max_corr_rate": [0.07, 0.1, 0.15],
-        "bias_gain": [0.05, 0.1],
+        "acc_weight": [0.001, 0.002],
+        "acc_lpf_hz": [0.0, 2.0, 5.0],
+        "corr_rate_min": [0.005, 0.01, 0.02],
+        "corr_per_rad": [0.05, 0.1],
+        "max_corr_rate": [0.1, 0.15],
     }
     flights = []
     if sim_seeds:

@@ -1,6 +1,7 @@
 """Estimator in simulation: a 60 s flight with motor vibration, ours vs imufusion vs Madgwick.
 
     .venv/bin/python bench/estimator_sim.py [--seed N] [--duration S] [--config FILE]
+                                            [--accel-bias-mg MG] [--plot PNG]
 
 Flies the simulated vehicle in lockstep (virtual time, ``onboard.sim.Simulation``):
 the plant and MPU6050 model of ``onboard.world`` (motor vibration on, default
@@ -148,23 +149,54 @@ def run_madgwick(ts: Array, gyr: Array, acc: Array) -> Array:
     return np.asarray(Madgwick(gyr=gyr, acc=acc, frequency=1.0 / dt).Q, dtype=np.float64)
 
 
-def report(label: str, cfg: SimConfig, seed: int, duration: float) -> None:
+def report(
+    label: str, cfg: SimConfig, seed: int, duration: float
+) -> tuple[Array, Array, dict[str, Array]]:
+    """Fly, print the table rows; return t, true tilt and each filter's tilt error."""
     ts, gyr, acc, qt, wall = fly(cfg, seed, duration)
     keep = ts >= SKIP_S
-    tilt_true = np.array([Q.tilt_deg(tuple(q)) for q in qt[keep]])
+    tilt_true = np.array([Q.tilt_deg((q[0], q[1], q[2], q[3])) for q in qt.tolist()])
     print(
         f"{label}: seed {seed}, {duration:.0f} s in {wall:.1f} s wall "
         f"({duration / wall:.0f}x real time, controller + estimator + plant); "
-        f"true tilt RMS {np.sqrt(np.mean(tilt_true**2)):.1f}°, max {tilt_true.max():.1f}°"
+        f"true tilt RMS {np.sqrt(np.mean(tilt_true[keep] ** 2)):.1f}°, "
+        f"max {tilt_true[keep].max():.1f}°"
     )
-    # what the accelerometer alone says, at rest-like samples: the floor a bias sets
-    floor = tilt_errors_deg(np.array([Q.from_two_vectors(tuple(a), (0.0, 0.0, 1.0))
-                                      for a in acc[keep]]), qt[keep])  # fmt: skip
-    print(f"  accelerometer-only tilt error: median {np.median(floor):.2f}°")
+    # what trusting each accelerometer sample fully would give (in flight it reads thrust
+    # + drag, not gravity, so this is large although |a| stays near 1 g)
+    acc_only = np.array([Q.from_two_vectors((a[0], a[1], a[2]), (0.0, 0.0, 1.0))
+                         for a in acc.tolist()])  # fmt: skip
+    e_acc = tilt_errors_deg(acc_only, qt)[keep]
+    print(f"  accelerometer alone: median tilt error {np.median(e_acc):.2f}°")
+    errors = {}
     for name, fn in (("IMU_Horizon (ours)", run_ours), ("imufusion", run_imufusion),
                      ("ahrs Madgwick", run_madgwick)):  # fmt: skip
-        e = tilt_errors_deg(fn(ts, gyr, acc), qt)[keep]
-        print(f"  {name:20s} tilt RMS {np.sqrt(np.mean(e**2)):6.3f}°  max {e.max():6.2f}°")
+        e = tilt_errors_deg(fn(ts, gyr, acc), qt)
+        errors[name] = e
+        ek = e[keep]
+        print(f"  {name:20s} tilt RMS {np.sqrt(np.mean(ek**2)):6.3f}°  max {ek.max():6.2f}°")
+    return ts, tilt_true, errors
+
+
+def plot(path: str, title: str, ts: Array, tilt_true: Array, errors: dict[str, Array]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax1.plot(ts, tilt_true, color="k", lw=0.8)
+    ax1.set_ylabel("true tilt (deg)")
+    ax1.set_title(title)
+    for name, e in errors.items():
+        ax2.plot(ts, e, lw=0.8, label=name)
+    ax2.set_ylabel("tilt error (deg)")
+    ax2.set_xlabel("t (s)")
+    ax2.legend(loc="upper left")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,10 +210,14 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="run once with this accelerometer bias std (default: the config's, then 0)",
     )
+    ap.add_argument("--plot", metavar="PNG", help="plot the (first) flight's tilt errors here")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     if args.accel_bias_mg is None:
-        report("as configured", cfg, args.seed, args.duration)
+        ts, tilt, errors = report("as configured", cfg, args.seed, args.duration)
+        if args.plot:
+            title = f"60 s simulated flight, seed {args.seed}, MPU6050 model with vibration"
+            plot(args.plot, title, ts, tilt, errors)
         calibrated = cfg.model_copy(
             update={"sensor": cfg.sensor.model_copy(update={"accel_bias_mg": 0.0})}
         )
@@ -190,7 +226,11 @@ def main(argv: list[str] | None = None) -> int:
         c = cfg.model_copy(
             update={"sensor": cfg.sensor.model_copy(update={"accel_bias_mg": args.accel_bias_mg})}
         )
-        report(f"accel bias {args.accel_bias_mg:g} mg", c, args.seed, args.duration)
+        ts, tilt, errors = report(
+            f"accel bias {args.accel_bias_mg:g} mg", c, args.seed, args.duration
+        )
+        if args.plot:
+            plot(args.plot, f"simulated flight, seed {args.seed}", ts, tilt, errors)
     return 0
 
 

@@ -25,6 +25,11 @@ every step; in short:
 Added to the seed (each a tunable; docs/ESTIMATOR.md has the reasons and the
 search that chose the defaults):
 
+* a low-pass of the accelerometer at ``acc_lpf_hz`` whose state is turned with
+  the body by each gyro step (so rotation causes no lag): the correction below
+  (steps 2-4, with ``a`` the filtered vector) sees gravity plus the slow part
+  of the motion, not vibration;
+
 * a limit on the correction's angular rate: ``W`` is reduced so that one
   sample never turns the estimate towards the accelerometer faster than
   ``min(max_corr_rate, corr_rate_min + corr_per_rad · |ω|)``. Small errors are
@@ -93,6 +98,14 @@ class ImuHorizon:
             2.0,
             "g",
             "deviation of |a| from 1 g at which the accelerometer weight reaches 0",
+        ),
+        Tunable(
+            "acc_lpf_hz",
+            2.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "low-pass of the accelerometer (turned with the gyro, so no lag); 0 = off",
         ),
         Tunable(
             "corr_rate_min",
@@ -164,6 +177,7 @@ class ImuHorizon:
     def __init__(self, q0: Quat = IDENTITY) -> None:
         self.acc_weight = 0.0
         self.acc_cutoff = 0.0
+        self.acc_lpf_hz = 0.0
         self.corr_rate_min = 0.0
         self.corr_per_rad = 0.0
         self.max_corr_rate = 0.0
@@ -180,6 +194,7 @@ class ImuHorizon:
         self._q: Quat = IDENTITY
         self._bias: Vec3 = (0.0, 0.0, 0.0)
         self._age_s = 0.0
+        self._acc_f: Vec3 | None = None
         self.reset(q0)
 
     def reset(self, q: Quat = IDENTITY) -> None:
@@ -187,6 +202,7 @@ class ImuHorizon:
         self._q = normalize(q)
         self._bias = (0.0, 0.0, 0.0)
         self._age_s = 0.0
+        self._acc_f = None
 
     @property
     def q(self) -> Quat:
@@ -232,6 +248,30 @@ class ImuHorizon:
         # 2./3. accelerometer correction with the 1 g weight
         age = self._age_s
         self._age_s = age + dt
+        fc = self.acc_lpf_hz
+        if fc > 0.0:
+            # low-pass the specific force in the body frame, turning the filtered vector
+            # with the body (by the gyro step's inverse, u_b' = r* u_b r) so that
+            # rotation causes no lag
+            af = self._acc_f
+            if af is None:
+                fx, fy, fz = ax, ay, az
+            else:
+                fx, fy, fz = af
+                # t = 2 (v × r_vec); u' = u + c t - r_vec × t   (rotation by r*)
+                tx = 2.0 * (fy * rz - fz * ry)
+                ty = 2.0 * (fz * rx - fx * rz)
+                tz = 2.0 * (fx * ry - fy * rx)
+                fx += c * tx - (ry * tz - rz * ty)
+                fy += c * ty - (rz * tx - rx * tz)
+                fz += c * tz - (rx * ty - ry * tx)
+                k_f = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
+                fx += k_f * (ax - fx)
+                fy += k_f * (ay - fy)
+                fz += k_f * (az - fz)
+            self._acc_f = (fx, fy, fz)
+            ax, ay, az = fx, fy, fz
+            a2 = ax * ax + ay * ay + az * az
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0

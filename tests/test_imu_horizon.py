@@ -117,6 +117,36 @@ def test_rotation_with_consistent_accel_tracks_truth() -> None:
     assert worst < 0.01
 
 
+def test_accel_lowpass_turns_with_the_body_so_rotation_causes_no_lag() -> None:
+    est = ImuHorizon()
+    assert est.acc_lpf_hz > 0.0
+    truth = Q.IDENTITY
+    w = (3.0, 0.5, -1.0)
+    worst = 0.0
+    for _ in range(int(4.0 / DT)):
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        est.update(w, accel_for(truth), DT)
+        worst = max(worst, tilt_error_deg(est.q, truth))
+    assert worst < 0.01
+
+
+def test_accel_lowpass_smooths_vibration() -> None:
+    """A ±0.5 g, 80 Hz vibration along body X on a level vehicle: small tilt wobble."""
+    wobble = {}
+    for hz in (0.0, 2.0):
+        est = ImuHorizon()
+        est.acc_lpf_hz = hz
+        worst = 0.0
+        for k in range(int(5.0 / DT)):
+            v = 0.5 * math.sin(2.0 * math.pi * 80.0 * k * DT)
+            est.update(ZERO, (v, 0.0, 1.0), DT)
+            if k * DT > 2.0:
+                worst = max(worst, Q.tilt_deg(est.q))
+        wobble[hz] = worst
+    assert wobble[2.0] < 0.05
+    assert wobble[2.0] < wobble[0.0] / 3.0
+
+
 def test_heading_stays_put_without_yaw_rate() -> None:
     rng = random.Random(3)
     truth = Q.mul(Q.from_axis_angle(UP, math.radians(40.0)), Q.from_axis_angle((1, 0, 0), 0.3))
