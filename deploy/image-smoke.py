@@ -32,21 +32,33 @@ def fail(msg: str) -> None:
     raise SystemExit(1)
 
 
-def wait_line(proc: subprocess.Popen[str], needle: str) -> str:
-    assert proc.stderr is not None
-    end = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < end:
-        ready, _, _ = select.select([proc.stderr], [], [], end - time.monotonic())
-        if not ready:
-            break
-        line = proc.stderr.readline()
-        if not line:
-            break
-        sys.stderr.write("  relay| " + line)
-        if needle in line:
-            return line.strip()
-    fail(f"no {needle!r} from the relay")
-    return ""
+class Lines:
+    """Lines of the relay's stderr, read from the raw pipe (select and a buffered
+    readline do not mix: lines already in Python's buffer never wake select)."""
+
+    def __init__(self, proc: subprocess.Popen[bytes]) -> None:
+        assert proc.stderr is not None
+        self.fd = proc.stderr.fileno()
+        self.buf = b""
+
+    def wait(self, needle: str) -> str:
+        end = time.monotonic() + TIMEOUT_S
+        while True:
+            while b"\n" in self.buf:
+                raw, self.buf = self.buf.split(b"\n", 1)
+                line = raw.decode(errors="replace")
+                sys.stderr.write("  relay| " + line + "\n")
+                if needle in line:
+                    return line.strip()
+            left = end - time.monotonic()
+            if left <= 0 or not select.select([self.fd], [], [], left)[0]:
+                break
+            chunk = os.read(self.fd, 65536)
+            if not chunk:
+                break
+            self.buf += chunk
+        fail(f"no {needle!r} from the relay")
+        return ""
 
 
 def healthcheck(http: str) -> int:
@@ -70,11 +82,12 @@ def main() -> None:
         QUADLINK_RELAY_HTTP="127.0.0.1:0",
         QUADLINK_RELAY_STATE_DIR=str(work / "state"),
     )
-    proc = subprocess.Popen(["relay"], env=env, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(["relay"], env=env, stderr=subprocess.PIPE)
+    lines = Lines(proc)
     try:
-        http = wait_line(proc, "http on ").split("http on ")[1].split()[0]
-        port = int(wait_line(proc, "listening on").rsplit(":", 1)[1])
-        wait_line(proc, "open at")
+        http = lines.wait("http on ").split("http on ")[1].split()[0]
+        port = int(lines.wait("listening on").rsplit(":", 1)[1])
+        lines.wait("open at")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.settimeout(TIMEOUT_S)
         frame = encode(Setpoint(0.0, 0.0, 0.0, 90.0, 1), 42)
@@ -101,7 +114,7 @@ def main() -> None:
         print("image smoke test: health check 0 with the serial link up")
         os.close(master)
         os.close(slave)
-        wait_line(proc, "lost")
+        lines.wait("lost")
         if healthcheck(http) == 0:
             fail("health check passed without a serial link")
         print("image smoke test: health check 1 without the serial link")
