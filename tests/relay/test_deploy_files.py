@@ -1,0 +1,61 @@
+"""The deployment files in deploy/ are usable as shipped."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.relay.helpers import RELAY
+
+ROOT = Path(__file__).resolve().parents[2]
+DEPLOY = ROOT / "deploy"
+
+
+def test_example_toml_is_valid_and_safe() -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("QUADLINK_RELAY_")}
+    r = subprocess.run(
+        [RELAY, "--config", str(DEPLOY / "relay.example.toml"), "--print-config"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=30,
+    )
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads(r.stdout)
+    assert cfg["insecure"] is False
+    assert cfg["link_timeout"] == 0.5 and cfg["failsafe_power"] == 0.3
+    assert cfg["failsafe_duration"] == 10.0
+    assert cfg["http"]["host"] == "127.0.0.1"  # unauthenticated: loopback by default
+
+
+def test_systemd_unit(tmp_path: Path) -> None:
+    text = (DEPLOY / "quadlink-relay.service").read_text()
+    for line in ("Type=notify", "WatchdogSec=", "Restart=always", "User=quadlink", "Group=dialout"):
+        assert line in text, line
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze not installed")
+    unit = tmp_path / "quadlink-relay.service"
+    unit.write_text(text.replace("/opt/quadlink/bin/relay", RELAY))
+    r = subprocess.run(
+        [analyze, "verify", str(unit)], capture_output=True, text=True, timeout=60, check=False
+    )
+    # Unknown keys, bad values ("Failed to parse ...") are reported against the file.
+    problems = [line for line in (r.stdout + r.stderr).splitlines() if str(unit) in line]
+    assert not problems, problems
+
+
+def test_udev_rule_names_the_device() -> None:
+    rules = [
+        line
+        for line in (DEPLOY / "99-quadlink-fc.rules").read_text().splitlines()
+        if line and not line.startswith("#")
+    ]
+    assert len(rules) == 1
+    assert 'SUBSYSTEM=="tty"' in rules[0] and 'SYMLINK+="quadlink-fc"' in rules[0]
+    assert 'GROUP="dialout"' in rules[0]
