@@ -130,14 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     return _run(cfg, key)
 
 
-def _event_loop_runner() -> Callable[[Coroutine[Any, Any, None]], None]:
+def _event_loop_runner() -> Callable[[Coroutine[Any, Any, int]], int]:
     """uvloop's runner when uvloop is installed (optional, never required), else asyncio's."""
     try:
         uvloop = importlib.import_module("uvloop")
     except ImportError:
         return asyncio.run
     logging.getLogger("relay").info("event loop: uvloop %s", getattr(uvloop, "__version__", ""))
-    run: Callable[[Coroutine[Any, Any, None]], None] = uvloop.run
+    run: Callable[[Coroutine[Any, Any, int]], int] = uvloop.run
     return run
 
 
@@ -145,7 +145,7 @@ def _run(cfg: RelayConfig, key: bytes | None) -> int:
     from relay.daemon import run_relay  # the event-loop part; keeps --help fast
 
     try:
-        _event_loop_runner()(run_relay(cfg, key, _install_signals))
+        return _event_loop_runner()(run_relay(cfg, key, _install_signals))
     except ValueError as exc:  # an unreadable replay mark file
         print(f"relay: state_dir: {exc}", file=sys.stderr)
         return 2
@@ -154,7 +154,6 @@ def _run(cfg: RelayConfig, key: bytes | None) -> int:
         return 1
     except KeyboardInterrupt:
         return 0
-    return 0
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import socket
 import time
 from collections import Counter
@@ -87,6 +88,8 @@ class Relay:
         self._tasks: list[asyncio.Task[None]] = []
         self._wd_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
+        self.failed = False
+        """True when a task died of an unexpected error (the exit status is then 1)."""
         self._pending_rejects: Counter[str] = Counter()
         self._last_reject_log = -math.inf
         self._status_seq = 0
@@ -98,10 +101,7 @@ class Relay:
         """Bind sockets (raises OSError), then report READY and start the tasks."""
         self.replay.write_exact()  # proves the state dir is writable; raises OSError
         host, port = self.cfg.listen.pair
-        infos = await asyncio.wait_for(
-            self.loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM, flags=socket.AI_PASSIVE),
-            NETWORK_TIMEOUT_S,
-        )
+        infos = await self._resolve("listen", host, port, socket.AF_UNSPEC, socket.AI_PASSIVE)
         family, _, _, _, bind_addr = infos[0]
         sock = socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
         try:
@@ -112,16 +112,13 @@ class Relay:
             sock.bind(bind_addr)
         except OSError as exc:
             sock.close()
-            raise OSError(exc.errno, f"cannot bind UDP {self.cfg.listen}: {exc.strerror}") from None
+            raise OSError(f"listen: cannot bind UDP {self.cfg.listen}: {_why(exc)}") from None
         self.udp = sock
         self.loop.add_reader(sock.fileno(), self._udp_readable)
         sockname = sock.getsockname()
         self.listen_addr = _hostport(sockname[0], sockname[1])
         if self.cfg.peer is not None:
-            infos = await asyncio.wait_for(
-                self.loop.getaddrinfo(*self.cfg.peer.pair, type=socket.SOCK_DGRAM, family=family),
-                NETWORK_TIMEOUT_S,
-            )
+            infos = await self._resolve("peer", *self.cfg.peer.pair, family, 0)
             self.peer = infos[0][4]
         if self.cfg.http is not None:
             await self._start_http()
@@ -155,6 +152,23 @@ class Relay:
         if period is not None:
             self._spawn(self._notify_watchdog_loop(period), "sd-watchdog")
 
+    async def _resolve(
+        self, setting: str, host: str, port: int, family: int, flags: int
+    ) -> list[tuple[Any, ...]]:
+        try:
+            infos = await asyncio.wait_for(
+                self.loop.getaddrinfo(
+                    host, port, type=socket.SOCK_DGRAM, family=family, flags=flags
+                ),
+                NETWORK_TIMEOUT_S,
+            )
+        except (OSError, TimeoutError) as exc:
+            why = getattr(exc, "strerror", None) or "no answer"
+            raise OSError(f"{setting}: cannot resolve {host}: {why}") from None
+        if not infos:
+            raise OSError(f"{setting}: cannot resolve {host}")
+        return list(infos)
+
     def _spawn(self, coro: Awaitable[None], name: str) -> None:
         async def guarded() -> None:
             try:
@@ -163,6 +177,7 @@ class Relay:
                 raise
             except Exception:
                 log.exception("task %s failed; shutting down", name)
+                self.failed = True
                 self.stop.set()
 
         self._tasks.append(asyncio.create_task(guarded(), name=name))
@@ -429,7 +444,11 @@ class Relay:
         await runner.setup()
         host, port = self.cfg.http.pair
         site = web.TCPSite(runner, host, port, shutdown_timeout=0.2)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            await runner.cleanup()
+            raise OSError(f"http: cannot bind {self.cfg.http}: {_why(exc)}") from None
         self._runner = runner
         server = site._server
         socks = getattr(server, "sockets", None) or []
@@ -476,6 +495,10 @@ class Relay:
         return web.Response(text=text, content_type="text/plain", charset="utf-8")
 
 
+def _why(exc: OSError) -> str:
+    return os.strerror(exc.errno) if exc.errno else str(exc)
+
+
 def _hostport(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
@@ -491,8 +514,10 @@ async def run_relay(
     cfg: RelayConfig,
     key: bytes | None,
     install_signals: Callable[[asyncio.Event], None],
-) -> None:
-    """Start, run until ``stop`` is set (signals), shut down. Raises OSError on bind failure."""
+) -> int:
+    """Start, run until ``stop`` is set (signals), shut down; the exit status.
+
+    Raises OSError when a socket cannot be bound or an address resolved."""
     notifier = Notifier()
     relay = Relay(cfg, key, notifier)
     install_signals(relay.stop)
@@ -502,3 +527,4 @@ async def run_relay(
     finally:
         await relay.shutdown()
         notifier.close()
+    return 1 if relay.failed else 0

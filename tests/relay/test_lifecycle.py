@@ -222,7 +222,7 @@ def test_port_in_use_is_one_line(tmp_path: Path) -> None:
         )
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("relay: ") and "Traceback" not in r.stderr
+    assert last.startswith("relay: listen: cannot bind UDP") and "Traceback" not in r.stderr
 
 
 async def test_missing_device_at_start_keeps_running(tmp_path: Path) -> None:
