@@ -161,15 +161,23 @@ def sim_tilt_rms(
     return float(np.sqrt(np.mean(e * e)))
 
 
-def grid(datasets: dict[str, dict[str, Array]], sim_seeds: list[int]) -> None:
+def grid(datasets: dict[str, dict[str, Array]], sim_seeds: list[int], lpf: bool = False) -> None:
     """The joint search of docs/ESTIMATOR.md: both BROAD trials (+ simulated flights)."""
-    space = {
-        "acc_weight": [0.001, 0.002],
-        "acc_lpf_hz": [0.0, 2.0, 5.0],
-        "corr_rate_min": [0.005, 0.01, 0.02],
-        "corr_per_rad": [0.05, 0.1],
-        "max_corr_rate": [0.1, 0.15],
+    space: dict[str, list[float]] = {
+        "acc_weight": [0.001, 0.002, 0.005],
+        "corr_rate_min": [0.01, 0.02],
+        "corr_per_rad": [0.05, 0.1, 0.2],
+        "max_corr_rate": [0.07, 0.1, 0.15],
+        "bias_gain": [0.05, 0.1],
     }
+    if lpf:  # the later search over the accelerometer low-pass (docs/ESTIMATOR.md)
+        space = {
+            "acc_weight": [0.001, 0.002],
+            "acc_lpf_hz": [0.0, 2.0, 5.0],
+            "corr_rate_min": [0.005, 0.01, 0.02],
+            "corr_per_rad": [0.05, 0.1],
+            "max_corr_rate": [0.1, 0.15],
+        }
     flights = []
     if sim_seeds:
         import estimator_sim
@@ -211,6 +219,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("data", type=Path, help="directory holding the BROAD trial CSVs")
     ap.add_argument("--grid", action="store_true", help="also run the parameter search")
     ap.add_argument(
+        "--lpf", action="store_true", help="--grid over the accelerometer low-pass instead"
+    )
+    ap.add_argument(
         "--sim-seeds",
         type=int,
         nargs="*",
@@ -242,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  (ours: {len(d['t'])} rows in {t_ours:.2f} s)"
         )
     if args.grid:
-        grid(datasets, args.sim_seeds)
+        grid(datasets, args.sim_seeds, args.lpf)
     return 0
 
 

@@ -25,10 +25,11 @@ every step; in short:
 Added to the seed (each a tunable; docs/ESTIMATOR.md has the reasons and the
 search that chose the defaults):
 
-* a low-pass of the accelerometer at ``acc_lpf_hz`` whose state is turned with
-  the body by each gyro step (so rotation causes no lag): the correction below
-  (steps 2-4, with ``a`` the filtered vector) sees gravity plus the slow part
-  of the motion, not vibration;
+* optionally (``acc_lpf_hz`` > 0; off by default, see docs/ESTIMATOR.md) a
+  low-pass of the accelerometer whose state is turned with the body by each
+  gyro step (so rotation causes no lag): the correction (steps 2-4, with ``a``
+  the filtered vector) then sees gravity plus the slow part of the motion, not
+  vibration;
 
 * a limit on the correction's angular rate: ``W`` is reduced so that one
   sample never turns the estimate towards the accelerometer faster than
@@ -101,7 +102,7 @@ class ImuHorizon:
         ),
         Tunable(
             "acc_lpf_hz",
-            2.0,
+            0.0,
             0.0,
             1000.0,
             "Hz",
