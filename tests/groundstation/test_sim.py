@@ -257,26 +257,34 @@ async def test_sigkilled_ground_station_leaves_no_simulator_behind(tmp_path: Pat
     (simdir,) = leftovers(tmp_path)
     pids = _pids_mentioning(str(simdir))
     assert len(pids) == 2  # quad-sim and relay
-    fds = [os.pidfd_open(pid) for pid in pids]  # readable once the process has exited
     proc.kill()
     await proc.wait()
-    loop = asyncio.get_running_loop()
+    async with asyncio.timeout(15):
+        for pid in pids:
+            await _exited(pid)
+
+
+async def _exited(pid: int) -> None:
+    """Wait for a process that is not our child to exit: a pidfd turns readable."""
     try:
-        for fd in fds:
-            gone: asyncio.Future[None] = loop.create_future()
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    except (AttributeError, OSError) as exc:  # no pidfds here (old kernel, sandbox)
+        pytest.skip(f"cannot watch process {pid} exit without pidfd_open: {exc}")
+    loop = asyncio.get_running_loop()
+    gone: asyncio.Future[None] = loop.create_future()
 
-            def done(f: asyncio.Future[None] = gone) -> None:
-                if not f.done():
-                    f.set_result(None)
+    def done() -> None:
+        if not gone.done():
+            gone.set_result(None)
 
-            loop.add_reader(fd, done)
-            try:
-                await asyncio.wait_for(gone, 15)
-            finally:
-                loop.remove_reader(fd)
+    loop.add_reader(fd, done)
+    try:
+        await gone
     finally:
-        for fd in fds:
-            os.close(fd)
+        loop.remove_reader(fd)
+        os.close(fd)
 
 
 def _pids_mentioning(text: str) -> list[int]:
