@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import itertools
 import math
 import os
 import sys
@@ -53,6 +54,13 @@ def _parser() -> _Parser:
     )
     p.add_argument("imu", metavar="IMU.csv", help="t [s], gyro x/y/z [rad/s], accel x/y/z [g]")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write here instead of stdout")
+    p.add_argument(
+        "--gyro-cal",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="subtract the mean gyro of the first S seconds (sensor at rest then); default 0",
+    )
     p.add_argument(
         "--param",
         action="append",
@@ -144,16 +152,37 @@ def _looks_numeric(cell: str) -> bool:
     return True
 
 
-def run(est: ImuHorizon, path: str, stream: TextIO, out: TextIO) -> int:
-    """Estimate over ``stream`` (named ``path`` in errors), writing CSV to ``out``; rows done."""
+def run(est: ImuHorizon, path: str, stream: TextIO, out: TextIO, gyro_cal_s: float = 0.0) -> int:
+    """Estimate over ``stream`` (named ``path`` in errors), writing CSV to ``out``; rows done.
+
+    ``gyro_cal_s`` > 0: the mean gyro of the rows in the first ``gyro_cal_s`` seconds
+    (the sensor must be at rest then) is subtracted from every row, as the firmware's
+    MPU6050 driver does at start-up; those rows are buffered until the mean is known.
+    """
     out.write("t,qw,qx,qy,qz\n")
+    rows = read_imu_rows(path, stream)
+    offset = (0.0, 0.0, 0.0)
+    pending: list[tuple[str, list[float]]] = []
+    if gyro_cal_s > 0.0:
+        for row in rows:
+            pending.append(row)
+            if row[1][0] - pending[0][1][0] >= gyro_cal_s:
+                break
+        if pending:
+            k = 1.0 / len(pending)
+            offset = (
+                k * sum(r[1][1] for r in pending),
+                k * sum(r[1][2] for r in pending),
+                k * sum(r[1][3] for r in pending),
+            )
+    ox, oy, oz = offset
     prev_t: float | None = None
     update = est.update
     n = 0
-    for t_text, (t, gx, gy, gz, ax, ay, az) in read_imu_rows(path, stream):
+    for t_text, (t, gx, gy, gz, ax, ay, az) in itertools.chain(pending, rows):
         dt = 0.0 if prev_t is None else t - prev_t
         prev_t = t
-        qw, qx, qy, qz = update((gx, gy, gz), (ax, ay, az), dt)
+        qw, qx, qy, qz = update((gx - ox, gy - oy, gz - oz), (ax, ay, az), dt)
         out.write(f"{t_text},{qw:.9f},{qx:.9f},{qy:.9f},{qz:.9f}\n")
         n += 1
     return n
@@ -168,6 +197,9 @@ def estimate_main(argv: list[str]) -> int:
             return int(exc.code or 0)
         est = ImuHorizon()
         _apply_params(est, args.param)
+        gyro_cal: float = args.gyro_cal
+        if not 0.0 <= gyro_cal <= 3600.0:
+            raise InputError(f"{PROG}: error: --gyro-cal {gyro_cal:g}: outside 0..3600 s")
         path: str = args.imu
         try:
             stream = open(path, encoding="utf-8-sig", newline="")  # noqa: SIM115
@@ -176,7 +208,7 @@ def estimate_main(argv: list[str]) -> int:
         with stream:
             if args.output is None:
                 try:
-                    run(est, path, stream, sys.stdout)
+                    run(est, path, stream, sys.stdout, gyro_cal)
                     sys.stdout.flush()
                 except BrokenPipeError:
                     # the reader went away (`| head`): stop quietly, like other filters
@@ -185,7 +217,7 @@ def estimate_main(argv: list[str]) -> int:
                     os.close(devnull)
                     return EXIT_BROKEN_PIPE
             else:
-                _run_to_file(est, path, stream, args.output)
+                _run_to_file(est, path, stream, args.output, gyro_cal)
     except InputError as exc:
         sys.stdout.flush()
         sys.stderr.write(f"{exc}\n")
@@ -193,7 +225,9 @@ def estimate_main(argv: list[str]) -> int:
     return EXIT_OK
 
 
-def _run_to_file(est: ImuHorizon, path: str, stream: TextIO, out_path: str) -> None:
+def _run_to_file(
+    est: ImuHorizon, path: str, stream: TextIO, out_path: str, gyro_cal: float
+) -> None:
     """Write through a temporary file renamed into place, so errors leave no half file."""
     out_dir = os.path.dirname(os.path.abspath(out_path))
     try:
@@ -202,7 +236,7 @@ def _run_to_file(est: ImuHorizon, path: str, stream: TextIO, out_path: str) -> N
         raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
-            run(est, path, stream, out)
+            run(est, path, stream, out, gyro_cal)
         try:
             os.replace(tmp, out_path)
         except OSError as exc:

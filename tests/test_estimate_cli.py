@@ -233,3 +233,28 @@ def test_fuzz_any_csv_gives_output_or_one_line_error(body: list[list[str]], head
                 assert all(math.isfinite(float(c)) for c in r.split(",")[1:])
         else:
             assert not out_path.exists()
+
+
+def test_gyro_cal_removes_a_large_offset(tmp_path: Path) -> None:
+    """A resting, level sensor with a 0.05 rad/s gyro offset: beyond what the filter
+    follows by itself at rest (docs/ESTIMATOR.md), fine with --gyro-cal."""
+    lines = [HEADER]
+    for k in range(2000):  # 20 s at 100 Hz
+        lines.append(f"{k * 0.01:.2f},0.05,-0.03,0.01,0,0,1,\n")
+    log = tmp_path / "biased.csv"
+    log.write_text("".join(lines))
+
+    def final_tilt(extra: list[str]) -> float:
+        out_path = tmp_path / "q.csv"
+        assert estimate_main([str(log), "-o", str(out_path), *extra]) == 0
+        last = out_path.read_text().splitlines()[-1].split(",")
+        return Q.tilt_deg((float(last[1]), float(last[2]), float(last[3]), float(last[4])))
+
+    assert final_tilt([]) > 5.0
+    assert final_tilt(["--gyro-cal", "1"]) < 0.05
+
+
+def test_gyro_cal_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = write_log(tmp_path / "imu.csv")
+    rc, _out, err = run_main([str(log), "--gyro-cal", "-1"], capsys)
+    assert rc == 2 and err == "quad-sim estimate: error: --gyro-cal -1: outside 0..3600 s\n"
