@@ -273,6 +273,8 @@ class ImuHorizon:
             self._acc_f = (fx, fy, fz)
             ax, ay, az = fx, fy, fz
             a2 = ax * ax + ay * ay + az * az
+        else:
+            self._acc_f = None  # switched on again later (SET_CONFIG): start afresh
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
