@@ -42,6 +42,14 @@ STATS_WINDOW = 200
 SEQ_MODULO = 0x10000
 
 
+def _now() -> float:
+    """The event loop's clock (monotonic; virtual in lockstep tests)."""
+    try:
+        return asyncio.get_running_loop().time()
+    except RuntimeError:  # no loop (a synchronous caller): the same monotonic clock
+        return time.monotonic()
+
+
 class LinkError(Exception):
     """The relay cannot be reached or refuses; the message is one line for the user."""
 
@@ -218,7 +226,7 @@ class LinkClient:
         key = ((int(msg.cmd) | RESPONSE_BIT) & 0xFF, seq)
         fut: asyncio.Future[Message] = loop.create_future()
         timer = loop.call_later(timeout, self._expire, key)
-        self._pending[key] = _Pending(fut, time.monotonic(), timer)
+        self._pending[key] = _Pending(fut, loop.time(), timer)
         try:
             self._send(msg, seq)
         except BaseException:
@@ -275,7 +283,7 @@ class LinkClient:
             return
         if isinstance(msg, RelayStatus):
             self.status = msg
-            self.status_at = time.monotonic()
+            self.status_at = _now()
             self._status_event.set()
             for cb in list(self.status_callbacks):
                 cb(msg)
@@ -288,7 +296,7 @@ class LinkClient:
             self.rejects["unmatched"] += 1  # late (already timed out) or never asked
             return
         p.timer.cancel()
-        self.stats.answered(time.monotonic() - p.sent_at)
+        self.stats.answered(_now() - p.sent_at)
         if p.future.done():
             return
         if isinstance(msg, ErrorResponse):
@@ -299,7 +307,7 @@ class LinkClient:
 
     @property
     def status_age(self) -> float | None:
-        return None if self.status_at is None else time.monotonic() - self.status_at
+        return None if self.status_at is None else _now() - self.status_at
 
     @property
     def link_up(self) -> bool:

@@ -76,7 +76,7 @@ class FakePeer(asyncio.DatagramProtocol):
             return
         self.peer = addr
         if isinstance(msg, Setpoint):
-            self.setpoints.append((time.monotonic(), msg))
+            self.setpoints.append((asyncio.get_running_loop().time(), msg))
             self.got_setpoint.set()
             return
         self.requests.append(frame.cmd)
