@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim", action="store_true", help="start a local simulator and relay, and stop them after"
     )
     g.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
+    g.add_argument(
+        "--config", type=Path, metavar="FILE", default=argparse.SUPPRESS, help="settings (TOML)"
+    )
     g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
 
     fly = _Parser(add_help=False)
