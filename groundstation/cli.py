@@ -518,9 +518,14 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
             else:
                 print(
                     _table(
-                        ["time (s)", "module", "code"],
+                        ["time (s)", "module", "code", "event"],
                         [
-                            [f"{e.time_ms / 1000:.3f}", _module_name(e.module), e.code]
+                            [
+                                f"{e.time_ms / 1000:.3f}",
+                                _module_name(e.module),
+                                e.code,
+                                admin.checker_event_name(e.code),
+                            ]
                             for e in entries
                         ],
                     )

@@ -137,7 +137,9 @@ async def test_admin_commands_against_quad_sim(stack: SimStack, tmp_path: Path) 
     r = await run_gs("reset", *link)
     assert r.rc == 0 and "ok" in r.out
     r = await run_gs("errors", *link)
-    assert r.rc == 0
+    assert r.rc == 0 and "RESET" in r.out and "event" in r.out  # the log restarts with it
+    r = await run_gs("errors", *link, "--json")
+    assert any(e["event"] == "RESET" and e["module"] == "CONNECTION" for e in json.loads(r.out))
 
 
 async def test_admin_with_sim_flag(tmp_path: Path) -> None:
