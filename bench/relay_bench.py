@@ -7,9 +7,10 @@
 latency: added latency UDP in -> bytes out of a pty, for the real `relay` (sealed
          datagrams: HMAC, replay mark, frame and message validation, watchdog) and
          for `socat -u UDP4-RECV:... OPEN:pty,raw` doing plain forwarding, in the
-         same run, in rotating order sample by sample; p50/p99 and the ratios. `relay
-         --insecure` is measured too, to show what authentication itself costs,
-         and a ten-line asyncio forwarder, the floor for any CPython program.
+         same run: a random order every round, each sample in its own time slot;
+         p50/p99 and the ratios. `relay --insecure` is measured too, to show what
+         authentication itself costs, and a ten-line asyncio forwarder, the floor
+         for a plain CPython asyncio program.
 flood:   junk datagrams at --junk-rate per second plus valid armed SETPOINTs at
          10 Hz: every valid one must arrive, no failsafe may fire; p99 of the valid.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
@@ -43,6 +44,8 @@ from shared.stream import StreamDecoder
 RELAY = str(Path(sys.executable).parent / "relay")
 STARTUP_TIMEOUT_S = 10.0
 SAMPLE_TIMEOUT_S = 2.0
+WARMUP_SAMPLES = 20
+"""Samples per target dropped at the start of a latency run."""
 
 
 # --------------------------------------------------------------------------- parts
@@ -189,6 +192,7 @@ def udp_socket() -> socket.socket:
 
 
 async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
+    load0 = [round(x, 2) for x in os.getloadavg()]
     tmp = Path(tempfile.mkdtemp(prefix="relay-bench-"))
     key_path = tmp / "k"
     key = write_key_file(key_path)
@@ -225,11 +229,20 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             s_arr.by_seq.clear()
         lat: dict[str, list[float]] = {k: [] for k in targets}
         names = list(targets)
+        rnd = random.Random(4)
         loop = asyncio.get_running_loop()
+        # Every sample has its own slot on an absolute grid, ``interval / len(targets)``
+        # apart, so each target gets one datagram per ``interval`` and the previous
+        # target has gone back to sleep before the next one is measured (its tail
+        # work would otherwise compete for the CPU with the next measurement). The
+        # order is a fresh random permutation every round, so no target always
+        # follows the same other one.
+        slot = args.interval / len(names)
         start = loop.time()
-        for i in range(args.samples + 20):
-            k = i % len(names)  # rotate: every target takes every position equally often
-            order = names[k:] + names[:k]
+        k = 0
+        for i in range(args.samples + WARMUP_SAMPLES):
+            order = names[:]
+            rnd.shuffle(order)
             for name in order:
                 pty, arr, _, port, sealed = targets[name]
                 seq = i & 0xFFFF
@@ -238,17 +251,18 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
                 t0 = time.perf_counter()
                 sock.sendto(data, ("127.0.0.1", port))
                 t1 = await arr.wait_seq(seq)
-                if i >= 20:  # warm-up
+                if i >= WARMUP_SAMPLES:
                     lat[name].append(t1 - t0)
-            # 100 Hz pacing on an absolute schedule: the link is never backed up.
-            await asyncio.sleep(max(0.0, start + (i + 1) * args.interval - loop.time()))
+                k += 1
+                await asyncio.sleep(max(0.0, start + k * slot - loop.time()))
         sock.close()
     finally:
         for proc in procs:
             await stop(proc)
         for pty, *_ in targets.values():
             pty.close()
-    out: dict[str, object] = {"samples": args.samples}
+    out: dict[str, object] = {"samples": args.samples, "load_before": load0}
+    out["load_after"] = [round(x, 2) for x in os.getloadavg()]
     for name, v in lat.items():
         out[name] = {
             "p50_us": round(pct(v, 50) * 1e6, 1),
