@@ -109,6 +109,18 @@ def build_parser() -> argparse.ArgumentParser:
     link = _Parser(add_help=False)
     g = link.add_argument_group("link")
     g.add_argument("--relay", type=_hostport, metavar="HOST:PORT", help="the relay's UDP address")
+    g.add_argument(
+        "--listen",
+        type=_hostport,
+        metavar="HOST:PORT",
+        help="dial mode: wait on this UDP address for a relay started with --peer",
+    )
+    g.add_argument(
+        "--listen-timeout",
+        type=_positive,
+        metavar="S",
+        help="with --listen: seconds to wait for the relay to dial in (30)",
+    )
     g.add_argument("--key", type=Path, metavar="KEYFILE", help="the shared key file (mode 0600)")
     g.add_argument(
         "--sim", action="store_true", help="start a local simulator and relay, and stop them after"
@@ -187,13 +199,24 @@ class Link:
     relay: HostPort
 
 
+def _link_modes(args: argparse.Namespace) -> list[str]:
+    given = (("--relay", args.relay is not None), ("--listen", args.listen is not None))
+    return [opt for opt, on in (*given, ("--sim", bool(args.sim))) if on]
+
+
 def _check_link_args(args: argparse.Namespace) -> bytes | None:
+    modes = _link_modes(args)
+    if len(modes) > 1:
+        raise UsageError(f"{' and '.join(modes)} exclude each other: give one of them")
     if args.sim:
-        if args.relay is not None or args.key is not None:
+        if args.key is not None:
             raise UsageError("--sim starts its own relay: leave out --relay and --key")
         return None
-    if args.relay is None or args.key is None:
-        raise UsageError("give --relay HOST:PORT and --key KEYFILE, or --sim")
+    if not modes or args.key is None:
+        raise UsageError(
+            "give --relay HOST:PORT (or --listen HOST:PORT for a relay in dial mode) "
+            "and --key KEYFILE, or --sim"
+        )
     try:
         return read_key_file(args.key)
     except KeyFileError as exc:
@@ -215,10 +238,23 @@ async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterato
             )
             assert sim.relay is not None and sim.key_path is not None
             relay, key = sim.relay, read_key_file(sim.key_path)
+            client = LinkClient(relay, key)
+        elif args.listen is not None:
+            assert key is not None
+            client = LinkClient.listening(args.listen, key)
         else:
-            relay = args.relay
-        assert key is not None
-        client = await stack.enter_async_context(LinkClient(relay, key))
+            assert key is not None
+            client = LinkClient(args.relay, key)
+        await stack.enter_async_context(client)
+        if client.listen is not None:
+            print(
+                f"waiting on {client.listen} for the relay to dial in "
+                f"(up to {args.listen_timeout:g} s)",
+                file=sys.stderr,
+            )
+        relay = await client.wait_for_relay(args.listen_timeout)
+        if client.listen is not None:
+            print(f"relay dialled in from {relay}", file=sys.stderr)
         await client.check_link(args.hello_timeout)
         yield Link(client, sim, relay)
 
@@ -330,6 +366,7 @@ async def fly_session(
             sim=bool(args.sim),
             version=VERSION,
         )
+        link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
         progress = Progress()
         pilot = make_pilot()
         session = FlightSession(
@@ -589,10 +626,14 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 def apply_config(args: argparse.Namespace) -> None:
     """Fill the options not given on the command line from the file / environment."""
     cfg = load_config(args.config)
+    # A link given on the command line (--relay, --listen or --sim) replaces the file's.
+    chosen = hasattr(args, "relay") and bool(_link_modes(args))
     for name in FIELDS:
         if not hasattr(args, name) or getattr(args, name) is not None:
             continue
-        if getattr(args, "sim", False) and name in ("relay", "key"):
+        if chosen and name in ("relay", "listen"):
+            continue
+        if getattr(args, "sim", False) and name == "key":
             continue  # --sim brings its own relay and key
         setattr(args, name, getattr(cfg, name))
 

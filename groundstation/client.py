@@ -11,6 +11,13 @@ Layers, bottom up:
   so a 10 Hz poller can keep several requests in flight: pipelining);
   :meth:`LinkClient.request` awaits one, with retries for idempotent reads;
 * :class:`LinkStats` keeps round-trip times (p50 / p95) and loss over a sliding window.
+
+Dial mode (:meth:`LinkClient.listening`): for a relay behind a carrier's NAT that sends
+RELAY_STATUS to us from start-up (``relay --peer``). The client binds a fixed local
+port and takes as the relay's address the source of the first datagram that opens as
+an authenticated DOWNLINK RELAY_STATUS (valid tag, fresh counter); after that it
+follows any later authenticated datagram to a new source address (NAT rebinding).
+Datagrams that fail the envelope are counted and never set or move the address.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
 from shared.frame import FrameError, RejectKind, decode_frame
@@ -37,6 +45,8 @@ HELLO_TIMEOUT_S = 3.0
 HELLO_RETRY_S = 0.5
 STATUS_STALE_S = 1.6
 """No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
+LISTEN_TIMEOUT_S = 30.0
+"""Dial mode: how long to wait for the relay's first authenticated RELAY_STATUS."""
 STATS_WINDOW = 200
 """Requests kept in the sliding window for rtt percentiles and loss."""
 SEQ_MODULO = 0x10000
@@ -126,8 +136,8 @@ class _Protocol(asyncio.DatagramProtocol):
     def __init__(self, client: LinkClient) -> None:
         self._client = client
 
-    def datagram_received(self, data: bytes, addr: tuple[str | object, ...]) -> None:
-        self._client._on_datagram(data)
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self._client._on_datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable on loopback when nobody listens: just a lost datagram.
@@ -142,13 +152,33 @@ class _Pending:
 
 
 StatusCallback = Callable[[RelayStatus], None]
+MovedCallback = Callable[[HostPort, HostPort], None]
+
+
+def _hostport(addr: tuple[Any, ...]) -> HostPort:
+    return HostPort(host=str(addr[0]), port=int(addr[1]))
 
 
 class LinkClient:
-    """One signed UDP conversation with a relay."""
+    """One signed UDP conversation with a relay.
 
-    def __init__(self, relay: HostPort, key: bytes) -> None:
+    ``LinkClient(relay, key)`` talks to a fixed relay address from an ephemeral port;
+    :meth:`listening` waits on a fixed local port for a relay in dial mode.
+    """
+
+    def __init__(
+        self, relay: HostPort | None, key: bytes, *, listen: HostPort | None = None
+    ) -> None:
+        if (relay is None) == (listen is None):
+            raise ValueError("give either the relay's address or a local address to listen on")
         self.relay = relay
+        self.listen = listen
+        """Dial mode: the local address the relay dials in to (None: fixed ``relay``)."""
+        self._addr: tuple[Any, ...] | None = None
+        """Dial mode: the relay's socket address (source of its authenticated datagrams)."""
+        self._paired = asyncio.Event()
+        self.relay_moves = 0
+        self.on_relay_moved: MovedCallback | None = None
         self._sender = Sender(key, Direction.UPLINK, CounterSource())
         self._receiver = Receiver(key, Direction.DOWNLINK, ReplayGuard(None))
         self._transport: asyncio.DatagramTransport | None = None
@@ -162,10 +192,26 @@ class LinkClient:
         self._status_event = asyncio.Event()
         self.setpoints_sent = 0
 
+    @classmethod
+    def listening(cls, local: HostPort, key: bytes) -> LinkClient:
+        """A client for a relay in dial mode: bind ``local``, wait for the relay there."""
+        return cls(None, key, listen=local)
+
     # ------------------------------------------------------------------ lifecycle
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
+        if self.listen is not None:
+            try:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(self), local_addr=self.listen.pair
+                )
+            except OSError as exc:
+                why = exc.strerror or str(exc)
+                raise LinkError(f"cannot listen on UDP {self.listen}: {why}") from None
+            self._transport = transport
+            return
+        assert self.relay is not None
         try:
             transport, _ = await loop.create_datagram_endpoint(
                 lambda: _Protocol(self), remote_addr=self.relay.pair
@@ -173,6 +219,13 @@ class LinkClient:
         except OSError as exc:
             raise LinkError(f"cannot open UDP socket to {self.relay}: {exc.strerror}") from None
         self._transport = transport
+
+    @property
+    def local(self) -> HostPort | None:
+        """The bound local address (dial mode: where the relay dials in; port 0 resolved)."""
+        if self._transport is None:
+            return None
+        return _hostport(self._transport.get_extra_info("sockname"))
 
     def close(self) -> None:
         for key, p in list(self._pending.items()):
@@ -203,7 +256,12 @@ class LinkClient:
     def _send(self, msg: Message, seq: int) -> None:
         if self._transport is None:
             raise LinkError("link is not open")
-        self._transport.sendto(self._sender.seal(encode(msg, seq)))
+        if self.listen is None:
+            self._transport.sendto(self._sender.seal(encode(msg, seq)))
+        elif self._addr is None:
+            raise LinkError(f"no relay has dialled in on {self.listen} yet")
+        else:
+            self._transport.sendto(self._sender.seal(encode(msg, seq)), self._addr)
 
     def send_setpoint(self, sp: Setpoint) -> int:
         """Send one SETPOINT (never answered); returns its seq."""
@@ -270,8 +328,8 @@ class LinkClient:
 
     # ------------------------------------------------------------------ receiving
 
-    def _on_datagram(self, data: bytes) -> None:
-        frame_bytes = self._receiver.open(data)
+    def _on_datagram(self, data: bytes, addr: tuple[Any, ...] | None = None) -> None:
+        frame_bytes = self._receiver.open(data)  # tag, direction and a fresh counter
         if frame_bytes is None:
             self.rejects["envelope"] += 1
             return
@@ -281,6 +339,11 @@ class LinkClient:
         except FrameError as exc:
             self.rejects[str(exc.kind)] += 1
             return
+        if self.listen is not None and addr is not None and addr != self._addr:
+            if self._addr is None and not isinstance(msg, RelayStatus):
+                self.rejects["unpaired"] += 1  # authenticated, but not the relay's status
+                return
+            self._follow(addr)
         if isinstance(msg, RelayStatus):
             self.status = msg
             self.status_at = _now()
@@ -304,6 +367,39 @@ class LinkClient:
             p.future.exception()
         else:
             p.future.set_result(msg)
+
+    def _follow(self, addr: tuple[Any, ...]) -> None:
+        """Dial mode: an authenticated datagram from ``addr``; make it the relay's address."""
+        new = _hostport(addr)
+        old, self._addr, self.relay = self.relay, addr, new
+        if old is None:
+            log.info("relay dialled in from %s (listening on %s)", new, self.listen)
+            self._paired.set()
+            return
+        self.relay_moves += 1
+        log.warning("relay address changed %s -> %s (NAT rebinding); following it", old, new)
+        if self.on_relay_moved is not None:
+            self.on_relay_moved(old, new)
+
+    async def wait_for_relay(self, timeout_s: float = LISTEN_TIMEOUT_S) -> HostPort:
+        """Dial mode: wait for the relay's first authenticated RELAY_STATUS; its address.
+
+        Raises :class:`LinkError` (one line) when none arrived within ``timeout_s``.
+        """
+        if self.listen is None:
+            assert self.relay is not None
+            return self.relay
+        try:
+            await asyncio.wait_for(self._paired.wait(), timeout_s)
+        except TimeoutError:
+            n, bad = sum(self.rejects.values()), self.rejects["envelope"]
+            seen = f"{n} datagram(s) dropped ({bad} not authenticated)" if n else "nothing arrived"
+            raise LinkError(
+                f"no relay dialled in on {self.listen} within {timeout_s:g} s: {seen} "
+                "(relay's peer set to this address? same key? UDP port forwarded?)"
+            ) from None
+        assert self.relay is not None
+        return self.relay
 
     @property
     def status_age(self) -> float | None:

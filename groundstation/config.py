@@ -3,7 +3,9 @@
 The file is given with ``--config FILE`` (or ``QUADLINK_GS_CONFIG``); every key is
 optional::
 
-    relay = "203.0.113.7:14650"
+    relay = "203.0.113.7:14650"       # or, for a relay in dial mode (relay --peer):
+    # listen = "0.0.0.0:14651"
+    # listen_timeout = 30.0
     key = "~/.config/quadlink/relay.key"
     log = "~/flights"
     max_tilt = 15.0
@@ -25,8 +27,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from groundstation.client import LISTEN_TIMEOUT_S
 from groundstation.flight import DEFAULT_FAILSAFE_DURATION_S, DEFAULT_FAILSAFE_POWER
 from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
 
@@ -43,6 +46,8 @@ class GroundConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     relay: HostPort | None = None
+    listen: HostPort | None = None
+    listen_timeout: Annotated[float, Field(gt=0.0)] = LISTEN_TIMEOUT_S
     key: Path | None = None
     log: Path = Path("flights")
     max_tilt: Annotated[float, Field(gt=0.0, le=90.0)] = DEFAULT_MAX_TILT_DEG
@@ -52,10 +57,16 @@ class GroundConfig(BaseModel):
     dashboard: HostPort | None = None
     mapping: Path | None = None
 
-    @field_validator("relay", "dashboard", mode="before")
+    @field_validator("relay", "listen", "dashboard", mode="before")
     @classmethod
     def _hostport(cls, v: Any) -> Any:
         return parse_hostport(v) if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _one_link(self) -> GroundConfig:
+        if self.relay is not None and self.listen is not None:
+            raise ValueError("relay and listen exclude each other: set one of them")
+        return self
 
     @field_validator("key", "log", "mapping", mode="before")
     @classmethod
@@ -64,6 +75,13 @@ class GroundConfig(BaseModel):
 
 
 FIELDS = tuple(GroundConfig.model_fields)
+FLOAT_FIELDS = (
+    "max_tilt",
+    "failsafe_power",
+    "failsafe_duration",
+    "hello_timeout",
+    "listen_timeout",
+)
 
 
 def _validate(data: dict[str, Any], where: str) -> GroundConfig:
@@ -97,7 +115,7 @@ def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> Grou
         var = ENV_PREFIX + name.upper()
         if var in env:
             value: Any = env[var]
-            if name in ("max_tilt", "failsafe_power", "failsafe_duration", "hello_timeout"):
+            if name in FLOAT_FIELDS:
                 try:
                     value = float(value)
                 except ValueError:
