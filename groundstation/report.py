@@ -3,11 +3,13 @@
 From the flight log: per-axis tracking error (each ATTITUDE_CTRL measurement
 against the setpoint in force when it arrived, table/joystick rows only), link
 statistics. From the simulator's truth log: maximum true tilt and the estimator
-error (angle between the true and the estimated attitude quaternions).
+tilt error (inclination between the true and the estimated attitude; the
+heading is not observable without a magnetometer and is left out).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -15,10 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from groundstation.flightlog import read_log
-from shared.quaternion import angle_between, normalize, tilt_deg, wrap_deg
+from shared.quaternion import normalize, tilt_deg, tilt_error_deg, wrap_deg
 
 AXES = ("angle_x", "angle_y", "angle_z")
 FLYING_SOURCES = frozenset({"table", "joystick"})
+LIFT_OFF_HEIGHT_M = 0.05
+"""A simulated vehicle whose true height never reaches this stayed on the ground."""
 
 
 @dataclass
@@ -49,6 +53,8 @@ class FlightReport:
     max_tilt_source: str = ""
     est_err_mean_deg: float | None = None
     est_err_max_deg: float | None = None
+    max_height_m: float | None = None
+    max_power: float | None = None
     link: dict[str, Any] = field(default_factory=dict)
     failsafes: int = 0
     picture: Path | None = None
@@ -68,11 +74,20 @@ class FlightReport:
             "max_tilt_deg": self.max_tilt_deg,
             "estimator_error_mean_deg": self.est_err_mean_deg,
             "estimator_error_max_deg": self.est_err_max_deg,
+            "max_height_m": self.max_height_m,
+            "left_ground": self.left_ground,
             "link": self.link,
             "failsafes": self.failsafes,
             "picture": None if self.picture is None else str(self.picture),
             "truth_log": None if self.truth is None else str(self.truth),
         }
+
+    @property
+    def left_ground(self) -> bool | None:
+        """Whether the simulated vehicle ever rose above the ground (None without truth)."""
+        if self.max_height_m is None:
+            return None
+        return self.max_height_m >= LIFT_OFF_HEIGHT_M
 
     def text(self) -> str:
         def f(v: float | None, unit: str = "°") -> str:
@@ -86,8 +101,18 @@ class FlightReport:
         for a, e in self.tracking.items():
             lines.append(f"    {a:8s} rms {f(e.rms)}  max {f(e.max_abs if e.n else None)}  n={e.n}")
         lines.append(f"  max tilt: {f(self.max_tilt_deg)} ({self.max_tilt_source or 'no data'})")
+        if self.max_height_m is not None:
+            lines.append(f"  max height: {f(self.max_height_m, ' m')} (simulator truth log)")
+        if self.left_ground is False:
+            top = "-" if self.max_power is None else f"{100 * self.max_power:.0f} %"
+            lines.append(
+                f"  note: the vehicle never left the ground: the highest power commanded ({top})"
+                " is below the power this vehicle needs to hover (about 50 % for the simulated"
+                " X525), so the tilt setpoints had nothing to act on"
+            )
         lines.append(
-            f"  estimator error (truth vs estimate): mean {f(self.est_err_mean_deg)}"
+            "  estimator error (tilt, truth vs estimate, heading ignored): mean "
+            f"{f(self.est_err_mean_deg)}"
             f"  max {f(self.est_err_max_deg)}"
         )
         lk = self.link
@@ -117,6 +142,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
         if typ == "setpoint":
             rep.setpoints += 1
             sp = rec
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                rep.max_power = max(rep.max_power or 0.0, float(rec["power"]))
         elif typ == "attitude":
             try:
                 ax, ay = float(rec["angle_x"]), float(rec["angle_y"])
@@ -158,6 +185,7 @@ def _quat(v: Any) -> tuple[float, float, float, float] | None:
 
 def _truth(rep: FlightReport, truth: Path) -> None:
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
+    height: float | None = None
     with truth.open(encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
@@ -166,14 +194,18 @@ def _truth(rep: FlightReport, truth: Path) -> None:
                 continue
             if not isinstance(rec, dict):
                 continue
+            pos = rec.get("position")
+            if isinstance(pos, list) and len(pos) == 3 and isinstance(pos[2], int | float):
+                height = max(height if height is not None else 0.0, float(pos[2]))
             tq, eq = _quat(rec.get("true_q")), _quat(rec.get("est_q"))
             if tq is None or eq is None:
                 continue
-            err = math.degrees(angle_between(tq, eq))
+            err = tilt_error_deg(tq, eq)
             n += 1
             total += err
             worst = max(worst, err)
             tilt = max(tilt, tilt_deg(tq))
+    rep.max_height_m = height
     if n:
         rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

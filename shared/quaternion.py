@@ -205,6 +205,24 @@ def tilt_deg(q: Quat) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, zz))))
 
 
+def _up_in_body(q: Quat) -> Vec3:
+    """World up (0, 0, 1) expressed in the body frame of attitude ``q``."""
+    w, x, y, z = q
+    return (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+def tilt_error_deg(a: Quat, b: Quat) -> float:
+    """Inclination error in degrees between two attitudes, heading ignored.
+
+    The angle between the "up" directions the two attitudes put in the body
+    frame: what an estimator without a magnetometer can be judged on (the
+    BROAD benchmark's inclination error).
+    """
+    ua, ub = _up_in_body(a), _up_in_body(b)
+    dot = ua[0] * ub[0] + ua[1] * ub[1] + ua[2] * ub[2]
+    return math.degrees(math.acos(max(-1.0, min(1.0, dot))))
+
+
 def heading_deg(q: Quat) -> float:
     """Heading in degrees, -180..180 (see :func:`attitude_angles`)."""
     return attitude_angles(q)[2]
