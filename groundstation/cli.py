@@ -91,6 +91,16 @@ def _positive(text: str) -> float:
     return v
 
 
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if math.isnan(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text} must be >= 0")
+    return v
+
+
 def _tilt(text: str) -> float:
     v = _positive(text)
     if v > 90:
@@ -185,7 +195,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
     s.add_argument("--dashboard", type=_hostport, required=True, metavar="HOST:PORT")
-    s.add_argument("--speed", type=_positive, default=1.0)
+    s.add_argument("--speed", type=_positive, default=1.0, help="time scale (1.0)")
+    s.add_argument(
+        "--linger",
+        type=_non_negative,
+        default=math.inf,
+        metavar="S",
+        help="keep serving S seconds after the log ended (default: until Ctrl-C)",
+    )
     return p
 
 
@@ -591,22 +608,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     if not args.logfile.is_file():
         raise UsageError(f"{args.logfile}: no such log file")
-    try:
-        from groundstation.dashboard import Dashboard, replay
+    try:  # the dashboard package's own replay command: serve, play, linger, stop
+        from groundstation.dashboard.cli import _run_replay
     except ImportError as exc:
         raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
-
-    async def run() -> int:
-        dash = Dashboard(host=args.dashboard.host, port=args.dashboard.port)
-        await dash.start()
-        try:
-            print(f"dashboard: {dash.url}", file=sys.stderr)
-            await replay(args.logfile, dash, speed=args.speed)
-        finally:
-            await dash.stop()
-        return EXIT_OK
-
-    return asyncio.run(run())
+    spec = args.dashboard
+    try:
+        return asyncio.run(_run_replay(args.logfile, spec.host, spec.port, args.speed, args.linger))
+    except KeyboardInterrupt:
+        return EXIT_OK  # Ctrl-C is how a lingering replay ends
 
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {

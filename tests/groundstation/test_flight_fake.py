@@ -18,6 +18,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+import aiohttp
 import pytest
 
 from shared.envelope import Direction, Receiver, ReplayGuard, write_key_file
@@ -256,8 +257,33 @@ async def test_dashboard_is_fed_and_replay_works(
     assert res.rc == 0, res.err
     assert "dashboard: http://127.0.0.1:" in res.err
     (log,) = (tmp_path / "logs").glob("*.jsonl")
-    res = await run_gs("replay", str(log), "--dashboard", "127.0.0.1:0", "--speed", "20")
+    res = await run_gs(
+        "replay", str(log), "--dashboard", "127.0.0.1:0", "--speed", "20", "--linger", "0"
+    )
     assert res.rc == 0, res.err
+    assert "replay finished" in res.out
+
+    # by default it keeps serving after the end (a page reload still works) until Ctrl-C
+    proc = await start_gs("replay", str(log), "--dashboard", "127.0.0.1:0", "--speed", "20")
+    assert proc.stdout is not None
+    url = None
+    async with asyncio.timeout(30):
+        while True:
+            line = (await proc.stdout.readline()).decode()
+            assert line, "replay exited early"
+            if line.startswith("dashboard: "):
+                url = line.split(" ", 1)[1].strip()
+            if line.startswith("replay finished"):
+                break
+    assert url is not None
+    async with aiohttp.ClientSession() as http:
+        for _ in range(2):  # a reload after the end
+            async with http.get(url, timeout=aiohttp.ClientTimeout(total=10)) as resp:
+                assert resp.status == 200
+    assert proc.returncode is None
+    proc.send_signal(signal.SIGINT)
+    await asyncio.wait_for(proc.wait(), 10)
+    assert proc.returncode == 0
 
 
 async def test_relay_landed_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
