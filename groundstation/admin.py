@@ -210,6 +210,47 @@ async def set_param(
     return old, new
 
 
+FAILSAFE_PARAMS = ("failsafe_power", "failsafe_duration")
+"""The controller's CONNECTION parameters that the ground station's abort settings mirror."""
+
+
+def _same(a: float, b: float) -> bool:
+    """Equal up to f32 rounding (the controller stores f32)."""
+    return abs(a - b) <= 1e-6 * max(1.0, abs(b))
+
+
+async def controller_failsafe(client: LinkClient) -> dict[str, float]:
+    """The controller's CONNECTION failsafe parameters (one LIST_PARAM read), by name."""
+    params = await list_params(client, int(Module.CONNECTION))
+    return {p.name: float(p.value) for p in params if p.name in FAILSAFE_PARAMS}
+
+
+def failsafe_differences(
+    have: dict[str, float], power: float, duration: float
+) -> list[tuple[str, float | None, float]]:
+    """(name, controller's value or None if missing, ground station's) for each that differs."""
+    out: list[tuple[str, float | None, float]] = []
+    for name, want in zip(FAILSAFE_PARAMS, (power, duration), strict=True):
+        got = have.get(name)
+        if got is None or not _same(got, want):
+            out.append((name, got, want))
+    return out
+
+
+async def match_failsafe(
+    client: LinkClient, power: float, duration: float
+) -> list[tuple[ParamInfo, ParamInfo]]:
+    """Set the controller's failsafe parameters to ``power`` / ``duration`` (by name).
+
+    Only what differs is written (SET_CONFIG, read back); returns the (old, new) pairs.
+    """
+    have = await controller_failsafe(client)
+    return [
+        await set_param(client, int(Module.CONNECTION), name, repr(want))
+        for name, _, want in failsafe_differences(have, power, duration)
+    ]
+
+
 async def errors(client: LinkClient) -> list[CheckerEntry]:
     return list((await _read(client, ListChecker(), ListCheckerResponse)).entries)
 

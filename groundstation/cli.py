@@ -358,6 +358,35 @@ def _install_abort(session: FlightSession) -> Callable[[], None]:
     return remove
 
 
+async def _failsafe_settings(args: argparse.Namespace, link: Link) -> None:
+    """The controller's own failsafe (CONNECTION) against our abort settings.
+
+    ``--sim``: set to match (SET_CONFIG by name). A real controller: read once and warn
+    (one line) when it differs; the operator sets it with ``param set CONNECTION``.
+    """
+    power, duration = args.failsafe_power, args.failsafe_duration
+    if link.sim is not None:
+        changed = await admin.match_failsafe(link.client, power, duration)
+        if changed:
+            done = ", ".join(f"{n.name} {o.value:g} -> {n.value:g}" for o, n in changed)
+            print(f"simulator: CONNECTION {done} (as the abort settings)", file=sys.stderr)
+        return
+    hint = "keep them equal to --failsafe-power/--failsafe-duration"
+    try:
+        have = await admin.controller_failsafe(link.client)
+    except (ControllerError, RequestTimeout, admin.AdminError) as exc:
+        _err(f"warning: cannot read the controller's CONNECTION failsafe settings ({exc}); {hint}")
+        return
+    diffs = admin.failsafe_differences(have, power, duration)
+    if diffs:
+        what = ", ".join(
+            f"{n} {'missing' if got is None else f'{got:g}'} (ground station: {want:g})"
+            for n, got, want in diffs
+        )
+        fix = " && ".join(f"groundstation param set CONNECTION {n} {w:g}" for n, _, w in diffs)
+        _err(f"warning: the controller's failsafe differs: {what}; to match: {fix}")
+
+
 async def fly_session(
     args: argparse.Namespace,
     key: bytes | None,
@@ -372,6 +401,7 @@ async def fly_session(
 
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(open_link(args, key))
+        await _failsafe_settings(args, link)  # before anything is armed
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
         flog = FlightLog(args.log, mode, dash)

@@ -12,11 +12,13 @@ from dataclasses import dataclass, field
 
 from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
 from shared.frame import FrameError, decode_frame
-from shared.ids import Cmd, Module, RelayState
+from shared.ids import Cmd, Module, ParamType, RelayState
 from shared.messages import (
     CurrOutputResponse,
+    ListParamResponse,
     MeasurementResponse,
     Message,
+    ParamInfo,
     RelayStatus,
     Setpoint,
     encode,
@@ -32,6 +34,10 @@ class FakePeer(asyncio.DatagramProtocol):
     answer: bool = True
     mute: bool = False
     """Send nothing at all (a dead downlink)."""
+    connection: dict[str, float] = field(
+        default_factory=lambda: {"failsafe_power": 0.3, "failsafe_duration": 10.0}
+    )
+    """The controller's CONNECTION parameters (LIST_PARAM answers; the defaults match)."""
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     requests: list[int] = field(default_factory=list)
 
@@ -91,6 +97,14 @@ class FakePeer(asyncio.DatagramProtocol):
             self.send(MeasurementResponse(mod, vals), frame.seq)
         elif frame.cmd == Cmd.CURR_OUTPUT:
             self.send(CurrOutputResponse((0.1, 0.2, 0.3, 0.4)), frame.seq)
+        elif frame.cmd == Cmd.LIST_PARAM:
+            first = frame.args[1] if len(frame.args) > 1 else 0
+            params = [
+                ParamInfo(i, ParamType.F32, v, name)
+                for i, (name, v) in enumerate(self.connection.items())
+                if frame.args[0] == Module.CONNECTION and i >= first
+            ]
+            self.send(ListParamResponse(tuple(params)), frame.seq)
 
 
 async def start_peer(key: bytes, **kw: object) -> tuple[FakePeer, asyncio.Task[None]]:

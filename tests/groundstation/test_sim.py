@@ -79,9 +79,12 @@ async def test_ctrl_c_during_sim_flight_lands_and_cleans_up(tmp_path: Path) -> N
         stderr=asyncio.subprocess.PIPE,
     )
     assert proc.stderr is not None
+    lines = []
     async with asyncio.timeout(30):  # the progress lines say when the table row is flying
-        while b"row 1/1" not in await proc.stderr.readline():
-            pass
+        while b"row 1/1" not in (line := await proc.stderr.readline()):
+            lines.append(line)
+    # the simulated controller's own failsafe was set to the abort settings before arming
+    assert b"simulator: CONNECTION failsafe_duration 10 -> 0.5 (as the abort settings)\n" in lines
     proc.send_signal(signal.SIGINT)
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 1, err.decode()
@@ -140,6 +143,21 @@ async def test_admin_commands_against_quad_sim(stack: SimStack, tmp_path: Path) 
     assert r.rc == 0 and "RESET" in r.out and "event" in r.out  # the log restarts with it
     r = await run_gs("errors", *link, "--json")
     assert any(e["event"] == "RESET" and e["module"] == "CONNECTION" for e in json.loads(r.out))
+
+
+async def test_fly_warns_when_the_controller_failsafe_differs(
+    stack: SimStack, tmp_path: Path
+) -> None:
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,0.5\n")
+    link = ["--relay", str(stack.relay), "--key", str(stack.key_path), "--no-plot"]
+    r = await run_gs("fly", str(table), *link, "--log", str(tmp_path), "--failsafe-power", "0.25")
+    assert r.rc == 0, r.err
+    (warning,) = [line for line in r.err.splitlines() if "warning" in line]
+    assert "failsafe_power 0.3 (ground station: 0.25)" in warning
+    assert "failsafe_duration" not in warning
+    assert "groundstation param set CONNECTION failsafe_power 0.25" in warning
+    r = await run_gs("fly", str(table), *link, "--log", str(tmp_path))
+    assert r.rc == 0 and "warning" not in r.err, r.err
 
 
 async def test_admin_with_sim_flag(tmp_path: Path) -> None:
