@@ -143,20 +143,14 @@ def run_madgwick(d: dict[str, Array]) -> Array:
 
 
 def sim_tilt_rms(
-    flight: tuple[Array, Array, Array, Array, float], params: dict[str, float]
+    flight: tuple[Array, Array, Array, Array, float, Array], params: dict[str, float]
 ) -> float:
-    """Our tilt RMS on a recorded simulated flight (bench/estimator_sim.py)."""
+    """Our tilt RMS on a recorded simulated flight (bench/estimator_sim.py), told when
+    the vehicle flew as the firmware was."""
     import estimator_sim
 
-    ts, gyr, acc, qt, _wall = flight
-    est = ImuHorizon()
-    for k, v in params.items():
-        setattr(est, k, v)
-    dt = float(ts[1] - ts[0])
-    out = np.empty((len(ts), 4))
-    update = est.update
-    for i, (g, a) in enumerate(zip(gyr.tolist(), acc.tolist(), strict=True)):
-        out[i] = update((g[0], g[1], g[2]), (a[0], a[1], a[2]), dt)
+    ts, gyr, acc, qt, _wall, flying = flight
+    out = estimator_sim.run_ours(ts, gyr, acc, flying, params)
     e = estimator_sim.tilt_errors_deg(out, qt)[ts >= estimator_sim.SKIP_S]
     return float(np.sqrt(np.mean(e * e)))
 

@@ -69,10 +69,14 @@ def schedule(t: float, hover: float) -> Setpoint:
     return Setpoint(p, 0.0, 0.0, 120.0, arm)  # hover, heading held
 
 
-def fly(cfg: SimConfig, seed: int, duration: float) -> tuple[Array, Array, Array, Array, float]:
+Flight = tuple[Array, Array, Array, Array, float, Array]
+
+
+def fly(cfg: SimConfig, seed: int, duration: float) -> Flight:
     """Lockstep flight; per control period: t, the gyro and accelerometer sample the
     estimator saw (gyro after the driver's start-up calibration), and the true
-    attitude at the sample's instant. Also the wall time of the flight."""
+    attitude at the sample's instant; the wall time of the flight; and per period
+    whether the firmware told the estimator it was flying (``ImuHorizon.flying``)."""
     sim = Simulation(cfg, seed=seed)
     hover = cfg.plant.hover_command
     n = round(duration / sim.dt)
@@ -80,17 +84,20 @@ def fly(cfg: SimConfig, seed: int, duration: float) -> tuple[Array, Array, Array
     gyr = np.empty((n, 3))
     acc = np.empty((n, 3))
     qt = np.empty((n, 4))
+    flying = np.zeros(n, dtype=np.float64)
     q_before = sim.world.q
     mpu = sim.fc.mpu
+    imu = sim.fc.imu
     t0 = time.perf_counter()
     for i, rec in enumerate(sim.run(duration, lambda t: schedule(t, hover))):
         ts[i] = rec.t
         gyr[i] = mpu.gyro
         acc[i] = rec.accel
+        flying[i] = imu.flying
         qt[i] = q_before  # rec.true_q is the end of the period; the sample is its start
         q_before = rec.true_q
     wall = time.perf_counter() - t0
-    return ts, gyr, acc, qt, wall
+    return ts, gyr, acc, qt, wall, flying
 
 
 def tilt_errors_deg(q_est: Array, q_true: Array) -> Array:
@@ -107,12 +114,21 @@ def tilt_errors_deg(q_est: Array, q_true: Array) -> Array:
     return err
 
 
-def run_ours(ts: Array, gyr: Array, acc: Array) -> Array:
+def run_ours(
+    ts: Array, gyr: Array, acc: Array, flying: Array, params: dict[str, float] | None = None
+) -> Array:
+    """A fresh IMU_Horizon (defaults, or ``params``) over the samples, told when the
+    vehicle flew exactly as the firmware told its own (so with the defaults this
+    reproduces the estimate the controller flew on)."""
     est = ImuHorizon()
+    for k, v in (params or {}).items():
+        setattr(est, k, v)
     out = np.empty((len(ts), 4))
     dt = float(ts[1] - ts[0])
     update = est.update
-    for i, (g, a) in enumerate(zip(gyr.tolist(), acc.tolist(), strict=True)):
+    rows = zip(gyr.tolist(), acc.tolist(), flying.tolist(), strict=True)
+    for i, (g, a, f) in enumerate(rows):
+        est.flying = f > 0.5
         out[i] = update((g[0], g[1], g[2]), (a[0], a[1], a[2]), dt)
     return out
 
@@ -153,7 +169,7 @@ def report(
     label: str, cfg: SimConfig, seed: int, duration: float
 ) -> tuple[Array, Array, dict[str, Array]]:
     """Fly, print the table rows; return t, true tilt and each filter's tilt error."""
-    ts, gyr, acc, qt, wall = fly(cfg, seed, duration)
+    ts, gyr, acc, qt, wall, flying = fly(cfg, seed, duration)
     keep = ts >= SKIP_S
     tilt_true = np.array([Q.tilt_deg((q[0], q[1], q[2], q[3])) for q in qt.tolist()])
     print(
@@ -169,9 +185,13 @@ def report(
     e_acc = tilt_errors_deg(acc_only, qt)[keep]
     print(f"  accelerometer alone: median tilt error {np.median(e_acc):.2f}°")
     errors = {}
-    for name, fn in (("IMU_Horizon (ours)", run_ours), ("imufusion", run_imufusion),
-                     ("ahrs Madgwick", run_madgwick)):  # fmt: skip
-        e = tilt_errors_deg(fn(ts, gyr, acc), qt)
+    results = {
+        "IMU_Horizon (ours)": run_ours(ts, gyr, acc, flying),
+        "imufusion": run_imufusion(ts, gyr, acc),
+        "ahrs Madgwick": run_madgwick(ts, gyr, acc),
+    }
+    for name, q_est in results.items():
+        e = tilt_errors_deg(q_est, qt)
         errors[name] = e
         ek = e[keep]
         print(f"  {name:20s} tilt RMS {np.sqrt(np.mean(ek**2)):6.3f}°  max {ek.max():6.2f}°")

@@ -69,6 +69,7 @@ class SensorConfig(BaseModel):
     gyro_noise_dps_rthz: NonNeg = 0.005
     accel_noise_ug_rthz: NonNeg = 400.0
     gyro_bias_dps: NonNeg = 2.0
+    gyro_drift_dps_per_min: NonNeg = 0.0
     accel_bias_mg: NonNeg = 8.0
     dlpf_hz: NonNeg = 42.0
     adc_bits: Annotated[int, Field(ge=0, le=32)] = 16

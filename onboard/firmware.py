@@ -360,7 +360,11 @@ class FlightController:
                     self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)
                 self._accel_sat = sat
             if self._imu_on:
-                self.imu.update(gyro, accel, dt)
+                # in flight (armed, motors producing thrust) the accelerometer reads
+                # thrust + rotor drag, not gravity: the estimator trusts it less
+                imu = self.imu
+                imu.flying = self.armed and self.setpoint[0] >= self.att.min_power
+                imu.update(gyro, accel, dt)
         pwm = self.pwm
         if not self.armed:
             bench = pwm.bench

@@ -173,6 +173,32 @@ class ImuHorizon:
             "",
             "accelerometer weight per 2 ms sample during the start-up period",
         ),
+        Tunable(
+            "flight_corr_scale",
+            0.5,
+            0.0,
+            1.0,
+            "",
+            "while flying: accelerometer weight and correction-rate limit times this "
+            "(1 = as on the ground)",
+        ),
+        Tunable(
+            "flight_bias_scale",
+            0.3,
+            0.0,
+            1.0,
+            "",
+            "while flying: bias_gain times this (0 = bias frozen in flight)",
+        ),
+        Tunable(
+            "flight_drag_tau_s",
+            2.0,
+            0.0,
+            30.0,
+            "s",
+            "while flying: mass / horizontal drag coefficient; the accelerometer is "
+            "compensated for the acceleration a tilt causes under that drag (0 = off)",
+        ),
     )
 
     def __init__(self, q0: Quat = IDENTITY) -> None:
@@ -188,14 +214,23 @@ class ImuHorizon:
         self.bias_max = 0.0
         self.startup_s = 0.0
         self.startup_weight = 0.0
+        self.flight_corr_scale = 1.0
+        self.flight_bias_scale = 1.0
+        self.flight_drag_tau_s = 0.0
         for t in self.TUNABLES:
             setattr(self, t.name, t.default)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
+        self.flying = False
+        """Set by the firmware while armed with the motors producing thrust: the
+        accelerometer then measures thrust + rotor drag, not gravity, and is trusted
+        less (``flight_corr_scale``, ``flight_bias_scale``). False (the default) is
+        the full "at rest" correction: ``quad-sim estimate`` and the benches use it."""
         self._q: Quat = IDENTITY
         self._bias: Vec3 = (0.0, 0.0, 0.0)
         self._age_s = 0.0
         self._acc_f: Vec3 | None = None
+        self._drag_u: tuple[float, float] | None = None
         self.reset(q0)
 
     def reset(self, q: Quat = IDENTITY) -> None:
@@ -204,6 +239,7 @@ class ImuHorizon:
         self._bias = (0.0, 0.0, 0.0)
         self._age_s = 0.0
         self._acc_f = None
+        self._drag_u = None
 
     @property
     def q(self) -> Quat:
@@ -275,12 +311,43 @@ class ImuHorizon:
             a2 = ax * ax + ay * ay + az * az
         else:
             self._acc_f = None  # switched on again later (SET_CONFIG): start afresh
+        startup = age < self.startup_s
+        flying = self.flying and not startup
+        tau = self.flight_drag_tau_s
+        if flying and tau > 0.0 and dt > 0.0:
+            # in flight the horizontal acceleration is thrust tilt minus drag: with
+            # u = the tilt (body Z's world-horizontal part z_h) low-passed by
+            # tau = m / k_drag, a_h / g = z_h - u. Subtract it (turned into the body
+            # frame) from the specific force, leaving gravity's "up" (docs/ESTIMATOR.md)
+            r00 = 1.0 - 2.0 * (py * py + pz * pz)
+            r01 = 2.0 * (px * py - pw * pz)
+            r02 = 2.0 * (px * pz + pw * py)
+            r10 = 2.0 * (px * py + pw * pz)
+            r11 = 1.0 - 2.0 * (px * px + pz * pz)
+            r12 = 2.0 * (py * pz - pw * px)
+            du = self._drag_u
+            if du is None:  # take-off from rest: no acceleration yet
+                ux, uy = r02, r12
+            else:
+                k_u = dt / tau if dt < tau else 1.0
+                ux, uy = du
+                ux += k_u * (r02 - ux)
+                uy += k_u * (r12 - uy)
+            self._drag_u = (ux, uy)
+            hx = r02 - ux
+            hy = r12 - uy
+            ax -= r00 * hx + r10 * hy
+            ay -= r01 * hx + r11 * hy
+            az -= r02 * hx + r12 * hy
+            a2 = ax * ax + ay * ay + az * az
+        else:
+            self._drag_u = None
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
-        startup = age < self.startup_s
         c_max = max(self.acc_weight, self.startup_weight) if startup else self.acc_weight
-        w_ref = c_max * falloff
+        fscale = self.flight_corr_scale if flying else 1.0
+        w_ref = c_max * falloff * fscale
         if w_ref > 0.0 and anorm > _TINY and dt > 0.0:
             weight = 1.0 if w_ref >= 1.0 else 1.0 - (1.0 - w_ref) ** (dt / REF_DT_S)
             # v_up = q_pg* ⊗ (0,0,1) ⊗ q_pg: third row of the rotation matrix (not
@@ -309,14 +376,14 @@ class ImuHorizon:
             share = 1.0
             mcr = self.max_corr_rate
             if mcr > 0.0 and not startup:
-                mcr = min(mcr, self.corr_rate_min + self.corr_per_rad * rate)
+                mcr = min(mcr, self.corr_rate_min + self.corr_per_rad * rate) * fscale
                 if weight * ang > mcr * dt:
                     share = mcr * dt / (weight * ang)
                     weight *= share
             # gyro bias: integrate the correction's rotation vector (≈ 2·xyz) times the
             # share the rate limit let through, only while the error is small: a large
             # one means "far off or disturbed", and would wind the integrator up
-            kb = self.bias_gain
+            kb = self.bias_gain * self.flight_bias_scale if flying else self.bias_gain
             brc = self.bias_rate_cutoff
             if brc > 0.0:
                 kb *= max(0.0, 1.0 - rate / brc)

@@ -24,7 +24,8 @@ Plant, per step ``dt`` (semi-implicit Euler; docs/ONBOARD.md):
   forever and nothing bounces.
 
 MPU6050 model (InvenSense PS-MPU-6000A), per plant step (the chip's internal
-1 kHz): true body rate / specific force, plus a per-run bias, white noise of the
+1 kHz): true body rate / specific force, plus a per-run bias (optionally
+drifting linearly, ``gyro_drift_dps_per_min``, off by default), white noise of the
 datasheet density (σ = ρ·sqrt(fs/2)), motor vibration (per rotor a sinusoid at
 its rotation frequency, amplitude ∝ Ω²), clipping at the full-scale range, then
 a first-order low-pass standing in for the DLPF; the firmware reads the latest
@@ -109,6 +110,15 @@ class World:
         self.imu_sample: tuple[Vec3, Vec3] = ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
         """The latest MPU6050 output (quantised), updated by :meth:`advance`."""
         self._ni = rng.randrange(len(self._noise))
+        self.gyro_drift: Vec3 = (0.0, 0.0, 0.0)
+        """Drift of the gyro's zero-rate offset (rad/s per s, per axis), 0 by default."""
+        dr = sensor.gyro_drift_dps_per_min * _DEG / 60.0
+        if dr > 0.0:  # drawn only when on, so runs without drift keep their random sequence
+            self.gyro_drift = (
+                dr if rng.random() < 0.5 else -dr,
+                dr if rng.random() < 0.5 else -dr,
+                dr if rng.random() < 0.5 else -dr,
+            )
 
     # ------------------------------------------------------------------ plant
 
@@ -323,6 +333,10 @@ class World:
         self.on_ground = on_ground
         self.spec_force = (fbx, fby, fbz)
         self.t += n * dt
+        dx, dy, dz = self.gyro_drift
+        if dx or dy or dz:  # the offset drifts (held constant within one call)
+            span = n * dt
+            self.gyro_bias = (gbx + dx * span, gby + dy * span, gbz + dz * span)
 
     # ------------------------------------------------------------------ sensor
 
