@@ -43,6 +43,11 @@ MAX_QUEUE_FRAMES = 32
 """Our own queue; beyond it the oldest frame is dropped (and counted)."""
 
 
+def _sched_yield() -> None:
+    with contextlib.suppress(OSError):
+        os.sched_yield()
+
+
 @dataclass(slots=True)
 class _Out:
     data: bytes
@@ -108,9 +113,20 @@ class SerialLink:
 
     def send(self, data: bytes, *, setpoint: bool = False, t_in: float | None = None) -> bool:
         """Queue one frame for the serial link; False (and counted) when the link is down."""
-        if self._transport is None:
+        tr = self._transport
+        if tr is None:
             self.dropped["serial_down"] += 1
             return False
+        if (
+            not self._queue
+            and not self._paused
+            and self._fd >= 0
+            and not tr.get_write_buffer_size()
+            and not tr.is_closing()
+        ):
+            self._write_now(tr, data)
+            self._on_written(t_in)
+            return True
         if setpoint:
             for i, item in enumerate(self._queue):
                 if item.setpoint:
@@ -123,6 +139,30 @@ class SerialLink:
         self._queue.append(_Out(data, setpoint, t_in))
         self._pump()
         return True
+
+    def _write_now(self, tr: asyncio.Transport, data: bytes) -> None:
+        """Nothing queued or buffered: write to the (non-blocking) fd at once, not one
+        loop turn later; the transport takes any remainder (and reports errors).
+
+        After a complete write the CPU is handed over (``sched_yield``): a pty (the
+        simulator, the benchmarks, the tests) passes written bytes to its reader from
+        a kernel worker on this CPU, which on Linux 6.x (EEVDF) waits until we sleep
+        or yield, so every microsecond of bookkeeping after the write was added to
+        the latency (measured: 200 µs of work after a write added ~150 µs; with the
+        yield, ~30 µs). USB serial drivers submit the bytes within write() itself;
+        there the yield is one cheap syscall.
+        """
+        try:
+            n = os.write(self._fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self._fd = -1  # the transport's own write reports the error
+            n = 0
+        if n == len(data):
+            _sched_yield()
+        else:
+            tr.write(data[n:])
 
     @property
     def queued(self) -> int:

@@ -3,16 +3,17 @@ the serial link that was not sealed with the key and is not a valid request fram
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from relay.config import RelayConfig
-from relay.daemon import Relay
+from relay.daemon import Relay, UplinkOpener
 from relay.notify import Notifier
-from shared.envelope import Direction, generate_key, seal, write_key_file
-from shared.frame import decode_frame
+from shared.envelope import Direction, generate_key, open_datagram, seal, write_key_file
+from shared.frame import FrameError, decode_frame
 from shared.ids import Module
 from shared.messages import (
     Hello,
@@ -106,3 +107,40 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
     assert relay.metrics.rx_rejected_total > 0
     assert relay.metrics.rx_accepted > 0
     assert forwarded
+
+
+def test_uplink_opener_is_open_datagram() -> None:
+    """The relay's precomputed-HMAC opener gives exactly what shared.envelope's does:
+    the same (frame, counter), or a FrameError of the same kind."""
+    key = generate_key()
+    opener = UplinkOpener(key)
+    other = generate_key()
+    datagrams = st.one_of(
+        st.binary(max_size=700),
+        st.tuples(
+            st.sampled_from(VALID), st.integers(0, 2**64 - 1), st.sampled_from([key, other])
+        ).map(lambda t: seal(t[2], Direction.UPLINK, t[0], t[1])),
+        st.tuples(st.binary(min_size=12, max_size=520), st.integers(0, 2**64 - 1)).map(
+            lambda t: seal(key, Direction.UPLINK, t[0], t[1])
+        ),
+        st.sampled_from(VALID).map(lambda f: seal(key, Direction.DOWNLINK, f, 5)),
+        st.tuples(
+            st.sampled_from(VALID), st.integers(0, 600), st.integers(0, 255), st.integers(0, 30)
+        ).map(lambda t: _mutate(seal(key, Direction.UPLINK, t[0], 77), *t[1:])),
+    )
+
+    def outcome(f: Callable[[bytes], tuple[bytes, int]], data: bytes) -> object:
+        try:
+            return f(data)
+        except FrameError as exc:
+            return exc.kind
+
+    @settings(max_examples=fuzz_examples(3_000))
+    @given(datagrams)
+    def check(data: bytes) -> None:
+        want = outcome(lambda d: open_datagram(key, Direction.UPLINK, d), data)
+        assert outcome(opener.open, data) == want
+
+    check()
+    frame = VALID[0]
+    assert opener.open(seal(key, Direction.UPLINK, frame, 2**64 - 1)) == (frame, 2**64 - 1)
