@@ -38,6 +38,7 @@ from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 from shared.extras import MissingExtra
 from shared.ids import Module
+from shared.messages import ParamInfo
 from shared.models import HostPort, parse_hostport
 
 
@@ -71,31 +72,29 @@ def _hostport(text: str) -> HostPort:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _unit_float(text: str) -> float:
+def _number(text: str) -> float:
     try:
-        v = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def _unit_float(text: str) -> float:
+    v = _number(text)
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"{text} outside 0..1")
     return v
 
 
 def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    v = _number(text)
     if not math.isfinite(v) or v <= 0:
         raise argparse.ArgumentTypeError(f"{text} must be > 0")
     return v
 
 
 def _non_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    v = _number(text)
     if math.isnan(v) or v < 0:
         raise argparse.ArgumentTypeError(f"{text} must be >= 0")
     return v
@@ -495,6 +494,17 @@ def _fmt_value(v: float | int) -> str:
     return str(v) if isinstance(v, int) else f"{v:.6g}"
 
 
+def _param_json(module: str, p: ParamInfo) -> dict[str, Any]:
+    """One parameter for ``param list/get --json``."""
+    return {
+        "module": module,
+        "id": p.param,
+        "name": p.name,
+        "type": p.type.name.lower(),
+        "value": p.value,
+    }
+
+
 def _module_name(mid: int) -> str:
     return Module(mid).name if mid in Module._value2member_map_ else str(mid)
 
@@ -522,20 +532,7 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
             mid, mname = await admin.resolve_module(c, args.module)
             params = await admin.list_params(c, mid)
             if args.json:
-                print(
-                    json.dumps(
-                        [
-                            {
-                                "module": mname,
-                                "id": p.param,
-                                "name": p.name,
-                                "type": p.type.name.lower(),
-                                "value": p.value,
-                            }
-                            for p in params
-                        ]
-                    )
-                )
+                print(json.dumps([_param_json(mname, p) for p in params]))
             else:
                 print(f"{mname} ({mid}): {len(params)} parameters")
                 print(
@@ -551,17 +548,7 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
             mid, mname = await admin.resolve_module(c, args.module)
             p = await admin.get_param(c, mid, args.name)
             if args.json:
-                print(
-                    json.dumps(
-                        {
-                            "module": mname,
-                            "id": p.param,
-                            "name": p.name,
-                            "type": p.type.name.lower(),
-                            "value": p.value,
-                        }
-                    )
-                )
+                print(json.dumps(_param_json(mname, p)))
             else:
                 print(f"{mname}.{p.name} = {_fmt_value(p.value)} ({p.type.name.lower()})")
         elif cmd == "param set":

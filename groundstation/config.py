@@ -74,6 +74,18 @@ class GroundConfig(BaseModel):
         return Path(v).expanduser() if isinstance(v, str) else v
 
 
+def read_toml(path: Path, error: type[Exception]) -> dict[str, Any]:
+    """A TOML file as a dict, or ``error`` with one line naming the file."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise error(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: {exc}") from None
+
+
 FIELDS = tuple(GroundConfig.model_fields)
 FLOAT_FIELDS = (
     "max_tilt",
@@ -102,14 +114,7 @@ def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> Grou
         path = Path(env[CONFIG_ENV]).expanduser()
     if path is not None:
         where = str(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"{path}: {exc.strerror or exc}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path}: not UTF-8 text") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
+        data = read_toml(path, ConfigError)
         _validate(data, where)  # the file's own errors name the file
     for name in FIELDS:
         var = ENV_PREFIX + name.upper()

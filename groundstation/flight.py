@@ -17,7 +17,7 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from enum import Enum
 from typing import Any, Protocol
 
@@ -187,17 +187,7 @@ class FlightSession:
         except Exception as exc:  # a socket error must not stop the stream
             log.warning("setpoint not sent: %s", exc)
             return
-        self.flog.write(
-            "setpoint",
-            seq=seq,
-            power=sp.power,
-            angle_x=sp.angle_x,
-            angle_y=sp.angle_y,
-            angle_z=sp.angle_z,
-            flags=sp.flags,
-            source=cmd.source,
-            row=cmd.row,
-        )
+        self.flog.write("setpoint", seq=seq, **asdict(sp), source=cmd.source, row=cmd.row)
         if sp.armed and not self.last_sp.armed:
             self.flog.event("armed", cmd.source)
         elif not sp.armed and self.last_sp.armed:
@@ -290,29 +280,10 @@ class FlightSession:
         return True
 
     def _write_link(self) -> None:
-        s = self.client.stats.snapshot()
-        self.flog.write(
-            "link",
-            rtt_p50_ms=s.rtt_p50_ms,
-            rtt_p95_ms=s.rtt_p95_ms,
-            loss_pct=s.loss_pct,
-            requests=s.requests,
-            responses=s.responses,
-            timeouts=s.timeouts,
-        )
+        self.flog.write("link", **asdict(self.client.stats.snapshot()))
 
     def _on_status(self, st: RelayStatus) -> None:
-        self.flog.write(
-            "relay_status",
-            state=st.state.name,
-            serial_up=st.serial_up,
-            uptime_ms=st.uptime_ms,
-            rx_accepted=st.rx_accepted,
-            rx_rejected=st.rx_rejected,
-            serial_tx_frames=st.serial_tx_frames,
-            serial_rx_frames=st.serial_rx_frames,
-            failsafe_count=st.failsafe_count,
-        )
+        self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})
         if st.state == RelayState.LINKED:
             self._seen_linked = True
         fresh = st.failsafe_count > self._baseline_failsafes or self._seen_linked

@@ -21,7 +21,6 @@ Mapping file (TOML), one per device layout; see ``groundstation/mappings/*.toml`
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from enum import Enum
 from importlib import resources
@@ -30,6 +29,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from groundstation.config import read_toml
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 from shared.quaternion import wrap_deg
@@ -102,14 +102,7 @@ class Mapping(_Model):
 
 def load_mapping(path: Path, max_tilt: float | None = None) -> Mapping:
     """Read a mapping file; ``max_tilt`` (the --max-tilt option) caps its tilt limit."""
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise MappingError(f"{path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise MappingError(f"{path}: not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise MappingError(f"{path}: {exc}") from None
+    data = read_toml(path, MappingError)
     return mapping_from_dict(data, str(path), max_tilt)
 
 

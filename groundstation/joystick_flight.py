@@ -19,6 +19,7 @@ import contextlib
 import os
 import sys
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -67,15 +68,7 @@ class JoystickPilot:
     def command(self, t: float) -> Command | None:
         s = self.sticks.sticks(t)
         if self.flog is not None:
-            self.flog.write(
-                "sticks",
-                power=s.power,
-                angle_x=s.angle_x,
-                angle_y=s.angle_y,
-                yaw_rate=s.yaw_rate,
-                angle_z=s.angle_z,
-                armed=s.armed,
-            )
+            self.flog.write("sticks", **asdict(s))
         return Command(self.sticks.setpoint(s), "joystick", None)
 
     def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
