@@ -71,6 +71,13 @@ class FakePeer(asyncio.DatagramProtocol):
             )
         )
 
+    def report(self, state: RelayState, failsafe_count: int | None = None) -> None:
+        """Change the relay state (and failsafe count) and send a RELAY_STATUS at once."""
+        self.state = state
+        if failsafe_count is not None:
+            self.failsafe_count = failsafe_count
+        self.status()
+
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         frame_bytes = self.rx.open(data)
         if frame_bytes is None:

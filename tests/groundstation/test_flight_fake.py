@@ -152,6 +152,16 @@ async def test_bad_table_sends_nothing(peer: FakePeer, keyfile: Path, tmp_path: 
     assert peer.requests == [] and peer.setpoints == []
 
 
+async def fly_table(
+    peer: FakePeer, keyfile: Path, tmp_path: Path, row: str, *extra: str, flying: int = 15
+) -> asyncio.subprocess.Process:
+    """``fly`` a one-row table against ``peer``; return once ``flying`` setpoints arrived."""
+    table = write_table(tmp_path / "t.csv", row + "\n")
+    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path), *extra)
+    await _wait_setpoints(peer, flying)
+    return proc
+
+
 async def _wait_setpoints(peer: FakePeer, n: int, timeout_s: float = 20.0) -> None:
     async with asyncio.timeout(timeout_s):
         while len(peer.setpoints) < n:
@@ -162,17 +172,10 @@ async def _wait_setpoints(peer: FakePeer, n: int, timeout_s: float = 20.0) -> No
 async def test_ctrl_c_levels_descends_then_disarms(
     peer: FakePeer, keyfile: Path, tmp_path: Path
 ) -> None:
-    table = write_table(tmp_path / "t.csv", "50,5,-5,20,30\n")
-    proc = await start_gs(
-        "fly",
-        str(table),
-        *link_args(peer, keyfile, tmp_path),
-        "--failsafe-power",
-        "0.3",
-        "--failsafe-duration",
-        "1",
-    )
-    await _wait_setpoints(peer, 20)  # flying row 0
+    proc = await fly_table(  # flying row 0
+        peer, keyfile, tmp_path, "50,5,-5,20,30", "--failsafe-power", "0.3",
+        "--failsafe-duration", "1", flying=20,
+    )  # fmt: skip
     proc.send_signal(signal.SIGINT)
     _, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1, err
@@ -192,9 +195,7 @@ async def test_ctrl_c_levels_descends_then_disarms(
 
 
 async def test_second_ctrl_c_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
-    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
-    await _wait_setpoints(peer, 15)
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30")
     proc.send_signal(signal.SIGINT)
     n = len(peer.setpoints)
     await _wait_setpoints(peer, n + 2)
@@ -212,14 +213,8 @@ async def test_second_ctrl_c_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_
 async def test_relay_failsafe_aborts_the_table_for_good(
     peer: FakePeer, keyfile: Path, tmp_path: Path
 ) -> None:
-    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
-    proc = await start_gs(
-        "fly", str(table), *link_args(peer, keyfile, tmp_path), "--failsafe-duration", "1"
-    )
-    await _wait_setpoints(peer, 15)
-    peer.state = RelayState.FAILSAFE
-    peer.failsafe_count = 1
-    peer.status()
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30", "--failsafe-duration", "1")
+    peer.report(RelayState.FAILSAFE, failsafe_count=1)
     n = len(peer.setpoints)
     await _wait_setpoints(peer, n + 3)
     peer.state = RelayState.LINKED  # the relay hands control back: the table must not resume
@@ -233,9 +228,7 @@ async def test_relay_failsafe_aborts_the_table_for_good(
 
 
 async def test_log_survives_sigkill(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "30,0,0,0,60\n")
-    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
-    await _wait_setpoints(peer, 30)
+    proc = await fly_table(peer, keyfile, tmp_path, "30,0,0,0,60", flying=30)
     last_seq_sent = len(peer.setpoints)
     os.kill(proc.pid, signal.SIGKILL)
     await proc.wait()
@@ -287,12 +280,8 @@ async def test_dashboard_is_fed_and_replay_works(
 
 
 async def test_relay_landed_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
-    proc = await start_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
-    await _wait_setpoints(peer, 15)
-    peer.state = RelayState.LANDED
-    peer.failsafe_count = 1
-    peer.status()
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30")
+    peer.report(RelayState.LANDED, failsafe_count=1)
     n = len(peer.setpoints)
     await asyncio.wait_for(proc.communicate(), 10)
     assert proc.returncode == 1
@@ -303,11 +292,7 @@ async def test_relay_landed_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_p
 
 
 async def test_silent_link_aborts_the_table(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "50,0,0,0,30\n")
-    proc = await start_gs(
-        "fly", str(table), *link_args(peer, keyfile, tmp_path), "--failsafe-duration", "1"
-    )
-    await _wait_setpoints(peer, 15)
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30", "--failsafe-duration", "1")
     peer.mute = True  # the downlink goes silent (no status, no answers); the uplink still works
     _, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1, err

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Coroutine
+import contextlib
+from collections.abc import AsyncIterator, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -10,13 +11,13 @@ from groundstation.client import LinkClient
 from groundstation.flight import FlightSession, Phase
 from groundstation.flightlog import FlightLog
 from groundstation.table_pilot import TablePilot
-from groundstation.tables import parse_table
+from groundstation.tables import Table, parse_table
 from shared.envelope import generate_key
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 from shared.models import HostPort
 
-from .fakepeer import start_peer
+from .fakepeer import FakePeer, start_peer
 from .lockstep import LockstepLoop
 
 ARM = int(SetpointFlag.ARM)
@@ -33,6 +34,27 @@ def run(coro_fn: Callable[[], Coroutine[Any, Any, T]]) -> T:
         loop.close()
 
 
+@contextlib.asynccontextmanager
+async def table_session(
+    tmp_path: Path, table: Table, **kw: Any
+) -> AsyncIterator[tuple[FakePeer, FlightSession]]:
+    """A FakePeer, a checked link to it and a table FlightSession; all closed after."""
+    key = generate_key()
+    peer, beat = await start_peer(key)
+    client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
+    await client.open()
+    status = await client.check_link(2.0)
+    flog = FlightLog(tmp_path, "table")
+    try:
+        yield peer, FlightSession(client, TablePilot(table), flog, baseline=status, **kw)
+    finally:
+        flog.close()
+        client.close()
+        beat.cancel()
+        assert peer.transport is not None
+        peer.transport.close()
+
+
 def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
     table, errors = parse_table(
         "power,angle_x,angle_y,angle_z,duration\n20,0,0,10,2\n50,3,0,10,60\n"
@@ -42,31 +64,16 @@ def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
     async def main() -> tuple[list[tuple[float, Setpoint]], int, float]:
         import asyncio
 
-        key = generate_key()
-        peer, beat = await start_peer(key)
-        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
-        await client.open()
-        status = await client.check_link(2.0)
-        flog = FlightLog(tmp_path, "table")
-        session = FlightSession(
-            client,
-            TablePilot(table),
-            flog,
-            failsafe_power=0.3,
-            failsafe_duration=10.0,
-            baseline=status,
-        )
-        loop = asyncio.get_running_loop()
-        t0 = loop.time()
-        loop.call_at(t0 + 5.05, session.interrupt, "test")  # during row 2 (starts at 3 s)
-        code = await session.run()
-        elapsed = loop.time() - t0
-        assert session.phase == Phase.DONE
-        flog.close()
-        client.close()
-        beat.cancel()
-        assert peer.transport is not None
-        peer.transport.close()
+        async with table_session(tmp_path, table, failsafe_power=0.3, failsafe_duration=10.0) as (
+            peer,
+            session,
+        ):
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            loop.call_at(t0 + 5.05, session.interrupt, "test")  # during row 2 (starts at 3 s)
+            code = await session.run()
+            elapsed = loop.time() - t0
+            assert session.phase == Phase.DONE
         return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], code, elapsed
 
     sps, code, elapsed = run(main)
@@ -93,39 +100,18 @@ def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
     async def main() -> tuple[list[Setpoint], int, list[str]]:
         import asyncio
 
-        key = generate_key()
-        peer, beat = await start_peer(key)
-        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
-        await client.open()
-        status = await client.check_link(2.0)
-        flog = FlightLog(tmp_path, "table")
-        session = FlightSession(
-            client, TablePilot(table), flog, failsafe_duration=2.0, baseline=status
-        )
-        loop = asyncio.get_running_loop()
+        async with table_session(tmp_path, table, failsafe_duration=2.0) as (peer, session):
+            loop = asyncio.get_running_loop()
 
-        def failsafe() -> None:
-            peer.state, peer.failsafe_count = RelayState.FAILSAFE, 1
-            peer.status()
-
-        def back() -> None:
-            peer.state = RelayState.LINKED
-            peer.status()
-
-        t0 = loop.time()
-        loop.call_at(t0 + 3.02, failsafe)
-        loop.call_at(t0 + 3.52, back)
-        code = await session.run()
-        flog.close()
-        client.close()
-        beat.cancel()
-        assert peer.transport is not None
-        peer.transport.close()
+            t0 = loop.time()
+            loop.call_at(t0 + 3.02, peer.report, RelayState.FAILSAFE, 1)
+            loop.call_at(t0 + 3.52, peer.report, RelayState.LINKED)
+            code = await session.run()
         import json
 
         events = [
             json.loads(x)["name"]
-            for x in flog.path.read_text().splitlines()
+            for x in session.flog.path.read_text().splitlines()
             if '"type":"event"' in x
         ]
         return [sp for _, sp in peer.setpoints], code, events

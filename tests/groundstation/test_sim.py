@@ -38,6 +38,33 @@ def leftovers(tmp_path: Path) -> list[Path]:
     return list(tmp_path.glob("quadlink-sim-*"))
 
 
+async def start_sim_flight(
+    tmp_path: Path, logs: Path, *extra: str, row: str = "40,0,0,0,30"
+) -> tuple[asyncio.subprocess.Process, list[bytes]]:
+    """``fly`` a one-row table with ``--sim``; return once the row is flying, with the
+    stderr lines read until then (the progress lines say when the row is flying)."""
+    table = write_table(tmp_path / "t.csv", row + "\n")
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "fly",
+        str(table),
+        "--sim",
+        "--log",
+        str(logs),
+        "--no-plot",
+        *extra,
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    assert proc.stderr is not None
+    lines = []
+    async with asyncio.timeout(30):
+        while b"row 1/1" not in (line := await proc.stderr.readline()):
+            lines.append(line)
+    return proc, lines
+
+
 async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
     table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n40,0,5,0,1\n")
     logs = tmp_path / "logs"
@@ -62,27 +89,7 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
 
 
 async def test_ctrl_c_during_sim_flight_lands_and_cleans_up(tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "40,0,0,0,30\n")
-    logs = tmp_path / "logs"
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "fly",
-        str(table),
-        "--sim",
-        "--log",
-        str(logs),
-        "--no-plot",
-        "--failsafe-duration",
-        "0.5",
-        env=sim_env(tmp_path),
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
-    assert proc.stderr is not None
-    lines = []
-    async with asyncio.timeout(30):  # the progress lines say when the table row is flying
-        while b"row 1/1" not in (line := await proc.stderr.readline()):
-            lines.append(line)
+    proc, lines = await start_sim_flight(tmp_path, tmp_path / "logs", "--failsafe-duration", "0.5")
     # the simulated controller's own failsafe was set to the abort settings before arming
     assert b"simulator: CONNECTION failsafe_duration 10 -> 0.5 (as the abort settings)\n" in lines
     proc.send_signal(signal.SIGINT)
@@ -216,26 +223,8 @@ async def test_plot_draws_a_recorded_log(tmp_path: Path) -> None:
 
 async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Path) -> None:
     """Freeze the ground station (SIGSTOP) until the real relay's watchdog fires."""
-    table = write_table(tmp_path / "t.csv", "40,0,0,0,30\n")
     logs = tmp_path / "logs"
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "fly",
-        str(table),
-        "--sim",
-        "--log",
-        str(logs),
-        "--no-plot",
-        "--failsafe-duration",
-        "1",
-        env=sim_env(tmp_path),
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
-    assert proc.stderr is not None
-    async with asyncio.timeout(30):
-        while b"row 1/1" not in await proc.stderr.readline():
-            pass
+    proc, _ = await start_sim_flight(tmp_path, logs, "--failsafe-duration", "1")
     proc.send_signal(signal.SIGSTOP)
     await asyncio.sleep(1.5)  # the stimulus: 1.5 s of silence (relay link timeout 0.5 s)
     proc.send_signal(signal.SIGCONT)
@@ -257,23 +246,7 @@ async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Pa
 
 
 async def test_sigkilled_ground_station_leaves_no_simulator_behind(tmp_path: Path) -> None:
-    table = write_table(tmp_path / "t.csv", "30,0,0,0,30\n")
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "fly",
-        str(table),
-        "--sim",
-        "--log",
-        str(tmp_path / "logs"),
-        "--no-plot",
-        env=sim_env(tmp_path),
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
-    assert proc.stderr is not None
-    async with asyncio.timeout(30):
-        while b"row 1/1" not in await proc.stderr.readline():
-            pass
+    proc, _ = await start_sim_flight(tmp_path, tmp_path / "logs", row="30,0,0,0,30")
     (simdir,) = leftovers(tmp_path)
     pids = _pids_mentioning(str(simdir))
     assert len(pids) == 2  # quad-sim and relay
