@@ -54,3 +54,28 @@ async def test_cli_reads_config(tmp_path: Path) -> None:
     f.write_text("max_tilt = [\n")
     r = await run_gs("--config", str(f), "check", str(TABLES / "thesis-table1.csv"))
     assert r.rc == 2 and len(r.err.strip().splitlines()) == 1
+
+
+def test_listen_setting_and_link_choice(tmp_path: Path) -> None:
+    f = tmp_path / "gs.toml"
+    f.write_text('listen = "0.0.0.0:14651"\nlisten_timeout = 12\n')
+    cfg = load_config(f, {})
+    assert str(cfg.listen) == "0.0.0.0:14651" and cfg.listen_timeout == 12.0
+    assert load_config(f, {"QUADLINK_GS_LISTEN_TIMEOUT": "5"}).listen_timeout == 5.0
+    os.environ["QUADLINK_GS_CONFIG"] = str(f)
+    try:
+        args = build_parser().parse_args(["modules"])
+        apply_config(args)
+        assert str(args.listen) == "0.0.0.0:14651" and args.relay is None
+        args = build_parser().parse_args(["modules", "--relay", "10.0.0.2:14650"])
+        apply_config(args)  # a link on the command line replaces the file's
+        assert str(args.relay) == "10.0.0.2:14650" and args.listen is None
+        f.write_text('relay = "10.0.0.2:14650"\n')
+        args = build_parser().parse_args(["modules", "--listen", "0.0.0.0:14651"])
+        apply_config(args)
+        assert str(args.listen) == "0.0.0.0:14651" and args.relay is None
+    finally:
+        del os.environ["QUADLINK_GS_CONFIG"]
+    f.write_text('relay = "10.0.0.2:14650"\nlisten = "0.0.0.0:14651"\n')
+    with pytest.raises(ConfigError, match="relay and listen exclude each other"):
+        load_config(f, {})
