@@ -280,7 +280,8 @@ class FlightSession:
         return True
 
     def _write_link(self) -> None:
-        self.flog.write("link", **asdict(self.client.stats.snapshot()))
+        snap = asdict(self.client.stats.snapshot())
+        self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
 
     def _on_status(self, st: RelayStatus) -> None:
         self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})

@@ -8,6 +8,7 @@ forged datagrams never move the address) on the client itself with real loopback
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 from collections.abc import AsyncIterator
@@ -57,8 +58,16 @@ async def test_listen_pairs_with_the_real_relay_admin_and_flight(
 
     table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
     logs = tmp_path / "logs"
-    r = await run_gs("fly", str(table), *link, "--log", str(logs), "--no-plot")
+    assert stack.key_path is not None
+    flood = asyncio.create_task(_forge(port, read_key_file(stack.key_path)))
+    try:  # forged datagrams all through the flight
+        r = await run_gs("fly", str(table), *link, "--log", str(logs), "--no-plot")
+    finally:
+        flood.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await flood
     assert r.rc == 0, r.err
+    assert "relay address changed" not in r.err
     (log,) = logs.glob("*-table.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     assert recs[0]["relay"] == str(stack.relay)
@@ -66,6 +75,18 @@ async def test_listen_pairs_with_the_real_relay_admin_and_flight(
     assert len([r for r in recs if r["type"] == "setpoint"]) == 20 + 5
     assert "LINKED" in {r["state"] for r in recs if r["type"] == "relay_status"}
     assert {"attitude", "motors"} <= {r["type"] for r in recs}
+    assert "relay_moved" not in {r.get("name") for r in recs}
+    assert [r for r in recs if r["type"] == "link"][-1]["unauthenticated"] > 20  # all counted
+
+
+async def _forge(port: int, key: bytes) -> None:
+    """Garbage, another key's and reflected (UPLINK) RELAY_STATUS to ``port``, every 20 ms."""
+    other = bytes(range(32))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        while True:
+            for d in (b"\x57\xc9\xb7\xa5" * 20, _status(other), _status(key, Direction.UPLINK)):
+                s.sendto(d, ("127.0.0.1", port))
+            await asyncio.sleep(0.02)  # a paced stream, not a synchronisation
 
 
 def _status(key: bytes, direction: Direction = Direction.DOWNLINK) -> bytes:
