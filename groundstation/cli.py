@@ -226,7 +226,7 @@ def _check_link_args(args: argparse.Namespace) -> bytes | None:
         raise UsageError(f"{' and '.join(modes)} exclude each other: give one of them")
     if args.sim:
         if args.key is not None:
-            raise UsageError("--sim starts its own relay: leave out --relay and --key")
+            raise UsageError("--sim starts its own relay and key: leave out --key")
         return None
     if not modes or args.key is None:
         raise UsageError(
