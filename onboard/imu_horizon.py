@@ -175,7 +175,7 @@ class ImuHorizon:
         ),
         Tunable(
             "flight_corr_scale",
-            0.5,
+            0.2,
             0.0,
             1.0,
             "",
@@ -199,6 +199,15 @@ class ImuHorizon:
             "while flying: mass / horizontal drag coefficient; the accelerometer is "
             "compensated for the acceleration a tilt causes under that drag (0 = off)",
         ),
+        Tunable(
+            "flight_acc_lpf_hz",
+            2.0,
+            0.0,
+            1000.0,
+            "Hz",
+            "while flying: the accelerometer low-pass (as acc_lpf_hz) at this cut-off; "
+            "0 = acc_lpf_hz also in flight",
+        ),
     )
 
     def __init__(self, q0: Quat = IDENTITY) -> None:
@@ -217,6 +226,7 @@ class ImuHorizon:
         self.flight_corr_scale = 1.0
         self.flight_bias_scale = 1.0
         self.flight_drag_tau_s = 0.0
+        self.flight_acc_lpf_hz = 0.0
         for t in self.TUNABLES:
             setattr(self, t.name, t.default)
         self.rejected = 0
@@ -285,7 +295,40 @@ class ImuHorizon:
         # 2./3. accelerometer correction with the 1 g weight
         age = self._age_s
         self._age_s = age + dt
+        startup = age < self.startup_s
+        flying = self.flying and not startup
+        tau = self.flight_drag_tau_s
+        if flying and tau > 0.0 and dt > 0.0:
+            # in flight the horizontal acceleration is thrust tilt minus drag: with
+            # u = the tilt (body Z's world-horizontal part z_h) low-passed by
+            # tau = m / k_drag, a_h / g = z_h - u. Subtract it (turned into the body
+            # frame) from the specific force, leaving gravity's "up" (docs/ESTIMATOR.md)
+            r00 = 1.0 - 2.0 * (py * py + pz * pz)
+            r01 = 2.0 * (px * py - pw * pz)
+            r02 = 2.0 * (px * pz + pw * py)
+            r10 = 2.0 * (px * py + pw * pz)
+            r11 = 1.0 - 2.0 * (px * px + pz * pz)
+            r12 = 2.0 * (py * pz - pw * px)
+            du = self._drag_u
+            if du is None:  # take-off from rest: no velocity, no drag yet
+                ux = uy = 0.0
+            else:
+                k_u = dt / tau if dt < tau else 1.0
+                ux, uy = du
+                ux += k_u * (r02 - ux)
+                uy += k_u * (r12 - uy)
+            self._drag_u = (ux, uy)
+            hx = r02 - ux
+            hy = r12 - uy
+            ax -= r00 * hx + r10 * hy
+            ay -= r01 * hx + r11 * hy
+            az -= r02 * hx + r12 * hy
+            a2 = ax * ax + ay * ay + az * az
+        else:
+            self._drag_u = None
         fc = self.acc_lpf_hz
+        if flying and self.flight_acc_lpf_hz > 0.0:
+            fc = self.flight_acc_lpf_hz
         if fc > 0.0:
             # low-pass the specific force in the body frame, turning the filtered vector
             # with the body (by the gyro step's inverse, u_b' = r* u_b r) so that
@@ -311,37 +354,6 @@ class ImuHorizon:
             a2 = ax * ax + ay * ay + az * az
         else:
             self._acc_f = None  # switched on again later (SET_CONFIG): start afresh
-        startup = age < self.startup_s
-        flying = self.flying and not startup
-        tau = self.flight_drag_tau_s
-        if flying and tau > 0.0 and dt > 0.0:
-            # in flight the horizontal acceleration is thrust tilt minus drag: with
-            # u = the tilt (body Z's world-horizontal part z_h) low-passed by
-            # tau = m / k_drag, a_h / g = z_h - u. Subtract it (turned into the body
-            # frame) from the specific force, leaving gravity's "up" (docs/ESTIMATOR.md)
-            r00 = 1.0 - 2.0 * (py * py + pz * pz)
-            r01 = 2.0 * (px * py - pw * pz)
-            r02 = 2.0 * (px * pz + pw * py)
-            r10 = 2.0 * (px * py + pw * pz)
-            r11 = 1.0 - 2.0 * (px * px + pz * pz)
-            r12 = 2.0 * (py * pz - pw * px)
-            du = self._drag_u
-            if du is None:  # take-off from rest: no acceleration yet
-                ux, uy = r02, r12
-            else:
-                k_u = dt / tau if dt < tau else 1.0
-                ux, uy = du
-                ux += k_u * (r02 - ux)
-                uy += k_u * (r12 - uy)
-            self._drag_u = (ux, uy)
-            hx = r02 - ux
-            hy = r12 - uy
-            ax -= r00 * hx + r10 * hy
-            ay -= r01 * hx + r11 * hy
-            az -= r02 * hx + r12 * hy
-            a2 = ax * ax + ay * ay + az * az
-        else:
-            self._drag_u = None
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0

@@ -348,11 +348,14 @@ def test_upside_down_is_recovered_without_nan() -> None:
     gravity=st.tuples(*[st.floats(-3.0, 3.0)] * 3),
     dt=st.floats(0.0, 0.05),
     q0=st.tuples(*[st.floats(-1.0, 1.0)] * 4),
+    flying=st.booleans(),
 )
 def test_property_q_stays_unit_and_finite(
-    rates: list[Q.Vec3], gravity: Q.Vec3, dt: float, q0: Q.Quat
+    rates: list[Q.Vec3], gravity: Q.Vec3, dt: float, q0: Q.Quat, flying: bool
 ) -> None:
     est = ImuHorizon(q0)
+    est.flying = flying
+    est.startup_s = 0.0 if flying else est.startup_s
     for w in rates:
         q = est.update(w, gravity, dt)
         assert all(math.isfinite(c) for c in q)
@@ -400,3 +403,63 @@ def test_update_is_fast_enough_for_the_lockstep_simulator() -> None:
         est.update(w, a, DT)
     per_call = (time.perf_counter() - t0) / 20_000
     assert per_call < 100e-6  # generous (measured ~5 µs, see docs/PERFORMANCE.md)
+
+
+# ---------------------------------------------------------------- in flight
+
+
+def drag_flight(est: ImuHorizon, tilt_deg: float, seconds: float, tau: float = 2.0) -> float:
+    """A vehicle holds a tilt about body X from rest; its accelerometer reads thrust +
+    drag (the world-horizontal specific force is the tilt minus its low-pass by
+    ``tau``, the rotor-drag model of docs/ESTIMATOR.md), not gravity. Returns the
+    final tilt error (deg) of ``est``, which starts at the true attitude."""
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(tilt_deg))
+    est.reset(truth)
+    zx, zy, _ = Q.rotate(truth, UP)  # body Z in the world
+    ux = uy = 0.0  # the vehicle starts at rest: no drag yet
+    for _ in range(round(seconds / DT)):
+        ux += DT / tau * (zx - ux)
+        uy += DT / tau * (zy - uy)
+        f_world = (zx - ux, zy - uy, 1.0)
+        est.update(ZERO, Q.rotate_inv(truth, f_world), DT)
+    return tilt_error_deg(est.q, truth)
+
+
+def test_flying_is_off_by_default_and_flight_settings_do_nothing_while_off() -> None:
+    ref = no_startup()
+    other = no_startup()
+    assert ref.flying is False
+    other.flight_corr_scale = 0.0
+    other.flight_bias_scale = 0.0
+    other.flight_drag_tau_s = 7.0
+    other.flight_acc_lpf_hz = 30.0
+    assert drag_flight(ref, 5.0, 3.0) == drag_flight(other, 5.0, 3.0)  # bit for bit
+    assert ref.q == other.q and ref.bias == other.bias
+
+
+def test_held_tilt_in_flight_pulls_towards_level_only_when_not_told_it_flies() -> None:
+    at_rest = no_startup()
+    err_rest = drag_flight(at_rest, 5.0, 3.0)
+    assert err_rest > 0.5  # the seed's filter believes the accelerometer: "level"
+    flying = no_startup()
+    flying.flying = True
+    err_flying = drag_flight(flying, 5.0, 3.0)
+    assert err_flying < 0.05  # the rotor-drag model explains what the accelerometer reads
+    # only the weaker correction (no drag model): in between
+    scaled = no_startup()
+    scaled.flying = True
+    scaled.flight_drag_tau_s = 0.0
+    assert err_flying < drag_flight(scaled, 5.0, 3.0) < err_rest
+
+
+def test_in_flight_bias_learning_is_scaled() -> None:
+    learnt = []
+    for scale in (1.0, 0.3, 0.0):
+        est = no_startup()
+        est.flying = True
+        est.flight_bias_scale = scale
+        for _ in range(round(5.0 / DT)):
+            est.update((0.01, 0.0, 0.0), UP, DT)  # a gyro bias on a level vehicle
+        learnt.append(est.bias[0])
+    assert learnt[0] > learnt[1] > 0.0
+    assert learnt[2] == 0.0

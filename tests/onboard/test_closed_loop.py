@@ -8,10 +8,12 @@ import statistics
 import pytest
 
 from onboard.checker import Event
+from onboard.config import load_config
 from onboard.sim import Simulation
+from onboard.steptest import hover_stats, step_metrics, step_response
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
-from shared.quaternion import attitude_angles, tilt_deg
+from shared.quaternion import attitude_angles, rotate_inv, tilt_deg
 
 ARM = int(SetpointFlag.ARM)
 FS = int(SetpointFlag.FAILSAFE)
@@ -61,9 +63,10 @@ def test_five_degree_step_is_tracked(axis: int) -> None:
     assert max(est) < 5.0 * 1.15  # overshoot bound (generous)
     late = est[n // 2 :]
     assert abs(statistics.fmean(late) - 5.0) < 0.5
-    # the vehicle really tilted, the right way and by about the step, at first;
-    # later the truth drifts with the estimator's in-flight error (docs/ONBOARD.md)
+    # the vehicle really tilted, the right way and by about the step (the true-angle
+    # targets: test_five_degree_step_meets_the_targets_on_the_true_angle)
     assert 4.0 < statistics.fmean(true[100:200]) < 7.0
+    assert 4.5 < statistics.fmean(true[n // 2 :]) < 5.5
 
 
 def test_heading_setpoint_is_followed() -> None:
@@ -198,3 +201,77 @@ def test_gyro_calibration_keeps_the_heading() -> None:
     for _ in sim.run(3.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM)):
         pass
     assert abs(attitude_angles(sim.world.q)[2] - h0) < 0.2
+
+
+# ------------------------------------------------ the estimator in flight (true angle)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_five_degree_step_meets_the_targets_on_the_true_angle(axis: int) -> None:
+    """Issue 3's step targets on the plant's TRUE angle (overshoot < 10 %, steady-state
+    error < 0.3° over 2-3 s after the step; bounds here generous), not only on the
+    estimate the controller closes its loop on."""
+    r = step_response(seed=1, axis=axis)
+    true = step_metrics(r.t, r.true, r.amplitude)
+    assert true.overshoot_pct < 15.0
+    assert true.ss_error_deg < 0.5  # mean of the last second (2-3 s after the step)
+    assert true.rise_s < 0.3
+    measured = step_metrics(r.t, r.est, r.amplitude)
+    assert measured.overshoot_pct < 15.0 and measured.ss_error_deg < 0.5
+    # hover before the step: still, on the truth too
+    assert hover_stats(r)["rate_std_dps"] < 1.0
+
+
+def test_firmware_tells_the_estimator_when_it_flies() -> None:
+    sim = Simulation(seed=2)
+    sim.step_until(1.0)
+    assert not sim.fc.imu.flying  # disarmed on the ground: full correction, bias learnt
+    sim.send_setpoint(0.0, flags=ARM)
+    sim.step_until(1.2)
+    assert sim.fc.armed and not sim.fc.imu.flying  # armed, motors idle (power < min_power)
+    for _ in sim.run(0.5, lambda t: Setpoint(0.56, 0, 0, 0, ARM)):
+        assert sim.fc.imu.flying
+    sim.send_setpoint(0.0, flags=0)  # disarm
+    sim.step_until(sim.t + 0.01)
+    assert not sim.fc.armed and not sim.fc.imu.flying
+
+
+DRIFT = 0.5
+"""deg/s per minute per axis of the drift test (10x a pessimistic warm-up, 0.05)."""
+
+
+def test_gyro_drift_in_flight_does_not_make_the_estimate_diverge() -> None:
+    """The MPU6050's offset drifts after the start-up calibration (warming), here at
+    ``DRIFT``: in 1 minute the residual bias a 10-minute flight at 0.05 deg/s/min (a
+    pessimistic warm-up) ends with, 10 times as fast. The in-flight bias learning
+    must follow it (measured max error 1.0°). bench/estimator_drift.py flies the long
+    version."""
+    cfg = load_config()
+    cfg = cfg.model_copy(
+        update={"sensor": cfg.sensor.model_copy(update={"gyro_drift_dps_per_min": DRIFT})}
+    )
+    sim = Simulation(cfg, seed=4)
+    world = sim.world
+    hover = cfg.plant.hover_command
+    sim.step_until(1.5)
+    sim.send_setpoint(0.0, flags=ARM)
+
+    def pilot(t: float) -> Setpoint:
+        k = int(t // 3.0) % 4  # 5° steps on both axes and back, altitude held on the truth
+        ax, ay = ((5.0, 0.0), (0.0, 0.0), (0.0, -5.0), (0.0, 0.0))[k]
+        p = hover + 0.05 * (3.0 - world.pos[2]) - 0.05 * world.vel[2]
+        return Setpoint(min(0.8, max(0.3, p)), ax, ay, 0.0, ARM)
+
+    errs = []
+    for r in sim.run(60.0, pilot, every=10):
+        if r.t > 5.0:
+            ue = rotate_inv(r.est_q, (0.0, 0.0, 1.0))
+            ut = rotate_inv(r.true_q, (0.0, 0.0, 1.0))
+            dot = sum(a * b for a, b in zip(ue, ut, strict=True))
+            errs.append(math.degrees(math.acos(max(-1.0, min(1.0, dot)))))
+    resid = [b - o for b, o in zip(world.gyro_bias, sim.fc.mpu.offset, strict=True)]
+    assert max(abs(v) for v in resid[:2]) > math.radians(0.8 * DRIFT)  # it really drifted
+    assert max(errs) < 2.5
+    # the tilt bias was learnt in flight (heading bias is unobservable without a compass)
+    for axis in (0, 1):
+        assert sim.fc.imu.bias[axis] == pytest.approx(resid[axis], abs=math.radians(0.15))

@@ -57,6 +57,26 @@ def test_per_run_bias_differs_by_seed_and_is_constant() -> None:
     assert abs(a[-1][0]) < math.radians(20.0)
 
 
+def test_gyro_offset_drifts_linearly_when_asked() -> None:
+    s = SensorConfig(gyro_noise_dps_rthz=0.0, accel_noise_ug_rthz=0.0, adc_bits=0)
+    still = World(PlantConfig(), s, 1.0 / FS, random.Random(3))
+    b0 = still.gyro_bias
+    still.advance((0.0, 0.0, 0.0, 0.0), 1000)
+    assert still.gyro_bias == b0 and still.gyro_drift == (0.0, 0.0, 0.0)  # default: none
+    d = SensorConfig(
+        gyro_noise_dps_rthz=0.0, accel_noise_ug_rthz=0.0, adc_bits=0, gyro_drift_dps_per_min=6.0
+    )
+    w = World(PlantConfig(), d, 1.0 / FS, random.Random(3))
+    assert w.gyro_bias == b0  # the same per-run offset; the drift is drawn after it
+    for _ in range(500):
+        w.advance((0.0, 0.0, 0.0, 0.0), 2)  # 1 s
+    for axis in range(3):
+        change = math.degrees(w.gyro_bias[axis] - b0[axis])
+        assert abs(change) == pytest.approx(0.1, rel=1e-6)  # 6 deg/s per min = 0.1 deg/s/s
+    g, _ = w.read_imu()
+    assert g[0] == pytest.approx(w.gyro_bias[0], abs=math.radians(0.01))
+
+
 def test_quantised_to_16_bits() -> None:
     data = samples(SensorConfig(), 50)
     lsb_g = math.radians(2000.0) / 32768
