@@ -33,9 +33,13 @@ pytest: $(STAMP_TEST)
 ## make test: create .venv, install the test extras, run ruff, mypy --strict and pytest
 test: lint typecheck pytest
 
-## make demo: fly the thesis's table 1 against the simulator through a real relay
+## make demo: fly the thesis's table 1 against the simulator through a real relay,
+## then a table that leaves the ground (table 1's 20-40 % is below the simulated hover power)
 demo: $(STAMP_PC)
 	$(BIN)/groundstation fly tables/thesis-table1.csv --sim
+	@echo
+	@echo "demo: table 1 stays below hover power; now a square pattern that takes off and lands:"
+	$(BIN)/groundstation fly tables/square.csv --sim
 
 bench: $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
