@@ -46,6 +46,16 @@ STARTUP_TIMEOUT_S = 10.0
 SAMPLE_TIMEOUT_S = 2.0
 WARMUP_SAMPLES = 20
 """Samples per target dropped at the start of a latency run."""
+LATENCY_TARGETS = (
+    "relay",
+    "relay-insecure",
+    "asyncio-forwarder",
+    "python-forwarder",
+    "socat",
+    "pty-direct",
+)
+"""``relay`` gets sealed datagrams, the others bare frames; ``pty-direct`` is no forwarder:
+the bench writes into the pty itself (the floor of the measurement: pty and reader)."""
 
 
 # --------------------------------------------------------------------------- parts
@@ -120,26 +130,45 @@ async def start_socat(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
     return proc, port
 
 
-PYTHON_FORWARDER = """
-import asyncio, os, sys
+ASYNCIO_FORWARDER = """
+import asyncio, os, socket, sys
 async def main():
     fd = os.open(sys.argv[2], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-    class P(asyncio.DatagramProtocol):
-        def datagram_received(self, data, addr):
-            os.write(fd, data)
-    loop = asyncio.get_running_loop()
-    await loop.create_datagram_endpoint(P, local_addr=("127.0.0.1", int(sys.argv[1])))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", int(sys.argv[1])))
+    sock.setblocking(False)
+    def readable():
+        try:
+            os.write(fd, sock.recv(600))
+        except BlockingIOError:
+            pass
+    asyncio.get_running_loop().add_reader(sock.fileno(), readable)
     await asyncio.Event().wait()
 asyncio.run(main())
 """
-"""The floor for any CPython asyncio program: UDP -> os.write, nothing else."""
+"""The floor for a CPython asyncio program: add_reader, UDP -> os.write, nothing else
+(the relay reads its socket the same way; asyncio's datagram transport would add a
+256 KiB buffer per read)."""
+
+EPOLL_FORWARDER = """
+import os, select, socket, sys
+fd = os.open(sys.argv[2], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sock.bind(("127.0.0.1", int(sys.argv[1])))
+ep = select.epoll()
+ep.register(sock.fileno(), select.EPOLLIN)
+while True:
+    ep.poll()
+    os.write(fd, sock.recv(600))
+"""
+"""Plain CPython without asyncio: epoll, UDP -> os.write (what the interpreter itself costs)."""
 
 
-async def start_python_forwarder(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
+async def start_python_forwarder(
+    code: str, pty_path: str
+) -> tuple[asyncio.subprocess.Process, int]:
     port = free_udp_port()
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-c", PYTHON_FORWARDER, str(port), pty_path
-    )
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-c", code, str(port), pty_path)
     return proc, port
 
 
@@ -197,29 +226,34 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
     key_path = tmp / "k"
     key = write_key_file(key_path)
     counter = CounterSource()
-    targets: dict[str, tuple[PtyReader, Arrivals, asyncio.subprocess.Process, int, bool]] = {}
+    targets: dict[str, tuple[PtyReader, Arrivals, int, bool]] = {}
     procs = []
     try:
-        kinds = ("relay", "relay-insecure", "asyncio-forwarder", "socat")
-        for name, sealed in zip(kinds, (True, False, False, False), strict=True):
+        for name in LATENCY_TARGETS:
             arr = Arrivals()
             pty = PtyReader(arr)
+            sealed = name == "relay"
             if name == "socat":
                 proc, port = await start_socat(pty.path)
             elif name == "asyncio-forwarder":
-                proc, port = await start_python_forwarder(pty.path)
+                proc, port = await start_python_forwarder(ASYNCIO_FORWARDER, pty.path)
+            elif name == "python-forwarder":
+                proc, port = await start_python_forwarder(EPOLL_FORWARDER, pty.path)
+            elif name == "pty-direct":
+                proc, port = None, 0
             else:
                 link = tmp / f"{name}.pty"
                 link.symlink_to(pty.path)
                 proc, port = await start_relay(tmp / name, str(link), key_path if sealed else None)
-            procs.append(proc)
-            targets[name] = (pty, arr, proc, port, sealed)
+            if proc is not None:
+                procs.append(proc)
+            targets[name] = (pty, arr, port, sealed)
         sock = udp_socket()
-        # socat and the forwarder open their pty when they start: probe until a frame
+        # socat and the forwarders open their pty when they start: probe until a frame
         # comes through.
         probe = encode(Setpoint(0.0), 65000)
-        for plain in ("socat", "asyncio-forwarder"):
-            _, s_arr, _, s_port, _ = targets[plain]
+        for plain in ("socat", "asyncio-forwarder", "python-forwarder"):
+            _, s_arr, s_port, _ = targets[plain]
             async with asyncio.timeout(STARTUP_TIMEOUT_S):
                 while 65000 not in s_arr.by_seq:
                     sock.sendto(probe, ("127.0.0.1", s_port))
@@ -244,12 +278,15 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             order = names[:]
             rnd.shuffle(order)
             for name in order:
-                pty, arr, _, port, sealed = targets[name]
+                pty, arr, port, sealed = targets[name]
                 seq = i & 0xFFFF
                 frame = encode(Setpoint(0.0, 0.0, 0.0, float(i % 180), 0), seq)
                 data = seal(key, Direction.UPLINK, frame, counter.next()) if sealed else frame
                 t0 = time.perf_counter()
-                sock.sendto(data, ("127.0.0.1", port))
+                if port:
+                    sock.sendto(data, ("127.0.0.1", port))
+                else:  # pty-direct: the bench writes the frame into the pty itself
+                    os.write(pty.slave, data)
                 t1 = await arr.wait_seq(seq)
                 if i >= WARMUP_SAMPLES:
                     lat[name].append(t1 - t0)
@@ -270,11 +307,17 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             "mean_us": round(statistics.fmean(v) * 1e6, 1),
         }
     base = lat["socat"]
-    for name in ("relay", "relay-insecure", "asyncio-forwarder"):
-        out[f"{name}/socat"] = {
-            "p50": round(pct(lat[name], 50) / pct(base, 50), 2),
-            "p99": round(pct(lat[name], 99) / pct(base, 99), 2),
-        }
+    for name in LATENCY_TARGETS:
+        if name != "socat":
+            out[f"{name}/socat"] = {
+                "p50": round(pct(lat[name], 50) / pct(base, 50), 2),
+                "p99": round(pct(lat[name], 99) / pct(base, 99), 2),
+            }
+    # Net of the measuring floor (the bench's own pty reader and the pty itself).
+    floor = pct(lat["pty-direct"], 50)
+    net = {n: pct(lat[n], 50) - floor for n in ("relay", "socat")}
+    out["p50_net_of_pty_direct_us"] = {n: round(v * 1e6, 1) for n, v in net.items()}
+    out["relay/socat_p50_net"] = round(net["relay"] / net["socat"], 2) if net["socat"] > 0 else None
     return out
 
 

@@ -58,10 +58,6 @@ UDP_RCVBUF_BYTES = 1 << 20
 UDP_BATCH = 64
 """Datagrams read per wake-up of the event loop, at most (then other work gets a turn)."""
 U32 = 0xFFFFFFFF
-REFRESH_DELAY_S = 0.02
-"""The replay reservation is refreshed this long after the datagram that made it due:
-in the quiet part of the gap between setpoints (its fsync blocks the loop for a few ms),
-not in the middle of the forward and the controller's answer."""
 
 Addr = tuple[Any, ...]
 
@@ -141,7 +137,7 @@ class Relay:
         self._pending_rejects: Counter[str] = Counter()
         self._last_reject_log = -math.inf
         self._status_seq = 0
-        self._refresh_timer: asyncio.TimerHandle | None = None
+        self._refresh: asyncio.Handle | None = None
 
     # ================================================================ start / stop
 
@@ -232,9 +228,9 @@ class Relay:
 
     async def shutdown(self) -> None:
         """Persist the mark, STOPPING=1, cancel every task, close serial and sockets."""
-        if self._refresh_timer is not None:
-            self._refresh_timer.cancel()  # the exact mark below is the last write
-            self._refresh_timer = None
+        if self._refresh is not None:
+            self._refresh.cancel()  # the exact mark below is the last write
+            self._refresh = None
         try:
             self.replay.write_exact()
         except OSError as exc:
@@ -280,8 +276,9 @@ class Relay:
         """One datagram, start to end (the hot path: kept flat and short).
 
         The serial write comes as early as the checks allow; the bookkeeping that
-        is not needed to decide (watchdog timer, reservation refresh, latency
-        histogram) runs after it (see SerialLink.send on why that matters)."""
+        is not needed to decide (watchdog timer, latency histogram, and the
+        reservation refresh, a loop turn later) runs after it (see
+        SerialLink._write_now on why that matters)."""
         t_in = time.perf_counter()
         counter: int | None = None
         try:
@@ -325,13 +322,16 @@ class Relay:
                 self.serial.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
-        if self._refresh_timer is None and self.replay.wants_refresh:
-            self._refresh_timer = self.loop.call_later(REFRESH_DELAY_S, self._refresh_mark)
+        if self._refresh is None and self.replay.wants_refresh:
+            # Next loop turn: after this datagram's bytes are out (SerialLink yields
+            # after the write), as far as possible from the next datagram of a
+            # periodic stream; its fsync blocks the loop for a few ms.
+            self._refresh = self.loop.call_soon(self._refresh_mark)
 
     def _refresh_mark(self) -> None:
         """Move the reservation on disk ahead (off the forwarding path; an optimisation
         only: ``ReplayMark.accept`` writes first whenever a counter is not covered)."""
-        self._refresh_timer = None
+        self._refresh = None
         try:
             self.replay.refresh()
         except OSError as exc:

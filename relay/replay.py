@@ -9,9 +9,9 @@ relay writes a *reservation*: ``counter + RESERVE_US``.
   reservation to be written (synchronously) before it is acted upon. That
   happens for the first datagram after a start and after a sender's clock jump.
 * Once the accepted counter is past half of the reservation's margin, a new
-  reservation is written a little *after* the current datagram was forwarded
-  (``relay.daemon.REFRESH_DELAY_S``), so in steady flight no datagram waits for
-  the disk (about one write per second while datagrams flow, none while idle).
+  reservation is written one loop turn *after* the current datagram was
+  forwarded (and its bytes handed over), so in steady flight no datagram waits
+  for the disk (about one write per second while datagrams flow, none while idle).
 * On a clean shutdown the exact mark is written (still >= every accepted
   counter), so a clean restart locks nobody out. After a crash the ground
   station's counters (microseconds of its clock) are refused until they pass

@@ -43,11 +43,6 @@ MAX_QUEUE_FRAMES = 32
 """Our own queue; beyond it the oldest frame is dropped (and counted)."""
 
 
-def _sched_yield() -> None:
-    with contextlib.suppress(OSError):
-        os.sched_yield()
-
-
 @dataclass(slots=True)
 class _Out:
     data: bytes
@@ -160,7 +155,7 @@ class SerialLink:
             self._fd = -1  # the transport's own write reports the error
             n = 0
         if n == len(data):
-            _sched_yield()
+            os.sched_yield()
         else:
             tr.write(data[n:])
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from relay.config import RelayConfig
-from relay.daemon import REFRESH_DELAY_S, Relay
+from relay.daemon import Relay
 from relay.notify import Notifier
 from relay.replay import RESERVE_US, STATE_FILE
 from shared.envelope import Direction, seal, write_key_file
@@ -22,6 +22,8 @@ from tests.relay.conftest import close_rig, make_rig
 from tests.relay.helpers import RelayProc
 
 ADDR = ("127.0.0.1", 40000)
+LOOP_TURNS_S = 0.01
+"""Long enough for the loop to run the deferred refresh (a call_soon)."""
 
 
 def _relay(tmp: Path) -> tuple[Relay, bytes]:
@@ -58,8 +60,10 @@ async def test_disk_covers_every_counter_before_it_is_forwarded(tmp_path: Path) 
         before = relay.replay.writes
         relay.on_datagram(seal(key, Direction.UPLINK, frame, counter), ADDR)
         writes_in_path.append(relay.replay.writes - before)
-        # Sometimes the loop runs (the deferred refresh may fire), sometimes not.
-        await asyncio.sleep(rnd.choice([0.0, 0.0, 0.001, REFRESH_DELAY_S * 1.5]))
+        # Sometimes the loop runs (the deferred refresh with it), sometimes not.
+        pause = rnd.choice([None, None, 0.0, LOOP_TURNS_S])
+        if pause is not None:
+            await asyncio.sleep(pause)
     assert len(covered) == 300
     assert all(covered)
     assert relay.metrics.rx_accepted == 300
@@ -73,7 +77,7 @@ async def test_disk_covers_every_counter_before_it_is_forwarded(tmp_path: Path) 
         before = relay.replay.writes
         relay.on_datagram(seal(key, Direction.UPLINK, frame, counter), ADDR)
         writes_in_path.append(relay.replay.writes - before)
-        await asyncio.sleep(REFRESH_DELAY_S * 1.5)
+        await asyncio.sleep(LOOP_TURNS_S)
     assert sum(writes_in_path[1:]) == 0, writes_in_path
     assert int(mark_file.read_text()) > counter + RESERVE_US // 2
     assert all(covered)
@@ -89,11 +93,11 @@ async def test_shutdown_cancels_a_pending_refresh(tmp_path: Path) -> None:
         relay.on_datagram(seal(key, Direction.UPLINK, frame, counter), ADDR)
     assert relay.replay.wants_refresh
     await relay.shutdown()
-    await asyncio.sleep(REFRESH_DELAY_S * 2)
+    await asyncio.sleep(LOOP_TURNS_S)
     assert int((tmp_path / STATE_FILE).read_text()) == counter  # exact, nothing after it
 
 
-@pytest.mark.parametrize("kill_after_s", [0.0, REFRESH_DELAY_S / 2, REFRESH_DELAY_S * 1.5])
+@pytest.mark.parametrize("kill_after_s", [0.0, 0.001, 0.03])
 async def test_sigkill_at_any_moment_replays_nothing(tmp_path: Path, kill_after_s: float) -> None:
     """A stream whose counters advance fast enough that refreshes are due (and pending)
     all the time, with clock jumps; SIGKILL right after it, or a little later; all
