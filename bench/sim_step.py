@@ -1,6 +1,7 @@
 """5 deg step response on each tilt axis, in lockstep simulation, with plots.
 
-    .venv/bin/python bench/sim_step.py [--seed 1] [--est NAME=VALUE ...] [--out docs/img]
+    .venv/bin/python bench/sim_step.py [--seed 1] [--duration 3] [--est NAME=VALUE ...]
+                                       [--out docs/img] [--suffix S]
 
 Arms, climbs, hovers 2 s (hover statistics), then commands a 5 deg step on
 angle_x, and in a second run on angle_y, for 3 s. Prints rise time (10-90 %),
@@ -32,6 +33,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--amplitude", type=float, default=5.0)
+    ap.add_argument(
+        "--duration", type=float, default=3.0, help="seconds after the step (default 3)"
+    )
     ap.add_argument("--acc-weight", type=float, default=None, help="IMU_HORIZON acc_weight")
     ap.add_argument(
         "--est",
@@ -54,7 +58,13 @@ def main() -> int:
     print("|---|---|---|---|---|---|")
     hover_lines = []
     for axis, name in ((0, "x"), (1, "y")):
-        r = step_response(seed=args.seed, axis=axis, amplitude=args.amplitude, estimator=est)
+        r = step_response(
+            seed=args.seed,
+            axis=axis,
+            amplitude=args.amplitude,
+            duration=args.duration,
+            estimator=est,
+        )
         for label, y in (("measured (estimate)", r.est), ("true (plant)", r.true)):
             m = step_metrics(r.t, y, r.amplitude)
             print(
@@ -93,6 +103,11 @@ def main() -> int:
         print(f"\n(plot: {path})\n" if axis == 1 else "", end="")
     for line in hover_lines:
         print(line)
+    print(
+        f"(steady-state error: |mean over the last second| - step, i.e. "
+        f"{args.duration - 1:g}-{args.duration:g} s after the step; overshoot: peak over "
+        f"the {args.duration:g} s)"
+    )
     return 0
 
 

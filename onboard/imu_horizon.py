@@ -56,6 +56,19 @@ search that chose the defaults):
   :meth:`ImuHorizon.reset` the weight is ``startup_weight`` (if larger), without
   the rate limit and without bias learning, so a filter started level on a
   tilted vehicle agrees with gravity within a fraction of a second;
+* an in-flight mode (:attr:`ImuHorizon.flying`, set by the firmware while armed
+  with the motors producing thrust; off by default, so ``quad-sim estimate`` and
+  recorded-data benches run the "at rest" filter above unchanged). In flight a
+  multirotor's accelerometer measures thrust + rotor drag, not gravity: a held
+  tilt accelerates the vehicle until drag balances it (time constant
+  ``flight_drag_tau_s`` = m / k_drag), and until then the accelerometer reads
+  "less tilted". The filter predicts that acceleration from its own tilt (world
+  horizontal ``a / g = z_h - LPF_tau(z_h)``, ``z_h`` the body Z axis's horizontal
+  part, from rest at take-off) and removes it from the sample; it then low-passes
+  the sample (``flight_acc_lpf_hz``: motor vibration, rectified by the rate limit,
+  would otherwise teach the bias a wrong value) and trusts it less
+  (``flight_corr_scale`` on the weight and the rate limit, ``flight_bias_scale``
+  on the bias learning, for what the drag model gets wrong);
 * robustness: a sample with a non-finite value or negative ``dt`` is ignored
   (the estimate is kept; :attr:`ImuHorizon.rejected` counts them); zero
   acceleration gives no correction; a vehicle upside down is corrected by a
@@ -240,7 +253,12 @@ class ImuHorizon:
         self._bias: Vec3 = (0.0, 0.0, 0.0)
         self._age_s = 0.0
         self._acc_f: Vec3 | None = None
-        self._drag_u: tuple[float, float] | None = None
+        self._drag_on = False
+        self._drag_ux = 0.0
+        self._drag_uy = 0.0
+        self._kf = 0.0
+        self._kf_fc = -1.0
+        self._kf_dt = -1.0
         self.reset(q0)
 
     def reset(self, q: Quat = IDENTITY) -> None:
@@ -249,7 +267,7 @@ class ImuHorizon:
         self._bias = (0.0, 0.0, 0.0)
         self._age_s = 0.0
         self._acc_f = None
-        self._drag_u = None
+        self._drag_on = False
 
     @property
     def q(self) -> Quat:
@@ -297,8 +315,7 @@ class ImuHorizon:
         self._age_s = age + dt
         startup = age < self.startup_s
         flying = self.flying and not startup
-        tau = self.flight_drag_tau_s
-        if flying and tau > 0.0 and dt > 0.0:
+        if flying and self.flight_drag_tau_s > 0.0 and dt > 0.0:
             # in flight the horizontal acceleration is thrust tilt minus drag: with
             # u = the tilt (body Z's world-horizontal part z_h) low-passed by
             # tau = m / k_drag, a_h / g = z_h - u. Subtract it (turned into the body
@@ -309,23 +326,26 @@ class ImuHorizon:
             r10 = 2.0 * (px * py + pw * pz)
             r11 = 1.0 - 2.0 * (px * px + pz * pz)
             r12 = 2.0 * (py * pz - pw * px)
-            du = self._drag_u
-            if du is None:  # take-off from rest: no velocity, no drag yet
-                ux = uy = 0.0
-            else:
+            if self._drag_on:
+                tau = self.flight_drag_tau_s
                 k_u = dt / tau if dt < tau else 1.0
-                ux, uy = du
+                ux = self._drag_ux
+                uy = self._drag_uy
                 ux += k_u * (r02 - ux)
                 uy += k_u * (r12 - uy)
-            self._drag_u = (ux, uy)
+            else:  # take-off from rest: no velocity, no drag yet
+                ux = uy = 0.0
+                self._drag_on = True
+            self._drag_ux = ux
+            self._drag_uy = uy
             hx = r02 - ux
             hy = r12 - uy
             ax -= r00 * hx + r10 * hy
             ay -= r01 * hx + r11 * hy
             az -= r02 * hx + r12 * hy
             a2 = ax * ax + ay * ay + az * az
-        else:
-            self._drag_u = None
+        elif self._drag_on:
+            self._drag_on = False
         fc = self.acc_lpf_hz
         if flying and self.flight_acc_lpf_hz > 0.0:
             fc = self.flight_acc_lpf_hz
@@ -345,7 +365,11 @@ class ImuHorizon:
                 fx += c * tx - (ry * tz - rz * ty)
                 fy += c * ty - (rz * tx - rx * tz)
                 fz += c * tz - (rx * ty - ry * tx)
-                k_f = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
+                if fc != self._kf_fc or dt != self._kf_dt:
+                    self._kf_fc = fc
+                    self._kf_dt = dt
+                    self._kf = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
+                k_f = self._kf
                 fx += k_f * (ax - fx)
                 fy += k_f * (ay - fy)
                 fz += k_f * (az - fz)

@@ -6,6 +6,7 @@ import itertools
 import math
 import random
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -463,3 +464,13 @@ def test_in_flight_bias_learning_is_scaled() -> None:
         learnt.append(est.bias[0])
     assert learnt[0] > learnt[1] > 0.0
     assert learnt[2] == 0.0
+
+
+def test_onboard_doc_lists_exactly_the_tunables() -> None:
+    """docs/ONBOARD.md's IMU_HORIZON table: the ids, names, defaults and ranges of TUNABLES."""
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "ONBOARD.md").read_text("utf-8")
+    section = doc.split("**IMU_HORIZON** (module 4)", 1)[1].split("\n**", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "`" in line]
+    assert len(rows) == len(ImuHorizon.TUNABLES)
+    for i, (row, t) in enumerate(zip(rows, ImuHorizon.TUNABLES, strict=True)):
+        assert row.startswith(f"| {i} | `{t.name}` | {t.default:g} | {t.lo:g} .. {t.hi:g} |"), row
