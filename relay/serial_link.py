@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import stat
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -41,6 +42,21 @@ FLAP_LOG_INTERVAL_S = 10.0
 """A device that keeps vanishing is reported at most once per this many seconds."""
 MAX_QUEUE_FRAMES = 32
 """Our own queue; beyond it the oldest frame is dropped (and counted)."""
+
+
+PTY_SLAVE_MAJORS = range(136, 144)
+"""Linux device majors of UNIX 98 pty slaves (Documentation/admin-guide/devices.txt)."""
+
+
+def is_pty(fd: int) -> bool:
+    """True when ``fd`` is the slave side of a pseudo-terminal (Linux)."""
+    if fd < 0:
+        return False
+    try:
+        st = os.fstat(fd)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in PTY_SLAVE_MAJORS
 
 
 @dataclass(slots=True)
@@ -97,6 +113,7 @@ class SerialLink:
         self._paused = False
         self._flush_handle: asyncio.TimerHandle | None = None
         self._fd = -1
+        self._pty = False
         self._losses = 0
         self._last_loss_log = -FLAP_LOG_INTERVAL_S
 
@@ -139,13 +156,13 @@ class SerialLink:
         """Nothing queued or buffered: write to the (non-blocking) fd at once, not one
         loop turn later; the transport takes any remainder (and reports errors).
 
-        After a complete write the CPU is handed over (``sched_yield``): a pty (the
-        simulator, the benchmarks, the tests) passes written bytes to its reader from
+        On a pty (quad-sim, the benchmarks, the tests) the CPU is handed over after a
+        complete write (``sched_yield``): a pty passes written bytes to its reader from
         a kernel worker on this CPU, which on Linux 6.x (EEVDF) waits until we sleep
         or yield, so every microsecond of bookkeeping after the write was added to
         the latency (measured: 200 µs of work after a write added ~150 µs; with the
-        yield, ~30 µs). USB serial drivers submit the bytes within write() itself;
-        there the yield is one cheap syscall.
+        yield, ~30 µs). USB serial drivers submit the bytes within write() itself, so
+        there is no yield there (it would only give the CPU to whatever else runs).
         """
         try:
             n = os.write(self._fd, data)
@@ -155,7 +172,8 @@ class SerialLink:
             self._fd = -1  # the transport's own write reports the error
             n = 0
         if n == len(data):
-            os.sched_yield()
+            if self._pty:
+                os.sched_yield()
         else:
             tr.write(data[n:])
 
@@ -238,6 +256,7 @@ class SerialLink:
             self._fd = ser.fd if ser is not None and isinstance(ser.fd, int) else -1
             if self._fd >= 0:
                 os.set_blocking(self._fd, False)
+            self._pty = is_pty(self._fd)
             self._transport = transport
             self._paused = False
             self.decoder.reset()

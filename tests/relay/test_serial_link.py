@@ -7,7 +7,7 @@ import os
 import tty
 from pathlib import Path
 
-from relay.serial_link import SerialLink
+from relay.serial_link import SerialLink, is_pty
 from shared.frame import Frame
 from shared.messages import RequestMeasurement, Setpoint, encode, from_frame
 from shared.stream import StreamDecoder
@@ -85,3 +85,19 @@ async def test_newer_setpoint_supersedes_unsent_one_and_loop_never_blocks(tmp_pa
         os.close(master)
         os.close(slave)
     assert states == [True]
+
+
+def test_is_pty_tells_a_pty_slave_from_other_files() -> None:
+    """The yield after a write is for ptys only (see SerialLink._write_now)."""
+    master, slave = os.openpty()
+    r, w = os.pipe()
+    null = os.open(os.devnull, os.O_RDONLY)
+    try:
+        assert is_pty(slave)
+        assert not is_pty(master)  # the master side is not a device we write to
+        assert not is_pty(null)
+        assert not is_pty(r)
+        assert not is_pty(-1)
+    finally:
+        for fd in (master, slave, r, w, null):
+            os.close(fd)
