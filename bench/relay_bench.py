@@ -8,9 +8,10 @@ latency: added latency UDP in -> bytes out of a pty, for the real `relay` (seale
          datagrams: HMAC, replay mark, frame and message validation, watchdog) and
          for `socat -u UDP4-RECV:... OPEN:pty,raw` doing plain forwarding, in the
          same run: a random order every round, each sample in its own time slot;
-         p50/p99 and the ratios. `relay --insecure` is measured too, to show what
-         authentication itself costs, and a ten-line asyncio forwarder, the floor
-         for a plain CPython asyncio program.
+         p50/p99 and the ratios. Also measured, to show where the time goes: `relay
+         --insecure` (no envelope), an asyncio forwarder (add_reader -> os.write),
+         a plain CPython epoll forwarder, and pty-direct (the bench writes into
+         the pty itself: the floor of the measurement).
 flood:   junk datagrams at --junk-rate per second plus valid armed SETPOINTs at
          10 Hz: every valid one must arrive, no failsafe may fire; p99 of the valid.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
