@@ -132,7 +132,7 @@ class Mpu6050Driver:
     meanwhile (its start-up convergence levels it on the ground); the heading it
     integrates from the uncalibrated rate in that time (offset × ``gyro_cal_s``,
     a degree or two) stays, so the vehicle turns by that much when it arms with
-    heading setpoint 0. Arming ends the calibration early with what it has.
+    heading setpoint 0. Arming is refused until the calibration is over.
     """
 
     TUNABLES: ClassVar[tuple[Tunable, ...]] = (
@@ -286,11 +286,16 @@ class FlightController:
         )
         log.info("disarmed (%s)", event.name)
 
-    def _arm_blocker(self, sp: Setpoint) -> str | None:
+    def _arm_blocker(self, sp: Setpoint, t: float) -> str | None:
         if sp.failsafe:
             return "FAILSAFE setpoint"
         if sp.power >= ARM_MAX_POWER:
             return f"power {sp.power:.3f} >= {ARM_MAX_POWER}"
+        mpu = self.mpu
+        if mpu.calibrating:
+            if t - mpu.cal_start < mpu.gyro_cal_s:
+                return "gyro calibration in progress (keep the vehicle still)"
+            mpu.finish_calibration()  # its time is up: the next sample would have ended it
         for m in NEEDED_TO_ARM:
             if m not in self.enabled:
                 return f"{m.name} disabled"
@@ -315,7 +320,7 @@ class FlightController:
             self._arm_refused = False
             self.setpoint = (0.0, 0.0, 0.0, sp.angle_z, 0)
             return
-        blocker = self._arm_blocker(sp)
+        blocker = self._arm_blocker(sp, t)
         if blocker is not None:
             if not self._arm_refused:
                 self._arm_refused = True
@@ -323,7 +328,6 @@ class FlightController:
                 log.warning("arm refused: %s", blocker)
             return
         self._arm_refused = False
-        self.mpu.finish_calibration()
         self.armed = True
         self.pwm.bench = None
         self.att.reset()

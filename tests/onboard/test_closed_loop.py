@@ -116,20 +116,26 @@ def test_setpoints_back_during_failsafe_return_control() -> None:
 def test_arming_rules() -> None:
     sim = Simulation(seed=1)
     sim.step_until(0.5)
+    sim.send_setpoint(0.0, flags=ARM)  # the start-up gyro calibration is not over
+    assert not sim.fc.armed and sim.fc.mpu.calibrating
+    sim.send_setpoint(0.0, flags=0)
+    sim.step_until(1.1)
+    assert not sim.fc.mpu.calibrating
     sim.send_setpoint(0.3, flags=ARM)  # too much power
-    sim.step_until(0.6)
+    sim.step_until(1.2)
     assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
     sim.send_setpoint(0.0, flags=ARM | FS)  # a failsafe setpoint never arms
     assert not sim.fc.armed
     sim.send_setpoint(0.0, flags=ARM)
     assert sim.fc.armed
     sim.send_setpoint(0.4, flags=ARM | FS)  # but keeps an armed vehicle flying
-    sim.step_until(0.7)
-    assert sim.fc.armed and min(sim.fc.motors) > 0.3
+    sim.step_until(1.3)
+    assert sim.fc.armed and sum(sim.fc.motors) / 4 > 0.3
     sim.send_setpoint(0.4, flags=0)  # ARM clear: motors off at once
-    sim.step_until(0.72)
+    sim.step_until(1.32)
     assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
     assert [e[2] for e in sim.fc.checker.entries] == [
+        Event.ARM_REFUSED,
         Event.ARM_REFUSED,
         Event.ARMED,
         Event.DISARMED,

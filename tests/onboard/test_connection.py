@@ -54,7 +54,10 @@ def status(msg: object) -> Status:
 
 @pytest.fixture
 def fc() -> FlightController:
-    return FlightController()
+    """A controller whose start-up gyro calibration is over (arming is refused before)."""
+    fc = FlightController()
+    fc.mpu.finish_calibration()
+    return fc
 
 
 def test_list_supported_names_every_module(fc: FlightController) -> None:

@@ -124,7 +124,16 @@ async def test_pty_link_serves_the_protocol_and_flies(
 
         # arm, then fly at 10 Hz on an absolute schedule
         arm = int(SetpointFlag.ARM)
-        link.send(Setpoint(0.0, 0, 0, 0, arm))
+        # ARM at power 0 at 10 Hz, as the ground station does, until the controller
+        # has armed (it refuses while its start-up gyro calibration runs)
+        async with asyncio.timeout(TIMEOUT_S):
+            while True:
+                link.send(Setpoint(0.0, 0, 0, 0, arm))
+                chk = await link.ask(ListChecker())
+                assert isinstance(chk, ListCheckerResponse)
+                if any(e.code == Event.ARMED for e in chk.entries):
+                    break
+                await asyncio.sleep(0.1)
         loop = asyncio.get_running_loop()
         start = loop.time()
         for k in range(15):

@@ -12,9 +12,12 @@ from pathlib import Path
 
 import pytest
 
+from onboard.checker import Event
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
     Hello,
+    ListChecker,
+    ListCheckerResponse,
     ListSupported,
     ListSupportedResponse,
     MeasurementResponse,
@@ -108,12 +111,31 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
     try:
         await relay.notify.wait_status("serial=up")
         loop = asyncio.get_running_loop()
+
+        # Arm at zero power (the normal way) at 10 Hz until the controller's checker
+        # log shows it armed (it refuses while its start-up gyro calibration runs).
+        def armed() -> bool:
+            for _, f in g.frames():
+                msg = from_frame(f)
+                if isinstance(msg, ListCheckerResponse) and any(
+                    e.code == Event.ARMED for e in msg.entries
+                ):
+                    return True
+            return False
+
+        k = 0
         start = loop.time()
-        # Arm at zero power (the normal way), then fly at 0.5 for a second.
-        for k in range(15):
-            power = 0.0 if k < 5 else 0.5
-            g.send(Setpoint(power, 0.0, 0.0, 30.0, ARM), seq=k)
-            await asyncio.sleep(max(0.0, start + (k + 1) * 0.1 - loop.time()))
+        async with asyncio.timeout(5.0):
+            while not armed():
+                g.send(Setpoint(0.0, 0.0, 0.0, 30.0, ARM), seq=k)
+                g.send(ListChecker(), seq=1000 + k)
+                k += 1
+                await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+        # Then fly at 0.5 for a second.
+        start = loop.time()
+        for j in range(10):
+            g.send(Setpoint(0.5, 0.0, 0.0, 30.0, ARM), seq=k + j)
+            await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
         t_lost = time.monotonic()
         # The link goes silent: the relay flies the failsafe, then lands (disarms).
         g.send(Hello())
