@@ -626,12 +626,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.logfile.is_file():
         raise UsageError(f"{args.logfile}: no such log file")
     try:  # the dashboard package's own replay command: serve, play, linger, stop
-        from groundstation.dashboard.cli import _run_replay
+        from groundstation.dashboard.cli import run_replay
     except ImportError as exc:
         raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
     spec = args.dashboard
     try:
-        return asyncio.run(_run_replay(args.logfile, spec.host, spec.port, args.speed, args.linger))
+        return asyncio.run(run_replay(args.logfile, spec.host, spec.port, args.speed, args.linger))
     except KeyboardInterrupt:
         return EXIT_OK  # Ctrl-C is how a lingering replay ends
 

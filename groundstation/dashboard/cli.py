@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-async def _run_replay(log_path: Path, host: str, port: int, speed: float, linger: float) -> int:
+async def run_replay(log_path: Path, host: str, port: int, speed: float, linger: float) -> int:
     dash = Dashboard(host, port)
     try:
         await dash.start()
@@ -86,6 +86,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {args.log}: no such file", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return asyncio.run(_run_replay(args.log, hp.host, hp.port, args.speed, args.linger))
+        return asyncio.run(run_replay(args.log, hp.host, hp.port, args.speed, args.linger))
     except KeyboardInterrupt:
         return 130

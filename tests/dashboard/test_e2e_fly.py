@@ -116,10 +116,11 @@ async def test_fly_sim_with_dashboard_in_chromium(browser: Browser, tmp_path: Pa
                 await drain
 
 
-async def _url_from_stderr(proc: asyncio.subprocess.Process, lines: list[str]) -> str:
-    assert proc.stderr is not None
+async def _url_from_stdout(proc: asyncio.subprocess.Process, lines: list[str]) -> str:
+    out = proc.stdout
+    assert out is not None
     while True:
-        raw = await asyncio.wait_for(proc.stderr.readline(), 30)
+        raw = await asyncio.wait_for(out.readline(), 30)
         assert raw, f"groundstation ended before serving the dashboard: {lines}"
         line = raw.decode().strip()
         lines.append(line)
@@ -148,13 +149,15 @@ async def test_groundstation_replay_plays_a_log_through_the_page(
         "127.0.0.1:0",
         "--speed",
         "1",
+        "--linger",
+        "0",
         stdin=asyncio.subprocess.DEVNULL,
-        stdout=asyncio.subprocess.DEVNULL,
-        stderr=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.DEVNULL,
     )
     lines: list[str] = []
     try:
-        url = await _url_from_stderr(proc, lines)
+        url = await _url_from_stdout(proc, lines)
         page = await browser.new_page(viewport={"width": 1400, "height": 900})
         await page.goto(url, timeout=WAIT_MS)
         await page.wait_for_function(
