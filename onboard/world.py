@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 from onboard.config import PlantConfig, SensorConfig
 from shared.quaternion import Quat, Vec3
@@ -119,6 +120,59 @@ class World:
                 dr if rng.random() < 0.5 else -dr,
                 dr if rng.random() < 0.5 else -dr,
             )
+        self._consts = self._loop_constants()
+
+    def _loop_constants(self) -> tuple[Any, ...]:
+        """The constants of :meth:`advance`'s loop, computed once (the configs are frozen).
+
+        Speed: :meth:`advance` runs 500 times per simulated second; unpacking one tuple
+        costs less than ~30 attribute reads of the pydantic configs and the divisions.
+        Each value is computed with the same operations, in the same order, as the
+        loop used to compute it inline, so the simulated numbers are bit-identical
+        (``0.2 * gvib * vzz`` evaluates ``(0.2 * gvib) * vzz`` either way).
+        """
+        p = self.plant
+        s = self.sensor
+        dt = self.dt
+        m = p.mass_kg
+        g = p.gravity
+        ixx, iyy, izz = p.ixx, p.iyy, p.izz
+        om = p.omega_max_rad_s
+        inv_om2 = 1.0 / (om * om)
+        gvib = s.vib_gyro_dps * _DEG * inv_om2
+        return (
+            dt,
+            m * g,
+            g,
+            p.k_t,
+            p.k_q_over_k_t,
+            p.arm_m,
+            izz - iyy,
+            ixx - izz,
+            iyy - ixx,
+            dt / ixx,
+            dt / iyy,
+            dt / izz,
+            p.angular_drag,
+            om,
+            self._motor_a,
+            self._gyro_sigma,
+            self._accel_sigma,
+            gvib,
+            0.2 * gvib,
+            s.vib_accel_g * inv_om2,
+            self._gyro_range,
+            self._accel_range,
+            self._lpf,
+            2.0 / g,
+            1.0 / m,
+            p.linear_drag / m,
+            p.rotor_drag / m,
+            0.5 * dt,
+            self._noise,
+            len(self._noise) - 6,
+            self.rng,
+        )
 
     # ------------------------------------------------------------------ plant
 
@@ -127,23 +181,40 @@ class World:
 
     def advance(self, commands: Motors, n: int) -> None:
         """Integrate ``n`` steps with the motor ``commands`` (0..1) held constant."""
-        p = self.plant
-        s = self.sensor
-        dt = self.dt
-        m = p.mass_kg
-        g = p.gravity
-        kt = p.k_t
-        kq = p.k_q_over_k_t
-        arm = p.arm_m
-        ixx, iyy, izz = p.ixx, p.iyy, p.izz
-        gxx, gyy, gzz = izz - iyy, ixx - izz, iyy - ixx
-        dxx, dyy, dzz = dt / ixx, dt / iyy, dt / izz
-        cd = p.linear_drag
-        rd = p.rotor_drag
-        ad = p.angular_drag
-        om = p.omega_max_rad_s
-        inv_om2 = 1.0 / (om * om)
-        ma = self._motor_a
+        # every constant of the loop in one tuple unpack (see _loop_constants)
+        (
+            dt,
+            mg,
+            g,
+            kt,
+            kq,
+            arm,
+            gxx,
+            gyy,
+            gzz,
+            dxx,
+            dyy,
+            dzz,
+            ad,
+            om,
+            ma,
+            gsig,
+            asig,
+            gvib,
+            gvib_z,
+            avib,
+            grange,
+            arange,
+            lpf,
+            inv_g2,
+            inv_m,
+            cdm,
+            rdm,
+            hdt,
+            tab,
+            ntab,
+            rng,
+        ) = self._consts
         c1, c2, c3, c4 = commands
         c1 = (1.0 if c1 > 1.0 else (c1 if c1 > 0.0 else 0.0)) * om
         c2 = (1.0 if c2 > 1.0 else (c2 if c2 > 0.0 else 0.0)) * om
@@ -157,28 +228,13 @@ class World:
         on_ground = self.on_ground
         ph = self._phase
         f1, f2, f3, f4 = ph
-        tab = self._noise
-        ntab = len(tab) - 6
         ni = self._ni
-        rng = self.rng
-        gsig = self._gyro_sigma
-        asig = self._accel_sigma
-        gvib = s.vib_gyro_dps * _DEG * inv_om2
-        avib = s.vib_accel_g * inv_om2
         gbx, gby, gbz = self.gyro_bias
         abx, aby, abz = self.accel_bias
-        grange = self._gyro_range
-        arange = self._accel_range
-        lpf = self._lpf
         gf = self._gf
         af = self._af
         gfx, gfy, gfz = gf
         afx, afy, afz = af
-        inv_g2 = 2.0 / g
-        inv_m = 1.0 / m
-        cdm = cd / m
-        rdm = rd / m
-        hdt = 0.5 * dt
         fbx = fby = 0.0
         fbz = 1.0
         cos = math.cos
@@ -207,7 +263,7 @@ class World:
             zy = 2.0 * (qy * qz - qw * qx)
             zz = 1.0 - 2.0 * (qx * qx + qy * qy)
             if on_ground:
-                if thrust * zz > m * g:
+                if thrust * zz > mg:
                     on_ground = False
                 else:
                     ax = ay = az = 0.0
@@ -290,7 +346,7 @@ class World:
                 ni = rng.randrange(ntab)
             gx = wx + gbx + gsig * tab[ni] + gvib * vsy
             gy = wy + gby + gsig * tab[ni + 1] + gvib * vcx
-            gz = wz + gbz + gsig * tab[ni + 2] + 0.2 * gvib * vzz
+            gz = wz + gbz + gsig * tab[ni + 2] + gvib_z * vzz
             ax_ = fbx + abx + asig * tab[ni + 3] + avib * vcx
             ay_ = fby + aby + asig * tab[ni + 4] + avib * vsy
             az_ = fbz + abz + asig * tab[ni + 5] + avib * vzz
