@@ -381,7 +381,11 @@ class ImuHorizon:
         anorm = math.sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
-        c_max = max(self.acc_weight, self.startup_weight) if startup else self.acc_weight
+        c_max = self.acc_weight
+        if startup:
+            sw = self.startup_weight
+            if sw > c_max:  # = max(acc_weight, startup_weight)
+                c_max = sw
         fscale = self.flight_corr_scale if flying else 1.0
         w_ref = c_max * falloff * fscale
         if w_ref > 0.0 and anorm > _TINY and dt > 0.0:
@@ -412,7 +416,8 @@ class ImuHorizon:
             share = 1.0
             mcr = self.max_corr_rate
             if mcr > 0.0 and not startup:
-                mcr = min(mcr, self.corr_rate_min + self.corr_per_rad * rate) * fscale
+                lim_r = self.corr_rate_min + self.corr_per_rad * rate
+                mcr = (lim_r if lim_r < mcr else mcr) * fscale  # min(mcr, lim_r)
                 if weight * ang > mcr * dt:
                     share = mcr * dt / (weight * ang)
                     weight *= share
@@ -422,13 +427,24 @@ class ImuHorizon:
             kb = self.bias_gain * self.flight_bias_scale if flying else self.bias_gain
             brc = self.bias_rate_cutoff
             if brc > 0.0:
-                kb *= max(0.0, 1.0 - rate / brc)
+                gate = 1.0 - rate / brc
+                kb *= gate if gate > 0.0 else 0.0  # max(0.0, gate)
             if kb > 0.0 and ang < self.bias_err_max and not startup:
                 k = 2.0 * kb * falloff * share * dt
                 lim = self.bias_max
-                bx = min(lim, max(-lim, bx - k * dx))
-                by = min(lim, max(-lim, by - k * dy))
-                bz = min(lim, max(-lim, bz - k * dz))
+                # min(lim, max(-lim, b)) as branches (the builtins' call costs more; the
+                # same result, ties and NaN included: the first argument wins unless the
+                # second is strictly beyond it)
+                nlim = -lim
+                bx -= k * dx
+                bx = bx if bx > nlim else nlim
+                bx = bx if bx < lim else lim
+                by -= k * dy
+                by = by if by > nlim else nlim
+                by = by if by < lim else lim
+                bz -= k * dz
+                bz = bz if bz > nlim else nlim
+                bz = bz if bz < lim else lim
                 self._bias = (bx, by, bz)
             # 4. q_diff = nlerp(identity, q_acc_diff, W) (dw >= 0: already the short way)
             ew = 1.0 - weight + weight * dw
