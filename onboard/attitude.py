@@ -96,10 +96,6 @@ def mix(
     )
 
 
-def _wrap(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
-
-
 class AttitudeCtrl:
     """Attitude controller (module ATTITUDE_CTRL). Tunables are plain attributes."""
 
@@ -243,7 +239,7 @@ class AttitudeCtrl:
         ox = self.rate_x_pid.update(rsx, rx, dt, integ)
         oy = self.rate_y_pid.update(rsy, ry, dt, integ)
         ylim = self.yaw_rate_limit
-        rsz = self.yaw_kp * _wrap(sp_z - heading)
+        rsz = self.yaw_kp * ((sp_z - heading + 180.0) % 360.0 - 180.0)  # error wrapped to ±180
         rsz = ylim if rsz > ylim else (-ylim if rsz < -ylim else rsz)
         oz = self.yaw_rate_pid.update(rsz, rz, dt, integ)
         self.rate_sp = (rsx, rsy, rsz)

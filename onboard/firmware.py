@@ -342,6 +342,8 @@ class FlightController:
         self.t = t
         dt = self.dt
         mpu = self.mpu
+        imu = self.imu
+        att = self.att
         if self._mpu_on:
             gx, gy, gz = gyro
             if mpu.calibrating:
@@ -366,9 +368,13 @@ class FlightController:
             if self._imu_on:
                 # in flight (armed, motors producing thrust) the accelerometer reads
                 # thrust + rotor drag, not gravity: the estimator trusts it less
-                imu = self.imu
-                imu.flying = self.armed and self.setpoint[0] >= self.att.min_power
-                imu.update(gyro, accel, dt)
+                imu.flying = self.armed and self.setpoint[0] >= att.min_power
+                q = imu.update(gyro, accel, dt)  # = imu.q (speed: no property call)
+            else:
+                q = imu.q
+        else:
+            gyro = mpu.gyro  # the last calibrated sample (none arrives while disabled)
+            q = imu.q
         pwm = self.pwm
         if not self.armed:
             bench = pwm.bench
@@ -381,14 +387,14 @@ class FlightController:
                     pwm.motors = bench
             else:
                 pwm.motors = OFF
-            self.att.measure(self.imu.q, mpu.gyro)
+            att.measure(q, gyro)
             return pwm.motors
         # controller watchdog (PROTOCOL.md section 7)
         conn = self.conn
         if self.failsafe:
             if t - self.failsafe_t >= conn.failsafe_duration:
                 self._disarm(t, Event.WATCHDOG_DISARMED)
-                self.att.measure(self.imu.q, mpu.gyro)
+                att.measure(q, gyro)
                 return OFF
         elif t - self.last_sp_t > conn.watchdog_timeout:
             self.failsafe = True
@@ -404,9 +410,7 @@ class FlightController:
             self.checker.log(t, Module.CONNECTION, Event.WATCHDOG_FIRED)
             log.warning("watchdog: no SETPOINT for %.2f s: failsafe descent", t - self.last_sp_t)
         power, sx, sy, sz, _ = self.setpoint
-        out = self.att.update(
-            self.imu.q, mpu.gyro, power, sx, sy, sz, dt, pwm.motor_min, pwm.motor_max
-        )
+        out = att.update(q, gyro, power, sx, sy, sz, dt, pwm.motor_min, pwm.motor_max)
         if out is None:
             idle = pwm.motor_idle
             out = (idle, idle, idle, idle)

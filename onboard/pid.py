@@ -85,10 +85,12 @@ class Pid:
                 self._alpha_fc = fc
                 self._alpha_dt = dt
                 self._alpha = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
-            self._d += (raw - self._d) * self._alpha
+            d = self._d
+            d += (raw - d) * self._alpha
+            self._d = d
         else:
-            self._d = raw
-        p_d = self.kp * e - self.kd * self._d
+            self._d = d = raw
+        p_d = self.kp * e - self.kd * d
         lim = self.out_limit
         integ = self.integ
         if integrate and self.ki != 0.0:
