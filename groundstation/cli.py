@@ -453,6 +453,8 @@ async def fly_session(
         print(rep.text())
     else:
         print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
+    if session.error_message is not None:
+        _err(f"{session.error_message}; nothing was flown, see {flog.path}")
     if code == EXIT_ABORTED:
         _err(f"flight aborted; see {flog.path}")
     return code

@@ -9,6 +9,18 @@ Abort procedure (INTERFACES.md "Abort"): :meth:`FlightSession.interrupt` once =
 level (angle_x = angle_y = 0), keep the heading, power = min(last power, failsafe
 power), ARM, for the failsafe duration, then disarm; twice = disarm at once. A
 disarm is :data:`DISARM_SETPOINTS` setpoints with ARM clear and power 0.
+
+Arming is verified (docs/GROUNDSTATION.md "Arming"): LIST_CHECKER is read once before the
+stream starts (the newest entry is the baseline); from the first ARM setpoint on, the
+session polls LIST_CHECKER with the telemetry (pipelined, each with a timeout) until an
+ARMED entry newer than the baseline, and not followed by a DISARMED one, appears. Until
+then every ARM setpoint goes out at power 0, level. No confirmation within
+:data:`ARM_CONFIRM_LIMIT_S` of the first ARM setpoint: the pilot is told
+(:meth:`Pilot.arm_result`): a table flight disarms and ends with exit 4, a joystick pilot
+is disarmed and may arm again.
+
+The LIST_CHECKER codes are the protocol's; their one definition is ``onboard.checker.Event``
+(a small module: stdlib and ``shared.ids`` only), imported from there.
 """
 
 from __future__ import annotations
@@ -24,10 +36,14 @@ from typing import Any, Protocol
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
+from onboard.checker import Event
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
+    CheckerEntry,
     CurrOutput,
     CurrOutputResponse,
+    ListChecker,
+    ListCheckerResponse,
     MeasurementResponse,
     Message,
     RelayStatus,
@@ -45,6 +61,15 @@ DEFAULT_FAILSAFE_POWER = 0.3
 DEFAULT_FAILSAFE_DURATION_S = 10.0
 IDLE_POWER = 0.05
 """At or below this power the vehicle is on the ground: an abort disarms at once."""
+
+ARM_CONFIRM_LIMIT_S = 3.0
+"""The controller must log ARMED within this long after the first ARM setpoint (table:
+the 1 s arming phase is extended up to this; the start-up gyro calibration alone takes 1 s)."""
+CHECKER_TIMEOUT_S = 0.5
+"""Timeout of each LIST_CHECKER request (the baseline read, then one per 10 Hz poll)."""
+CHECKER_READ_RETRIES = 1
+ARM_LIMIT = ARM_CONFIRM_LIMIT_S - 1e-9  # the tick at exactly the limit counts
+_NOT_ARMED = frozenset({Event.DISARMED, Event.WATCHDOG_DISARMED, Event.RESET})
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -80,6 +105,55 @@ class Pilot(Protocol):
 
     def housekeeping(self, session: FlightSession, t: float) -> None:
         """Called once a second (progress records, ...)."""
+
+    def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
+        """The controller confirmed arming, or did not within ARM_CONFIRM_LIMIT_S."""
+
+
+def new_entries(
+    entries: tuple[CheckerEntry, ...], base: CheckerEntry | None
+) -> tuple[CheckerEntry, ...]:
+    """The LIST_CHECKER entries logged after ``base`` (all of them when there is none).
+
+    The log is oldest first; ``base`` is found from the end. If it has rolled out of the
+    bounded log, the entries later than its time are new.
+    """
+    if base is None:
+        return entries
+    for i in range(len(entries) - 1, -1, -1):
+        if entries[i] == base:
+            return entries[i + 1 :]
+    return tuple(e for e in entries if e.time_ms > base.time_ms)
+
+
+def arm_state(
+    entries: tuple[CheckerEntry, ...], base: CheckerEntry | None
+) -> tuple[CheckerEntry | None, bool]:
+    """(the ARMED entry that confirms arming or None, whether ARM_REFUSED was logged) since
+    ``base``. Armed = the newest of ARMED / DISARMED / WATCHDOG_DISARMED / RESET is ARMED."""
+    armed: CheckerEntry | None = None
+    refused = False
+    for e in new_entries(entries, base):
+        if e.code == Event.ARMED:
+            armed = e
+        elif e.code in _NOT_ARMED:
+            armed = None
+        elif e.code == Event.ARM_REFUSED:
+            refused = True
+    return armed, refused
+
+
+def refusal_message(refused: bool, answered: bool) -> str:
+    """The one line an operator reads when the controller did not arm."""
+    limit = f"{ARM_CONFIRM_LIMIT_S:g} s"
+    if refused:
+        return (
+            "controller refused to arm (ARM_REFUSED); check `groundstation errors`: "
+            "gyro calibration running, a module disabled, FAILSAFE set, power not at zero"
+        )
+    if not answered:
+        return f"controller did not confirm arming: no answer to LIST_CHECKER within {limit}"
+    return f"controller did not arm within {limit} (no ARMED in its checker log)"
 
 
 def level_descent(last: Setpoint, failsafe_power: float) -> Setpoint:
@@ -129,6 +203,16 @@ class FlightSession:
         self.poller = Periodic(SETPOINT_PERIOD_S, self._poll_tick, offset_s=SETPOINT_PERIOD_S / 2)
         self.house = Periodic(HOUSEKEEPING_PERIOD_S, self._house_tick, offset_s=0.25)
         self._start: float | None = None
+        self.controller_armed = False
+        """The controller logged ARMED for the current ARM request (reset by a disarm)."""
+        self.error_message: str | None = None
+        self.checker_newest: CheckerEntry | None = None
+        self._checker_answered = False
+        self._arm_t: float | None = None
+        """When the unconfirmed ARM request started (stream time), None = no check running."""
+        self._arm_base: CheckerEntry | None = None
+        self._arm_refused = False
+        self._arm_answered = False
 
     # ------------------------------------------------------------------ control
 
@@ -189,19 +273,89 @@ class FlightSession:
             return
         self.flog.write("setpoint", seq=seq, **asdict(sp), source=cmd.source, row=cmd.row)
         if sp.armed and not self.last_sp.armed:
-            self.flog.event("armed", cmd.source)
-        elif not sp.armed and self.last_sp.armed:
-            self.flog.event("disarmed", cmd.source)
+            self.flog.event("arm_requested", cmd.source)
+            if not self.controller_armed and self._arm_t is None:
+                self._start_arm_check()
+        elif not sp.armed:
+            if self.last_sp.armed:
+                self.flog.event("disarmed", cmd.source)
+            self.controller_armed = False
+            self._arm_t = None
         self.last_sp = sp
         self.last_cmd = cmd
 
+    # ------------------------------------------------------------------ arming check
+
+    def _start_arm_check(self) -> None:
+        self._arm_t = self._t
+        self._arm_base = self.checker_newest
+        self._arm_refused = False
+        self._arm_answered = False
+
+    def _arm_timeout(self) -> None:
+        """No ARMED within the bound: the pilot decides (table: end; joystick: disarm)."""
+        msg = refusal_message(self._arm_refused, self._arm_answered)
+        self._arm_t = None
+        self.flog.write("error", message=msg)
+        self.flog.event("arm_failed", msg)
+        self.pilot.arm_result(self, False, msg)
+
+    def fail(self, message: str, exit_code: int = EXIT_ERROR) -> None:
+        """End the flight as an error: disarm setpoints, ``message`` for the operator."""
+        self.error_message = message
+        self.result = "error"
+        self.exit_code = exit_code
+        if self.phase in (Phase.FLYING, Phase.ABORT):
+            self._start_disarm()
+
+    def _on_checker(self, msg: ListCheckerResponse) -> None:
+        self._checker_answered = True
+        if msg.entries:
+            self.checker_newest = msg.entries[-1]
+        if self._arm_t is None:
+            return
+        self._arm_answered = True
+        armed, refused = arm_state(msg.entries, self._arm_base)
+        self._arm_refused = self._arm_refused or refused
+        if armed is not None and self.last_sp.armed and self.phase == Phase.FLYING:
+            self._arm_t = None
+            self.controller_armed = True
+            self.flog.event("armed", f"controller confirmed (ARMED at {armed.time_ms} ms)")
+            self.pilot.arm_result(self, True, "")
+
+    async def read_checker_baseline(self) -> None:
+        """Read LIST_CHECKER once: its newest entry is the baseline of the first arming."""
+        for _ in range(CHECKER_READ_RETRIES + 1):
+            try:
+                msg = await self.client.request(ListChecker(), CHECKER_TIMEOUT_S)
+            except Exception as exc:
+                log.debug("LIST_CHECKER: %s", exc)
+                continue
+            if isinstance(msg, ListCheckerResponse):
+                self._on_checker(msg)
+                return
+        log.warning("no LIST_CHECKER answer before arming")
+
+    def _hold_at_zero(self, cmd: Command) -> Command:
+        """An ARM setpoint before the controller confirmed arming: power 0, level."""
+        sp = cmd.setpoint
+        if not sp.armed or self.controller_armed or (sp.power == 0.0 and cmd.source == "arm"):
+            return cmd
+        return Command(Setpoint(0.0, 0.0, 0.0, sp.angle_z, sp.flags), "arm_wait", None)
+
+    # ------------------------------------------------------------------ ticks
+
     def _setpoint_tick(self, k: int) -> bool:
         self._t = k * SETPOINT_PERIOD_S
+        arm_t = self._arm_t
+        if self.phase == Phase.FLYING and arm_t is not None and self._t - arm_t >= ARM_LIMIT:
+            self._arm_timeout()
         if self.phase == Phase.FLYING:
             cmd = self.pilot.command(self._t)
             if cmd is None:
                 self._start_disarm()
             else:
+                cmd = self._hold_at_zero(cmd)
                 row_changed = self.last_cmd is not None and cmd.row != self.last_cmd.row
                 self._send(cmd)
                 if row_changed and cmd.row is not None:
@@ -223,11 +377,14 @@ class FlightSession:
         return self.phase != Phase.DONE
 
     def _poll_tick(self, k: int) -> bool:
-        for msg in (
+        msgs: list[Message] = [
             RequestMeasurement(Module.IMU_HORIZON),
             RequestMeasurement(Module.ATTITUDE_CTRL),
             CurrOutput(Module.PWM_OUT),
-        ):
+        ]
+        if self._arm_t is not None:
+            msgs.append(ListChecker())
+        for msg in msgs:
             try:
                 fut = self.client.submit(msg, TELEMETRY_TIMEOUT_S)
             except Exception as exc:
@@ -245,7 +402,9 @@ class FlightSession:
                 log.debug("telemetry: %s", exc)
             return
         msg = fut.result()
-        if isinstance(msg, MeasurementResponse):
+        if isinstance(msg, ListCheckerResponse):
+            self._on_checker(msg)
+        elif isinstance(msg, MeasurementResponse):
             v = msg.values
             if msg.module == Module.IMU_HORIZON and len(v) >= 4:
                 self.quat = v[:4]
@@ -303,6 +462,7 @@ class FlightSession:
 
     async def run(self) -> int:
         """Fly until the pilot is done or the abort finished; returns the exit code."""
+        await self.read_checker_baseline()
         self.client.status_callbacks.append(self._on_status)
         loop = asyncio.get_running_loop()
         start = self._start = loop.time()

@@ -275,6 +275,17 @@ class StickPilot:
             return Outcome(Action.DISARMED, "disarm button")
         return Outcome(Action.NONE)
 
+    def controller_armed(self) -> None:
+        """The controller confirmed arming: the hold at zero power starts (again) now."""
+        if self.armed:
+            self.power = 0.0
+            self._armed_t = None
+
+    def controller_not_armed(self) -> None:
+        """The controller did not arm: disarmed here too; the pilot may arm again."""
+        self.armed = False
+        self.power = 0.0
+
     def relay_landed(self) -> None:
         """The relay landed and disarmed the vehicle: the pilot must arm again."""
         self.armed = False

@@ -56,6 +56,9 @@ def init_pygame() -> ModuleType:
     return pg
 
 
+Notify = Callable[[str], None]
+
+
 class JoystickPilot:
     """The FlightSession pilot for joystick flights."""
 
@@ -64,6 +67,7 @@ class JoystickPilot:
     def __init__(self, sticks: StickPilot) -> None:
         self.sticks = sticks
         self.flog: FlightLog | None = None
+        self.notify: Notify = lambda _msg: None
 
     def command(self, t: float) -> Command | None:
         s = self.sticks.sticks(t)
@@ -79,8 +83,13 @@ class JoystickPilot:
     def housekeeping(self, session: FlightSession, t: float) -> None:
         pass
 
-
-Notify = Callable[[str], None]
+    def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
+        if confirmed:
+            self.sticks.controller_armed()
+            self.notify("joystick: controller armed")
+        else:
+            self.sticks.controller_not_armed()  # ARM clear from the next tick on
+            self.notify(f"joystick: {message}; disarmed, power held at 0 (arm again to retry)")
 
 
 class JoystickInput:
@@ -234,6 +243,8 @@ async def fly(args: argparse.Namespace, key: bytes | None, mapping: Mapping | No
             notify=_say,
         )
         holder["inp"] = inp
+        if isinstance(session.pilot, JoystickPilot):
+            session.pilot.notify = _say
         if pg.joystick.get_count() == 0:
             _say("joystick: no device yet; plug one in (Ctrl-C quits)")
         b = sticks.mapping.buttons

@@ -1,5 +1,10 @@
 """The table player: arm at power 0 for 1 s, then each row for its duration.
 
+The rows start only once the controller has confirmed arming (ARMED in LIST_CHECKER,
+checked by the session): the arming phase is extended, still at power 0, up to
+:data:`~groundstation.flight.ARM_CONFIRM_LIMIT_S`; no confirmation by then ends the
+flight (disarm, exit 4, the session's one-line message).
+
 At every 10 Hz tick it returns the row active at that moment (the seed's "repeat
 the current setpoint" rule: a 2 s row is sent 20 times). A relay that reports
 FAILSAFE or LANDED during the flight aborts the table for good (PROTOCOL.md
@@ -11,7 +16,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from groundstation.flight import Command
+from groundstation.flight import EXIT_ERROR, Command
 from groundstation.tables import Table
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import RelayStatus, Setpoint
@@ -31,20 +36,36 @@ class TablePilot:
         self.arm_time_s = arm_time_s
         self.row: int | None = None
         self.aborted_by_relay = False
+        self.confirmed = False
+        """The controller logged ARMED (set by the session through :meth:`arm_result`)."""
+        self.rows_start: float | None = None
+        """Stream time of the first row: the arming time, or later if arming took longer."""
+
+    @property
+    def arm_end_s(self) -> float:
+        return self.arm_time_s if self.rows_start is None else self.rows_start
 
     @property
     def total_s(self) -> float:
-        return self.arm_time_s + self.table.duration
+        return self.arm_end_s + self.table.duration
 
     def time_left(self, t: float) -> float:
         return max(0.0, self.total_s - t)
 
+    def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
+        if confirmed:
+            self.confirmed = True
+        else:
+            session.fail(message, EXIT_ERROR)
+
     def command(self, t: float) -> Command | None:
         arm = int(SetpointFlag.ARM)
-        if t < self.arm_time_s:
-            heading = self.table.rows[0].angle_z if self.table.rows else 0.0
-            return Command(Setpoint(0.0, 0.0, 0.0, heading, arm), "arm", None)
-        i = self.table.row_at(t - self.arm_time_s)
+        if self.rows_start is None:
+            if t < self.arm_time_s - 1e-9 or not self.confirmed:
+                heading = self.table.rows[0].angle_z if self.table.rows else 0.0
+                return Command(Setpoint(0.0, 0.0, 0.0, heading, arm), "arm", None)
+            self.rows_start = max(self.arm_time_s, t)
+        i = self.table.row_at(t - self.rows_start)
         if i is None:
             return None
         r = self.table.rows[i]
@@ -63,7 +84,7 @@ class TablePilot:
     def progress(self, t: float) -> dict[str, object]:
         rows = self.table.rows
         i = self.row
-        tt = t - self.arm_time_s
+        tt = t - self.arm_end_s
         nxt = [] if i is None else rows[i + 1 : i + 1 + NEXT_ROWS_SHOWN]
         return {
             "row": i,

@@ -2,6 +2,10 @@
 
 Only for tests that need to see or shape exactly what the ground station sends
 (cadence, refusal, SIGKILL); end-to-end tests use the real ``relay`` and ``quad-sim``.
+
+It models the controller's arming as far as LIST_CHECKER shows it: an ARM setpoint
+with power < 0.05 arms (ARMED), unless ``refuse_arm`` or within ``arm_delay_s`` of the
+first ARM setpoint (ARM_REFUSED once per refused streak); ARM clear disarms (DISARMED).
 """
 
 from __future__ import annotations
@@ -10,11 +14,14 @@ import asyncio
 import time
 from dataclasses import dataclass, field
 
+from onboard.checker import Event
 from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
 from shared.frame import FrameError, decode_frame
-from shared.ids import Cmd, Module, ParamType, RelayState
+from shared.ids import Cmd, Module, ParamType, RelayState, SetpointFlag
 from shared.messages import (
+    CheckerEntry,
     CurrOutputResponse,
+    ListCheckerResponse,
     ListParamResponse,
     MeasurementResponse,
     Message,
@@ -40,6 +47,18 @@ class FakePeer(asyncio.DatagramProtocol):
     """The controller's CONNECTION parameters (LIST_PARAM answers; the defaults match)."""
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     requests: list[int] = field(default_factory=list)
+    refuse_arm: bool = False
+    """Never arm (ARM_REFUSED), like a controller with a module disabled."""
+    arm_delay_s: float = 0.0
+    """Refuse ARM for this long after the first ARM setpoint (a gyro calibration)."""
+    checker: list[CheckerEntry] = field(
+        default_factory=lambda: [
+            CheckerEntry(0, int(Module.CONNECTION), int(Event.RESET)),
+            CheckerEntry(10, int(Module.ATTITUDE_CTRL), int(Event.ARMED)),  # an earlier flight
+            CheckerEntry(20, int(Module.ATTITUDE_CTRL), int(Event.DISARMED)),
+        ]
+    )
+    armed: bool = False
 
     def __post_init__(self) -> None:
         self.rx = Receiver(self.key, Direction.UPLINK, ReplayGuard(None))
@@ -48,6 +67,9 @@ class FakePeer(asyncio.DatagramProtocol):
         self.peer: tuple[str, int] | None = None
         self.got_setpoint = asyncio.Event()
         self.failsafe_count = 0
+        self._first_arm: float | None = None
+        self._refusing = False
+        self._t0 = time.monotonic() - 1.0  # the log's times are after the entries above
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -89,7 +111,9 @@ class FakePeer(asyncio.DatagramProtocol):
             return
         self.peer = addr
         if isinstance(msg, Setpoint):
-            self.setpoints.append((asyncio.get_running_loop().time(), msg))
+            now = asyncio.get_running_loop().time()
+            self.setpoints.append((now, msg))
+            self._arming(now, msg)
             self.got_setpoint.set()
             return
         self.requests.append(frame.cmd)
@@ -102,6 +126,8 @@ class FakePeer(asyncio.DatagramProtocol):
             mod = frame.args[0]
             vals = (1.0, 0.0, 0.0, 0.0) if mod == Module.IMU_HORIZON else (0.0,) * 6
             self.send(MeasurementResponse(mod, vals), frame.seq)
+        elif frame.cmd == Cmd.LIST_CHECKER:
+            self.send(ListCheckerResponse(tuple(self.checker[-64:])), frame.seq)
         elif frame.cmd == Cmd.CURR_OUTPUT:
             self.send(CurrOutputResponse((0.1, 0.2, 0.3, 0.4)), frame.seq)
         elif frame.cmd == Cmd.LIST_PARAM:
@@ -112,6 +138,32 @@ class FakePeer(asyncio.DatagramProtocol):
                 if frame.args[0] == Module.CONNECTION and i >= first
             ]
             self.send(ListParamResponse(tuple(params)), frame.seq)
+
+    def _log(self, event: Event) -> None:
+        ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+        mod = Module.CONNECTION if event == Event.RESET else Module.ATTITUDE_CTRL
+        self.checker.append(CheckerEntry(ms, int(mod), int(event)))
+
+    def _arming(self, now: float, sp: Setpoint) -> None:
+        arm = bool(sp.flags & SetpointFlag.ARM)
+        if not arm:
+            self._refusing = False
+            if self.armed:
+                self.armed = False
+                self._log(Event.DISARMED)
+            return
+        if self.armed:
+            return
+        if self._first_arm is None:
+            self._first_arm = now
+        if self.refuse_arm or sp.power >= 0.05 or now - self._first_arm < self.arm_delay_s:
+            if not self._refusing:
+                self._refusing = True
+                self._log(Event.ARM_REFUSED)
+            return
+        self._refusing = False
+        self.armed = True
+        self._log(Event.ARMED)
 
 
 async def start_peer(key: bytes, **kw: object) -> tuple[FakePeer, asyncio.Task[None]]:

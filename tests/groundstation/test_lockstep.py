@@ -123,4 +123,4 @@ def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
     assert [round(sp.power, 3) for sp in after[:20]] == [0.3] * 20  # 2 s of descent
     assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])  # never resumed
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
-    assert events == ["armed", "failsafe", "abort", "control_back", "disarmed"]
+    assert events == ["arm_requested", "armed", "failsafe", "abort", "control_back", "disarmed"]
