@@ -47,6 +47,8 @@ from shared.quaternion import Quat, Vec3
 Motors = tuple[float, float, float, float]
 
 _DEG = math.pi / 180.0
+_ROUND_MAGIC = 6755399441055744.0
+"""1.5 * 2**52: ``(v + M) - M`` is ``float(round(v))`` for finite ``|v| < 2**51``."""
 
 NOISE_TABLE_BITS = 16
 """Standard normal deviates are drawn from a table of 2**16 (speed: a table read is
@@ -162,7 +164,9 @@ class World:
             0.2 * gvib,
             s.vib_accel_g * inv_om2,
             self._gyro_range,
+            -self._gyro_range,
             self._accel_range,
+            -self._accel_range,
             self._lpf,
             2.0 / g,
             1.0 / m,
@@ -204,7 +208,9 @@ class World:
             gvib_z,
             avib,
             grange,
+            ngrange,
             arange,
+            narange,
             lpf,
             inv_g2,
             inv_m,
@@ -352,12 +358,13 @@ class World:
             az_ = fbz + abz + asig * tab[ni + 5] + avib * vzz
             ni += 6
             # clip at full scale, then the low-pass (DLPF)
-            gx = grange if gx > grange else (-grange if gx < -grange else gx)
-            gy = grange if gy > grange else (-grange if gy < -grange else gy)
-            gz = grange if gz > grange else (-grange if gz < -grange else gz)
-            ax_ = arange if ax_ > arange else (-arange if ax_ < -arange else ax_)
-            ay_ = arange if ay_ > arange else (-arange if ay_ < -arange else ay_)
-            az_ = arange if az_ > arange else (-arange if az_ < -arange else az_)
+            # (ngrange = -grange, precomputed: a negation allocates a float every time)
+            gx = grange if gx > grange else (ngrange if gx < ngrange else gx)
+            gy = grange if gy > grange else (ngrange if gy < ngrange else gy)
+            gz = grange if gz > grange else (ngrange if gz < ngrange else gz)
+            ax_ = arange if ax_ > arange else (narange if ax_ < narange else ax_)
+            ay_ = arange if ay_ > arange else (narange if ay_ < narange else ay_)
+            az_ = arange if az_ > arange else (narange if az_ < narange else az_)
             gfx += (gx - gfx) * lpf
             gfy += (gy - gfy) * lpf
             gfz += (gz - gfz) * lpf
@@ -375,9 +382,23 @@ class World:
         gl = self._gyro_lsb
         if gl > 0.0:
             al = self._accel_lsb
+            # quantise: round(v / lsb) * lsb, with round() done by adding and subtracting
+            # 1.5 * 2**52 (IEEE round-half-even to an integer for |v| < 2**51; here
+            # |v| <= 2**15): the same numbers at half the cost of the round() call (only a
+            # NaN, i.e. a plant already broken, now reaches the firmware, which rejects
+            # it, instead of raising in round())
+            rm = _ROUND_MAGIC
             self.imu_sample = (
-                (round(gfx / gl) * gl, round(gfy / gl) * gl, round(gfz / gl) * gl),
-                (round(afx / al) * al, round(afy / al) * al, round(afz / al) * al),
+                (
+                    ((gfx / gl + rm) - rm) * gl,
+                    ((gfy / gl + rm) - rm) * gl,
+                    ((gfz / gl + rm) - rm) * gl,
+                ),
+                (
+                    ((afx / al + rm) - rm) * al,
+                    ((afy / al + rm) - rm) * al,
+                    ((afz / al + rm) - rm) * al,
+                ),
             )
         else:
             self.imu_sample = ((gfx, gfy, gfz), (afx, afy, afz))
