@@ -231,8 +231,9 @@ class AttitudeCtrl:
         ax, ay, heading = self.angles
         rx, ry, rz = self.rates
         lim = self.max_tilt
-        sp_x = lim if sp_x > lim else (-lim if sp_x < -lim else sp_x)
-        sp_y = lim if sp_y > lim else (-lim if sp_y < -lim else sp_y)
+        nlim = -lim
+        sp_x = lim if sp_x > lim else (nlim if sp_x < nlim else sp_x)
+        sp_y = lim if sp_y > lim else (nlim if sp_y < nlim else sp_y)
         integ = power >= self.i_min_power
         rsx = self.angle_x_pid.update(sp_x, ax, dt, integ, rx)
         rsy = self.angle_y_pid.update(sp_y, ay, dt, integ, ry)

@@ -353,14 +353,16 @@ class FlightController:
             mpu.gyro = gyro
             mpu.accel = accel
             gs = mpu.gyro_sat
-            sat = gx >= gs or gx <= -gs or gy >= gs or gy <= -gs or gz >= gs or gz <= -gs
+            ngs = -gs  # (negated once: every "-gs" would allocate a new float)
+            sat = gx >= gs or gx <= ngs or gy >= gs or gy <= ngs or gz >= gs or gz <= ngs
             if sat is not self._gyro_sat:
                 if sat:
                     self.checker.log(t, Module.MPU6050, Event.GYRO_SATURATED)
                 self._gyro_sat = sat
             ax, ay, az = accel
             s_ = mpu.accel_sat
-            sat = ax >= s_ or ax <= -s_ or ay >= s_ or ay <= -s_ or az >= s_ or az <= -s_
+            ns = -s_
+            sat = ax >= s_ or ax <= ns or ay >= s_ or ay <= ns or az >= s_ or az <= ns
             if sat is not self._accel_sat:
                 if sat:
                     self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)

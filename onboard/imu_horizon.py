@@ -286,6 +286,7 @@ class ImuHorizon:
         wy = gyro[1] - by
         wz = gyro[2] - bz
         ax, ay, az = accel
+        sqrt = math.sqrt  # (a local: called up to 5 times per sample)
         rate2 = wx * wx + wy * wy + wz * wz
         a2 = ax * ax + ay * ay + az * az
         if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
@@ -294,7 +295,7 @@ class ImuHorizon:
         qw, qx, qy, qz = self._q
 
         # 1. gyro step: q_pg = q ⊗ from_rate(ω, dt)
-        rate = math.sqrt(rate2)
+        rate = sqrt(rate2)
         half = 0.5 * rate * dt
         if half < 1e-6:
             s = 0.5 * dt * (1.0 - half * half / 6.0)
@@ -378,7 +379,7 @@ class ImuHorizon:
             a2 = ax * ax + ay * ay + az * az
         else:
             self._acc_f = None  # switched on again later (SET_CONFIG): start afresh
-        anorm = math.sqrt(a2)
+        anorm = sqrt(a2)
         cutoff = self.acc_cutoff
         falloff = 1.0 - abs(anorm - 1.0) / cutoff if cutoff > 0.0 else 0.0
         c_max = self.acc_weight
@@ -402,7 +403,7 @@ class ImuHorizon:
             dx = ay * vz - az * vy
             dy = az * vx - ax * vz
             dz = ax * vy - ay * vx
-            dn = math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
+            dn = sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
             if dw < 1e-9 * anorm * vnorm or dn < _TINY:
                 # upside down (a opposite to v_up): a half turn about a horizontal axis
                 dw, dx, dy, dz = from_two_vectors((ax, ay, az), (vx, vy, vz))
@@ -412,7 +413,7 @@ class ImuHorizon:
                 dy /= dn
                 dz /= dn
             # rate limit: nlerp turns by about W · 2|xyz| (= W · 2 sin(θ/2))
-            ang = 2.0 * math.sqrt(dx * dx + dy * dy + dz * dz)
+            ang = 2.0 * sqrt(dx * dx + dy * dy + dz * dz)
             share = 1.0
             mcr = self.max_corr_rate
             if mcr > 0.0 and not startup:
@@ -457,7 +458,7 @@ class ImuHorizon:
                 pw * ey - px * ez + py * ew + pz * ex,
                 pw * ez + px * ey - py * ex + pz * ew,
             )
-        n = math.sqrt(pw * pw + px * px + py * py + pz * pz)
+        n = sqrt(pw * pw + px * px + py * py + pz * pz)
         if not (n > _TINY and math.isfinite(n)):
             self.rejected += 1
             return self._q
