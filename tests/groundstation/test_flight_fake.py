@@ -302,3 +302,63 @@ async def test_silent_link_aborts_the_table(peer: FakePeer, keyfile: Path, tmp_p
     t_abort = next(t for t, n in ev if n == "abort")
     late = [r for r in recs if r["type"] == "setpoint" and r["t"] > t_abort]
     assert late and all(r["source"] in ("abort", "disarm") for r in late)
+
+
+# ---------------------------------------------------------------------- arming is verified
+
+
+def _events(recs: list[dict[str, Any]]) -> list[str]:
+    return [r["name"] for r in recs if r["type"] == "event"]
+
+
+async def test_controller_refuses_to_arm_exit_4_nothing_flown(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    peer.refuse_arm = True  # ARM_REFUSED, never ARMED (a module disabled, calibrating, ...)
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,2\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 4, res.err
+    assert "controller refused to arm (ARM_REFUSED)" in res.err
+    assert "groundstation errors" in res.err and "Traceback" not in res.err
+    sps = [sp for _, sp in peer.setpoints]
+    assert not [sp for sp in sps if sp.flags & ARM and sp.power > 0], "no row was played"
+    armed = [sp for sp in sps if sp.flags == ARM]
+    assert 25 <= len(armed) <= 30  # the arming phase, extended to 3 s, at power 0
+    assert sps[-5:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5  # then disarmed
+    assert peer.requests.count(Cmd.LIST_CHECKER) >= 10  # polled with the telemetry
+    recs = records(tmp_path)
+    errors = [r["message"] for r in recs if r["type"] == "error"]
+    assert len(errors) == 1 and "ARM_REFUSED" in errors[0]
+    assert recs[-1]["type"] == "end" and recs[-1]["exit_code"] == 4
+    assert recs[-1]["result"] == "error"
+    ev = _events(recs)
+    assert "arm_requested" in ev and "arm_failed" in ev and "armed" not in ev
+
+
+async def test_no_checker_answer_is_not_taken_for_armed(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    peer.answer = False  # nothing is answered (the failsafe read only warns)
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,2\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 4, res.err
+    assert "did not confirm arming: no answer to LIST_CHECKER" in res.err
+    assert not [sp for _, sp in peer.setpoints if sp.flags & ARM and sp.power > 0]
+
+
+async def test_slow_arming_extends_the_arming_phase(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    peer.arm_delay_s = 1.5  # ARM_REFUSED for 1.5 s (a gyro calibration), then ARMED
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+    res = await run_gs("fly", str(table), *link_args(peer, keyfile, tmp_path))
+    assert res.rc == 0, res.err
+    t0 = peer.setpoints[0][0]
+    at_zero = [t - t0 for t, sp in peer.setpoints if sp.flags == ARM and sp.power == 0]
+    rows = [t - t0 for t, sp in peer.setpoints if sp.flags == ARM and sp.power > 0]
+    assert at_zero[-1] >= 1.4 and 15 <= len(at_zero) <= 26  # longer than the usual 1 s
+    assert rows and rows[0] > at_zero[-1] >= 1.4  # rows only after the controller armed
+    assert 8 <= len(rows) <= 10  # and the whole table was played
+    ev = _events(records(tmp_path))
+    assert ev.index("arm_requested") < ev.index("armed") < ev.index("disarmed")
+    assert "arm_failed" not in ev

@@ -124,3 +124,102 @@ def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
     assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])  # never resumed
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
     assert events == ["arm_requested", "armed", "failsafe", "abort", "control_back", "disarmed"]
+
+
+def test_slow_arming_extends_the_arming_phase_in_virtual_time(tmp_path: Path) -> None:
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n40,0,0,0,1\n")
+    assert table is not None
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], int]:
+        async with table_session(tmp_path, table) as (peer, session):
+            peer.arm_delay_s = 1.45  # refused until the ARM setpoint at 1.5 s
+            code = await session.run()
+        return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], code
+
+    sps, code = run(main)
+    assert code == 0
+    flags_power = [(sp.flags, round(sp.power, 3)) for _, sp in sps]
+    # ARMED logged at 1.5 s, seen by the poll at 1.55 s: rows from the 1.6 s tick on
+    assert flags_power[:16] == [(ARM, 0.0)] * 16
+    assert flags_power[16:26] == [(ARM, 0.4)] * 10  # the whole 1 s row
+    assert flags_power[26:] == [(0, 0.0)] * 5
+
+
+def test_joystick_arm_not_confirmed_disarms_the_pilot_then_retry(tmp_path: Path) -> None:
+    from groundstation.joystick import StickPilot, mapping_for
+    from groundstation.joystick_flight import JoystickPilot
+
+    sticks = StickPilot(mapping_for(""))
+    sticks.added(1, "pad", {})
+    pid = sticks.mapping.axes.power.id
+    zero = 0.0
+    for zero in (-1.0, 0.0):  # the power axis' zero: a trigger (full range) or a stick
+        sticks.axis(1, pid, zero)
+        if sticks.target_power() == 0.0:
+            break
+    said: list[str] = []
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], list[str]]:
+        import asyncio
+
+        key = generate_key()
+        peer, beat = await start_peer(key, refuse_arm=True)
+        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
+        await client.open()
+        status = await client.check_link(2.0)
+        flog = FlightLog(tmp_path, "joystick")
+        pilot = JoystickPilot(sticks)
+        pilot.notify = said.append
+        session = FlightSession(client, pilot, flog, baseline=status)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+
+        def arm() -> None:
+            sticks.axis(1, pid, zero)
+            assert sticks.try_arm().action.value == "armed"
+            sticks.axis(1, pid, 1.0)  # full power at once: held at 0 until confirmed
+
+        def allow() -> None:
+            peer.refuse_arm = False
+
+        def kill() -> None:  # what JoystickInput does on the kill button
+            sticks.button(1, sticks.mapping.buttons.kill)
+            session.kill("kill button")
+
+        loop.call_at(t0 + 0.25, arm)
+        loop.call_at(t0 + 4.0, allow)
+        loop.call_at(t0 + 5.05, arm)
+        loop.call_at(t0 + 8.05, kill)
+        loop.call_at(t0 + 8.55, session.interrupt, "test")
+        try:
+            await session.run()
+        finally:
+            flog.close()
+            client.close()
+            beat.cancel()
+            assert peer.transport is not None
+            peer.transport.close()
+        import json
+
+        events = [
+            json.loads(x)["name"]
+            for x in flog.path.read_text().splitlines()
+            if '"type":"event"' in x
+        ]
+        return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], events
+
+    sps, events = run(main)
+    first = [(round(t, 2), sp) for t, sp in sps if t < 4.0]
+    armed1 = [t for t, sp in first if sp.flags == ARM]
+    assert armed1 and armed1[0] == 0.3 and armed1[-1] == 3.2  # 3 s of ARM ...
+    assert all(sp.power == 0 and sp.angle_x == 0 for _, sp in first if sp.flags == ARM)  # at 0
+    assert all(sp.flags == 0 for t, sp in first if t > 3.25)  # then disarmed, pilot too
+    assert len([m for m in said if "did not" in m or "refused" in m]) == 1  # told once
+    assert "refused to arm (ARM_REFUSED)" in said[0] and "arm again" in said[0]
+    second = [(round(t, 2), sp) for t, sp in sps if 5.0 < t < 8.0]
+    assert second[0][1].flags == ARM and second[0][1].power == 0  # the retry (5.1 s) arms
+    powered = [t for t, sp in second if sp.power > 0]
+    assert powered and powered[0] >= 5.1 + 0.5  # hold after the confirmation, then power
+    assert events.count("arm_requested") == 2 and events.count("arm_failed") == 1
+    assert events.count("armed") == 1
+    assert events.index("arm_failed") < events.index("armed")
