@@ -390,7 +390,13 @@ class ImuHorizon:
         fscale = self.flight_corr_scale if flying else 1.0
         w_ref = c_max * falloff * fscale
         if w_ref > 0.0 and anorm > _TINY and dt > 0.0:
-            weight = 1.0 if w_ref >= 1.0 else 1.0 - (1.0 - w_ref) ** (dt / REF_DT_S)
+            e_dt = dt / REF_DT_S
+            if w_ref >= 1.0:
+                weight = 1.0
+            elif e_dt == 1.0:  # at the reference rate x ** 1.0 is x: skip pow()
+                weight = 1.0 - (1.0 - w_ref)
+            else:
+                weight = 1.0 - (1.0 - w_ref) ** e_dt
             # v_up = q_pg* ⊗ (0,0,1) ⊗ q_pg: third row of the rotation matrix (not
             # yet normalised: use |p|² for the unit-length quaternion's 1)
             n2 = pw * pw + px * px + py * py + pz * pz

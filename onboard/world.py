@@ -246,6 +246,15 @@ class World:
         cos = math.cos
         sin = math.sin
         sqrt = math.sqrt
+        # products of q's components: the specific-force block below computes them for
+        # the step's final q, which is the next step's starting q, so the body Z axis
+        # at the top of the loop reuses them (the same products and sums as before)
+        xx = qx * qx
+        yy = qy * qy
+        xz = qx * qz
+        yz = qy * qz
+        wxq = qw * qx
+        wyq = qw * qy
         for _ in range(n):
             # rotors (first-order lag) and forces
             r1 += (c1 - r1) * ma
@@ -265,9 +274,9 @@ class World:
             ty = arm * (t4 - t1) - ad * wy
             tz = kq * (t2 + t3 - t1 - t4) - ad * wz
             # body Z axis in the world frame
-            zx = 2.0 * (qx * qz + qw * qy)
-            zy = 2.0 * (qy * qz - qw * qx)
-            zz = 1.0 - 2.0 * (qx * qx + qy * qy)
+            zx = 2.0 * (xz + wyq)
+            zy = 2.0 * (yz - wxq)
+            zz = 1.0 - 2.0 * (xx + yy)
             if on_ground:
                 if thrust * zz > mg:
                     on_ground = False
