@@ -310,6 +310,15 @@ class ImuHorizon:
         px = qw * rx + qx * c + qy * rz - qz * ry
         py = qw * ry - qx * rz + qy * c + qz * rx
         pz = qw * rz + qx * ry - qy * rx + qz * c
+        # products of q_pg's components that the drag model and v_up below both use
+        # (speed: computed once; the same values the expressions had written out)
+        p_xx = px * px
+        p_yy = py * py
+        p_zz = pz * pz
+        p_xz = px * pz
+        p_wy = pw * py
+        p_yz = py * pz
+        p_wx = pw * px
 
         # 2./3. accelerometer correction with the 1 g weight
         age = self._age_s
@@ -321,12 +330,14 @@ class ImuHorizon:
             # u = the tilt (body Z's world-horizontal part z_h) low-passed by
             # tau = m / k_drag, a_h / g = z_h - u. Subtract it (turned into the body
             # frame) from the specific force, leaving gravity's "up" (docs/ESTIMATOR.md)
-            r00 = 1.0 - 2.0 * (py * py + pz * pz)
-            r01 = 2.0 * (px * py - pw * pz)
-            r02 = 2.0 * (px * pz + pw * py)
-            r10 = 2.0 * (px * py + pw * pz)
-            r11 = 1.0 - 2.0 * (px * px + pz * pz)
-            r12 = 2.0 * (py * pz - pw * px)
+            p_xy = px * py
+            p_wz = pw * pz
+            r00 = 1.0 - 2.0 * (p_yy + p_zz)
+            r01 = 2.0 * (p_xy - p_wz)
+            r02 = 2.0 * (p_xz + p_wy)
+            r10 = 2.0 * (p_xy + p_wz)
+            r11 = 1.0 - 2.0 * (p_xx + p_zz)
+            r12 = 2.0 * (p_yz - p_wx)
             if self._drag_on:
                 tau = self.flight_drag_tau_s
                 k_u = dt / tau if dt < tau else 1.0
@@ -399,10 +410,10 @@ class ImuHorizon:
                 weight = 1.0 - (1.0 - w_ref) ** e_dt
             # v_up = q_pg* ⊗ (0,0,1) ⊗ q_pg: third row of the rotation matrix (not
             # yet normalised: use |p|² for the unit-length quaternion's 1)
-            n2 = pw * pw + px * px + py * py + pz * pz
-            vx = 2.0 * (px * pz - pw * py)
-            vy = 2.0 * (py * pz + pw * px)
-            vz = n2 - 2.0 * (px * px + py * py)
+            n2 = pw * pw + p_xx + p_yy + p_zz
+            vx = 2.0 * (p_xz - p_wy)
+            vy = 2.0 * (p_yz + p_wx)
+            vz = n2 - 2.0 * (p_xx + p_yy)
             vnorm = n2
             # q_acc_diff = from_two_vectors(a, v_up): w = |a||v| + a·v, xyz = a × v
             dw = anorm * vnorm + ax * vx + ay * vy + az * vz
