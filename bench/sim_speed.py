@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import statistics
 import time
@@ -40,9 +41,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--profile", action="store_true")
-    ap.add_argument("--repeat", type=int, default=5, help="runs; the best one is reported")
+    ap.add_argument(
+        "--repeat", type=int, default=5, help="runs; the best and the median are reported"
+    )
     args = ap.parse_args()
     runs = []
+    load0 = os.getloadavg()[0]
     sim = Simulation(seed=1)
     for _ in range(args.repeat):
         sim = Simulation(seed=1)
@@ -63,7 +67,11 @@ def main() -> int:
         f"real-time factor: {simulated / wall:.1f}x wall (median {simulated / med_wall:.1f}x), "
         f"{simulated / cpu:.1f}x cpu"
     )
-    print(f"per control period: {cpu / periods * 1e6:.1f} us cpu")
+    print(
+        f"per control period: {cpu / periods * 1e6:.1f} us cpu "
+        f"(median {statistics.median(r[1] for r in runs) / periods * 1e6:.1f} us)"
+    )
+    print(f"load average (1 min): {load0:.2f} before, {os.getloadavg()[0]:.2f} after the runs")
 
     # split: time the parts on the same state
     n = 5000
