@@ -11,13 +11,13 @@ power), ARM, for the failsafe duration, then disarm; twice = disarm at once. A
 disarm is :data:`DISARM_SETPOINTS` setpoints with ARM clear and power 0.
 
 Arming is verified (docs/GROUNDSTATION.md "Arming"): LIST_CHECKER is read once before the
-stream starts (the newest entry is the baseline); from the first ARM setpoint on, the
-session polls LIST_CHECKER with the telemetry (pipelined, each with a timeout) until an
-ARMED entry newer than the baseline, and not followed by a DISARMED one, appears. Until
-then every ARM setpoint goes out at power 0, level. No confirmation within
-:data:`ARM_CONFIRM_LIMIT_S` of the first ARM setpoint: the pilot is told
-(:meth:`Pilot.arm_result`): a table flight disarms and ends with exit 4, a joystick pilot
-is disarmed and may arm again.
+stream starts, and once a second while disarmed (the newest entry is the baseline); from
+the first ARM setpoint on, the session polls LIST_CHECKER with the telemetry (pipelined,
+each with a timeout) until an ARMED entry newer than the baseline, and not followed by a
+DISARMED one, appears. Until then every ARM setpoint goes out at power 0, level. No
+confirmation within :data:`ARM_CONFIRM_LIMIT_S` of the first ARM setpoint: the pilot is
+told (:meth:`Pilot.arm_result`): a table flight disarms and ends with exit 4, a joystick
+pilot is disarmed and may arm again.
 
 The LIST_CHECKER codes are the protocol's; their one definition is ``onboard.checker.Event``
 (a small module: stdlib and ``shared.ids`` only), imported from there.
@@ -336,6 +336,14 @@ class FlightSession:
                 return
         log.warning("no LIST_CHECKER answer before arming")
 
+    def _refresh_checker(self) -> None:
+        try:
+            fut = self.client.submit(ListChecker(), CHECKER_TIMEOUT_S)
+        except Exception as exc:
+            log.warning("LIST_CHECKER not sent: %s", exc)
+            return
+        fut.add_done_callback(self._telemetry_done)
+
     def _hold_at_zero(self, cmd: Command) -> Command:
         """An ARM setpoint before the controller confirmed arming: power 0, level."""
         sp = cmd.setpoint
@@ -426,6 +434,8 @@ class FlightSession:
 
     def _house_tick(self, k: int) -> bool:
         self._write_link()
+        if self._arm_t is None and not self.last_sp.armed and self.phase == Phase.FLYING:
+            self._refresh_checker()  # disarmed (a joystick pilot): keep the baseline recent
         up = self.client.link_up
         if up != self._link_up:
             self._link_up = up
