@@ -84,7 +84,14 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
     states = {r["state"] for r in recs if r["type"] == "relay_status"}
     assert "LINKED" in states and "FAILSAFE" not in states
     sps = [r for r in recs if r["type"] == "setpoint"]
-    assert len(sps) == 30 + 5
+    src = [r["source"] for r in sps]
+    # 1 s of arming (longer if the simulator's 1 s gyro calibration was still running when
+    # the stream started), 2 s of rows, 5 disarm setpoints
+    assert 10 <= src.count("arm") <= 30 and src.count("table") == 20 and src.count("disarm") == 5
+    ev = [(i, r["name"]) for i, r in enumerate(recs) if r["type"] == "event"]
+    (armed,) = [i for i, n in ev if n == "armed"]  # the controller confirmed arming ...
+    first_row = next(i for i, r in enumerate(recs) if r.get("source") == "table")
+    assert armed < first_row  # ... before the first row
     assert leftovers(tmp_path) == [], "temporary folder removed"
 
 
