@@ -207,7 +207,6 @@ class FlightSession:
         """The controller logged ARMED for the current ARM request (reset by a disarm)."""
         self.error_message: str | None = None
         self.checker_newest: CheckerEntry | None = None
-        self._checker_answered = False
         self._arm_t: float | None = None
         """When the unconfirmed ARM request started (stream time), None = no check running."""
         self._arm_base: CheckerEntry | None = None
@@ -309,7 +308,6 @@ class FlightSession:
             self._start_disarm()
 
     def _on_checker(self, msg: ListCheckerResponse) -> None:
-        self._checker_answered = True
         if msg.entries:
             self.checker_newest = msg.entries[-1]
         if self._arm_t is None:
@@ -394,7 +392,8 @@ class FlightSession:
             msgs.append(ListChecker())
         for msg in msgs:
             try:
-                fut = self.client.submit(msg, TELEMETRY_TIMEOUT_S)
+                timeout = CHECKER_TIMEOUT_S if isinstance(msg, ListChecker) else TELEMETRY_TIMEOUT_S
+                fut = self.client.submit(msg, timeout)
             except Exception as exc:
                 log.warning("telemetry request not sent: %s", exc)
                 continue
