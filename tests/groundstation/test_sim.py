@@ -351,3 +351,26 @@ async def test_refuses_to_arm_when_the_real_relay_has_no_serial_link(tmp_path: P
         transport.close()
         relay.terminate()
         await relay.wait()
+
+
+async def test_real_controller_refusing_to_arm_ends_the_flight_exit_4(tmp_path: Path) -> None:
+    """quad-sim whose gyro calibration lasts 10 s refuses ARM: nothing is flown, exit 4."""
+    cfg = tmp_path / "slowcal.toml"
+    cfg.write_text("[controller.MPU6050]\ngyro_cal_s = 10.0\n", encoding="utf-8")
+    truth = tmp_path / "truth.jsonl"
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n")
+    async with SimStack(extra_sim_args=["--config", str(cfg)]) as stack:
+        stack.keep_truth_log(truth)
+        assert stack.relay is not None and stack.key_path is not None
+        link = ["--relay", str(stack.relay), "--key", str(stack.key_path)]
+        r = await run_gs("fly", str(table), *link, "--log", str(tmp_path / "logs"), "--no-plot")
+        assert r.rc == 4, r.err
+        assert "controller refused to arm (ARM_REFUSED)" in r.err and "Traceback" not in r.err
+        e = await run_gs("errors", *link)
+        assert e.rc == 0 and "ARM_REFUSED" in e.out and "ARMED" not in e.out.replace("_ARM", "")
+    (log,) = (tmp_path / "logs").glob("*-table.jsonl")
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert recs[-1]["type"] == "end" and recs[-1]["exit_code"] == 4
+    assert not [r for r in recs if r["type"] == "setpoint" and r["power"] > 0]
+    states = [json.loads(line) for line in truth.read_text().splitlines()]
+    assert states and not any(x["armed"] for x in states)  # the simulator never armed
