@@ -157,7 +157,9 @@ class JoystickInput:
             if flog:
                 flog.write("error", message=f"{verb} refused: {oc.detail}")
             self.notify(f"joystick: {verb} refused: {oc.detail}")
-        elif a in (Action.ARMED, Action.DISARMED):
+        elif a == Action.ARMED:
+            self.notify("joystick: arming (power held at 0 until the controller confirms)")
+        elif a == Action.DISARMED:
             self.notify(f"joystick: {a.value}")
 
     def poll(self, _k: int = 0) -> bool:
