@@ -3,7 +3,7 @@
 One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
 Uplink path of a datagram (cheapest checks first, so junk costs little)::
 
-    size, magic, length field, HMAC tag (shared.envelope.open_datagram)
+    size, magic, length field, HMAC tag (shared.envelope.Opener)
     -> counter above the high-water mark (replay)
     -> frame crc (decode_frame) -> typed message (from_frame) -> request, not response
     -> mark accepted (the disk covers the counter first, relay.replay)
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import json
 import logging
 import math
@@ -23,7 +22,6 @@ import socket
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
-from hashlib import sha256
 from typing import Any
 
 from aiohttp import web
@@ -35,15 +33,13 @@ from relay.replay import ReplayMark
 from relay.serial_link import SerialLink
 from relay.watchdog import Watchdog, WatchdogConfig
 from shared.envelope import (
-    ENVELOPE_OVERHEAD_BYTES,
     MAX_DATAGRAM_BYTES,
-    MIN_DATAGRAM_BYTES,
-    TAG_LEN_BYTES,
     CounterSource,
     Direction,
+    Opener,
     seal,
 )
-from shared.frame import MAGIC_BYTES, Frame, FrameError, RejectKind, decode_frame, encode_frame
+from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
 from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
 
@@ -66,44 +62,11 @@ REJECT_RESPONSE = "unexpected_response"
 REJECT_STATE_WRITE = "state_write_failed"
 
 
-class UplinkOpener:
-    """:func:`shared.envelope.open_datagram` for one key, direction UPLINK: the same checks
-    in the same order, the same errors, the same result.
-
-    The HMAC's key schedule is done once, here; each datagram costs a copy of that
-    state instead of a new HMAC (measured 20-25 µs less per datagram with the caches
-    as cold as they are between setpoints; OpenSSL 3 makes ``hmac.new`` costly).
-    ``tests/relay/test_datagram_fuzz.py`` checks it against ``open_datagram``.
-    """
-
-    __slots__ = ("_mac",)
-
-    def __init__(self, key: bytes) -> None:
-        self._mac = hmac.new(key, bytes([Direction.UPLINK]), sha256)
-
-    def open(self, datagram: bytes) -> tuple[bytes, int]:
-        """``(frame bytes, counter)``; raises FrameError (BAD_SIZE/MAGIC/LENGTH/TAG)."""
-        n = len(datagram)
-        if not MIN_DATAGRAM_BYTES <= n <= MAX_DATAGRAM_BYTES:
-            raise FrameError(RejectKind.BAD_SIZE, f"datagram of {n} bytes")
-        if datagram[:4] != MAGIC_BYTES:
-            raise FrameError(RejectKind.BAD_MAGIC, "no frame magic")
-        frame_len = n - ENVELOPE_OVERHEAD_BYTES
-        if datagram[4] | (datagram[5] << 8) != frame_len:
-            raise FrameError(RejectKind.BAD_LENGTH, "frame length does not match datagram size")
-        signed = n - TAG_LEN_BYTES  # frame and counter
-        mac = self._mac.copy()
-        mac.update(datagram[:signed])
-        if not hmac.compare_digest(mac.digest()[:TAG_LEN_BYTES], datagram[signed:]):
-            raise FrameError(RejectKind.BAD_TAG, "authentication tag mismatch")
-        return datagram[:frame_len], int.from_bytes(datagram[frame_len:signed], "little")
-
-
 class Relay:
     def __init__(self, cfg: RelayConfig, key: bytes | None, notifier: Notifier) -> None:
         self.cfg = cfg
         self.key = key
-        self._open = UplinkOpener(key).open if key is not None else None
+        self._open = Opener(key, Direction.UPLINK).open if key is not None else None
         self.notifier = notifier
         self.metrics = Metrics()
         self.loop = asyncio.get_running_loop()

@@ -8,7 +8,7 @@ Datagram layout::
     tag = HMAC-SHA256(key, direction | frame | counter)[:16]
     direction = 0x55 'U' ground station -> relay, 0x44 'D' relay -> ground station
 
-:func:`seal` and :func:`open_datagram` are pure; :class:`Receiver` adds the
+:func:`seal`, :func:`open_datagram` and :class:`Opener` are pure; :class:`Receiver` adds the
 replay guard and reject counters, :class:`CounterSource` the sender's rising
 counter. Checks run cheapest first (size, magic, length field, then the HMAC),
 so junk costs little.
@@ -76,27 +76,45 @@ def seal(key: bytes, direction: Direction, frame: bytes, counter: int) -> bytes:
     return frame + c + _tag(key, direction, frame, c)
 
 
-def open_datagram(key: bytes, direction: Direction, datagram: bytes) -> tuple[bytes, int]:
-    """Check a datagram's envelope; return ``(frame bytes, counter)``.
+class Opener:
+    """Checks the envelope of datagrams of one key and direction.
 
-    Raises :class:`~shared.frame.FrameError` (BAD_SIZE, BAD_MAGIC, BAD_LENGTH or
-    BAD_TAG). It does not check the counter against replays: see :class:`Receiver`.
+    The HMAC's key schedule is done once, here; each datagram then costs a copy
+    of that state instead of a new HMAC (20-25 µs less per datagram on the relay
+    with caches as cold as they are between setpoints: docs/PERFORMANCE.md).
     """
-    n = len(datagram)
-    if not MIN_DATAGRAM_BYTES <= n <= MAX_DATAGRAM_BYTES:
-        raise FrameError(RejectKind.BAD_SIZE, f"datagram of {n} bytes")
-    if datagram[:4] != MAGIC_BYTES:
-        raise FrameError(RejectKind.BAD_MAGIC, "no frame magic")
-    frame_len = n - ENVELOPE_OVERHEAD_BYTES
-    if datagram[4] | (datagram[5] << 8) != frame_len:
-        raise FrameError(RejectKind.BAD_LENGTH, "frame length does not match datagram size")
-    view = memoryview(datagram)
-    frame = view[:frame_len]
-    counter_bytes = bytes(view[frame_len : frame_len + COUNTER_LEN_BYTES])
-    tag = view[frame_len + COUNTER_LEN_BYTES :]
-    if not hmac.compare_digest(_tag(key, direction, frame, counter_bytes), tag):
-        raise FrameError(RejectKind.BAD_TAG, "authentication tag mismatch")
-    return bytes(frame), _COUNTER.unpack(counter_bytes)[0]
+
+    __slots__ = ("_mac",)
+
+    def __init__(self, key: bytes, direction: Direction) -> None:
+        self._mac = hmac.new(key, bytes([direction]), sha256)
+
+    def open(self, datagram: bytes) -> tuple[bytes, int]:
+        """``(frame bytes, counter)``; raises :class:`~shared.frame.FrameError`.
+
+        Kinds: BAD_SIZE, BAD_MAGIC, BAD_LENGTH or BAD_TAG, checked in that order
+        (cheapest first). The counter is not checked against replays: see
+        :class:`Receiver`.
+        """
+        n = len(datagram)
+        if not MIN_DATAGRAM_BYTES <= n <= MAX_DATAGRAM_BYTES:
+            raise FrameError(RejectKind.BAD_SIZE, f"datagram of {n} bytes")
+        if datagram[:4] != MAGIC_BYTES:
+            raise FrameError(RejectKind.BAD_MAGIC, "no frame magic")
+        frame_len = n - ENVELOPE_OVERHEAD_BYTES
+        if datagram[4] | (datagram[5] << 8) != frame_len:
+            raise FrameError(RejectKind.BAD_LENGTH, "frame length does not match datagram size")
+        signed = n - TAG_LEN_BYTES  # frame and counter
+        mac = self._mac.copy()
+        mac.update(datagram[:signed])
+        if not hmac.compare_digest(mac.digest()[:TAG_LEN_BYTES], datagram[signed:]):
+            raise FrameError(RejectKind.BAD_TAG, "authentication tag mismatch")
+        return bytes(datagram[:frame_len]), int.from_bytes(datagram[frame_len:signed], "little")
+
+
+def open_datagram(key: bytes, direction: Direction, datagram: bytes) -> tuple[bytes, int]:
+    """Check one datagram's envelope; return ``(frame bytes, counter)`` (see :class:`Opener`)."""
+    return Opener(key, direction).open(datagram)
 
 
 def now_us() -> int:
@@ -202,11 +220,12 @@ class Receiver:
     def __post_init__(self) -> None:
         self.rejects: Counter[RejectKind] = Counter()
         self.accepted = 0
+        self._opener = Opener(self.key, self.direction)
 
     def open(self, datagram: bytes) -> bytes | None:
         """The frame bytes of an acceptable datagram, or None (and counted)."""
         try:
-            frame, counter = open_datagram(self.key, self.direction, datagram)
+            frame, counter = self._opener.open(datagram)
         except FrameError as exc:
             self.rejects[exc.kind] += 1
             return None

@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from relay.config import RelayConfig
-from relay.daemon import Relay, UplinkOpener
+from relay.daemon import Relay
 from relay.notify import Notifier
-from shared.envelope import Direction, generate_key, open_datagram, seal, write_key_file
+from shared.envelope import Direction, Opener, generate_key, open_datagram, seal, write_key_file
 from shared.frame import FrameError, decode_frame
 from shared.ids import Module
 from shared.messages import (
@@ -109,11 +109,13 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
     assert forwarded
 
 
-def test_uplink_opener_is_open_datagram() -> None:
-    """The relay's precomputed-HMAC opener gives exactly what shared.envelope's does:
-    the same (frame, counter), or a FrameError of the same kind."""
+def test_long_lived_opener_is_open_datagram() -> None:
+    """The relay keeps one precomputed-HMAC Opener for its whole life: after any
+    sequence of datagrams it gives exactly what a fresh open_datagram does (the
+    same (frame, counter), or a FrameError of the same kind): no state leaks from
+    one datagram to the next."""
     key = generate_key()
-    opener = UplinkOpener(key)
+    opener = Opener(key, Direction.UPLINK)
     other = generate_key()
     datagrams = st.one_of(
         st.binary(max_size=700),
