@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from peers import run_imufusion, run_madgwick
 
 from onboard.estimate import estimate_main
 from onboard.imu_horizon import ImuHorizon
@@ -100,46 +101,6 @@ def run_ours_direct(d: dict[str, Array], params: dict[str, float]) -> Array:
         out[i] = update(g, a, ti - prev)
         prev = ti
     return out
-
-
-def run_imufusion(d: dict[str, Array]) -> Array:
-    import imufusion
-
-    dt = float(np.median(np.diff(d["t"])))
-    ahrs = imufusion.Ahrs()
-    # The README's defaults: gain 0.5, acceleration rejection 10°; 6-axis, NWU (Z up).
-    ahrs.set_settings(
-        imufusion.AhrsSettings(
-            sample_rate=1.0 / dt,
-            convention=imufusion.CONVENTION_NWU,
-            gain=0.5,
-            gyroscope_range=2000.0,
-            acceleration_rejection=10.0,
-            magnetic_rejection=10.0,
-            rejection_timeout=5.0,
-        )
-    )
-    gyr_dps = np.degrees(d["gyr"])
-    acc = d["acc"]
-    t = d["t"]
-    out = np.empty((len(t), 4))
-    prev = t[0]
-    for i in range(len(t)):
-        ahrs.set_sample_period(float(t[i] - prev) if i else dt)
-        prev = t[i]
-        ahrs.update_no_magnetometer(gyr_dps[i], acc[i])
-        out[i] = ahrs.get_quaternion()
-    return out
-
-
-def run_madgwick(d: dict[str, Array]) -> Array:
-    from ahrs.filters import Madgwick
-
-    # ahrs: q = (w, x, y, z), Hamilton, body -> world (q̇ = ½ q ⊗ ω), as ours; it
-    # normalises the accelerometer, so g units are fine; default gain 0.033.
-    dt = float(np.median(np.diff(d["t"])))
-    f = Madgwick(gyr=d["gyr"], acc=d["acc"], frequency=1.0 / dt)
-    return np.asarray(f.Q, dtype=np.float64)
 
 
 def sim_tilt_rms(
@@ -238,8 +199,12 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         ours = inclination_rms_deg(run_ours_cli(args.data / name), d["q_true"], d["movement"])
         t_ours = time.perf_counter() - t0
-        fus = inclination_rms_deg(run_imufusion(d), d["q_true"], d["movement"])
-        mad = inclination_rms_deg(run_madgwick(d), d["q_true"], d["movement"])
+        fus = inclination_rms_deg(
+            run_imufusion(d["t"], d["gyr"], d["acc"]), d["q_true"], d["movement"]
+        )
+        mad = inclination_rms_deg(
+            run_madgwick(d["t"], d["gyr"], d["acc"]), d["q_true"], d["movement"]
+        )
         pub = PUBLISHED[name]
         best = min(pub, key=lambda k: pub[k])
         print(

@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 import numpy.typing as npt
+from peers import run_imufusion, run_madgwick
 
 from onboard.config import SimConfig, load_config
 from onboard.imu_horizon import ImuHorizon
@@ -131,38 +132,6 @@ def run_ours(
         est.flying = f > 0.5
         out[i] = update((g[0], g[1], g[2]), (a[0], a[1], a[2]), dt)
     return out
-
-
-def run_imufusion(ts: Array, gyr: Array, acc: Array) -> Array:
-    import imufusion
-
-    dt = float(ts[1] - ts[0])
-    ahrs = imufusion.Ahrs()
-    ahrs.set_settings(
-        imufusion.AhrsSettings(
-            sample_rate=1.0 / dt,
-            convention=imufusion.CONVENTION_NWU,
-            gain=0.5,
-            gyroscope_range=2000.0,
-            acceleration_rejection=10.0,
-            magnetic_rejection=10.0,
-            rejection_timeout=5.0,
-        )
-    )
-    ahrs.set_sample_period(dt)
-    g_dps = np.degrees(gyr)
-    out = np.empty((len(ts), 4))
-    for i in range(len(ts)):
-        ahrs.update_no_magnetometer(g_dps[i], acc[i])
-        out[i] = ahrs.get_quaternion()
-    return out
-
-
-def run_madgwick(ts: Array, gyr: Array, acc: Array) -> Array:
-    from ahrs.filters import Madgwick
-
-    dt = float(ts[1] - ts[0])
-    return np.asarray(Madgwick(gyr=gyr, acc=acc, frequency=1.0 / dt).Q, dtype=np.float64)
 
 
 def report(
