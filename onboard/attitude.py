@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 from typing import ClassVar
 
-from onboard.params import Tunable
+from onboard.params import Tunable, set_defaults
 from onboard.pid import Pid
 from shared.quaternion import Quat, Vec3
 
@@ -143,8 +143,7 @@ class AttitudeCtrl:
         self.max_tilt = 0.0
         self.min_power = 0.0
         self.i_min_power = 0.0
-        for t in self.TUNABLES:
-            setattr(self, t.name, t.default)
+        set_defaults(self, self.TUNABLES)
         self.angle_x_pid = Pid()
         self.angle_y_pid = Pid()
         self.rate_x_pid = Pid()

@@ -25,7 +25,7 @@ from onboard.attitude import AttitudeCtrl
 from onboard.checker import Checker, Event
 from onboard.configparam import ConfigParam, ParamError
 from onboard.imu_horizon import ImuHorizon
-from onboard.params import Tunable
+from onboard.params import Tunable, set_defaults
 from shared.frame import Frame, FrameError, RejectKind
 from shared.ids import Cmd, Module, SetpointFlag, Status, is_relay_level
 from shared.messages import (
@@ -98,8 +98,7 @@ class PwmOut:
         self.motor_idle = 0.0
         self.motor_min = 0.0
         self.motor_max = 1.0
-        for t in self.TUNABLES:
-            setattr(self, t.name, t.default)
+        set_defaults(self, self.TUNABLES)
         self.motors: Motors = OFF
         self.bench: Motors | None = None
         self.bench_t = 0.0
@@ -118,8 +117,7 @@ class ConnectionCfg:
         self.watchdog_timeout = 0.0
         self.failsafe_power = 0.0
         self.failsafe_duration = 0.0
-        for t in self.TUNABLES:
-            setattr(self, t.name, t.default)
+        set_defaults(self, self.TUNABLES)
 
 
 class Mpu6050Driver:
@@ -141,8 +139,7 @@ class Mpu6050Driver:
 
     def __init__(self, gyro_range: float, accel_range: float) -> None:
         self.gyro_cal_s = 1.0
-        for t in self.TUNABLES:
-            setattr(self, t.name, t.default)
+        set_defaults(self, self.TUNABLES)
         self.gyro: Vec3 = (0.0, 0.0, 0.0)
         self.accel: Vec3 = (0.0, 0.0, 1.0)
         self.gyro_sat = gyro_range * SATURATION_FRACTION

@@ -83,7 +83,7 @@ from __future__ import annotations
 import math
 from typing import ClassVar
 
-from onboard.params import Tunable
+from onboard.params import Tunable, set_defaults
 from shared.quaternion import IDENTITY, Quat, Vec3, from_two_vectors, normalize
 
 REF_DT_S = 0.002
@@ -240,8 +240,7 @@ class ImuHorizon:
         self.flight_bias_scale = 1.0
         self.flight_drag_tau_s = 0.0
         self.flight_acc_lpf_hz = 0.0
-        for t in self.TUNABLES:
-            setattr(self, t.name, t.default)
+        set_defaults(self, self.TUNABLES)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
         self.flying = False

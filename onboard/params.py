@@ -7,6 +7,7 @@ and SET_CONFIG, type- and range-checked.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from shared.ids import ParamType
@@ -30,3 +31,9 @@ class Tunable:
         if self.type == ParamType.I32 and value != int(value):
             return False
         return self.lo <= value <= self.hi
+
+
+def set_defaults(obj: object, tunables: Iterable[Tunable]) -> None:
+    """Set the attribute of each tunable on ``obj`` to its default."""
+    for t in tunables:
+        setattr(obj, t.name, t.default)
