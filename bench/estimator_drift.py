@@ -29,7 +29,7 @@ from onboard.config import load_config
 from onboard.sim import Simulation
 from shared.ids import Module
 from shared.messages import Setpoint
-from shared.quaternion import Quat
+from shared.quaternion import tilt_error_deg
 
 CYCLE_S = 60.0
 """The manoeuvre pattern of bench/estimator_sim.py (after take-off) repeats this often."""
@@ -37,18 +37,6 @@ START_S = CAL_S + 2.5
 """Ground calibration, arm, take-off: then the cycles begin."""
 ALT_M = 3.0
 """The pilot's altitude."""
-
-
-def up_body(q: Quat) -> tuple[float, float, float]:
-    w, x, y, z = q
-    return (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
-
-
-def tilt_error_deg(q_est: Quat, q_true: Quat) -> float:
-    a = up_body(q_est)
-    b = up_body(q_true)
-    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    return math.degrees(math.acos(max(-1.0, min(1.0, dot))))
 
 
 def main(argv: list[str] | None = None) -> int:

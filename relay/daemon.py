@@ -42,6 +42,7 @@ from shared.envelope import (
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
 from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
+from shared.models import HostPort
 
 log = logging.getLogger("relay")
 
@@ -123,7 +124,7 @@ class Relay:
         self.udp = sock
         self.loop.add_reader(sock.fileno(), self._udp_readable)
         sockname = sock.getsockname()
-        self.listen_addr = _hostport(sockname[0], sockname[1])
+        self.listen_addr = str(HostPort(host=sockname[0], port=sockname[1]))
         if self.cfg.peer is not None:
             infos = await self._resolve("peer", *self.cfg.peer.pair, family, 0)
             self.peer = infos[0][4]
@@ -473,7 +474,7 @@ class Relay:
         socks = getattr(server, "sockets", None) or []
         if socks:
             name = socks[0].getsockname()
-            self.http_addr = _hostport(name[0], name[1])
+            self.http_addr = str(HostPort(host=name[0], port=name[1]))
         else:
             self.http_addr = f"{host}:{port}"
         log.info("http on %s (/healthz, /metrics)", self.http_addr)
@@ -516,10 +517,6 @@ class Relay:
 
 def _why(exc: OSError) -> str:
     return os.strerror(exc.errno) if exc.errno else str(exc)
-
-
-def _hostport(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
 def _cmd_name(cmd: int) -> str:

@@ -25,14 +25,6 @@ def accel_for(q: Q.Quat) -> Q.Vec3:
     return Q.rotate_inv(q, UP)
 
 
-def tilt_error_deg(a: Q.Quat, b: Q.Quat) -> float:
-    """Angle between the "up" directions two attitudes see in the body (heading ignored)."""
-    ua = Q.rotate_inv(a, UP)
-    ub = Q.rotate_inv(b, UP)
-    dot = sum(x * y for x, y in zip(ua, ub, strict=True))
-    return math.degrees(math.acos(max(-1.0, min(1.0, dot))))
-
-
 def gyro_only() -> ImuHorizon:
     est = ImuHorizon()
     est.acc_weight = 0.0
@@ -68,7 +60,7 @@ def test_static_tilt_converges_to_the_right_attitude(axis: Q.Vec3, angle_deg: fl
     a = accel_for(truth)
     for _ in range(int(3.0 / DT)):
         est.update(ZERO, a, DT)
-    assert tilt_error_deg(est.q, truth) < 0.05
+    assert Q.tilt_error_deg(est.q, truth) < 0.05
     # the frame convention: a rotation about +X raises the body Y axis (angle_x > 0)
     ax_deg, ay_deg, _ = Q.attitude_angles(est.q)
     ax_true, ay_true, _ = Q.attitude_angles(truth)
@@ -127,7 +119,7 @@ def test_accel_lowpass_turns_with_the_body_so_rotation_causes_no_lag() -> None:
     for _ in range(int(4.0 / DT)):
         truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
         est.update(w, accel_for(truth), DT)
-        worst = max(worst, tilt_error_deg(est.q, truth))
+        worst = max(worst, Q.tilt_error_deg(est.q, truth))
     assert worst < 0.01
 
 
@@ -158,7 +150,7 @@ def test_heading_stays_put_without_yaw_rate() -> None:
         noisy = (a[0] + rng.gauss(0, 0.01), a[1] + rng.gauss(0, 0.01), a[2] + rng.gauss(0, 0.01))
         est.update(ZERO, noisy, DT)
     assert abs(Q.wrap_deg(Q.heading_deg(est.q) - h0)) < 0.5
-    assert tilt_error_deg(est.q, truth) < 0.5
+    assert Q.tilt_error_deg(est.q, truth) < 0.5
 
 
 def test_converges_from_a_wrong_start_at_the_normal_gain() -> None:
@@ -170,7 +162,7 @@ def test_converges_from_a_wrong_start_at_the_normal_gain() -> None:
     errs = []
     for _ in range(int(60.0 / DT)):
         est.update(ZERO, a, DT)
-        errs.append(tilt_error_deg(est.q, truth))
+        errs.append(Q.tilt_error_deg(est.q, truth))
     assert errs[0] > 20.0
     limit_deg_s = math.degrees(est.corr_rate_min)  # the limit at rest
     # far off: the correction runs at (about) the rate limit, never faster
@@ -192,7 +184,7 @@ def test_converges_first_order_without_the_rate_limit() -> None:
     errs = []
     for _ in range(int(5.0 * tau / DT)):
         est.update(ZERO, a, DT)
-        errs.append(tilt_error_deg(est.q, truth))
+        errs.append(Q.tilt_error_deg(est.q, truth))
     assert errs[int(tau / DT)] == pytest.approx(errs[0] / math.e, rel=0.05)
     assert errs[-1] < errs[0] * 0.01
 
@@ -203,12 +195,12 @@ def test_startup_period_converges_fast() -> None:
     a = accel_for(truth)
     for _ in range(int(0.25 / DT)):
         est.update(ZERO, a, DT)
-    assert tilt_error_deg(est.q, truth) < 0.5
+    assert Q.tilt_error_deg(est.q, truth) < 0.5
     # after a reset the start-up period begins again
     est.reset()
     for _ in range(int(0.25 / DT)):
         est.update(ZERO, a, DT)
-    assert tilt_error_deg(est.q, truth) < 0.5
+    assert Q.tilt_error_deg(est.q, truth) < 0.5
 
 
 def test_weight_full_at_1g_falls_linearly_and_is_zero_beyond_cutoff() -> None:
@@ -239,7 +231,7 @@ def test_correction_rate_limit_grows_with_the_body_rate() -> None:
         est = no_startup()
         est.acc_weight = 1.0  # would snap in one step without the limit
         est.update((0.0, 0.0, yaw_rate), a, DT)  # a yaw rate does not change the tilt
-        return tilt_error_deg(Q.IDENTITY, truth) - tilt_error_deg(est.q, truth)
+        return Q.tilt_error_deg(Q.IDENTITY, truth) - Q.tilt_error_deg(est.q, truth)
 
     est = ImuHorizon()
     at_rest = tilt_step_deg(0.0)
@@ -271,7 +263,7 @@ def test_gain_is_sample_rate_independent() -> None:
         dt = 1.0 / hz
         for _ in range(round(1.0 * hz)):
             est.update(ZERO, a, dt)
-        errs[hz] = tilt_error_deg(est.q, truth)
+        errs[hz] = Q.tilt_error_deg(est.q, truth)
     assert errs[100.0] == pytest.approx(errs[500.0], rel=0.03)
     assert errs[2000.0] == pytest.approx(errs[500.0], rel=0.03)
     assert 2.0 < errs[500.0] < 18.0  # it did move, and did not finish (1 s ~ 1 time constant)
@@ -289,8 +281,8 @@ def test_gyro_bias_is_estimated_and_removed() -> None:
         without.update(bias, a, DT)
     assert with_bias.bias[0] == pytest.approx(bias[0], abs=0.002)
     assert with_bias.bias[1] == pytest.approx(bias[1], abs=0.002)
-    assert tilt_error_deg(with_bias.q, truth) < 0.05
-    assert tilt_error_deg(without.q, truth) > 0.3  # the plain seed filter lags a biased gyro
+    assert Q.tilt_error_deg(with_bias.q, truth) < 0.05
+    assert Q.tilt_error_deg(without.q, truth) > 0.3  # the plain seed filter lags a biased gyro
 
 
 def test_bias_estimate_is_limited() -> None:
@@ -390,7 +382,7 @@ def test_regression_synthetic_flight_tilt_rms() -> None:
              up[2] + vib + rng.gauss(0, 0.02))  # fmt: skip
         est.update(g, a, dt)
         if t > 2.0:
-            sq += tilt_error_deg(est.q, truth) ** 2
+            sq += Q.tilt_error_deg(est.q, truth) ** 2
     rms = math.sqrt(sq / (n - int(2.0 * hz) - 1))
     assert rms < 2.0  # measured 1.53° (0.48° without the unfiltered ±0.3 g vibration)
 
@@ -423,7 +415,7 @@ def drag_flight(est: ImuHorizon, tilt_deg: float, seconds: float, tau: float = 2
         uy += DT / tau * (zy - uy)
         f_world = (zx - ux, zy - uy, 1.0)
         est.update(ZERO, Q.rotate_inv(truth, f_world), DT)
-    return tilt_error_deg(est.q, truth)
+    return Q.tilt_error_deg(est.q, truth)
 
 
 def test_flying_is_off_by_default_and_flight_settings_do_nothing_while_off() -> None:
