@@ -38,6 +38,7 @@ import tty
 from collections.abc import Callable
 from pathlib import Path
 
+from groundstation.sim import free_udp_port
 from shared.envelope import CounterSource, Direction, seal, write_key_file
 from shared.messages import Hello, RelayStatus, Setpoint, decode, encode
 from shared.stream import StreamDecoder
@@ -112,12 +113,6 @@ async def start_relay(
     finally:
         sock.close()
     return proc, port
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def start_socat(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
