@@ -1,4 +1,4 @@
-"""The authenticated UDP envelope (PROTOCOL.md section 5), key files, replay guard.
+"""The authenticated UDP envelope and sessions (PROTOCOL.md section 5), key files.
 
 Datagram layout::
 
@@ -8,10 +8,23 @@ Datagram layout::
     tag = HMAC-SHA256(key, direction | frame | counter)[:16]
     direction = 0x55 'U' ground station -> relay, 0x44 'D' relay -> ground station
 
-:func:`seal`, :func:`open_datagram` and :class:`Opener` are pure; :class:`Receiver` adds the
-replay guard and reject counters, :class:`CounterSource` the sender's rising
-counter. Checks run cheapest first (size, magic, length field, then the HMAC),
-so junk costs little.
+:func:`seal`, :func:`open_datagram` and :class:`Opener` are pure. The handshake
+(HELLO / CHALLENGE / JOIN) is sealed with the long-term key K and counter 0
+(:func:`seal_handshake`); :func:`session_key` derives S from both nonces, and a
+:class:`Session` seals and opens the rest with S: :class:`SessionCounter` is the
+sender's counter (µs since S was derived), :class:`Freshness` the receiver's
+replay and staleness rules. Clocks are injected, nothing here does I/O except
+the key files. Checks run cheapest first (size, magic, length field, then the
+HMAC, then the counter), so junk costs little.
+
+Session key and counters::
+
+    S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)
+    sender:   counter = max(previous + 1, µs since it derived S)
+    receiver: drop counter <= highest accepted                       (replay)
+              d = µs since it derived S - counter
+              d_min = min d of the last 100 accepted
+              drop d > d_min + max_age                               (stale)
 """
 
 from __future__ import annotations
@@ -24,9 +37,8 @@ import secrets
 import stat
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from enum import IntEnum
 from hashlib import sha256
 from pathlib import Path
@@ -117,79 +129,194 @@ def open_datagram(key: bytes, direction: Direction, datagram: bytes) -> tuple[by
     return Opener(key, direction).open(datagram)
 
 
-def now_us() -> int:
-    """Microseconds since the Unix epoch (wall clock)."""
-    return time.time_ns() // 1000
+def datagram_counter(datagram: bytes) -> int | None:
+    """The counter field of a datagram of a plausible size (None otherwise), unverified.
+
+    Only to choose the key to verify with: counter 0 is the handshake (k = K), any
+    other counter a session (k = S). The tag decides everything else.
+    """
+    n = len(datagram)
+    if not MIN_DATAGRAM_BYTES <= n <= MAX_DATAGRAM_BYTES:
+        return None
+    end = n - TAG_LEN_BYTES
+    return int.from_bytes(datagram[end - COUNTER_LEN_BYTES : end], "little")
 
 
-class CounterSource:
-    """A sender's counter: ``max(previous + 1, microseconds since the epoch)``."""
+# --------------------------------------------------------------------------- sessions
 
-    def __init__(self, clock_us: Callable[[], int] = now_us, start: int = 0) -> None:
+HANDSHAKE_COUNTER = 0
+"""HELLO, CHALLENGE, JOIN (and its answer) and the dial-mode pre-session RELAY_STATUS
+are sealed with the long-term key K and this counter; freshness comes from the nonces."""
+NONCE_LEN_BYTES = 16
+SESSION_KEY_LABEL = b"quadlink-session-v2"
+DEFAULT_MAX_AGE_S = 1.0
+"""A session datagram older than this (relative to the freshest seen) is stale."""
+FRESHNESS_WINDOW = 100
+"""d_min is the smallest d of the last this many accepted datagrams."""
+US_PER_S = 1_000_000
+
+
+def monotonic_us() -> int:
+    """Microseconds of the monotonic clock (any origin; sessions subtract their start)."""
+    return time.monotonic_ns() // 1000
+
+
+def new_nonce() -> bytes:
+    """A fresh handshake nonce from the operating system's CSPRNG (``secrets``)."""
+    return secrets.token_bytes(NONCE_LEN_BYTES)
+
+
+def session_key(key: bytes, nonce_g: bytes, nonce_r: bytes) -> bytes:
+    """``S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)`` (32 bytes)."""
+    if len(nonce_g) != NONCE_LEN_BYTES or len(nonce_r) != NONCE_LEN_BYTES:
+        raise ValueError(f"nonces are {NONCE_LEN_BYTES} bytes")
+    return hmac.new(key, SESSION_KEY_LABEL + nonce_g + nonce_r, sha256).digest()
+
+
+class SessionCounter:
+    """A sender's counter in a session: ``max(previous + 1, µs since it derived S)``.
+
+    ``clock_us`` is any monotonic microsecond clock; the session starts at its
+    value when the counter is made. The first counter is at least 1 (0 is the
+    handshake's).
+    """
+
+    __slots__ = ("_clock", "_last", "_t0")
+
+    def __init__(self, clock_us: Callable[[], int] = monotonic_us) -> None:
         self._clock = clock_us
-        self._last = start
+        self._t0 = clock_us()
+        self._last = HANDSHAKE_COUNTER
 
     @property
     def last(self) -> int:
         return self._last
 
     def next(self) -> int:
-        self._last = max(self._last + 1, self._clock())
+        self._last = min(max(self._last + 1, self._clock() - self._t0), MAX_COUNTER)
         return self._last
 
 
-class ReplayGuard:
-    """The highest counter accepted so far; optionally persisted in a file.
+class Freshness:
+    """A receiver's counter rules in a session: no replay, nothing stale.
 
-    The file holds the decimal high-water mark and a newline. It is replaced
-    atomically (write to a temporary file, fsync, rename, fsync the folder), so
-    a crash leaves either the old or the new value, never a torn one.
+    * ``replay``: a counter not above the highest accepted in the session;
+    * ``stale``: with ``d = (µs since this receiver derived S) - counter``, ``d_min``
+      the smallest d of the last :data:`FRESHNESS_WINDOW` accepted datagrams, a
+      datagram whose d exceeds ``d_min + max_age``. The first datagram of a
+      session sets d_min (it cannot be older than the session).
+
+    d_min is kept with a monotonic queue (amortised O(1) per datagram). Pure:
+    the clock is injected.
     """
 
-    def __init__(self, path: Path | None = None) -> None:
-        self.path = path
-        self.high_water = 0
-        self._persisted = 0
-        if path is not None:
-            self.high_water = self._persisted = self.load(path)
+    __slots__ = ("_clock", "_mins", "_n", "_t0", "high", "max_age_us", "window")
 
-    @staticmethod
-    def load(path: Path) -> int:
-        """The mark stored in ``path``, 0 when the file does not exist.
-
-        A file that exists but cannot be read as a counter raises ValueError:
-        silently starting from 0 would reopen the door to every old datagram.
-        """
-        try:
-            text = path.read_text(encoding="ascii").strip()
-        except FileNotFoundError:
-            return 0
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read replay high-water mark: {exc}") from None
-        if not text.isdigit() or int(text) > MAX_COUNTER:
-            raise ValueError(f"{path}: replay high-water mark {text[:40]!r} is not a counter")
-        return int(text)
-
-    def fresh(self, counter: int) -> bool:
-        """True when ``counter`` is above every counter accepted so far."""
-        return counter > self.high_water
-
-    def accept(self, counter: int) -> None:
-        if counter <= self.high_water:
-            raise ValueError("counter is not above the high-water mark")
-        self.high_water = counter
+    def __init__(
+        self,
+        max_age_s: float = DEFAULT_MAX_AGE_S,
+        clock_us: Callable[[], int] = monotonic_us,
+        window: int = FRESHNESS_WINDOW,
+    ) -> None:
+        if not max_age_s > 0 or window < 1:
+            raise ValueError("max_age_s must be > 0 and window >= 1")
+        self.max_age_us = round(max_age_s * US_PER_S)
+        self.window = window
+        self._clock = clock_us
+        self._t0 = clock_us()
+        self.high = HANDSHAKE_COUNTER
+        """The highest counter accepted in the session."""
+        self._n = 0
+        self._mins: deque[tuple[int, int]] = deque()  # (index, d), d rising
 
     @property
-    def dirty(self) -> bool:
-        """True when the mark in memory is ahead of the one on disk."""
-        return self.path is not None and self.high_water != self._persisted
+    def d_min(self) -> int | None:
+        return self._mins[0][1] if self._mins else None
 
-    def persist(self) -> None:
-        """Write the mark to :attr:`path` atomically (no-op without a path)."""
-        if self.path is None or not self.dirty:
-            return
-        atomic_write(self.path, f"{self.high_water}\n".encode("ascii"))
-        self._persisted = self.high_water
+    def _d(self, counter: int) -> int:
+        return self._clock() - self._t0 - counter
+
+    def check(self, counter: int) -> RejectKind | None:
+        """Why ``counter`` is to be dropped (REPLAY, STALE), or None; changes nothing."""
+        if counter <= self.high:
+            return RejectKind.REPLAY
+        if self._mins and self._d(counter) > self._mins[0][1] + self.max_age_us:
+            return RejectKind.STALE
+        return None
+
+    def accept(self, counter: int) -> None:
+        """Record ``counter`` as accepted (after :meth:`check` passed)."""
+        d = self._d(counter)
+        self.high = counter
+        self._n += 1
+        mins = self._mins
+        while mins and mins[-1][1] >= d:
+            mins.pop()
+        mins.append((self._n, d))
+        while mins[0][0] <= self._n - self.window:
+            mins.popleft()
+
+
+class Session:
+    """One session, as one side sees it: the key S, the sender's counter, the receiver's
+    freshness and its counted rejects.
+
+    ``inbound`` is the direction this side receives (the relay: UPLINK). Build it
+    right when S is derived: both clocks start then.
+    """
+
+    def __init__(
+        self,
+        key: bytes,
+        nonce_g: bytes,
+        nonce_r: bytes,
+        inbound: Direction,
+        *,
+        max_age_s: float = DEFAULT_MAX_AGE_S,
+        clock_us: Callable[[], int] = monotonic_us,
+    ) -> None:
+        self.nonce_g = nonce_g
+        self.nonce_r = nonce_r
+        self.key = session_key(key, nonce_g, nonce_r)
+        self.inbound = inbound
+        self.outbound = Direction.DOWNLINK if inbound == Direction.UPLINK else Direction.UPLINK
+        self._opener = Opener(self.key, inbound)
+        self.counter = SessionCounter(clock_us)
+        self.freshness = Freshness(max_age_s, clock_us)
+        self.rejects: Counter[RejectKind] = Counter()
+        self.accepted = 0
+
+    def seal(self, frame: bytes) -> bytes:
+        return seal(self.key, self.outbound, frame, self.counter.next())
+
+    def open(self, datagram: bytes) -> tuple[bytes, int]:
+        """``(frame bytes, counter)`` of a datagram of this session; raises FrameError
+        (BAD_SIZE, BAD_MAGIC, BAD_LENGTH, BAD_TAG, REPLAY, STALE). Call
+        :meth:`accept` once the frame itself is accepted."""
+        frame, counter = self._opener.open(datagram)
+        why = self.freshness.check(counter)
+        if why is not None:
+            raise FrameError(why, f"counter {counter}: {why}")
+        return frame, counter
+
+    def accept(self, counter: int) -> None:
+        self.freshness.accept(counter)
+        self.accepted += 1
+
+    def receive(self, datagram: bytes) -> bytes | None:
+        """Open and accept in one step; None (counted in :attr:`rejects`) when dropped."""
+        try:
+            frame, counter = self.open(datagram)
+        except FrameError as exc:
+            self.rejects[exc.kind] += 1
+            return None
+        self.accept(counter)
+        return frame
+
+
+def seal_handshake(key: bytes, direction: Direction, frame: bytes) -> bytes:
+    """A handshake datagram (or dial mode's pre-session status): k = K, counter 0."""
+    return seal(key, direction, frame, HANDSHAKE_COUNTER)
 
 
 def atomic_write(path: Path, data: bytes, mode: int = 0o600) -> None:
@@ -207,46 +334,6 @@ def atomic_write(path: Path, data: bytes, mode: int = 0o600) -> None:
         os.fsync(dfd)
     finally:
         os.close(dfd)
-
-
-@dataclass
-class Receiver:
-    """Opens datagrams of one direction: envelope, replay guard, counted rejects."""
-
-    key: bytes
-    direction: Direction
-    guard: ReplayGuard
-
-    def __post_init__(self) -> None:
-        self.rejects: Counter[RejectKind] = Counter()
-        self.accepted = 0
-        self._opener = Opener(self.key, self.direction)
-
-    def open(self, datagram: bytes) -> bytes | None:
-        """The frame bytes of an acceptable datagram, or None (and counted)."""
-        try:
-            frame, counter = self._opener.open(datagram)
-        except FrameError as exc:
-            self.rejects[exc.kind] += 1
-            return None
-        if not self.guard.fresh(counter):
-            self.rejects[RejectKind.REPLAY] += 1
-            return None
-        self.guard.accept(counter)
-        self.accepted += 1
-        return frame
-
-
-@dataclass
-class Sender:
-    """Seals frames of one direction with a rising counter."""
-
-    key: bytes
-    direction: Direction
-    counter: CounterSource
-
-    def seal(self, frame: bytes) -> bytes:
-        return seal(self.key, self.direction, frame, self.counter.next())
 
 
 # --------------------------------------------------------------------------- key files

@@ -56,6 +56,7 @@ class RejectKind(StrEnum):
     BAD_SIZE = "bad_size"
     BAD_TAG = "bad_tag"
     REPLAY = "replay"
+    STALE = "stale"
 
 
 class FrameError(ValueError):

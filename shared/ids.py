@@ -1,4 +1,4 @@
-"""The one table of numeric identifiers of wire protocol v1.
+"""The one table of numeric identifiers of wire protocol v2.
 
 Every id that appears on the wire is defined here and nowhere else:
 command ids, status codes, module ids, setpoint flags, parameter types and
@@ -34,6 +34,8 @@ class Cmd(IntEnum):
     SETPOINT = 0x10
     RELAY_STATUS = 0x20
     HELLO = 0x21
+    CHALLENGE = 0x22
+    JOIN = 0x23
 
 
 class Status(IntEnum):
@@ -47,6 +49,8 @@ class Status(IntEnum):
     OUT_OF_RANGE = 5
     NOT_ALLOWED = 6
     MODULE_DISABLED = 7
+    BUSY = 8
+    """JOIN only: another ground station's session controls the relay."""
 
 
 class Module(IntEnum):

@@ -1,4 +1,4 @@
-"""Typed messages of wire protocol v1, one frozen dataclass per command form.
+"""Typed messages of wire protocol v2, one frozen dataclass per command form.
 
 A message knows its command id and how to turn its fields into a frame's
 ``args`` and back; :func:`to_frame` / :func:`encode` / :func:`from_frame`
@@ -11,7 +11,7 @@ Argument layouts (little-endian; f32 = IEEE-754 binary32)::
     request                     args
     RESET, LIST_ACTIVE,         (none)
     LIST_SUPPORTED,
-    LIST_CHECKER, HELLO
+    LIST_CHECKER
     ENABLE_DEVICE,              | module u8 |
     DISABLE_DEVICE,
     CURR_OUTPUT,
@@ -23,6 +23,9 @@ Argument layouts (little-endian; f32 = IEEE-754 binary32)::
     RELAY_STATUS                | state u8 | serial_up u8 | uptime_ms u32 | rx_accepted u32 |
                                 | rx_rejected u32 | serial_tx_frames u32 | serial_rx_frames u32 |
                                 | failsafe_count u32 |
+    HELLO                       | nonce_g 16 B |                     (ground station -> relay)
+    CHALLENGE                   | nonce_g 16 B | nonce_r 16 B |      (relay -> ground station)
+    JOIN                        | nonce_g 16 B | nonce_r 16 B |      (ground station -> relay)
 
     response (cmd | 0x80)       args
     any, status != OK           (none)                       -> ErrorResponse
@@ -36,6 +39,9 @@ Argument layouts (little-endian; f32 = IEEE-754 binary32)::
     CURR_OUTPUT                 | count u8 | f32 x count |
     LIST_CHECKER                | count u8 | { time_ms u32 | module u8 | code u16 } x count |
     REQUEST_MEASUREMENT         | module u8 | count u8 | f32 x count |
+    JOIN, status OK or BUSY     | nonce_g 16 B | nonce_r 16 B |   -> JoinResponse
+                                (the one response that carries args with a non-OK status;
+                                 BUSY is valid for JOIN only)
 """
 
 from __future__ import annotations
@@ -418,11 +424,72 @@ class RelayStatus(Message):
         return cls(RelayState(state), bool(up), *rest)
 
 
+NONCE_BYTES = 16
+"""Length of the handshake nonces nonce_g and nonce_r (PROTOCOL.md section 5)."""
+
+
+def _nonce(v: bytes, what: str) -> None:
+    if not isinstance(v, bytes) or len(v) != NONCE_BYTES:
+        raise ValueError(f"{what} must be {NONCE_BYTES} bytes")
+
+
 @dataclass(frozen=True, slots=True)
 class Hello(Message):
-    """Ground station -> relay: please answer with RELAY_STATUS."""
+    """``| nonce_g 16 B |``: ground station -> relay, the first step of the handshake.
+
+    Sealed with the long-term key K and counter 0; answered with a CHALLENGE.
+    """
 
     CMD = Cmd.HELLO
+    nonce_g: bytes
+
+    def __post_init__(self) -> None:
+        _nonce(self.nonce_g, "nonce_g")
+
+    def encode_args(self) -> bytes:
+        return self.nonce_g
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, NONCE_BYTES, "HELLO")
+        return cls(bytes(args))
+
+
+@dataclass(frozen=True, slots=True)
+class _Nonces(Message):
+    """``| nonce_g 16 B | nonce_r 16 B |`` (32 bytes)."""
+
+    nonce_g: bytes
+    nonce_r: bytes
+
+    def __post_init__(self) -> None:
+        _nonce(self.nonce_g, "nonce_g")
+        _nonce(self.nonce_r, "nonce_r")
+
+    def encode_args(self) -> bytes:
+        return self.nonce_g + self.nonce_r
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, 2 * NONCE_BYTES, cls.__name__)
+        return cls(bytes(args[:NONCE_BYTES]), bytes(args[NONCE_BYTES:]))
+
+
+@dataclass(frozen=True, slots=True)
+class Challenge(_Nonces):
+    """Relay -> ground station: the answer to HELLO, with the relay's fresh nonce_r.
+
+    Sealed with K, counter 0. Single use, valid for 2 s.
+    """
+
+    CMD = Cmd.CHALLENGE
+
+
+@dataclass(frozen=True, slots=True)
+class Join(_Nonces):
+    """Ground station -> relay: take the challenge (sealed with K, counter 0)."""
+
+    CMD = Cmd.JOIN
 
 
 # --------------------------------------------------------------------------- responses
@@ -452,6 +519,8 @@ class ErrorResponse(Message):
         _u8(self.request, "request")
         if self.error == Status.OK:
             raise ValueError("an ErrorResponse needs a non-OK status")
+        if self.error == Status.BUSY:
+            raise ValueError("BUSY answers JOIN only (JoinResponse)")
 
     @property
     def cmd(self) -> int:
@@ -654,6 +723,39 @@ class MeasurementResponse(Message):
         return cls(args[0], _unpack_counted_floats(args, 1, "REQUEST_MEASUREMENT response"))
 
 
+@dataclass(frozen=True, slots=True)
+class JoinResponse(Message):
+    """The relay's answer to JOIN: both nonces echoed, status OK (session starts) or BUSY.
+
+    ``| nonce_g 16 B | nonce_r 16 B |`` with status OK or BUSY: unlike every other
+    non-OK response, a BUSY one carries its arguments (so the ground station can tell
+    that the answer is to its own JOIN).
+    """
+
+    CMD = Cmd.JOIN | RESPONSE_BIT
+    nonce_g: bytes
+    nonce_r: bytes
+    busy: bool = False
+
+    def __post_init__(self) -> None:
+        _nonce(self.nonce_g, "nonce_g")
+        _nonce(self.nonce_r, "nonce_r")
+
+    @property
+    def status(self) -> int:
+        return int(Status.BUSY if self.busy else Status.OK)
+
+    def encode_args(self) -> bytes:
+        return self.nonce_g + self.nonce_r
+
+    @classmethod
+    def decode_with_status(cls, status: int, args: bytes) -> JoinResponse:
+        if status not in (Status.OK, Status.BUSY):
+            raise _bad(RejectKind.BAD_STATUS, f"JOIN response with status {status}")
+        _expect_len(args, 2 * NONCE_BYTES, "JOIN response")
+        return cls(bytes(args[:NONCE_BYTES]), bytes(args[NONCE_BYTES:]), status == Status.BUSY)
+
+
 # --------------------------------------------------------------------------- registry
 
 REQUESTS: dict[int, type[Message]] = {
@@ -673,6 +775,8 @@ REQUESTS: dict[int, type[Message]] = {
         Setpoint,
         RelayStatus,
         Hello,
+        Challenge,
+        Join,
     )
 }
 """Request classes by command id."""
@@ -720,10 +824,12 @@ def from_frame(frame: Frame) -> Message:
             )
         return req.decode_args(frame.args)
     base = frame.base_cmd
+    if base == Cmd.JOIN:
+        return JoinResponse.decode_with_status(frame.status, frame.args)
     if base not in ANSWERED_COMMANDS:
         raise _bad(RejectKind.UNKNOWN_CMD, f"unknown response {frame.cmd:#04x}")
     if frame.status != Status.OK:
-        if frame.status not in Status._value2member_map_:
+        if frame.status not in Status._value2member_map_ or frame.status == Status.BUSY:
             raise _bad(RejectKind.BAD_STATUS, f"unknown status {frame.status}")
         _expect_len(frame.args, 0, "error response")
         return ErrorResponse(base, Status(frame.status))

@@ -1,4 +1,4 @@
-"""Hypothesis strategies for every message of wire protocol v1."""
+"""Hypothesis strategies for every message of wire protocol v2."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ u32 = st.integers(0, 0xFFFFFFFF)
 i32 = st.integers(-(2**31), 2**31 - 1)
 f32 = st.floats(width=32, allow_nan=False)
 names = st.text(max_size=20)
+nonces = st.binary(min_size=m.NONCE_BYTES, max_size=m.NONCE_BYTES)
 
 
 def _f32_in(lo: float, hi: float) -> st.SearchStrategy[float]:
@@ -54,7 +55,9 @@ requests = st.one_of(
     st.builds(
         m.RelayStatus, st.sampled_from(RelayState), st.booleans(), u32, u32, u32, u32, u32, u32
     ),
-    st.just(m.Hello()),
+    st.builds(m.Hello, nonces),
+    st.builds(m.Challenge, nonces, nonces),
+    st.builds(m.Join, nonces, nonces),
 )
 
 responses = st.one_of(
@@ -62,8 +65,9 @@ responses = st.one_of(
     st.builds(
         m.ErrorResponse,
         st.sampled_from(sorted(m.ANSWERED_COMMANDS)),
-        st.sampled_from([s for s in Status if s != Status.OK]),
+        st.sampled_from([s for s in Status if s not in (Status.OK, Status.BUSY)]),
     ),
+    st.builds(m.JoinResponse, nonces, nonces, st.booleans()),
     st.builds(m.ListActiveResponse, st.lists(u8, max_size=20).map(tuple)),
     st.builds(
         m.ListSupportedResponse,

@@ -1,9 +1,11 @@
-"""The authenticated envelope, the replay guard and key files."""
+"""The authenticated envelope, sessions (key, counters, freshness) and key files."""
 
 from __future__ import annotations
 
+import hmac
 import os
 import stat
+from hashlib import sha256
 from pathlib import Path
 
 import pytest
@@ -13,15 +15,18 @@ from hypothesis import strategies as st
 from shared import messages as m
 from shared.envelope import (
     ENVELOPE_OVERHEAD_BYTES,
-    CounterSource,
+    HANDSHAKE_COUNTER,
     Direction,
+    Freshness,
     KeyFileError,
-    Receiver,
-    ReplayGuard,
-    Sender,
+    Session,
+    SessionCounter,
+    datagram_counter,
     open_datagram,
     read_key_file,
     seal,
+    seal_handshake,
+    session_key,
     write_key_file,
 )
 from shared.frame import FrameError, RejectKind
@@ -29,35 +34,75 @@ from tests.fuzzing import fuzz_examples
 
 KEY = bytes(range(32))
 FRAME = m.encode(m.Setpoint(0.4, 0.0, 5.0, 0.0, 1), 42)
+NG = bytes(range(16))
+NR = bytes(range(16, 32))
+S = session_key(KEY, NG, NR)
 
 
-def _receiver(guard: ReplayGuard | None = None) -> Receiver:
-    return Receiver(KEY, Direction.UPLINK, guard or ReplayGuard())
+class Clock:
+    """A virtual microsecond clock."""
+
+    def __init__(self, us: int = 5_000_000) -> None:
+        self.us = us
+
+    def __call__(self) -> int:
+        return self.us
 
 
-def test_accepts_a_good_datagram_once() -> None:
-    rx = _receiver()
-    dg = seal(KEY, Direction.UPLINK, FRAME, 1000)
-    assert rx.open(dg) == FRAME
-    assert rx.open(dg) is None
-    assert rx.rejects[RejectKind.REPLAY] == 1
+def _pair(clock: Clock, max_age_s: float = 1.0) -> tuple[Session, Session]:
+    """(ground station, relay) sides of one session, derived at the same instant."""
+    gs = Session(KEY, NG, NR, Direction.DOWNLINK, max_age_s=max_age_s, clock_us=clock)
+    relay = Session(KEY, NG, NR, Direction.UPLINK, max_age_s=max_age_s, clock_us=clock)
+    return gs, relay
+
+
+def test_session_key_is_the_spec_formula() -> None:
+    want = hmac.new(KEY, b"quadlink-session-v2" + NG + NR, sha256).digest()
+    assert session_key(KEY, NG, NR) == want
+    assert session_key(KEY, NR, NG) != want  # order matters
+    with pytest.raises(ValueError):
+        session_key(KEY, NG[:15], NR)
+
+
+def test_a_session_accepts_each_datagram_once() -> None:
+    clock = Clock()
+    gs, relay = _pair(clock)
+    dg = gs.seal(FRAME)
+    assert datagram_counter(dg) == 1  # the first counter of a session, never 0
+    assert relay.receive(dg) == FRAME
+    assert relay.receive(dg) is None
+    assert relay.rejects == {RejectKind.REPLAY: 1}
 
 
 @pytest.mark.parametrize(
     ("datagram", "kind"),
     [
         (seal(bytes(32), Direction.UPLINK, FRAME, 5), RejectKind.BAD_TAG),  # wrong key
-        (seal(KEY, Direction.DOWNLINK, FRAME, 5), RejectKind.BAD_TAG),  # reflected
-        (seal(KEY, Direction.UPLINK, FRAME, 5)[:-1], RejectKind.BAD_LENGTH),  # truncated
+        (seal(KEY, Direction.UPLINK, FRAME, 5), RejectKind.BAD_TAG),  # K, not S
+        (seal(session_key(KEY, NG, NR), Direction.DOWNLINK, FRAME, 5), RejectKind.BAD_TAG),
+        (seal(session_key(KEY, NG, NR), Direction.UPLINK, FRAME, 5)[:-1], RejectKind.BAD_LENGTH),
         (FRAME, RejectKind.BAD_SIZE),  # bare frame
         (b"\x00" * 60, RejectKind.BAD_MAGIC),
         (b"x" * 2000, RejectKind.BAD_SIZE),
     ],
 )
 def test_refusals(datagram: bytes, kind: RejectKind) -> None:
-    rx = _receiver()
-    assert rx.open(datagram) is None
-    assert rx.rejects == {kind: 1}
+    _, relay = _pair(Clock())
+    assert relay.receive(datagram) is None
+    assert relay.rejects == {kind: 1}
+
+
+def test_another_sessions_datagrams_never_verify() -> None:
+    """A recording of an earlier session is worthless in a later one, both ways."""
+    clock = Clock()
+    old_gs, old_relay = _pair(clock)
+    recorded_up = [old_gs.seal(FRAME) for _ in range(5)]
+    recorded_down = [old_relay.seal(FRAME) for _ in range(5)]
+    new_gs = Session(KEY, NG, bytes(16), Direction.DOWNLINK, clock_us=clock)
+    new_relay = Session(KEY, NG, bytes(16), Direction.UPLINK, clock_us=clock)
+    assert all(new_relay.receive(d) is None for d in recorded_up)
+    assert all(new_gs.receive(d) is None for d in recorded_down)
+    assert new_relay.rejects == new_gs.rejects == {RejectKind.BAD_TAG: 5}
 
 
 def test_every_tampered_byte_is_refused() -> None:
@@ -69,57 +114,81 @@ def test_every_tampered_byte_is_refused() -> None:
             open_datagram(KEY, Direction.UPLINK, bytes(bad))
 
 
-def test_older_and_equal_counters_are_refused() -> None:
-    rx = _receiver()
-    assert rx.open(seal(KEY, Direction.UPLINK, FRAME, 500)) == FRAME
-    assert rx.open(seal(KEY, Direction.UPLINK, FRAME, 499)) is None
-    assert rx.open(seal(KEY, Direction.UPLINK, FRAME, 500)) is None
-    assert rx.open(seal(KEY, Direction.UPLINK, FRAME, 501)) == FRAME
-    assert rx.rejects[RejectKind.REPLAY] == 2
-    assert rx.accepted == 2
+def test_handshake_datagrams_use_k_and_counter_0() -> None:
+    dg = seal_handshake(KEY, Direction.UPLINK, m.encode(m.Hello(NG)))
+    assert datagram_counter(dg) == HANDSHAKE_COUNTER
+    assert open_datagram(KEY, Direction.UPLINK, dg) == (m.encode(m.Hello(NG)), 0)
+    assert datagram_counter(b"short") is None
 
 
-def test_counter_source_rises_with_the_clock_and_never_repeats() -> None:
-    now = [1_000]
-    src = CounterSource(lambda: now[0])
-    assert src.next() == 1_000
-    assert src.next() == 1_001  # clock did not move
-    now[0] = 500  # clock stepped back
-    assert src.next() == 1_002
-    now[0] = 5_000
-    assert src.next() == 5_000
+def test_session_counter_is_microseconds_since_derivation_and_rises() -> None:
+    clock = Clock(10_000_000)
+    c = SessionCounter(clock)
+    assert c.next() == 1  # derived just now: previous (0) + 1
+    assert c.next() == 2
+    clock.us += 500
+    assert c.next() == 500
+    clock.us -= 400  # a clock can stall; the counter never repeats
+    assert c.next() == 501
+    clock.us += 1_000_000
+    assert c.next() == 1_000_100
 
 
-def test_sender_and_receiver_pair() -> None:
-    tx = Sender(KEY, Direction.DOWNLINK, CounterSource())
-    rx = Receiver(KEY, Direction.DOWNLINK, ReplayGuard())
-    for _ in range(100):
-        assert rx.open(tx.seal(FRAME)) == FRAME
+def test_freshness_replay_and_stale() -> None:
+    clock = Clock()
+    f = Freshness(1.0, clock)
+    assert f.check(0) == RejectKind.REPLAY  # the handshake's counter is never a session's
+    f.accept(1_000)  # d = -1000 (the sender's clock started a little earlier)
+    assert f.d_min == -1_000
+    assert f.check(1_000) == RejectKind.REPLAY
+    assert f.check(999) == RejectKind.REPLAY
+    clock.us += 3_000_000
+    # sent 1 s + 1 µs before the freshest rate allows: stale
+    assert f.check(3_000_000 + 1_000 - 1_000_001) == RejectKind.STALE
+    assert f.check(3_000_000 + 1_000 - 1_000_000) is None  # exactly max_age: kept
+    f.accept(3_000_000)  # d = 0: d_min stays -1000
+    assert f.d_min == -1_000
 
 
-def test_high_water_mark_survives_restart(tmp_path: Path) -> None:
-    path = tmp_path / "replay.hwm"
-    first = _receiver(ReplayGuard(path))
-    captured = [seal(KEY, Direction.UPLINK, FRAME, c) for c in (10, 20, 30)]
-    for dg in captured:
-        assert first.open(dg) == FRAME
-    assert first.guard.dirty
-    first.guard.persist()
-    assert not first.guard.dirty
-    assert path.read_text() == "30\n"
-    assert stat.S_IMODE(path.stat().st_mode) == 0o600
-    # "Restart": a new receiver from the same file refuses every captured datagram.
-    second = _receiver(ReplayGuard(path))
-    assert second.guard.high_water == 30
-    assert all(second.open(dg) is None for dg in captured)
-    assert second.open(seal(KEY, Direction.UPLINK, FRAME, 31)) == FRAME
+def test_d_min_is_over_the_last_100_accepted() -> None:
+    clock = Clock()
+    f = Freshness(1.0, clock, window=100)
+    f.accept(10_000)  # d = -10 ms: a very fast first datagram
+    for k in range(1, 100):
+        clock.us += 10_000
+        f.accept(10_000 * k + 5_000)  # d = -5 ms + ... each 5 ms later than the first
+    assert f.d_min == -10_000
+    clock.us += 10_000
+    f.accept(10_000 * 100 + 5_000)  # the 101st: the first falls out of the window
+    assert f.d_min == -5_000
 
 
-def test_corrupt_high_water_file_is_an_error(tmp_path: Path) -> None:
-    path = tmp_path / "replay.hwm"
-    path.write_text("not a number\n")
-    with pytest.raises(ValueError, match=r"replay\.hwm"):
-        ReplayGuard(path)
+def test_held_back_setpoint_is_stale_but_network_jitter_is_not() -> None:
+    clock = Clock()
+    gs, relay = _pair(clock, max_age_s=1.0)
+    held = gs.seal(FRAME)  # captured and withheld by an attacker
+    for _ in range(20):  # 10 Hz flight, 0..30 ms of jitter
+        clock.us += 100_000
+        dg = gs.seal(FRAME)
+        clock.us += 30_000 * (_ % 2)
+        assert relay.receive(dg) == FRAME
+    clock.us += 100_000
+    assert relay.receive(held) is None  # older counter: replay
+    later = gs.seal(FRAME)
+    clock.us += 1_200_000  # held back 1.2 s
+    assert relay.receive(later) is None
+    assert relay.rejects == {RejectKind.REPLAY: 1, RejectKind.STALE: 1}
+
+
+def test_far_future_counter_of_another_session_locks_nobody_out() -> None:
+    clock = Clock()
+    gs, relay = _pair(clock)
+    other = Session(KEY, bytes(16), NR, Direction.DOWNLINK, clock_us=clock)
+    future = seal(other.key, Direction.UPLINK, FRAME, 3_600_000_000)  # an hour ahead
+    assert relay.receive(future) is None
+    assert relay.rejects == {RejectKind.BAD_TAG: 1}
+    clock.us += 100_000
+    assert relay.receive(gs.seal(FRAME)) == FRAME
 
 
 def test_key_file_round_trip_and_mode(tmp_path: Path) -> None:
@@ -175,7 +244,7 @@ def test_missing_key_file(tmp_path: Path) -> None:
     data=st.one_of(
         st.binary(max_size=600),
         st.builds(
-            lambda c, cut, flip: _mutate(seal(KEY, Direction.UPLINK, FRAME, c), cut, flip),
+            lambda c, cut, flip: _mutate(seal(S, Direction.UPLINK, FRAME, c), cut, flip),
             st.integers(0, 2**64 - 1),
             st.integers(0, 60),
             st.integers(0, 8 * 60),
@@ -183,8 +252,8 @@ def test_missing_key_file(tmp_path: Path) -> None:
     )
 )
 def test_envelope_fuzz_never_raises_and_never_accepts_forgeries(data: bytes) -> None:
-    rx = _receiver()
-    out = rx.open(data)
+    _, relay = _pair(Clock())
+    out = relay.receive(data)
     if out is not None:
         # Only an untouched sealed datagram can pass.
         assert out == FRAME
