@@ -31,8 +31,7 @@ ENV PATH=/opt/quadlink/bin:$PATH \
     QUADLINK_RELAY_SERIAL=/dev/quadlink-fc \
     QUADLINK_RELAY_LISTEN=0.0.0.0:14650 \
     QUADLINK_RELAY_KEY=/run/secrets/quadlink-relay.key \
-    QUADLINK_RELAY_HTTP=127.0.0.1:8650 \
-    QUADLINK_RELAY_STATE_DIR=/var/lib/quadlink-relay
+    QUADLINK_RELAY_HTTP=127.0.0.1:8650
 
 # uid 10001 = quadlink, gid 20 = dialout (Debian), numeric so the host can resolve it
 USER 10001:20

@@ -20,14 +20,31 @@ import tempfile
 import time
 import tty
 from pathlib import Path
+from typing import NoReturn
 
-from shared.envelope import Direction, open_datagram, seal, write_key_file
-from shared.messages import Hello, RelayStatus, Setpoint, decode, encode
+from shared.envelope import (
+    Direction,
+    Session,
+    new_nonce,
+    open_datagram,
+    seal_handshake,
+    write_key_file,
+)
+from shared.messages import (
+    Challenge,
+    Hello,
+    Join,
+    JoinResponse,
+    RelayStatus,
+    Setpoint,
+    decode,
+    encode,
+)
 
 TIMEOUT_S = 10.0
 
 
-def fail(msg: str) -> None:
+def fail(msg: str) -> NoReturn:
     print(f"image smoke test: FAILED: {msg}", file=sys.stderr)
     raise SystemExit(1)
 
@@ -80,7 +97,6 @@ def main() -> None:
         QUADLINK_RELAY_KEY=str(work / "relay.key"),
         QUADLINK_RELAY_LISTEN="127.0.0.1:0",
         QUADLINK_RELAY_HTTP="127.0.0.1:0",
-        QUADLINK_RELAY_STATE_DIR=str(work / "state"),
     )
     proc = subprocess.Popen(["relay"], env=env, stderr=subprocess.PIPE)
     lines = Lines(proc)
@@ -90,8 +106,25 @@ def main() -> None:
         lines.wait("open at")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.settimeout(TIMEOUT_S)
+        relay = ("127.0.0.1", port)
+        # The v2 handshake: HELLO -> CHALLENGE -> JOIN -> OK, then a status sealed with S.
+        nonce_g = new_nonce()
+        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Hello(nonce_g))), relay)
+        challenge = decode(open_datagram(key, Direction.DOWNLINK, sock.recvfrom(1024)[0])[0])
+        if not isinstance(challenge, Challenge) or challenge.nonce_g != nonce_g:
+            fail(f"unexpected answer to HELLO: {challenge}")
+        join = Join(nonce_g, challenge.nonce_r)
+        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(join)), relay)
+        answer = decode(open_datagram(key, Direction.DOWNLINK, sock.recvfrom(1024)[0])[0])
+        if not isinstance(answer, JoinResponse) or answer.busy:
+            fail(f"unexpected answer to JOIN: {answer}")
+        session = Session(key, nonce_g, challenge.nonce_r, Direction.DOWNLINK)
+        status = decode(session.receive(sock.recvfrom(1024)[0]) or b"")
+        if not isinstance(status, RelayStatus) or not status.serial_up:
+            fail(f"unexpected first status of the session: {status}")
+        print(f"image smoke test: session joined: {status}")
         frame = encode(Setpoint(0.0, 0.0, 0.0, 90.0, 1), 42)
-        sock.sendto(seal(key, Direction.UPLINK, frame, time.time_ns() // 1000), ("127.0.0.1", port))
+        sock.sendto(session.seal(frame), relay)
         got = b""
         end = time.monotonic() + TIMEOUT_S
         while len(got) < len(frame) and time.monotonic() < end:
@@ -100,15 +133,6 @@ def main() -> None:
         if got[: len(frame)] != frame:
             fail(f"serial got {got.hex()} instead of {frame.hex()}")
         print("image smoke test: sealed SETPOINT forwarded byte for byte")
-        sock.sendto(
-            seal(key, Direction.UPLINK, encode(Hello()), time.time_ns() // 1000 + 1),
-            ("127.0.0.1", port),
-        )
-        data, _ = sock.recvfrom(1024)
-        status = decode(open_datagram(key, Direction.DOWNLINK, data)[0])
-        if not isinstance(status, RelayStatus) or not status.serial_up:
-            fail(f"unexpected answer to HELLO: {status}")
-        print(f"image smoke test: HELLO answered: {status}")
         if healthcheck(http) != 0:
             fail("health check failed while the serial link is up")
         print("image smoke test: health check 0 with the serial link up")

@@ -1,8 +1,7 @@
 """Console script ``relay``: authenticated UDP <-> the flight controller's serial link.
 
 Exit status: 0 after a clean shutdown (SIGTERM/SIGINT), 2 for a bad option,
-setting, key file or state directory (one line on stderr), 1 when a socket
-cannot be bound.
+setting or key file (one line on stderr), 1 when a socket cannot be bound.
 """
 
 from __future__ import annotations
@@ -24,8 +23,9 @@ from relay.config import (
     DEFAULT_FAILSAFE_DURATION_S,
     DEFAULT_FAILSAFE_POWER,
     DEFAULT_LINK_TIMEOUT_S,
-    DEFAULT_STATE_DIR,
+    DEFAULT_MAX_AGE_S,
     ENV_PREFIX,
+    STATE_DIR_DEPRECATED,
     ConfigError,
     RelayConfig,
     load_config,
@@ -69,10 +69,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help=f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g})",
     )
-    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz and /metrics")
     p.add_argument(
-        "--state-dir", metavar="DIR", help=f"replay mark directory (default {DEFAULT_STATE_DIR})"
+        "--max-age",
+        metavar="S",
+        help=f"drop session datagrams held back longer than this, seconds "
+        f"(default {DEFAULT_MAX_AGE_S:g})",
     )
+    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz and /metrics")
+    p.add_argument("--state-dir", metavar="DIR", help="deprecated, ignored (no state on disk)")
     p.add_argument("--config", metavar="FILE", help="TOML settings file")
     p.add_argument(
         "--insecure",
@@ -114,19 +118,13 @@ def main(argv: list[str] | None = None) -> int:
         except KeyFileError as exc:
             print(f"relay: key: {exc}", file=sys.stderr)
             return 2
-    try:
-        cfg.state_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-        if not os.access(cfg.state_dir, os.W_OK | os.X_OK):
-            raise PermissionError("not writable")
-    except OSError as exc:
-        why = exc.strerror or str(exc)
-        print(f"relay: state_dir: cannot use {cfg.state_dir}: {why}", file=sys.stderr)
-        return 2
     logging.basicConfig(
         level=cfg.log_level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if cfg.state_dir is not None:
+        logging.getLogger("relay").warning("%s (%s)", STATE_DIR_DEPRECATED, cfg.state_dir)
     return _run(cfg, key)
 
 
@@ -146,9 +144,6 @@ def _run(cfg: RelayConfig, key: bytes | None) -> int:
 
     try:
         return _event_loop_runner()(run_relay(cfg, key, _install_signals))
-    except ValueError as exc:  # an unreadable replay mark file
-        print(f"relay: state_dir: {exc}", file=sys.stderr)
-        return 2
     except OSError as exc:
         print(f"relay: {exc}", file=sys.stderr)
         return 1

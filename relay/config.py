@@ -25,7 +25,10 @@ DEFAULT_BAUD = 115200
 DEFAULT_LINK_TIMEOUT_S = 0.5
 DEFAULT_FAILSAFE_POWER = 0.3
 DEFAULT_FAILSAFE_DURATION_S = 10.0
-DEFAULT_STATE_DIR = Path("/var/lib/quadlink-relay")
+DEFAULT_MAX_AGE_S = 1.0
+STATE_DIR_DEPRECATED = (
+    "state_dir is deprecated and ignored: protocol v2 sessions keep no replay state on disk"
+)
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
@@ -58,8 +61,10 @@ class RelayConfig(BaseModel):
     failsafe_duration: Annotated[float, Field(ge=0, le=600)] = DEFAULT_FAILSAFE_DURATION_S
     http: HostPort | None = None
     """Serve /healthz and /metrics here (off unless given)."""
-    state_dir: Path = DEFAULT_STATE_DIR
-    """Holds the replay high-water mark (``replay-counter``); created if missing."""
+    max_age: Annotated[float, Field(gt=0, le=60)] = DEFAULT_MAX_AGE_S
+    """Freshness window of session datagrams, seconds (PROTOCOL.md section 5)."""
+    state_dir: Path | None = None
+    """Deprecated (v1's replay mark): accepted with a warning, ignored."""
     insecure: bool = False
     """Bench use only: accept and send bare frames, no envelope."""
     log_level: str = "INFO"

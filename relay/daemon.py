@@ -3,11 +3,16 @@
 One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
 Uplink path of a datagram (cheapest checks first, so junk costs little)::
 
-    size, magic, length field, HMAC tag (shared.envelope.Opener)
-    -> counter above the high-water mark (replay)
+    counter field 0 -> handshake (k = K): HELLO -> CHALLENGE; JOIN -> OK (new session) or BUSY
+    else, no session -> dropped (no_session)
+    else size, magic, length field, HMAC tag with the session key S (shared.envelope.Session)
+    -> counter above the session's highest (replay), not stale (d > d_min + max_age)
     -> frame crc (decode_frame) -> typed message (from_frame) -> request, not response
-    -> mark accepted (the disk covers the counter first, relay.replay)
-    -> relay-level (HELLO, ...): consumed;  SETPOINT: through the watchdog;  else: to serial
+    -> accepted: the session's address and time are updated
+    -> relay-level: consumed;  SETPOINT: through the watchdog;  else: to serial
+
+The session rules (challenges, one session at a time, BUSY) are the pure
+:class:`relay.sessions.Gate`; this module feeds it datagrams and the clock.
 """
 
 from __future__ import annotations
@@ -29,19 +34,30 @@ from aiohttp import web
 from relay.config import RelayConfig
 from relay.metrics import Metrics, render
 from relay.notify import Notifier, watchdog_period_s
-from relay.replay import ReplayMark
 from relay.serial_link import SerialLink
+from relay.sessions import Gate, RelaySession
 from relay.watchdog import Watchdog, WatchdogConfig
 from shared.envelope import (
+    HANDSHAKE_COUNTER,
     MAX_DATAGRAM_BYTES,
-    CounterSource,
     Direction,
     Opener,
-    seal,
+    datagram_counter,
+    seal_handshake,
 )
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
-from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
+from shared.messages import (
+    Challenge,
+    Hello,
+    Join,
+    JoinResponse,
+    Message,
+    RelayStatus,
+    Setpoint,
+    encode,
+    from_frame,
+)
 from shared.models import HostPort
 
 log = logging.getLogger("relay")
@@ -58,16 +74,32 @@ U32 = 0xFFFFFFFF
 
 Addr = tuple[Any, ...]
 
+MAX_OUTSTANDING_REQUESTS = 256
+"""Requests of the current session awaiting the controller's answer, at most (oldest go)."""
+
 # Relay-specific reject reasons (besides shared.frame.RejectKind).
 REJECT_RESPONSE = "unexpected_response"
-REJECT_STATE_WRITE = "state_write_failed"
+REJECT_NO_SESSION = "no_session"
+"""A session datagram (counter != 0) while the relay has no session."""
+REJECT_NOT_HANDSHAKE = "not_handshake"
+"""Sealed with K and counter 0, but not a HELLO or a JOIN (e.g. a reflected status)."""
+REJECT_HANDSHAKE_IN_SESSION = "handshake_in_session"
+"""A HELLO or JOIN sealed with the session key: handshakes use K."""
+REJECT_UNKNOWN_CHALLENGE = "unknown_challenge"
+"""A JOIN whose nonce_r is not outstanding (replayed, expired, evicted or forged)."""
+REJECT_CHALLENGE_RATE = "challenge_rate"
+"""A HELLO beyond the 20 challenges a second."""
 
 
 class Relay:
     def __init__(self, cfg: RelayConfig, key: bytes | None, notifier: Notifier) -> None:
         self.cfg = cfg
         self.key = key
-        self._open = Opener(key, Direction.UPLINK).open if key is not None else None
+        self._open_k = Opener(key, Direction.UPLINK).open if key is not None else None
+        self.gate: Gate | None = None
+        """Sessions (None with --insecure: bare frames, no sessions)."""
+        if key is not None:
+            self.gate = Gate(key, cfg.link_timeout, cfg.max_age)
         self.notifier = notifier
         self.metrics = Metrics()
         self.loop = asyncio.get_running_loop()
@@ -76,8 +108,6 @@ class Relay:
             WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
             self.started,
         )
-        self.replay = ReplayMark(cfg.state_dir)
-        self.sender_counter = CounterSource()
         self.serial = SerialLink(
             cfg.serial,
             cfg.baud,
@@ -88,6 +118,7 @@ class Relay:
         self.metrics.serial_rx_rejected = self.serial.decoder.rejects  # type: ignore[assignment]
         self.metrics.serial_tx_dropped = self.serial.dropped
         self.reply_addr: Addr | None = None
+        """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
         self.udp: socket.socket | None = None
         self.listen_addr = ""
@@ -101,13 +132,11 @@ class Relay:
         self._pending_rejects: Counter[str] = Counter()
         self._last_reject_log = -math.inf
         self._status_seq = 0
-        self._refresh: asyncio.Handle | None = None
 
     # ================================================================ start / stop
 
     async def start(self) -> None:
         """Bind sockets (raises OSError), then report READY and start the tasks."""
-        self.replay.write_exact()  # proves the state dir is writable; raises OSError
         host, port = self.cfg.listen.pair
         infos = await self._resolve("listen", host, port, socket.AF_UNSPEC, socket.AI_PASSIVE)
         family, _, _, _, bind_addr = infos[0]
@@ -133,13 +162,13 @@ class Relay:
         c = self.cfg
         log.info(
             "settings: serial %s at %d baud, link_timeout %g s, failsafe_power %g, "
-            "failsafe_duration %g s, state in %s",
+            "failsafe_duration %g s, max_age %g s",
             c.serial,
             c.baud,
             c.link_timeout,
             c.failsafe_power,
             c.failsafe_duration,
-            c.state_dir,
+            c.max_age,
         )
         log.info("listening on %s", self.listen_addr)
         if self.cfg.insecure:
@@ -191,14 +220,7 @@ class Relay:
         self._tasks.append(asyncio.create_task(guarded(), name=name))
 
     async def shutdown(self) -> None:
-        """Persist the mark, STOPPING=1, cancel every task, close serial and sockets."""
-        if self._refresh is not None:
-            self._refresh.cancel()  # the exact mark below is the last write
-            self._refresh = None
-        try:
-            self.replay.write_exact()
-        except OSError as exc:
-            log.error("cannot persist replay mark: %s", exc)
+        """STOPPING=1, cancel every task, close serial and sockets."""
         self.notifier.send("STOPPING=1")
         if self._wd_timer is not None:
             self._wd_timer.cancel()
@@ -240,19 +262,27 @@ class Relay:
         """One datagram, start to end (the hot path: kept flat and short).
 
         The serial write comes as early as the checks allow; the bookkeeping that
-        is not needed to decide (watchdog timer, latency histogram, and the
-        reservation refresh, a loop turn later) runs after it (see
-        SerialLink._write_now on why that matters)."""
+        is not needed to decide (watchdog timer, latency histogram) runs after it
+        (see SerialLink._write_now on why that matters)."""
         t_in = time.perf_counter()
-        counter: int | None = None
+        gate = self.gate
+        cur: RelaySession | None = None
         try:
-            if self._open is None:
+            if gate is None:
                 frame_bytes = data
+                counter = 0
             else:
-                frame_bytes, counter = self._open(data)
-                if not self.replay.fresh(counter):
-                    self._reject(RejectKind.REPLAY)
+                counter_field = datagram_counter(data)
+                if counter_field == HANDSHAKE_COUNTER:
+                    self._on_handshake(data, addr)
                     return
+                cur = gate.current
+                if cur is None:
+                    self._reject(
+                        RejectKind.BAD_SIZE if counter_field is None else REJECT_NO_SESSION
+                    )
+                    return
+                frame_bytes, counter = cur.session.open(data)  # tag, replay, stale
             frame = decode_frame(frame_bytes)
             msg = from_frame(frame)
         except FrameError as exc:
@@ -261,16 +291,17 @@ class Relay:
         if frame.cmd & RESPONSE_BIT:
             self._reject(REJECT_RESPONSE)
             return
-        if counter is not None:
-            try:
-                self.replay.accept(counter)  # the disk covers the counter before we act
-            except OSError as exc:
-                log.error("cannot persist replay mark, dropping datagram: %s", exc)
-                self._reject(REJECT_STATE_WRITE)
-                return
-        self.metrics.rx_accepted += 1
-        self.reply_addr = addr
         now = self.loop.time()
+        if cur is None:
+            self.reply_addr = addr  # --insecure
+        else:
+            if isinstance(msg, Hello | Join):
+                self._reject(REJECT_HANDSHAKE_IN_SESSION)
+                return
+            cur.session.accept(counter)
+            assert gate is not None
+            gate.heard(addr, now)
+        self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
@@ -280,26 +311,80 @@ class Relay:
             self.wd.heard(now)
             if is_relay_level(frame.cmd):
                 self.metrics.relay_commands[_cmd_name(frame.cmd)] += 1
-                if isinstance(msg, Hello):
-                    self._send_status(addr)
+                if cur is None and isinstance(msg, Hello):
+                    self._send_status(addr)  # --insecure: no handshake, a status at once
             else:
+                if cur is not None:
+                    out = cur.outstanding
+                    out[((frame.cmd | RESPONSE_BIT) & 0xFF, frame.seq)] = now
+                    if len(out) > MAX_OUTSTANDING_REQUESTS:
+                        del out[next(iter(out))]
                 self.serial.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
-        if self._refresh is None and self.replay.wants_refresh:
-            # Next loop turn: after this datagram's bytes are out (SerialLink yields
-            # after the write), as far as possible from the next datagram of a
-            # periodic stream; its fsync blocks the loop for a few ms.
-            self._refresh = self.loop.call_soon(self._refresh_mark)
 
-    def _refresh_mark(self) -> None:
-        """Move the reservation on disk ahead (off the forwarding path; an optimisation
-        only: ``ReplayMark.accept`` writes first whenever a counter is not covered)."""
-        self._refresh = None
+    def _on_handshake(self, data: bytes, addr: Addr) -> None:
+        """A datagram with counter 0: HELLO or JOIN sealed with K (PROTOCOL.md section 5)."""
+        gate = self.gate
+        assert gate is not None and self._open_k is not None
         try:
-            self.replay.refresh()
-        except OSError as exc:
-            log.error("cannot persist replay mark: %s", exc)
+            frame_bytes, _ = self._open_k(data)
+            frame = decode_frame(frame_bytes)
+            msg = from_frame(frame)
+        except FrameError as exc:
+            self._reject(exc.kind)
+            return
+        now = self.loop.time()
+        if isinstance(msg, Hello):
+            nonce_r = gate.hello(msg.nonce_g, now)
+            if nonce_r is None:
+                self._reject(REJECT_CHALLENGE_RATE)
+                return
+            self.metrics.relay_commands["hello"] += 1
+            self._send_handshake(Challenge(msg.nonce_g, nonce_r), frame.seq, addr)
+            return
+        if not isinstance(msg, Join):
+            self._reject(REJECT_RESPONSE if frame.cmd & RESPONSE_BIT else REJECT_NOT_HANDSHAKE)
+            return
+        if self.wd.deadline() <= now:
+            self._watchdog_poll()  # a takeover sees the watchdog's state as of now
+        old = gate.current
+        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now)
+        if joined is None:
+            self._reject(REJECT_UNKNOWN_CHALLENGE)
+            return
+        self.metrics.relay_commands["join"] += 1
+        reply = JoinResponse(msg.nonce_g, msg.nonce_r, busy=not joined)
+        self._send_handshake(reply, frame.seq, addr)
+        if not joined:
+            self.metrics.joins_busy += 1
+            log.info(
+                "JOIN from %s answered BUSY: session %d (%s) is active",
+                _fmt(addr),
+                old.number if old else 0,
+                _fmt(old.addr) if old else "-",
+            )
+            return
+        cur = gate.current
+        assert cur is not None
+        self.metrics.sessions += 1
+        if old is None:
+            log.info("session %d started by %s", cur.number, _fmt(addr))
+        else:
+            log.warning(
+                "session %d started by %s, replacing session %d (%s, silent for %.2f s)%s",
+                cur.number,
+                _fmt(addr),
+                old.number,
+                _fmt(old.addr),
+                now - old.last_accepted,
+                "; control returns after 3 setpoints" if self.wd.armed else "",
+            )
+        self.metrics.rx_accepted += 1
+        self.wd.heard(now)
+        self._take_events()
+        self._arm_watchdog()
+        self._send_status(addr)  # the new session's first sealed datagram: link check
 
     def _reject(self, kind: str) -> None:
         self.metrics.rx_rejected[str(kind)] += 1
@@ -335,7 +420,16 @@ class Relay:
                 # pose as the relay's own status.
                 self.metrics.downlink_dropped += 1
                 continue
-            addr = self.reply_addr or self.peer
+            if self.gate is None:
+                addr = self.reply_addr or self.peer
+            else:
+                cur = self.gate.current
+                # Only the session that asked gets the answer: never another ground
+                # station's reply, never one from before a takeover.
+                if cur is None or cur.outstanding.pop((frame.cmd, frame.seq), None) is None:
+                    self.metrics.downlink_unmatched += 1
+                    continue
+                addr = cur.addr
             if addr is None:
                 self.metrics.downlink_dropped += 1
                 continue
@@ -343,12 +437,18 @@ class Relay:
             self.metrics.downlink_frames += 1
 
     def _send_down(self, frame_bytes: bytes, addr: Addr) -> None:
+        """To the session's ground station, sealed with S (bare with --insecure)."""
+        cur = self.gate.current if self.gate is not None else None
+        self._sendto(frame_bytes if cur is None else cur.session.seal(frame_bytes), addr)
+
+    def _send_handshake(self, msg: Message, seq: int, addr: Addr) -> None:
+        """Sealed with K and counter 0 (CHALLENGE, the JOIN answer, dial-mode status)."""
+        assert self.key is not None
+        self._sendto(seal_handshake(self.key, Direction.DOWNLINK, encode(msg, seq)), addr)
+
+    def _sendto(self, data: bytes, addr: Addr) -> None:
         if self.udp is None:
             return
-        if self.key is None:
-            data = frame_bytes
-        else:
-            data = seal(self.key, Direction.DOWNLINK, frame_bytes, self.sender_counter.next())
         try:
             self.udp.sendto(data, addr)
         except (BlockingIOError, InterruptedError):
@@ -376,10 +476,35 @@ class Relay:
             failsafe_count=self.wd.failsafe_count & U32,
         )
 
-    def _send_status(self, addr: Addr) -> None:
+    def _send_status(self, addr: Addr, handshake: bool = False) -> None:
+        """A RELAY_STATUS in the current session (``handshake``: sealed with K, counter 0:
+        dial mode's pre-session hint of where the relay is)."""
         self._status_seq = (self._status_seq + 1) & 0xFFFF
-        self._send_down(encode(self.status_message(), self._status_seq), addr)
+        if handshake:
+            self._send_handshake(self.status_message(), self._status_seq, addr)
+        else:
+            self._send_down(encode(self.status_message(), self._status_seq), addr)
         self.metrics.status_sent += 1
+
+    def _status_targets(self) -> list[tuple[Addr, bool]]:
+        """Where this period's RELAY_STATUS goes, and whether as a pre-session hint.
+
+        The session's ground station, at the address it was last heard from. In dial
+        mode also the peer, sealed with K, while no session holds the relay (none, or
+        the current one silent for link_timeout, so a JOIN would be answered OK).
+        """
+        if self.gate is None:
+            out = [] if self.reply_addr is None else [(self.reply_addr, False)]
+            if self.peer is not None and self.peer != self.reply_addr:
+                out.append((self.peer, False))
+            return out
+        cur = self.gate.current
+        out = [] if cur is None else [(cur.addr, False)]
+        if self.peer is not None and (
+            cur is None or self.loop.time() - cur.last_accepted >= self.cfg.link_timeout
+        ):
+            out.append((self.peer, True))
+        return out
 
     def _status_text(self, up: bool | None = None) -> str:
         up = self.serial.up if up is None else up
@@ -394,13 +519,8 @@ class Relay:
         while True:
             k += 1
             await asyncio.sleep(max(0.0, start + k * STATUS_PERIOD_S - self.loop.time()))
-            targets = []
-            if self.reply_addr is not None:
-                targets.append(self.reply_addr)
-            if self.peer is not None and self.peer != self.reply_addr:
-                targets.append(self.peer)
-            for addr in targets:
-                self._send_status(addr)
+            for addr, hint in self._status_targets():
+                self._send_status(addr, hint)
             if self.loop.time() - self._last_reject_log >= REJECT_LOG_INTERVAL_S:
                 self._log_rejects()
             # Catch up if the loop stalled, without bursting.
@@ -503,7 +623,6 @@ class Relay:
 
     async def _metrics(self, request: web.Request) -> web.Response:
         self.metrics.serial_opens = self.serial.opens
-        self.metrics.replay_persists = self.replay.writes
         text = render(
             self.metrics,
             state=self.wd.state,
@@ -517,6 +636,10 @@ class Relay:
 
 def _why(exc: OSError) -> str:
     return os.strerror(exc.errno) if exc.errno else str(exc)
+
+
+def _fmt(addr: Addr) -> str:
+    return str(HostPort(host=str(addr[0]), port=int(addr[1])))
 
 
 def _cmd_name(cmd: int) -> str:

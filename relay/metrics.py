@@ -53,7 +53,7 @@ class Metrics:
     rx_accepted: int = 0
     rx_rejected: Counter[str] = field(default_factory=Counter)
     relay_commands: Counter[str] = field(default_factory=Counter)
-    """Relay-level commands consumed (HELLO, ...)."""
+    """Relay-level commands consumed (hello, join, ...)."""
     setpoints_held: int = 0
     """Ground-station SETPOINTs not forwarded because the watchdog had control."""
     serial_tx_frames: int = 0
@@ -65,7 +65,12 @@ class Metrics:
     downlink_frames: int = 0
     downlink_dropped: int = 0
     status_sent: int = 0
-    replay_persists: int = 0
+    sessions: int = 0
+    """Sessions started (JOIN answered OK)."""
+    joins_busy: int = 0
+    """JOINs answered BUSY (another ground station's session holds the relay)."""
+    downlink_unmatched: int = 0
+    """Controller responses dropped: no request of the current session asked for them."""
     latency: Histogram = field(default_factory=Histogram)
 
     @property
@@ -158,11 +163,18 @@ def render(
         "counter",
         m.failsafe_frames,
     )
+    lines += _one(p + "sessions_total", "Sessions started (JOIN OK).", "counter", m.sessions)
     lines += _one(
-        p + "replay_mark_persists_total",
-        "Writes of the replay high-water mark.",
+        p + "joins_busy_total",
+        "JOINs answered BUSY (another ground station holds the relay).",
         "counter",
-        m.replay_persists,
+        m.joins_busy,
+    )
+    lines += _one(
+        p + "downlink_unmatched_total",
+        "Controller responses no request of the current session asked for (dropped).",
+        "counter",
+        m.downlink_unmatched,
     )
     lines += [
         f"# HELP {p}state Relay state (0 WAITING, 1 LINKED, 2 FAILSAFE, 3 LANDED).",

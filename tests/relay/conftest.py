@@ -30,19 +30,20 @@ def base_args(tmp: Path, key_path: Path, http: bool = True) -> list[str]:
         "127.0.0.1:0",
         "--key",
         str(key_path),
-        "--state-dir",
-        str(tmp / "state"),
     ]
     if http:
         args += ["--http", "127.0.0.1:0"]
     return args
 
 
-async def make_rig(tmp: Path, *extra: str) -> Rig:
+async def make_rig(tmp: Path, *extra: str, join: bool = True) -> Rig:
+    """A relay on a pty and a ground station that has joined it (a session)."""
     key_path, key = make_key(tmp)
     pty = Pty(tmp / "fc")
     relay = await RelayProc.start(tmp, *base_args(tmp, key_path), *extra)
     ground = await Ground.open(key, relay.listen)
+    if join:
+        assert await ground.join()
     return Rig(tmp, key_path, key, pty, relay, ground)
 
 

@@ -14,9 +14,28 @@ import tty
 import uuid
 from pathlib import Path
 
-from shared.envelope import CounterSource, Direction, open_datagram, seal, write_key_file
+from shared.envelope import (
+    HANDSHAKE_COUNTER,
+    Direction,
+    Session,
+    datagram_counter,
+    new_nonce,
+    open_datagram,
+    seal,
+    seal_handshake,
+    write_key_file,
+)
 from shared.frame import Frame, decode_frame
-from shared.messages import Message, RelayStatus, encode, from_frame
+from shared.messages import (
+    Challenge,
+    Hello,
+    Join,
+    JoinResponse,
+    Message,
+    RelayStatus,
+    encode,
+    from_frame,
+)
 from shared.stream import StreamDecoder
 
 BIN = Path(sys.executable).parent
@@ -218,11 +237,17 @@ class _GroundProto(asyncio.DatagramProtocol):
 
 
 class Ground:
-    """A UDP ground station on loopback that seals uplink and opens downlink datagrams."""
+    """A UDP ground station on loopback that seals uplink and opens downlink datagrams.
+
+    :meth:`join` runs the v2 handshake; after it every datagram is sealed with the
+    session key both ways. Downlink datagrams with counter 0 are opened with K.
+    """
 
     def __init__(self, key: bytes | None) -> None:
         self.key = key
-        self.counter = CounterSource()
+        self.session: Session | None = None
+        self.joins: list[JoinResponse] = []
+        self._last_counter = 0
         self.received: list[tuple[float, bytes]] = []
         self.down_counters: list[int] = []
         self.down: list[tuple[float, Frame]] = []
@@ -250,32 +275,99 @@ class Ground:
         now = time.monotonic()
         self.received.append((now, data))
         try:
-            self.down.append((now, self.open_down(data)))
+            frame = self.open_down(data)
         except ValueError:
             self.bad += 1
+        else:
+            self.down.append((now, frame))
+            self.down_counters.append(self._last_counter)
         self._event.set()
 
     def sealed(self, frame: bytes, counter: int | None = None) -> bytes:
+        """Sealed with the session key (the session's next counter unless given)."""
+        assert self.session is not None, "join() first"
+        if counter is None:
+            return self.session.seal(frame)
+        return seal(self.session.key, Direction.UPLINK, frame, counter)
+
+    def handshake(self, msg: Message, seq: int = 0) -> bytes:
+        """Send ``msg`` sealed with K and counter 0; returns the datagram."""
         assert self.key is not None
-        c = self.counter.next() if counter is None else counter
-        return seal(self.key, Direction.UPLINK, frame, c)
+        data = seal_handshake(self.key, Direction.UPLINK, encode(msg, seq))
+        self.send_raw(data)
+        return data
+
+    async def challenge(self, within: float = TIMEOUT_S) -> Challenge:
+        """HELLO with a fresh nonce_g; the relay's CHALLENGE for it."""
+        nonce_g = new_nonce()
+        n = len(self.frames())
+        self.handshake(Hello(nonce_g))
+
+        def got() -> Challenge | None:
+            for _, f in self.frames()[n:]:
+                msg = from_frame(f)
+                if isinstance(msg, Challenge) and msg.nonce_g == nonce_g:
+                    return msg
+            return None
+
+        await self.wait(lambda: got() is not None, within)
+        ch = got()
+        assert ch is not None
+        return ch
+
+    async def join(self, within: float = TIMEOUT_S, status: bool = True) -> bool:
+        """The whole handshake; True when the relay answered OK (the session starts),
+        False for BUSY. With ``status``, also waits for the session's first status."""
+        ch = await self.challenge(within)
+        n = len(self.frames())
+        self.handshake(Join(ch.nonce_g, ch.nonce_r))
+
+        def answer() -> JoinResponse | None:
+            for _, f in self.frames()[n:]:
+                msg = from_frame(f)
+                if isinstance(msg, JoinResponse) and msg.nonce_g == ch.nonce_g:
+                    return msg
+            return None
+
+        await self.wait(lambda: answer() is not None, within)
+        resp = answer()
+        assert resp is not None and resp.nonce_r == ch.nonce_r
+        self.joins.append(resp)
+        if resp.busy:
+            return False
+        assert self.key is not None
+        self.session = Session(self.key, ch.nonce_g, ch.nonce_r, Direction.DOWNLINK)
+        if status:
+            n = len(self.session_statuses())
+            await self.wait(lambda: len(self.session_statuses()) > n, within)
+        return True
 
     def send_raw(self, data: bytes) -> None:
         assert self.transport is not None and self.relay is not None
         self.transport.sendto(data, self.relay)
 
     def send(self, msg: Message | bytes, seq: int = 0) -> bytes:
-        """Seal and send; returns the frame bytes."""
+        """Seal (in the session) and send; returns the frame bytes."""
         frame = msg if isinstance(msg, bytes) else encode(msg, seq)
         self.send_raw(frame if self.key is None else self.sealed(frame))
         return frame
 
     def open_down(self, data: bytes) -> Frame:
+        """Counter 0: sealed with K (handshake, dial-mode hint); else with the session key."""
         if self.key is None:
             return decode_frame(data)
-        frame, counter = open_datagram(self.key, Direction.DOWNLINK, data)
-        self.down_counters.append(counter)
-        return decode_frame(frame)
+        if datagram_counter(data) == HANDSHAKE_COUNTER:
+            frame, counter = open_datagram(self.key, Direction.DOWNLINK, data)
+        elif self.session is not None:
+            frame = self.session.receive(data) or b""
+            counter = self.session.freshness.high
+            if not frame:
+                raise ValueError("not of this session")
+        else:
+            raise ValueError("no session")
+        f = decode_frame(frame)
+        self._last_counter = counter
+        return f
 
     def frames(self) -> list[tuple[float, Frame]]:
         return list(self.down)
@@ -286,6 +378,15 @@ class Ground:
             m = from_frame(f)
             if isinstance(m, RelayStatus):
                 out.append((t, m))
+        return out
+
+    def session_statuses(self) -> list[RelayStatus]:
+        """RELAY_STATUS sealed with the session key (not the dial-mode hints)."""
+        out = []
+        for c, (_, f) in zip(self.down_counters, self.down, strict=True):
+            m = from_frame(f)
+            if c != HANDSHAKE_COUNTER and isinstance(m, RelayStatus):
+                out.append(m)
         return out
 
     async def wait(self, pred: object, within: float = TIMEOUT_S) -> None:

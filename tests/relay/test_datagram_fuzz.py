@@ -1,5 +1,6 @@
 """Fuzz of the relay's datagram path, in process: it never raises, and nothing reaches
-the serial link that was not sealed with the key and is not a valid request frame."""
+the serial link that was not sealed with the current session's key and is not a valid
+request frame (handshake datagrams, other sessions' and unauthenticated ones never do)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,23 @@ from hypothesis import strategies as st
 from relay.config import RelayConfig
 from relay.daemon import Relay
 from relay.notify import Notifier
-from shared.envelope import Direction, Opener, generate_key, open_datagram, seal, write_key_file
+from shared.envelope import (
+    Direction,
+    Opener,
+    Session,
+    generate_key,
+    new_nonce,
+    open_datagram,
+    seal,
+    seal_handshake,
+    write_key_file,
+)
 from shared.frame import FrameError, decode_frame
 from shared.ids import Module
 from shared.messages import (
+    Challenge,
     Hello,
+    Join,
     ListParam,
     Output,
     RequestMeasurement,
@@ -34,7 +47,9 @@ VALID = [
     encode(SetConfig.i32(Module.CONFIG_PARAM, 1, 7), 4),
     encode(ListParam(Module.ATTITUDE_CTRL), 5),
     encode(Output(Module.PWM_OUT, (0.1, 0.2, 0.3, 0.4)), 6),
-    encode(Hello(), 7),
+    encode(Hello(bytes(16)), 7),
+    encode(Join(bytes(16), bytes(range(16))), 8),
+    encode(Challenge(bytes(16), bytes(16)), 9),
 ]
 
 
@@ -51,7 +66,6 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
         serial=str(tmp_path / "absent"),
         listen="127.0.0.1:0",  # type: ignore[arg-type]
         key=key_path,
-        state_dir=tmp_path,
     )
     relay = Relay(cfg, key, Notifier({}))
     forwarded: list[bytes] = []
@@ -61,7 +75,25 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
         return True
 
     relay.serial.send = fake_send  # type: ignore[method-assign]
-    sealed_with_key: set[bytes] = {VALID[2]}  # also sealed below, with old counters
+    gate = relay.gate
+    assert gate is not None
+    addr = ("127.0.0.1", 40000)
+    # An earlier session (recorded by an attacker), then ours.
+    sessions = []
+    for _ in range(2):
+        nonce_g = new_nonce()
+        nonce_r = gate.hello(nonce_g, relay.loop.time())
+        assert nonce_r is not None
+        relay.on_datagram(
+            seal_handshake(key, Direction.UPLINK, encode(Join(nonce_g, nonce_r))), addr
+        )
+        sessions.append(Session(key, nonce_g, nonce_r, Direction.DOWNLINK))
+        assert gate.current is not None
+        gate.current.last_accepted -= cfg.link_timeout  # silent: the next JOIN takes over
+    old, ours = sessions
+    assert gate.current is not None and gate.current.session.key == ours.key
+    recorded = [old.seal(f) for f in VALID]
+    sealed_with_session: set[bytes] = set()
     counter = [10_000]
 
     def next_counter() -> int:
@@ -71,21 +103,30 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
     other_key = generate_key()
     datagrams = st.one_of(
         st.binary(max_size=700),
+        st.sampled_from(recorded),
         st.builds(
             lambda f: seal(other_key, Direction.UPLINK, f, next_counter()), st.sampled_from(VALID)
         ),
-        st.builds(
-            lambda f: seal(key, Direction.DOWNLINK, f, next_counter()), st.sampled_from(VALID)
+        st.builds(  # the long-term key instead of the session key, any counter
+            lambda f, c: seal(key, Direction.UPLINK, f, c),
+            st.sampled_from(VALID),
+            st.sampled_from([0, 1, 10**6, 2**64 - 1]),
+        ),
+        st.builds(lambda f: ours.seal(f)[:-16] + bytes(16), st.sampled_from(VALID)),  # bad tag
+        st.builds(  # reflected: our own session's downlink direction
+            lambda f: seal(ours.key, Direction.DOWNLINK, f, next_counter()),
+            st.sampled_from(VALID),
         ),
         st.tuples(
             st.sampled_from(VALID), st.integers(0, 600), st.integers(0, 255), st.integers(0, 30)
-        ).map(lambda t: _mutate(seal(key, Direction.UPLINK, t[0], next_counter()), *t[1:])),
-        st.tuples(st.booleans(), st.binary(min_size=12, max_size=520)).map(
-            lambda t: (t[1], seal(key, Direction.UPLINK, t[1], next_counter()))
-        ),
-        st.sampled_from(VALID).map(lambda f: (f, seal(key, Direction.UPLINK, f, next_counter()))),
+        ).map(lambda t: _mutate(ours.seal(t[0]), *t[1:])),
+        st.binary(min_size=12, max_size=520).map(lambda f: (f, ours.seal(f))),
+        st.sampled_from(VALID).map(lambda f: (f, ours.seal(f))),
         st.integers(0, 2000).map(  # old counters: replays
-            lambda c: seal(key, Direction.UPLINK, VALID[2], c)
+            lambda c: seal(ours.key, Direction.UPLINK, VALID[2], c)
+        ),
+        st.builds(  # the session key with the handshake's counter
+            lambda f: seal(ours.key, Direction.UPLINK, f, 0), st.sampled_from(VALID)
         ),
     )
 
@@ -94,14 +135,15 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
     def check(item: bytes | tuple[bytes, bytes]) -> None:
         if isinstance(item, tuple):
             frame, data = item
-            sealed_with_key.add(frame)
+            sealed_with_session.add(frame)
         else:
             data = item
         before = len(forwarded)
-        relay.on_datagram(data, ("127.0.0.1", 40000))
+        relay.on_datagram(data, addr)
         for out in forwarded[before:]:
-            assert out in sealed_with_key
+            assert out in sealed_with_session
             from_frame(decode_frame(out))  # a valid request frame, or this raises
+        assert gate.current is not None and gate.current.session.key == ours.key
 
     check()
     assert relay.metrics.rx_rejected_total > 0

@@ -12,10 +12,11 @@ from pathlib import Path
 
 from shared.envelope import Direction, generate_key, seal
 from shared.frame import MAGIC_BYTES, Frame, encode_frame
-from shared.ids import Cmd, Module, RelayState
+from shared.ids import Cmd, Module, RelayState, is_relay_level
 from shared.messages import (
     CurrOutput,
     Hello,
+    Join,
     ListParam,
     MeasurementResponse,
     RelayStatus,
@@ -24,7 +25,7 @@ from shared.messages import (
     Setpoint,
     encode,
 )
-from tests.relay.conftest import Rig, base_args
+from tests.relay.conftest import Rig, base_args, close_rig, make_rig
 from tests.relay.helpers import Ground, Pty, RelayProc, http_get, make_key
 
 
@@ -64,6 +65,7 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
     await serial_up(rig)
     g = rig.ground
     good = encode(RequestMeasurement(Module.IMU_HORIZON), 9)
+    assert g.session is not None
     sealed = g.sealed(good)
     bad_crc = bytearray(good)
     bad_crc[-1] ^= 0xFF
@@ -82,8 +84,18 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
         (bytes(bad_magic), "bad_magic"),
         (bytes(bad_len), "bad_length"),
         (bytes(bad_tag), "bad_tag"),
-        (seal(rig.key, Direction.DOWNLINK, good, g.counter.next()), "bad_tag"),  # direction
-        (seal(generate_key(), Direction.UPLINK, good, g.counter.next()), "bad_tag"),  # key
+        (seal(g.session.key, Direction.DOWNLINK, good, 10**9), "bad_tag"),  # direction
+        (seal(generate_key(), Direction.UPLINK, good, 10**9), "bad_tag"),  # key
+        (seal(rig.key, Direction.UPLINK, good, 10**9), "bad_tag"),  # K instead of S
+        (g.sealed(encode(Hello(bytes(16)))), "handshake_in_session"),
+        (
+            seal(rig.key, Direction.UPLINK, encode(Join(bytes(16), bytes(16))), 0),
+            "unknown_challenge",
+        ),
+        (
+            seal(rig.key, Direction.UPLINK, encode(RelayStatus(RelayState.LINKED, True)), 0),
+            "not_handshake",
+        ),
         (g.sealed(bytes(bad_crc)), "bad_crc"),
         (g.sealed(encode_frame(Frame(0x33))), "unknown_cmd"),
         (g.sealed(encode_frame(Frame(int(Cmd.RESET), 0, 1))), "bad_status"),
@@ -93,12 +105,13 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
     ]
     g.send_raw(sealed)  # the only good one
     g.send_raw(sealed)  # replay of it
-    g.send_raw(g.sealed(good, counter=5))  # old counter
+    g.send_raw(g.sealed(good, counter=1))  # old counter
     for data, _ in junk:
         g.send_raw(data)
-    g.send(Hello())
-    await g.wait(lambda: len(g.statuses()) >= 1)
-    expected: dict[str, int] = {"replay": 2}
+    stale = g.sealed(good)  # held back 1.3 s: stale (counter above all others)
+    await asyncio.sleep(1.3)  # the hold-back itself: the relay's clock must move
+    g.send_raw(stale)
+    expected: dict[str, int] = {"replay": 2, "stale": 1}
     for _, kind in junk:
         expected[kind] = expected.get(kind, 0) + 1
     async with asyncio.timeout(5):
@@ -114,7 +127,7 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
             await asyncio.sleep(0.05)
     for kind, n in expected.items():
         assert metric(text, f'quadlink_relay_datagrams_rejected_total{{reason="{kind}"}}') == n
-    assert metric(text, "quadlink_relay_datagrams_accepted_total") == 2  # good + HELLO
+    assert metric(text, "quadlink_relay_datagrams_accepted_total") == 2  # JOIN + good
     status = await g.next_status()
     assert status.rx_rejected == sum(expected.values())
     assert bytes(rig.pty.raw) == good
@@ -125,35 +138,41 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
 async def test_downlink_is_sealed_and_byte_exact(rig: Rig) -> None:
     await serial_up(rig)
     g = rig.ground
-    g.send(RequestMeasurement(Module.MPU6050), seq=77)  # the relay learns our address
-    await rig.pty.wait_frames(1)
+    g.send(RequestMeasurement(Module.MPU6050), seq=77)
+    g.send(RequestMeasurement(Module.MPU6050), seq=78)
+    await rig.pty.wait_frames(2)
     answer = encode(MeasurementResponse(Module.MPU6050, (0.1, 0.2, 0.3, 0.0, 0.0, 1.0)), 77)
+    answer2 = encode(MeasurementResponse(Module.MPU6050, (0.1, 0.2, 0.3, 0.0, 0.0, 1.0)), 78)
+    unasked = encode(MeasurementResponse(Module.MPU6050, (9.0,)), 79)
     # Garbage and a corrupted frame on the serial side do not hide the good ones.
     corrupt = bytearray(answer)
     corrupt[12] ^= 0xFF
     spoofed_status = encode(RelayStatus(RelayState.LINKED, True))
     rig.pty.write(b"\x00\xff" + MAGIC_BYTES + bytes(corrupt) + answer + b"noise" + spoofed_status)
-    rig.pty.write(answer)
+    rig.pty.write(unasked + answer + answer2)  # nobody asked for 79, 77 was answered
 
     def answers() -> list[Frame]:
-        return [f for _, f in g.frames() if f.cmd != Cmd.RELAY_STATUS]
+        return [f for _, f in g.frames() if not is_relay_level(f.cmd)]
 
     await g.wait(lambda: len(answers()) >= 2)
-    assert [encode_frame(f) for f in answers()] == [answer, answer]
+    assert [encode_frame(f) for f in answers()] == [answer, answer2]
     assert g.bad == 0
-    assert g.down_counters == sorted(set(g.down_counters))  # strictly rising
+    session = [c for c in g.down_counters if c]  # after CHALLENGE and JOIN's answer (0)
+    assert g.down_counters[:2] == [0, 0] and session == sorted(set(session))  # rising
     # The spoofed RELAY_STATUS from the serial side never reaches the ground station.
     await asyncio.sleep(0.1)
     assert all(s.serial_rx_frames <= 3 for _, s in g.statuses())
 
 
-async def test_hello_answered_at_once_and_status_twice_a_second(rig: Rig) -> None:
+async def test_join_answered_at_once_with_a_status_and_then_twice_a_second(
+    tmp_path: Path,
+) -> None:
+    rig = await make_rig(tmp_path, join=False)
     g = rig.ground
     t0 = time.monotonic()
-    g.send(Hello())
-    await g.wait(lambda: len(g.statuses()) >= 1, within=2)
+    assert await g.join(within=2)
     assert time.monotonic() - t0 < 0.3
-    first = g.statuses()[0][1]
+    first = g.session_statuses()[0]
     assert first.state == RelayState.LINKED
     await asyncio.sleep(2.2)
     times = [t for t, _ in g.statuses() if t > t0 + 0.05]
@@ -161,6 +180,7 @@ async def test_hello_answered_at_once_and_status_twice_a_second(rig: Rig) -> Non
     # Silence while disarmed: back to WAITING.
     assert g.statuses()[-1][1].state == RelayState.WAITING
     assert rig.pty.raw == b""
+    await close_rig(rig)
 
 
 async def test_dial_mode_sends_status_to_peer_from_start(tmp_path: Path) -> None:
@@ -175,10 +195,14 @@ async def test_dial_mode_sends_status_to_peer_from_start(tmp_path: Path) -> None
         await peer.wait(lambda: len(peer.statuses()) >= 3, within=5)
         assert time.monotonic() - t0 < 2.5
         assert peer.statuses()[0][1].state == RelayState.WAITING
+        assert set(peer.down_counters) == {0}  # pre-session: sealed with K, counter 0
         # The peer answers from the address it was dialled at: it is the ground station.
         peer.relay = relay.listen
-        peer.send(Hello())
-        await peer.wait(lambda: peer.statuses()[-1][1].state == RelayState.LINKED, within=3)
+        assert await peer.join()
+        assert peer.session_statuses()[-1].state == RelayState.LINKED
+        n = len(peer.statuses())
+        await peer.wait(lambda: len(peer.statuses()) >= n + 2, within=3)
+        assert peer.down_counters[-2:] != [0, 0]  # in a session: sealed with S
         assert relay.log().count("dial mode") == 1
     finally:
         await relay.stop()
@@ -199,11 +223,13 @@ async def test_healthz_and_metrics(tmp_path: Path) -> None:
         assert code == 200 and '"serial_up": true' in body
         assert await healthcheck(relay.http) == 0
         g = await Ground.open(key, relay.listen)
+        assert await g.join()
         g.send(Setpoint(0.0, flags=1))
         await pty.wait_frames(1)
         _, text = await http_get(relay.http, "/metrics")
         for name in (
-            "quadlink_relay_datagrams_accepted_total 1",
+            "quadlink_relay_datagrams_accepted_total 2",
+            "quadlink_relay_sessions_total 1",
             "quadlink_relay_serial_up 1",
             "quadlink_relay_state 1",
             'quadlink_relay_serial_frames_total{direction="uplink"} 1',
@@ -226,15 +252,13 @@ async def test_insecure_accepts_bare_frames_with_a_warning(tmp_path: Path) -> No
         "--listen",
         "127.0.0.1:0",
         "--insecure",
-        "--state-dir",
-        str(tmp_path / "state"),
     )
     try:
         await relay.notify.wait_status("serial=up")
         g = await Ground.open(None, relay.listen)
         frame = g.send(Setpoint(0.0, flags=0))
         assert await pty.wait_bytes(len(frame)) == frame
-        g.send(Hello())
+        g.send(Hello(bytes(16)))  # no sessions: answered with a bare status
         await g.wait(lambda: len(g.statuses()) >= 1)
         assert "WARNING" in relay.log() and "INSECURE" in relay.log()
         g.close()
@@ -260,7 +284,6 @@ async def test_garbage_flood_does_not_stop_valid_setpoints(rig: Rig) -> None:
     sent.append(g.send(Setpoint(0.0), seq=99))  # disarm: no failsafe afterwards
     await rig.pty.wait_frames(len(sent))
     assert [encode_frame(f) for _, f in rig.pty.frames] == sent
-    g.send(Hello())
     status = await g.next_status()
     assert status.failsafe_count == 0
     assert status.rx_rejected >= 4000

@@ -15,7 +15,7 @@ import pytest
 
 from shared.envelope import write_key_file
 from shared.ids import Module
-from shared.messages import Hello, RequestMeasurement, Setpoint, encode
+from shared.messages import RequestMeasurement, Setpoint, encode
 from tests.relay.conftest import Rig, base_args, close_rig, make_rig
 from tests.relay.helpers import RELAY, Ground, Pty, RelayProc, http_get, make_key
 
@@ -32,8 +32,7 @@ async def test_replug_reopens_within_a_second(rig: Rig) -> None:
     await rig.relay.notify.wait_status("serial=down", since=n, within=3)
     code, _ = await http_get(rig.relay.http, "/healthz")
     assert code == 503
-    g.send(Hello())
-    assert (await g.next_status()).serial_up is False
+    await g.wait(lambda: g.session_statuses()[-1].serial_up is False, within=3)
     await asyncio.sleep(0.5)  # stays away for a while; the relay keeps running
     assert rig.relay.proc.returncode is None
     n = len(rig.relay.notify.messages)
@@ -50,6 +49,8 @@ async def test_replug_reopens_within_a_second(rig: Rig) -> None:
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 async def test_restart_never_accepts_a_replay(tmp_path: Path, sig: int) -> None:
+    """No state on disk, and still nothing recorded before a restart is ever accepted:
+    the restarted relay has no session, and the next session has a new key."""
     rig = await make_rig(tmp_path)
     try:
         await rig.relay.notify.wait_status("serial=up")
@@ -65,33 +66,38 @@ async def test_restart_never_accepts_a_replay(tmp_path: Path, sig: int) -> None:
         await rig.relay.notify.wait_status("serial=up")
         for d in captured:  # an attacker replays what it captured before the restart
             g.send_raw(d)
-        # After a crash the mark on disk is ahead (reserved); a fresh counter beyond it passes.
-        g.counter = type(g.counter)(start=g.counter.last + 3_000_000)
+        assert await g.join()  # the ground station at once gets a new session
+        for d in captured:  # ... and into the new session
+            g.send_raw(d)
         fresh = g.send(RequestMeasurement(Module.PWM_OUT), seq=9)
         await rig.pty.wait_frames(4)
         assert rig.pty.raw.endswith(fresh)
         assert [f.seq for _, f in rig.pty.frames] == [0, 1, 2, 9]
         _, text = await http_get(rig.relay.http, "/metrics")
-        assert 'quadlink_relay_datagrams_rejected_total{reason="replay"} 3' in text
+        assert 'quadlink_relay_datagrams_rejected_total{reason="no_session"} 3' in text
+        assert 'quadlink_relay_datagrams_rejected_total{reason="bad_tag"} 3' in text
     finally:
         await close_rig(rig)
 
 
-async def test_clean_restart_locks_nobody_out(tmp_path: Path) -> None:
-    rig = await make_rig(tmp_path)
+async def test_state_dir_is_deprecated_but_works(tmp_path: Path) -> None:
+    """An old command line or unit file with --state-dir keeps starting the relay."""
+    state = tmp_path / "state"
+    rig = await make_rig(tmp_path, "--state-dir", str(state))
     try:
         await rig.relay.notify.wait_status("serial=up")
-        rig.ground.send(Hello())
-        await rig.ground.next_status()
-        await rig.relay.stop()
-        mark = int((tmp_path / "state" / "replay-counter").read_text())
-        assert mark == rig.ground.counter.last  # the exact mark after a clean stop
-        rig.relay = await RelayProc.start(tmp_path, *rig.args(), log_name="relay2.log")
-        rig.ground.relay = rig.relay.listen
-        rig.ground.send(Hello())  # the very next counter is accepted
-        await rig.ground.next_status(within=3)
+        sent = rig.ground.send(Setpoint(0.0), seq=3)
+        assert await rig.pty.wait_bytes(len(sent)) == sent
+        log = rig.relay.log()
+        assert log.count("state_dir is deprecated and ignored") == 1, log
+        assert "WARNING" in log and not state.exists()
     finally:
         await close_rig(rig)
+    r = run_relay(
+        "--serial", "/dev/null", "--listen", "127.0.0.1:0", "--key", str(rig.key_path),
+        "--state-dir", str(state), "--print-config",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -161,6 +167,7 @@ def test_config_precedence(tmp_path: Path) -> None:
         (["--listen", "nowhere"], {}, "relay: listen: "),
         (["--link-timeout", "nan"], {}, "relay: link_timeout: "),
         (["--log-level", "LOUD"], {}, "relay: log_level: must be one of"),
+        (["--max-age", "0"], {}, "relay: max_age: must be > 0"),
         (["--bogus"], {}, "relay: unrecognized arguments: --bogus"),
     ],
 )
@@ -169,7 +176,7 @@ def test_bad_setting_is_one_line_and_exit_2(
 ) -> None:
     key_path, _ = make_key(tmp_path)
     base = ["--serial", "/dev/null", "--listen", "127.0.0.1:0", "--key", str(key_path)]
-    r = run_relay(*base, "--state-dir", str(tmp_path / "s"), *args, env=env)
+    r = run_relay(*base, *args, env=env)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and r.stderr.startswith(expect), r.stderr
     assert "Traceback" not in r.stderr
@@ -191,16 +198,8 @@ def test_bad_files_are_one_line_and_exit_2(tmp_path: Path) -> None:
     cases.append((["--key", str(wide)], "readable by group or others"))
     cases.append((["--key", str(tmp_path / "missing.key")], "key file not found"))
     cases.append(([], "key: required"))
-    blocker = tmp_path / "file"
-    blocker.write_text("x")
-    cases.append((["--key", str(key_path), "--state-dir", str(blocker / "sub")], "state_dir: "))
-    bad_mark = tmp_path / "badmark"
-    bad_mark.mkdir()
-    (bad_mark / "replay-counter").write_text("garbage\n")
-    cases.append((["--key", str(key_path), "--state-dir", str(bad_mark)], "not a counter"))
     for extra, expect in cases:
-        sd = [] if "--state-dir" in extra else ["--state-dir", str(tmp_path / "s")]
-        r = run_relay(*base, *sd, *extra)
+        r = run_relay(*base, *extra)
         assert r.returncode == 2, (extra, r.stderr)
         assert r.stderr.count("\n") == 1, r.stderr
         assert r.stderr.startswith("relay: ") and expect in r.stderr, r.stderr
@@ -217,8 +216,6 @@ def test_port_in_use_is_one_line(tmp_path: Path) -> None:
             f"127.0.0.1:{other.getsockname()[1]}",
             "--key",
             str(key_path),
-            "--state-dir",
-            str(tmp_path / "s"),
         )
     assert r.returncode == 1
     last = r.stderr.strip().splitlines()[-1]
@@ -230,9 +227,8 @@ async def test_missing_device_at_start_keeps_running(tmp_path: Path) -> None:
     relay = await RelayProc.start(tmp_path, *base_args(tmp_path, key_path))
     try:
         g = await Ground.open(key, relay.listen)
-        g.send(Hello())
-        st = await g.next_status()
-        assert st.serial_up is False
+        assert await g.join()
+        assert g.session_statuses()[0].serial_up is False
         assert relay.log().count("not available") == 1  # reported once, not every retry
         pty = Pty(tmp_path / "fc")
         await relay.notify.wait_status("serial=up", within=3)

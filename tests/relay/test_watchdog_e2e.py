@@ -8,7 +8,7 @@ import statistics
 from pathlib import Path
 
 from shared.ids import RelayState, SetpointFlag
-from shared.messages import Hello, Setpoint, f32
+from shared.messages import Setpoint, f32
 from tests.relay.conftest import close_rig, make_rig
 
 ARM_FS = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
@@ -52,7 +52,6 @@ async def test_failsafe_timing_values_and_landing(tmp_path: Path) -> None:
             assert isinstance(m, Setpoint) and m.power == 0.0 and m.flags == 0
         dgaps = [b[0] - a[0] for a, b in itertools.pairwise(disarm)]
         assert 0.07 <= statistics.median(dgaps) <= 0.13, dgaps
-        g.send(Hello())
         st = await g.next_status()
         assert st.state == RelayState.LANDED and st.failsafe_count == 1
         log = rig.relay.log()
@@ -97,8 +96,6 @@ async def test_recovery_needs_three_consecutive_setpoints(tmp_path: Path) -> Non
                 await pty.wait_frames(len(pty.frames) + 1)
         ours = [f.seq for _, f in pty.frames if not Setpoint.decode_args(f.args).failsafe]
         assert ours == [1, 5]
-        g.send(Hello())
-        await g.wait(lambda: any(s.state == RelayState.LINKED for _, s in g.statuses()[-1:]))
         n = len(pty.frames)
         g.send(Setpoint(0.0, flags=0), seq=6)  # disarm: silence now writes nothing
         await pty.wait_frames(n + 1)

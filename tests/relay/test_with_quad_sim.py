@@ -15,7 +15,6 @@ import pytest
 from onboard.checker import Event
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
-    Hello,
     ListChecker,
     ListCheckerResponse,
     ListSupported,
@@ -72,6 +71,7 @@ async def test_requests_and_answers_through_relay_and_quad_sim(tmp_path: Path) -
     g = await Ground.open(key, relay.listen)
     try:
         await relay.notify.wait_status("serial=up")
+        assert await g.join()
         g.send(ListSupported(), seq=11)
         g.send(RequestMeasurement(Module.MPU6050), seq=12)
 
@@ -110,6 +110,7 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
     g = await Ground.open(key, relay.listen)
     try:
         await relay.notify.wait_status("serial=up")
+        assert await g.join()
         loop = asyncio.get_running_loop()
 
         # Arm at zero power (the normal way) at 10 Hz until the controller's checker
@@ -138,7 +139,6 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
             await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
         t_lost = time.monotonic()
         # The link goes silent: the relay flies the failsafe, then lands (disarms).
-        g.send(Hello())
         await g.wait(lambda: any(s.state == RelayState.LANDED for _, s in g.statuses()), within=5)
         assert time.monotonic() - t_lost < 3.0
         await asyncio.sleep(0.3)
@@ -168,6 +168,7 @@ async def test_quad_sim_restart_is_a_replug(tmp_path: Path) -> None:
     g = await Ground.open(key, relay.listen)
     try:
         await relay.notify.wait_status("serial=up")
+        assert await g.join()
         n = len(relay.notify.messages)
         await sim.stop()
         await relay.notify.wait_status("serial=down", since=n, within=3)
