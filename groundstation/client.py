@@ -1,12 +1,19 @@
-"""The ground station's UDP client: envelope, request/response matching, link statistics.
+"""The ground station's UDP client: handshake, session, request/response matching, stats.
 
 Layers, bottom up:
 
 * :class:`_Protocol` (asyncio DatagramProtocol) hands every datagram to the client;
-* :class:`LinkClient` opens the envelope (``Receiver``, DOWNLINK, in-memory replay guard),
-  decodes the frame, and either resolves the pending request keyed on
-  ``(cmd | 0x80, seq)`` or, for RELAY_STATUS, records the relay's state. Junk is counted
-  in :attr:`LinkClient.rejects` and dropped;
+* :meth:`LinkClient.check_link` runs the v2 handshake first (PROTOCOL.md section 5):
+  HELLO(nonce_g) -> CHALLENGE(nonce_g, nonce_r) -> JOIN -> OK or BUSY, each step sealed
+  with the long-term key K and counter 0, with timeouts and retries on loss; a BUSY
+  JOIN is retried for up to twice the relay's link timeout, then the client says that
+  another ground station controls the relay. Everything after is sealed with the
+  session key S both ways (:class:`shared.envelope.Session`);
+* :class:`LinkClient` opens every datagram (counter 0: K, handshake answers and dial
+  mode's hint; else: S, with the session's replay and freshness rules), decodes the
+  frame, and either resolves the pending request keyed on ``(cmd | 0x80, seq)`` or, for
+  a RELAY_STATUS of the session, records the relay's state. Junk is counted in
+  :attr:`LinkClient.rejects` and dropped;
 * :meth:`LinkClient.submit` returns a future with its own timeout (no task per request,
   so a 10 Hz poller can keep several requests in flight: pipelining);
   :meth:`LinkClient.request` awaits one, with retries for idempotent reads;
@@ -15,9 +22,12 @@ Layers, bottom up:
 Dial mode (:meth:`LinkClient.listening`): for a relay behind a carrier's NAT that sends
 RELAY_STATUS to us from start-up (``relay --peer``). The client binds a fixed local
 port and takes as the relay's address the source of the first datagram that opens as
-an authenticated DOWNLINK RELAY_STATUS (valid tag, fresh counter); after that it
-follows any later authenticated datagram to a new source address (NAT rebinding).
-Datagrams that fail the envelope are counted and never set or move the address.
+an authenticated DOWNLINK RELAY_STATUS sealed with K (the relay's pre-session hint:
+it only says where a relay is, and is never shown as live state: a recording of one
+can be replayed by anybody, so the handshake with that address decides). In a session
+the client follows any datagram authenticated with S to a new source address (NAT
+rebinding). Datagrams that fail the envelope are counted and never set or move the
+address.
 """
 
 from __future__ import annotations
@@ -30,10 +40,30 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
+from shared.envelope import (
+    DEFAULT_MAX_AGE_S,
+    HANDSHAKE_COUNTER,
+    Direction,
+    Opener,
+    Session,
+    datagram_counter,
+    new_nonce,
+    seal_handshake,
+)
 from shared.frame import FrameError, RejectKind, decode_frame
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, Status
-from shared.messages import ErrorResponse, Hello, Message, RelayStatus, Setpoint, encode, from_frame
+from shared.messages import (
+    Challenge,
+    ErrorResponse,
+    Hello,
+    Join,
+    JoinResponse,
+    Message,
+    RelayStatus,
+    Setpoint,
+    encode,
+    from_frame,
+)
 from shared.models import HostPort
 
 log = logging.getLogger(__name__)
@@ -41,8 +71,15 @@ log = logging.getLogger(__name__)
 REQUEST_TIMEOUT_S = 0.5
 """How long one request waits for its response before it counts as lost."""
 HELLO_TIMEOUT_S = 3.0
-"""How long the link check waits for a signed RELAY_STATUS."""
+"""How long the link check waits for the handshake and the session's first status."""
 HELLO_RETRY_S = 0.5
+"""A HELLO or JOIN without an answer for this long is sent again (a new nonce_g)."""
+RELAY_LINK_TIMEOUT_S = 0.5
+"""The relay's default link_timeout: a session silent this long may be taken over."""
+BUSY_RETRY_FOR_S = 2 * RELAY_LINK_TIMEOUT_S
+"""A BUSY JOIN is retried for this long (so one command may follow another at once)."""
+BUSY_RETRY_S = 0.1
+"""Pause between BUSY retries."""
 STATUS_STALE_S = 1.6
 """No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
 LISTEN_TIMEOUT_S = 30.0
@@ -62,6 +99,10 @@ def _now() -> float:
 
 class LinkError(Exception):
     """The relay cannot be reached or refuses; the message is one line for the user."""
+
+
+class RelayBusy(LinkError):
+    """Another ground station's session controls the relay (JOIN answered BUSY)."""
 
 
 class RequestTimeout(Exception):
@@ -167,7 +208,12 @@ class LinkClient:
     """
 
     def __init__(
-        self, relay: HostPort | None, key: bytes, *, listen: HostPort | None = None
+        self,
+        relay: HostPort | None,
+        key: bytes,
+        *,
+        listen: HostPort | None = None,
+        max_age_s: float = DEFAULT_MAX_AGE_S,
     ) -> None:
         if (relay is None) == (listen is None):
             raise ValueError("give either the relay's address or a local address to listen on")
@@ -179,8 +225,14 @@ class LinkClient:
         self._paired = asyncio.Event()
         self.relay_moves = 0
         self.on_relay_moved: MovedCallback | None = None
-        self._sender = Sender(key, Direction.UPLINK, CounterSource())
-        self._receiver = Receiver(key, Direction.DOWNLINK, ReplayGuard(None))
+        self._key = key
+        self._open_k = Opener(key, Direction.DOWNLINK).open
+        self.max_age_s = max_age_s
+        self.session: Session | None = None
+        """The current session (None before the handshake)."""
+        self.sessions = 0
+        self._handshake: tuple[bytes, bytes | None, asyncio.Future[Message]] | None = None
+        """The nonce_g (and, for JOIN, nonce_r) we wait on an answer for, and its future."""
         self._transport: asyncio.DatagramTransport | None = None
         self._pending: dict[tuple[int, int], _Pending] = {}
         self._seq = 0
@@ -254,14 +306,19 @@ class LinkClient:
         raise RuntimeError("no free sequence number")  # 65536 requests in flight
 
     def _send(self, msg: Message, seq: int) -> None:
+        if self.session is None:
+            raise LinkError("no session with the relay (the handshake comes first)")
+        self._sendto(self.session.seal(encode(msg, seq)))
+
+    def _sendto(self, data: bytes) -> None:
         if self._transport is None:
             raise LinkError("link is not open")
         if self.listen is None:
-            self._transport.sendto(self._sender.seal(encode(msg, seq)))
+            self._transport.sendto(data)
         elif self._addr is None:
             raise LinkError(f"no relay has dialled in on {self.listen} yet")
         else:
-            self._transport.sendto(self._sender.seal(encode(msg, seq)), self._addr)
+            self._transport.sendto(data, self._addr)
 
     def send_setpoint(self, sp: Setpoint) -> int:
         """Send one SETPOINT (never answered); returns its seq."""
@@ -270,8 +327,62 @@ class LinkClient:
         self.setpoints_sent += 1
         return seq
 
-    def send_hello(self) -> None:
-        self._send(Hello(), self._next_seq())
+    def _send_handshake(self, msg: Message) -> None:
+        self._sendto(seal_handshake(self._key, Direction.UPLINK, encode(msg, self._next_seq())))
+
+    async def _ask(self, msg: Hello | Join, timeout_s: float) -> Message | None:
+        """Send a handshake step; its answer (echoing our nonces), or None after timeout."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Message] = loop.create_future()
+        self._handshake = (msg.nonce_g, msg.nonce_r if isinstance(msg, Join) else None, fut)
+        try:
+            self._send_handshake(msg)
+            return await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError:
+            return None
+        finally:
+            self._handshake = None
+
+    async def join(self, timeout_s: float = HELLO_TIMEOUT_S) -> Session:
+        """The handshake: HELLO -> CHALLENGE -> JOIN -> OK; the new session.
+
+        A lost step is retried with a fresh nonce_g every :data:`HELLO_RETRY_S`
+        until ``timeout_s``; a BUSY answer for up to :data:`BUSY_RETRY_FOR_S`.
+        Raises :class:`RelayBusy` or :class:`LinkError` (one line each).
+        """
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        busy_since: float | None = None
+        while True:
+            now = loop.time()
+            if busy_since is not None and now - busy_since >= BUSY_RETRY_FOR_S:
+                raise RelayBusy(
+                    f"another ground station controls the relay {self.relay} "
+                    f"(it answered BUSY for {now - busy_since:.1f} s); "
+                    "try again when that ground station is done"
+                )
+            left = deadline - now if busy_since is None else busy_since + BUSY_RETRY_FOR_S - now
+            if left <= 0:
+                raise LinkError(
+                    f"relay {self.relay} did not answer HELLO within {timeout_s:g} s "
+                    "(is it running? same key on both sides? UDP port open?)"
+                )
+            nonce_g = new_nonce()
+            ch = await self._ask(Hello(nonce_g), min(HELLO_RETRY_S, left))
+            if not isinstance(ch, Challenge):
+                continue
+            answer = await self._ask(Join(nonce_g, ch.nonce_r), min(HELLO_RETRY_S, left))
+            if not isinstance(answer, JoinResponse):
+                continue
+            if answer.busy:
+                if busy_since is None:
+                    busy_since = loop.time()
+                    log.info("relay %s is BUSY (another ground station); retrying", self.relay)
+                await asyncio.sleep(BUSY_RETRY_S)
+                continue
+            assert self.session is not None  # made by _on_handshake, the moment OK arrived
+            log.info("session %d with relay %s", self.sessions, self.relay)
+            return self.session
 
     def submit(self, msg: Message, timeout: float = REQUEST_TIMEOUT_S) -> asyncio.Future[Message]:
         """Send a request; the future resolves to its response message.
@@ -329,9 +440,17 @@ class LinkClient:
     # ------------------------------------------------------------------ receiving
 
     def _on_datagram(self, data: bytes, addr: tuple[Any, ...] | None = None) -> None:
-        frame_bytes = self._receiver.open(data)  # tag, direction and a fresh counter
-        if frame_bytes is None:
-            self.rejects["envelope"] += 1
+        if datagram_counter(data) == HANDSHAKE_COUNTER:
+            self._on_handshake(data, addr)
+            return
+        session = self.session
+        if session is None:
+            self.rejects["envelope"] += 1  # nothing but the handshake verifies before it
+            return
+        try:
+            frame_bytes, counter = session.open(data)  # tag (S), direction, replay, stale
+        except FrameError as exc:
+            self.rejects["envelope" if exc.kind not in _COUNTER_KINDS else str(exc.kind)] += 1
             return
         try:
             frame = decode_frame(frame_bytes)
@@ -339,10 +458,8 @@ class LinkClient:
         except FrameError as exc:
             self.rejects[str(exc.kind)] += 1
             return
+        session.accept(counter)
         if self.listen is not None and addr is not None and addr != self._addr:
-            if self._addr is None and not isinstance(msg, RelayStatus):
-                self.rejects["unpaired"] += 1  # authenticated, but not the relay's status
-                return
             self._follow(addr)
         if isinstance(msg, RelayStatus):
             self.status = msg
@@ -367,6 +484,43 @@ class LinkClient:
             p.future.exception()
         else:
             p.future.set_result(msg)
+
+    def _on_handshake(self, data: bytes, addr: tuple[Any, ...] | None) -> None:
+        """Counter 0, sealed with K: CHALLENGE, JOIN's answer, or dial mode's hint."""
+        try:
+            frame_bytes, _ = self._open_k(data)
+            msg = from_frame(decode_frame(frame_bytes))
+        except FrameError as exc:
+            self.rejects["envelope" if exc.kind in _ENVELOPE_KINDS else str(exc.kind)] += 1
+            return
+        if isinstance(msg, RelayStatus):
+            # Where a relay is, nothing more: never live state (anybody can replay one).
+            if self.listen is not None and addr is not None and self._addr is None:
+                self._follow(addr)
+            else:
+                self.rejects["hint"] += 1
+            return
+        wanted = self._handshake
+        if (
+            wanted is None
+            or wanted[2].done()
+            or not isinstance(msg, Challenge if wanted[1] is None else JoinResponse)
+            or msg.nonce_g != wanted[0]
+            or (wanted[1] is not None and msg.nonce_r != wanted[1])
+            or (self._addr is not None and addr is not None and addr != self._addr)
+        ):
+            self.rejects["unexpected_handshake"] += 1  # a replay, or not ours
+            return
+        if isinstance(msg, JoinResponse) and not msg.busy:
+            # The relay derived S when it answered; so do we, before the next datagram
+            # (its first status in the session) is read.
+            self.session = Session(
+                self._key, msg.nonce_g, msg.nonce_r, Direction.DOWNLINK, max_age_s=self.max_age_s
+            )
+            self.sessions += 1
+            self.status = None
+            self.status_at = None
+        wanted[2].set_result(msg)
 
     def _follow(self, addr: tuple[Any, ...]) -> None:
         """Dial mode: an authenticated datagram from ``addr``; make it the relay's address."""
@@ -420,23 +574,25 @@ class LinkClient:
         return self.status
 
     async def check_link(self, timeout_s: float = HELLO_TIMEOUT_S) -> RelayStatus:
-        """Link first: HELLO until a signed RELAY_STATUS arrives; refuse a bad link.
+        """Link first: the handshake, then the session's first RELAY_STATUS; refuse a bad link.
 
-        Raises :class:`LinkError` when the relay is silent within ``timeout_s`` or
-        reports its serial link to the flight controller down.
+        Raises :class:`RelayBusy` when another ground station controls the relay,
+        :class:`LinkError` when the relay is silent within ``timeout_s`` or reports its
+        serial link to the flight controller down.
         """
-        timeout = timeout_s
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
+        deadline = loop.time() + timeout_s
         status: RelayStatus | None = None
+        if self.session is None:
+            await self.join(timeout_s)
+            status = self.status  # the relay sends one at once after JOIN OK
         while status is None:
             left = deadline - loop.time()
             if left <= 0:
                 raise LinkError(
-                    f"relay {self.relay} did not answer HELLO within {timeout:g} s "
-                    "(is it running? same key on both sides? UDP port open?)"
+                    f"relay {self.relay} sent no status in the new session within "
+                    f"{timeout_s:g} s (a lossy link?)"
                 )
-            self.send_hello()
             status = await self.wait_status(min(HELLO_RETRY_S, left))
         if not status.serial_up:
             raise LinkError(
@@ -447,3 +603,9 @@ class LinkClient:
                 f"relay {self.relay} is in FAILSAFE (a vehicle is landing itself); wait for LANDED"
             )
         return status
+
+
+_ENVELOPE_KINDS = frozenset(
+    {RejectKind.BAD_SIZE, RejectKind.BAD_MAGIC, RejectKind.BAD_LENGTH, RejectKind.BAD_TAG}
+)
+_COUNTER_KINDS = frozenset({RejectKind.REPLAY, RejectKind.STALE})

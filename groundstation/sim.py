@@ -6,7 +6,7 @@
 2. starts ``quad-sim --pty-link DIR/fc --truth-log DIR/truth.jsonl`` and waits for
    its ``ready <PATH>`` line on stdout;
 3. picks a free loopback UDP port (bind port 0, read it, close), starts ``relay
-   --serial DIR/fc --listen 127.0.0.1:PORT --key DIR/key --state-dir DIR/state``
+   --serial DIR/fc --listen 127.0.0.1:PORT --key DIR/key``
    with ``NOTIFY_SOCKET`` pointing at a unix datagram socket of ours, and waits
    for ``READY=1`` on it (no sleeping);
 4. on exit (normal, error, Ctrl-C or cancellation) sends SIGTERM to each process
@@ -198,8 +198,6 @@ class SimStack:
             port = free_udp_port()
             self.relay = HostPort(host="127.0.0.1", port=port)
             env = dict(os.environ, NOTIFY_SOCKET=str(notify_path))
-            state_dir = self.dir / "state"
-            state_dir.mkdir(mode=0o700)
             await self._spawn(
                 "relay",
                 [
@@ -209,8 +207,6 @@ class SimStack:
                     str(self.relay),
                     "--key",
                     str(self.key_path),
-                    "--state-dir",
-                    str(state_dir),
                     *self.extra_relay_args,
                 ],
                 env=env,

@@ -1,4 +1,7 @@
-"""A small loopback UDP peer that speaks the envelope like a relay + controller.
+"""A small loopback UDP peer that speaks the envelope and sessions like a relay + controller.
+
+It answers the v2 handshake (HELLO -> CHALLENGE, JOIN -> OK, or BUSY while ``busy``)
+and then seals and opens with the session key.
 
 Only for tests that need to see or shape exactly what the ground station sends
 (cadence, refusal, SIGKILL); end-to-end tests use the real ``relay`` and ``quad-sim``.
@@ -15,12 +18,24 @@ import time
 from dataclasses import dataclass, field
 
 from onboard.checker import Event
-from shared.envelope import CounterSource, Direction, Receiver, ReplayGuard, Sender
+from shared.envelope import (
+    HANDSHAKE_COUNTER,
+    Direction,
+    Opener,
+    Session,
+    datagram_counter,
+    new_nonce,
+    seal_handshake,
+)
 from shared.frame import FrameError, decode_frame
 from shared.ids import Cmd, Module, ParamType, RelayState, SetpointFlag
 from shared.messages import (
+    Challenge,
     CheckerEntry,
     CurrOutputResponse,
+    Hello,
+    Join,
+    JoinResponse,
     ListCheckerResponse,
     ListParamResponse,
     MeasurementResponse,
@@ -59,10 +74,15 @@ class FakePeer(asyncio.DatagramProtocol):
         ]
     )
     armed: bool = False
+    busy: bool = False
+    """Answer every JOIN with BUSY (another ground station's session)."""
 
     def __post_init__(self) -> None:
-        self.rx = Receiver(self.key, Direction.UPLINK, ReplayGuard(None))
-        self.tx = Sender(self.key, Direction.DOWNLINK, CounterSource())
+        self.k_open = Opener(self.key, Direction.UPLINK)
+        self.session: Session | None = None
+        self.challenges: dict[bytes, bytes] = {}
+        self.handshakes: list[int] = []
+        """Cmd of every handshake datagram received (HELLO, JOIN)."""
         self.transport: asyncio.DatagramTransport | None = None
         self.peer: tuple[str, int] | None = None
         self.got_setpoint = asyncio.Event()
@@ -80,8 +100,37 @@ class FakePeer(asyncio.DatagramProtocol):
         return int(self.transport.get_extra_info("sockname")[1])
 
     def send(self, msg: Message, seq: int = 0) -> None:
-        if self.transport is not None and self.peer is not None and not self.mute:
-            self.transport.sendto(self.tx.seal(encode(msg, seq)), self.peer)
+        if (
+            self.transport is not None
+            and self.peer is not None
+            and self.session is not None
+            and not self.mute
+        ):
+            self.transport.sendto(self.session.seal(encode(msg, seq)), self.peer)
+
+    def _handshake(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            frame = decode_frame(self.k_open.open(data)[0])
+            msg = from_frame(frame)
+        except FrameError:
+            return
+        self.handshakes.append(frame.cmd)
+        if self.mute or self.transport is None:
+            return
+        if isinstance(msg, Hello):
+            nonce_r = new_nonce()
+            self.challenges[nonce_r] = msg.nonce_g
+            reply: Message = Challenge(msg.nonce_g, nonce_r)
+        elif isinstance(msg, Join) and self.challenges.pop(msg.nonce_r, None) == msg.nonce_g:
+            reply = JoinResponse(msg.nonce_g, msg.nonce_r, busy=self.busy)
+        else:
+            return
+        self.transport.sendto(seal_handshake(self.key, Direction.DOWNLINK, encode(reply)), addr)
+        if isinstance(reply, JoinResponse) and not reply.busy:
+            assert isinstance(msg, Join)
+            self.session = Session(self.key, msg.nonce_g, msg.nonce_r, Direction.UPLINK)
+            self.peer = addr
+            self.status()
 
     def status(self) -> None:
         self.send(
@@ -101,7 +150,12 @@ class FakePeer(asyncio.DatagramProtocol):
         self.status()
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        frame_bytes = self.rx.open(data)
+        if datagram_counter(data) == HANDSHAKE_COUNTER:
+            self._handshake(data, addr)
+            return
+        if self.session is None:
+            return
+        frame_bytes = self.session.receive(data)
         if frame_bytes is None:
             return
         try:
@@ -117,9 +171,6 @@ class FakePeer(asyncio.DatagramProtocol):
             self.got_setpoint.set()
             return
         self.requests.append(frame.cmd)
-        if frame.cmd == Cmd.HELLO:
-            self.status()
-            return
         if not self.answer:
             return
         if frame.cmd == Cmd.REQUEST_MEASUREMENT:

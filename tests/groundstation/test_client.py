@@ -20,7 +20,14 @@ from groundstation.client import (
     percentile,
 )
 from groundstation.schedule import Periodic
-from shared.envelope import CounterSource, Direction, Sender, generate_key, seal, write_key_file
+from shared.envelope import (
+    Direction,
+    generate_key,
+    seal,
+    seal_handshake,
+    session_key,
+    write_key_file,
+)
 from shared.ids import Cmd, Module, RelayState, Status
 from shared.messages import (
     ErrorResponse,
@@ -93,27 +100,32 @@ async def test_silent_relay_and_junk_are_refused(peer: FakePeer, client: LinkCli
     peer.serial_up = True
     peer.state = RelayState.FAILSAFE
     with pytest.raises(LinkError, match="FAILSAFE"):
-        await client.check_link(1.0)
-    # a status sealed with another key, in the wrong direction, or junk: never counts
-    assert peer.transport is not None
-    other = LinkClient(HostPort(host="127.0.0.1", port=peer.port), KEY)
-    await other.open()
-    try:
-        wrong = Sender(generate_key(), Direction.DOWNLINK, CounterSource())
-        frame = encode(RelayStatus(RelayState.LINKED, True))
-        here = other._transport.get_extra_info("sockname")  # type: ignore[union-attr]
-        peer.transport.sendto(wrong.seal(frame), here)
-        peer.transport.sendto(seal(KEY, Direction.UPLINK, frame, 10**16), here)
-        peer.transport.sendto(b"\x00" * 40, here)
-        peer.transport.sendto(seal(KEY, Direction.DOWNLINK, frame, 10**16), here)  # genuine
-        assert await other.wait_status(2.0) is not None
-        assert other.rejects["envelope"] == 3
-        peer.transport.sendto(seal(KEY, Direction.DOWNLINK, frame, 10**16), here)  # replayed
-        peer.transport.sendto(seal(KEY, Direction.DOWNLINK, frame, 10**16 + 1), here)
-        assert await other.wait_status(2.0) is not None  # loopback keeps the order
-        assert other.rejects["envelope"] == 4
-    finally:
-        other.close()
+        await client.check_link(3.0)  # in the session: the next status (2 a second)
+    # a status sealed with another key, in the wrong direction, with K (the dial-mode
+    # hint), another session's, or junk: never counts as the relay's state
+    assert peer.transport is not None and client.session is not None
+    frame = encode(RelayStatus(RelayState.LANDED, True))
+    here = client._transport.get_extra_info("sockname")  # type: ignore[union-attr]
+    client.status = None
+    s_key = client.session.key
+    peer.mute = True  # only what this test sends
+    for forged in (
+        seal(generate_key(), Direction.DOWNLINK, frame, 10**7),
+        seal(s_key, Direction.UPLINK, frame, 10**7),
+        seal(KEY, Direction.DOWNLINK, frame, 10**7),
+        seal(session_key(KEY, bytes(16), bytes(16)), Direction.DOWNLINK, frame, 10**7),
+        b"\x00" * 40,
+        seal_handshake(KEY, Direction.DOWNLINK, frame),
+    ):
+        peer.transport.sendto(forged, here)
+    genuine = seal(s_key, Direction.DOWNLINK, frame, client.session.freshness.high + 1)
+    peer.transport.sendto(genuine, here)
+    assert await client.wait_status(2.0) is not None  # loopback keeps the order
+    assert client.rejects["envelope"] == 5 and client.rejects["hint"] == 1
+    peer.transport.sendto(genuine, here)  # replayed
+    peer.mute = False
+    assert await client.wait_status(2.0) is not None
+    assert client.rejects["replay"] == 1
 
 
 @settings(max_examples=300, deadline=None)
@@ -122,7 +134,8 @@ def test_datagram_fuzz_never_raises(data: bytes) -> None:
     c = LinkClient(HostPort(host="127.0.0.1", port=9), KEY)
     c._on_datagram(data)
     c._on_datagram(seal(KEY, Direction.DOWNLINK, data, 5 + len(data)))
-    assert sum(c.rejects.values()) >= 1 or c.status is not None
+    c._on_datagram(seal_handshake(KEY, Direction.DOWNLINK, data))
+    assert sum(c.rejects.values()) >= 3 and c.status is None and c.session is None
 
 
 def test_stats_and_percentile() -> None:

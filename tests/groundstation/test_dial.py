@@ -19,16 +19,26 @@ import pytest
 from groundstation.client import LinkClient
 from groundstation.sim import SimStack, free_udp_port
 from shared.envelope import (
-    CounterSource,
     Direction,
-    Receiver,
-    ReplayGuard,
-    Sender,
+    Opener,
+    Session,
+    new_nonce,
     read_key_file,
+    seal_handshake,
     write_key_file,
 )
 from shared.ids import Cmd, RelayState
-from shared.messages import Ack, RelayStatus, encode
+from shared.messages import (
+    Ack,
+    Challenge,
+    Hello,
+    Join,
+    JoinResponse,
+    RelayStatus,
+    Setpoint,
+    decode,
+    encode,
+)
 from shared.models import HostPort
 
 from .helpers import run_gs, start_gs, write_table
@@ -90,9 +100,8 @@ async def _forge(port: int, key: bytes) -> None:
 
 
 def _status(key: bytes, direction: Direction = Direction.DOWNLINK) -> bytes:
-    return Sender(key, direction, CounterSource()).seal(
-        encode(RelayStatus(RelayState.WAITING, True), 1)
-    )
+    """A pre-session RELAY_STATUS (dial mode's hint): sealed with K, counter 0."""
+    return seal_handshake(key, direction, encode(RelayStatus(RelayState.WAITING, True), 1))
 
 
 async def test_forged_datagrams_do_not_pair_and_it_times_out(tmp_path: Path) -> None:
@@ -181,39 +190,58 @@ class _Sock:
         return True
 
 
+async def _answer_handshake(sock: _Sock, key: bytes, to: HostPort) -> Session:
+    """Play the relay's side of one handshake on ``sock``: the session it starts."""
+    k_up = Opener(key, Direction.UPLINK)
+    hello = decode(k_up.open(await sock.recv())[0])
+    assert isinstance(hello, Hello)
+    nonce_r = new_nonce()
+    sock.send(
+        seal_handshake(key, Direction.DOWNLINK, encode(Challenge(hello.nonce_g, nonce_r))), to
+    )
+    join = decode(k_up.open(await sock.recv())[0])
+    assert join == Join(hello.nonce_g, nonce_r)
+    sock.send(
+        seal_handshake(key, Direction.DOWNLINK, encode(JoinResponse(hello.nonce_g, nonce_r))), to
+    )
+    return Session(key, hello.nonce_g, nonce_r, Direction.UPLINK)
+
+
 async def test_client_pairs_on_status_only_and_follows_rebinding() -> None:
     key = bytes(range(32))
-    down = Sender(key, Direction.DOWNLINK, CounterSource())
-    up = Receiver(key, Direction.UPLINK, ReplayGuard(None))
     a, b, c = _Sock(), _Sock(), _Sock()
     moves: list[tuple[HostPort, HostPort]] = []
     async with LinkClient.listening(HostPort(host="127.0.0.1", port=0), key) as client:
         client.on_relay_moved = lambda old, new: moves.append((old, new))
         here = client.local
         assert here is not None and client.relay is None
-        # authenticated, but not a RELAY_STATUS: does not pair
-        c.send(down.seal(encode(Ack(Cmd.RESET), 3)), here)
-        first = down.seal(encode(RelayStatus(RelayState.WAITING, True), 1))
+        # authenticated with K, but not a RELAY_STATUS: does not pair
+        c.send(seal_handshake(key, Direction.DOWNLINK, encode(Ack(Cmd.RESET), 3)), here)
+        first = _status(key)
         a.send(first, here)  # loopback keeps the order: the Ack is handled first
         assert await client.wait_for_relay(5) == a.addr
-        assert client.rejects["unpaired"] == 1
-        client.send_hello()
-        assert up.open(await a.recv()) is not None  # sent to A, sealed UPLINK
+        assert client.rejects["unexpected_handshake"] == 1
+        assert client.status is None  # the hint is never live state
+        joining = asyncio.create_task(client.join(5))
+        session = await _answer_handshake(a, key, here)  # the handshake goes to A
+        await joining
+        assert client.session is not None and client.session.key == session.key
         # unauthenticated or replayed datagrams from elsewhere never move it
         c.send(b"junk" * 20, here)
-        c.send(first, here)  # a captured datagram, replayed from another address
+        c.send(first, here)  # a captured hint, replayed from another address
         c.send(_status(bytes(32)), here)
-        a.send(down.seal(encode(RelayStatus(RelayState.WAITING, True), 2)), here)
-        assert await client.wait_status(5) is not None  # handled after the three above
-        assert client.rejects["envelope"] == 3
+        c.send(session.seal(encode(RelayStatus(RelayState.LANDED, True), 1))[:-1], here)
+        a.send(session.seal(encode(RelayStatus(RelayState.WAITING, True), 2)), here)
+        assert await client.wait_status(5) is not None  # handled after the four above
+        assert client.rejects["envelope"] == 3 and client.rejects["hint"] == 1
         assert client.relay == a.addr and moves == []
-        # the carrier's NAT rebinds: a fresh authenticated datagram from B
-        b.send(down.seal(encode(RelayStatus(RelayState.LINKED, True), 3)), here)
+        # the carrier's NAT rebinds: a fresh datagram of the session from B
+        b.send(session.seal(encode(RelayStatus(RelayState.LINKED, True), 3)), here)
         assert await client.wait_status(5) is not None
         assert client.relay == b.addr
         assert moves == [(a.addr, b.addr)] and client.relay_moves == 1
-        client.send_hello()
-        assert up.open(await b.recv()) is not None
+        client.send_setpoint(Setpoint(0.0))
+        assert session.receive(await b.recv()) is not None  # sent to B, sealed with S
         assert not a.pending() and not c.pending()
     for s in (a, b, c):
         s.s.close()

@@ -21,7 +21,7 @@ from typing import Any
 import aiohttp
 import pytest
 
-from shared.envelope import Direction, Receiver, ReplayGuard, write_key_file
+from shared.envelope import Direction, Opener, write_key_file
 from shared.frame import decode_frame
 from shared.ids import Cmd, RelayState, SetpointFlag
 from shared.messages import Setpoint
@@ -129,8 +129,8 @@ async def test_refuses_to_arm_without_a_relay(keyfile: Path, tmp_path: Path) -> 
     assert len(res.err.strip().splitlines()) == 1 and "Traceback" not in res.err
     from shared.envelope import read_key_file
 
-    rx = Receiver(read_key_file(keyfile), Direction.UPLINK, ReplayGuard(None))
-    cmds = {decode_frame(rx.open(d) or b"").cmd for d in got}
+    opener = Opener(read_key_file(keyfile), Direction.UPLINK)
+    cmds = {decode_frame(opener.open(d)[0]).cmd for d in got}
     assert cmds == {Cmd.HELLO}, "nothing but HELLO was sent"
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
 

@@ -325,8 +325,6 @@ async def test_refuses_to_arm_when_the_real_relay_has_no_serial_link(tmp_path: P
         f"127.0.0.1:{port}",
         "--key",
         str(key),
-        "--state-dir",
-        str(tmp_path / "state"),
         env=dict(os.environ, NOTIFY_SOCKET=str(notify)),
         stdout=asyncio.subprocess.DEVNULL,
         stderr=asyncio.subprocess.DEVNULL,
