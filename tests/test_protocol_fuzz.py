@@ -1,7 +1,7 @@
 """Property tests of the frame codec, the message layer and the stream decoder.
 
-Budgets (CI): 20k + 5k + 30k + 20k + 10k + 10k here and 10k in test_envelope.py:
-105,000 generated inputs in all.
+Budgets (CI): 20k + 5k + 30k + 20k + 10k + 10k + 10k (v2 handshake frames) here and
+10k in test_envelope.py: 115,000 generated inputs in all.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from shared import messages as m
 from shared.frame import Frame, FrameError, decode_frame, encode_frame
+from shared.ids import Status
 from shared.stream import StreamDecoder
 from tests.fuzzing import fuzz_examples
 from tests.strategies import messages, raw_frames, small_frames
@@ -121,3 +122,25 @@ def test_arbitrary_frames_decode_or_reject_cleanly(frame: Frame) -> None:
         return
     # Whatever the message layer accepts, it re-encodes to the same meaning.
     assert m.from_frame(m.to_frame(msg, frame.seq)) == msg
+
+
+@settings(max_examples=fuzz_examples(10_000))
+@given(
+    cmd=st.sampled_from([0x21, 0x22, 0x23, 0xA1, 0xA2, 0xA3, 0x85, 0x8A]),
+    status=st.integers(0, 255),
+    args=st.one_of(st.binary(max_size=40), st.binary(min_size=32, max_size=32)),
+)
+def test_handshake_frames_never_raise_and_busy_is_join_only(
+    cmd: int, status: int, args: bytes
+) -> None:
+    """v2's handshake messages: any bytes decode to the message or a FrameError; only a
+    JOIN response may carry BUSY, and then (unlike other errors) it keeps its nonces."""
+    frame = Frame(cmd=cmd, status=status, args=args)
+    try:
+        msg = m.from_frame(frame)
+    except FrameError:
+        return
+    assert m.encode(msg, frame.seq) == encode_frame(frame)
+    if status == Status.BUSY:
+        assert isinstance(msg, m.JoinResponse) and msg.busy
+        assert msg.nonce_g + msg.nonce_r == args

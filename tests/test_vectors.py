@@ -1,11 +1,15 @@
-"""The reference frames and envelopes of ../shared/vectors, byte for byte.
+"""The reference frames and envelopes of ../shared/vectors, byte for byte, and the
+project's own v2 handshake and session vectors.
 
 ``tests/data/frames.json`` is a copy of ``../shared/vectors/frames.json`` so the
-suite stands alone on a fresh clone.
+suite stands alone on a fresh clone; ``tests/data/sessions.json`` holds sealed
+handshake and session datagrams for a fixed K, nonces and counters.
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 from pathlib import Path
 from typing import Any
@@ -13,7 +17,7 @@ from typing import Any
 import pytest
 
 from shared import messages as m
-from shared.envelope import Direction, open_datagram, seal
+from shared.envelope import Direction, Session, open_datagram, seal, session_key
 from shared.frame import Frame, decode_frame, encode_frame
 from shared.ids import Cmd, RelayState, Status
 from shared.stream import StreamDecoder
@@ -92,3 +96,69 @@ def test_corrupt_stream_yields_exactly_the_reset() -> None:
     frames = dec.feed(bytes.fromhex(VECTORS["corrupt_stream"]["hex"])) + dec.flush()
     assert frames == [Frame(cmd=Cmd.RESET, seq=9)]
     assert sum(dec.rejects.values()) >= 1
+
+
+# ------------------------------------------------------------------ v2 sessions
+
+SESSIONS: dict[str, Any] = json.loads(
+    (Path(__file__).parent / "data" / "sessions.json").read_text()
+)
+"""Sealed handshake and session datagrams (``tests/data/sessions.json``, docs/PROTOCOL.md)."""
+
+
+def _independent_seal(key: bytes, direction: str, frame: bytes, counter: int) -> bytes:
+    """The envelope straight from the spec's formula, without shared.envelope."""
+    c = counter.to_bytes(8, "little")
+    d = b"U" if direction == "U" else b"D"
+    return frame + c + hmac.new(key, d + frame + c, hashlib.sha256).digest()[:16]
+
+
+def test_session_key_vector() -> None:
+    k = bytes.fromhex(SESSIONS["key_hex"])
+    ng, nr = bytes.fromhex(SESSIONS["nonce_g_hex"]), bytes.fromhex(SESSIONS["nonce_r_hex"])
+    want = bytes.fromhex(SESSIONS["session_key_hex"])
+    assert hmac.new(k, b"quadlink-session-v2" + ng + nr, hashlib.sha256).digest() == want
+    assert session_key(k, ng, nr) == want
+
+
+@pytest.mark.parametrize(
+    "vec", SESSIONS["handshake"] + SESSIONS["session"], ids=lambda v: f"{v['key']} {v['name']}"
+)
+def test_session_vectors_byte_for_byte(vec: dict[str, Any]) -> None:
+    key = bytes.fromhex(SESSIONS["key_hex" if vec["key"] == "K" else "session_key_hex"])
+    direction = Direction.UPLINK if vec["direction"] == "U" else Direction.DOWNLINK
+    frame = bytes.fromhex(vec["frame_hex"])
+    datagram = bytes.fromhex(vec["datagram_hex"])
+    assert _independent_seal(key, vec["direction"], frame, vec["counter"]) == datagram
+    assert seal(key, direction, frame, vec["counter"]) == datagram
+    assert open_datagram(key, direction, datagram) == (frame, vec["counter"])
+    assert (vec["counter"] == 0) == (vec["key"] == "K")  # counter 0 is the handshake's
+    msg = m.decode(frame)
+    assert m.encode(msg, vec["seq"]) == frame
+
+
+def test_handshake_vectors_carry_the_nonces() -> None:
+    ng, nr = bytes.fromhex(SESSIONS["nonce_g_hex"]), bytes.fromhex(SESSIONS["nonce_r_hex"])
+    msgs = [m.decode(bytes.fromhex(v["frame_hex"])) for v in SESSIONS["handshake"]]
+    assert msgs[:5] == [
+        m.Hello(ng),
+        m.Challenge(ng, nr),
+        m.Join(ng, nr),
+        m.JoinResponse(ng, nr),
+        m.JoinResponse(ng, nr, busy=True),
+    ]
+    busy = bytes.fromhex(SESSIONS["handshake"][4]["frame_hex"])
+    assert busy[7] == Status.BUSY  # the status byte of the frame
+
+
+def test_session_vectors_open_in_a_session() -> None:
+    """The session's receivers accept the vectors in order (counters rise, all fresh)."""
+    k = bytes.fromhex(SESSIONS["key_hex"])
+    ng, nr = bytes.fromhex(SESSIONS["nonce_g_hex"]), bytes.fromhex(SESSIONS["nonce_r_hex"])
+    clock = [0]
+    relay = Session(k, ng, nr, Direction.UPLINK, clock_us=lambda: clock[0])
+    gs = Session(k, ng, nr, Direction.DOWNLINK, clock_us=lambda: clock[0])
+    for vec in SESSIONS["session"]:
+        clock[0] = vec["counter"]
+        rx = relay if vec["direction"] == "U" else gs
+        assert rx.receive(bytes.fromhex(vec["datagram_hex"])) == bytes.fromhex(vec["frame_hex"])
