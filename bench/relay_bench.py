@@ -4,16 +4,18 @@
     .venv/bin/python bench/relay_bench.py flood   [--seconds 10 --junk-rate 20000]
     .venv/bin/python bench/relay_bench.py idle    [--seconds 30]
 
-latency: added latency UDP in -> bytes out of a pty, for the real `relay` (sealed
-         datagrams: HMAC, replay mark, frame and message validation, watchdog) and
+latency: added latency UDP in -> bytes out of a pty, for the real `relay` (datagrams
+         of a v2 session: HMAC with the session key, replay and freshness checks,
+         frame and message validation, watchdog) and
          for `socat -u UDP4-RECV:... OPEN:pty,raw` doing plain forwarding, in the
          same run: a random order every round, each sample in its own time slot;
          p50/p99 and the ratios. Also measured, to show where the time goes: `relay
          --insecure` (no envelope), an asyncio forwarder (add_reader -> os.write),
          a plain CPython epoll forwarder, and pty-direct (the bench writes into
          the pty itself: the floor of the measurement).
-flood:   junk datagrams at --junk-rate per second plus valid armed SETPOINTs at
-         10 Hz: every valid one must arrive, no failsafe may fire; p99 of the valid.
+flood:   junk datagrams at --junk-rate per second (random bytes, oversize, forged
+         tags, replayed HELLOs) plus a session's valid armed SETPOINTs at 10 Hz: every
+         valid one must arrive, no failsafe may fire; p99 of the valid.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
 
 Every process is real: the `relay` console script next to sys.executable, socat
@@ -39,8 +41,26 @@ from collections.abc import Callable
 from pathlib import Path
 
 from groundstation.sim import free_udp_port
-from shared.envelope import CounterSource, Direction, seal, write_key_file
-from shared.messages import Hello, RelayStatus, Setpoint, decode, encode
+from shared.envelope import (
+    Direction,
+    Opener,
+    Session,
+    new_nonce,
+    seal,
+    seal_handshake,
+    write_key_file,
+)
+from shared.messages import (
+    Challenge,
+    Hello,
+    Join,
+    JoinResponse,
+    Message,
+    RelayStatus,
+    Setpoint,
+    decode,
+    encode,
+)
 from shared.stream import StreamDecoder
 
 RELAY = str(Path(sys.executable).parent / "relay")
@@ -92,7 +112,7 @@ async def start_relay(
     sock.setblocking(False)
     env = {k: v for k, v in os.environ.items() if not k.startswith("QUADLINK_RELAY_")}
     env["NOTIFY_SOCKET"] = "@" + name
-    args = ["--serial", serial, "--listen", "127.0.0.1:0", "--state-dir", str(tmp / "state")]
+    args = ["--serial", serial, "--listen", "127.0.0.1:0"]
     args += ["--key", str(key_path)] if key_path else ["--insecure"]
     args += ["--log-level", "WARNING", *extra]
     proc = await asyncio.create_subprocess_exec(
@@ -213,6 +233,33 @@ def udp_socket() -> socket.socket:
     return s
 
 
+async def _handshake_answer(
+    sock: socket.socket, opener: Opener, kind: type[Message], nonce_g: bytes
+) -> Message:
+    loop = asyncio.get_running_loop()
+    while True:
+        data = await loop.sock_recv(sock, 2048)
+        with contextlib.suppress(ValueError):
+            msg = decode(opener.open(data)[0])
+            if isinstance(msg, kind) and getattr(msg, "nonce_g", None) == nonce_g:
+                return msg
+
+
+async def join(sock: socket.socket, key: bytes, port: int) -> Session:
+    """The v2 handshake with the relay at ``port`` (HELLO, CHALLENGE, JOIN): the session."""
+    dest = ("127.0.0.1", port)
+    opener = Opener(key, Direction.DOWNLINK)
+    nonce_g = new_nonce()
+    async with asyncio.timeout(STARTUP_TIMEOUT_S):
+        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Hello(nonce_g))), dest)
+        ch = await _handshake_answer(sock, opener, Challenge, nonce_g)
+        assert isinstance(ch, Challenge)
+        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Join(nonce_g, ch.nonce_r))), dest)
+        answer = await _handshake_answer(sock, opener, JoinResponse, nonce_g)
+    assert isinstance(answer, JoinResponse) and not answer.busy
+    return Session(key, nonce_g, ch.nonce_r, Direction.DOWNLINK)
+
+
 # --------------------------------------------------------------------------- latency
 
 
@@ -221,7 +268,6 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
     tmp = Path(tempfile.mkdtemp(prefix="relay-bench-"))
     key_path = tmp / "k"
     key = write_key_file(key_path)
-    counter = CounterSource()
     targets: dict[str, tuple[PtyReader, Arrivals, int, bool]] = {}
     procs = []
     try:
@@ -257,6 +303,7 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
                         await asyncio.wait_for(s_arr.event.wait(), 0.05)
                     s_arr.event.clear()
             s_arr.by_seq.clear()
+        session = await join(sock, key, targets["relay"][2])
         lat: dict[str, list[float]] = {k: [] for k in targets}
         names = list(targets)
         rnd = random.Random(4)
@@ -277,7 +324,7 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
                 pty, arr, port, sealed = targets[name]
                 seq = i & 0xFFFF
                 frame = encode(Setpoint(0.0, 0.0, 0.0, float(i % 180), 0), seq)
-                data = seal(key, Direction.UPLINK, frame, counter.next()) if sealed else frame
+                data = session.seal(frame) if sealed else frame
                 t0 = time.perf_counter()
                 if port:
                     sock.sendto(data, ("127.0.0.1", port))
@@ -326,33 +373,33 @@ def junk_datagrams(key: bytes, n: int) -> list[bytes]:
     rnd = random.Random(1)
     out = []
     frame = encode(Setpoint(0.9, 0.0, 0.0, 0.0, 1), 7)
+    hello = seal_handshake(key, Direction.UPLINK, encode(Hello(bytes(16))))  # a recorded one
     for i in range(n):
-        kind = i % 3
+        kind = i % 4
         if kind == 0:
             out.append(rnd.randbytes(rnd.randint(1, 600)))
         elif kind == 1:
             out.append(rnd.randbytes(1500))
-        else:
+        elif kind == 2:
             good = seal(key, Direction.UPLINK, frame, 10**18 + i)
             out.append(good[:-1] + bytes([good[-1] ^ 0x5A]))
+        else:  # genuine, replayed: costs an HMAC, and a CHALLENGE up to 20 a second
+            out.append(hello)
     return out
 
 
-async def read_status(sock: socket.socket, key: bytes, port: int) -> RelayStatus:
-    from shared.envelope import open_datagram
-
+async def read_status(sock: socket.socket, session: Session) -> RelayStatus:
+    """The next RELAY_STATUS of the session (the relay sends two a second)."""
     loop = asyncio.get_running_loop()
     with contextlib.suppress(BlockingIOError):
         while True:  # drop the statuses queued during the run: we want a fresh one
             sock.recv(2048)
-    sock.sendto(
-        seal(key, Direction.UPLINK, encode(Hello()), time.time_ns() // 1000), ("127.0.0.1", port)
-    )
     async with asyncio.timeout(5):
         while True:
             data = await loop.sock_recv(sock, 2048)
-            with contextlib.suppress(ValueError):
-                msg = decode(open_datagram(key, Direction.DOWNLINK, data)[0])
+            frame = session.receive(data)
+            if frame is not None:
+                msg = decode(frame)
                 if isinstance(msg, RelayStatus):
                     return msg
 
@@ -395,7 +442,7 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
         tmp, str(tmp / "fc"), key_path, "--http", f"127.0.0.1:{http_port}"
     )
     sock = udp_socket()
-    counter = CounterSource()
+    session = await join(sock, key, port)
     loop = asyncio.get_running_loop()
     sent: dict[int, float] = {}
     lat: list[float] = []
@@ -426,13 +473,13 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
             seq = k & 0xFFFF
             frame = encode(Setpoint(0.3, 0.0, 0.0, 10.0, 1), seq)
             sent[seq] = time.perf_counter()
-            sock.sendto(seal(key, Direction.UPLINK, frame, counter.next()), dest)
+            sock.sendto(session.seal(frame), dest)
             await asyncio.sleep(max(0.0, start + (k + 1) * 0.1 - loop.time()))
             for s in [s for s in list(sent) if s in arr.by_seq]:
                 lat.append(arr.by_seq.pop(s) - sent.pop(s))
         cpu1, t1 = cpu_seconds(proc.pid or 0), time.monotonic()
         # Disarm at once (the next 10 Hz slot), so that the watchdog has no reason to fire.
-        sock.sendto(seal(key, Direction.UPLINK, encode(Setpoint(0.0), 60000), counter.next()), dest)
+        sock.sendto(session.seal(encode(Setpoint(0.0), 60000)), dest)
         rss = rss_kib(proc.pid or 0)
         if junk_proc is not None:
             out, _ = await asyncio.wait_for(junk_proc.communicate(), 10)
@@ -440,7 +487,7 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
         await asyncio.sleep(0.05)
         for s in [s for s in list(sent) if s in arr.by_seq]:
             lat.append(arr.by_seq.pop(s) - sent.pop(s))
-        status = await read_status(sock, key, port)
+        status = await read_status(sock, session)
         rejected = await rejected_by_reason(http_port)
     finally:
         sock.close()
