@@ -327,6 +327,14 @@ class Relay:
         """A datagram with counter 0: HELLO or JOIN sealed with K (PROTOCOL.md section 5)."""
         gate = self.gate
         assert gate is not None and self._open_k is not None
+        now = self.loop.time()
+        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(now):
+            # Beyond 20 challenges a second: dropped before the HMAC, so a flood of
+            # replayed HELLOs costs less than any other junk. Only genuine HELLOs
+            # (checked tags) are ever issued a challenge, so forged ones cannot use
+            # up the rate.
+            self._reject(REJECT_CHALLENGE_RATE)
+            return
         try:
             frame_bytes, _ = self._open_k(data)
             frame = decode_frame(frame_bytes)
@@ -334,7 +342,6 @@ class Relay:
         except FrameError as exc:
             self._reject(exc.kind)
             return
-        now = self.loop.time()
         if isinstance(msg, Hello):
             nonce_r = gate.hello(msg.nonce_g, now)
             if nonce_r is None:

@@ -8,7 +8,8 @@ feeds it datagrams.
   :data:`CHALLENGE_TTL_S`, at most :data:`MAX_OUTSTANDING` are outstanding (a new
   one evicts the oldest, so a flood of replayed HELLOs cannot lock a ground
   station out of the table for 2 s) and at most :data:`MAX_PER_SECOND` are issued
-  in any second (a replayed HELLO costs one HMAC and one reply, nothing else).
+  in any second (a replayed HELLO costs one HMAC and one reply, nothing else;
+  beyond the rate, not even the HMAC: :meth:`Challenges.can_issue` is checked first).
 * :class:`Gate`: at most one session. A JOIN is answered OK when there is no
   session or the current one had no accepted datagram for ``link_timeout``;
   otherwise BUSY.
@@ -51,6 +52,11 @@ class Challenges:
             del self._out[nonce_r]
         while self._issued and now - self._issued[0] >= RATE_WINDOW_S:
             self._issued.popleft()
+
+    def can_issue(self, now: float) -> bool:
+        """False while :data:`MAX_PER_SECOND` challenges were issued in the last second."""
+        self._expire(now)
+        return len(self._issued) < MAX_PER_SECOND
 
     def issue(self, nonce_g: bytes, now: float) -> bytes | None:
         """A fresh nonce_r for ``nonce_g``, or None when the rate limit is reached."""
