@@ -1,6 +1,6 @@
 """Ground station 10 Hz cadence: jitter and drift of the setpoint stream on real UDP.
 
-Runs the ground station's own client (envelope, LinkClient.send_setpoint) on its
+Runs the ground station's own client (session envelope, LinkClient.send_setpoint) on its
 absolute schedule (groundstation.schedule.Periodic) for --seconds, sending to a
 loopback UDP receiver in the same event loop, and reports the sender's lateness
 per tick, skipped ticks, the receiver's inter-arrival jitter and the drift of the
@@ -20,7 +20,7 @@ import time
 
 from groundstation.client import LinkClient
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
-from shared.envelope import generate_key
+from shared.envelope import Direction, Session, generate_key, new_nonce
 from shared.messages import Setpoint
 from shared.models import HostPort
 
@@ -42,8 +42,12 @@ async def run(seconds: float) -> dict[str, object]:
     loop = asyncio.get_running_loop()
     transport, sink = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0))
     port = transport.get_extra_info("sockname")[1]
-    client = LinkClient(HostPort(host="127.0.0.1", port=port), generate_key())
+    key = generate_key()
+    client = LinkClient(HostPort(host="127.0.0.1", port=port), key)
     await client.open()
+    # The sink does not verify anything, so the bench skips the handshake: a session
+    # of its own, sealing every setpoint exactly as in flight (session key, counter).
+    client.session = Session(key, new_nonce(), new_nonce(), Direction.DOWNLINK)
     n_ticks = round(seconds / SETPOINT_PERIOD_S)
     sp = Setpoint(0.4, 0.0, 5.0, 0.0, 1)
 
