@@ -33,6 +33,7 @@ address.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import Counter, deque
@@ -81,6 +82,9 @@ BUSY_RETRY_FOR_S = 2 * RELAY_LINK_TIMEOUT_S
 BUSY_RETRY_S = 0.1
 """Pause between BUSY retries."""
 STATUS_STALE_S = 1.6
+REJOIN_AFTER_S = STATUS_STALE_S
+"""Nothing of the session heard for this long: the relay may have lost it (a restart);
+:meth:`LinkClient.keep_session` then runs the handshake again (a new session)."""
 """No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
 LISTEN_TIMEOUT_S = 30.0
 """Dial mode: how long to wait for the relay's first authenticated RELAY_STATUS."""
@@ -243,6 +247,10 @@ class LinkClient:
         self.status_callbacks: list[StatusCallback] = []
         self._status_event = asyncio.Event()
         self.setpoints_sent = 0
+        self._session_heard = 0.0
+        """When a datagram of the current session was last accepted (loop clock)."""
+        self._keeper: asyncio.Task[None] | None = None
+        self.rejoins = 0
 
     @classmethod
     def listening(cls, local: HostPort, key: bytes) -> LinkClient:
@@ -280,6 +288,8 @@ class LinkClient:
         return _hostport(self._transport.get_extra_info("sockname"))
 
     def close(self) -> None:
+        if self._keeper is not None:
+            self._keeper.cancel()
         for key, p in list(self._pending.items()):
             p.timer.cancel()
             if not p.future.done():
@@ -294,7 +304,12 @@ class LinkClient:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        keeper = self._keeper
         self.close()
+        if keeper is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await keeper
+            self._keeper = None
 
     # ------------------------------------------------------------------ sending
 
@@ -343,6 +358,58 @@ class LinkClient:
         finally:
             self._handshake = None
 
+    async def _join_once(self, timeout_s: float) -> JoinResponse | None:
+        """One round of the handshake (fresh nonce_g); the JOIN answer, None when lost."""
+        nonce_g = new_nonce()
+        ch = await self._ask(Hello(nonce_g), timeout_s)
+        if not isinstance(ch, Challenge):
+            return None
+        answer = await self._ask(Join(nonce_g, ch.nonce_r), timeout_s)
+        return answer if isinstance(answer, JoinResponse) else None
+
+    def keep_session(self) -> None:
+        """From now on, join again by itself when the session goes quiet.
+
+        When nothing of the session was heard for :data:`REJOIN_AFTER_S` (the relay
+        restarted and lost it, or the link is down), one handshake round is tried
+        every :data:`HELLO_RETRY_S` until a new session starts: a pilot gets the
+        vehicle back after a relay restart (through the relay's 3-setpoint
+        hysteresis while armed). A BUSY answer (another ground station took over)
+        is retried the same way, and never overrides that ground station.
+        Requests still pending from the old session time out (their answers are
+        never delivered into the new one). The task is owned and cancelled by
+        :meth:`close`.
+        """
+        if self._keeper is None:
+            self._keeper = asyncio.create_task(self._keep(), name="link-rejoin")
+
+    async def _keep(self) -> None:
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        k = 0
+        while True:
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * HELLO_RETRY_S - loop.time()))
+            if self.session is None or self._handshake is not None:
+                continue
+            if _now() - self._session_heard < REJOIN_AFTER_S:
+                continue
+            before = self.sessions
+            try:
+                await self._join_once(HELLO_RETRY_S)
+            except LinkError:
+                continue
+            if self.sessions != before:
+                self.rejoins += 1
+                log.warning(
+                    "nothing heard in session %d for %.1f s: joined the relay %s again "
+                    "(session %d)",
+                    before,
+                    _now() - self._session_heard,
+                    self.relay,
+                    self.sessions,
+                )
+
     async def join(self, timeout_s: float = HELLO_TIMEOUT_S) -> Session:
         """The handshake: HELLO -> CHALLENGE -> JOIN -> OK; the new session.
 
@@ -367,12 +434,8 @@ class LinkClient:
                     f"relay {self.relay} did not answer HELLO within {timeout_s:g} s "
                     "(is it running? same key on both sides? UDP port open?)"
                 )
-            nonce_g = new_nonce()
-            ch = await self._ask(Hello(nonce_g), min(HELLO_RETRY_S, left))
-            if not isinstance(ch, Challenge):
-                continue
-            answer = await self._ask(Join(nonce_g, ch.nonce_r), min(HELLO_RETRY_S, left))
-            if not isinstance(answer, JoinResponse):
+            answer = await self._join_once(min(HELLO_RETRY_S, left))
+            if answer is None:
                 continue
             if answer.busy:
                 if busy_since is None:
@@ -459,6 +522,7 @@ class LinkClient:
             self.rejects[str(exc.kind)] += 1
             return
         session.accept(counter)
+        self._session_heard = _now()
         if self.listen is not None and addr is not None and addr != self._addr:
             self._follow(addr)
         if isinstance(msg, RelayStatus):
@@ -495,8 +559,13 @@ class LinkClient:
             return
         if isinstance(msg, RelayStatus):
             # Where a relay is, nothing more: never live state (anybody can replay one).
-            if self.listen is not None and addr is not None and self._addr is None:
-                self._follow(addr)
+            if (
+                self.listen is not None
+                and addr is not None
+                and addr != self._addr
+                and (self._addr is None or _now() - self._session_heard >= REJOIN_AFTER_S)
+            ):
+                self._follow(addr)  # first pairing, or a quiet session: rejoin there
             else:
                 self.rejects["hint"] += 1
             return
@@ -520,6 +589,7 @@ class LinkClient:
             self.sessions += 1
             self.status = None
             self.status_at = None
+            self._session_heard = _now()
         wanted[2].set_result(msg)
 
     def _follow(self, addr: tuple[Any, ...]) -> None:
@@ -594,6 +664,7 @@ class LinkClient:
                     f"{timeout_s:g} s (a lossy link?)"
                 )
             status = await self.wait_status(min(HELLO_RETRY_S, left))
+        self.keep_session()
         if not status.serial_up:
             raise LinkError(
                 f"relay {self.relay} reports the serial link to the flight controller is down"

@@ -74,6 +74,7 @@ U32 = 0xFFFFFFFF
 
 Addr = tuple[Any, ...]
 
+_HANDSHAKE_MSGS = (Hello, Join)
 MAX_OUTSTANDING_REQUESTS = 256
 """Requests of the current session awaiting the controller's answer, at most (oldest go)."""
 
@@ -295,7 +296,7 @@ class Relay:
         if cur is None:
             self.reply_addr = addr  # --insecure
         else:
-            if isinstance(msg, Hello | Join):
+            if isinstance(msg, _HANDSHAKE_MSGS):
                 self._reject(REJECT_HANDSHAKE_IN_SESSION)
                 return
             cur.session.accept(counter)

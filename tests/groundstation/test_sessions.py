@@ -7,6 +7,8 @@ processes on loopback.
 * While one ground station flies, a second one is answered BUSY and says so in one
   line; nothing of it reaches serial, a datagram with a counter an hour ahead locks
   nobody out, and the second takes over as soon as the first is done.
+* After a relay restart (it keeps no session on disk) the ground station joins again
+  by itself.
 """
 
 from __future__ import annotations
@@ -14,15 +16,19 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import signal
 import socket
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from groundstation.client import LinkClient
 from groundstation.sim import SimStack, free_udp_port
 from shared.envelope import Direction, new_nonce, read_key_file, seal, seal_handshake, session_key
 from shared.messages import Hello, Setpoint, encode
+from shared.models import HostPort
+from tests.relay.helpers import Pty, RelayProc, make_key
 
 from .helpers import run_gs, start_gs, write_table
 
@@ -203,3 +209,35 @@ async def test_second_ground_station_busy_while_first_flies_then_takes_over(
         # A is done: B takes over at once (its BUSY retries cover A's link_timeout).
         r = await run_gs("errors", *link)
         assert r.rc == 0, r.err
+
+
+async def test_client_joins_again_after_a_relay_restart(tmp_path: Path) -> None:
+    """The relay forgets its session when it restarts (no state on disk); the ground
+    station notices the silence and joins again by itself, so a pilot gets the link back."""
+    key_path, key = make_key(tmp_path)
+    pty = Pty(tmp_path / "fc")
+    port = free_udp_port()
+    args = ["--serial", str(tmp_path / "fc"), "--listen", f"127.0.0.1:{port}"]
+    args += ["--key", str(key_path)]
+    relay = await RelayProc.start(tmp_path, *args)
+    try:
+        await relay.notify.wait_status("serial=up")
+        async with LinkClient(HostPort(host="127.0.0.1", port=port), key) as client:
+            await client.check_link(5.0)
+            client.send_setpoint(Setpoint(0.0))
+            await pty.wait_frames(1)
+            await relay.stop(signal.SIGKILL)
+            relay = await RelayProc.start(tmp_path, *args, log_name="relay2.log")
+            await relay.notify.wait_status("serial=up")
+            client.send_setpoint(Setpoint(0.0))  # no session on the relay: dropped
+            async with asyncio.timeout(10):
+                while client.rejoins == 0:
+                    await client.wait_status(1.0)
+            assert client.sessions == 2 and client.session is not None
+            client.send_setpoint(Setpoint(0.0, 0.0, 0.0, 45.0))
+            await pty.wait_frames(2)
+            assert Setpoint.decode_args(pty.frames[-1][1].args).angle_z == 45.0
+            assert "no_session" in relay.log()
+    finally:
+        await relay.stop()
+        pty.close()
