@@ -272,6 +272,7 @@ async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterato
         if client.listen is not None:
             print(f"relay dialled in from {relay}", file=sys.stderr)
         await client.check_link(args.hello_timeout)
+        client.keep_session()  # a relay restart mid-command: join again by itself
         yield Link(client, sim, relay)
 
 

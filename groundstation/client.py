@@ -377,8 +377,8 @@ class LinkClient:
         hysteresis while armed). A BUSY answer (another ground station took over)
         is retried the same way, and never overrides that ground station.
         Requests still pending from the old session time out (their answers are
-        never delivered into the new one). The task is owned and cancelled by
-        :meth:`close`.
+        never delivered into the new one). The task is owned by the client:
+        cancelled by :meth:`close`, awaited by ``async with``.
         """
         if self._keeper is None:
             self._keeper = asyncio.create_task(self._keep(), name="link-rejoin")
@@ -664,7 +664,6 @@ class LinkClient:
                     f"{timeout_s:g} s (a lossy link?)"
                 )
             status = await self.wait_status(min(HELLO_RETRY_S, left))
-        self.keep_session()
         if not status.serial_up:
             raise LinkError(
                 f"relay {self.relay} reports the serial link to the flight controller is down"
