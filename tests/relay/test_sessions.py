@@ -189,3 +189,23 @@ async def test_handshake_limits_against_the_real_relay(rig: Rig) -> None:
         assert await _rejected(rig, "challenge_rate") >= 35
     finally:
         g.close()
+
+
+async def test_status_and_replies_follow_the_session_to_its_new_address(rig: Rig) -> None:
+    """A NAT rebinding: the same session heard from a new source address. Status and
+    answers go where the session was last heard from, never to where it used to be."""
+    await rig.relay.notify.wait_status("serial=up")
+    a = rig.ground
+    moved = await Ground.open(rig.key, rig.relay.listen)  # the same ground station, new port
+    try:
+        moved.session = a.session  # same session key and counters: only the address changed
+        moved.send(RequestMeasurement(Module.MPU6050), seq=31)
+        await rig.pty.wait_frames(1)
+        rig.pty.write(encode(MeasurementResponse(Module.MPU6050, (2.0,) * 6), 31))
+        await moved.wait(lambda: any(f.seq == 31 for _, f in moved.frames()))
+        n_a = len(a.frames())
+        await moved.next_status()
+        await moved.next_status()
+        assert len(a.frames()) == n_a  # nothing more to the old address
+    finally:
+        moved.close()
