@@ -14,10 +14,14 @@ States (:class:`~shared.ids.RelayState`)::
               power = min(last power, failsafe_power), at 10 Hz
     FAILSAFE --failsafe_duration--> LANDED: disarm (flags 0, power 0), repeated at 10 Hz
     FAILSAFE / LANDED --3 consecutive accepted SETPOINTs--> LINKED (the 3rd is forwarded)
+    FAILSAFE --a SETPOINT with ARM clear--> LANDED (forwarded at once)
 
 "Consecutive" means each one within ``link_timeout`` of the previous; a longer
-gap starts the count again. While FAILSAFE or LANDED the ground station's
-SETPOINTs are not forwarded until the third one.
+gap starts the count again. While FAILSAFE or LANDED the ground station's ARM
+SETPOINTs are not forwarded until the third one; a SETPOINT with ARM clear (a
+disarm or kill) is forwarded at once in every state, never held back by the
+hysteresis. One that arrives during FAILSAFE ends the relay's failsafe setpoints:
+the vehicle is disarmed, so the relay goes to LANDED and repeats the disarm.
 """
 
 from __future__ import annotations
@@ -132,6 +136,10 @@ class Watchdog:
         self._last_sp_time = now
         self.heard(now)
         if self.state in (RelayState.FAILSAFE, RelayState.LANDED):
+            if not sp.armed and self._streak < self.cfg.recover_count:
+                if self.state == RelayState.FAILSAFE:
+                    self._land(now, now, "disarm from the ground station")
+                return sp  # a disarm is never held back (PROTOCOL.md section 7)
             if self._streak < self.cfg.recover_count:
                 return None
             self._go(now, RelayState.LINKED, f"{self._streak} consecutive setpoints")
@@ -201,9 +209,10 @@ class Watchdog:
         self._advance_tick(now)
         return self._failsafe_sp
 
-    def _land(self, t: float, now: float) -> Setpoint:
+    def _land(self, t: float, now: float, reason: str = "") -> Setpoint:
         self._landed_at = t
         self._last_sp = DISARM
-        self._go(now, RelayState.LANDED, f"failsafe for {self.cfg.failsafe_duration_s:g} s")
+        why = reason or f"failsafe for {self.cfg.failsafe_duration_s:g} s"
+        self._go(now, RelayState.LANDED, why)
         self._advance_tick(now)
         return DISARM

@@ -174,6 +174,39 @@ def test_zero_failsafe_duration_disarms_at_once() -> None:
     assert wd.failsafe_count == 1
 
 
+def test_disarm_in_failsafe_is_forwarded_at_once_and_lands() -> None:
+    wd = Watchdog(CFG, 0.0)
+    last = fly(wd, 0.0, 1.0, Setpoint(0.5, 0.0, 0.0, 30.0, ARM))
+    run(wd, last, last + 1.0)
+    assert state(wd) == RelayState.FAILSAFE
+    t = last + 1.0
+    kill = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+    assert wd.setpoint(kill, t) == kill  # the first one, not the third
+    assert state(wd) == RelayState.LANDED
+    assert not wd.armed
+    out = run(wd, t, t + 1.0)
+    assert out and all(s == DISARM for _, s in out)  # no failsafe setpoint after a disarm
+    assert wd.events[-1].reason == "disarm from the ground station"
+    # ARM setpoints are still held back by the hysteresis: 3 in a row hand control back.
+    gs = Setpoint(0.0, flags=ARM)
+    assert wd.setpoint(gs, t + 1.05) is None
+    assert wd.setpoint(gs, t + 1.15) is None
+    assert state(wd) == RelayState.LANDED
+    assert wd.setpoint(gs, t + 1.25) == gs
+    assert state(wd) == RelayState.LINKED
+
+
+def test_disarm_in_landed_is_forwarded_at_once() -> None:
+    cfg = WatchdogConfig(link_timeout_s=0.5, failsafe_power=0.3, failsafe_duration_s=0.5)
+    wd = Watchdog(cfg, 0.0)
+    last = fly(wd, 0.0, 1.0, Setpoint(0.5, flags=ARM))
+    run(wd, last, last + 3.0)
+    assert state(wd) == RelayState.LANDED
+    kill = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+    assert wd.setpoint(kill, last + 3.0) == kill
+    assert state(wd) == RelayState.LANDED
+
+
 @given(
     st.lists(
         st.tuples(
@@ -208,6 +241,8 @@ def test_invariants_under_any_sequence(steps: list[tuple[float, str, float, floa
             flags = ARM if action == "sp_armed" else 0
             msg = Setpoint(power, 0.0, 0.0, heading, flags)
             out = wd.setpoint(msg, t)
+            if not flags:
+                assert out == msg  # a disarm is forwarded at once, in every state
             if out is not None:
                 assert out == msg
                 last_gs = msg

@@ -131,3 +131,30 @@ async def test_landed_hands_back_only_after_three(tmp_path: Path) -> None:
         assert "LANDED -> LINKED" in rig.relay.log()
     finally:
         await close_rig(rig)
+
+
+async def test_disarm_during_failsafe_is_forwarded_at_once(tmp_path: Path) -> None:
+    """One disarm on a marginal link gets through: no 3-setpoint hysteresis for a kill."""
+    rig = await make_rig(tmp_path, "--link-timeout", "0.3", "--failsafe-duration", "30")
+    try:
+        await rig.relay.notify.wait_status("serial=up")
+        g, pty = rig.ground, rig.pty
+        g.send(Setpoint(0.5, 0.0, 0.0, 10.0, 1), seq=1)
+        await pty.wait_frames(3)  # ours, then the relay's failsafe setpoints
+        assert all(isinstance(m, Setpoint) and m.failsafe for m in pty.messages()[1:])
+        n = len(pty.frames)
+        g.send(Setpoint(0.0, flags=0), seq=7)  # one kill, alone
+        async with asyncio.timeout(3):
+            while 7 not in [f.seq for _, f in pty.frames]:
+                await pty.wait_frames(len(pty.frames) + 1)
+        t_kill = next(t for t, f in pty.frames if f.seq == 7)
+        # From then on only disarms: the relay's failsafe setpoints end with the kill.
+        await pty.wait_frames(len(pty.frames) + 3)
+        after = [m for (t, _), m in zip(pty.frames, pty.messages(), strict=True) if t >= t_kill]
+        assert all(isinstance(m, Setpoint) and not m.armed for m in after), after
+        assert len(pty.frames) > n
+        g.send(Hello())
+        await g.wait(lambda: any(s.state == RelayState.LANDED for _, s in g.statuses()))
+        assert "FAILSAFE -> LANDED: disarm from the ground station" in rig.relay.log()
+    finally:
+        await close_rig(rig)
