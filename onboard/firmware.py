@@ -316,6 +316,10 @@ class FlightController:
         if not sp.armed:
             self._arm_refused = False
             self.setpoint = (0.0, 0.0, 0.0, sp.angle_z, 0)
+            if self.pwm.bench is not None:  # any disarm ends a bench test at once (PROTOCOL.md 2)
+                self.pwm.bench = None
+                self.pwm.motors = OFF
+                log.info("bench OUTPUT ended by a disarm setpoint: motors off")
             return
         blocker = self._arm_blocker(sp, t)
         if blocker is not None:

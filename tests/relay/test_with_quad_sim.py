@@ -15,12 +15,15 @@ import pytest
 from onboard.checker import Event
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
+    CurrOutput,
+    CurrOutputResponse,
     Hello,
     ListChecker,
     ListCheckerResponse,
     ListSupported,
     ListSupportedResponse,
     MeasurementResponse,
+    Output,
     RequestMeasurement,
     Setpoint,
     from_frame,
@@ -179,6 +182,34 @@ async def test_quad_sim_restart_is_a_replug(tmp_path: Path) -> None:
         assert time.monotonic() - t_ready < 1.0, time.monotonic() - t0
         g.send(RequestMeasurement(Module.IMU_HORIZON), seq=5)
         await g.wait(lambda: any(f.seq == 5 and f.is_response for _, f in g.frames()))
+    finally:
+        g.close()
+        await relay.stop()
+        await sim.stop()
+
+
+async def test_one_disarm_setpoint_ends_a_bench_motor_test(tmp_path: Path) -> None:
+    """OUTPUT 0.5 on the real quad-sim through the real relay; one disarm: motors 0 at once."""
+    key_path, key = make_key(tmp_path)
+    sim = await QuadSim.start(tmp_path / "fc")
+    relay = await RelayProc.start(tmp_path, *base_args(tmp_path, key_path))
+    g = await Ground.open(key, relay.listen)
+
+    async def motors(seq: int) -> tuple[float, ...]:
+        g.send(CurrOutput(Module.PWM_OUT), seq=seq)
+        await g.wait(lambda: any(f.seq == seq and f.is_response for _, f in g.frames()))
+        msg = next(from_frame(f) for _, f in g.frames() if f.seq == seq and f.is_response)
+        assert isinstance(msg, CurrOutputResponse)
+        return msg.values
+
+    try:
+        await relay.notify.wait_status("serial=up")
+        g.send(Output(Module.PWM_OUT, (0.5, 0.5, 0.5, 0.5)), seq=1)
+        await g.wait(lambda: any(f.seq == 1 and f.is_response for _, f in g.frames()))
+        assert await motors(2) == (0.5, 0.5, 0.5, 0.5)
+        g.send(Setpoint(0.0, 0.0, 0.0, 0.0, 0), seq=3)  # one disarm, nothing else
+        # Well inside the controller's 1 s bench timeout: the disarm stopped them.
+        assert await motors(4) == (0.0, 0.0, 0.0, 0.0)
     finally:
         g.close()
         await relay.stop()
