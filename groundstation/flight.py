@@ -19,6 +19,16 @@ confirmation within :data:`ARM_CONFIRM_LIMIT_S` of the first ARM setpoint: the p
 told (:meth:`Pilot.arm_result`): a table flight disarms and ends with exit 4, a joystick
 pilot is disarmed and may arm again.
 
+Faults the controller handled alone (docs/GROUNDSTATION.md "Controller faults"): while
+the controller is confirmed armed the session keeps reading LIST_CHECKER every
+:data:`FAULT_POLL_TICKS` telemetry ticks; a WATCHDOG_FIRED (it levelled and descended on its
+own), or a WATCHDOG_DISARMED / DISARMED / RESET the session did not ask for, is logged
+(``controller_failsafe`` / ``controller_disarmed`` events) and handed to the pilot
+(:meth:`Pilot.controller_fault`): a table aborts for good. A RELAY_STATUS with
+``serial_up = 0`` while ARM is being sent is logged (``serial_down``, then ``serial_back``)
+and handed to the pilot through :meth:`Pilot.relay_state` (a table aborts for good: the
+controller has run its own watchdog meanwhile, PROTOCOL.md section 7).
+
 The LIST_CHECKER codes are the protocol's; their one definition is ``onboard.checker.Event``
 (a small module: stdlib and ``shared.ids`` only), imported from there.
 """
@@ -70,6 +80,9 @@ CHECKER_TIMEOUT_S = 0.5
 CHECKER_READ_RETRIES = 1
 ARM_LIMIT = ARM_CONFIRM_LIMIT_S - 1e-9  # the tick at exactly the limit counts
 _NOT_ARMED = frozenset({Event.DISARMED, Event.WATCHDOG_DISARMED, Event.RESET})
+FAULT_POLL_TICKS = 5
+"""While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
+controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -109,6 +122,10 @@ class Pilot(Protocol):
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         """The controller confirmed arming, or did not within ARM_CONFIRM_LIMIT_S."""
 
+    def controller_fault(self, session: FlightSession, disarmed: bool, message: str) -> None:
+        """The armed controller ran its own watchdog (``disarmed`` False) or disarmed
+        itself (True) without being asked to."""
+
 
 def new_entries(
     entries: tuple[CheckerEntry, ...], base: CheckerEntry | None
@@ -141,6 +158,23 @@ def arm_state(
         elif e.code == Event.ARM_REFUSED:
             refused = True
     return armed, refused
+
+
+def controller_faults(
+    entries: tuple[CheckerEntry, ...], base: CheckerEntry | None
+) -> tuple[CheckerEntry | None, CheckerEntry | None]:
+    """(the first WATCHDOG_FIRED, the first self-disarm entry) logged after ``base``.
+
+    Called only while the session keeps the controller armed, so every DISARMED,
+    WATCHDOG_DISARMED or RESET after the confirmed ARMED is one it did not ask for."""
+    fired: CheckerEntry | None = None
+    disarmed: CheckerEntry | None = None
+    for e in new_entries(entries, base):
+        if e.code == Event.WATCHDOG_FIRED and fired is None:
+            fired = e
+        elif e.code in _NOT_ARMED and disarmed is None:
+            disarmed = e
+    return fired, disarmed
 
 
 def refusal_message(refused: bool, answered: bool) -> str:
@@ -212,6 +246,9 @@ class FlightSession:
         self._arm_base: CheckerEntry | None = None
         self._arm_refused = False
         self._arm_answered = False
+        self._fault_base: CheckerEntry | None = None
+        """Newest LIST_CHECKER entry already looked at for controller faults (while armed)."""
+        self._serial_up = True
 
     # ------------------------------------------------------------------ control
 
@@ -311,6 +348,7 @@ class FlightSession:
         if msg.entries:
             self.checker_newest = msg.entries[-1]
         if self._arm_t is None:
+            self._watch_controller(msg.entries)
             return
         self._arm_answered = True
         armed, refused = arm_state(msg.entries, self._arm_base)
@@ -318,8 +356,28 @@ class FlightSession:
         if armed is not None and self.last_sp.armed and self.phase == Phase.FLYING:
             self._arm_t = None
             self.controller_armed = True
+            self._fault_base = armed
             self.flog.event("armed", f"controller confirmed (ARMED at {armed.time_ms} ms)")
             self.pilot.arm_result(self, True, "")
+
+    def _watch_controller(self, entries: tuple[CheckerEntry, ...]) -> None:
+        """Armed: did the controller run its own watchdog or disarm itself? (each once)"""
+        if not (self.controller_armed and self.last_sp.armed) or self.phase == Phase.DONE:
+            return
+        fired, disarmed = controller_faults(entries, self._fault_base)
+        if entries:
+            self._fault_base = entries[-1]
+        if disarmed is not None:
+            what = Event(disarmed.code).name
+            msg = f"controller disarmed itself ({what} at {disarmed.time_ms} ms)"
+            self.controller_armed = False
+            self.flog.event("controller_disarmed", msg)
+            self.pilot.controller_fault(self, True, msg)
+        elif fired is not None:
+            msg = f"controller watchdog fired (WATCHDOG_FIRED at {fired.time_ms} ms): it levelled"
+            msg += " and descended by itself"
+            self.flog.event("controller_failsafe", msg)
+            self.pilot.controller_fault(self, False, msg)
 
     async def read_checker_baseline(self) -> None:
         """Read LIST_CHECKER once: its newest entry is the baseline of the first arming."""
@@ -388,7 +446,7 @@ class FlightSession:
             RequestMeasurement(Module.ATTITUDE_CTRL),
             CurrOutput(Module.PWM_OUT),
         ]
-        if self._arm_t is not None:
+        if self._arm_t is not None or (self.controller_armed and k % FAULT_POLL_TICKS == 0):
             msgs.append(ListChecker())
         for msg in msgs:
             try:
@@ -458,6 +516,12 @@ class FlightSession:
         fresh = st.failsafe_count > self._baseline_failsafes or self._seen_linked
         prev = self._last_state
         self._last_state = st.state
+        if not st.serial_up and self._serial_up and self.last_sp.armed:
+            self._serial_up = False
+            self.flog.event("serial_down", "relay: serial link to the controller down while armed")
+        elif st.serial_up and not self._serial_up:
+            self._serial_up = True
+            self.flog.event("serial_back", "relay: serial link to the controller up again")
         if st.state != prev and fresh:
             if st.state == RelayState.FAILSAFE:
                 self.flog.event("failsafe", f"relay failsafe #{st.failsafe_count}")

@@ -83,6 +83,13 @@ class JoystickPilot:
     def housekeeping(self, session: FlightSession, t: float) -> None:
         pass
 
+    def controller_fault(self, session: FlightSession, disarmed: bool, message: str) -> None:
+        if disarmed:
+            self.sticks.relay_landed()  # the pilot arms again the normal way (power at 0)
+            self.notify(f"joystick: {message}; disarmed here too: arm again to fly")
+        else:
+            self.notify(f"joystick: {message}; your sticks take over as setpoints arrive")
+
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         if confirmed:
             self.sticks.controller_armed()

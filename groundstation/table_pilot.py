@@ -7,9 +7,11 @@ flight (disarm, exit 4, the session's one-line message).
 
 At every 10 Hz tick it returns the row active at that moment (the seed's "repeat
 the current setpoint" rule: a 2 s row is sent 20 times). A relay that reports
-FAILSAFE or LANDED during the flight aborts the table for good (PROTOCOL.md
-section 7): the session lands the vehicle itself once the link is back. So does a link
-that stays silent (no RELAY_STATUS for 1.6 s): the table is not played on blind.
+FAILSAFE or LANDED during the flight, or the serial link to the controller down
+(``serial_up = 0``) while ARM is being sent, aborts the table for good (PROTOCOL.md
+section 7): the session lands the vehicle itself once the link is back. So does a
+controller that ran its own watchdog (one that disarmed itself gets the disarm at once),
+and a link that stays silent (no RELAY_STATUS for 1.6 s): the table is not played on blind.
 """
 
 from __future__ import annotations
@@ -72,7 +74,18 @@ class TablePilot:
         self.row = i
         return Command(Setpoint(r.power, r.angle_x, r.angle_y, r.angle_z, arm), "table", i)
 
+    def controller_fault(self, session: FlightSession, disarmed: bool, message: str) -> None:
+        self.aborted_by_relay = True
+        session.start_abort(message)
+        if disarmed:
+            session.interrupt(message)  # already disarmed: disarm now, nothing armed after
+
     def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
+        if not status.serial_up and session.last_sp.armed and not self.aborted_by_relay:
+            # The controller had no setpoints meanwhile: its own watchdog levels, descends
+            # and may disarm it. Never resume the table (a low row would re-arm it).
+            self.aborted_by_relay = True
+            session.start_abort("relay reported the serial link to the controller down")
         if not fresh or status.state not in (RelayState.FAILSAFE, RelayState.LANDED):
             return
         if not self.aborted_by_relay:

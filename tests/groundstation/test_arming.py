@@ -42,3 +42,16 @@ def test_messages_name_the_reason() -> None:
     assert "groundstation errors" in refusal_message(True, True)
     assert "no answer" in refusal_message(False, False)
     assert "did not arm" in refusal_message(False, True)
+
+
+def test_controller_faults_after_the_confirming_armed() -> None:
+    from groundstation.flight import controller_faults
+
+    armed = CheckerEntry(1000, 5, Event.ARMED)
+    fired = CheckerEntry(2000, 7, Event.WATCHDOG_FIRED)
+    off = CheckerEntry(3500, 7, Event.WATCHDOG_DISARMED)
+    other = CheckerEntry(2500, 2, Event.GYRO_SATURATED)
+    assert controller_faults((armed,), armed) == (None, None)
+    assert controller_faults((armed, fired, other), armed) == (fired, None)
+    assert controller_faults((armed, fired, other, off), armed) == (fired, off)
+    assert controller_faults((armed, fired, other, off), off) == (None, None)  # each once
