@@ -16,7 +16,6 @@ so junk costs little.
 
 from __future__ import annotations
 
-import contextlib
 import hmac
 import logging
 import os
@@ -290,30 +289,88 @@ def write_key_file(path: Path, key: bytes | None = None, *, force: bool = False)
     return key
 
 
+KEY_FILE_MAX_BYTES = 2 * KEY_LEN_BYTES + 1
+"""A key file is exactly 64 hex digits and an optional newline."""
+_HEX_DIGITS = frozenset(b"0123456789abcdefABCDEF")
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+_KEY_READ_LIMIT = 256
+
+
+def _what_is_wrong(raw: bytes) -> str:
+    text = raw[:-1] if raw.endswith(b"\n") else raw
+    if text.endswith(b"\r"):
+        return "a Windows line ending (save it with a plain newline)"
+    if len(raw) >= _KEY_READ_LIMIT:
+        return f"{_KEY_READ_LIMIT} bytes or more"
+    if len(text) == 2 * KEY_LEN_BYTES:
+        return "a character that is not a hex digit (spaces count)"
+    return f"{len(text)} characters"
+
+
+def parse_key(raw: bytes) -> bytes | None:
+    """The key of a key file's content: exactly 64 hex digits, then at most one ``\n``.
+
+    Nothing else (``bytes.fromhex`` alone would take ``"aa" + 60 spaces + "bb"`` as a
+    2-byte key)."""
+    text = raw[:-1] if raw.endswith(b"\n") else raw
+    if len(text) != 2 * KEY_LEN_BYTES or not _HEX_DIGITS.issuperset(text):
+        return None
+    return bytes.fromhex(text.decode("ascii"))
+
+
 def read_key_file(path: Path) -> bytes:
-    """Read a key file, refusing one that group or others may read."""
+    """Read a key file: a regular file (checked before it is opened: a FIFO would block),
+    mode 0600 or stricter, exactly 64 hex digits and an optional newline."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        st = os.stat(path)
     except FileNotFoundError:
         raise KeyFileError(f"{path}: key file not found") from None
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot open key file: {exc.strerror}") from None
-    with contextlib.closing(os.fdopen(fd, "rb")) as f:
-        st = os.fstat(f.fileno())
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"{path}: not a regular file ({_file_kind(st.st_mode)})")
+    try:
+        # O_NONBLOCK: should the path turn into a FIFO after the check, open() still returns
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot open key file: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"{path}: not a regular file")
+            raise KeyFileError(f"{path}: not a regular file ({_file_kind(st.st_mode)})")
         if st.st_mode & 0o077:
             raise KeyFileError(
                 f"{path}: key file is readable by group or others "
                 f"(mode {stat.S_IMODE(st.st_mode):04o}); run: chmod 600 {path}"
             )
-        raw = f.read(4 * KEY_LEN_BYTES + 16)
-    text = raw.decode("ascii", errors="replace").strip()
-    if len(text) != 2 * KEY_LEN_BYTES:
+        raw = b""
+        while len(raw) < _KEY_READ_LIMIT:  # enough to say what is wrong with a bad one
+            chunk = os.read(fd, _KEY_READ_LIMIT - len(raw))
+            if not chunk:
+                break
+            raw += chunk
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot read key file: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    key = parse_key(raw)
+    if key is None:
         raise KeyFileError(
-            f"{path}: expected {2 * KEY_LEN_BYTES} hex characters, found {len(text)}"
+            f"{path}: not a key file: expected exactly {2 * KEY_LEN_BYTES} hex digits and "
+            f"an optional newline, found {_what_is_wrong(raw)}"
         )
-    try:
-        return bytes.fromhex(text)
-    except ValueError:
-        raise KeyFileError(f"{path}: key is not hexadecimal") from None
+    return key

@@ -155,7 +155,7 @@ def test_key_file_readable_by_others_is_refused(tmp_path: Path, mode: int) -> No
 
 @pytest.mark.parametrize(
     ("content", "match"),
-    [("abc\n", "64 hex"), ("zz" * 32 + "\n", "not hexadecimal"), ("", "64 hex")],
+    [("abc\n", "64 hex"), ("zz" * 32 + "\n", "not a hex digit"), ("", "64 hex")],
 )
 def test_bad_key_files(tmp_path: Path, content: str, match: str) -> None:
     path = tmp_path / "link.key"
