@@ -16,6 +16,8 @@ so junk costs little.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hmac
 import logging
 import os
@@ -192,20 +194,47 @@ class ReplayGuard:
 
 
 def atomic_write(path: Path, data: bytes, mode: int = 0o600) -> None:
-    """Replace ``path`` with ``data`` so that readers see the old or the new file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    """Replace ``path`` with ``data`` so that readers see the old or the new file.
+
+    The temporary file is created next to ``path`` under a random name with
+    ``O_CREAT | O_EXCL | O_NOFOLLOW`` (a symlink planted at any name, predictable or
+    not, is never followed: the open fails and another name is drawn) and gets ``mode``
+    with ``fchmod`` on its descriptor (whatever the umask). Then fsync, rename over
+    ``path`` (which replaces a symlink at ``path`` itself, never its target), fsync of
+    the folder. The temporary file never outlives a failure.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+    for _ in range(_TEMP_NAME_TRIES):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(8)}.tmp")
+        try:
+            fd = os.open(tmp, flags, 0o600)
+        except FileExistsError:
+            continue
+        break
+    else:
+        raise FileExistsError(errno.EEXIST, "cannot create a temporary file", str(tmp))
     try:
-        os.write(fd, data)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fchmod(fd, mode)
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
         os.fsync(dfd)
     finally:
         os.close(dfd)
+
+
+_TEMP_NAME_TRIES = 16
 
 
 @dataclass
@@ -272,7 +301,6 @@ def write_key_file(path: Path, key: bytes | None = None, *, force: bool = False)
     data = (key.hex() + "\n").encode("ascii")
     if force:
         atomic_write(path, data, 0o600)
-        os.chmod(path, 0o600)
         return key
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
