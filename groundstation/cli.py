@@ -403,7 +403,11 @@ async def fly_session(
         await _failsafe_settings(args, link)  # before anything is armed
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
-        flog = FlightLog(args.log, mode, dash)
+        try:
+            flog = FlightLog(args.log, mode, dash)
+        except OSError as exc:
+            _err(f"{args.log}: cannot create the flight log: {exc.strerror or exc}; not arming")
+            return EXIT_ERROR
         flog.write(
             "start",
             mode=mode,
@@ -412,6 +416,10 @@ async def fly_session(
             sim=bool(args.sim),
             version=VERSION,
         )
+        if flog.failure is not None:  # before arming: refuse rather than fly unrecorded
+            flog.close()
+            _err(f"{flog.path}: cannot write the flight log: {flog.failure}; not arming")
+            return EXIT_ERROR
         link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
         progress = Progress()
         pilot = make_pilot()
@@ -447,12 +455,16 @@ async def fly_session(
             picture = plot_log(flog.path)
         except MissingExtra as exc:
             _err(f"no picture: {exc}")
+        except OSError as exc:  # e.g. the same full disk that stopped the log
+            _err(f"no picture: cannot write it: {exc.strerror or exc}")
     if args.sim:
         rep = analyse(flog.path, truth if truth.exists() else None)
         rep.picture = picture
         print(rep.text())
     else:
         print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
+    if flog.failure_text is not None:
+        _err(flog.failure_text)
     if session.error_message is not None:
         _err(f"{session.error_message}; nothing was flown, see {flog.path}")
     if code == EXIT_ABORTED:

@@ -5,10 +5,17 @@ Every record carries ``t`` (s on the monotonic clock since the flight started),
 the OS at once (a killed process loses nothing already written) and the file is
 fsynced at least every :data:`FSYNC_INTERVAL_S`, so a power cut loses at most that.
 Every record written also goes to the live dashboard, when one is attached.
+
+A log that cannot be written (full disk, a file-size limit, an I/O error) never stops
+the flight: the first failing write is warned about once (``logging``), the file is cut
+back to its last whole record (so the last good log stays readable), nothing more is
+written to it, and :attr:`FlightLog.failure` says what happened so the command can say
+so at the end. Records still go to the dashboard.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -16,7 +23,7 @@ import time
 from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import Any, Protocol
 
 log = logging.getLogger(__name__)
 
@@ -80,11 +87,17 @@ class FlightLog:
             n += 1
             path = directory / name.replace(".jsonl", f"-{n}.jsonl")
         self.path = path
-        self._f: IO[str] | None = path.open("x", encoding="utf-8")
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
+        self._fd: int | None = os.open(path, flags, 0o644)
         self._dashboard = dashboard
         self.t0 = time.monotonic() if t0 is None else t0
         self._last_sync = time.monotonic()
         self.records = 0
+        self._good_bytes = 0
+        """Bytes of whole records on disk (what the file is cut back to on a failure)."""
+        self.failure: str | None = None
+        """Why the log stopped being written (None while it is fine)."""
+        self.failure_t: float | None = None
 
     def now(self) -> float:
         return time.monotonic() - self.t0
@@ -93,12 +106,19 @@ class FlightLog:
         """Write one record (and publish it); returns the record."""
         rec: dict[str, Any] = {"t": round(self.now(), 4), "utc": utc_stamp(), "type": type_}
         rec.update({k: _clean(v) for k, v in fields.items()})
-        if self._f is not None:
-            self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
-            self._f.flush()
-            self.records += 1
-            if time.monotonic() - self._last_sync >= FSYNC_INTERVAL_S:
-                self.sync()
+        if self._fd is not None:
+            data = (json.dumps(rec, separators=(",", ":")) + "\n").encode("utf-8")
+            try:
+                view = memoryview(data)
+                while view:  # one write() per record; a short one is retried
+                    view = view[os.write(self._fd, view) :]
+            except OSError as exc:
+                self._failed(exc, rec["t"])
+            else:
+                self._good_bytes += len(data)
+                self.records += 1
+                if time.monotonic() - self._last_sync >= FSYNC_INTERVAL_S:
+                    self.sync()
         if self._dashboard is not None:
             self._dashboard.publish(rec)
         return rec
@@ -106,21 +126,52 @@ class FlightLog:
     def event(self, name: str, detail: str = "") -> None:
         self.write("event", name=name, detail=detail)
 
+    def _failed(self, exc: OSError, t: float) -> None:
+        """The first failing write: warn once, keep the whole records, stop writing."""
+        fd, self._fd = self._fd, None
+        assert fd is not None
+        self.failure = exc.strerror or str(exc)
+        self.failure_t = t
+        log.warning(
+            "flight log %s: write failed at t=%.1f s (%s): the flight goes on, the log "
+            "stops here with its %d whole records",
+            self.path,
+            t,
+            self.failure,
+            self.records,
+        )
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, self._good_bytes)  # no torn last line
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+    @property
+    def failure_text(self) -> str | None:
+        """One line for the operator when the log stopped early, else None."""
+        if self.failure is None:
+            return None
+        return (
+            f"warning: the flight log stopped at t={self.failure_t:.1f} s: {self.failure}; "
+            f"it keeps the {self.records} records before that: {self.path}"
+        )
+
     def sync(self) -> None:
-        if self._f is None:
+        if self._fd is None:
             return
-        self._f.flush()
-        try:
-            os.fsync(self._f.fileno())
-        except OSError as exc:  # a full disk must not crash a flight
-            log.warning("flight log fsync failed: %s", exc)
         self._last_sync = time.monotonic()
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:  # a full disk must not crash a flight: same as a write
+            self._failed(exc, round(self.now(), 4))
 
     def close(self) -> None:
-        if self._f is not None:
+        if self._fd is not None:
             self.sync()
-            self._f.close()
-            self._f = None
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
+            self._fd = None
 
 
 def read_log(path: Path) -> Iterator[dict[str, Any]]:
