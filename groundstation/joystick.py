@@ -43,6 +43,15 @@ DISARM_POWER_MAX = 0.05
 """The disarm button works only with the power this low (landed); kill always works."""
 
 
+MIN_POWER_FALL_PER_S = 0.5
+"""Releasing the power control brings full power to zero within 2 s at most: below this the
+power stays up after the release and the disarm button (power at zero only) is refused."""
+MAX_POWER_FALL_PER_S = 20.0
+MIN_POWER_RISE_PER_S = 0.05
+MAX_POWER_RISE_PER_S = 5.0
+"""Power may rise from 0 to 1 in 0.2 s at the fastest (a bump on the trigger is not a jump)."""
+
+
 class MappingError(Exception):
     """A mapping file that cannot be used; one line naming the file and field."""
 
@@ -117,9 +126,55 @@ def mapping_from_dict(data: dict[str, object], where: str, max_tilt: float | Non
     b = m.buttons
     if len({b.arm, b.disarm, b.kill}) != 3:
         raise MappingError(f"{where}: buttons: arm, disarm and kill must be different buttons")
+    _check_axes_and_rates(m, where)
     if max_tilt is not None and m.limits.max_tilt_deg > max_tilt:
         m = m.model_copy(update={"limits": m.limits.model_copy(update={"max_tilt_deg": max_tilt})})
     return m
+
+
+def _check_axes_and_rates(m: Mapping, where: str) -> None:
+    """What the types cannot say: one axis per function, rates that keep the kill path."""
+    seen: dict[int, str] = {}
+    for name in ("angle_x", "angle_y", "yaw", "power"):
+        axis = getattr(m.axes, name).id
+        if axis in seen:
+            raise MappingError(
+                f"{where}: axes.{name}.id: axis {axis} is already axes.{seen[axis]}.id; "
+                "every function needs its own axis"
+            )
+        seen[axis] = name
+    lim = m.limits
+    fall, rise = lim.power_fall_per_s, lim.power_rise_per_s
+    if not MIN_POWER_FALL_PER_S <= fall <= MAX_POWER_FALL_PER_S:
+        raise MappingError(
+            f"{where}: limits.power_fall_per_s: {fall:g} /s outside "
+            f"{MIN_POWER_FALL_PER_S:g} .. {MAX_POWER_FALL_PER_S:g} (releasing the power "
+            "control must bring power to zero within 2 s, so that disarm works)"
+        )
+    if not MIN_POWER_RISE_PER_S <= rise <= MAX_POWER_RISE_PER_S:
+        raise MappingError(
+            f"{where}: limits.power_rise_per_s: {rise:g} /s outside "
+            f"{MIN_POWER_RISE_PER_S:g} .. {MAX_POWER_RISE_PER_S:g}"
+        )
+    if fall < rise:
+        raise MappingError(
+            f"{where}: limits.power_fall_per_s: {fall:g} /s is slower than power_rise_per_s "
+            f"{rise:g} /s; power must come down at least as fast as it goes up"
+        )
+
+
+def device_problem(m: Mapping, axes: int, buttons: int) -> str | None:
+    """Why a device with ``axes`` axes and ``buttons`` buttons cannot be flown with ``m``
+    (a control it lacks, the kill button above all), or None."""
+    for name in ("kill", "disarm", "arm"):
+        button = getattr(m.buttons, name)
+        if button >= buttons:
+            return f"mapping {m.name!r} needs button {button} for {name}; it has {buttons}"
+    for name in ("power", "angle_x", "angle_y", "yaw"):
+        axis = getattr(m.axes, name).id
+        if axis >= axes:
+            return f"mapping {m.name!r} needs axis {axis} for {name}; it has {axes}"
+    return None
 
 
 def shipped_mappings() -> dict[str, Path]:
@@ -230,10 +285,17 @@ class StickPilot:
 
     # -------------------------------------------------------------- events
 
-    def added(self, instance: int, name: str, axes: dict[int, float]) -> Outcome:
+    def added(
+        self, instance: int, name: str, axes: dict[int, float], buttons: int | None = None
+    ) -> Outcome:
+        """A device appeared (``buttons``: how many it has, when known)."""
         if self.device is not None or self.lost:
             why = "abort in progress" if self.lost else f"already flying with {self.device_name}"
             return Outcome(Action.DEVICE_IGNORED, f"{name}: not used ({why})")
+        if buttons is not None:
+            problem = device_problem(self.mapping, len(axes), buttons)
+            if problem is not None:  # e.g. no kill button on this device: never fly it
+                return Outcome(Action.DEVICE_IGNORED, f"{name}: not used ({problem})")
         self.device, self.device_name = instance, name
         self.raw = dict(axes)
         return Outcome(Action.DEVICE_ADDED, name)

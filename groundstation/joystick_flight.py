@@ -132,7 +132,7 @@ class JoystickInput:
         axes = {i: float(js.get_axis(i)) for i in range(js.get_numaxes())}
         if not self.fixed_mapping and self.sticks.device is None and not self.sticks.armed:
             self.sticks.mapping = mapping_for(name, self.max_tilt)
-        self._outcome(self.sticks.added(inst, name, axes))
+        self._outcome(self.sticks.added(inst, name, axes, int(js.get_numbuttons())))
 
     def _outcome(self, oc: Outcome) -> None:
         self.outcomes.append(oc)

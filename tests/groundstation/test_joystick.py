@@ -508,3 +508,62 @@ def test_mapping_validation_never_raises_anything_else(data: dict[str, object]) 
         mapping_from_dict(data, "fuzz.toml", 30.0)
     except MappingError as exc:
         assert str(exc).startswith("fuzz.toml: ") and "\n" not in str(exc)
+
+
+MAPPING_REFUSALS = [
+    (
+        "[axes.angle_y]\nid = 3\n",
+        "[axes.angle_y]\nid = 5\n",
+        r"axes\.power\.id: axis 5 is already axes\.angle_y\.id",
+    ),
+    (
+        "[axes.yaw]\nid = 0\n",
+        "[axes.yaw]\nid = 2\n",
+        r"axes\.yaw\.id: axis 2 is already axes\.angle_x\.id",
+    ),
+    (
+        "power_fall_per_s = 2.0",
+        "power_fall_per_s = 0.01",
+        r"limits\.power_fall_per_s: 0\.01 /s outside",
+    ),
+    (
+        "power_fall_per_s = 2.0",
+        "power_fall_per_s = 0.8",
+        r"limits\.power_fall_per_s: 0\.8 /s is slower",
+    ),
+    (
+        "power_rise_per_s = 1.0",
+        "power_rise_per_s = 1000",
+        r"limits\.power_rise_per_s: 1000 /s outside",
+    ),
+    ("disarm = 1", "disarm = 3", "buttons: arm, disarm and kill must be different"),
+    ("disarm = 1\n", "", r"buttons\.disarm: Field required"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "match"), MAPPING_REFUSALS)
+async def test_unsafe_mappings_are_refused_one_line_exit_2(
+    tmp_path: Path, old: str, new: str, match: str
+) -> None:
+    assert old in TEST_MAPPING
+    bad = tmp_path / "m.toml"
+    bad.write_text(TEST_MAPPING.replace(old, new), encoding="utf-8")
+    with pytest.raises(MappingError, match=r"m\.toml: " + match):
+        load_mapping(bad)
+    r = await run_gs("joystick", "--sim", "--mapping", str(bad))  # the real program
+    assert r.rc == 2, r.err
+    assert len(r.err.strip().splitlines()) == 1 and "Traceback" not in r.err, r.err
+    assert str(bad) in r.err
+
+
+def test_a_device_without_the_kill_button_is_not_flown(tmp_path: Path) -> None:
+    path = tmp_path / "m.toml"
+    path.write_text(TEST_MAPPING, encoding="utf-8")
+    pilot = StickPilot(load_mapping(path))
+    axes = {i: 0.0 for i in range(6)}
+    oc = pilot.added(7, "tiny pad", axes, buttons=3)  # buttons 0..2: no kill (3)
+    assert oc.action == Action.DEVICE_IGNORED and "button 3 for kill" in oc.detail
+    assert pilot.device is None and pilot.try_arm().action == Action.ARM_REFUSED
+    oc = pilot.added(8, "pad without a trigger", {i: 0.0 for i in range(5)}, buttons=12)
+    assert oc.action == Action.DEVICE_IGNORED and "axis 5 for power" in oc.detail
+    assert pilot.added(9, "full pad", axes, buttons=12).action == Action.DEVICE_ADDED
