@@ -29,6 +29,7 @@ import ipaddress
 import json
 import logging
 import math
+import socket
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
@@ -149,6 +150,14 @@ def _hostname(host_header: str) -> str:
     return host_header.rpartition(":")[0] if host_header.count(":") == 1 else host_header
 
 
+def _ip(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    """``host`` as an IP address literal (a scope ``%eth0`` ignored), else None."""
+    try:
+        return ipaddress.ip_address(host.partition("%")[0])
+    except ValueError:
+        return None
+
+
 def _is_loopback_name(host: str) -> bool:
     if host.lower() in ("localhost", "localhost."):
         return True
@@ -180,7 +189,9 @@ class Dashboard:
         self.host = host
         self.port = port
         # Bound to loopback: only loopback Host names are served (defeats DNS rebinding).
+        # Decided again from the addresses actually bound once started (_bound_guard).
         self._loopback_only = _is_loopback_name(host)
+        self._host_names: frozenset[str] = frozenset({"localhost"})
         self._period_s = 1.0 / send_rate_hz
         self._history_s = history_s
         self._client_queue_frames = client_queue_frames
@@ -251,8 +262,35 @@ class Dashboard:
         addresses = runner.addresses
         if addresses:
             self._bound_port = int(addresses[0][1])
+        self._bound_guard([str(a[0]) for a in addresses])
         self._broadcaster = asyncio.create_task(self._broadcast_loop(), name="dashboard-broadcast")
         log.info("dashboard: serving %s", self.url)
+
+    def _bound_guard(self, bound: list[str]) -> None:
+        """The Host-header guard, from the addresses the server is bound to (not the bind
+        string: ``localhost``, the machine's own name or ``127.1`` may all be loopback).
+
+        Bound to loopback only: Host must be a loopback IP literal, ``localhost`` or the
+        bind string itself. Bound elsewhere: an IP literal (no DNS involved, so no
+        rebinding), the bind string, or this machine's host name (``NAME``, ``NAME.local``).
+        Any other name is what a DNS-rebinding page sends: 421."""
+        ips = [_ip(a) for a in bound]
+        self._loopback_only = bool(ips) and all(ip is not None and ip.is_loopback for ip in ips)
+        names = {"localhost"}
+        if _ip(self.host) is None and self.host:
+            names.add(self.host.lower().rstrip("."))
+        if not self._loopback_only:
+            me = socket.gethostname().lower().rstrip(".")
+            if me:
+                names |= {me, me + ".local"}
+        self._host_names = frozenset(names)
+
+    def _host_allowed(self, host_header: str) -> bool:
+        name = _hostname(host_header).lower().rstrip(".")
+        ip = _ip(name)
+        if ip is not None:
+            return ip.is_loopback or not self._loopback_only
+        return name in self._host_names
 
     async def stop(self) -> None:
         """Close every WebSocket and the server, cancel the dashboard's tasks."""
@@ -456,7 +494,7 @@ class Dashboard:
     @web.middleware
     async def _guard(self, request: web.Request, handler: _Handler) -> web.StreamResponse:
         """Refuse DNS-rebinding and cross-site WebSocket reads (see docs/DASHBOARD.md)."""
-        if self._loopback_only and not _is_loopback_name(_hostname(request.host)):
+        if not self._host_allowed(request.host):
             raise web.HTTPMisdirectedRequest(text="dashboard: unexpected Host header\n")
         origin = request.headers.get("Origin")
         if origin is not None and urlsplit(origin).netloc.lower() != request.host.lower():
@@ -499,11 +537,11 @@ class Dashboard:
     def _file_response(self, name: str) -> web.StreamResponse:
         path = _STATIC_DIR / name
         ctype = _STATIC_TYPES.get(path.suffix)
-        if "/" in name or "\\" in name or name.startswith(".") or ctype is None:
+        if "/" in name or "\\" in name or "\0" in name or name.startswith(".") or ctype is None:
             raise web.HTTPNotFound()
         try:
             body = path.read_bytes()  # small files shipped in the package
-        except OSError:
+        except (OSError, ValueError):  # ValueError: a name the file system cannot take
             raise web.HTTPNotFound() from None
         return web.Response(body=body, content_type=ctype, headers=_SECURITY_HEADERS)
 
