@@ -27,6 +27,7 @@ from typing import Any
 from aiohttp import web
 
 from relay.config import RelayConfig
+from relay.httplog import HTTP_LOG
 from relay.metrics import Metrics, render
 from relay.notify import Notifier, watchdog_period_s
 from relay.replay import ReplayMark
@@ -460,7 +461,9 @@ class Relay:
         app = web.Application()
         app.router.add_get("/healthz", self._healthz)
         app.router.add_get("/metrics", self._metrics)
-        runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=0.2)
+        runner = web.AppRunner(
+            app, access_log=None, handle_signals=False, shutdown_timeout=0.2, logger=HTTP_LOG
+        )
         await runner.setup()
         host, port = self.cfg.http.pair
         site = web.TCPSite(runner, host, port, shutdown_timeout=0.2)
