@@ -459,6 +459,8 @@ async def fly_session(
             _err(f"no picture: cannot write it: {exc.strerror or exc}")
     if args.sim:
         rep = analyse(flog.path, truth if truth.exists() else None)
+        if flog.failure is not None:  # the log stopped early: no `end` record in it
+            rep.result, rep.exit_code = session.result, code
         rep.picture = picture
         print(rep.text())
     else:
