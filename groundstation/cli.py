@@ -470,7 +470,8 @@ async def fly_session(
     if session.error_message is not None:
         _err(f"{session.error_message}; nothing was flown, see {flog.path}")
     if code == EXIT_ABORTED:
-        _err(f"flight aborted; see {flog.path}")
+        why = f" ({session.abort_reason})" if session.abort_reason else ""
+        _err(f"flight aborted{why}; see {flog.path}")
     return code
 
 

@@ -249,6 +249,8 @@ class FlightSession:
         self._fault_base: CheckerEntry | None = None
         """Newest LIST_CHECKER entry already looked at for controller faults (while armed)."""
         self._serial_up = True
+        self.abort_reason: str | None = None
+        """Why the abort procedure started (for the operator's last line)."""
 
     # ------------------------------------------------------------------ control
 
@@ -280,6 +282,7 @@ class FlightSession:
             return
         self.result = "aborted"
         self.exit_code = EXIT_ABORTED
+        self.abort_reason = reason
         self.flog.event("abort", reason)
         if self.last_sp.power <= IDLE_POWER:
             self._start_disarm()  # on the ground: nothing to descend from

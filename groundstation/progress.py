@@ -21,6 +21,8 @@ BAR_WIDTH = 24
 def link_text(session: FlightSession) -> str:
     st = session.client.status
     state = "NO LINK" if st is None or not session.client.link_up else st.state.name
+    if st is not None and session.client.link_up and not st.serial_up:
+        state += " SERIAL DOWN"
     snap = session.client.stats.snapshot()
     rtt = "-" if snap.rtt_p50_ms is None else f"{snap.rtt_p50_ms:.0f}"
     return f"relay {state} rtt {rtt} ms loss {snap.loss_pct:.0f}%"

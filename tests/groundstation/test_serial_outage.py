@@ -163,6 +163,8 @@ async def test_serial_outage_while_armed_aborts_the_table_for_good(tmp_path: Pat
     names = [r["name"] for r in recs if r["type"] == "event"]
     assert "serial_back" in names
     assert "Traceback" not in err
+    assert "SERIAL DOWN" in err  # the progress line
+    assert "flight aborted (relay reported the serial link to the controller down)" in err
 
 
 async def test_controller_that_disarmed_itself_aborts_the_table(tmp_path: Path) -> None:
@@ -174,3 +176,4 @@ async def test_controller_that_disarmed_itself_aborts_the_table(tmp_path: Path) 
     ev = {r["name"]: r["detail"] for r in recs if r["type"] == "event"}
     assert "WATCHDOG_DISARMED" in ev["controller_disarmed"]
     assert "Traceback" not in err
+    assert "flight aborted (controller" in err, err
