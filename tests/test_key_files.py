@@ -10,8 +10,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shared.envelope import KeyFileError, parse_key, read_key_file, write_key_file
+from tests.fuzzing import fuzz_examples
 
 BIN = Path(sys.executable).parent
 HEX = "0123456789abcdef" * 4
@@ -109,3 +112,18 @@ async def test_relay_and_groundstation_refuse_bad_key_files(
         assert rc == 2, (argv[0], err)
         assert err.count("\n") == 1 and "Traceback" not in err, err
         assert str(path) in err and match in err, err
+
+
+@settings(max_examples=fuzz_examples(5_000), deadline=None)
+@given(
+    st.one_of(
+        st.binary(max_size=80),
+        st.text("0123456789abcdefABCDEF \t\r\n", min_size=60, max_size=70).map(str.encode),
+    )
+)
+def test_parse_key_accepts_exactly_the_format(raw: bytes) -> None:
+    key = parse_key(raw)
+    ok = re.fullmatch(rb"[0-9a-fA-F]{64}\n?", raw) is not None
+    assert (key is not None) == ok
+    if key is not None:
+        assert len(key) == 32 and key.hex() == raw[:64].decode().lower()
