@@ -223,3 +223,77 @@ def test_joystick_arm_not_confirmed_disarms_the_pilot_then_retry(tmp_path: Path)
     assert events.count("arm_requested") == 2 and events.count("arm_failed") == 1
     assert events.count("armed") == 1
     assert events.index("arm_failed") < events.index("armed")
+
+
+def _events(session: FlightSession) -> list[str]:
+    import json
+
+    recs = [json.loads(x) for x in session.flog.path.read_text().splitlines()]
+    return [r["name"] for r in recs if r["type"] == "event"]
+
+
+def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path) -> None:
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[Setpoint], int, list[str]]:
+        import asyncio
+
+        async with table_session(tmp_path, table, failsafe_duration=2.0) as (peer, session):
+            loop = asyncio.get_running_loop()
+
+            def serial(up: bool) -> None:
+                peer.serial_up = up
+                peer.status()
+
+            t0 = loop.time()
+            loop.call_at(t0 + 3.02, serial, False)  # a USB glitch of 1.5 s
+            loop.call_at(t0 + 4.52, serial, True)
+            code = await session.run()
+        return [sp for _, sp in peer.setpoints], code, _events(session)
+
+    sps, code, events = run(main)
+    assert code == 1
+    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
+    after = sps[31:]
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.3] * 20  # never resumed
+    assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])
+    assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
+    assert events == ["arm_requested", "armed", "serial_down", "abort", "serial_back", "disarmed"]
+
+
+def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path: Path) -> None:
+    from onboard.checker import Event
+    from shared.ids import Module
+    from shared.messages import CheckerEntry
+
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], float, int, list[str]]:
+        import asyncio
+
+        async with table_session(tmp_path, table) as (peer, session):
+            loop = asyncio.get_running_loop()
+
+            def self_disarm() -> None:
+                ms = peer.checker[-1].time_ms + 2000
+                peer.checker.append(CheckerEntry(ms, int(Module.CONNECTION), Event.WATCHDOG_FIRED))
+                peer.checker.append(
+                    CheckerEntry(ms + 1, int(Module.CONNECTION), Event.WATCHDOG_DISARMED)
+                )
+                peer.armed = False
+
+            t0 = loop.time()
+            loop.call_at(t0 + 3.02, self_disarm)
+            code = await session.run()
+        return peer.setpoints, t0, code, _events(session)
+
+    sps, t0, code, events = run(main)
+    assert code == 1
+    table_sps = [(t, sp) for t, sp in sps if sp.power > 0.4]
+    assert table_sps and table_sps[-1][0] - t0 <= 3.02 + 0.6  # seen at the next 2 Hz poll
+    rest = sps[sps.index(table_sps[-1]) + 1 :]
+    assert [sp for _, sp in rest] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5  # disarm at once
+    assert events[:3] == ["arm_requested", "armed", "controller_disarmed"]
+    assert "abort" in events and "abort_disarm" in events
