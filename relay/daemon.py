@@ -27,7 +27,6 @@ from typing import Any
 from aiohttp import web
 
 from relay.config import RelayConfig
-from relay.httplog import HTTP_LOG
 from relay.metrics import Metrics, render
 from relay.notify import Notifier, watchdog_period_s
 from relay.replay import ReplayMark
@@ -41,6 +40,7 @@ from shared.envelope import (
     seal,
 )
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
+from shared.httplog import http_logger
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
 from shared.messages import Hello, RelayStatus, Setpoint, encode, from_frame
 from shared.models import HostPort
@@ -461,8 +461,9 @@ class Relay:
         app = web.Application()
         app.router.add_get("/healthz", self._healthz)
         app.router.add_get("/metrics", self._metrics)
+        log_ = http_logger("relay.http")  # a bad request is one line, not a traceback
         runner = web.AppRunner(
-            app, access_log=None, handle_signals=False, shutdown_timeout=0.2, logger=HTTP_LOG
+            app, access_log=None, handle_signals=False, shutdown_timeout=0.2, logger=log_
         )
         await runner.setup()
         host, port = self.cfg.http.pair

@@ -41,6 +41,8 @@ from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
+from shared.httplog import http_logger
+
 log = logging.getLogger(__name__)
 
 DEFAULT_HOST = "127.0.0.1"
@@ -244,7 +246,11 @@ class Dashboard:
         app.router.add_get("/state.json", self._handle_state)
         app.router.add_get("/static/{name}", self._handle_static)
         runner = web.AppRunner(
-            app, handle_signals=False, access_log=None, shutdown_timeout=SHUTDOWN_TIMEOUT_S
+            app,
+            handle_signals=False,
+            access_log=None,
+            shutdown_timeout=SHUTDOWN_TIMEOUT_S,
+            logger=http_logger(__name__),
         )
         await runner.setup()
         site = web.TCPSite(runner, self.host, self.port, reuse_address=True)

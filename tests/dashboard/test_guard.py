@@ -81,3 +81,21 @@ async def test_nul_and_odd_static_paths_are_404_without_a_traceback(
         assert status == 404, path
     assert (await _get(port, "/static/dash.js", host))[0] == 200
     assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]
+
+
+async def test_oversize_header_is_one_warning_line(
+    dash: Dashboard, caplog: pytest.LogCaptureFixture
+) -> None:
+    port = int(dash.url.rsplit(":", 1)[1].strip("/"))
+    caplog.set_level(logging.DEBUG)
+    async with asyncio.timeout(TIMEOUT_S):
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: " + b"a" * 9216 + b"\r\n\r\n")
+        await writer.drain()
+        answer = await reader.read()
+        writer.close()
+    assert b" 400 " in answer.split(b"\r\n", 1)[0]
+    bad = [r for r in caplog.records if "bad request" in r.getMessage()]
+    assert len(bad) == 1 and bad[0].levelname == "WARNING", caplog.records
+    assert "Got more than 8190 bytes" in bad[0].getMessage()
+    assert not [r for r in caplog.records if r.exc_info]

@@ -1,11 +1,14 @@
-"""The logger the relay's ``--http`` server reports through: a bad request is one line.
+"""Loggers for aiohttp servers (the relay's ``--http``, the dashboard): a bad request is
+one line.
 
 aiohttp logs a request it cannot parse (a header line over 8 KiB, junk on the port) with
-``logger.exception``: an ERROR and a traceback in the journal for every such request, from
-anyone who can reach the port. :data:`HTTP_LOG` rewrites those records (exceptions that
-aiohttp raises for malformed HTTP, ``HttpProcessingError``) into one WARNING line naming
-the peer and the reason, e.g. ``http: bad request from 127.0.0.1: 400 Got more than 8190
-bytes when reading``. Any other exception keeps its traceback: that would be our bug.
+``logger.exception``: an ERROR and a traceback (in the relay's journal, on the pilot's
+terminal) for every such request, from anyone who can reach the port.
+:func:`http_logger` gives a logger whose records of that kind (exceptions that aiohttp
+raises for malformed HTTP, ``HttpProcessingError``) become one WARNING line naming the
+peer and the reason, e.g. ``http: bad request from 127.0.0.1: 400 Got more than 8190
+bytes when reading``; pass it as ``logger=`` to ``web.AppRunner``. Any other exception
+keeps its traceback: that would be our bug.
 """
 
 from __future__ import annotations
@@ -38,5 +41,9 @@ class _OneLineBadRequests(logging.Filter):
         return True
 
 
-HTTP_LOG = logging.getLogger("relay.http")
-HTTP_LOG.addFilter(_OneLineBadRequests())
+def http_logger(name: str) -> logging.Logger:
+    """The logger ``name`` with bad requests turned into one line (idempotent)."""
+    logger = logging.getLogger(name)
+    if not any(isinstance(f, _OneLineBadRequests) for f in logger.filters):
+        logger.addFilter(_OneLineBadRequests())
+    return logger
