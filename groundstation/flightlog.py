@@ -167,11 +167,11 @@ class FlightLog:
             self._failed(exc, round(self.now(), 4))
 
     def close(self) -> None:
-        if self._fd is not None:
-            self.sync()
+        self.sync()  # (a failing one closes the file itself)
+        fd, self._fd = self._fd, None
+        if fd is not None:
             with contextlib.suppress(OSError):
-                os.close(self._fd)
-            self._fd = None
+                os.close(fd)
 
 
 def read_log(path: Path) -> Iterator[dict[str, Any]]:

@@ -9,10 +9,16 @@ kernel. Python ignores SIGXFSZ, so the process sees the OSError.
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
+import logging
+import os
 import resource
 from pathlib import Path
 
+import pytest
+
+from groundstation.flightlog import FlightLog
 from groundstation.sim import SimStack
 
 from .helpers import GS, write_table
@@ -80,3 +86,44 @@ async def test_unwritable_log_refuses_to_arm(tmp_path: Path) -> None:
     assert rc == 4, err
     assert "cannot create the flight log" in err and "not arming" in err
     assert "Traceback" not in err and err.count("\n") == 1, err
+
+
+def _swap_fd(flog: FlightLog, fd: int) -> None:
+    """Point the log at another open file (a disk that fills up under it)."""
+    assert flog._fd is not None
+    os.close(flog._fd)
+    flog._fd = fd
+
+
+def test_enospc_from_dev_full_warns_once_and_keeps_the_good_records(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    flog = FlightLog(tmp_path, "table")
+    for k in range(3):
+        flog.write("setpoint", k=k)
+    good = flog.path.read_bytes()
+    _swap_fd(flog, os.open("/dev/full", os.O_WRONLY))  # every write: ENOSPC, for real
+    with caplog.at_level(logging.WARNING):
+        for k in range(50):
+            flog.write("setpoint", k=k)  # never raises
+        flog.sync()
+        flog.close()
+    assert [r.levelname for r in caplog.records] == ["WARNING"]  # once
+    assert flog.failure == os.strerror(errno.ENOSPC) and flog.records == 3
+    assert flog.failure_text is not None and "it keeps the 3 records" in flog.failure_text
+    assert flog.path.read_bytes() == good
+
+
+def test_failing_fsync_is_a_failure_too_and_close_never_raises(tmp_path: Path) -> None:
+    flog = FlightLog(tmp_path, "table")
+    r, w = os.pipe()  # fsync on a pipe: EINVAL
+    try:
+        _swap_fd(flog, w)
+        flog.write("event", name="x")
+        flog.sync()
+        assert flog.failure is not None
+        flog.write("event", name="y")  # ignored, no error
+        flog.close()
+        flog.close()
+    finally:
+        os.close(r)
