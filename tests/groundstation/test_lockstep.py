@@ -297,3 +297,63 @@ def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path
     assert [sp for _, sp in rest] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5  # disarm at once
     assert events[:3] == ["arm_requested", "armed", "controller_disarmed"]
     assert "abort" in events and "abort_disarm" in events
+
+
+def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path: Path) -> None:
+    from groundstation.joystick import StickPilot, mapping_for
+    from groundstation.joystick_flight import JoystickPilot
+    from onboard.checker import Event
+    from shared.ids import Module
+    from shared.messages import CheckerEntry
+
+    sticks = StickPilot(mapping_for(""))
+    sticks.added(1, "pad", {})
+    pid = sticks.mapping.axes.power.id
+    said: list[str] = []
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], list[str]]:
+        import asyncio
+
+        key = generate_key()
+        peer, beat = await start_peer(key)
+        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
+        await client.open()
+        status = await client.check_link(2.0)
+        flog = FlightLog(tmp_path, "joystick")
+        pilot = JoystickPilot(sticks)
+        pilot.notify = said.append
+        session = FlightSession(client, pilot, flog, baseline=status)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+
+        def arm() -> None:
+            sticks.axis(1, pid, -1.0)
+            assert sticks.try_arm().action.value == "armed"
+            sticks.axis(1, pid, 0.2)  # some power once the hold is over
+
+        def self_disarm() -> None:
+            ms = peer.checker[-1].time_ms + 1000
+            peer.checker.append(
+                CheckerEntry(ms, int(Module.CONNECTION), int(Event.WATCHDOG_DISARMED))
+            )
+            peer.armed = False
+
+        loop.call_at(t0 + 0.25, arm)
+        loop.call_at(t0 + 3.02, self_disarm)
+        loop.call_at(t0 + 5.05, session.interrupt, "test")
+        try:
+            await session.run()
+        finally:
+            flog.close()
+            client.close()
+            beat.cancel()
+            assert peer.transport is not None
+            peer.transport.close()
+        return [(t - t0, sp) for t, sp in peer.setpoints], _events(session)
+
+    sps, events = run(main)
+    assert any(sp.power > 0 and sp.armed for t, sp in sps if t < 3.0)  # flying
+    assert all(not sp.armed for t, sp in sps if t > 3.02 + 0.65)  # disarmed with it
+    assert not sticks.armed
+    assert "controller_disarmed" in events
+    assert len([m for m in said if "disarmed itself" in m and "arm again" in m]) == 1
