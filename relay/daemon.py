@@ -46,6 +46,7 @@ from shared.envelope import (
     seal_handshake,
 )
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
+from shared.httplog import http_logger
 from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
 from shared.messages import (
     Challenge,
@@ -588,7 +589,10 @@ class Relay:
         app = web.Application()
         app.router.add_get("/healthz", self._healthz)
         app.router.add_get("/metrics", self._metrics)
-        runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=0.2)
+        log_ = http_logger("relay.http")  # a bad request is one line, not a traceback
+        runner = web.AppRunner(
+            app, access_log=None, handle_signals=False, shutdown_timeout=0.2, logger=log_
+        )
         await runner.setup()
         host, port = self.cfg.http.pair
         site = web.TCPSite(runner, host, port, shutdown_timeout=0.2)

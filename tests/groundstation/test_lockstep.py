@@ -223,3 +223,137 @@ def test_joystick_arm_not_confirmed_disarms_the_pilot_then_retry(tmp_path: Path)
     assert events.count("arm_requested") == 2 and events.count("arm_failed") == 1
     assert events.count("armed") == 1
     assert events.index("arm_failed") < events.index("armed")
+
+
+def _events(session: FlightSession) -> list[str]:
+    import json
+
+    recs = [json.loads(x) for x in session.flog.path.read_text().splitlines()]
+    return [r["name"] for r in recs if r["type"] == "event"]
+
+
+def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path) -> None:
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[Setpoint], int, list[str]]:
+        import asyncio
+
+        async with table_session(tmp_path, table, failsafe_duration=2.0) as (peer, session):
+            loop = asyncio.get_running_loop()
+
+            def serial(up: bool) -> None:
+                peer.serial_up = up
+                peer.status()
+
+            t0 = loop.time()
+            loop.call_at(t0 + 3.02, serial, False)  # a USB glitch of 1.5 s
+            loop.call_at(t0 + 4.52, serial, True)
+            code = await session.run()
+        return [sp for _, sp in peer.setpoints], code, _events(session)
+
+    sps, code, events = run(main)
+    assert code == 1
+    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
+    after = sps[31:]
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.3] * 20  # never resumed
+    assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])
+    assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
+    assert events == ["arm_requested", "armed", "serial_down", "abort", "serial_back", "disarmed"]
+
+
+def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path: Path) -> None:
+    from onboard.checker import Event
+    from shared.ids import Module
+    from shared.messages import CheckerEntry
+
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], float, int, list[str]]:
+        import asyncio
+
+        async with table_session(tmp_path, table) as (peer, session):
+            loop = asyncio.get_running_loop()
+
+            def self_disarm() -> None:
+                ms = peer.checker[-1].time_ms + 2000
+                peer.checker.append(CheckerEntry(ms, int(Module.CONNECTION), Event.WATCHDOG_FIRED))
+                peer.checker.append(
+                    CheckerEntry(ms + 1, int(Module.CONNECTION), Event.WATCHDOG_DISARMED)
+                )
+                peer.armed = False
+
+            t0 = loop.time()
+            loop.call_at(t0 + 3.02, self_disarm)
+            code = await session.run()
+        return peer.setpoints, t0, code, _events(session)
+
+    sps, t0, code, events = run(main)
+    assert code == 1
+    table_sps = [(t, sp) for t, sp in sps if sp.power > 0.4]
+    assert table_sps and table_sps[-1][0] - t0 <= 3.02 + 0.6  # seen at the next 2 Hz poll
+    rest = sps[sps.index(table_sps[-1]) + 1 :]
+    assert [sp for _, sp in rest] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5  # disarm at once
+    assert events[:3] == ["arm_requested", "armed", "controller_disarmed"]
+    assert "abort" in events and "abort_disarm" in events
+
+
+def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path: Path) -> None:
+    from groundstation.joystick import StickPilot, mapping_for
+    from groundstation.joystick_flight import JoystickPilot
+    from onboard.checker import Event
+    from shared.ids import Module
+    from shared.messages import CheckerEntry
+
+    sticks = StickPilot(mapping_for(""))
+    sticks.added(1, "pad", {})
+    pid = sticks.mapping.axes.power.id
+    said: list[str] = []
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], list[str]]:
+        import asyncio
+
+        key = generate_key()
+        peer, beat = await start_peer(key)
+        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
+        await client.open()
+        status = await client.check_link(2.0)
+        flog = FlightLog(tmp_path, "joystick")
+        pilot = JoystickPilot(sticks)
+        pilot.notify = said.append
+        session = FlightSession(client, pilot, flog, baseline=status)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+
+        def arm() -> None:
+            sticks.axis(1, pid, -1.0)
+            assert sticks.try_arm().action.value == "armed"
+            sticks.axis(1, pid, 0.2)  # some power once the hold is over
+
+        def self_disarm() -> None:
+            ms = peer.checker[-1].time_ms + 1000
+            peer.checker.append(
+                CheckerEntry(ms, int(Module.CONNECTION), int(Event.WATCHDOG_DISARMED))
+            )
+            peer.armed = False
+
+        loop.call_at(t0 + 0.25, arm)
+        loop.call_at(t0 + 3.02, self_disarm)
+        loop.call_at(t0 + 5.05, session.interrupt, "test")
+        try:
+            await session.run()
+        finally:
+            flog.close()
+            client.close()
+            beat.cancel()
+            assert peer.transport is not None
+            peer.transport.close()
+        return [(t - t0, sp) for t, sp in peer.setpoints], _events(session)
+
+    sps, events = run(main)
+    assert any(sp.power > 0 and sp.armed for t, sp in sps if t < 3.0)  # flying
+    assert all(not sp.armed for t, sp in sps if t > 3.02 + 0.65)  # disarmed with it
+    assert not sticks.armed
+    assert "controller_disarmed" in events
+    assert len([m for m in said if "disarmed itself" in m and "arm again" in m]) == 1
