@@ -1,48 +1,80 @@
-"""Estimator on real data: IMU_Horizon vs imufusion and ahrs Madgwick on two BROAD trials.
+"""Estimator on real data: IMU_Horizon vs imufusion, Madgwick, Mahony and VQF on BROAD.
 
-    .venv/bin/python bench/estimator_broad.py /work/shared/data/broad [--grid]
+    .venv/bin/python bench/estimator_broad.py /work/shared/data/broad/*.csv.gz
+    .venv/bin/python bench/estimator_broad.py --grid /work/shared/data/broad/*.csv.gz
 
-Ours runs through ``quad-sim estimate`` (``onboard.estimate.estimate_main``, the
-path users take) with its default parameters; the peers (the ``bench`` extra)
-run in-process on the same rows. Scoring is the BROAD paper's, as the data's
-README says: e = q_est ⊗ q_true⁻¹, inclination error 2·acos(sqrt(e_w² + e_z²)),
-RMS over rows with movement = 1 and a finite reference, in degrees. Heading
-is unobservable and the inclination error ignores it, so no alignment of the
-world frames (ours: Z up, arbitrary heading; BROAD: ENU) is needed.
+Every path argument is one trial (gzip CSV, read directly, or plain CSV; a directory
+stands for the trials in it). Ours runs in-process with its default parameters (the
+at-rest filter, ``flying`` False, as ``quad-sim estimate`` runs it); the peers (the
+``bench`` extra) run on the same rows: imufusion (gain 0.5, rejection 10°), ahrs
+Madgwick and Mahony (defaults), VQF online (``VQF.updateBatch``, defaults: the causal
+real-time filter). Scoring is the BROAD paper's, as the data's README says: e = q_est ⊗
+q_true⁻¹, inclination error 2·acos(sqrt(e_w² + e_z²)), RMS over rows with movement = 1
+and a finite reference, in degrees, the lower of the two conjugate conventions. Heading
+is unobservable and the inclination error ignores it, so no alignment of the world
+frames (ours: Z up, arbitrary heading; BROAD: ENU) is needed.
 
-``--grid`` also runs the joint parameter search documented in docs/ESTIMATOR.md
-(every combination over both trials, in-process, same code as the CLI).
+Each trial is marked T (in the tuning subset, :data:`TUNING`: the defaults were chosen
+on those only) or C (check: never looked at while tuning). ``--grid`` runs the
+parameter search of docs/ESTIMATOR.md over the tuning trials among the arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import itertools
-import os
 import sys
-import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from peers import run_imufusion, run_madgwick
+from peers import run_imufusion, run_madgwick, run_mahony, run_vqf
 
-from onboard.estimate import estimate_main
 from onboard.imu_horizon import ImuHorizon
 
-TRIALS = ("01_undisturbed_slow_rotation_A.csv", "07_undisturbed_fast_rotation_B.csv")
-PUBLISHED = {  # the data README's peer table, degrees
-    TRIALS[0]: {"imufusion": 0.82, "ahrs Madgwick": 0.72, "ahrs Mahony": 0.59},
-    TRIALS[1]: {"imufusion": 3.32, "ahrs Madgwick": 2.05, "ahrs Mahony": 4.02},
-}
-BEST_PEER = tuple(min(PUBLISHED[t].values()) for t in TRIALS)
 Array = npt.NDArray[np.float64]
+
+TUNING = (
+    "01_undisturbed_slow_rotation_A",
+    "03_undisturbed_slow_rotation_C",
+    "04_undisturbed_slow_rotation_with_breaks_A",
+    "07_undisturbed_fast_rotation_B",
+    "10_undisturbed_slow_translation_A",
+    "12_undisturbed_slow_translation_C",
+    "15_undisturbed_fast_translation_A",
+    "24_disturbed_tapping_A",
+    "26_disturbed_phone_vibration_A",
+    "28_disturbed_stationary_magnet_A",
+    "31_disturbed_stationary_magnet_D",
+    "33_disturbed_attached_magnet_2cm",
+)
+"""The tuning subset: 12 of the 24 trials, at least one of each motion type (slow and
+fast rotation, with and without breaks, slow and fast translation, tapping, vibration,
+magnets); the other 12 are the check subset."""
+
+PEERS: dict[str, Callable[[Array, Array, Array], Array]] = {
+    "imufusion": run_imufusion,
+    "Madgwick": run_madgwick,
+    "Mahony": run_mahony,
+    "VQF": run_vqf,
+}
+CLASSICAL = ("imufusion", "Madgwick", "Mahony")
+
+
+def trial_name(path: Path) -> str:
+    name = path.name
+    for suffix in (".gz", ".csv"):
+        name = name.removesuffix(suffix)
+    return name
 
 
 def load(path: Path) -> dict[str, Array]:
-    with path.open(newline="") as f:
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "rt", newline="") as f:
         reader = csv.reader(f)
         header = next(reader)
         data = np.array([[float(c) for c in row] for row in reader], dtype=np.float64)
@@ -57,162 +89,145 @@ def load(path: Path) -> dict[str, Array]:
 
 
 def inclination_rms_deg(q_est: Array, q_true: Array, movement: Array) -> float:
-    """RMS of 2·acos(sqrt(e_w² + e_z²)), e = q_est ⊗ q_true⁻¹, over scored rows."""
+    """RMS of 2·acos(sqrt(e_w² + e_z²)), e = q_est ⊗ q_true⁻¹, over scored rows; the
+    lower of q_est and its conjugate (an estimator of the other convention)."""
     ok = (movement == 1) & np.all(np.isfinite(q_true), axis=1)
-    a = q_est[ok]
-    b = q_true[ok] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
-    ew = aw * bw - ax * bx - ay * by - az * bz
-    ez = aw * bz + ax * by - ay * bx + az * bw
-    norm2 = np.sum(a * a, axis=1) * np.sum(b * b, axis=1)
-    c = np.sqrt(np.clip((ew * ew + ez * ez) / norm2, 0.0, 1.0))
-    err = np.degrees(2.0 * np.arccos(c))
-    return float(np.sqrt(np.mean(err * err)))
+    conj = np.array([1.0, -1.0, -1.0, -1.0])
+    b = q_true[ok] * conj
+    best = np.inf
+    for a in (q_est[ok], q_est[ok] * conj):
+        aw, ax, ay, az = a.T
+        bw, bx, by, bz = b.T
+        ew = aw * bw - ax * bx - ay * by - az * bz
+        ez = aw * bz + ax * by - ay * bx + az * bw
+        norm2 = np.sum(a * a, axis=1) * np.sum(b * b, axis=1)
+        c = np.sqrt(np.clip((ew * ew + ez * ez) / norm2, 0.0, 1.0))
+        err = np.degrees(2.0 * np.arccos(c))
+        best = min(best, float(np.sqrt(np.mean(err * err))))
+    return best
 
 
-def run_ours_cli(path: Path) -> Array:
-    """Our estimator through estimate_main (the `quad-sim estimate` path)."""
-    fd, out = tempfile.mkstemp(suffix=".csv")
-    os.close(fd)
-    try:
-        rc = estimate_main([str(path), "-o", out])
-        if rc != 0:
-            raise SystemExit(f"quad-sim estimate failed on {path} (exit {rc})")
-        with open(out, newline="") as f:
-            reader = csv.reader(f)
-            next(reader)
-            return np.array([[float(c) for c in row[1:5]] for row in reader], dtype=np.float64)
-    finally:
-        os.unlink(out)
-
-
-def run_ours_direct(d: dict[str, Array], params: dict[str, float]) -> Array:
+def run_ours(d: dict[str, Array], params: dict[str, float] | None = None) -> Array:
+    """IMU_Horizon over the rows, as ``quad-sim estimate`` feeds it (dt 0 on the first)."""
     est = ImuHorizon()
-    for k, v in params.items():
+    for k, v in (params or {}).items():
         setattr(est, k, v)
     t = d["t"].tolist()
-    gyr = [tuple(r) for r in d["gyr"].tolist()]
-    acc = [tuple(r) for r in d["acc"].tolist()]
-    out = np.empty((len(t), 4))
-    prev = t[0]
+    dts = [0.0] + [b - a for a, b in itertools.pairwise(t)]
+    gyr = [(r[0], r[1], r[2]) for r in d["gyr"].tolist()]
+    acc = [(r[0], r[1], r[2]) for r in d["acc"].tolist()]
     update = est.update
-    for i, (ti, g, a) in enumerate(zip(t, gyr, acc, strict=True)):
-        out[i] = update(g, a, ti - prev)
-        prev = ti
-    return out
+    return np.array([update(g, a, dt) for dt, g, a in zip(dts, gyr, acc, strict=True)])
 
 
-def sim_tilt_rms(
-    flight: tuple[Array, Array, Array, Array, float, Array], params: dict[str, float]
-) -> float:
-    """Our tilt RMS on a recorded simulated flight (bench/estimator_sim.py), told when
-    the vehicle flew as the firmware was."""
-    import estimator_sim
-
-    ts, gyr, acc, qt, _wall, flying = flight
-    out = estimator_sim.run_ours(ts, gyr, acc, flying, params)
-    e = estimator_sim.tilt_errors_deg(out, qt)[ts >= estimator_sim.SKIP_S]
-    return float(np.sqrt(np.mean(e * e)))
+GRID: dict[str, list[float]] = {
+    "acc_tau_s": [2.0, 2.5, 3.0, 4.0],
+    "rest_bias_tau_s": [0.3, 1.0, 3.0],
+}
+"""The last search (docs/ESTIMATOR.md "How the defaults were chosen")."""
 
 
-def grid(datasets: dict[str, dict[str, Array]], sim_seeds: list[int], lpf: bool = False) -> None:
-    """The joint search of docs/ESTIMATOR.md: both BROAD trials (+ simulated flights)."""
-    space: dict[str, list[float]] = {
-        "acc_weight": [0.001, 0.002, 0.005],
-        "corr_rate_min": [0.01, 0.02],
-        "corr_per_rad": [0.05, 0.1, 0.2],
-        "max_corr_rate": [0.07, 0.1, 0.15],
-        "bias_gain": [0.05, 0.1],
-    }
-    if lpf:  # the later search over the accelerometer low-pass (docs/ESTIMATOR.md)
-        space = {
-            "acc_weight": [0.001, 0.002],
-            "acc_lpf_hz": [0.0, 2.0, 5.0],
-            "corr_rate_min": [0.005, 0.01, 0.02],
-            "corr_per_rad": [0.05, 0.1],
-            "max_corr_rate": [0.1, 0.15],
-        }
-    flights = []
-    if sim_seeds:
-        import estimator_sim
-
-        from onboard.config import load_config
-
-        cfg = load_config()
-        flights = [estimator_sim.fly(cfg, seed, 60.0) for seed in sim_seeds]
-    print("grid: " + ", ".join(f"{k} in {v}" for k, v in space.items()))
-    print(f"  (other tunables at their defaults; simulated flights: seeds {sim_seeds})")
+def grid(datasets: dict[str, dict[str, Array]], peers: dict[str, dict[str, float]]) -> None:
+    tune = {n: d for n, d in datasets.items() if n in TUNING}
+    print(
+        f"grid over the {len(tune)} tuning trials: {', '.join(f'{k} {v}' for k, v in GRID.items())}"
+    )
     rows = []
-    for combo in itertools.product(*space.values()):
-        params = dict(zip(space, combo, strict=True))
-        scores = [
-            inclination_rms_deg(run_ours_direct(d, params), d["q_true"], d["movement"])
-            for d in datasets.values()
-        ]
-        sims = [sim_tilt_rms(f, params) for f in flights]
-        # score: the worse of the two trials relative to its best published peer
-        worst = max(s / b for s, b in zip(scores, BEST_PEER, strict=True))
-        rows.append((worst, scores, sims, params))
+    for combo in itertools.product(*GRID.values()):
+        params = dict(zip(GRID, combo, strict=True))
+        s = {
+            n: inclination_rms_deg(run_ours(d, params), d["q_true"], d["movement"])
+            for n, d in tune.items()
+        }
+        worst_cl = max(s[n] / min(peers[n][p] for p in CLASSICAL) for n in s)
+        worst_vqf = max(s[n] / peers[n]["VQF"] for n in s)
+        rows.append(
+            (
+                max(worst_cl, worst_vqf / 1.5),
+                worst_cl,
+                worst_vqf,
+                float(np.mean(list(s.values()))),
+                params,
+            )
+        )
         print(
-            f"  {params}: BROAD " + "  ".join(f"{s:.3f}" for s in scores) + "  sim "
-            + "  ".join(f"{s:.2f}" for s in sims),
+            f"  {params}: worst/classical {worst_cl:.2f}  worst/VQF {worst_vqf:.2f}"
+            f"  mean {rows[-1][3]:.3f}",
             flush=True,
-        )  # fmt: skip
-    ok = [r for r in rows if all(s < 1.0 for s in r[2])] if flights else rows
-    ok.sort(key=lambda r: r[0])
-    print("best 10 by worst BROAD ratio to the best published peer (sim < 1° where flown):")
-    for worst, scores, sims, params in ok[:10]:
-        print(
-            f"  {worst:.3f}  {params}  BROAD " + "  ".join(f"{s:.3f}" for s in scores)
-            + "  sim " + "  ".join(f"{s:.2f}" for s in sims)
-        )  # fmt: skip
+        )
+    rows.sort(key=lambda r: r[0])
+    print("best 5 (by the worse of worst/classical and worst/VQF / 1.5):")
+    for _key, wc, wv, mean, params in rows[:5]:
+        print(f"  {wc:.2f} {wv:.2f} {mean:.3f}  {params}")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0] if __doc__ else None)
-    ap.add_argument("data", type=Path, help="directory holding the BROAD trial CSVs")
-    ap.add_argument("--grid", action="store_true", help="also run the parameter search")
     ap.add_argument(
-        "--lpf", action="store_true", help="--grid over the accelerometer low-pass instead"
+        "trials", type=Path, nargs="+", help="BROAD trial files (.csv.gz or .csv) or directories"
     )
     ap.add_argument(
-        "--sim-seeds",
-        type=int,
-        nargs="*",
-        default=[1, 2],
-        help="simulated flights the --grid search also scores (default: 1 2)",
+        "--grid", action="store_true", help="also run the parameter search on the tuning trials"
     )
     args = ap.parse_args(argv)
-    datasets = {}
-    for name in TRIALS:
-        p = args.data / name
-        if not p.is_file():
+    paths: list[Path] = []
+    for p in args.trials:
+        if p.is_dir():
+            paths += sorted(q for q in p.iterdir() if q.name.endswith((".csv.gz", ".csv")))
+        elif p.is_file():
+            paths.append(p)
+        else:
             print(f"{p}: not found", file=sys.stderr)
             return 2
-        datasets[name] = load(p)
-
     defaults = ", ".join(f"{t.name}={t.default:g}" for t in ImuHorizon.TUNABLES)
     print(f"IMU_Horizon defaults: {defaults}")
-    print(f"{'trial':40s} {'ours':>8s} {'imufusion':>10s} {'Madgwick':>9s}   published best peer")
-    for name, d in datasets.items():
+    cols = ["ours", *PEERS]
+    print(
+        f"{'trial':44s} {'set':3s} "
+        + " ".join(f"{c:>9s}" for c in cols)
+        + "  ours/best classical  ours/VQF"
+    )
+    datasets: dict[str, dict[str, Array]] = {}
+    scores: dict[str, dict[str, float]] = {}
+    t_ours = 0.0
+    rows = 0
+    for path in paths:
+        name = trial_name(path)
+        d = datasets[name] = load(path)
         t0 = time.perf_counter()
-        ours = inclination_rms_deg(run_ours_cli(args.data / name), d["q_true"], d["movement"])
-        t_ours = time.perf_counter() - t0
-        fus = inclination_rms_deg(
-            run_imufusion(d["t"], d["gyr"], d["acc"]), d["q_true"], d["movement"]
-        )
-        mad = inclination_rms_deg(
-            run_madgwick(d["t"], d["gyr"], d["acc"]), d["q_true"], d["movement"]
-        )
-        pub = PUBLISHED[name]
-        best = min(pub, key=lambda k: pub[k])
+        q = run_ours(d)
+        t_ours += time.perf_counter() - t0
+        rows += len(q)
+        s = {"ours": inclination_rms_deg(q, d["q_true"], d["movement"])}
+        for peer, fn in PEERS.items():
+            s[peer] = inclination_rms_deg(
+                fn(d["t"], d["gyr"], d["acc"]), d["q_true"], d["movement"]
+            )
+        scores[name] = s
+        best = min(s[p] for p in CLASSICAL)
+        mark = "T" if name in TUNING else "C"
         print(
-            f"{name:40s} {ours:7.3f}° {fus:9.3f}° {mad:8.3f}°   {best} {pub[best]:.2f}°"
-            f"  (ours: {len(d['t'])} rows in {t_ours:.2f} s)"
-        )
+            f"{name:44s} {mark:3s} " + " ".join(f"{s[c]:8.2f}°" for c in cols)
+            + f"  {s['ours'] / best:19.2f}  {s['ours'] / s['VQF']:8.2f}",
+            flush=True,
+        )  # fmt: skip
+    for label, names in (
+        ("mean, all", list(scores)),
+        ("mean, tuning (T)", [n for n in scores if n in TUNING]),
+        ("mean, check (C)", [n for n in scores if n not in TUNING]),
+    ):
+        if not names:
+            continue
+        means = {c: float(np.mean([scores[n][c] for n in names])) for c in cols}
+        worst_cl = max(scores[n]["ours"] / min(scores[n][p] for p in CLASSICAL) for n in names)
+        worst_vqf = max(scores[n]["ours"] / scores[n]["VQF"] for n in names)
+        print(
+            f"{label:48s} " + " ".join(f"{means[c]:8.2f}°" for c in cols)
+            + f"  worst {worst_cl:13.2f}  worst {worst_vqf:.2f}"
+        )  # fmt: skip
+    print(f"ours: {rows} rows in {t_ours:.1f} s ({1e6 * t_ours / max(rows, 1):.1f} µs per update)")
     if args.grid:
-        grid(datasets, args.sim_seeds, args.lpf)
+        grid(datasets, scores)
     return 0
 
 

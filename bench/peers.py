@@ -1,6 +1,6 @@
 """The peer estimators the benchmarks compare IMU_Horizon with (the `bench` extra only).
 
-Both take t [s], gyro [rad/s] and accel [g] arrays (N x 3) and return (N x 4)
+All take t [s], gyro [rad/s] and accel [g] arrays (N x 3) and return (N x 4)
 quaternions (w, x, y, z), body -> world, Z up, as ours.
 """
 
@@ -51,3 +51,30 @@ def run_madgwick(ts: Array, gyr: Array, acc: Array) -> Array:
 
     dt = float(np.median(np.diff(ts)))
     return np.asarray(Madgwick(gyr=gyr, acc=acc, frequency=1.0 / dt).Q, dtype=np.float64)
+
+
+def run_mahony(ts: Array, gyr: Array, acc: Array) -> Array:
+    """The `ahrs` package's Mahony, default gains (k_P 1, k_I 0.3), at the median rate."""
+    from ahrs.filters import Mahony
+
+    dt = float(np.median(np.diff(ts)))
+    return np.asarray(Mahony(gyr=gyr, acc=acc, frequency=1.0 / dt).Q, dtype=np.float64)
+
+
+STANDARD_GRAVITY = 9.80665
+"""m/s² per g (VQF takes the accelerometer in m/s²: its rest threshold is in those units)."""
+
+
+def run_vqf(ts: Array, gyr: Array, acc: Array) -> Array:
+    """VQF 2.x (Laidig and Seel 2023) online, 6-axis, default parameters: the causal
+    real-time filter (``VQF.updateBatch``), at the median sample period. Its ``quat6D``
+    rotates sensor vectors into an east-north-up frame, (w, x, y, z), as ours."""
+    from vqf import VQF
+
+    dt = float(np.median(np.diff(ts)))
+    est = VQF(dt)
+    out = est.updateBatch(
+        np.ascontiguousarray(gyr, dtype=np.float64),
+        np.ascontiguousarray(acc * STANDARD_GRAVITY, dtype=np.float64),
+    )
+    return np.asarray(out["quat6D"], dtype=np.float64)

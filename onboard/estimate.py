@@ -8,7 +8,9 @@ are ignored (the BROAD files work as they are). Output: CSV ``t,qw,qx,qy,qz``,
 one row per input row, ``q`` rotating body vectors into the world frame (world
 Z up; the initial heading is arbitrary).
 
-The file is streamed row by row. Bad input gives one line
+The file is streamed row by row. After a run, one summary line goes to stderr
+(``quad-sim estimate: N rows, T s at F Hz; final angle_x/angle_y; gyro bias; at rest
+P %; K samples ignored``). Bad input gives one line
 ``FILE:LINE: column: message`` on stderr and exit status 2; usage errors give
 one ``quad-sim estimate: error: ...`` line and exit 2.
 """
@@ -24,9 +26,11 @@ import os
 import sys
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import NoReturn, TextIO
 
 from onboard.imu_horizon import ImuHorizon
+from shared.quaternion import attitude_angles
 
 PROG = "quad-sim estimate"
 COLUMNS = ("t", "gx", "gy", "gz", "ax", "ay", "az")
@@ -152,8 +156,34 @@ def _looks_numeric(cell: str) -> bool:
     return True
 
 
-def run(est: ImuHorizon, path: str, stream: TextIO, out: TextIO, gyro_cal_s: float = 0.0) -> int:
-    """Estimate over ``stream`` (named ``path`` in errors), writing CSV to ``out``; rows done.
+@dataclass(frozen=True, slots=True)
+class RunSummary:
+    """What :func:`run` did: rows, the first and last time stamp, rows at rest."""
+
+    rows: int
+    t_first: float
+    t_last: float
+    rest_rows: int
+
+    def line(self, est: ImuHorizon) -> str:
+        """The one-line summary printed on stderr (with the estimator's final state)."""
+        span = self.t_last - self.t_first
+        rate = (self.rows - 1) / span if span > 0.0 else 0.0
+        # (rounded, then + 0.0: no "-0.00")
+        ax, ay, _ = (round(a, 2) + 0.0 for a in attitude_angles(est.q))
+        bx, by, bz = (round(math.degrees(b), 3) + 0.0 for b in est.bias)
+        rest = 100.0 * self.rest_rows / self.rows if self.rows else 0.0
+        return (
+            f"{PROG}: {self.rows} rows, {span:.2f} s at {rate:.1f} Hz; final angle_x "
+            f"{ax:.2f} deg, angle_y {ay:.2f} deg; gyro bias ({bx:.3f}, {by:.3f}, {bz:.3f}) "
+            f"deg/s; at rest {rest:.0f} %; {est.rejected} samples ignored"
+        )
+
+
+def run(
+    est: ImuHorizon, path: str, stream: TextIO, out: TextIO, gyro_cal_s: float = 0.0
+) -> RunSummary:
+    """Estimate over ``stream`` (named ``path`` in errors), writing CSV to ``out``.
 
     ``gyro_cal_s`` > 0: the mean gyro of the rows in the first ``gyro_cal_s`` seconds
     (the sensor must be at rest then) is subtracted from every row, as the firmware's
@@ -177,15 +207,22 @@ def run(est: ImuHorizon, path: str, stream: TextIO, out: TextIO, gyro_cal_s: flo
             )
     ox, oy, oz = offset
     prev_t: float | None = None
+    t_first = 0.0
     update = est.update
     n = 0
+    n_rest = 0
     for t_text, (t, gx, gy, gz, ax, ay, az) in itertools.chain(pending, rows):
-        dt = 0.0 if prev_t is None else t - prev_t
+        if prev_t is None:
+            dt = 0.0
+            t_first = t
+        else:
+            dt = t - prev_t
         prev_t = t
         qw, qx, qy, qz = update((gx - ox, gy - oy, gz - oz), (ax, ay, az), dt)
         out.write(f"{t_text},{qw:.9f},{qx:.9f},{qy:.9f},{qz:.9f}\n")
         n += 1
-    return n
+        n_rest += est.rest
+    return RunSummary(n, t_first, t_first if prev_t is None else prev_t, n_rest)
 
 
 def estimate_main(argv: list[str]) -> int:
@@ -208,7 +245,7 @@ def estimate_main(argv: list[str]) -> int:
         with stream:
             if args.output is None:
                 try:
-                    run(est, path, stream, sys.stdout, gyro_cal)
+                    summary = run(est, path, stream, sys.stdout, gyro_cal)
                     sys.stdout.flush()
                 except BrokenPipeError:
                     # the reader went away (`| head`): stop quietly, like other filters
@@ -217,17 +254,18 @@ def estimate_main(argv: list[str]) -> int:
                     os.close(devnull)
                     return EXIT_BROKEN_PIPE
             else:
-                _run_to_file(est, path, stream, args.output, gyro_cal)
+                summary = _run_to_file(est, path, stream, args.output, gyro_cal)
     except InputError as exc:
         sys.stdout.flush()
         sys.stderr.write(f"{exc}\n")
         return EXIT_USAGE
+    sys.stderr.write(summary.line(est) + "\n")
     return EXIT_OK
 
 
 def _run_to_file(
     est: ImuHorizon, path: str, stream: TextIO, out_path: str, gyro_cal: float
-) -> None:
+) -> RunSummary:
     """Write through a temporary file renamed into place, so errors leave no half file."""
     out_dir = os.path.dirname(os.path.abspath(out_path))
     try:
@@ -236,7 +274,7 @@ def _run_to_file(
         raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
-            run(est, path, stream, out, gyro_cal)
+            summary = run(est, path, stream, out, gyro_cal)
         try:
             os.replace(tmp, out_path)
         except OSError as exc:
@@ -245,6 +283,7 @@ def _run_to_file(
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+    return summary
 
 
 if __name__ == "__main__":

@@ -89,6 +89,9 @@ from shared.quaternion import IDENTITY, Quat, Vec3, from_two_vectors, normalize
 REF_DT_S = 0.002
 """Sample period at which ``acc_weight`` is the per-sample weight (the seed's 500 Hz)."""
 
+REST_LPF_TAU_S = 0.5
+"""Time constant of the rest detector's gyro and accelerometer low-passes."""
+
 _TINY = 1e-12
 
 
@@ -221,6 +224,58 @@ class ImuHorizon:
             "while flying: the accelerometer low-pass (as acc_lpf_hz) at this cut-off; "
             "0 = acc_lpf_hz also in flight",
         ),
+        Tunable(
+            "acc_tau_s",
+            3.0,
+            0.0,
+            60.0,
+            "s",
+            "not flying: time constant of the accelerometer low-pass in the almost-inertial "
+            "frame that the correction follows (0 = the seed's filter, as in flight)",
+        ),
+        Tunable(
+            "rest_gyro_th",
+            0.02,
+            0.0,
+            1.0,
+            "rad/s",
+            "not flying: rest = gyro within this (RMS) of its low-pass (and the low-pass "
+            "within bias_max)",
+        ),
+        Tunable(
+            "rest_acc_th",
+            0.03,
+            0.0,
+            1.0,
+            "g",
+            "not flying: rest = accelerometer within this (RMS) of its low-pass",
+        ),
+        Tunable(
+            "rest_min_s",
+            1.5,
+            0.0,
+            60.0,
+            "s",
+            "not flying: both conditions held this long before the body counts as at rest",
+        ),
+        Tunable(
+            "rest_bias_tau_s",
+            1.0,
+            0.0,
+            600.0,
+            "s",
+            "not flying: at rest the gyro bias follows the low-passed gyro with this time "
+            "constant (0 = no rest bias estimation)",
+        ),
+        Tunable(
+            "acc_reject_g",
+            0.5,
+            0.0,
+            16.0,
+            "g",
+            "not flying: a sample whose | |a| - 1 g | exceeds this is left out of the "
+            "initial alignment (the mean over the first acc_tau_s)",
+        ),
     )
 
     def __init__(self, q0: Quat = IDENTITY) -> None:
@@ -240,6 +295,12 @@ class ImuHorizon:
         self.flight_bias_scale = 1.0
         self.flight_drag_tau_s = 0.0
         self.flight_acc_lpf_hz = 0.0
+        self.acc_tau_s = 0.0
+        self.rest_gyro_th = 0.0
+        self.rest_acc_th = 0.0
+        self.rest_min_s = 0.0
+        self.rest_bias_tau_s = 0.0
+        self.acc_reject_g = 0.0
         set_defaults(self, self.TUNABLES)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
@@ -258,6 +319,20 @@ class ImuHorizon:
         self._kf = 0.0
         self._kf_fc = -1.0
         self._kf_dt = -1.0
+        # the almost-inertial filter (not flying, acc_tau_s > 0): docs/ESTIMATOR.md
+        self._vi_on = False
+        self._qg: Quat = IDENTITY
+        self._qc: Quat = IDENTITY
+        self._vi_n = 0
+        self._vi_t = 0.0
+        self._lp_v: Vec3 = (0.0, 0.0, 0.0)
+        self._rg: Vec3 = (0.0, 0.0, 0.0)
+        self._ra: Vec3 = (0.0, 0.0, 0.0)
+        self._rest_t = -1.0
+        self._rest_ms = (0.0, 0.0)
+        self._lp_out: Vec3 = (0.0, 0.0, 1.0)
+        self.rest = False
+        """Not flying: True while the rest detector finds the body at rest."""
         self.reset(q0)
 
     def reset(self, q: Quat = IDENTITY) -> None:
@@ -267,6 +342,10 @@ class ImuHorizon:
         self._age_s = 0.0
         self._acc_f = None
         self._drag_on = False
+        self._vi_on = False
+        self._vi_n = 0
+        self._rest_t = -1.0
+        self.rest = False
 
     @property
     def q(self) -> Quat:
@@ -291,6 +370,11 @@ class ImuHorizon:
         if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
             self.rejected += 1
             return self._q
+        if not self.flying and self.acc_tau_s > 0.0:
+            return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt)
+        if self._vi_on:
+            self._vi_on = False
+            self._acc_f = None
         qw, qx, qy, qz = self._q
 
         # 1. gyro step: q_pg = q ⊗ from_rate(ω, dt)
@@ -480,4 +564,219 @@ class ImuHorizon:
             return self._q
         q = (pw / n, px / n, py / n, pz / n)
         self._q = q
+        return q
+
+    def _update_inertial(
+        self,
+        gyro: Vec3,
+        wx: float,
+        wy: float,
+        wz: float,
+        ax: float,
+        ay: float,
+        az: float,
+        dt: float,
+    ) -> Quat:
+        """The filter not flying (docs/ESTIMATOR.md "At rest and hand-held").
+
+        ``q = q_c ⊗ q_g``: ``q_g`` integrates the bias-corrected gyro alone (the
+        "almost-inertial" frame I, which drifts only with the gyro error), the
+        specific force turned into I is low-passed there (2nd-order Butterworth,
+        time constant ``acc_tau_s``: rotation causes no lag, linear acceleration
+        averages out), and ``q_c``, a pure inclination, is corrected each sample by
+        the seed's ``from_two_vectors`` step so that the filtered vector reads "up".
+        """
+        sqrt = math.sqrt
+        if not self._vi_on:
+            # entering (start, reset, landing): I = the current estimate's frame
+            self._vi_on = True
+            self._qg = self._q
+            self._qc = IDENTITY
+            self._vi_n = 0
+            self._vi_t = 0.0
+            if self._age_s > 0.0:  # from flight: settled at "up" (q_c = 1)
+                self._lp_out = (0.0, 0.0, 1.0)
+                self._lp_v = (0.0, 0.0, 0.0)
+                self._vi_t = math.inf
+            self._rest_t = -1.0
+            self.rest = False
+        self._vi_n += 1
+        self._age_s += dt
+        qw, qx, qy, qz = self._qg
+        # 1. gyro step in I (as the seed's)
+        rate2 = wx * wx + wy * wy + wz * wz
+        rate = sqrt(rate2)
+        half = 0.5 * rate * dt
+        if half < 1e-6:
+            s = 0.5 * dt * (1.0 - half * half / 6.0)
+            c = 1.0 - 0.5 * half * half
+        else:
+            s = math.sin(half) / rate
+            c = math.cos(half)
+        rx = wx * s
+        ry = wy * s
+        rz = wz * s
+        pw = qw * c - qx * rx - qy * ry - qz * rz
+        px = qw * rx + qx * c + qy * rz - qz * ry
+        py = qw * ry - qx * rz + qy * c + qz * rx
+        pz = qw * rz + qx * ry - qy * rx + qz * c
+        n = sqrt(pw * pw + px * px + py * py + pz * pz)
+        pw /= n
+        px /= n
+        py /= n
+        pz /= n
+        self._qg = (pw, px, py, pz)
+        # 2. the specific force in I: a_I = q_g ⊗ a ⊗ q_g*
+        tx = 2.0 * (py * az - pz * ay)
+        ty = 2.0 * (pz * ax - px * az)
+        tz = 2.0 * (px * ay - py * ax)
+        ix = ax + pw * tx + py * tz - pz * ty
+        iy = ay + pw * ty + pz * tx - px * tz
+        iz = az + pw * tz + px * ty - py * tx
+        # the initial alignment leaves out a sample far from 1 g (a knock, a jerk);
+        # later ones all go in: linear acceleration averages out of the low-pass only
+        # if none is censored (docs/ESTIMATOR.md: rejecting them biased the mean)
+        a_n = sqrt(ax * ax + ay * ay + az * az)
+        reject = abs(a_n - 1.0) > self.acc_reject_g
+        # 3. low-pass in I: the mean over the first acc_tau_s, then a 2nd-order low-pass
+        #    written as a damped spring (states: output y and its rate v; Butterworth
+        #    damping 1/√2, cut-off √2 / (2π τ)): y'' = 2 (x - y) / τ² - 2 y' / τ, so
+        #    that τ may change from one sample to the next without a jump
+        tau = self.acc_tau_s
+        if self._vi_t < tau:
+            self._vi_t += dt
+            if reject:
+                self._vi_n -= 1
+            k = self._vi_n
+            if k <= 0:
+                lx, ly, lz = self._lp_out = (0.0, 0.0, 0.0)
+            elif reject:
+                lx, ly, lz = self._lp_out
+            elif k == 1:
+                lx, ly, lz = ix, iy, iz
+            else:
+                lx, ly, lz = self._lp_out
+                lx += (ix - lx) / k
+                ly += (iy - ly) / k
+                lz += (iz - lz) / k
+            self._lp_out = (lx, ly, lz)
+            self._lp_v = (0.0, 0.0, 0.0)
+        elif dt > 0.0:
+            lx, ly, lz = self._lp_out
+            vx, vy, vz = self._lp_v
+            k_v = 2.0 * dt / tau
+            k_x = k_v / tau
+            if k_v > 0.5:  # (τ below a few samples: first order, stable)
+                k_v = 0.5
+                k_x = 0.0
+                lx += 0.5 * (ix - lx)
+                ly += 0.5 * (iy - ly)
+                lz += 0.5 * (iz - lz)
+            vx += k_x * (ix - lx) - k_v * vx
+            vy += k_x * (iy - ly) - k_v * vy
+            vz += k_x * (iz - lz) - k_v * vz
+            lx += vx * dt
+            ly += vy * dt
+            lz += vz * dt
+            self._lp_v = (vx, vy, vz)
+            self._lp_out = (lx, ly, lz)
+        else:
+            return self._q
+        # 4. correction of q_c: its "up" from the filtered vector, a_E = q_c ⊗ a_lp ⊗ q_c*
+        cw, cx, cy, cz = self._qc
+        tx = 2.0 * (cy * lz - cz * ly)
+        ty = 2.0 * (cz * lx - cx * lz)
+        tz = 2.0 * (cx * ly - cy * lx)
+        ex = lx + cw * tx + cy * tz - cz * ty
+        ey = ly + cw * ty + cz * tx - cx * tz
+        ez = lz + cw * tz + cx * ty - cy * tx
+        en = sqrt(ex * ex + ey * ey + ez * ez)
+        if en > _TINY:
+            ex /= en
+            ey /= en
+            ez /= en
+            # from_two_vectors(a_E, up): w = 1 + e_z, xyz = e × up = (e_y, -e_x, 0)
+            dw = 1.0 + ez
+            if dw > 1e-9:
+                dn = sqrt(dw + dw)
+                dw /= dn
+                dx = ey / dn
+                dy = -ex / dn
+            else:  # upside down: a half turn about world X
+                dw, dx, dy = 0.0, 1.0, 0.0
+            # q_c ← d ⊗ q_c (d has no z part)
+            cw, cx, cy, cz = (
+                dw * cw - dx * cx - dy * cy,
+                dw * cx + dx * cw + dy * cz,
+                dw * cy - dx * cz + dy * cw,
+                dw * cz + dx * cy - dy * cx,
+            )
+            n = sqrt(cw * cw + cx * cx + cy * cy + cz * cz)
+            cw /= n
+            cx /= n
+            cy /= n
+            cz /= n
+            self._qc = (cw, cx, cy, cz)
+        else:
+            dx = dy = 0.0
+        # 5. output q = q_c ⊗ q_g
+        qw = cw * pw - cx * px - cy * py - cz * pz
+        qx = cw * px + cx * pw + cy * pz - cz * py
+        qy = cw * py - cx * pz + cy * pw + cz * px
+        qz = cw * pz + cx * py - cy * px + cz * pw
+        q = (qw, qx, qy, qz)
+        self._q = q
+        # 6. rest detection (gyro and accelerometer close to their low-passes for
+        #    rest_min_s) and, at rest, the gyro bias from the low-passed gyro; in motion
+        #    the bias is held
+        gx, gy, gz = gyro
+        k_r = dt / REST_LPF_TAU_S if dt < REST_LPF_TAU_S else 1.0
+        rgx, rgy, rgz = self._rg
+        rax, ray, raz = self._ra
+        if self._rest_t < 0.0:
+            rgx, rgy, rgz = gx, gy, gz
+            rax, ray, raz = ax, ay, az
+            self._rest_t = 0.0
+            self._rest_ms = (0.0, 0.0)
+        else:
+            rgx += k_r * (gx - rgx)
+            rgy += k_r * (gy - rgy)
+            rgz += k_r * (gz - rgz)
+            rax += k_r * (ax - rax)
+            ray += k_r * (ay - ray)
+            raz += k_r * (az - raz)
+        self._rg = (rgx, rgy, rgz)
+        self._ra = (rax, ray, raz)
+        th_g = self.rest_gyro_th
+        th_a = self.rest_acc_th
+        lim = self.bias_max
+        dgx = gx - rgx
+        dgy = gy - rgy
+        dgz = gz - rgz
+        dax = ax - rax
+        day = ay - ray
+        daz = az - raz
+        # mean squares of the deviations (the same low-pass): one noisy sample does not
+        # end a rest, a movement does within a few samples
+        ms_g, ms_a = self._rest_ms
+        ms_g += k_r * (dgx * dgx + dgy * dgy + dgz * dgz - ms_g)
+        ms_a += k_r * (dax * dax + day * day + daz * daz - ms_a)
+        self._rest_ms = (ms_g, ms_a)
+        if (
+            ms_g < th_g * th_g
+            and ms_a < th_a * th_a
+            and rgx * rgx + rgy * rgy + rgz * rgz < lim * lim
+        ):
+            self._rest_t += dt
+        else:
+            self._rest_t = 0.0
+        rest = self._rest_t >= self.rest_min_s
+        self.rest = rest
+        if rest:
+            # (within bias_max: |rg| < bias_max is part of the rest condition)
+            tb = self.rest_bias_tau_s
+            if tb > 0.0:
+                bx, by, bz = self._bias
+                k_b = dt / tb if dt < tb else 1.0
+                self._bias = (bx + k_b * (rgx - bx), by + k_b * (rgy - by), bz + k_b * (rgz - bz))
         return q

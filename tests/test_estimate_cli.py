@@ -38,7 +38,7 @@ def run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, 
 def test_output_format_to_stdout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = write_log(tmp_path / "imu.csv", rows=200)
     rc, out, err = run_main([str(log)], capsys)
-    assert rc == 0 and err == ""
+    assert rc == 0 and err.count("\n") == 1 and err.startswith("quad-sim estimate: ")
     rows = list(csv.reader(out.splitlines()))
     assert rows[0] == ["t", "qw", "qx", "qy", "qz"]
     assert len(rows) == 201
@@ -53,9 +53,15 @@ def test_output_format_to_stdout(tmp_path: Path, capsys: pytest.CaptureFixture[s
 def test_output_file_and_params(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = write_log(tmp_path / "imu.csv", rows=100)
     out_path = tmp_path / "q.csv"
-    argv = [str(log), "-o", str(out_path), "--param", "acc_weight=0", "--param=startup_weight=0"]
+    argv = [str(log), "-o", str(out_path), "--param", "acc_tau_s=0", "--param", "acc_weight=0"]
+    argv.append("--param=startup_weight=0")  # the seed's filter (acc_tau_s 0) without weight
     rc, out, err = run_main(argv, capsys)
-    assert (rc, out, err) == (0, "", "")
+    assert (rc, out) == (0, "")
+    # the one-line summary on stderr
+    assert err == (
+        "quad-sim estimate: 100 rows, 0.99 s at 100.0 Hz; final angle_x 0.00 deg, angle_y "
+        "0.00 deg; gyro bias (0.000, 0.000, 0.000) deg/s; at rest 0 %; 0 samples ignored\n"
+    )
     rows = out_path.read_text().splitlines()
     assert rows[0] == "t,qw,qx,qy,qz"
     assert rows[-1] == "0.99,1.000000000,0.000000000,0.000000000,0.000000000"  # no correction
@@ -201,7 +207,7 @@ def test_utf8_bom_header_is_accepted(tmp_path: Path, capsys: pytest.CaptureFixtu
     log = tmp_path / "bom.csv"
     log.write_bytes(b"\xef\xbb\xbf" + (HEADER + "0,0,0,0,0,0,1\n").encode())
     rc, out, err = run_main([str(log)], capsys)
-    assert (rc, err) == (0, "") and out.count("\n") == 2
+    assert rc == 0 and err.startswith("quad-sim estimate: 1 rows,") and out.count("\n") == 2
 
 
 @settings(max_examples=150, deadline=None)
@@ -236,8 +242,9 @@ def test_fuzz_any_csv_gives_output_or_one_line_error(body: list[list[str]], head
 
 
 def test_gyro_cal_removes_a_large_offset(tmp_path: Path) -> None:
-    """A resting, level sensor with a 0.05 rad/s gyro offset: beyond what the filter
-    follows by itself at rest (docs/ESTIMATOR.md), fine with --gyro-cal."""
+    """A resting, level sensor with a 0.05 rad/s gyro offset: beyond what the seed's
+    filter follows by itself at rest (docs/ESTIMATOR.md), fine with --gyro-cal; the
+    default at-rest filter finds it itself (rest detection)."""
     lines = [HEADER]
     for k in range(2000):  # 20 s at 100 Hz
         lines.append(f"{k * 0.01:.2f},0.05,-0.03,0.01,0,0,1,\n")
@@ -250,7 +257,10 @@ def test_gyro_cal_removes_a_large_offset(tmp_path: Path) -> None:
         last = out_path.read_text().splitlines()[-1].split(",")
         return Q.tilt_deg((float(last[1]), float(last[2]), float(last[3]), float(last[4])))
 
-    assert final_tilt([]) > 5.0
+    seed = ["--param", "acc_tau_s=0"]
+    assert final_tilt(seed) > 5.0
+    assert final_tilt([*seed, "--gyro-cal", "1"]) < 0.05
+    assert final_tilt([]) < 0.05
     assert final_tilt(["--gyro-cal", "1"]) < 0.05
 
 

@@ -25,15 +25,23 @@ def accel_for(q: Q.Quat) -> Q.Vec3:
     return Q.rotate_inv(q, UP)
 
 
-def gyro_only() -> ImuHorizon:
+def seed_filter() -> ImuHorizon:
+    """The seed's filter path (the one the firmware flies on) also while not flying:
+    the tests of its weight, rate limit, start-up and bias integrator use it."""
     est = ImuHorizon()
+    est.acc_tau_s = 0.0
+    return est
+
+
+def gyro_only() -> ImuHorizon:
+    est = seed_filter()
     est.acc_weight = 0.0
     est.startup_weight = 0.0
     return est
 
 
 def no_startup() -> ImuHorizon:
-    est = ImuHorizon()
+    est = seed_filter()
     est.startup_s = 0.0
     return est
 
@@ -111,7 +119,7 @@ def test_rotation_with_consistent_accel_tracks_truth() -> None:
 
 
 def test_accel_lowpass_turns_with_the_body_so_rotation_causes_no_lag() -> None:
-    est = ImuHorizon()
+    est = seed_filter()
     est.acc_lpf_hz = 2.0
     truth = Q.IDENTITY
     w = (3.0, 0.5, -1.0)
@@ -127,7 +135,7 @@ def test_accel_lowpass_smooths_vibration() -> None:
     """A ±0.5 g, 80 Hz vibration along body X on a level vehicle: small tilt wobble."""
     wobble = {}
     for hz in (0.0, 2.0):
-        est = ImuHorizon()
+        est = seed_filter()
         est.acc_lpf_hz = hz
         worst = 0.0
         for k in range(int(5.0 / DT)):
@@ -189,9 +197,10 @@ def test_converges_first_order_without_the_rate_limit() -> None:
     assert errs[-1] < errs[0] * 0.01
 
 
-def test_startup_period_converges_fast() -> None:
+@pytest.mark.parametrize("seed", [True, False])
+def test_startup_period_converges_fast(seed: bool) -> None:
     truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(25.0))
-    est = ImuHorizon()  # starts level; default start-up period
+    est = seed_filter() if seed else ImuHorizon()  # starts level; default start-up period
     a = accel_for(truth)
     for _ in range(int(0.25 / DT)):
         est.update(ZERO, a, DT)
@@ -243,8 +252,9 @@ def test_correction_rate_limit_grows_with_the_body_rate() -> None:
     assert fast == pytest.approx(math.degrees(est.max_corr_rate * DT), rel=0.1)
 
 
-def test_a_3g_acceleration_does_not_yank_the_estimate() -> None:
-    est = ImuHorizon()  # even during the start-up period
+@pytest.mark.parametrize("seed", [True, False])
+def test_a_3g_acceleration_does_not_yank_the_estimate(seed: bool) -> None:
+    est = seed_filter() if seed else ImuHorizon()  # even during the start-up period
     level = est.q
     sideways_3g = (3.0, 0.0, 0.3)
     for _ in range(int(1.0 / DT)):
@@ -273,8 +283,10 @@ def test_gyro_bias_is_estimated_and_removed() -> None:
     bias = (0.02, -0.015, 0.0)  # rad/s, about 1 deg/s
     truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
     a = accel_for(truth)
-    with_bias = ImuHorizon(truth)
-    without = ImuHorizon(truth)
+    with_bias = seed_filter()
+    with_bias.reset(truth)
+    without = seed_filter()
+    without.reset(truth)
     without.bias_gain = 0.0
     for _ in range(int(120.0 / DT)):
         with_bias.update(bias, a, DT)
@@ -286,8 +298,7 @@ def test_gyro_bias_is_estimated_and_removed() -> None:
 
 
 def test_bias_estimate_is_limited() -> None:
-    est = ImuHorizon()
-    est.startup_s = 0.0
+    est = no_startup()
     est.bias_gain = 10.0
     for _ in range(int(20.0 / DT)):
         est.update((3.0, 0.0, 0.0), UP, DT)
@@ -327,8 +338,9 @@ def test_zero_accel_and_huge_gyro_stay_finite() -> None:
     assert est.rejected == 0
 
 
-def test_upside_down_is_recovered_without_nan() -> None:
-    est = ImuHorizon()
+@pytest.mark.parametrize("seed", [True, False])
+def test_upside_down_is_recovered_without_nan(seed: bool) -> None:
+    est = seed_filter() if seed else ImuHorizon()
     for _ in range(int(2.0 / DT)):
         est.update(ZERO, (0.0, 0.0, -1.0), DT)
     assert all(math.isfinite(c) for c in est.q)
@@ -356,35 +368,46 @@ def test_property_q_stays_unit_and_finite(
     assert est.rejected == 0
 
 
-def test_regression_synthetic_flight_tilt_rms() -> None:
-    """Smooth attitude motion, gyro noise + bias, accel noise + vibration: tilt RMS bound."""
+@pytest.mark.parametrize(("seed", "rest_s", "bound"), [(True, 0.0, 2.0), (False, 3.0, 1.0)])
+def test_regression_synthetic_flight_tilt_rms(seed: bool, rest_s: float, bound: float) -> None:
+    """Smooth attitude motion, gyro noise + bias, accel noise + vibration: tilt RMS bound.
+
+    The at-rest filter learns the gyro bias only at rest (docs/ESTIMATOR.md): its run
+    starts with ``rest_s`` at rest (motors off: no vibration, the sensor's own noise),
+    as every BROAD trial does; the RMS is taken from 2 s after the motion starts."""
     rng = random.Random(7)
     hz = 500.0
     dt = 1.0 / hz
     bias = (0.01, -0.008, 0.005)
     truth = Q.IDENTITY
-    est = ImuHorizon()
+    est = seed_filter() if seed else ImuHorizon()
     sq = 0.0
     n = int(20.0 * hz)
     for k in range(n):
         t = k * dt
         w = (
-            0.6 * math.sin(2.0 * math.pi * 0.3 * t),
-            0.5 * math.sin(2.0 * math.pi * 0.21 * t + 1.0),
-            0.3 * math.sin(2.0 * math.pi * 0.1 * t),
+            0.6 * math.sin(2.0 * math.pi * 0.3 * (t - rest_s)),
+            0.5 * math.sin(2.0 * math.pi * 0.21 * (t - rest_s) + 1.0),
+            0.3 * math.sin(2.0 * math.pi * 0.1 * (t - rest_s)),
         )
+        if t < rest_s:
+            w = ZERO
         truth = Q.normalize(Q.mul(truth, Q.from_rate(w, dt)))
         g = (w[0] + bias[0] + rng.gauss(0, 0.003), w[1] + bias[1] + rng.gauss(0, 0.003),
              w[2] + bias[2] + rng.gauss(0, 0.003))  # fmt: skip
         up = accel_for(truth)
-        vib = 0.3 * math.sin(2.0 * math.pi * 87.0 * t)
-        a = (up[0] + rng.gauss(0, 0.02), up[1] + rng.gauss(0, 0.02),
-             up[2] + vib + rng.gauss(0, 0.02))  # fmt: skip
+        moving = t >= rest_s
+        vib = 0.3 * math.sin(2.0 * math.pi * 87.0 * t) if moving else 0.0  # motors
+        sd = 0.02 if moving else 0.005  # (at rest: an MPU6050's noise, ~3 mg)
+        a = (up[0] + rng.gauss(0, sd), up[1] + rng.gauss(0, sd),
+             up[2] + vib + rng.gauss(0, sd))  # fmt: skip
         est.update(g, a, dt)
-        if t > 2.0:
+        if t > rest_s + 2.0:
             sq += Q.tilt_error_deg(est.q, truth) ** 2
-    rms = math.sqrt(sq / (n - int(2.0 * hz) - 1))
-    assert rms < 2.0  # measured 1.53° (0.48° without the unfiltered ±0.3 g vibration)
+    rms = math.sqrt(sq / (n - int((rest_s + 2.0) * hz) - 1))
+    # measured: seed's filter 1.53° (0.48° without the unfiltered ±0.3 g vibration),
+    # at-rest filter 0.54° (the bias learnt in the first 3 s, the vibration low-passed)
+    assert rms < bound
 
 
 def test_update_is_fast_enough_for_the_lockstep_simulator() -> None:
