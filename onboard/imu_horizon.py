@@ -226,7 +226,7 @@ class ImuHorizon:
         ),
         Tunable(
             "acc_tau_s",
-            3.0,
+            3.5,
             0.0,
             60.0,
             "s",
@@ -268,13 +268,30 @@ class ImuHorizon:
             "constant (0 = no rest bias estimation)",
         ),
         Tunable(
-            "acc_reject_g",
-            0.5,
+            "acc_lead",
+            1.2,
             0.0,
-            16.0,
-            "g",
-            "not flying: a sample whose | |a| - 1 g | exceeds this is left out of the "
-            "initial alignment (the mean over the first acc_tau_s)",
+            10.0,
+            "",
+            "not flying: the low-pass's lag behind a drifting gyro frame is compensated by "
+            "this times acc_tau_s times its smoothed rate (1 = a ramp's lag exactly; 0 = off)",
+        ),
+        Tunable(
+            "lead_tau_s",
+            5.0,
+            0.001,
+            600.0,
+            "s",
+            "not flying: time constant of the smoothing of that rate",
+        ),
+        Tunable(
+            "rest_tau_s",
+            1.0,
+            0.0,
+            60.0,
+            "s",
+            "not flying, at rest: the low-pass time constant instead of acc_tau_s (the "
+            "accelerometer then reads gravity alone; 0 = acc_tau_s also at rest)",
         ),
     )
 
@@ -300,7 +317,9 @@ class ImuHorizon:
         self.rest_acc_th = 0.0
         self.rest_min_s = 0.0
         self.rest_bias_tau_s = 0.0
-        self.acc_reject_g = 0.0
+        self.acc_lead = 0.0
+        self.lead_tau_s = 0.0
+        self.rest_tau_s = 0.0
         set_defaults(self, self.TUNABLES)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
@@ -323,9 +342,8 @@ class ImuHorizon:
         self._vi_on = False
         self._qg: Quat = IDENTITY
         self._qc: Quat = IDENTITY
-        self._vi_n = 0
-        self._vi_t = 0.0
         self._lp_v: Vec3 = (0.0, 0.0, 0.0)
+        self._lp_w: Vec3 = (0.0, 0.0, 0.0)
         self._rg: Vec3 = (0.0, 0.0, 0.0)
         self._ra: Vec3 = (0.0, 0.0, 0.0)
         self._rest_t = -1.0
@@ -343,7 +361,6 @@ class ImuHorizon:
         self._acc_f = None
         self._drag_on = False
         self._vi_on = False
-        self._vi_n = 0
         self._rest_t = -1.0
         self.rest = False
 
@@ -370,7 +387,7 @@ class ImuHorizon:
         if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
             self.rejected += 1
             return self._q
-        if not self.flying and self.acc_tau_s > 0.0:
+        if not self.flying and self.acc_tau_s > 0.0 and self._age_s >= self.startup_s:
             return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt)
         if self._vi_on:
             self._vi_on = False
@@ -588,19 +605,16 @@ class ImuHorizon:
         """
         sqrt = math.sqrt
         if not self._vi_on:
-            # entering (start, reset, landing): I = the current estimate's frame
+            # entering (after the start-up period, or landed): I = the current
+            # estimate's frame, the low-pass settled at "up" (continuous)
             self._vi_on = True
             self._qg = self._q
             self._qc = IDENTITY
-            self._vi_n = 0
-            self._vi_t = 0.0
-            if self._age_s > 0.0:  # from flight: settled at "up" (q_c = 1)
-                self._lp_out = (0.0, 0.0, 1.0)
-                self._lp_v = (0.0, 0.0, 0.0)
-                self._vi_t = math.inf
+            self._lp_out = (0.0, 0.0, 1.0)
+            self._lp_v = (0.0, 0.0, 0.0)
+            self._lp_w = (0.0, 0.0, 0.0)
             self._rest_t = -1.0
             self.rest = False
-        self._vi_n += 1
         self._age_s += dt
         qw, qx, qy, qz = self._qg
         # 1. gyro step in I (as the seed's)
@@ -633,35 +647,14 @@ class ImuHorizon:
         ix = ax + pw * tx + py * tz - pz * ty
         iy = ay + pw * ty + pz * tx - px * tz
         iz = az + pw * tz + px * ty - py * tx
-        # the initial alignment leaves out a sample far from 1 g (a knock, a jerk);
-        # later ones all go in: linear acceleration averages out of the low-pass only
-        # if none is censored (docs/ESTIMATOR.md: rejecting them biased the mean)
-        a_n = sqrt(ax * ax + ay * ay + az * az)
-        reject = abs(a_n - 1.0) > self.acc_reject_g
-        # 3. low-pass in I: the mean over the first acc_tau_s, then a 2nd-order low-pass
-        #    written as a damped spring (states: output y and its rate v; Butterworth
-        #    damping 1/√2, cut-off √2 / (2π τ)): y'' = 2 (x - y) / τ² - 2 y' / τ, so
-        #    that τ may change from one sample to the next without a jump
+        # 3. low-pass in I, a 2nd-order low-pass written as a damped spring (states:
+        #    output y and its rate v; Butterworth damping 1/√2, cut-off √2 / (2π τ)):
+        #    y'' = 2 (x - y) / τ² - 2 y' / τ
         tau = self.acc_tau_s
-        if self._vi_t < tau:
-            self._vi_t += dt
-            if reject:
-                self._vi_n -= 1
-            k = self._vi_n
-            if k <= 0:
-                lx, ly, lz = self._lp_out = (0.0, 0.0, 0.0)
-            elif reject:
-                lx, ly, lz = self._lp_out
-            elif k == 1:
-                lx, ly, lz = ix, iy, iz
-            else:
-                lx, ly, lz = self._lp_out
-                lx += (ix - lx) / k
-                ly += (iy - ly) / k
-                lz += (iz - lz) / k
-            self._lp_out = (lx, ly, lz)
-            self._lp_v = (0.0, 0.0, 0.0)
-        elif dt > 0.0:
+        if self.rest and 0.0 < self.rest_tau_s < tau:
+            # at rest the accelerometer reads gravity alone: follow it faster
+            tau = self.rest_tau_s
+        if dt > 0.0:
             lx, ly, lz = self._lp_out
             vx, vy, vz = self._lp_v
             k_v = 2.0 * dt / tau
@@ -680,6 +673,18 @@ class ImuHorizon:
             lz += vz * dt
             self._lp_v = (vx, vy, vz)
             self._lp_out = (lx, ly, lz)
+            lead = self.acc_lead * tau
+            if lead > 0.0:
+                tv = self.lead_tau_s
+                k_w = dt / tv if dt < tv else 1.0
+                wx_, wy_, wz_ = self._lp_w
+                wx_ += k_w * (vx - wx_)
+                wy_ += k_w * (vy - wy_)
+                wz_ += k_w * (vz - wz_)
+                self._lp_w = (wx_, wy_, wz_)
+                lx += lead * wx_
+                ly += lead * wy_
+                lz += lead * wz_
         else:
             return self._q
         # 4. correction of q_c: its "up" from the filtered vector, a_E = q_c ⊗ a_lp ⊗ q_c*
@@ -773,6 +778,9 @@ class ImuHorizon:
         rest = self._rest_t >= self.rest_min_s
         self.rest = rest
         if rest:
+            # at rest the bias estimate removes the drift: no lead (its smoothed rate
+            # would remember the drift of a bias not yet learnt and overshoot)
+            self._lp_w = (0.0, 0.0, 0.0)
             # (within bias_max: |rg| < bias_max is part of the rest condition)
             tb = self.rest_bias_tau_s
             if tb > 0.0:
