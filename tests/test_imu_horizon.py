@@ -489,3 +489,130 @@ def test_onboard_doc_lists_exactly_the_tunables() -> None:
     assert len(rows) == len(ImuHorizon.TUNABLES)
     for i, (row, t) in enumerate(zip(rows, ImuHorizon.TUNABLES, strict=True)):
         assert row.startswith(f"| {i} | `{t.name}` | {t.default:g} | {t.lo:g} .. {t.hi:g} |"), row
+
+
+# ---------------------------------------------------------------- at rest / hand-held
+
+
+def after_startup(est: ImuHorizon, a: Q.Vec3 = UP, gyro: Q.Vec3 = ZERO) -> ImuHorizon:
+    """Run ``est`` through its start-up period (the seed's levelling) on ``a``."""
+    for _ in range(round(est.startup_s / DT) + 1):
+        est.update(gyro, a, DT)
+    return est
+
+
+def test_rest_is_detected_after_rest_min_s_and_ends_at_once_on_motion() -> None:
+    rng = random.Random(5)
+    est = after_startup(ImuHorizon())
+    n_rest = None
+    for k in range(int(4.0 / DT)):
+        g = (rng.gauss(0, 0.002), rng.gauss(0, 0.002), rng.gauss(0, 0.002))
+        a = (rng.gauss(0, 0.004), rng.gauss(0, 0.004), 1.0 + rng.gauss(0, 0.004))
+        est.update(g, a, DT)  # a resting MPU6050's noise
+        if est.rest and n_rest is None:
+            n_rest = k
+    assert n_rest is not None and n_rest * DT == pytest.approx(est.rest_min_s, abs=0.05)
+    assert est.rest
+    # a turn at 1 rad/s ends the rest within a few samples...
+    for k in range(20):
+        est.update((1.0, 0.0, 0.0), accel_for(Q.from_axis_angle((1, 0, 0), k * DT)), DT)
+    assert not est.rest
+    # ...and so does a shake of the accelerometer alone (a hand-held device, gyro still)
+    est2 = after_startup(ImuHorizon())
+    for _ in range(int(2.0 / DT)):
+        est2.update(ZERO, UP, DT)
+    assert est2.rest
+    for k in range(20):
+        est2.update(ZERO, (0.3 * (-1) ** k, 0.0, 1.0), DT)
+    assert not est2.rest
+
+
+def test_a_slow_steady_rotation_is_not_taken_for_rest() -> None:
+    """A turn at 0.2 rad/s (beyond bias_max) with consistent accelerometer readings."""
+    est = after_startup(ImuHorizon())
+    truth = est.q
+    w = (0.2, 0.0, 0.0)
+    for _ in range(int(5.0 / DT)):
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        est.update(w, accel_for(truth), DT)
+        assert not est.rest
+    assert est.bias == (0.0, 0.0, 0.0)
+
+
+def test_gyro_bias_is_learnt_at_rest_on_all_three_axes() -> None:
+    bias = (0.02, -0.015, 0.01)  # rad/s (about 1 deg/s)
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
+    est = ImuHorizon(truth)
+    for _ in range(int(10.0 / DT)):
+        est.update(bias, accel_for(truth), DT)
+    assert est.rest
+    # all three (at rest even the one about "up", which no accelerometer shows)
+    assert est.bias == pytest.approx(bias, abs=1e-4)
+    assert Q.tilt_error_deg(est.q, truth) < 0.05
+    off = ImuHorizon(truth)
+    off.rest_bias_tau_s = 0.0
+    for _ in range(int(10.0 / DT)):
+        off.update(bias, accel_for(truth), DT)
+    assert off.bias == (0.0, 0.0, 0.0)
+    assert Q.tilt_error_deg(off.q, truth) > 1.0  # the low-pass lags a drifting gyro frame
+
+
+def test_lag_compensation_reduces_the_error_of_a_drifting_gyro() -> None:
+    """Without rest (so without bias learning) a gyro bias drifts the gyro frame at a
+    constant rate; the low-pass lags that ramp by ~ acc_tau_s x rate, which acc_lead
+    compensates (1 = exactly, for a ramp)."""
+    bias = (0.005, -0.004, 0.0)  # rad/s
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
+
+    def final_err(lead: float) -> float:
+        est = after_startup(ImuHorizon(truth), accel_for(truth))
+        est.rest_min_s = 60.0  # never "at rest" here: no bias learning, no rest time constant
+        est.acc_lead = lead
+        for _ in range(int(50.0 / DT)):
+            est.update(bias, accel_for(truth), DT)
+        return Q.tilt_error_deg(est.q, truth)
+
+    without = final_err(0.0)
+    assert without == pytest.approx(math.degrees(math.hypot(*bias) * 3.5), rel=0.1)
+    assert final_err(1.0) < without / 10.0
+
+
+def test_linear_acceleration_averages_out_of_the_inertial_low_pass() -> None:
+    """A device carried back and forth (±0.3 g at 0.5 Hz, horizontal in the world) while
+    turning about "up" at 1 rad/s: the at-rest filter's tilt error is far smaller than
+    the seed's filter's (whose rate limit grows with the body rate)."""
+    worst = {}
+    w = (0.0, 0.0, 1.0)
+    for tau in (0.0, 3.5):
+        est = ImuHorizon()
+        est.acc_tau_s = tau
+        after_startup(est)
+        truth = est.q
+        worst[tau] = 0.0
+        for k in range(int(20.0 / DT)):
+            truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+            push = 0.3 * math.cos(2.0 * math.pi * 0.5 * k * DT)
+            est.update(w, Q.rotate_inv(truth, (push, 0.0, 1.0)), DT)
+            if k * DT > 5.0:
+                worst[tau] = max(worst[tau], Q.tilt_error_deg(est.q, truth))
+    assert worst[3.5] < 1.0  # measured 0.63° (the seed's filter: 1.66°)
+    assert worst[3.5] < worst[0.0] / 2.0
+
+
+def test_switching_between_flight_and_ground_is_continuous() -> None:
+    truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(3.0))
+    est = after_startup(ImuHorizon(truth), accel_for(truth))
+    assert est._vi_on
+    q_ground = est.q
+    est.flying = True  # armed: the seed's path (the one tested above)
+    est.update(ZERO, accel_for(truth), DT)
+    assert not est._vi_on
+    assert math.degrees(Q.angle_between(est.q, q_ground)) < 0.01
+    q_air = est.q
+    est.flying = False  # landed: the at-rest filter starts again from the estimate
+    est.update(ZERO, accel_for(truth), DT)
+    assert est._vi_on
+    assert math.degrees(Q.angle_between(est.q, q_air)) < 0.01
+    for _ in range(int(5.0 / DT)):
+        est.update(ZERO, accel_for(truth), DT)
+    assert Q.tilt_error_deg(est.q, truth) < 0.05
