@@ -293,6 +293,15 @@ class ImuHorizon:
             "not flying, at rest: the low-pass time constant instead of acc_tau_s (the "
             "accelerometer then reads gravity alone; 0 = acc_tau_s also at rest)",
         ),
+        Tunable(
+            "rest_wait_s",
+            3.0,
+            0.0,
+            600.0,
+            "s",
+            "not flying: after start-up or landing the seed's filter runs until the first "
+            "rest, or this long at the latest, then the at-rest filter takes over",
+        ),
     )
 
     def __init__(self, q0: Quat = IDENTITY) -> None:
@@ -320,6 +329,7 @@ class ImuHorizon:
         self.acc_lead = 0.0
         self.lead_tau_s = 0.0
         self.rest_tau_s = 0.0
+        self.rest_wait_s = 0.0
         set_defaults(self, self.TUNABLES)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
@@ -343,6 +353,7 @@ class ImuHorizon:
         self._qg: Quat = IDENTITY
         self._qc: Quat = IDENTITY
         self._lp_v: Vec3 = (0.0, 0.0, 0.0)
+        self._wait_s = 0.0
         self._lp_w: Vec3 = (0.0, 0.0, 0.0)
         self._rg: Vec3 = (0.0, 0.0, 0.0)
         self._ra: Vec3 = (0.0, 0.0, 0.0)
@@ -361,6 +372,7 @@ class ImuHorizon:
         self._acc_f = None
         self._drag_on = False
         self._vi_on = False
+        self._wait_s = 0.0
         self._rest_t = -1.0
         self.rest = False
 
@@ -387,10 +399,21 @@ class ImuHorizon:
         if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
             self.rejected += 1
             return self._q
-        if not self.flying and self.acc_tau_s > 0.0 and self._age_s >= self.startup_s:
-            return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt)
+        if self.flying:
+            self._rest_t = -1.0  # (the rest detector starts afresh after landing)
+            self._wait_s = 0.0
+        elif self.acc_tau_s > 0.0 and self._age_s >= self.startup_s:
+            # on the ground or hand-held: the at-rest filter, from the first rest after
+            # the start-up levelling (or landing), or rest_wait_s after them at the latest
+            if self._vi_on:
+                return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt, None)
+            rest = self._detect_rest(gyro, ax, ay, az, dt)
+            self._wait_s += dt
+            if rest or self._wait_s >= self.rest_wait_s:
+                return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt, rest)
         if self._vi_on:
             self._vi_on = False
+            self._wait_s = 0.0
             self._acc_f = None
         qw, qx, qy, qz = self._q
 
@@ -593,6 +616,7 @@ class ImuHorizon:
         ay: float,
         az: float,
         dt: float,
+        rest: bool | None,
     ) -> Quat:
         """The filter not flying (docs/ESTIMATOR.md "At rest and hand-held").
 
@@ -613,8 +637,6 @@ class ImuHorizon:
             self._lp_out = (0.0, 0.0, 1.0)
             self._lp_v = (0.0, 0.0, 0.0)
             self._lp_w = (0.0, 0.0, 0.0)
-            self._rest_t = -1.0
-            self.rest = False
         self._age_s += dt
         qw, qx, qy, qz = self._qg
         # 1. gyro step in I (as the seed's)
@@ -651,9 +673,14 @@ class ImuHorizon:
         #    output y and its rate v; Butterworth damping 1/√2, cut-off √2 / (2π τ)):
         #    y'' = 2 (x - y) / τ² - 2 y' / τ
         tau = self.acc_tau_s
+        lead = self.acc_lead
         if self.rest and 0.0 < self.rest_tau_s < tau:
-            # at rest the accelerometer reads gravity alone: follow it faster
+            # at rest the accelerometer reads gravity alone: follow it faster. No lead
+            # then: its smoothed rate would remember the drift of a bias not yet learnt
+            # and overshoot after it
             tau = self.rest_tau_s
+            lead = 0.0
+            self._lp_w = (0.0, 0.0, 0.0)
         if dt > 0.0:
             lx, ly, lz = self._lp_out
             vx, vy, vz = self._lp_v
@@ -673,7 +700,7 @@ class ImuHorizon:
             lz += vz * dt
             self._lp_v = (vx, vy, vz)
             self._lp_out = (lx, ly, lz)
-            lead = self.acc_lead * tau
+            lead *= tau
             if lead > 0.0:
                 tv = self.lead_tau_s
                 k_w = dt / tv if dt < tv else 1.0
@@ -731,9 +758,23 @@ class ImuHorizon:
         qz = cw * pz + cx * py - cy * px + cz * pw
         q = (qw, qx, qy, qz)
         self._q = q
-        # 6. rest detection (gyro and accelerometer close to their low-passes for
-        #    rest_min_s) and, at rest, the gyro bias from the low-passed gyro; in motion
-        #    the bias is held
+        # 6. at rest, the gyro bias from the low-passed gyro; in motion the bias is held
+        if rest is None:
+            rest = self._detect_rest(gyro, ax, ay, az, dt)
+        if rest:
+            # (within bias_max: |rg| < bias_max is part of the rest condition)
+            tb = self.rest_bias_tau_s
+            if tb > 0.0:
+                rgx, rgy, rgz = self._rg
+                bx, by, bz = self._bias
+                k_b = dt / tb if dt < tb else 1.0
+                self._bias = (bx + k_b * (rgx - bx), by + k_b * (rgy - by), bz + k_b * (rgz - bz))
+        return q
+
+    def _detect_rest(self, gyro: Vec3, ax: float, ay: float, az: float, dt: float) -> bool:
+        """Rest detection (not flying): the gyro and the accelerometer close to their
+        low-passes (RMS, ``rest_gyro_th``, ``rest_acc_th``), the low-passed gyro within
+        ``bias_max``, for ``rest_min_s``; sets and returns :attr:`rest`."""
         gx, gy, gz = gyro
         k_r = dt / REST_LPF_TAU_S if dt < REST_LPF_TAU_S else 1.0
         rgx, rgy, rgz = self._rg
@@ -777,14 +818,4 @@ class ImuHorizon:
             self._rest_t = 0.0
         rest = self._rest_t >= self.rest_min_s
         self.rest = rest
-        if rest:
-            # at rest the bias estimate removes the drift: no lead (its smoothed rate
-            # would remember the drift of a bias not yet learnt and overshoot)
-            self._lp_w = (0.0, 0.0, 0.0)
-            # (within bias_max: |rg| < bias_max is part of the rest condition)
-            tb = self.rest_bias_tau_s
-            if tb > 0.0:
-                bx, by, bz = self._bias
-                k_b = dt / tb if dt < tb else 1.0
-                self._bias = (bx + k_b * (rgx - bx), by + k_b * (rgy - by), bz + k_b * (rgz - bz))
-        return q
+        return rest

@@ -495,10 +495,30 @@ def test_onboard_doc_lists_exactly_the_tunables() -> None:
 
 
 def after_startup(est: ImuHorizon, a: Q.Vec3 = UP, gyro: Q.Vec3 = ZERO) -> ImuHorizon:
-    """Run ``est`` through its start-up period (the seed's levelling) on ``a``."""
+    """Run ``est`` through its start-up period (the seed's levelling) on ``a``, the
+    at-rest filter taking over at once after it (``rest_wait_s`` 0)."""
+    est.rest_wait_s = 0.0
     for _ in range(round(est.startup_s / DT) + 1):
         est.update(gyro, a, DT)
     return est
+
+
+def test_the_at_rest_filter_takes_over_at_the_first_rest_or_after_rest_wait_s() -> None:
+    still = ImuHorizon()
+    moving = ImuHorizon()
+    truth = Q.IDENTITY
+    w = (0.0, 0.5, 0.0)
+    entered = {}
+    for k in range(int(6.0 / DT)):
+        still.update(ZERO, UP, DT)
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        moving.update(w, accel_for(truth), DT)
+        for name, est in (("still", still), ("moving", moving)):
+            if est._vi_on and name not in entered:
+                entered[name] = (k + 1) * DT
+    assert entered["still"] == pytest.approx(still.startup_s + still.rest_min_s, abs=0.01)
+    assert entered["moving"] == pytest.approx(moving.startup_s + moving.rest_wait_s, abs=0.01)
+    assert still.rest and not moving.rest
 
 
 def test_rest_is_detected_after_rest_min_s_and_ends_at_once_on_motion() -> None:
@@ -551,6 +571,7 @@ def test_gyro_bias_is_learnt_at_rest_on_all_three_axes() -> None:
     assert Q.tilt_error_deg(est.q, truth) < 0.05
     off = ImuHorizon(truth)
     off.rest_bias_tau_s = 0.0
+    off.bias_gain = 0.0  # (nor the seed's filter's, which runs until the first rest)
     for _ in range(int(10.0 / DT)):
         off.update(bias, accel_for(truth), DT)
     assert off.bias == (0.0, 0.0, 0.0)
@@ -566,7 +587,7 @@ def test_lag_compensation_reduces_the_error_of_a_drifting_gyro() -> None:
 
     def final_err(lead: float) -> float:
         est = after_startup(ImuHorizon(truth), accel_for(truth))
-        est.rest_min_s = 60.0  # never "at rest" here: no bias learning, no rest time constant
+        est.rest_min_s = 60.0  # never "at rest" here: no bias learning
         est.acc_lead = lead
         for _ in range(int(50.0 / DT)):
             est.update(bias, accel_for(truth), DT)
