@@ -69,6 +69,21 @@ search that chose the defaults):
   would otherwise teach the bias a wrong value) and trusts it less
   (``flight_corr_scale`` on the weight and the rate limit, ``flight_bias_scale``
   on the bias learning, for what the drag model gets wrong);
+* the **at-rest filter** (not flying, ``acc_tau_s`` > 0, the default; learnt from
+  VQF, Laidig and Seel 2023, written here from the published method): on the ground
+  and in hand-held logs (``quad-sim estimate``) the seed's filter above runs through
+  the start-up period and until the first rest (``rest_wait_s`` at the latest); then
+  ``q = q_c ⊗ q_g``, ``q_g`` the gyro integrated alone (an "almost-inertial" frame
+  that drifts only with the gyro error), the specific force turned into that frame
+  and low-passed there (2nd order, time constant ``acc_tau_s``: rotation causes no
+  lag, linear acceleration averages out), its lag behind the frame's drift
+  compensated (``acc_lead``), and ``q_c``, an inclination, corrected each sample by
+  the seed's ``from_two_vectors`` step so that the filtered vector reads "up". A rest
+  detector (gyro and accelerometer within ``rest_gyro_th`` / ``rest_acc_th`` RMS of
+  their low-passes for ``rest_min_s``) sets :attr:`ImuHorizon.rest`; at rest the gyro
+  bias follows the low-passed gyro (``rest_bias_tau_s``) and the low-pass runs with
+  ``rest_tau_s``. The firmware flies the seed's filter (``flying``); the hand-over in
+  either direction is continuous (docs/ESTIMATOR.md "On the ground and hand-held");
 * robustness: a sample with a non-finite value or negative ``dt`` is ignored
   (the estimate is kept; :attr:`ImuHorizon.rejected` counts them); zero
   acceleration gives no correction; a vehicle upside down is corrected by a
