@@ -633,7 +633,7 @@ class ImuHorizon:
         dt: float,
         rest: bool | None,
     ) -> Quat:
-        """The filter not flying (docs/ESTIMATOR.md "At rest and hand-held").
+        """The at-rest filter (docs/ESTIMATOR.md "On the ground and hand-held").
 
         ``q = q_c ⊗ q_g``: ``q_g`` integrates the bias-corrected gyro alone (the
         "almost-inertial" frame I, which drifts only with the gyro error), the
@@ -644,7 +644,7 @@ class ImuHorizon:
         """
         sqrt = math.sqrt
         if not self._vi_on:
-            # entering (after the start-up period, or landed): I = the current
+            # entering (at the first rest after start-up or landing): I = the current
             # estimate's frame, the low-pass settled at "up" (continuous)
             self._vi_on = True
             self._qg = self._q
