@@ -69,6 +69,21 @@ search that chose the defaults):
   would otherwise teach the bias a wrong value) and trusts it less
   (``flight_corr_scale`` on the weight and the rate limit, ``flight_bias_scale``
   on the bias learning, for what the drag model gets wrong);
+* the **at-rest filter** (not flying, ``acc_tau_s`` > 0, the default; learnt from
+  VQF, Laidig and Seel 2023, written here from the published method): on the ground
+  and in hand-held logs (``quad-sim estimate``) the seed's filter above runs through
+  the start-up period and until the first rest (``rest_wait_s`` at the latest); then
+  ``q = q_c ⊗ q_g``, ``q_g`` the gyro integrated alone (an "almost-inertial" frame
+  that drifts only with the gyro error), the specific force turned into that frame
+  and low-passed there (2nd order, time constant ``acc_tau_s``: rotation causes no
+  lag, linear acceleration averages out), its lag behind the frame's drift
+  compensated (``acc_lead``), and ``q_c``, an inclination, corrected each sample by
+  the seed's ``from_two_vectors`` step so that the filtered vector reads "up". A rest
+  detector (gyro and accelerometer within ``rest_gyro_th`` / ``rest_acc_th`` RMS of
+  their low-passes for ``rest_min_s``) sets :attr:`ImuHorizon.rest`; at rest the gyro
+  bias follows the low-passed gyro (``rest_bias_tau_s``) and the low-pass runs with
+  ``rest_tau_s``. The firmware flies the seed's filter (``flying``); the hand-over in
+  either direction is continuous (docs/ESTIMATOR.md "On the ground and hand-held");
 * robustness: a sample with a non-finite value or negative ``dt`` is ignored
   (the estimate is kept; :attr:`ImuHorizon.rejected` counts them); zero
   acceleration gives no correction; a vehicle upside down is corrected by a
@@ -88,6 +103,9 @@ from shared.quaternion import IDENTITY, Quat, Vec3, from_two_vectors, normalize
 
 REF_DT_S = 0.002
 """Sample period at which ``acc_weight`` is the per-sample weight (the seed's 500 Hz)."""
+
+REST_LPF_TAU_S = 0.5
+"""Time constant of the rest detector's gyro and accelerometer low-passes."""
 
 _TINY = 1e-12
 
@@ -221,6 +239,84 @@ class ImuHorizon:
             "while flying: the accelerometer low-pass (as acc_lpf_hz) at this cut-off; "
             "0 = acc_lpf_hz also in flight",
         ),
+        Tunable(
+            "acc_tau_s",
+            3.5,
+            0.0,
+            60.0,
+            "s",
+            "not flying: time constant of the accelerometer low-pass in the almost-inertial "
+            "frame that the correction follows (0 = the seed's filter, as in flight)",
+        ),
+        Tunable(
+            "rest_gyro_th",
+            0.02,
+            0.0,
+            1.0,
+            "rad/s",
+            "not flying: rest = gyro within this (RMS) of its low-pass (and the low-pass "
+            "within bias_max)",
+        ),
+        Tunable(
+            "rest_acc_th",
+            0.03,
+            0.0,
+            1.0,
+            "g",
+            "not flying: rest = accelerometer within this (RMS) of its low-pass",
+        ),
+        Tunable(
+            "rest_min_s",
+            1.5,
+            0.0,
+            60.0,
+            "s",
+            "not flying: both conditions held this long before the body counts as at rest",
+        ),
+        Tunable(
+            "rest_bias_tau_s",
+            1.0,
+            0.0,
+            600.0,
+            "s",
+            "not flying: at rest the gyro bias follows the low-passed gyro with this time "
+            "constant (0 = no rest bias estimation)",
+        ),
+        Tunable(
+            "acc_lead",
+            1.2,
+            0.0,
+            10.0,
+            "",
+            "not flying: the low-pass's lag behind a drifting gyro frame is compensated by "
+            "this times acc_tau_s times its smoothed rate (1 = a ramp's lag exactly; 0 = off)",
+        ),
+        Tunable(
+            "lead_tau_s",
+            5.0,
+            0.001,
+            600.0,
+            "s",
+            "not flying: time constant of the smoothing of that rate",
+        ),
+        Tunable(
+            "rest_tau_s",
+            1.0,
+            0.0,
+            60.0,
+            "s",
+            "not flying, at rest: the low-pass time constant instead of acc_tau_s (the "
+            "accelerometer then reads gravity alone; 0 = acc_tau_s also at rest)",
+        ),
+        Tunable(
+            "rest_wait_s",
+            3.0,
+            0.0,
+            600.0,
+            "s",
+            "not flying: after start-up or landing the seed's filter runs until the first "
+            "rest, or this long at the latest, then the at-rest filter takes over",
+        ),
     )
 
     def __init__(self, q0: Quat = IDENTITY) -> None:
@@ -240,6 +336,15 @@ class ImuHorizon:
         self.flight_bias_scale = 1.0
         self.flight_drag_tau_s = 0.0
         self.flight_acc_lpf_hz = 0.0
+        self.acc_tau_s = 0.0
+        self.rest_gyro_th = 0.0
+        self.rest_acc_th = 0.0
+        self.rest_min_s = 0.0
+        self.rest_bias_tau_s = 0.0
+        self.acc_lead = 0.0
+        self.lead_tau_s = 0.0
+        self.rest_tau_s = 0.0
+        self.rest_wait_s = 0.0
         set_defaults(self, self.TUNABLES)
         self.rejected = 0
         """Samples ignored because a value was not finite or ``dt`` was negative."""
@@ -258,6 +363,20 @@ class ImuHorizon:
         self._kf = 0.0
         self._kf_fc = -1.0
         self._kf_dt = -1.0
+        # the almost-inertial filter (not flying, acc_tau_s > 0): docs/ESTIMATOR.md
+        self._vi_on = False
+        self._qg: Quat = IDENTITY
+        self._qc: Quat = IDENTITY
+        self._lp_v: Vec3 = (0.0, 0.0, 0.0)
+        self._wait_s = 0.0
+        self._lp_w: Vec3 = (0.0, 0.0, 0.0)
+        self._rg: Vec3 = (0.0, 0.0, 0.0)
+        self._ra: Vec3 = (0.0, 0.0, 0.0)
+        self._rest_t = -1.0
+        self._rest_ms = (0.0, 0.0)
+        self._lp_out: Vec3 = (0.0, 0.0, 1.0)
+        self.rest = False
+        """Not flying: True while the rest detector finds the body at rest."""
         self.reset(q0)
 
     def reset(self, q: Quat = IDENTITY) -> None:
@@ -267,6 +386,10 @@ class ImuHorizon:
         self._age_s = 0.0
         self._acc_f = None
         self._drag_on = False
+        self._vi_on = False
+        self._wait_s = 0.0
+        self._rest_t = -1.0
+        self.rest = False
 
     @property
     def q(self) -> Quat:
@@ -291,6 +414,22 @@ class ImuHorizon:
         if not (dt >= 0.0 and math.isfinite(rate2 + a2 + dt)):
             self.rejected += 1
             return self._q
+        if self.flying:
+            self._rest_t = -1.0  # (the rest detector starts afresh after landing)
+            self._wait_s = 0.0
+        elif self.acc_tau_s > 0.0 and self._age_s >= self.startup_s:
+            # on the ground or hand-held: the at-rest filter, from the first rest after
+            # the start-up levelling (or landing), or rest_wait_s after them at the latest
+            if self._vi_on:
+                return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt, None)
+            rest = self._detect_rest(gyro, ax, ay, az, dt)
+            self._wait_s += dt
+            if rest or self._wait_s >= self.rest_wait_s:
+                return self._update_inertial(gyro, wx, wy, wz, ax, ay, az, dt, rest)
+        if self._vi_on:
+            self._vi_on = False
+            self._wait_s = 0.0
+            self._acc_f = None
         qw, qx, qy, qz = self._q
 
         # 1. gyro step: q_pg = q ⊗ from_rate(ω, dt)
@@ -481,3 +620,217 @@ class ImuHorizon:
         q = (pw / n, px / n, py / n, pz / n)
         self._q = q
         return q
+
+    def _update_inertial(
+        self,
+        gyro: Vec3,
+        wx: float,
+        wy: float,
+        wz: float,
+        ax: float,
+        ay: float,
+        az: float,
+        dt: float,
+        rest: bool | None,
+    ) -> Quat:
+        """The at-rest filter (docs/ESTIMATOR.md "On the ground and hand-held").
+
+        ``q = q_c ⊗ q_g``: ``q_g`` integrates the bias-corrected gyro alone (the
+        "almost-inertial" frame I, which drifts only with the gyro error), the
+        specific force turned into I is low-passed there (2nd-order Butterworth,
+        time constant ``acc_tau_s``: rotation causes no lag, linear acceleration
+        averages out), and ``q_c``, a pure inclination, is corrected each sample by
+        the seed's ``from_two_vectors`` step so that the filtered vector reads "up".
+        """
+        sqrt = math.sqrt
+        if not self._vi_on:
+            # entering (at the first rest after start-up or landing): I = the current
+            # estimate's frame, the low-pass settled at "up" (continuous)
+            self._vi_on = True
+            self._qg = self._q
+            self._qc = IDENTITY
+            self._lp_out = (0.0, 0.0, 1.0)
+            self._lp_v = (0.0, 0.0, 0.0)
+            self._lp_w = (0.0, 0.0, 0.0)
+        self._age_s += dt
+        qw, qx, qy, qz = self._qg
+        # 1. gyro step in I (as the seed's)
+        rate2 = wx * wx + wy * wy + wz * wz
+        rate = sqrt(rate2)
+        half = 0.5 * rate * dt
+        if half < 1e-6:
+            s = 0.5 * dt * (1.0 - half * half / 6.0)
+            c = 1.0 - 0.5 * half * half
+        else:
+            s = math.sin(half) / rate
+            c = math.cos(half)
+        rx = wx * s
+        ry = wy * s
+        rz = wz * s
+        pw = qw * c - qx * rx - qy * ry - qz * rz
+        px = qw * rx + qx * c + qy * rz - qz * ry
+        py = qw * ry - qx * rz + qy * c + qz * rx
+        pz = qw * rz + qx * ry - qy * rx + qz * c
+        n = sqrt(pw * pw + px * px + py * py + pz * pz)
+        pw /= n
+        px /= n
+        py /= n
+        pz /= n
+        self._qg = (pw, px, py, pz)
+        # 2. the specific force in I: a_I = q_g ⊗ a ⊗ q_g*
+        tx = 2.0 * (py * az - pz * ay)
+        ty = 2.0 * (pz * ax - px * az)
+        tz = 2.0 * (px * ay - py * ax)
+        ix = ax + pw * tx + py * tz - pz * ty
+        iy = ay + pw * ty + pz * tx - px * tz
+        iz = az + pw * tz + px * ty - py * tx
+        # 3. low-pass in I, a 2nd-order low-pass written as a damped spring (states:
+        #    output y and its rate v; Butterworth damping 1/√2, cut-off √2 / (2π τ)):
+        #    y'' = 2 (x - y) / τ² - 2 y' / τ
+        tau = self.acc_tau_s
+        lead = self.acc_lead
+        if self.rest and 0.0 < self.rest_tau_s < tau:
+            # at rest the accelerometer reads gravity alone: follow it faster. No lead
+            # then: its smoothed rate would remember the drift of a bias not yet learnt
+            # and overshoot after it
+            tau = self.rest_tau_s
+            lead = 0.0
+            self._lp_w = (0.0, 0.0, 0.0)
+        if dt > 0.0:
+            lx, ly, lz = self._lp_out
+            vx, vy, vz = self._lp_v
+            k_v = 2.0 * dt / tau
+            k_x = k_v / tau
+            if k_v > 0.5:  # (τ below a few samples: first order, stable)
+                k_v = 0.5
+                k_x = 0.0
+                lx += 0.5 * (ix - lx)
+                ly += 0.5 * (iy - ly)
+                lz += 0.5 * (iz - lz)
+            vx += k_x * (ix - lx) - k_v * vx
+            vy += k_x * (iy - ly) - k_v * vy
+            vz += k_x * (iz - lz) - k_v * vz
+            lx += vx * dt
+            ly += vy * dt
+            lz += vz * dt
+            self._lp_v = (vx, vy, vz)
+            self._lp_out = (lx, ly, lz)
+            lead *= tau
+            if lead > 0.0:
+                tv = self.lead_tau_s
+                k_w = dt / tv if dt < tv else 1.0
+                wx_, wy_, wz_ = self._lp_w
+                wx_ += k_w * (vx - wx_)
+                wy_ += k_w * (vy - wy_)
+                wz_ += k_w * (vz - wz_)
+                self._lp_w = (wx_, wy_, wz_)
+                lx += lead * wx_
+                ly += lead * wy_
+                lz += lead * wz_
+        else:
+            return self._q
+        # 4. correction of q_c: its "up" from the filtered vector, a_E = q_c ⊗ a_lp ⊗ q_c*
+        cw, cx, cy, cz = self._qc
+        tx = 2.0 * (cy * lz - cz * ly)
+        ty = 2.0 * (cz * lx - cx * lz)
+        tz = 2.0 * (cx * ly - cy * lx)
+        ex = lx + cw * tx + cy * tz - cz * ty
+        ey = ly + cw * ty + cz * tx - cx * tz
+        ez = lz + cw * tz + cx * ty - cy * tx
+        en = sqrt(ex * ex + ey * ey + ez * ez)
+        if en > _TINY:
+            ex /= en
+            ey /= en
+            ez /= en
+            # from_two_vectors(a_E, up): w = 1 + e_z, xyz = e × up = (e_y, -e_x, 0)
+            dw = 1.0 + ez
+            if dw > 1e-9:
+                dn = sqrt(dw + dw)
+                dw /= dn
+                dx = ey / dn
+                dy = -ex / dn
+            else:  # upside down: a half turn about world X
+                dw, dx, dy = 0.0, 1.0, 0.0
+            # q_c ← d ⊗ q_c (d has no z part)
+            cw, cx, cy, cz = (
+                dw * cw - dx * cx - dy * cy,
+                dw * cx + dx * cw + dy * cz,
+                dw * cy - dx * cz + dy * cw,
+                dw * cz + dx * cy - dy * cx,
+            )
+            n = sqrt(cw * cw + cx * cx + cy * cy + cz * cz)
+            cw /= n
+            cx /= n
+            cy /= n
+            cz /= n
+            self._qc = (cw, cx, cy, cz)
+        else:
+            dx = dy = 0.0
+        # 5. output q = q_c ⊗ q_g
+        qw = cw * pw - cx * px - cy * py - cz * pz
+        qx = cw * px + cx * pw + cy * pz - cz * py
+        qy = cw * py - cx * pz + cy * pw + cz * px
+        qz = cw * pz + cx * py - cy * px + cz * pw
+        q = (qw, qx, qy, qz)
+        self._q = q
+        # 6. at rest, the gyro bias from the low-passed gyro; in motion the bias is held
+        if rest is None:
+            rest = self._detect_rest(gyro, ax, ay, az, dt)
+        if rest:
+            # (within bias_max: |rg| < bias_max is part of the rest condition)
+            tb = self.rest_bias_tau_s
+            if tb > 0.0:
+                rgx, rgy, rgz = self._rg
+                bx, by, bz = self._bias
+                k_b = dt / tb if dt < tb else 1.0
+                self._bias = (bx + k_b * (rgx - bx), by + k_b * (rgy - by), bz + k_b * (rgz - bz))
+        return q
+
+    def _detect_rest(self, gyro: Vec3, ax: float, ay: float, az: float, dt: float) -> bool:
+        """Rest detection (not flying): the gyro and the accelerometer close to their
+        low-passes (RMS, ``rest_gyro_th``, ``rest_acc_th``), the low-passed gyro within
+        ``bias_max``, for ``rest_min_s``; sets and returns :attr:`rest`."""
+        gx, gy, gz = gyro
+        k_r = dt / REST_LPF_TAU_S if dt < REST_LPF_TAU_S else 1.0
+        rgx, rgy, rgz = self._rg
+        rax, ray, raz = self._ra
+        if self._rest_t < 0.0:
+            rgx, rgy, rgz = gx, gy, gz
+            rax, ray, raz = ax, ay, az
+            self._rest_t = 0.0
+            self._rest_ms = (0.0, 0.0)
+        else:
+            rgx += k_r * (gx - rgx)
+            rgy += k_r * (gy - rgy)
+            rgz += k_r * (gz - rgz)
+            rax += k_r * (ax - rax)
+            ray += k_r * (ay - ray)
+            raz += k_r * (az - raz)
+        self._rg = (rgx, rgy, rgz)
+        self._ra = (rax, ray, raz)
+        th_g = self.rest_gyro_th
+        th_a = self.rest_acc_th
+        lim = self.bias_max
+        dgx = gx - rgx
+        dgy = gy - rgy
+        dgz = gz - rgz
+        dax = ax - rax
+        day = ay - ray
+        daz = az - raz
+        # mean squares of the deviations (the same low-pass): one noisy sample does not
+        # end a rest, a movement does within a few samples
+        ms_g, ms_a = self._rest_ms
+        ms_g += k_r * (dgx * dgx + dgy * dgy + dgz * dgz - ms_g)
+        ms_a += k_r * (dax * dax + day * day + daz * daz - ms_a)
+        self._rest_ms = (ms_g, ms_a)
+        if (
+            ms_g < th_g * th_g
+            and ms_a < th_a * th_a
+            and rgx * rgx + rgy * rgy + rgz * rgz < lim * lim
+        ):
+            self._rest_t += dt
+        else:
+            self._rest_t = 0.0
+        rest = self._rest_t >= self.rest_min_s
+        self.rest = rest
+        return rest

@@ -25,15 +25,23 @@ def accel_for(q: Q.Quat) -> Q.Vec3:
     return Q.rotate_inv(q, UP)
 
 
-def gyro_only() -> ImuHorizon:
+def seed_filter() -> ImuHorizon:
+    """The seed's filter path (the one the firmware flies on) also while not flying:
+    the tests of its weight, rate limit, start-up and bias integrator use it."""
     est = ImuHorizon()
+    est.acc_tau_s = 0.0
+    return est
+
+
+def gyro_only() -> ImuHorizon:
+    est = seed_filter()
     est.acc_weight = 0.0
     est.startup_weight = 0.0
     return est
 
 
 def no_startup() -> ImuHorizon:
-    est = ImuHorizon()
+    est = seed_filter()
     est.startup_s = 0.0
     return est
 
@@ -111,7 +119,7 @@ def test_rotation_with_consistent_accel_tracks_truth() -> None:
 
 
 def test_accel_lowpass_turns_with_the_body_so_rotation_causes_no_lag() -> None:
-    est = ImuHorizon()
+    est = seed_filter()
     est.acc_lpf_hz = 2.0
     truth = Q.IDENTITY
     w = (3.0, 0.5, -1.0)
@@ -127,7 +135,7 @@ def test_accel_lowpass_smooths_vibration() -> None:
     """A ±0.5 g, 80 Hz vibration along body X on a level vehicle: small tilt wobble."""
     wobble = {}
     for hz in (0.0, 2.0):
-        est = ImuHorizon()
+        est = seed_filter()
         est.acc_lpf_hz = hz
         worst = 0.0
         for k in range(int(5.0 / DT)):
@@ -189,9 +197,10 @@ def test_converges_first_order_without_the_rate_limit() -> None:
     assert errs[-1] < errs[0] * 0.01
 
 
-def test_startup_period_converges_fast() -> None:
+@pytest.mark.parametrize("seed", [True, False])
+def test_startup_period_converges_fast(seed: bool) -> None:
     truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(25.0))
-    est = ImuHorizon()  # starts level; default start-up period
+    est = seed_filter() if seed else ImuHorizon()  # starts level; default start-up period
     a = accel_for(truth)
     for _ in range(int(0.25 / DT)):
         est.update(ZERO, a, DT)
@@ -243,8 +252,9 @@ def test_correction_rate_limit_grows_with_the_body_rate() -> None:
     assert fast == pytest.approx(math.degrees(est.max_corr_rate * DT), rel=0.1)
 
 
-def test_a_3g_acceleration_does_not_yank_the_estimate() -> None:
-    est = ImuHorizon()  # even during the start-up period
+@pytest.mark.parametrize("seed", [True, False])
+def test_a_3g_acceleration_does_not_yank_the_estimate(seed: bool) -> None:
+    est = seed_filter() if seed else ImuHorizon()  # even during the start-up period
     level = est.q
     sideways_3g = (3.0, 0.0, 0.3)
     for _ in range(int(1.0 / DT)):
@@ -273,8 +283,10 @@ def test_gyro_bias_is_estimated_and_removed() -> None:
     bias = (0.02, -0.015, 0.0)  # rad/s, about 1 deg/s
     truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
     a = accel_for(truth)
-    with_bias = ImuHorizon(truth)
-    without = ImuHorizon(truth)
+    with_bias = seed_filter()
+    with_bias.reset(truth)
+    without = seed_filter()
+    without.reset(truth)
     without.bias_gain = 0.0
     for _ in range(int(120.0 / DT)):
         with_bias.update(bias, a, DT)
@@ -286,8 +298,7 @@ def test_gyro_bias_is_estimated_and_removed() -> None:
 
 
 def test_bias_estimate_is_limited() -> None:
-    est = ImuHorizon()
-    est.startup_s = 0.0
+    est = no_startup()
     est.bias_gain = 10.0
     for _ in range(int(20.0 / DT)):
         est.update((3.0, 0.0, 0.0), UP, DT)
@@ -327,8 +338,9 @@ def test_zero_accel_and_huge_gyro_stay_finite() -> None:
     assert est.rejected == 0
 
 
-def test_upside_down_is_recovered_without_nan() -> None:
-    est = ImuHorizon()
+@pytest.mark.parametrize("seed", [True, False])
+def test_upside_down_is_recovered_without_nan(seed: bool) -> None:
+    est = seed_filter() if seed else ImuHorizon()
     for _ in range(int(2.0 / DT)):
         est.update(ZERO, (0.0, 0.0, -1.0), DT)
     assert all(math.isfinite(c) for c in est.q)
@@ -356,35 +368,46 @@ def test_property_q_stays_unit_and_finite(
     assert est.rejected == 0
 
 
-def test_regression_synthetic_flight_tilt_rms() -> None:
-    """Smooth attitude motion, gyro noise + bias, accel noise + vibration: tilt RMS bound."""
+@pytest.mark.parametrize(("seed", "rest_s", "bound"), [(True, 0.0, 2.0), (False, 3.0, 1.0)])
+def test_regression_synthetic_flight_tilt_rms(seed: bool, rest_s: float, bound: float) -> None:
+    """Smooth attitude motion, gyro noise + bias, accel noise + vibration: tilt RMS bound.
+
+    The at-rest filter learns the gyro bias only at rest (docs/ESTIMATOR.md): its run
+    starts with ``rest_s`` at rest (motors off: no vibration, the sensor's own noise),
+    as every BROAD trial does; the RMS is taken from 2 s after the motion starts."""
     rng = random.Random(7)
     hz = 500.0
     dt = 1.0 / hz
     bias = (0.01, -0.008, 0.005)
     truth = Q.IDENTITY
-    est = ImuHorizon()
+    est = seed_filter() if seed else ImuHorizon()
     sq = 0.0
     n = int(20.0 * hz)
     for k in range(n):
         t = k * dt
         w = (
-            0.6 * math.sin(2.0 * math.pi * 0.3 * t),
-            0.5 * math.sin(2.0 * math.pi * 0.21 * t + 1.0),
-            0.3 * math.sin(2.0 * math.pi * 0.1 * t),
+            0.6 * math.sin(2.0 * math.pi * 0.3 * (t - rest_s)),
+            0.5 * math.sin(2.0 * math.pi * 0.21 * (t - rest_s) + 1.0),
+            0.3 * math.sin(2.0 * math.pi * 0.1 * (t - rest_s)),
         )
+        if t < rest_s:
+            w = ZERO
         truth = Q.normalize(Q.mul(truth, Q.from_rate(w, dt)))
         g = (w[0] + bias[0] + rng.gauss(0, 0.003), w[1] + bias[1] + rng.gauss(0, 0.003),
              w[2] + bias[2] + rng.gauss(0, 0.003))  # fmt: skip
         up = accel_for(truth)
-        vib = 0.3 * math.sin(2.0 * math.pi * 87.0 * t)
-        a = (up[0] + rng.gauss(0, 0.02), up[1] + rng.gauss(0, 0.02),
-             up[2] + vib + rng.gauss(0, 0.02))  # fmt: skip
+        moving = t >= rest_s
+        vib = 0.3 * math.sin(2.0 * math.pi * 87.0 * t) if moving else 0.0  # motors
+        sd = 0.02 if moving else 0.005  # (at rest: an MPU6050's noise, ~3 mg)
+        a = (up[0] + rng.gauss(0, sd), up[1] + rng.gauss(0, sd),
+             up[2] + vib + rng.gauss(0, sd))  # fmt: skip
         est.update(g, a, dt)
-        if t > 2.0:
+        if t > rest_s + 2.0:
             sq += Q.tilt_error_deg(est.q, truth) ** 2
-    rms = math.sqrt(sq / (n - int(2.0 * hz) - 1))
-    assert rms < 2.0  # measured 1.53° (0.48° without the unfiltered ±0.3 g vibration)
+    rms = math.sqrt(sq / (n - int((rest_s + 2.0) * hz) - 1))
+    # measured: seed's filter 1.53° (0.48° without the unfiltered ±0.3 g vibration),
+    # at-rest filter 0.54° (the bias learnt in the first 3 s, the vibration low-passed)
+    assert rms < bound
 
 
 def test_update_is_fast_enough_for_the_lockstep_simulator() -> None:
@@ -466,3 +489,151 @@ def test_onboard_doc_lists_exactly_the_tunables() -> None:
     assert len(rows) == len(ImuHorizon.TUNABLES)
     for i, (row, t) in enumerate(zip(rows, ImuHorizon.TUNABLES, strict=True)):
         assert row.startswith(f"| {i} | `{t.name}` | {t.default:g} | {t.lo:g} .. {t.hi:g} |"), row
+
+
+# ---------------------------------------------------------------- at rest / hand-held
+
+
+def after_startup(est: ImuHorizon, a: Q.Vec3 = UP, gyro: Q.Vec3 = ZERO) -> ImuHorizon:
+    """Run ``est`` through its start-up period (the seed's levelling) on ``a``, the
+    at-rest filter taking over at once after it (``rest_wait_s`` 0)."""
+    est.rest_wait_s = 0.0
+    for _ in range(round(est.startup_s / DT) + 1):
+        est.update(gyro, a, DT)
+    return est
+
+
+def test_the_at_rest_filter_takes_over_at_the_first_rest_or_after_rest_wait_s() -> None:
+    still = ImuHorizon()
+    moving = ImuHorizon()
+    truth = Q.IDENTITY
+    w = (0.0, 0.5, 0.0)
+    entered = {}
+    for k in range(int(6.0 / DT)):
+        still.update(ZERO, UP, DT)
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        moving.update(w, accel_for(truth), DT)
+        for name, est in (("still", still), ("moving", moving)):
+            if est._vi_on and name not in entered:
+                entered[name] = (k + 1) * DT
+    assert entered["still"] == pytest.approx(still.startup_s + still.rest_min_s, abs=0.01)
+    assert entered["moving"] == pytest.approx(moving.startup_s + moving.rest_wait_s, abs=0.01)
+    assert still.rest and not moving.rest
+
+
+def test_rest_is_detected_after_rest_min_s_and_ends_at_once_on_motion() -> None:
+    rng = random.Random(5)
+    est = after_startup(ImuHorizon())
+    n_rest = None
+    for k in range(int(4.0 / DT)):
+        g = (rng.gauss(0, 0.002), rng.gauss(0, 0.002), rng.gauss(0, 0.002))
+        a = (rng.gauss(0, 0.004), rng.gauss(0, 0.004), 1.0 + rng.gauss(0, 0.004))
+        est.update(g, a, DT)  # a resting MPU6050's noise
+        if est.rest and n_rest is None:
+            n_rest = k
+    assert n_rest is not None and n_rest * DT == pytest.approx(est.rest_min_s, abs=0.05)
+    assert est.rest
+    # a turn at 1 rad/s ends the rest within a few samples...
+    for k in range(20):
+        est.update((1.0, 0.0, 0.0), accel_for(Q.from_axis_angle((1, 0, 0), k * DT)), DT)
+    assert not est.rest
+    # ...and so does a shake of the accelerometer alone (a hand-held device, gyro still)
+    est2 = after_startup(ImuHorizon())
+    for _ in range(int(2.0 / DT)):
+        est2.update(ZERO, UP, DT)
+    assert est2.rest
+    for k in range(20):
+        est2.update(ZERO, (0.3 * (-1) ** k, 0.0, 1.0), DT)
+    assert not est2.rest
+
+
+def test_a_slow_steady_rotation_is_not_taken_for_rest() -> None:
+    """A turn at 0.2 rad/s (beyond bias_max) with consistent accelerometer readings."""
+    est = after_startup(ImuHorizon())
+    truth = est.q
+    w = (0.2, 0.0, 0.0)
+    for _ in range(int(5.0 / DT)):
+        truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+        est.update(w, accel_for(truth), DT)
+        assert not est.rest
+    assert est.bias == (0.0, 0.0, 0.0)
+
+
+def test_gyro_bias_is_learnt_at_rest_on_all_three_axes() -> None:
+    bias = (0.02, -0.015, 0.01)  # rad/s (about 1 deg/s)
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
+    est = ImuHorizon(truth)
+    for _ in range(int(10.0 / DT)):
+        est.update(bias, accel_for(truth), DT)
+    assert est.rest
+    # all three (at rest even the one about "up", which no accelerometer shows)
+    assert est.bias == pytest.approx(bias, abs=1e-4)
+    assert Q.tilt_error_deg(est.q, truth) < 0.05
+    off = ImuHorizon(truth)
+    off.rest_bias_tau_s = 0.0
+    off.bias_gain = 0.0  # (nor the seed's filter's, which runs until the first rest)
+    for _ in range(int(10.0 / DT)):
+        off.update(bias, accel_for(truth), DT)
+    assert off.bias == (0.0, 0.0, 0.0)
+    assert Q.tilt_error_deg(off.q, truth) > 1.0  # the low-pass lags a drifting gyro frame
+
+
+def test_lag_compensation_reduces_the_error_of_a_drifting_gyro() -> None:
+    """Without rest (so without bias learning) a gyro bias drifts the gyro frame at a
+    constant rate; the low-pass lags that ramp by ~ acc_tau_s x rate, which acc_lead
+    compensates (1 = exactly, for a ramp)."""
+    bias = (0.005, -0.004, 0.0)  # rad/s
+    truth = Q.from_axis_angle((1.0, 0.0, 0.0), math.radians(5.0))
+
+    def final_err(lead: float) -> float:
+        est = after_startup(ImuHorizon(truth), accel_for(truth))
+        est.rest_min_s = 60.0  # never "at rest" here: no bias learning
+        est.acc_lead = lead
+        for _ in range(int(50.0 / DT)):
+            est.update(bias, accel_for(truth), DT)
+        return Q.tilt_error_deg(est.q, truth)
+
+    without = final_err(0.0)
+    assert without == pytest.approx(math.degrees(math.hypot(*bias) * 3.5), rel=0.1)
+    assert final_err(1.0) < without / 10.0
+
+
+def test_linear_acceleration_averages_out_of_the_inertial_low_pass() -> None:
+    """A device carried back and forth (±0.3 g at 0.5 Hz, horizontal in the world) while
+    turning about "up" at 1 rad/s: the at-rest filter's tilt error is far smaller than
+    the seed's filter's (whose rate limit grows with the body rate)."""
+    worst = {}
+    w = (0.0, 0.0, 1.0)
+    for tau in (0.0, 3.5):
+        est = ImuHorizon()
+        est.acc_tau_s = tau
+        after_startup(est)
+        truth = est.q
+        worst[tau] = 0.0
+        for k in range(int(20.0 / DT)):
+            truth = Q.normalize(Q.mul(truth, Q.from_rate(w, DT)))
+            push = 0.3 * math.cos(2.0 * math.pi * 0.5 * k * DT)
+            est.update(w, Q.rotate_inv(truth, (push, 0.0, 1.0)), DT)
+            if k * DT > 5.0:
+                worst[tau] = max(worst[tau], Q.tilt_error_deg(est.q, truth))
+    assert worst[3.5] < 1.0  # measured 0.63° (the seed's filter: 1.66°)
+    assert worst[3.5] < worst[0.0] / 2.0
+
+
+def test_switching_between_flight_and_ground_is_continuous() -> None:
+    truth = Q.from_axis_angle((0.0, 1.0, 0.0), math.radians(3.0))
+    est = after_startup(ImuHorizon(truth), accel_for(truth))
+    assert est._vi_on
+    q_ground = est.q
+    est.flying = True  # armed: the seed's path (the one tested above)
+    est.update(ZERO, accel_for(truth), DT)
+    assert not est._vi_on
+    assert math.degrees(Q.angle_between(est.q, q_ground)) < 0.01
+    q_air = est.q
+    est.flying = False  # landed: the at-rest filter starts again from the estimate
+    est.update(ZERO, accel_for(truth), DT)
+    assert est._vi_on
+    assert math.degrees(Q.angle_between(est.q, q_air)) < 0.01
+    for _ in range(int(5.0 / DT)):
+        est.update(ZERO, accel_for(truth), DT)
+    assert Q.tilt_error_deg(est.q, truth) < 0.05
