@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from relay.config import (
+    BETAFLIGHT_FAILSAFE_DURATION_S,
     DEFAULT_BAUD,
     DEFAULT_FAILSAFE_DURATION_S,
     DEFAULT_FAILSAFE_POWER,
@@ -49,7 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         argument_default=argparse.SUPPRESS,
     )
-    p.add_argument("--serial", metavar="PATH", help="serial device (may be absent at start)")
+    p.add_argument(
+        "--serial",
+        metavar="PATH",
+        help="serial device (may be absent at start) or pyserial URL (socket://HOST:PORT)",
+    )
+    p.add_argument(
+        "--fc",
+        metavar="KIND",
+        help="flight controller: quadlink (default, this project's protocol) or betaflight (MSP)",
+    )
     p.add_argument("--baud", metavar="N", help=f"serial speed (default {DEFAULT_BAUD})")
     p.add_argument("--listen", metavar="HOST:PORT", help="UDP address for the ground station")
     p.add_argument("--key", metavar="KEYFILE", help="key file, mode 0600")
@@ -67,7 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--failsafe-duration",
         metavar="S",
-        help=f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g})",
+        help=(
+            f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g}; "
+            f"{BETAFLIGHT_FAILSAFE_DURATION_S:g} with --fc betaflight)"
+        ),
     )
     p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz and /metrics")
     p.add_argument(

@@ -14,7 +14,7 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -25,6 +25,11 @@ DEFAULT_BAUD = 115200
 DEFAULT_LINK_TIMEOUT_S = 0.5
 DEFAULT_FAILSAFE_POWER = 0.3
 DEFAULT_FAILSAFE_DURATION_S = 10.0
+"""The default for the project's own controller (``--fc quadlink``)."""
+BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
+"""The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
+failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md s. 7)."""
+FC_KINDS = ("quadlink", "betaflight")
 DEFAULT_STATE_DIR = Path("/var/lib/quadlink-relay")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
@@ -56,6 +61,9 @@ class RelayConfig(BaseModel):
     link_timeout: Annotated[float, Field(gt=0, le=60)] = DEFAULT_LINK_TIMEOUT_S
     failsafe_power: Annotated[float, Field(ge=0, le=1)] = DEFAULT_FAILSAFE_POWER
     failsafe_duration: Annotated[float, Field(ge=0, le=600)] = DEFAULT_FAILSAFE_DURATION_S
+    """Filled in per ``fc`` when not given (see :func:`default_failsafe_duration`)."""
+    fc: Literal["quadlink", "betaflight"] = "quadlink"
+    """The flight controller behind ``serial``: this project's protocol, or Betaflight's MSP."""
     http: HostPort | None = None
     """Serve /healthz and /metrics here (off unless given)."""
     state_dir: Path = DEFAULT_STATE_DIR
@@ -73,6 +81,16 @@ class RelayConfig(BaseModel):
         if up not in LOG_LEVELS:
             raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}")
         return up
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fc_defaults(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("failsafe_duration") is None:
+            data = dict(data)
+            data.pop("failsafe_duration", None)
+            if data.get("fc") == "betaflight":
+                data["failsafe_duration"] = BETAFLIGHT_FAILSAFE_DURATION_S
+        return data
 
     @model_validator(mode="after")
     def _key_needed(self) -> RelayConfig:

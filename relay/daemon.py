@@ -26,11 +26,11 @@ from typing import Any
 
 from aiohttp import web
 
+from relay.backend import make_backend
 from relay.config import RelayConfig
 from relay.metrics import Metrics, render
 from relay.notify import Notifier, watchdog_period_s
 from relay.replay import ReplayMark
-from relay.serial_link import SerialLink
 from relay.watchdog import Watchdog, WatchdogConfig
 from shared.envelope import (
     MAX_DATAGRAM_BYTES,
@@ -78,14 +78,13 @@ class Relay:
         )
         self.replay = ReplayMark(cfg.state_dir)
         self.sender_counter = CounterSource()
-        self.serial = SerialLink(
-            cfg.serial,
-            cfg.baud,
+        self.serial = make_backend(  # the controller side (relay.backend)
+            cfg,
             on_frames=self._on_serial_frames,
             on_state=self._on_serial_state,
             on_written=self._on_written,
         )
-        self.metrics.serial_rx_rejected = self.serial.decoder.rejects  # type: ignore[assignment]
+        self.metrics.serial_rx_rejected = self.serial.decoder.rejects
         self.metrics.serial_tx_dropped = self.serial.dropped
         self.reply_addr: Addr | None = None
         self.peer: Addr | None = None
@@ -132,8 +131,9 @@ class Relay:
             await self._start_http()
         c = self.cfg
         log.info(
-            "settings: serial %s at %d baud, link_timeout %g s, failsafe_power %g, "
-            "failsafe_duration %g s, state in %s",
+            "settings: %s controller on serial %s at %d baud, link_timeout %g s, "
+            "failsafe_power %g, failsafe_duration %g s, state in %s",
+            c.fc,
             c.serial,
             c.baud,
             c.link_timeout,
@@ -492,6 +492,7 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
+            **getattr(self.serial, "health", dict)(),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:

@@ -22,8 +22,9 @@ import os
 import stat
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import serial
 import serial_asyncio
@@ -57,6 +58,17 @@ def is_pty(fd: int) -> bool:
     except OSError:
         return False
     return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in PTY_SLAVE_MAJORS
+
+
+class ByteDecoder(Protocol):
+    """What the link needs of a stream decoder (:class:`shared.stream.StreamDecoder`,
+    :class:`relay.msp.MspDecoder`)."""
+
+    @property
+    def buffered(self) -> int: ...
+    def feed(self, data: bytes) -> Sequence[Any]: ...
+    def flush(self) -> Sequence[Any]: ...
+    def reset(self) -> None: ...
 
 
 @dataclass(slots=True)
@@ -96,16 +108,19 @@ class SerialLink:
         path: str,
         baud: int,
         *,
-        on_frames: Callable[[list[Frame]], None],
+        on_frames: Callable[[list[Frame]], None] | Callable[[list[Any]], None],
         on_state: Callable[[bool], None],
         on_written: Callable[[float | None], None],
+        decoder: ByteDecoder | None = None,
     ) -> None:
+        """``path`` is a device path or a pyserial URL (``socket://127.0.0.1:5761``);
+        ``decoder`` defaults to the quadlink frame decoder."""
         self.path = path
         self.baud = baud
-        self._on_frames = on_frames
+        self._on_frames: Callable[[list[Any]], None] = on_frames
         self._on_state = on_state
         self._on_written = on_written
-        self.decoder = StreamDecoder()
+        self.decoder: Any = StreamDecoder() if decoder is None else decoder
         self.dropped: Counter[str] = Counter()
         self.opens = 0
         self._transport: asyncio.Transport | None = None
@@ -202,7 +217,7 @@ class SerialLink:
     # ---------------------------------------------------------------- reading
 
     def _on_bytes(self, data: bytes) -> None:
-        frames = self.decoder.feed(data)
+        frames = list(self.decoder.feed(data))
         loop = asyncio.get_running_loop()
         if self._flush_handle is not None:
             self._flush_handle.cancel()
@@ -214,7 +229,7 @@ class SerialLink:
 
     def _quiet(self) -> None:
         self._flush_handle = None
-        frames = self.decoder.flush()
+        frames = list(self.decoder.flush())
         if frames:
             self._on_frames(frames)
 
@@ -253,7 +268,8 @@ class SerialLink:
             missing_since = None
             transport.set_write_buffer_limits(high=WRITE_HIGH_WATER_BYTES, low=0)
             ser = transport.get_extra_info("serial")
-            self._fd = ser.fd if ser is not None and isinstance(ser.fd, int) else -1
+            fd = getattr(ser, "fd", None)  # a socket:// URL has no fd: the transport writes
+            self._fd = fd if isinstance(fd, int) else -1
             if self._fd >= 0:
                 os.set_blocking(self._fd, False)
             self._pty = is_pty(self._fd)

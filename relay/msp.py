@@ -1,0 +1,342 @@
+"""MSP v1 (MultiWii Serial Protocol) framing: pure functions over bytes, no I/O.
+
+Betaflight speaks it on every serial port set to MSP, USB included. One frame::
+
+    +-----+-----+-----+------+-----+------------------+----------+
+    | '$' | 'M' | dir | size | cmd | payload (size B) | checksum |
+    +-----+-----+-----+------+-----+------------------+----------+
+      24    4D   '<' host->FC   u8    u8                 u8: XOR of size, cmd
+                 '>' FC->host                                and every payload byte
+                 '!' FC->host: error (command unknown or refused)
+
+A reply larger than 254 bytes is a v1 "jumbo" frame: ``size`` = 255, then a
+``u16`` (little-endian) real size before the payload; the checksum then covers
+size, cmd, both jumbo bytes and the payload. Everything multi-byte in the
+payloads is little-endian.
+
+:class:`MspDecoder` scans a byte stream for ``$M``; a candidate with an unknown
+direction byte or a bad checksum is rejected by skipping one byte past its ``$``
+and scanning again (as the quadlink decoder does), and every rejection is counted.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from enum import IntEnum
+
+PREAMBLE = b"$M"
+DIR_TO_FC = ord("<")
+DIR_FROM_FC = ord(">")
+DIR_ERROR = ord("!")
+JUMBO_SIZE = 255
+MAX_PAYLOAD = 0xFFFF
+MAX_FRAME_BYTES = 5 + 2 + MAX_PAYLOAD + 1
+MAX_BUFFERED = 4096
+"""A jumbo frame announcing more than this is treated as garbage (Betaflight's
+largest reply, the box names, is well below 1 KiB)."""
+
+
+class MspCmd(IntEnum):
+    """The MSP command ids this project uses (Betaflight ``msp/msp_protocol.h``)."""
+
+    API_VERSION = 1
+    FC_VARIANT = 2
+    FC_VERSION = 3
+    MODE_RANGES = 34
+    SET_MODE_RANGE = 35
+    FEATURE_CONFIG = 36
+    SET_FEATURE_CONFIG = 37
+    RX_CONFIG = 44
+    SET_RX_CONFIG = 45
+    FAILSAFE_CONFIG = 75
+    SET_FAILSAFE_CONFIG = 76
+    RXFAIL_CONFIG = 77
+    SET_RXFAIL_CONFIG = 78
+    PID_ADVANCED = 94
+    SET_PID_ADVANCED = 95
+    STATUS = 101
+    RAW_IMU = 102
+    MOTOR = 104
+    RC = 105
+    ATTITUDE = 108
+    ANALOG = 110
+    RC_TUNING = 111
+    PID = 112
+    BOXIDS = 119
+    STATUS_EX = 150
+    SET_RAW_RC = 200
+    SET_PID = 202
+    SET_RC_TUNING = 204
+    EEPROM_WRITE = 250
+
+
+class MspReject(enum.StrEnum):
+    BAD_DIRECTION = "bad_direction"
+    BAD_CHECKSUM = "bad_checksum"
+    TOO_LONG = "too_long"
+    TRUNCATED = "truncated"
+
+
+@dataclass(frozen=True, slots=True)
+class MspFrame:
+    """One decoded frame: ``direction`` is one of ``<``, ``>``, ``!`` (as an int)."""
+
+    direction: int
+    cmd: int
+    payload: bytes = b""
+
+    @property
+    def is_error(self) -> bool:
+        return self.direction == DIR_ERROR
+
+
+def checksum(data: bytes | bytearray | memoryview) -> int:
+    c = 0
+    for b in data:
+        c ^= b
+    return c
+
+
+def encode(cmd: int, payload: bytes = b"", direction: int = DIR_TO_FC) -> bytes:
+    """One MSP v1 frame (jumbo when the payload is 255 bytes or more)."""
+    if not 0 <= cmd <= 0xFF:
+        raise ValueError(f"MSP v1 cmd {cmd} does not fit in a byte")
+    if len(payload) > MAX_PAYLOAD:
+        raise ValueError(f"MSP payload of {len(payload)} bytes is too long")
+    if len(payload) < JUMBO_SIZE:
+        body = bytes([len(payload), cmd]) + payload
+    else:
+        body = bytes([JUMBO_SIZE, cmd]) + struct.pack("<H", len(payload)) + payload
+    return PREAMBLE + bytes([direction]) + body + bytes([checksum(body)])
+
+
+_SET_RAW_RC_CACHE: dict[int, struct.Struct] = {}
+
+
+def encode_rc(channels: tuple[int, ...] | list[int]) -> bytes:
+    """MSP_SET_RAW_RC with ``channels`` (µs, raw channel order)."""
+    s = _SET_RAW_RC_CACHE.get(len(channels))
+    if s is None:
+        s = _SET_RAW_RC_CACHE.setdefault(len(channels), struct.Struct(f"<{len(channels)}H"))
+    return encode(MspCmd.SET_RAW_RC, s.pack(*channels))
+
+
+class MspDecoder:
+    """Incremental decoder: ``feed(bytes) -> list[MspFrame]``; never raises on input."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.rejects: Counter[str] = Counter()
+        self.frames = 0
+        self.garbage_bytes = 0
+
+    @property
+    def buffered(self) -> int:
+        return len(self._buf)
+
+    def reset(self) -> None:
+        self._buf.clear()
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[MspFrame]:
+        out: list[MspFrame] = []
+        self._buf += data
+        self._scan(out)
+        return out
+
+    def flush(self) -> list[MspFrame]:
+        """Give up on a frame that never completed; return what lies behind it."""
+        out: list[MspFrame] = []
+        if self._buf:
+            self.rejects[MspReject.TRUNCATED] += 1
+            del self._buf[:1]
+            self._scan(out)
+        return out
+
+    def _scan(self, out: list[MspFrame]) -> None:
+        buf = self._buf
+        while True:
+            start = buf.find(PREAMBLE)
+            if start < 0:
+                keep = 1 if buf[-1:] == b"$" else 0
+                self.garbage_bytes += len(buf) - keep
+                del buf[: len(buf) - keep]
+                return
+            if start:
+                self.garbage_bytes += start
+                del buf[:start]
+            if len(buf) < 5:
+                return
+            direction = buf[2]
+            if direction not in (DIR_TO_FC, DIR_FROM_FC, DIR_ERROR):
+                self._skip(MspReject.BAD_DIRECTION)
+                continue
+            size, cmd = buf[3], buf[4]
+            head = 5
+            if size == JUMBO_SIZE:
+                if len(buf) < 7:
+                    return
+                size = buf[5] | buf[6] << 8
+                head = 7
+                if size > MAX_BUFFERED:
+                    self._skip(MspReject.TOO_LONG)
+                    continue
+            end = head + size
+            if len(buf) < end + 1:
+                return
+            if checksum(memoryview(buf)[3:end]) != buf[end]:
+                self._skip(MspReject.BAD_CHECKSUM)
+                continue
+            out.append(MspFrame(direction, cmd, bytes(buf[head:end])))
+            self.frames += 1
+            del buf[: end + 1]
+
+    def _skip(self, why: MspReject) -> None:
+        self.rejects[why] += 1
+        del self._buf[:1]
+
+
+# --------------------------------------------------------------------------- payloads
+
+_ATTITUDE = struct.Struct("<hhh")
+_ANALOG = struct.Struct("<BHHhH")
+
+
+@dataclass(frozen=True, slots=True)
+class Attitude:
+    """MSP_ATTITUDE: roll and pitch in degrees (pitch positive = nose down), yaw a
+    compass heading in whole degrees, clockwise, 0..359."""
+
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+
+
+def parse_attitude(p: bytes) -> Attitude:
+    """``| roll i16 (0.1 deg) | pitch i16 (0.1 deg) | yaw i16 (deg) |``"""
+    r, pt, y = _ATTITUDE.unpack_from(_need(p, _ATTITUDE.size, "MSP_ATTITUDE"))
+    return Attitude(r / 10.0, pt / 10.0, float(y))
+
+
+@dataclass(frozen=True, slots=True)
+class Analog:
+    """MSP_ANALOG: battery voltage (V), current (A), consumed (mAh), RSSI (0..1023)."""
+
+    voltage_v: float
+    current_a: float
+    mah_drawn: int
+    rssi: int
+
+
+def parse_analog(p: bytes) -> Analog:
+    """``| vbat u8 (0.1 V) | mAh u16 | rssi u16 | current i16 (0.01 A) | vbat u16 (0.01 V) |``
+    (the u16 voltage since API 1.41; the legacy u8 otherwise)."""
+    legacy, mah, rssi, amps, volts = _ANALOG.unpack_from(_pad(p, _ANALOG.size, 7, "MSP_ANALOG"))
+    v = volts / 100.0 if len(p) >= _ANALOG.size else legacy / 10.0
+    return Analog(v, amps / 100.0, mah, rssi)
+
+
+def parse_u16s(p: bytes, what: str) -> tuple[int, ...]:
+    if len(p) % 2:
+        raise MspPayloadError(f"{what}: odd payload length {len(p)}")
+    return struct.unpack(f"<{len(p) // 2}H", p)
+
+
+@dataclass(frozen=True, slots=True)
+class StatusEx:
+    """The parts of MSP_STATUS_EX the relay uses.
+
+    Layout::
+
+        | cycle_us u16 | i2c_errors u16 | sensors u16 | mode_flags u32 | pid_profile u8 |
+        | cpu_load u16 | profile_count u8 | rate_profile u8 | n u8 | extra mode bytes (n) |
+        | arming_flag_count u8 | arming_disable_flags u32 | config_state u8 | ...
+
+    ``mode_flags`` bit *i* (then the extra bytes, bit 32 on) is the *i*-th box of
+    MSP_BOXIDS; ``config_state`` bit 0 = reboot required.
+    """
+
+    mode_flags: int
+    arming_disable_flags: int
+    arming_flag_count: int
+    reboot_required: bool
+
+
+def parse_status_ex(p: bytes) -> StatusEx:
+    _need(p, 16, "MSP_STATUS_EX")
+    modes = int.from_bytes(p[6:10], "little")
+    n = p[15]
+    off = 16 + n
+    _need(p, off + 5, "MSP_STATUS_EX")
+    modes |= int.from_bytes(p[16 : 16 + n], "little") << 32
+    count = p[off]
+    flags = int.from_bytes(p[off + 1 : off + 5], "little")
+    reboot = len(p) > off + 5 and bool(p[off + 5] & 1)
+    return StatusEx(modes, flags, count, reboot)
+
+
+ARMING_DISABLE_NAMES = (
+    "NOGYRO",
+    "FAILSAFE",
+    "RXLOSS",
+    "NOT_DISARMED",
+    "BOXFAILSAFE",
+    "RUNAWAY",
+    "CRASH",
+    "THROTTLE",
+    "ANGLE",
+    "BOOTGRACE",
+    "NOPREARM",
+    "LOAD",
+    "CALIB",
+    "CLI",
+    "CMS",
+    "BST",
+    "MSP",
+    "PARALYZE",
+    "GPS",
+    "RESCUE_SW",
+    "DSHOT_TELEM",
+    "REBOOT_REQD",
+    "DSHOT_BBANG",
+    "NO_ACC_CAL",
+    "MOTOR_PROTO",
+    "FLIP_SWITCH",
+    "ALT_HOLD_SW",
+    "POS_HOLD_SW",
+    "ARM_SWITCH",
+)
+"""Betaflight 4.6's arming-disable flag names by bit (``fc/runtime_config.c``).
+The last one, ARM_SWITCH, is always reported as the highest bit of the count the
+controller sends (earlier versions have fewer flags)."""
+
+
+def arming_disable_names(flags: int, count: int = len(ARMING_DISABLE_NAMES)) -> list[str]:
+    """The names of the set bits; the top bit of ``count`` is ARM_SWITCH in every version."""
+    out = []
+    for bit in range(32):
+        if flags >> bit & 1:
+            if count and bit == count - 1:
+                out.append("ARM_SWITCH")
+            elif bit < len(ARMING_DISABLE_NAMES) - 1:
+                out.append(ARMING_DISABLE_NAMES[bit])
+            else:
+                out.append(f"FLAG{bit}")
+    return out
+
+
+class MspPayloadError(ValueError):
+    """A reply payload too short (or otherwise unusable) for its command."""
+
+
+def _need(p: bytes, n: int, what: str) -> bytes:
+    if len(p) < n:
+        raise MspPayloadError(f"{what}: {len(p)} bytes, need {n}")
+    return p
+
+
+def _pad(p: bytes, full: int, least: int, what: str) -> bytes:
+    _need(p, least, what)
+    return p + bytes(max(0, full - len(p)))

@@ -1,0 +1,104 @@
+"""MSP request/response over a byte link: one outstanding request per command.
+
+MSP v1 has no sequence number, so a reply is matched to its request by the
+command id alone. The client therefore lets only one request per command be in
+flight (a second caller of the same command waits its turn, inside its own
+timeout), fails a request on a ``$M!`` reply (:class:`MspError`), on its
+timeout (:class:`MspTimeout`) and when the link goes down (:class:`MspLinkDown`).
+A reply that nothing waits for (the acks of the fire-and-forget RC stream, a
+late reply after a timeout) is counted and dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import Counter
+from collections.abc import Callable, Iterable
+
+from relay.msp import MspCmd, MspFrame, encode
+
+log = logging.getLogger(__name__)
+
+MSP_TIMEOUT_S = 0.25
+"""Default time for one MSP request's reply (SITL over TCP: p50 10 ms, max ~130 ms)."""
+
+
+class MspClientError(Exception):
+    def __init__(self, cmd: int, message: str) -> None:
+        super().__init__(f"{_name(cmd)}: {message}")
+        self.cmd = cmd
+
+
+class MspError(MspClientError):
+    """The controller answered ``$M!``: it does not know or refused the command."""
+
+
+class MspTimeout(MspClientError):
+    pass
+
+
+class MspLinkDown(MspClientError):
+    pass
+
+
+def _name(cmd: int) -> str:
+    try:
+        return f"MSP_{MspCmd(cmd).name}"
+    except ValueError:
+        return f"MSP {cmd}"
+
+
+class MspClient:
+    def __init__(self, write: Callable[[bytes], bool]) -> None:
+        """``write`` queues one frame on the link; False when the link is down."""
+        self._write = write
+        self._pending: dict[int, asyncio.Future[bytes]] = {}
+        self._locks: dict[int, asyncio.Lock] = {}
+        self.unmatched: Counter[int] = Counter()
+        self.errors: Counter[str] = Counter()
+
+    async def request(
+        self,
+        cmd: int,
+        payload: bytes = b"",
+        timeout: float = MSP_TIMEOUT_S,  # noqa: ASYNC109
+    ) -> bytes:
+        """Send ``cmd`` and return its reply payload."""
+        try:
+            async with asyncio.timeout(timeout):
+                lock = self._locks.setdefault(cmd, asyncio.Lock())
+                async with lock:
+                    fut: asyncio.Future[bytes] = asyncio.get_running_loop().create_future()
+                    self._pending[cmd] = fut
+                    try:
+                        if not self._write(encode(cmd, payload)):
+                            raise MspLinkDown(cmd, "serial link down")
+                        return await fut
+                    finally:
+                        if self._pending.get(cmd) is fut:
+                            del self._pending[cmd]
+        except TimeoutError:
+            self.errors["timeout"] += 1
+            raise MspTimeout(cmd, f"no reply within {timeout:g} s") from None
+        except MspClientError as exc:
+            self.errors[type(exc).__name__] += 1
+            raise
+
+    def on_frames(self, frames: Iterable[MspFrame]) -> None:
+        for f in frames:
+            fut = self._pending.get(f.cmd)
+            if fut is None or fut.done():
+                self.unmatched[f.cmd] += 1
+                continue
+            if f.is_error:
+                fut.set_exception(MspError(f.cmd, "refused by the controller ($M!)"))
+            else:
+                fut.set_result(f.payload)
+
+    def link_lost(self) -> None:
+        """Fail every request in flight (their replies can no longer come)."""
+        for cmd, fut in list(self._pending.items()):
+            if not fut.done():
+                fut.set_exception(MspLinkDown(cmd, "serial link lost"))
+        self._pending.clear()
