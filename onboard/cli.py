@@ -2,10 +2,14 @@
 
     quad-sim (--pty-link PATH | --serial PATH) [--baud N] [--seed N]
              [--truth-log FILE] [--config FILE] [-v]
+    quad-sim --fc betaflight --sitl BINARY [--seed N] [--truth-log FILE] [--config FILE] [-v]
     quad-sim estimate IMU.csv [...]     (the estimator alone over recorded data)
 
 Prints exactly one line ``ready <PATH>`` on stdout once the link is up; logs go
-to stderr. SIGINT/SIGTERM stop it within a second (the pty symlink is removed).
+to stderr. ``--fc betaflight`` flies the plant with Betaflight's SITL instead of the
+project's controller (:mod:`onboard.betaflight_sitl`) and prints
+``ready socket://127.0.0.1:5761``; exit status 1 there when the SITL fails or dies.
+SIGINT/SIGTERM stop it within a second (the pty symlink is removed).
 Exit status: 0 after a signal, 1 when the serial device went away, 2 for bad
 usage or configuration.
 """
@@ -15,9 +19,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import sys
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from onboard.config import SimConfig
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,7 +35,14 @@ def _parser() -> argparse.ArgumentParser:
         "plant) serving the Connection protocol on a serial link in real time. "
         "'quad-sim estimate IMU.csv' runs the estimator alone over recorded data.",
     )
-    link = p.add_mutually_exclusive_group(required=True)
+    p.add_argument(
+        "--fc",
+        choices=("quadlink", "betaflight"),
+        default="quadlink",
+        help="flight controller: the project's own (default) or Betaflight's SITL",
+    )
+    p.add_argument("--sitl", metavar="BINARY", help="Betaflight SITL (make betaflight-sitl)")
+    link = p.add_mutually_exclusive_group()
     link.add_argument("--pty-link", metavar="PATH", help="create a pty; symlink PATH to it")
     link.add_argument("--serial", metavar="PATH", help="open an existing serial device")
     p.add_argument("--baud", type=int, default=115200, help="baud rate for --serial")
@@ -44,7 +59,18 @@ def main(argv: list[str] | None = None) -> int:
         from onboard.estimate import estimate_main
 
         return estimate_main(args_list[1:])
-    args = _parser().parse_args(args_list)
+    parser = _parser()
+    args = parser.parse_args(args_list)
+    if args.fc == "betaflight":
+        if args.pty_link or args.serial:
+            parser.error("--fc betaflight serves MSP on TCP 5761: no --pty-link/--serial")
+        if not args.sitl:
+            parser.error("--fc betaflight needs --sitl BINARY (make betaflight-sitl)")
+    else:
+        if args.sitl:
+            parser.error("--sitl needs --fc betaflight")
+        if not (args.pty_link or args.serial):
+            parser.error("one of the arguments --pty-link --serial is required")
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="quad-sim %(levelname)s %(name)s: %(message)s",
@@ -58,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"quad-sim: {exc}", file=sys.stderr)
         return 2
+    if args.fc == "betaflight":
+        return _betaflight(args, config)
     from onboard.realtime import LinkError, serve
     from onboard.sim import Simulation
 
@@ -98,6 +126,40 @@ def main(argv: list[str] | None = None) -> int:
         if truth is not None:
             truth.close()
     return rc
+
+
+def _betaflight(args: argparse.Namespace, config: SimConfig) -> int:
+    from onboard.betaflight_sitl import SitlError, serve_betaflight
+
+    binary = Path(args.sitl)
+    if not binary.is_file() or not os.access(binary, os.X_OK):
+        print(f"quad-sim: {binary}: not an executable file (make betaflight-sitl)", file=sys.stderr)
+        return 2
+    truth: IO[str] | None = None
+    if args.truth_log:
+        try:
+            truth = open(args.truth_log, "w", encoding="utf-8")  # noqa: SIM115
+        except OSError as exc:
+            print(f"quad-sim: {args.truth_log}: {exc.strerror}", file=sys.stderr)
+            return 2
+
+    def ready(name: str) -> None:
+        print(f"ready {name}", flush=True)
+
+    try:
+        return asyncio.run(
+            serve_betaflight(
+                config, binary.resolve(), seed=args.seed, truth_log=truth, on_ready=ready
+            )
+        )
+    except SitlError as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if truth is not None:
+            truth.close()
 
 
 if __name__ == "__main__":

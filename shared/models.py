@@ -84,7 +84,8 @@ class TruthRecord(BaseModel):
     t: float
     true_q: tuple[float, float, float, float]
     est_q: tuple[float, float, float, float]
-    setpoint: tuple[float, float, float, float, int]
+    setpoint: tuple[float, float, float, float, int] | None
+    """None under ``quad-sim --fc betaflight``: the RC that Betaflight flies is the relay's."""
     motors: tuple[float, float, float, float]
 
 

@@ -50,7 +50,16 @@ def test_truth_record_parses_a_line() -> None:
         '{"t": 0.02, "true_q": [1,0,0,0], "est_q": [1,0,0,0],'
         ' "setpoint": [0.4, 0, 5, 0, 1], "motors": [0.5,0.5,0.5,0.5], "extra": 3}'
     )
-    assert rec.setpoint[4] == 1 and rec.motors[0] == 0.5
+    assert rec.setpoint is not None and rec.setpoint[4] == 1 and rec.motors[0] == 0.5
+
+
+def test_truth_record_without_setpoint() -> None:
+    # quad-sim --fc betaflight: the setpoint is the relay's RC, not known to the plant
+    rec = TruthRecord.model_validate_json(
+        '{"t": 0.02, "true_q": [1,0,0,0], "est_q": [1,0,0,0],'
+        ' "setpoint": null, "motors": [0,0,0,0], "armed": false}'
+    )
+    assert rec.setpoint is None
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,617 @@
+"""``quad-sim --fc betaflight``: the project's plant flown by Betaflight's own firmware (SITL).
+
+quad-sim starts Betaflight's SITL build (``make betaflight-sitl``) in a scratch
+working directory, feeds it the plant's state over its simulator interface and
+applies its motor outputs to the plant, in real time (docs/ONBOARD.md "quad-sim
+with Betaflight SITL"). The interface (``src/platform/SIMULATOR/sitl.c``,
+``target/SITL/target.h``; every port fixed at compile time, so one SITL per machine)::
+
+    quad-sim                                   Betaflight SITL
+      plant (onboard/world.py), 1 kHz
+        --- FDM  UDP 127.0.0.1:9003, 144 B --->  gyro, accel, attitude, baro
+        <-- motors UDP 127.0.0.1:9002, 16 B ---  one packet per FDM packet
+                                     TCP 5761    MSP on UART1 (the relay's --serial)
+      never UDP 9004 (RC): one packet there switches Betaflight to UDP RC for good,
+      which never reports RX loss
+
+FDM packet, little-endian, unpacked (``fdm_packet``)::
+
+    offset  0  f64 timestamp (s)          see FDM_TIMESTAMP_STEP_S
+            8  f64 x3 body rate (rad/s), FRD: roll, pitch, yaw
+           32  f64 x3 specific force (m/s^2), FRD; level at rest (0, 0, -9.80665)
+           56  f64 x4 attitude quaternion w, x, y, z: FRD body -> NED world
+           88  f64 x3 velocity (m/s), NED
+          112  f64 x3 position (m), NED
+          136  f64    static pressure (Pa)
+
+Motor packet (``servo_packet``): ``<4f``, each 0..1, in the order of the Gazebo
+plugin, not Betaflight's (``pwmCompleteMotorUpdate``): ``[0]`` = motor 2 front
+right, ``[1]`` = motor 3 rear left, ``[2]`` = motor 4 front left, ``[3]`` = motor 1
+rear right.
+
+Frames. Betaflight's mixer is QUADX (its default, kept); the plant is a "+" frame
+(motor 1 on body +X, 2 on +Y, 3 on -Y, 4 on -X). An X quad is a "+" quad whose
+flight controller is mounted turned by 45 degrees, so the plant stays as it is and
+the *vehicle frame* Betaflight flies is the plant's body frame turned +45 degrees
+about Z (:data:`MOUNT_Q`): its nose points between plant motors 1 and 2. Then plant
+motor 1 is front right, 2 front left, 3 rear right, 4 rear left, and their spin
+directions (1 and 4 counter-clockwise seen from above, 2 and 3 clockwise) are
+exactly Betaflight's default "props in" (motor 1 rear right CW, 2 front right CCW,
+3 rear left CCW, 4 front left CW). World: the project's Z-up world with X north and
+Y west, so NED is (x, -y, -z); body FRD is the vehicle frame's (x, -y, -z).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import fcntl
+import json
+import logging
+import math
+import os
+import random
+import shutil
+import signal
+import socket
+import struct
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from onboard.config import SimConfig
+from onboard.world import Motors, World
+from shared import msp
+from shared.quaternion import Quat, Vec3, attitude_angles
+from shared.quaternion import mul as quat_mul
+
+log = logging.getLogger(__name__)
+
+HOST = "127.0.0.1"
+FDM_PORT = 9003
+MOTOR_PORT = 9002
+MSP_PORT = 5761
+"""UART1, Betaflight's MSP port by default (TCP port = 5760 + UART number)."""
+READY_URL = f"socket://{HOST}:{MSP_PORT}"
+
+FDM = struct.Struct("<d3d3d4d3d3dd")
+MOTOR_PACKET = struct.Struct("<4f")
+
+FDM_TIMESTAMP_STEP_S = 0.025
+"""Each FDM packet's timestamp is the previous one plus this, whatever the wall clock.
+``updateState()`` re-estimates its clock rate (``simRate = Δtimestamp / Δreceive``)
+from every packet with ``0 < Δtimestamp < 0.02 s``, unsmoothed: with true timestamps
+at 1 kHz that makes Betaflight's clock run 1.7-3.8x fast on a loaded machine (false RX
+loss). A step of 20 ms or more is never used, so ``simRate`` keeps its 1.0 and
+Betaflight runs on wall time. 25 ms, not 20, so rounding never brings a step under."""
+
+LOCK_PATH = Path("/tmp/quadlink-sitl.lock")
+LOCK_TIMEOUT_S = 600.0
+"""How long quad-sim waits for another SITL run on this machine to finish."""
+LOCK_POLL_S = 0.2
+BOOT_TIMEOUT_S = 20.0
+"""From starting the SITL to TCP 5761 accepting (about 0.1 s measured, more under load)."""
+CONNECT_RETRY_S = 0.02
+MSP_TIMEOUT_S = 2.0
+STOP_TIMEOUT_S = 3.0
+MAX_CATCH_UP_S = 0.5
+"""When the plant lags the wall clock by more than this, it slips instead of racing."""
+TRUTH_HZ = 50.0
+TRUTH_FLUSH_S = 1.0
+ARMED_MOTOR_MIN = 0.01
+"""A motor output above this means armed: Betaflight outputs exactly 0 disarmed and its
+idle (``motor_idle`` 5.5 %) or more armed."""
+STANDARD_PRESSURE_PA = 101325.0
+
+MSP_API_VERSION = 1
+MSP_FC_VARIANT = 2
+MSP_FC_VERSION = 3
+
+_C = math.cos(math.pi / 8.0)
+_S = math.sin(math.pi / 8.0)
+MOUNT_Q: Quat = (_C, 0.0, 0.0, _S)
+"""Vehicle frame (Betaflight's, nose between plant motors 1 and 2) -> plant body: +45° about Z."""
+_R2 = math.sqrt(0.5)
+
+PLANT_FROM_PACKET = (0, 2, 3, 1)
+"""Plant motor i (0-based) takes motor packet slot ``PLANT_FROM_PACKET[i]``:
+plant 1 (front right) = Betaflight motor 2 = slot 0, plant 2 (front left) = motor 4 =
+slot 2, plant 3 (rear right) = motor 1 = slot 3, plant 4 (rear left) = motor 3 = slot 1."""
+
+
+class SitlError(RuntimeError):
+    """The SITL could not be started or stopped working; ``str()`` is one line."""
+
+
+# ---------------------------------------------------------------------- pure frames
+
+
+def to_vehicle(v: Vec3) -> Vec3:
+    """A plant body vector in the vehicle frame (turned -45° about Z)."""
+    x, y, z = v
+    return ((x + y) * _R2, (y - x) * _R2, z)
+
+
+def vehicle_q(plant_q: Quat) -> Quat:
+    """The vehicle frame's attitude (vehicle body -> Z-up world) from the plant's."""
+    return quat_mul(plant_q, MOUNT_Q)
+
+
+def plant_q_for_heading(heading_deg: float) -> Quat:
+    """The plant attitude at which the level vehicle frame has ``heading_deg`` (Z-up, CCW)."""
+    h = math.radians(heading_deg) * 0.5
+    return quat_mul((math.cos(h), 0.0, 0.0, math.sin(h)), (_C, 0.0, 0.0, -_S))
+
+
+def ned_q(q: Quat) -> Quat:
+    """A FLU-body -> Z-up (north, west, up) world quaternion as FRD -> NED.
+
+    Both frames turn by 180° about X (``D = diag(1, -1, -1)``): ``R' = D R D``, which for
+    the quaternion is a conjugation by ``(0, 1, 0, 0)``: ``(w, x, -y, -z)``.
+    """
+    w, x, y, z = q
+    return (w, x, -y, -z)
+
+
+def flip(v: Vec3) -> Vec3:
+    """FLU <-> FRD, and north-west-up <-> NED: ``(x, -y, -z)``."""
+    return (v[0], -v[1], -v[2])
+
+
+def pressure_pa(height_m: float) -> float:
+    """ISA static pressure at ``height_m`` above a sea-level field."""
+    return STANDARD_PRESSURE_PA * math.pow(1.0 - 2.25577e-5 * height_m, 5.25588)
+
+
+def fdm_packet(timestamp: float, world: World) -> bytes:
+    """The FDM packet of the plant's current state (MPU6050 model output for the IMU)."""
+    gyro, accel = world.imu_sample  # rad/s and g, plant body (Z up)
+    g = world.plant.gravity
+    gx, gy, gz = flip(to_vehicle(gyro))
+    ax, ay, az = flip(to_vehicle(accel))
+    qw, qx, qy, qz = ned_q(vehicle_q(world.q))
+    vx, vy, vz = flip(world.vel)
+    px, py, pz = flip(world.pos)
+    return FDM.pack(
+        timestamp,
+        gx,
+        gy,
+        gz,
+        ax * g,
+        ay * g,
+        az * g,
+        qw,
+        qx,
+        qy,
+        qz,
+        vx,
+        vy,
+        vz,
+        px,
+        py,
+        pz,
+        pressure_pa(world.pos[2]),
+    )
+
+
+def plant_motors(packet: bytes) -> Motors | None:
+    """Plant motor commands (0..1) from a motor packet; None if it is not one."""
+    if len(packet) != MOTOR_PACKET.size:
+        return None
+    slots = MOTOR_PACKET.unpack(packet)
+    if not all(math.isfinite(v) for v in slots):
+        return None
+    m = [min(1.0, max(0.0, slots[i])) for i in PLANT_FROM_PACKET]
+    return (m[0], m[1], m[2], m[3])
+
+
+# ---------------------------------------------------------------------- the lock
+
+
+async def acquire_lock(path: Path = LOCK_PATH, wait_s: float = LOCK_TIMEOUT_S) -> int:
+    """``flock`` the machine-wide SITL lock (the same file as ``flock(1)``); its fd.
+
+    Held for quad-sim's lifetime, released when the fd closes (or the process dies).
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + wait_s
+    told = False
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            pass
+        if not told:
+            log.info("another Betaflight SITL run holds %s: waiting", path)
+            told = True
+        if loop.time() >= deadline:
+            os.close(fd)
+            raise SitlError(f"{path}: another Betaflight SITL run held it for {wait_s:.0f} s")
+        await asyncio.sleep(LOCK_POLL_S)
+
+
+# ---------------------------------------------------------------------- the process
+
+
+class SitlProcess:
+    """The SITL under :mod:`onboard.sitl_watchdog`, in its own session and scratch dir."""
+
+    def __init__(self, binary: Path, workdir: Path) -> None:
+        self.binary = binary
+        self.workdir = workdir
+        self.proc: asyncio.subprocess.Process | None = None
+        self.closed = asyncio.Event()
+        """Set when the SITL logs that an MSP client of UART1 went away."""
+        self._reader: asyncio.Task[None] | None = None
+        self.lines = 0
+
+    async def start(self) -> None:
+        self.proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "onboard.sitl_watchdog",
+            str(self.binary),
+            HOST,
+            stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            cwd=self.workdir,
+            start_new_session=True,
+        )
+        self._reader = asyncio.create_task(self._read_output())
+
+    async def _read_output(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        while line := await self.proc.stdout.readline():
+            text = line.decode("utf-8", "replace").rstrip()
+            self.lines += 1
+            if text.startswith("[CLS]UART1"):
+                self.closed.set()
+            log.debug("sitl: %s", text)
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.returncode
+
+    async def wait(self) -> int:
+        assert self.proc is not None
+        return await self.proc.wait()
+
+    async def stop(self) -> int | None:
+        """Stop the SITL and its watchdog (SIGTERM to the group, SIGKILL if it lingers)."""
+        proc = self.proc
+        if proc is None:
+            return None
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                await asyncio.wait_for(proc.wait(), STOP_TIMEOUT_S)
+            except TimeoutError:
+                log.warning("Betaflight SITL did not stop on SIGTERM: killing it")
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                await proc.wait()
+        # the SITL itself is in the watchdog's group; make sure nothing of it is left
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        if proc.stdin is not None:
+            proc.stdin.close()
+        if self._reader is not None:
+            try:
+                await asyncio.wait_for(self._reader, STOP_TIMEOUT_S)
+            except TimeoutError:
+                self._reader.cancel()
+        return proc.returncode
+
+
+# ---------------------------------------------------------------------- MSP probe
+
+
+async def msp_request(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    decoder: msp.MspDecoder,
+    cmd: int,
+    payload: bytes = b"",
+    limit_s: float = MSP_TIMEOUT_S,
+) -> msp.MspFrame:
+    """Send one MSP v1 request and wait for the reply to that command (or raise)."""
+    writer.write(msp.encode_request(cmd, payload))
+    async with asyncio.timeout(limit_s):
+        while True:
+            data = await reader.read(4096)
+            if not data:
+                raise ConnectionError("MSP connection closed")
+            for f in decoder.feed(data):
+                if f.cmd == cmd and f.direction != msp.Direction.TO_FC:
+                    return f
+
+
+async def _connect_when_up(
+    sitl: SitlProcess, within_s: float
+) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + within_s
+    while True:
+        if sitl.returncode is not None:
+            raise SitlError(
+                f"Betaflight SITL exited during boot with status {sitl.returncode}"
+                " (run with -v for its output)"
+            )
+        try:
+            return await asyncio.wait_for(
+                asyncio.open_connection(HOST, MSP_PORT), CONNECT_RETRY_S * 10
+            )
+        except (OSError, TimeoutError):
+            pass
+        if loop.time() >= deadline:
+            raise SitlError(
+                f"Betaflight SITL: TCP {MSP_PORT} did not accept within {within_s:.0f} s"
+            )
+        await asyncio.sleep(CONNECT_RETRY_S)
+
+
+def _port_accepts(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((HOST, port)) == 0
+
+
+# ---------------------------------------------------------------------- the plant loop
+
+
+@dataclass
+class Counters:
+    fdm_sent: int = 0
+    fdm_send_errors: int = 0
+    motor_packets: int = 0
+    bad_motor_packets: int = 0
+    late_steps: int = 0
+    """Plant steps run in a batch because a tick came late (the plant never skips time)."""
+    slips: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class _MotorProtocol(asyncio.DatagramProtocol):
+    def __init__(self, plant: BetaflightPlant) -> None:
+        self.plant = plant
+
+    def datagram_received(self, data: bytes, addr: tuple[str | object, ...]) -> None:
+        self.plant.on_motor_packet(data)
+
+
+class _FdmProtocol(asyncio.DatagramProtocol):
+    def __init__(self, counters: Counters) -> None:
+        self.counters = counters
+
+    def error_received(self, exc: Exception) -> None:
+        self.counters.fdm_send_errors += 1
+
+
+class BetaflightPlant:
+    """The plant in real time: FDM out at every plant step due, motors in as they come."""
+
+    def __init__(self, config: SimConfig, seed: int, truth_log: IO[str] | None = None) -> None:
+        self.config = config
+        self.dt = 1.0 / config.rates.plant_hz
+        self.world = World(config.plant, config.sensor, self.dt, random.Random(seed))
+        self.world.q = plant_q_for_heading(config.plant.start_heading_deg)
+        self.motors: Motors = (0.0, 0.0, 0.0, 0.0)
+        self.truth_log = truth_log
+        self.counters = Counters()
+        self.first_motors = asyncio.Event()
+        self.timestamp = 0.0
+        self.k = 0
+
+    def on_motor_packet(self, data: bytes) -> None:
+        m = plant_motors(data)
+        if m is None:
+            self.counters.bad_motor_packets += 1
+            return
+        self.counters.motor_packets += 1
+        self.motors = m
+        self.first_motors.set()
+
+    @property
+    def armed(self) -> bool:
+        return max(self.motors) > ARMED_MOTOR_MIN
+
+    def truth(self) -> dict[str, object]:
+        """One truth-log record: the vehicle frame's attitude (see the module docstring)."""
+        w = self.world
+        q = vehicle_q(w.q)
+        return {
+            "t": round(w.t, 4),
+            "true_q": [round(v, 6) for v in q],
+            # Betaflight's attitude in SITL is the FDM quaternion itself (no estimator:
+            # the target has no USE_IMU_CALC), so it equals true_q up to transport delay
+            "est_q": [round(v, 6) for v in q],
+            "setpoint": None,  # the RC Betaflight flies is the relay's, not known here
+            "motors": [round(v, 4) for v in self.motors],
+            "true_angles": [round(v, 3) for v in attitude_angles(q)],
+            "pos": [round(v, 4) for v in w.pos],
+            "position": [round(v, 3) for v in w.pos],
+            "vel": [round(v, 4) for v in w.vel],
+            "armed": self.armed,
+            "fc": "betaflight",
+        }
+
+    async def run(self, transport: asyncio.DatagramTransport, stop: asyncio.Event) -> None:
+        """Step the plant on an absolute 1/plant_hz schedule and send the FDM state each tick."""
+        loop = asyncio.get_running_loop()
+        world = self.world
+        dt = self.dt
+        start = loop.time()
+        k0 = self.k
+        truth_every = max(1, round(1.0 / (TRUTH_HZ * dt)))
+        next_truth = self.k
+        last_flush = start
+        c = self.counters
+        while not stop.is_set():
+            deadline = start + (self.k - k0 + 1) * dt
+            delay = deadline - loop.time()
+            await asyncio.sleep(delay if delay > 0 else 0)
+            now = loop.time()
+            due = int((now - start) / dt) - (self.k - k0)
+            if due * dt > MAX_CATCH_UP_S:
+                c.slips += 1
+                log.warning("plant lags the wall clock by %.2f s: slipping", due * dt)
+                start += (due - 1) * dt
+                due = 1
+            if due <= 0:
+                continue
+            if due > 1:
+                c.late_steps += due - 1
+            world.advance(self.motors, due)
+            self.k += due
+            if self.truth_log is not None and self.k >= next_truth:
+                self.truth_log.write(json.dumps(self.truth()) + "\n")
+                next_truth += truth_every
+                if next_truth <= self.k:
+                    next_truth = self.k + truth_every
+                if now - last_flush >= TRUTH_FLUSH_S:
+                    self.truth_log.flush()
+                    last_flush = now
+            self.timestamp += FDM_TIMESTAMP_STEP_S
+            transport.sendto(fdm_packet(self.timestamp, world))
+            c.fdm_sent += 1
+        if self.truth_log is not None:
+            self.truth_log.flush()
+
+
+# ---------------------------------------------------------------------- run it all
+
+
+async def serve_betaflight(
+    config: SimConfig,
+    binary: Path,
+    *,
+    seed: int = 0,
+    truth_log: IO[str] | None = None,
+    on_ready: Callable[[str], None] | None = None,
+) -> int:
+    """Run until SIGINT/SIGTERM (0) or until the SITL dies (1). Raises :class:`SitlError`."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    lock_fd: int | None = None
+    workdir: Path | None = None
+    sitl: SitlProcess | None = None
+    motor_tr: asyncio.BaseTransport | None = None
+    fdm_tr: asyncio.DatagramTransport | None = None
+    plant_task: asyncio.Task[None] | None = None
+    plant = BetaflightPlant(config, seed, truth_log)
+    rc = 0
+    try:
+        lock_task = asyncio.create_task(acquire_lock())
+        stop_task = asyncio.create_task(stop.wait())
+        await asyncio.wait({lock_task, stop_task}, return_when=asyncio.FIRST_COMPLETED)
+        if not lock_task.done():
+            lock_task.cancel()
+            stop_task.cancel()
+            return 0
+        stop_task.cancel()
+        lock_fd = lock_task.result()
+        if _port_accepts(MSP_PORT):
+            raise SitlError(
+                f"TCP {MSP_PORT} already accepts connections: another Betaflight SITL is"
+                " running on this machine outside the lock"
+            )
+        try:
+            motor_tr, _ = await loop.create_datagram_endpoint(
+                lambda: _MotorProtocol(plant), local_addr=(HOST, MOTOR_PORT)
+            )
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise SitlError(
+                    f"UDP {MOTOR_PORT} is in use: another quad-sim --fc betaflight is running"
+                ) from None
+            raise
+        fdm_tr, _ = await loop.create_datagram_endpoint(
+            lambda: _FdmProtocol(plant.counters), remote_addr=(HOST, FDM_PORT)
+        )
+        workdir = Path(tempfile.mkdtemp(prefix="quad-sim-betaflight-"))
+        sitl = SitlProcess(binary, workdir)
+        await sitl.start()
+        log.info("Betaflight SITL %s started in %s", binary, workdir)
+        # FDM before boot completes crashes the SITL (SIGSEGV in virtualAccSet): TCP 5761
+        # opens after sensor init, so only once it accepts does the plant start
+        reader, writer = await _connect_when_up(sitl, BOOT_TIMEOUT_S)
+        plant_task = asyncio.create_task(plant.run(fdm_tr, stop))
+        try:
+            dec = msp.MspDecoder()
+            variant = await msp_request(reader, writer, dec, MSP_FC_VARIANT)
+            version = await msp_request(reader, writer, dec, MSP_FC_VERSION)
+            api = await msp_request(reader, writer, dec, MSP_API_VERSION)
+            log.info(
+                "Betaflight SITL up: %s %s, MSP API %s",
+                variant.payload[:4].decode("ascii", "replace"),
+                ".".join(str(b) for b in version.payload[:3]),
+                ".".join(str(b) for b in api.payload[1:3]),
+            )
+        except (TimeoutError, ConnectionError) as exc:
+            raise SitlError(f"Betaflight SITL: no MSP answer on TCP {MSP_PORT}: {exc}") from None
+        finally:
+            # the SITL serves one MSP client per port: make sure ours is gone before the
+            # relay connects (it logs "[CLS]UART1" once it has processed the close)
+            sitl.closed.clear()
+            writer.close()
+            with contextlib.suppress(OSError):
+                await writer.wait_closed()
+        try:
+            await asyncio.wait_for(sitl.closed.wait(), MSP_TIMEOUT_S)
+            await asyncio.wait_for(plant.first_motors.wait(), MSP_TIMEOUT_S)
+        except TimeoutError:
+            raise SitlError("Betaflight SITL: no motor packets on UDP 9002") from None
+        if on_ready is not None:
+            on_ready(READY_URL)
+        died = asyncio.create_task(sitl.wait())
+        stopped = asyncio.create_task(stop.wait())
+        await asyncio.wait({died, stopped, plant_task}, return_when=asyncio.FIRST_COMPLETED)
+        stopped.cancel()
+        if died.done():
+            raise SitlError(f"Betaflight SITL exited with status {died.result()}")
+        died.cancel()
+        if plant_task.done():
+            plant_task.result()  # re-raise what stopped it
+    except SitlError:
+        rc = 1
+        raise
+    finally:
+        stop.set()
+        if plant_task is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(plant_task, STOP_TIMEOUT_S)
+        if sitl is not None:
+            code = await sitl.stop()
+            log.info("Betaflight SITL stopped (status %s)", code)
+        for tr in (motor_tr, fdm_tr):
+            if tr is not None:
+                tr.close()
+        if workdir is not None:
+            shutil.rmtree(workdir, ignore_errors=True)
+        if lock_fd is not None:
+            os.close(lock_fd)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        c = plant.counters
+        log.info(
+            "stopped: %d FDM packets (%d send errors), %d motor packets (%d bad),"
+            " %d late steps, %d slips, plant t=%.2f s",
+            c.fdm_sent,
+            c.fdm_send_errors,
+            c.motor_packets,
+            c.bad_motor_packets,
+            c.late_steps,
+            c.slips,
+            plant.world.t,
+        )
+    return rc
