@@ -10,9 +10,9 @@ Tasks (owned here, started by :meth:`run`, cancelled with it)::
     link     SerialLink with an MspDecoder (device path or socket:// URL, reconnects)
     rc       MSP_SET_RAW_RC at RC_RATE_HZ on an absolute schedule, whatever the network does
     poll     identify once per connection (API version, variant, boxes, rates), then
-             MSP_ATTITUDE at ATTITUDE_RATE_HZ and STATUS_EX / MOTOR / ANALOG / RAW_IMU
-             at STATUS_RATE_HZ; the answers are cached, telemetry requests are answered
-             from the cache at once
+             one request per POLL_RATE_HZ slot (POLL_CYCLE: attitude 10 Hz, STATUS_EX
+             5 Hz, MOTOR / ANALOG / RAW_IMU); the answers are cached, telemetry requests
+             are answered from the cache at once
 
 Arming (Betaflight arms through a switch, AUX1, with its own checks)::
 
@@ -47,8 +47,6 @@ from relay.msp import (
     Analog,
     Attitude,
     MspCmd,
-    MspDecoder,
-    MspFrame,
     MspPayloadError,
     StatusEx,
     arming_disable_names,
@@ -88,14 +86,33 @@ from shared.messages import (
     from_frame,
     to_frame,
 )
+from shared.msp import MspDecoder, MspFrame
 
 log = logging.getLogger("relay.betaflight")
 
 RC_RATE_HZ = 50.0
 RC_PERIOD_S = 1.0 / RC_RATE_HZ
-ATTITUDE_RATE_HZ = 20.0
-STATUS_EVERY = 4
-"""STATUS_EX, MOTOR, ANALOG and RAW_IMU every this many attitude polls (5 Hz)."""
+POLL_RATE_HZ = 20.0
+"""Poll slots per second, one request each (at most: a slow reply delays the next)."""
+POLL_CYCLE = (
+    MspCmd.ATTITUDE,
+    MspCmd.STATUS_EX,
+    MspCmd.ATTITUDE,
+    MspCmd.MOTOR,
+    MspCmd.ATTITUDE,
+    MspCmd.STATUS_EX,
+    MspCmd.ATTITUDE,
+    MspCmd.ANALOG,
+    MspCmd.ATTITUDE,
+    MspCmd.STATUS_EX,
+    MspCmd.ATTITUDE,
+    MspCmd.RAW_IMU,
+)
+"""Attitude at 10 Hz (the heading loop), STATUS_EX at 5 Hz (arming), the rest at 1.7 Hz.
+With RC at 50 Hz that is 70 MSP commands a second; Betaflight handles one command per
+run of its 100 Hz serial task."""
+RC_ACK_TIMEOUT_S = 0.1
+"""An RC frame not acknowledged within this is given up (the next tick sends again)."""
 IDENTIFY_RETRY_S = 1.0
 ARM_LOW_FRAMES = 5
 """RC frames with the switch low before it goes high (Betaflight needs > 3 to disarm,
@@ -196,6 +213,34 @@ def parse_rates(rc_tuning: bytes, pid_advanced: bytes) -> Rates:
     )
 
 
+ARM_AUX = 0
+ANGLE_AUX = 1
+SWITCH_HIGH_STEP = (2000 - 900) // 25
+SWITCH_LOW_STEP = (1000 - 900) // 25
+
+
+def switches_problem(mode_ranges: bytes) -> str | None:
+    """None when ARM is on AUX1 and ANGLE on AUX2 (on at 2000 µs, off at 1000 µs) and no
+    other mode uses those channels (MSP_MODE_RANGES: 4 bytes per slot: permanent id,
+    aux index, start step, end step; step = (µs - 900) / 25)."""
+    found = {BOX_ARM: False, BOX_ANGLE: False}
+    want = {BOX_ARM: ARM_AUX, BOX_ANGLE: ANGLE_AUX}
+    for i in range(0, len(mode_ranges) - 3, 4):
+        perm, aux, start, end = mode_ranges[i : i + 4]
+        if start >= end:
+            continue
+        on_hi = start <= SWITCH_HIGH_STEP < end
+        on_lo = start <= SWITCH_LOW_STEP < end
+        if perm in want and aux == want[perm] and on_hi and not on_lo:
+            found[perm] = True
+        elif aux in (ARM_AUX, ANGLE_AUX):
+            return f"mode {perm} also uses AUX{aux + 1}"
+    missing = [
+        n for n, k in (("ARM on AUX1", BOX_ARM), ("ANGLE on AUX2", BOX_ANGLE)) if not found[k]
+    ]
+    return "no " + " and ".join(missing) + " mode range" if missing else None
+
+
 def euler_to_quat(roll_deg: float, pitch_deg: float, yaw_bf_deg: float) -> tuple[float, ...]:
     """Betaflight attitude -> quadlink's attitude quaternion (body to world, Z up).
 
@@ -275,6 +320,8 @@ class BetaflightBackend:
         self.motors: tuple[int, ...] = ()
         self.analog: Analog | None = None
         self.rc_frames = 0
+        self.rc_acks = 0
+        self._rc_sent_at: float | None = None
         self.rc_last: tuple[int, ...] = ()
         self.stats: Counter[str] = Counter()
         self._tasks: list[asyncio.Task[None]] = []
@@ -344,6 +391,9 @@ class BetaflightBackend:
             else None,
             "rates_problem": self.rates_problem,
             "rc_frames": self.rc_frames,
+            "rc_acks": self.rc_acks,
+            "rc_ticks_unacked": self.stats["rc_ticks_unacked"],
+            "poll_errors": self.stats["poll_errors"],
         }
 
     # ------------------------------------------------------------ setpoints -> RC
@@ -356,7 +406,7 @@ class BetaflightBackend:
                 if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
                     log.info("disarm requested")
                 self._set_phase(ArmPhase.DISARMED)
-                self._send_rc()  # a disarm is never delayed to the next tick
+                self._send_rc(urgent=True)  # a disarm is never delayed to the next tick
             return
         if self.phase == ArmPhase.DISARMED:
             self._arm_request(sp)
@@ -441,12 +491,26 @@ class BetaflightBackend:
             rates=self.rates,
         )
 
-    def _send_rc(self) -> None:
+    def _send_rc(self, urgent: bool = False) -> None:
+        """One MSP_SET_RAW_RC with the current channels. Paced by the controller's acks:
+        while the previous frame is unacknowledged (for up to RC_ACK_TIMEOUT_S) a tick is
+        skipped, so a controller slower than 50 commands/s never gets a backlog (which
+        would only add latency and overflow its receive buffer). ``urgent`` (a disarm)
+        goes out regardless."""
         if not self.link.up:
             self.stats["rc_link_down"] += 1
             return
+        now = time.monotonic()
+        if (
+            not urgent
+            and self._rc_sent_at is not None
+            and now - self._rc_sent_at < RC_ACK_TIMEOUT_S
+        ):
+            self.stats["rc_ticks_unacked"] += 1
+            return
         ch = self.current_channels()
         if self.link.send(encode_rc(ch), setpoint=True):
+            self._rc_sent_at = now
             self.rc_frames += 1
             self.rc_last = ch
             t_in, self._sp_t_in = self._sp_t_in, None
@@ -472,7 +536,15 @@ class BetaflightBackend:
         return self.link.send(data)
 
     def _on_msp(self, frames: list[MspFrame]) -> None:
-        self.client.on_frames(frames)
+        rest = []
+        for f in frames:
+            if f.cmd == MspCmd.SET_RAW_RC:
+                self._rc_sent_at = None
+                self.rc_acks += 1
+            else:
+                rest.append(f)
+        if rest:
+            self.client.on_frames(rest)
 
     def _link_state(self, up: bool) -> None:
         if up:
@@ -481,6 +553,7 @@ class BetaflightBackend:
         else:
             self._conn.clear()
             self.client.link_lost()
+            self._rc_sent_at = None
             self.fc_armed = None
             self.status = None
             self.attitude = None
@@ -503,13 +576,13 @@ class BetaflightBackend:
             k = 0
             while self._conn.is_set() and self._conn_id == conn:
                 try:
-                    await self._poll_once(k % STATUS_EVERY == 0)
+                    await self._poll_once(k)
                 except (MspClientError, MspPayloadError) as exc:
                     self.stats["poll_errors"] += 1
                     log.debug("poll: %s", exc)
                 k += 1
-                await asyncio.sleep(max(0.0, start + k / ATTITUDE_RATE_HZ - loop.time()))
-                k = max(k, math.floor((loop.time() - start) * ATTITUDE_RATE_HZ))
+                await asyncio.sleep(max(0.0, start + k / POLL_RATE_HZ - loop.time()))
+                k = max(k, math.floor((loop.time() - start) * POLL_RATE_HZ))
 
     async def _identify(self) -> None:
         req = self.client.request
@@ -531,6 +604,8 @@ class BetaflightBackend:
         self.arm_bit = boxes.index(BOX_ARM) if BOX_ARM in boxes else None
         self.failsafe_bit = boxes.index(BOX_FAILSAFE) if BOX_FAILSAFE in boxes else None
         await self._read_rates()
+        if self.rates_problem is None:
+            self.rates_problem = switches_problem(await req(MspCmd.MODE_RANGES))
         log.info(
             "controller: %s %s, MSP API %d.%d, %s",
             self.variant,
@@ -549,36 +624,25 @@ class BetaflightBackend:
             self.rates_problem = problem
         self.rates = rates if problem is None else None
 
-    async def _poll_once(self, full: bool) -> None:
-        req = self.client.request
-        jobs: list[Awaitable[bytes]] = [req(MspCmd.ATTITUDE)]
-        if full:
-            jobs += [
-                req(MspCmd.STATUS_EX),
-                req(MspCmd.MOTOR),
-                req(MspCmd.ANALOG),
-                req(MspCmd.RAW_IMU),
-            ]
-        res = await asyncio.gather(*jobs, return_exceptions=True)
+    async def _poll_once(self, k: int) -> None:
+        """One request per slot, awaited: MSP_ATTITUDE every other slot, the others in
+        turn (POLL_CYCLE), so the poller never has more than one request in flight."""
+        cmd = POLL_CYCLE[k % len(POLL_CYCLE)]
+        data = await self.client.request(cmd)
         now = time.monotonic()
-        if isinstance(res[0], bytes):
-            self.attitude = parse_attitude(res[0])
+        if cmd == MspCmd.ATTITUDE:
+            self.attitude = parse_attitude(data)
             self.attitude_t = now
-        if full:
-            st, mot, ana, imu = res[1:]
-            if isinstance(st, bytes):
-                self._on_status(parse_status_ex(st), now)
-            if isinstance(mot, bytes):
-                self.motors = parse_u16s(mot, "MSP_MOTOR")
-            if isinstance(ana, bytes):
-                self.analog = parse_analog(ana)
-            if isinstance(imu, bytes) and len(imu) >= 12:
-                g = struct.unpack_from("<3h", imu, 6)
-                # Betaflight's gyro axes: roll, pitch, yaw (deg/s); see docs/BETAFLIGHT.md
-                self.gyro_dps = (float(g[0]), float(g[1]), float(-g[2]))
-        for r in res:
-            if isinstance(r, BaseException) and not isinstance(r, MspClientError):
-                raise r
+        elif cmd == MspCmd.STATUS_EX:
+            self._on_status(parse_status_ex(data), now)
+        elif cmd == MspCmd.MOTOR:
+            self.motors = parse_u16s(data, "MSP_MOTOR")
+        elif cmd == MspCmd.ANALOG:
+            self.analog = parse_analog(data)
+        elif cmd == MspCmd.RAW_IMU and len(data) >= 12:
+            g = struct.unpack_from("<3h", data, 6)
+            # Betaflight's gyro: roll, pitch, yaw rates (deg/s); see docs/BETAFLIGHT.md
+            self.gyro_dps = (float(g[0]), float(g[1]), float(-g[2]))
 
     def _on_status(self, st: StatusEx, now: float) -> None:
         self.status = st

@@ -107,7 +107,57 @@ def _install_signals(stop: asyncio.Event) -> None:
         loop.add_signal_handler(sig, stop.set)
 
 
+def build_setup_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="relay fc-setup",
+        description=(
+            "One-time configuration of a Betaflight flight controller for quadlink over MSP "
+            "(receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
+            "saved without a reboot. Prints each change."
+        ),
+    )
+    p.add_argument("--serial", metavar="PATH_OR_URL", required=True, help="device or socket:// URL")
+    p.add_argument("--baud", metavar="N", type=int, default=DEFAULT_BAUD)
+    p.add_argument(
+        "--failsafe-power",
+        metavar="P",
+        type=float,
+        default=DEFAULT_FAILSAFE_POWER,
+        help="Betaflight's landing throttle as power 0..1 (default %(default)s)",
+    )
+    p.add_argument(
+        "--failsafe-duration",
+        metavar="S",
+        type=float,
+        default=BETAFLIGHT_FAILSAFE_DURATION_S,
+        help="Betaflight's landing time before it disarms, seconds (default %(default)g)",
+    )
+    return p
+
+
+def setup_main(argv: list[str]) -> int:
+    from relay.fc_setup import SetupError, SetupOptions, fc_setup
+
+    a = build_setup_parser().parse_args(argv)
+    if not 0.0 <= a.failsafe_power <= 1.0:
+        print("relay fc-setup: --failsafe-power: must be in 0..1", file=sys.stderr)
+        return 2
+    if not 1.0 <= a.failsafe_duration <= 250.0:
+        print("relay fc-setup: --failsafe-duration: must be in 1..250 s", file=sys.stderr)
+        return 2
+    opts = SetupOptions(a.failsafe_power, a.failsafe_duration)
+    try:
+        asyncio.run(fc_setup(a.serial, a.baud, opts, print))
+    except SetupError as exc:
+        print(f"relay fc-setup: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["fc-setup"]:
+        return setup_main(argv[1:])
     args = vars(build_parser().parse_args(argv))
     config_file = args.pop("config", None)
     print_config = args.pop("print_config", False)

@@ -1,42 +1,14 @@
-"""MSP v1 (MultiWii Serial Protocol) framing: pure functions over bytes, no I/O.
-
-Betaflight speaks it on every serial port set to MSP, USB included. One frame::
-
-    +-----+-----+-----+------+-----+------------------+----------+
-    | '$' | 'M' | dir | size | cmd | payload (size B) | checksum |
-    +-----+-----+-----+------+-----+------------------+----------+
-      24    4D   '<' host->FC   u8    u8                 u8: XOR of size, cmd
-                 '>' FC->host                                and every payload byte
-                 '!' FC->host: error (command unknown or refused)
-
-A reply larger than 254 bytes is a v1 "jumbo" frame: ``size`` = 255, then a
-``u16`` (little-endian) real size before the payload; the checksum then covers
-size, cmd, both jumbo bytes and the payload. Everything multi-byte in the
-payloads is little-endian.
-
-:class:`MspDecoder` scans a byte stream for ``$M``; a candidate with an unknown
-direction byte or a bad checksum is rejected by skipping one byte past its ``$``
-and scanning again (as the quadlink decoder does), and every rejection is counted.
+"""MSP payloads the relay uses (Betaflight ``msp/msp.c``): command ids, the RC frame and
+the replies it parses. Framing is :mod:`shared.msp`; everything is little-endian.
 """
 
 from __future__ import annotations
 
-import enum
 import struct
-from collections import Counter
 from dataclasses import dataclass
 from enum import IntEnum
 
-PREAMBLE = b"$M"
-DIR_TO_FC = ord("<")
-DIR_FROM_FC = ord(">")
-DIR_ERROR = ord("!")
-JUMBO_SIZE = 255
-MAX_PAYLOAD = 0xFFFF
-MAX_FRAME_BYTES = 5 + 2 + MAX_PAYLOAD + 1
-MAX_BUFFERED = 4096
-"""A jumbo frame announcing more than this is treated as garbage (Betaflight's
-largest reply, the box names, is well below 1 KiB)."""
+from shared.msp import encode_request
 
 
 class MspCmd(IntEnum):
@@ -73,129 +45,15 @@ class MspCmd(IntEnum):
     EEPROM_WRITE = 250
 
 
-class MspReject(enum.StrEnum):
-    BAD_DIRECTION = "bad_direction"
-    BAD_CHECKSUM = "bad_checksum"
-    TOO_LONG = "too_long"
-    TRUNCATED = "truncated"
-
-
-@dataclass(frozen=True, slots=True)
-class MspFrame:
-    """One decoded frame: ``direction`` is one of ``<``, ``>``, ``!`` (as an int)."""
-
-    direction: int
-    cmd: int
-    payload: bytes = b""
-
-    @property
-    def is_error(self) -> bool:
-        return self.direction == DIR_ERROR
-
-
-def checksum(data: bytes | bytearray | memoryview) -> int:
-    c = 0
-    for b in data:
-        c ^= b
-    return c
-
-
-def encode(cmd: int, payload: bytes = b"", direction: int = DIR_TO_FC) -> bytes:
-    """One MSP v1 frame (jumbo when the payload is 255 bytes or more)."""
-    if not 0 <= cmd <= 0xFF:
-        raise ValueError(f"MSP v1 cmd {cmd} does not fit in a byte")
-    if len(payload) > MAX_PAYLOAD:
-        raise ValueError(f"MSP payload of {len(payload)} bytes is too long")
-    if len(payload) < JUMBO_SIZE:
-        body = bytes([len(payload), cmd]) + payload
-    else:
-        body = bytes([JUMBO_SIZE, cmd]) + struct.pack("<H", len(payload)) + payload
-    return PREAMBLE + bytes([direction]) + body + bytes([checksum(body)])
-
-
 _SET_RAW_RC_CACHE: dict[int, struct.Struct] = {}
 
 
 def encode_rc(channels: tuple[int, ...] | list[int]) -> bytes:
-    """MSP_SET_RAW_RC with ``channels`` (µs, raw channel order)."""
+    """MSP_SET_RAW_RC with ``channels`` (µs, raw channel order): ``u16`` each."""
     s = _SET_RAW_RC_CACHE.get(len(channels))
     if s is None:
         s = _SET_RAW_RC_CACHE.setdefault(len(channels), struct.Struct(f"<{len(channels)}H"))
-    return encode(MspCmd.SET_RAW_RC, s.pack(*channels))
-
-
-class MspDecoder:
-    """Incremental decoder: ``feed(bytes) -> list[MspFrame]``; never raises on input."""
-
-    def __init__(self) -> None:
-        self._buf = bytearray()
-        self.rejects: Counter[str] = Counter()
-        self.frames = 0
-        self.garbage_bytes = 0
-
-    @property
-    def buffered(self) -> int:
-        return len(self._buf)
-
-    def reset(self) -> None:
-        self._buf.clear()
-
-    def feed(self, data: bytes | bytearray | memoryview) -> list[MspFrame]:
-        out: list[MspFrame] = []
-        self._buf += data
-        self._scan(out)
-        return out
-
-    def flush(self) -> list[MspFrame]:
-        """Give up on a frame that never completed; return what lies behind it."""
-        out: list[MspFrame] = []
-        if self._buf:
-            self.rejects[MspReject.TRUNCATED] += 1
-            del self._buf[:1]
-            self._scan(out)
-        return out
-
-    def _scan(self, out: list[MspFrame]) -> None:
-        buf = self._buf
-        while True:
-            start = buf.find(PREAMBLE)
-            if start < 0:
-                keep = 1 if buf[-1:] == b"$" else 0
-                self.garbage_bytes += len(buf) - keep
-                del buf[: len(buf) - keep]
-                return
-            if start:
-                self.garbage_bytes += start
-                del buf[:start]
-            if len(buf) < 5:
-                return
-            direction = buf[2]
-            if direction not in (DIR_TO_FC, DIR_FROM_FC, DIR_ERROR):
-                self._skip(MspReject.BAD_DIRECTION)
-                continue
-            size, cmd = buf[3], buf[4]
-            head = 5
-            if size == JUMBO_SIZE:
-                if len(buf) < 7:
-                    return
-                size = buf[5] | buf[6] << 8
-                head = 7
-                if size > MAX_BUFFERED:
-                    self._skip(MspReject.TOO_LONG)
-                    continue
-            end = head + size
-            if len(buf) < end + 1:
-                return
-            if checksum(memoryview(buf)[3:end]) != buf[end]:
-                self._skip(MspReject.BAD_CHECKSUM)
-                continue
-            out.append(MspFrame(direction, cmd, bytes(buf[head:end])))
-            self.frames += 1
-            del buf[: end + 1]
-
-    def _skip(self, why: MspReject) -> None:
-        self.rejects[why] += 1
-        del self._buf[:1]
+    return encode_request(MspCmd.SET_RAW_RC, s.pack(*channels))
 
 
 # --------------------------------------------------------------------------- payloads

@@ -16,7 +16,8 @@ import logging
 from collections import Counter
 from collections.abc import Callable, Iterable
 
-from relay.msp import MspCmd, MspFrame, encode
+from relay.msp import MspCmd
+from shared.msp import Direction, MspFrame, encode_request
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ class MspClient:
                     fut: asyncio.Future[bytes] = asyncio.get_running_loop().create_future()
                     self._pending[cmd] = fut
                     try:
-                        if not self._write(encode(cmd, payload)):
+                        if not self._write(encode_request(cmd, payload)):
                             raise MspLinkDown(cmd, "serial link down")
                         return await fut
                     finally:
@@ -91,7 +92,7 @@ class MspClient:
             if fut is None or fut.done():
                 self.unmatched[f.cmd] += 1
                 continue
-            if f.is_error:
+            if f.direction == Direction.ERROR:
                 fut.set_exception(MspError(f.cmd, "refused by the controller ($M!)"))
             else:
                 fut.set_result(f.payload)

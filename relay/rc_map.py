@@ -35,7 +35,7 @@ AUX_LOW_US = 1000
 AUX_HIGH_US = 2000
 CHANNELS = 8
 """Always send at least 8 channels: Betaflight sets omitted ones to 0 µs (invalid)."""
-RATES_TYPE_ACTUAL = 4
+RATES_TYPE_ACTUAL = 3
 
 HEADING_KP_PER_S = 2.0
 """Heading loop gain: commanded yaw rate (deg/s) per degree of heading error."""

@@ -1,0 +1,235 @@
+"""``relay fc-setup``: the one-time settings that make a Betaflight controller fly quadlink.
+
+Over MSP only (never the interactive CLI: entering it blocks arming until a reboot),
+saved with MSP_EEPROM_WRITE, which does not reboot. Each step reads the current
+value, writes only what differs, and reports the change (docs/BETAFLIGHT.md):
+
+1. MSP as the receiver (feature RX_MSP, bit 14); the other RX features are cleared.
+   A changed receiver takes effect after the next power cycle (the only step that does).
+2. ARM on AUX1 and ANGLE on AUX2, both 1700..2100 µs; any other mode range on AUX1
+   or AUX2 is removed (a stray FLIP OVER AFTER CRASH on the arm switch is a hazard).
+3. ACTUAL rates, expo 0, ``rc_rate = srate`` on every axis (roll/pitch 67, yaw 20):
+   the stick-to-angle curve is then linear, ``angle = angle_limit * (us-1500)/500``.
+4. Betaflight's own failsafe, the second layer for a dead relay or a pulled cable:
+   throttle held during stage 1 (``rxfail`` throttle = hold), stage 1 of
+   ``failsafe_delay`` (1.0 s), then stage 2 AUTO-LAND: level, throttle
+   ``failsafe_throttle`` (1000 + 1000 * failsafe_power µs), disarm after
+   ``failsafe_landing_time`` (the relay's failsafe_duration, s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from relay.betaflight import BOX_ANGLE, BOX_ARM, MIN_API
+from relay.msp import MspCmd, parse_status_ex
+from relay.msp_client import MspClient, MspClientError
+from relay.serial_link import SerialLink
+from shared.msp import MspDecoder
+
+FEATURE_RX_MSP = 1 << 14
+RX_FEATURES = (1 << 0) | (1 << 3) | (1 << 13) | (1 << 25)
+"""RX_PPM, RX_SERIAL, RX_PARALLEL_PWM, RX_SPI: only one receiver feature may be on."""
+SWITCH_START_STEP = (1700 - 900) // 25
+SWITCH_END_STEP = (2100 - 900) // 25
+ARM_AUX = 0
+ANGLE_AUX = 1
+TILT_RATE = 67
+YAW_RATE = 20
+RATES_TYPE_ACTUAL = 3
+RXFAIL_HOLD = 1
+THROTTLE_RXFAIL_INDEX = 3
+"""rxfail indexes channels in Betaflight's internal order R, P, Y, T."""
+FAILSAFE_DELAY_DS = 10
+FAILSAFE_PROCEDURE_AUTO_LAND = 0
+CONNECT_TIMEOUT_S = 5.0
+REQUEST_TIMEOUT_S = 1.0
+
+
+class SetupError(Exception):
+    """fc-setup cannot continue; ``str()`` is the one-line reason."""
+
+
+@dataclass(frozen=True, slots=True)
+class SetupOptions:
+    failsafe_power: float = 0.3
+    failsafe_duration_s: float = 10.0
+
+
+async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str], None]) -> int:
+    """Configure the controller at ``url``; returns the number of changed settings."""
+    up = asyncio.Event()
+    client: MspClient
+    link = SerialLink(
+        url,
+        baud,
+        on_frames=lambda fs: client.on_frames(fs),
+        on_state=lambda s: up.set() if s else up.clear(),
+        on_written=lambda _t: None,
+        decoder=MspDecoder(),
+    )
+    client = MspClient(link.send)
+    task = asyncio.create_task(link.run(), name="fc-setup-link")
+    try:
+        try:
+            await asyncio.wait_for(up.wait(), CONNECT_TIMEOUT_S)
+        except TimeoutError:
+            raise SetupError(f"{url}: cannot open within {CONNECT_TIMEOUT_S:g} s") from None
+        try:
+            return await _configure(client, opts, say)
+        except MspClientError as exc:
+            raise SetupError(str(exc)) from None
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        link.close()
+
+
+async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str], None]) -> int:
+    async def req(cmd: MspCmd, payload: bytes = b"") -> bytes:
+        return await client.request(cmd, payload, REQUEST_TIMEOUT_S)
+
+    variant = (await req(MspCmd.FC_VARIANT)).decode("ascii", "replace")
+    ver = ".".join(str(b) for b in (await req(MspCmd.FC_VERSION))[:3])
+    api_raw = await req(MspCmd.API_VERSION)
+    api = (api_raw[1], api_raw[2])
+    if variant != "BTFL":
+        raise SetupError(f"controller firmware is {variant!r} {ver}, not Betaflight (BTFL)")
+    if api < MIN_API:
+        raise SetupError(
+            f"Betaflight {ver} (MSP API {api[0]}.{api[1]}) is too old: fc-setup needs MSP API "
+            f"{MIN_API[0]}.{MIN_API[1]} (Betaflight 4.4) or newer; update the firmware"
+        )
+    say(f"controller: Betaflight {ver}, MSP API {api[0]}.{api[1]}")
+    boxes = list(await req(MspCmd.BOXIDS))
+    st = parse_status_ex(await req(MspCmd.STATUS_EX))
+    if BOX_ARM in boxes and st.mode_flags >> boxes.index(BOX_ARM) & 1:
+        raise SetupError("the controller is armed: disarm it first")
+    changes = 0
+
+    def changed(what: str, old: object, new: object) -> None:
+        nonlocal changes
+        if old == new:
+            say(f"  {what}: {new} (unchanged)")
+        else:
+            say(f"  {what}: {old} -> {new}")
+            changes += 1
+
+    # 1. receiver
+    (features,) = struct.unpack("<I", (await req(MspCmd.FEATURE_CONFIG))[:4])
+    want = (features & ~RX_FEATURES) | FEATURE_RX_MSP
+    changed("receiver", _rx_name(features), _rx_name(want))
+    reboot = want != features
+    if reboot:
+        await req(MspCmd.SET_FEATURE_CONFIG, struct.pack("<I", want))
+
+    # 2. mode ranges
+    raw = await req(MspCmd.MODE_RANGES)
+    slots = [tuple(raw[i : i + 4]) for i in range(0, len(raw) - 3, 4)]
+    wanted = {BOX_ARM: ARM_AUX, BOX_ANGLE: ANGLE_AUX}
+    names = {BOX_ARM: "ARM", BOX_ANGLE: "ANGLE"}
+    placed: dict[int, int] = {}
+    for i, (perm, aux, start, end) in enumerate(slots):
+        used = start < end
+        if not used:
+            continue
+        if perm in wanted and perm not in placed:
+            placed[perm] = i
+            continue
+        if aux in (ARM_AUX, ANGLE_AUX) or perm in wanted:
+            say(f"  mode range {i}: box {perm} on AUX{aux + 1} removed (conflicts with quadlink)")
+            await req(MspCmd.SET_MODE_RANGE, bytes([i, 0, 0, 0, 0]))
+            slots[i] = (0, 0, 0, 0)
+            changes += 1
+    free = [i for i, s in enumerate(slots) if s[2] >= s[3] and i not in placed.values()]
+    for perm, aux in wanted.items():
+        new = (perm, aux, SWITCH_START_STEP, SWITCH_END_STEP)
+        slot = placed.get(perm)
+        if slot is None:
+            if not free:
+                raise SetupError("no free mode range slot")
+            slot = free.pop(0)
+        i = slot
+        old = slots[i]
+        label = f"{names[perm]} mode"
+        changed(label, _range_text(old) if old[2] < old[3] else "none", _range_text(new))
+        if old != new:
+            await req(MspCmd.SET_MODE_RANGE, bytes([i, *new]))
+
+    # 3. rates
+    t = bytearray(await req(MspCmd.RC_TUNING))
+    if len(t) < 23:
+        raise SetupError(f"MSP_RC_TUNING reply of {len(t)} bytes is too short")
+    old_t = bytes(t)
+    for off, v in ((0, TILT_RATE), (12, TILT_RATE), (11, YAW_RATE)):  # rc_rate R, P, Y
+        t[off] = v
+    for off, v in ((2, TILT_RATE), (3, TILT_RATE), (4, YAW_RATE)):  # srate R, P, Y
+        t[off] = v
+    for off in (1, 13, 10):  # expo R, P, Y
+        t[off] = 0
+    t[22] = RATES_TYPE_ACTUAL
+    changed("rates (rc_rate/srate/expo R P Y, type)", _rates_text(old_t), _rates_text(bytes(t)))
+    if bytes(t) != old_t:
+        await req(MspCmd.SET_RC_TUNING, bytes(t))
+
+    # 4. failsafe
+    rxf = await req(MspCmd.RXFAIL_CONFIG)
+    off = 3 * THROTTLE_RXFAIL_INDEX
+    if len(rxf) >= off + 3:
+        mode, value = rxf[off], struct.unpack_from("<H", rxf, off + 1)[0]
+        changed("rxfail throttle", _rxfail_text(mode), _rxfail_text(RXFAIL_HOLD))
+        if mode != RXFAIL_HOLD:
+            await req(
+                MspCmd.SET_RXFAIL_CONFIG,
+                struct.pack("<BBH", THROTTLE_RXFAIL_INDEX, RXFAIL_HOLD, value),
+            )
+    fs = bytearray(await req(MspCmd.FAILSAFE_CONFIG))
+    if len(fs) < 8:
+        raise SetupError(f"MSP_FAILSAFE_CONFIG reply of {len(fs)} bytes is too short")
+    old_fs = bytes(fs)
+    thr = round(1000 + 1000 * opts.failsafe_power)
+    landing = max(1, min(250, round(opts.failsafe_duration_s)))
+    fs[0] = FAILSAFE_DELAY_DS
+    fs[1] = landing
+    struct.pack_into("<H", fs, 2, thr)
+    fs[7] = FAILSAFE_PROCEDURE_AUTO_LAND
+    changed("failsafe (delay, procedure, throttle, landing time)", _fs_text(old_fs), _fs_text(fs))
+    if bytes(fs) != old_fs:
+        await req(MspCmd.SET_FAILSAFE_CONFIG, bytes(fs))
+
+    if changes:
+        await client.request(MspCmd.EEPROM_WRITE, b"", 2.0)
+        say(f"saved {changes} change(s) (MSP_EEPROM_WRITE, no reboot)")
+    else:
+        say("nothing to change")
+    if reboot:
+        say("the receiver changed: power-cycle the controller once for it to take effect")
+    return changes
+
+
+def _rx_name(features: int) -> str:
+    for bit, name in ((14, "MSP"), (3, "SERIAL"), (0, "PPM"), (13, "PARALLEL_PWM"), (25, "SPI")):
+        if features >> bit & 1:
+            return name
+    return "none"
+
+
+def _range_text(s: tuple[int, ...]) -> str:
+    return f"AUX{s[1] + 1} {900 + 25 * s[2]}..{900 + 25 * s[3]} us"
+
+
+def _rates_text(t: bytes) -> str:
+    return f"{t[0]}/{t[2]}/{t[1]} {t[12]}/{t[3]}/{t[13]} {t[11]}/{t[4]}/{t[10]} type {t[22]}"
+
+
+def _rxfail_text(mode: int) -> str:
+    return {0: "auto", 1: "hold", 2: "set"}.get(mode, str(mode))
+
+
+def _fs_text(fs: bytes | bytearray) -> str:
+    proc = {0: "AUTO-LAND", 1: "DROP", 2: "GPS-RESCUE"}.get(fs[7], str(fs[7]))
+    thr = struct.unpack_from("<H", fs, 2)[0]
+    return f"{fs[0] / 10:g} s, {proc}, {thr} us, {fs[1]} s"
