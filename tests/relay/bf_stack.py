@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import signal
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,6 +138,32 @@ class Stack:
             with contextlib.suppress(ValueError):
                 out.append(json.loads(line))
         return out
+
+    def last_truth_t(self) -> float | None:
+        """The plant time of the newest complete truth record (reads the file's tail)."""
+        with self.truth_path.open("rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 4096))
+            lines = f.read().splitlines()
+        for line in reversed(lines[1:] if len(lines) > 1 else lines):
+            with contextlib.suppress(ValueError):
+                t: float = json.loads(line)["t"]
+                return t
+        return None
+
+    async def plant_offset(self, within: float = 1.0) -> float:
+        """plant time - loop time, estimated from the freshest truth records: the log is
+        written in real time but flushed in chunks, so the largest offset seen is the one
+        with the least flush delay."""
+        loop = asyncio.get_running_loop()
+        best = -math.inf
+        end = loop.time() + within
+        while loop.time() < end:
+            t = self.last_truth_t()
+            if t is not None:
+                best = max(best, t - loop.time())
+            await asyncio.sleep(0.01)
+        return best
 
     async def fly(self, table: Path, *extra: str) -> asyncio.subprocess.Process:
         return await asyncio.create_subprocess_exec(

@@ -26,6 +26,8 @@ TILT_RMS_MAX_DEG = 2.0
 YAW_TUNING = (("angle_limit", 45),)
 """A setting written over MSP before the flight (read back by the relay: the RC mapping follows)."""
 HEADING_MEAN_MAX_DEG = 5.0
+LEVEL_WITHIN_S = 0.7
+"""A dead ground station: the vehicle is level (< 1.5 deg) this long after it died."""
 SETTLE_S = 0.8
 """Samples this soon after a setpoint change are not counted in the tracking error."""
 
@@ -103,10 +105,10 @@ async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
         sp45 = [r["t"] for r in log if r["type"] == "setpoint" and r.get("angle_z") == 45.0]
         held = [a for a in turn if sp45 and sp45[0] + 3.0 <= a["t"] <= sp45[0] + 5.0]
         assert held, "no attitude while heading 45 was commanded"
-        errs = [_wrap(a["angle_z"] - 45.0) for a in held]
-        mean = sum(errs) / len(errs)
+        herrs = [_wrap(a["angle_z"] - 45.0) for a in held]
+        mean = sum(herrs) / len(herrs)
         # Betaflight's own yaw loop keeps a residual swing on this airframe (docs/BETAFLIGHT.md)
-        assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, errs)) < 15.0, errs
+        assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, herrs)) < 15.0, herrs
     finally:
         await stop_stack(s)
 
@@ -129,9 +131,10 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
         # airborne, tilted 5 deg
         await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
-        await asyncio.sleep(1.0)
+        offset = await s.plant_offset(1.0)
+        loop = asyncio.get_running_loop()
         # 0.4 s stall of the ground station's stream: RC keeps going at 50 Hz
-        t_stall = s.truth()[-1]["t"]
+        t_stall = loop.time() + offset
         gs.send_signal(signal.SIGSTOP)
         await asyncio.sleep(0.4)
         gs.send_signal(signal.SIGCONT)
@@ -141,14 +144,15 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         h = await s.health()
         assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
         # kill the ground station: level within 0.7 s, disarmed after failsafe_duration
-        await asyncio.sleep(0.5)
-        t_kill = s.truth()[-1]["t"]
-        tilt_before = abs(s.truth()[-1]["true_angles"][1])
+        offset = await s.plant_offset(0.5)
+        t_kill = loop.time() + offset
         gs.kill()
         await gs.wait()
         await asyncio.sleep(1.0)
-        after = [r for r in s.truth() if r["t"] >= t_kill + 0.7]
-        assert tilt_before > 3.0, tilt_before
+        truth = s.truth()
+        before = [r for r in truth if t_kill - 0.3 <= r["t"] <= t_kill]
+        after = [r for r in truth if r["t"] >= t_kill + LEVEL_WITHIN_S]
+        assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
         assert after and abs(after[0]["true_angles"][1]) < 1.5, after[:1]
         assert all(r["armed"] for r in after[:5]), "disarmed too early"
         h = await s.health()
