@@ -100,6 +100,13 @@ async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
             rms_x = math.sqrt(sum(e[0] ** 2 for e in errs) / len(errs))
             rms_y = math.sqrt(sum(e[1] ** 2 for e in errs) / len(errs))
             assert rms_x < TILT_RMS_MAX_DEG and rms_y < TILT_RMS_MAX_DEG, (want, rms_x, rms_y)
+        # the admin commands answer from what Betaflight offers
+        rc, text = await s.gs("modules")
+        assert rc == 0 and "ATTITUDE_CTRL" in text and "PWM_OUT" in text, text
+        rc, text = await s.gs("errors")
+        assert rc == 0 and "ARMED" in text and "DISARMED" in text, text
+        rc, text = await s.gs("reset")
+        assert rc != 0 and "NOT_ALLOWED" in text, text
         # turned to the commanded heading (the relay's heading hold)
         turn = [r for r in log if r["type"] == "attitude"]
         sp45 = [r["t"] for r in log if r["type"] == "setpoint" and r.get("angle_z") == 45.0]

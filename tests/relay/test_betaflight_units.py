@@ -1,0 +1,231 @@
+"""Unit tests of the Betaflight backend's pure parts: RC mapping, MSP payloads, the MSP
+client over a real TCP socket (pyserial's socket:// URL, as the relay opens the SITL)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import struct
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from relay import rc_map
+from relay.betaflight import euler_to_quat, parse_rates, switches_problem
+from relay.msp import (
+    MspCmd,
+    MspPayloadError,
+    arming_disable_names,
+    encode_rc,
+    parse_analog,
+    parse_attitude,
+    parse_status_ex,
+)
+from relay.msp_client import MspClient, MspError, MspLinkDown, MspTimeout
+from relay.serial_link import SerialLink
+from shared.msp import Direction, MspDecoder, encode
+from shared.quaternion import attitude_angles
+
+LINEAR = rc_map.Rates(45.0, (67, 67, 20), (67, 67, 20))
+DEFAULT_BF = rc_map.Rates(60.0, (7, 7, 7), (67, 67, 67))
+
+
+def test_linear_rates_give_the_linear_angle_mapping() -> None:
+    # angle = angle_limit * (us - 1500) / 500 (docs/BETAFLIGHT.md)
+    assert rc_map.tilt_us(0.0, 0, LINEAR) == 1500
+    assert rc_map.tilt_us(9.0, 0, LINEAR) == 1600
+    assert rc_map.tilt_us(-22.5, 1, LINEAR) == 1250
+    assert rc_map.tilt_us(90.0, 1, LINEAR) == 2000  # clamped at angle_limit
+
+
+def test_nonlinear_rates_are_inverted_exactly() -> None:
+    for angle in (1.0, 5.0, 20.0, -7.0):
+        us = rc_map.tilt_us(angle, 0, DEFAULT_BF)
+        x = (us - 1500) / 500
+        c, m = 70.0, 670.0
+        rate = c * x + (m - c) * x * abs(x)
+        assert DEFAULT_BF.angle_limit_deg * rate / m == pytest.approx(angle, abs=0.15)
+
+
+def test_rates_problems_are_named() -> None:
+    assert rc_map.rates_problem(LINEAR) is None
+    assert "not ACTUAL" in str(
+        rc_map.rates_problem(rc_map.Rates(45, (1, 1, 1), (1, 1, 1), rates_type=0))
+    )
+    assert "expo" in str(
+        rc_map.rates_problem(rc_map.Rates(45, (1, 1, 1), (1, 1, 1), expo=(5, 0, 0)))
+    )
+
+
+def test_heading_signs_and_limits() -> None:
+    # quadlink heading +90 (counter-clockwise) is Betaflight's compass 270
+    assert rc_map.bf_heading(90.0) == 270.0
+    assert rc_map.bf_heading(-45.0) == 45.0
+    # target clockwise of the vehicle: positive (clockwise) rate, limited
+    assert rc_map.heading_rate(10.0, 0.0) == pytest.approx(10.0 * rc_map.HEADING_KP_PER_S)
+    assert rc_map.heading_rate(350.0, 10.0) < 0  # the short way round
+    assert rc_map.heading_rate(180.0, 0.0) in (rc_map.MAX_YAW_RATE_DPS, -rc_map.MAX_YAW_RATE_DPS)
+    assert rc_map.yaw_rate_us(0.0, LINEAR) == 1500
+    assert rc_map.yaw_rate_us(20.0, LINEAR) == 1550  # 200 deg/s full stick, linear
+
+
+def test_channels_layout_and_safe_frame() -> None:
+    ch = rc_map.channels(
+        power=0.5, angle_x=0, angle_y=0, yaw_rate_dps=None, arm_switch=True, rates=LINEAR
+    )
+    assert ch == (1500, 1500, 1500, 1500, 2000, 2000, 1500, 1500)  # AETR, AUX1 arm, AUX2 angle
+    safe = rc_map.channels(
+        power=0.9, angle_x=20, angle_y=20, yaw_rate_dps=30, arm_switch=False, rates=None
+    )
+    assert safe == (1500, 1500, 1000, 1500, 1000, 2000, 1500, 1500)
+    assert rc_map.throttle_us(float("nan")) == 1000
+    assert rc_map.throttle_us(-1.0) == 1000 and rc_map.throttle_us(2.0) == 2000
+
+
+@given(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1e6, 1e6),
+    st.floats(-1e6, 1e6),
+    st.floats(-1e6, 1e6) | st.none(),
+    st.booleans(),
+)
+def test_channels_always_in_range(
+    p: float, ax: float, ay: float, yaw: float | None, arm: bool
+) -> None:
+    ch = rc_map.channels(
+        power=p, angle_x=ax, angle_y=ay, yaw_rate_dps=yaw, arm_switch=arm, rates=DEFAULT_BF
+    )
+    assert len(ch) >= 8 and all(1000 <= c <= 2000 for c in ch)
+    assert len(encode_rc(ch)) == 6 + 2 * len(ch)
+
+
+def test_status_ex_and_arming_flags() -> None:
+    # measured layout of Betaflight 4.6 SITL (25 bytes): ARM mode bit set, flags RXLOSS|ARM_SWITCH
+    p = bytearray(25)
+    struct.pack_into("<I", p, 6, 1)
+    p[15] = 0  # no extra mode bytes
+    p[16] = 29
+    struct.pack_into("<I", p, 17, (1 << 2) | (1 << 28))
+    s = parse_status_ex(bytes(p))
+    assert s.mode_flags == 1 and s.arming_flag_count == 29
+    assert arming_disable_names(s.arming_disable_flags, s.arming_flag_count) == [
+        "RXLOSS",
+        "ARM_SWITCH",
+    ]
+    # an older firmware with fewer flags: its top bit is still ARM_SWITCH
+    assert arming_disable_names(1 << 24, 25) == ["ARM_SWITCH"]
+    with pytest.raises(MspPayloadError):
+        parse_status_ex(bytes(10))
+
+
+def test_attitude_analog_and_rates_payloads() -> None:
+    a = parse_attitude(struct.pack("<hhh", 100, -50, 270))
+    assert (a.roll_deg, a.pitch_deg, a.yaw_deg) == (10.0, -5.0, 270.0)
+    an = parse_analog(struct.pack("<BHHhH", 120, 300, 0, 1234, 1187))
+    assert an.voltage_v == pytest.approx(11.87) and an.current_a == pytest.approx(12.34)
+    assert parse_analog(struct.pack("<BHHh", 120, 300, 0, 50)).voltage_v == pytest.approx(12.0)
+    t = bytearray(24)
+    t[0], t[12], t[11], t[2], t[3], t[4], t[22] = 67, 67, 20, 67, 67, 20, 3
+    pa = bytearray(30)
+    pa[17] = 45
+    r = parse_rates(bytes(t), bytes(pa))
+    assert r == LINEAR
+    with pytest.raises(MspPayloadError):
+        parse_rates(bytes(10), bytes(pa))
+
+
+@given(st.binary(max_size=64))
+def test_payload_parsers_never_fail_otherwise(data: bytes) -> None:
+    for fn in (parse_attitude, parse_analog, parse_status_ex):
+        with contextlib.suppress(MspPayloadError):
+            fn(data)
+    switches_problem(data)
+
+
+def test_switch_ranges() -> None:
+    ok = bytes([0, 0, 32, 48, 1, 1, 32, 48]) + bytes(72)
+    assert switches_problem(ok) is None
+    assert "ANGLE on AUX2" in str(switches_problem(bytes([0, 0, 32, 48]) + bytes(76)))
+    clash = ok[:8] + bytes([13, 0, 32, 48]) + bytes(68)
+    assert "also uses AUX1" in str(switches_problem(clash))
+
+
+def test_attitude_quaternion_round_trip() -> None:
+    w, x, y, z = euler_to_quat(10.0, -5.0, 270.0)  # Betaflight: roll right, nose up, 270
+    q = (w, x, y, z)
+    ax, ay, heading = attitude_angles(q)
+    # quadlink's angle_x is asin of the tilted Y axis, Betaflight's roll an Euler angle:
+    # equal to within 0.05 deg at these tilts
+    assert ax == pytest.approx(10.0, abs=0.05)
+    assert ay == pytest.approx(-5.0, abs=1e-6)
+    assert heading == pytest.approx(90.0, abs=1e-6)  # quadlink: counter-clockwise
+    assert math.isclose(sum(v * v for v in q), 1.0)
+
+
+async def test_msp_client_over_a_tcp_serial_url() -> None:
+    """A real TCP server plays the controller: replies by cmd, $M! errors, silence, unplug."""
+    conns: list[asyncio.StreamWriter] = []
+
+    async def fc(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        conns.append(w)
+        dec = MspDecoder()
+        while data := await r.read(256):
+            for f in dec.feed(data):
+                if f.cmd == MspCmd.FC_VARIANT:
+                    w.write(encode(f.cmd, b"BTFL", Direction.FROM_FC))
+                elif f.cmd == MspCmd.EEPROM_WRITE:
+                    w.write(encode(f.cmd, b"", Direction.ERROR))
+                # MSP_ATTITUDE: never answered
+        w.close()
+
+    server = await asyncio.start_server(fc, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    up = asyncio.Event()
+    client: MspClient
+
+    def on_state(s: bool) -> None:  # as BetaflightBackend does
+        if s:
+            up.set()
+        else:
+            up.clear()
+            client.link_lost()
+
+    link = SerialLink(
+        f"socket://127.0.0.1:{port}",
+        115200,
+        on_frames=lambda fs: client.on_frames(fs),
+        on_state=on_state,
+        on_written=lambda _t: None,
+        decoder=MspDecoder(),
+    )
+    client = MspClient(link.send)
+    task = asyncio.create_task(link.run())
+    try:
+        await asyncio.wait_for(up.wait(), 5)
+        assert await client.request(MspCmd.FC_VARIANT) == b"BTFL"
+        with pytest.raises(MspError):
+            await client.request(MspCmd.EEPROM_WRITE)
+        with pytest.raises(MspTimeout):
+            await client.request(MspCmd.ATTITUDE, timeout=0.1)
+        # two requests of one command: one at a time, both answered
+        a, b = await asyncio.gather(
+            client.request(MspCmd.FC_VARIANT), client.request(MspCmd.FC_VARIANT)
+        )
+        assert a == b == b"BTFL"
+        # unplug: the request in flight fails at once, the link comes back by itself
+        pending = asyncio.create_task(client.request(MspCmd.ATTITUDE, timeout=5))
+        await asyncio.sleep(0.05)
+        conns[-1].close()
+        with pytest.raises(MspLinkDown):
+            await asyncio.wait_for(pending, 2)
+        await asyncio.wait_for(up.wait(), 5)
+        assert await client.request(MspCmd.FC_VARIANT) == b"BTFL"
+        assert link.opens == 2
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        link.close()
+        server.close()
+        await server.wait_closed()
