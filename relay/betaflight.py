@@ -32,15 +32,15 @@ STATUS_EX's ARM mode flag changes, ARM_REFUSED from the state machine above.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 import struct
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 from onboard.checker import Checker, Event
 from relay.msp import (
@@ -325,6 +325,7 @@ class BetaflightBackend:
         self.rc_last: tuple[int, ...] = ()
         self.stats: Counter[str] = Counter()
         self._tasks: list[asyncio.Task[None]] = []
+        self._requests: set[asyncio.Task[None]] = set()
         self._conn = asyncio.Event()
         self._conn_id = 0
 
@@ -350,9 +351,10 @@ class BetaflightBackend:
             for t in done:
                 t.result()
         finally:
-            for t in self._tasks:
+            tasks = [*self._tasks, *self._requests]
+            for t in tasks:
                 t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+            await asyncio.gather(*tasks, return_exceptions=True)
             self._tasks = []
 
     def close(self) -> None:
@@ -390,6 +392,7 @@ class BetaflightBackend:
             if st is not None
             else None,
             "rates_problem": self.rates_problem,
+            "last_arm_refusal": self.last_refusal or None,
             "rc_frames": self.rc_frames,
             "rc_acks": self.rc_acks,
             "rc_ticks_unacked": self.stats["rc_ticks_unacked"],
@@ -757,14 +760,17 @@ class BetaflightBackend:
             return MeasurementResponse(module, (self.analog.voltage_v, self.analog.current_a))
         return MeasurementResponse(module, ())
 
-    def _spawn(self, coro: Awaitable[None]) -> None:
-        async def guarded() -> None:
-            with contextlib.suppress(asyncio.CancelledError):
-                await coro
+    def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
+        """A request answered over MSP (param list/set): owned here, cancelled by run()'s
+        shutdown; an unexpected error is logged, never lost."""
+        t = asyncio.create_task(coro, name="bf-request")
+        self._requests.add(t)
+        t.add_done_callback(self._request_done)
 
-        t = asyncio.ensure_future(guarded())
-        self._tasks.append(t)
-        t.add_done_callback(lambda _t: self._tasks.remove(_t) if _t in self._tasks else None)
+    def _request_done(self, t: asyncio.Task[None]) -> None:
+        self._requests.discard(t)
+        if not t.cancelled() and t.exception() is not None:
+            log.error("request failed", exc_info=t.exception())
 
     async def _read_param_sources(self) -> dict[MspCmd, bytes]:
         out: dict[MspCmd, bytes] = {}
