@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import re
 import struct
 
 import pytest
@@ -227,5 +228,52 @@ async def test_msp_client_over_a_tcp_serial_url() -> None:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         link.close()
+        server.close()
+        await server.wait_closed()
+
+
+async def _scripted_fc(answers: dict[int, bytes]) -> tuple[asyncio.Server, str]:
+    """A controller that answers from a table (for firmware this machine has no SITL of)."""
+
+    async def serve(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        dec = MspDecoder()
+        while data := await r.read(256):
+            for f in dec.feed(data):
+                a = answers.get(f.cmd)
+                w.write(
+                    encode(f.cmd, a or b"", Direction.FROM_FC if a is not None else Direction.ERROR)
+                )
+        w.close()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    return server, f"socket://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+
+
+@pytest.mark.parametrize(
+    ("variant", "api", "version", "message"),
+    [
+        (
+            b"BTFL",
+            bytes([0, 1, 44]),
+            bytes([4, 3, 2]),
+            "Betaflight 4.3.2 (MSP API 1.44) is too old",
+        ),
+        (b"INAV", bytes([0, 2, 5]), bytes([7, 1, 0]), "not Betaflight"),
+    ],
+)
+async def test_fc_setup_refuses_other_or_old_firmware(
+    variant: bytes, api: bytes, version: bytes, message: str
+) -> None:
+    from relay.fc_setup import SetupError, SetupOptions, fc_setup
+
+    server, url = await _scripted_fc(
+        {MspCmd.FC_VARIANT: variant, MspCmd.API_VERSION: api, MspCmd.FC_VERSION: version}
+    )
+    said: list[str] = []
+    try:
+        with pytest.raises(SetupError, match=re.escape(message)):
+            await fc_setup(url, 115200, SetupOptions(), said.append)
+        assert not said  # nothing was changed or claimed
+    finally:
         server.close()
         await server.wait_closed()
