@@ -10,8 +10,11 @@ for its lifetime: these tests serialise themselves against every other SITL run.
 from __future__ import annotations
 
 import asyncio
+import datetime
+import itertools
 import math
 import signal
+import time
 from pathlib import Path
 from typing import Any
 
@@ -30,33 +33,45 @@ LEVEL_WITHIN_S = 0.7
 """A dead ground station: the vehicle is level (< 1.5 deg) this long after it died."""
 SETTLE_S = 0.8
 """Samples this soon after a setpoint change are not counted in the tracking error."""
+STEP_HALF_S = 0.15
+"""Setpoint sent -> the plant halfway through a 5 deg step (relay <= 20 ms, Betaflight's
+RC smoothing and angle loop; measured 0.1-0.2 s)."""
 
 
 def _wrap(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def _tracking(log: list[dict[str, Any]]) -> dict[tuple[float, float], list[tuple[float, float]]]:
-    """(angle_x, angle_y) setpoint -> [(err_x, err_y)] of the attitude samples held there."""
-    sps = [r for r in log if r["type"] == "setpoint" and r.get("source") == "table"]
-    att = [r for r in log if r["type"] == "attitude"]
+def _table_changes(log: list[dict[str, Any]]) -> list[tuple[float, dict[str, Any]]]:
+    """(ground-station time, setpoint) of every change of the table's setpoint."""
+    out: list[tuple[float, dict[str, Any]]] = []
+    keys = ("power", "angle_x", "angle_y", "angle_z")
+    for r in log:
+        table = r["type"] == "setpoint" and r.get("source") == "table"
+        if table and (not out or any(out[-1][1][k] != r[k] for k in keys)):
+            out.append((r["t"], r))
+    return out
+
+
+def _tracking(
+    log: list[dict[str, Any]], truth: list[dict[str, Any]]
+) -> dict[tuple[float, float], list[tuple[float, float]]]:
+    """(angle_x, angle_y) setpoint -> [(err_x, err_y)] of the plant's true attitude (truth
+    log, 50 Hz) while that setpoint was held, from SETTLE_S after the change to just before
+    the next. The ground station's clock is mapped onto the plant's at the first tilt: the
+    plant crosses half of the +5 deg step STEP_HALF_S after the setpoint was sent."""
+    changes = _table_changes(log)
+    first = next(t for t, r in changes if r["angle_y"] == 5.0)
+    cross = next(r["t"] for r in truth if r["true_angles"][1] > 2.5)
+    offset = cross - STEP_HALF_S - first
     out: dict[tuple[float, float], list[tuple[float, float]]] = {}
-    i = 0
-    changed_at = -math.inf
-    cur: dict[str, Any] | None = None
-    for a in att:
-        while i < len(sps) and sps[i]["t"] <= a["t"]:
-            new = sps[i]
-            if cur is None or (new["angle_x"], new["angle_y"]) != (cur["angle_x"], cur["angle_y"]):
-                changed_at = new["t"]
-            cur = new
-            i += 1
-        if cur is None or a["t"] - changed_at < SETTLE_S or i >= len(sps):
-            continue
-        key = (cur["angle_x"], cur["angle_y"])
-        out.setdefault(key, []).append(
-            (a["angle_x"] - cur["angle_x"], a["angle_y"] - cur["angle_y"])
-        )
+    for (t0, sp), (t1, _) in itertools.pairwise(changes):
+        lo, hi = t0 + offset + SETTLE_S, t1 + offset - 0.05
+        key = (sp["angle_x"], sp["angle_y"])
+        for r in truth:
+            if lo <= r["t"] <= hi:
+                ax, ay, _h = r["true_angles"]
+                out.setdefault(key, []).append((ax - sp["angle_x"], ay - sp["angle_y"]))
     return out
 
 
@@ -93,10 +108,10 @@ async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
         assert max(heights) > 0.5, max(heights)
         assert heights[-1] < 0.05, heights[-1]
         # +-5 deg tilts about the right axes, within 2 deg RMS on both axes
-        tr = _tracking(log)
+        tr = _tracking(log, truth)
         for want in ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (-5.0, 0.0)):
             errs = tr.get(want)
-            assert errs and len(errs) >= 5, (want, tr.keys())
+            assert errs and len(errs) >= 20, (want, tr.keys())
             rms_x = math.sqrt(sum(e[0] ** 2 for e in errs) / len(errs))
             rms_y = math.sqrt(sum(e[1] ** 2 for e in errs) / len(errs))
             assert rms_x < TILT_RMS_MAX_DEG and rms_y < TILT_RMS_MAX_DEG, (want, rms_x, rms_y)
@@ -118,6 +133,13 @@ async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
         assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, herrs)) < 15.0, herrs
     finally:
         await stop_stack(s)
+
+
+def _log_time(log: str, text: str) -> float:
+    """Wall-clock time (s since the epoch) of the relay log's first line containing text."""
+    line = next(x for x in log.splitlines() if text in x)
+    stamp = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+    return stamp.timestamp()
 
 
 async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
@@ -151,21 +173,32 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         h = await s.health()
         assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
         # kill the ground station: level within 0.7 s, disarmed after failsafe_duration
-        offset = await s.plant_offset(0.5)
-        t_kill = loop.time() + offset
+        await asyncio.sleep(0.5)
+        kill_wall = time.time()
         gs.kill()
         await gs.wait()
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.5)
+        # kill -> the relay's FAILSAFE (wall clock, the relay's log) + FAILSAFE's first RC
+        # frame -> level (plant clock: the throttle step to failsafe_power marks it)
+        fs_wall = _log_time(s.relay.log(), "LINKED -> FAILSAFE")
         truth = s.truth()
-        before = [r for r in truth if t_kill - 0.3 <= r["t"] <= t_kill]
-        after = [r for r in truth if r["t"] >= t_kill + LEVEL_WITHIN_S]
+        t_drop = next(
+            r["t"] for r in truth if r["t"] > t_stall + 1.0 and sum(r["motors"]) / 4 < 0.42
+        )
+        before = [r for r in truth if t_drop - 0.3 <= r["t"] < t_drop]
         assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
-        assert after and abs(after[0]["true_angles"][1]) < 1.5, after[:1]
+        t_level = next(r["t"] for r in truth if r["t"] >= t_drop and abs(r["true_angles"][1]) < 1.5)
+        assert fs_wall - kill_wall <= 0.5 + 0.05, fs_wall - kill_wall
+        assert (fs_wall - kill_wall) + (t_level - t_drop) <= LEVEL_WITHIN_S, (
+            fs_wall - kill_wall,
+            t_level - t_drop,
+        )
+        after = [r for r in truth if r["t"] >= t_drop]
         assert all(r["armed"] for r in after[:5]), "disarmed too early"
         h = await s.health()
         assert h["state"] == "FAILSAFE", h
         last = await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
-        assert last["t"] - t_kill >= failsafe_s, (last["t"], t_kill)
+        assert last["t"] - t_drop >= failsafe_s - 0.1, (last["t"], t_drop)
         h = await s.wait_health(lambda h: h["state"] == "LANDED", 3, "never LANDED")
         assert h["fc_armed"] is False
     finally:
