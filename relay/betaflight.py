@@ -655,7 +655,10 @@ class BetaflightBackend:
         armed = bool(st.mode_flags >> self.arm_bit & 1)
         was = self.fc_armed
         self.fc_armed = armed
-        if was is None or was == armed:
+        if was is None:
+            self._first_status(armed)
+            return
+        if was == armed:
             return
         t = self._t()
         if armed:
@@ -668,6 +671,24 @@ class BetaflightBackend:
                 self._set_phase(ArmPhase.DISARMED)
             else:
                 log.info("Betaflight reports DISARMED")
+
+    def _first_status(self, armed: bool) -> None:
+        """The first status after (re)connecting: carry on with what the controller is.
+
+        A short USB glitch leaves Betaflight armed and flying: the relay resumes (the
+        switch stays high when the ground station still asks for ARM; never a disarm in
+        the air because the relay lost track). After a longer outage Betaflight went
+        through its own failsafe and disarmed: the relay logs DISARMED and needs a new
+        arm at zero power, as Betaflight does (NOT_DISARMED)."""
+        sp = self.sp
+        if armed and sp is not None and sp.armed:
+            if self.phase != ArmPhase.ARMED:
+                log.warning("Betaflight is armed at (re)connection: resuming control")
+            self._set_phase(ArmPhase.ARMED)
+        elif not armed and self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
+            log.warning("Betaflight disarmed while the link was down (%s)", self._flags())
+            self.checker.log(self._t(), Module.ATTITUDE_CTRL, Event.DISARMED)
+            self._set_phase(ArmPhase.DISARMED)
 
     # ------------------------------------------------------------ requests
 

@@ -20,7 +20,11 @@ from typing import Any
 
 import pytest
 
+from shared.envelope import read_key_file
+from shared.ids import SetpointFlag
+from shared.messages import Setpoint
 from tests.relay.bf_stack import Stack, start_stack, stop_stack
+from tests.relay.helpers import Ground
 
 pytestmark = [pytest.mark.timeout(400), pytest.mark.betaflight_sitl]
 
@@ -202,4 +206,47 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         h = await s.wait_health(lambda h: h["state"] == "LANDED", 3, "never LANDED")
         assert h["fc_armed"] is False
     finally:
+        await stop_stack(s)
+
+
+async def test_usb_glitch_in_flight_keeps_flying(tmp_path: Path) -> None:
+    """The serial link drops for a moment while armed and airborne (a USB glitch): the
+    relay reopens it, finds Betaflight still armed and resumes control; no disarm."""
+    s = await start_stack(tmp_path)
+    ground = await Ground.open(read_key_file(s.key_path), s.relay.listen)
+    sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+
+    async def stream() -> None:
+        loop = asyncio.get_running_loop()
+        start, k = loop.time(), 0
+        while True:
+            ground.send(sp)
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+
+    task = asyncio.create_task(stream())
+    try:
+        await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
+        sp = Setpoint(0.56, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        await _wait_truth(s, lambda r: r["pos"][2] > 0.5, 10)
+        sp = Setpoint(0.5, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        opens = s.proxy.connections
+        s.proxy.cut()
+        await s.wait_health(lambda h: not h["serial_up"], 3, "serial never reported down")
+        h = await s.wait_health(
+            lambda h: h["serial_up"] and h["fc_armed"] is not None, 5, "not re-identified"
+        )
+        assert s.proxy.connections == opens + 1
+        assert h["fc_armed"] is True and h["arm_phase"] == "armed", h
+        await asyncio.sleep(1.0)
+        h = await s.health()
+        assert h["fc_armed"] is True and h["state"] == "LINKED", h
+        assert s.truth()[-1]["armed"] and s.truth()[-1]["pos"][2] > 0.3
+        assert "resuming control" not in s.relay.log()  # it never lost the ARMED phase
+    finally:
+        sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+        await asyncio.sleep(0.3)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        ground.close()
         await stop_stack(s)
