@@ -89,6 +89,10 @@ at 1 kHz that makes Betaflight's clock run 1.7-3.8x fast on a loaded machine (fa
 loss). A step of 20 ms or more is never used, so ``simRate`` keeps its 1.0 and
 Betaflight runs on wall time. 25 ms, not 20, so rounding never brings a step under."""
 
+PRESET_5INCH = Path(__file__).with_name("betaflight-5inch.toml")
+"""The airframe ``--fc betaflight`` flies unless ``--config`` says otherwise: a 5-inch
+quad, what Betaflight's default PIDs are tuned for (docs/ONBOARD.md)."""
+
 LOCK_PATH = Path("/tmp/quadlink-sitl.lock")
 LOCK_TIMEOUT_S = 600.0
 """How long quad-sim waits for another SITL run on this machine to finish."""
@@ -167,9 +171,17 @@ def pressure_pa(height_m: float) -> float:
     return STANDARD_PRESSURE_PA * math.pow(1.0 - 2.25577e-5 * height_m, 5.25588)
 
 
-def fdm_packet(timestamp: float, world: World) -> bytes:
-    """The FDM packet of the plant's current state (MPU6050 model output for the IMU)."""
-    gyro, accel = world.imu_sample  # rad/s and g, plant body (Z up)
+def fdm_packet(timestamp: float, world: World, gyro_zero: Vec3 = (0.0, 0.0, 0.0)) -> bytes:
+    """The FDM packet of the plant's current state (MPU6050 model output for the IMU).
+
+    ``gyro_zero`` (rad/s, plant body) is subtracted from the gyro: the zero-rate offset
+    that Betaflight's gyro calibration would measure at boot on a real board. Its SITL
+    never calibrates a virtual gyro (``gyroSetCalibrationCycles``: 0 cycles for
+    ``GYRO_VIRTUAL``), so quad-sim does what that calibration would have done, with the
+    per-run offset the plant drew (a drift after boot, if configured, stays in).
+    """
+    (rx, ry, rz), accel = world.imu_sample  # rad/s and g, plant body (Z up)
+    gyro = (rx - gyro_zero[0], ry - gyro_zero[1], rz - gyro_zero[2])
     g = world.plant.gravity
     gx, gy, gz = flip(to_vehicle(gyro))
     ax, ay, az = flip(to_vehicle(accel))
@@ -284,13 +296,13 @@ class SitlProcess:
         return await self.proc.wait()
 
     async def stop(self) -> int | None:
-        """Stop the SITL and its watchdog (SIGTERM to the group, SIGKILL if it lingers)."""
+        """Stop the SITL and its watchdog (SIGTERM to the watchdog; SIGKILL to the group after)."""
         proc = self.proc
         if proc is None:
             return None
         if proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
+                proc.terminate()  # the watchdog stops the SITL, then exits with its status
             try:
                 await asyncio.wait_for(proc.wait(), STOP_TIMEOUT_S)
             except TimeoutError:
@@ -403,6 +415,8 @@ class BetaflightPlant:
         self.dt = 1.0 / config.rates.plant_hz
         self.world = World(config.plant, config.sensor, self.dt, random.Random(seed))
         self.world.q = plant_q_for_heading(config.plant.start_heading_deg)
+        self.gyro_zero: Vec3 = self.world.gyro_bias
+        """What Betaflight's boot calibration would remove (see :func:`fdm_packet`)."""
         self.motors: Motors = (0.0, 0.0, 0.0, 0.0)
         self.truth_log = truth_log
         self.counters = Counters()
@@ -423,12 +437,17 @@ class BetaflightPlant:
     def armed(self) -> bool:
         return max(self.motors) > ARMED_MOTOR_MIN
 
-    def truth(self) -> dict[str, object]:
-        """One truth-log record: the vehicle frame's attitude (see the module docstring)."""
+    def truth(self, mono: float) -> dict[str, object]:
+        """One truth-log record: the vehicle frame's attitude (see the module docstring).
+
+        ``mono`` is the monotonic clock (``time.monotonic()``, the event loop's clock) at
+        the record, so a test that drives the SITL can line its own events up with it.
+        """
         w = self.world
         q = vehicle_q(w.q)
         return {
             "t": round(w.t, 4),
+            "mono": round(mono, 4),
             "true_q": [round(v, 6) for v in q],
             # Betaflight's attitude in SITL is the FDM quaternion itself (no estimator:
             # the target has no USE_IMU_CALC), so it equals true_q up to transport delay
@@ -472,7 +491,7 @@ class BetaflightPlant:
             world.advance(self.motors, due)
             self.k += due
             if self.truth_log is not None and self.k >= next_truth:
-                self.truth_log.write(json.dumps(self.truth()) + "\n")
+                self.truth_log.write(json.dumps(self.truth(now)) + "\n")
                 next_truth += truth_every
                 if next_truth <= self.k:
                     next_truth = self.k + truth_every
@@ -480,7 +499,7 @@ class BetaflightPlant:
                     self.truth_log.flush()
                     last_flush = now
             self.timestamp += FDM_TIMESTAMP_STEP_S
-            transport.sendto(fdm_packet(self.timestamp, world))
+            transport.sendto(fdm_packet(self.timestamp, world, self.gyro_zero))
             c.fdm_sent += 1
         if self.truth_log is not None:
             self.truth_log.flush()
@@ -496,19 +515,27 @@ async def serve_betaflight(
     seed: int = 0,
     truth_log: IO[str] | None = None,
     on_ready: Callable[[str], None] | None = None,
+    plant: BetaflightPlant | None = None,
+    stop: asyncio.Event | None = None,
 ) -> int:
-    """Run until SIGINT/SIGTERM (0) or until the SITL dies (1). Raises :class:`SitlError`."""
+    """Run until SIGINT/SIGTERM (0) or until the SITL dies (raises :class:`SitlError`).
+
+    ``plant`` and ``stop`` are for tests that run this in their own loop: a plant they
+    can inspect, and an event that stops it (then no signal handlers are installed).
+    """
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    signals = stop is None
+    stop = asyncio.Event() if stop is None else stop
+    if signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
     lock_fd: int | None = None
     workdir: Path | None = None
     sitl: SitlProcess | None = None
     motor_tr: asyncio.BaseTransport | None = None
     fdm_tr: asyncio.DatagramTransport | None = None
     plant_task: asyncio.Task[None] | None = None
-    plant = BetaflightPlant(config, seed, truth_log)
+    plant = BetaflightPlant(config, seed, truth_log) if plant is None else plant
     rc = 0
     try:
         lock_task = asyncio.create_task(acquire_lock())
@@ -600,8 +627,9 @@ async def serve_betaflight(
             shutil.rmtree(workdir, ignore_errors=True)
         if lock_fd is not None:
             os.close(lock_fd)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
+        if signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
         c = plant.counters
         log.info(
             "stopped: %d FDM packets (%d send errors), %d motor packets (%d bad),"

@@ -48,7 +48,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--baud", type=int, default=115200, help="baud rate for --serial")
     p.add_argument("--seed", type=int, default=0, help="random seed (deterministic run)")
     p.add_argument("--truth-log", metavar="FILE", help="write JSON lines of truth at 50 Hz")
-    p.add_argument("--config", metavar="FILE", help="TOML replacing the default config")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML replacing the default config (with --fc betaflight: the 5-inch preset)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -79,8 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.config import ConfigError, load_config
     from onboard.configparam import ParamError
 
+    config_path = args.config
+    if args.fc == "betaflight" and config_path is None:
+        from onboard.betaflight_sitl import PRESET_5INCH
+
+        config_path = str(PRESET_5INCH)
     try:
-        config = load_config(args.config)
+        config = load_config(config_path)
     except ConfigError as exc:
         print(f"quad-sim: {exc}", file=sys.stderr)
         return 2
