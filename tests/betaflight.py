@@ -14,10 +14,15 @@ run on the machine at a time: every SITL run holds ``flock /tmp/quadlink-sitl.lo
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
+import struct
 from pathlib import Path
 
 import pytest
+
+from shared import msp
 
 REPO = Path(__file__).resolve().parents[1]
 SITL_DEFAULT = (
@@ -36,3 +41,106 @@ def sitl_binary() -> Path:
     if os.environ.get("CI"):
         pytest.fail(f"{reason} (CI must build it: .ci/run does)", pytrace=False)
     pytest.skip(reason)
+
+
+# ---------------------------------------------------------------------- a minimal MSP client
+# (for the plant-side tests only; the relay has its own, full client)
+
+MSP_STATUS_EX = 150
+MSP_ATTITUDE = 108
+MSP_RC_TUNING = 111
+MSP_SET_RC_TUNING = 204
+MSP_SET_MODE_RANGE = 35
+MSP_SET_RAW_RC = 200
+MSP_TIMEOUT_S = 2.0
+
+ARMING_DISABLE_NAMES = (
+    "NOGYRO",
+    "FAILSAFE",
+    "RXLOSS",
+    "NOT_DISARMED",
+    "BOXFAILSAFE",
+    "RUNAWAY",
+    "CRASH",
+    "THROTTLE",
+    "ANGLE",
+    "BOOTGRACE",
+    "NOPREARM",
+    "LOAD",
+    "CALIB",
+    "CLI",
+    "CMS",
+    "BST",
+    "MSP",
+    "PARALYZE",
+    "GPS",
+    "RESC",
+    "DSHOT_TLM",
+    "REBOOT_REQD",
+    "DSHOT_BBANG",
+    "NO_ACC_CAL",
+    "MOTOR_PROTO",
+    "CRASHFLIP",
+    "ALTHOLD",
+    "POSHOLD",
+    "ARM_SWITCH",
+)
+"""``armingDisableFlags_e`` of Betaflight 4.6 (``fc/runtime_config.h``), bit 0 first."""
+
+
+class MspClient:
+    """One MSP v1 connection: ``await request(cmd, payload)`` returns the reply's payload."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader = reader
+        self.writer = writer
+        self.decoder = msp.MspDecoder()
+        self.lock = asyncio.Lock()
+
+    @classmethod
+    async def connect(cls, host: str = "127.0.0.1", port: int = 5761) -> MspClient:
+        async with asyncio.timeout(MSP_TIMEOUT_S):
+            reader, writer = await asyncio.open_connection(host, port)
+        return cls(reader, writer)
+
+    async def request(self, cmd: int, payload: bytes = b"") -> bytes:
+        async with self.lock:
+            self.writer.write(msp.encode_request(cmd, payload))
+            async with asyncio.timeout(MSP_TIMEOUT_S):
+                while True:
+                    data = await self.reader.read(4096)
+                    if not data:
+                        raise ConnectionError("MSP connection closed")
+                    for f in self.decoder.feed(data):
+                        if f.cmd != cmd:
+                            continue
+                        if f.direction == msp.Direction.ERROR:
+                            raise ValueError(f"MSP command {cmd} refused")
+                        return f.payload
+
+    async def attitude(self) -> tuple[float, float, float]:
+        """MSP_ATTITUDE: roll, pitch (deg, + = nose down), yaw (compass deg)."""
+        roll, pitch, yaw = struct.unpack("<3h", (await self.request(MSP_ATTITUDE))[:6])
+        return roll / 10.0, pitch / 10.0, float(yaw)
+
+    async def status(self) -> tuple[bool, list[str]]:
+        """MSP_STATUS_EX: (armed, names of the arming-disable flags set)."""
+        p = await self.request(MSP_STATUS_EX)
+        mode_flags = struct.unpack_from("<I", p, 6)[0]
+        extra = p[15]
+        flags = struct.unpack_from("<I", p, 17 + extra)[0]
+        names = [n for i, n in enumerate(ARMING_DISABLE_NAMES) if flags >> i & 1]
+        return bool(mode_flags & 1), names
+
+    async def set_raw_rc(self, channels: list[int]) -> None:
+        await self.request(MSP_SET_RAW_RC, struct.pack(f"<{len(channels)}H", *channels))
+
+    async def close(self) -> None:
+        self.writer.close()
+        with contextlib.suppress(OSError):
+            await self.writer.wait_closed()
+
+
+def mode_range(slot: int, box_id: int, aux: int, low_us: int, high_us: int) -> bytes:
+    """MSP_SET_MODE_RANGE payload: box ``box_id`` (0 ARM, 1 ANGLE) on AUX ``aux`` (0 = AUX1)."""
+    return bytes((slot, box_id, aux, (low_us - 900) // 25, (high_us - 900) // 25))
