@@ -97,6 +97,9 @@ LOCK_PATH = Path("/tmp/quadlink-sitl.lock")
 LOCK_TIMEOUT_S = 600.0
 """How long quad-sim waits for another SITL run on this machine to finish."""
 LOCK_POLL_S = 0.2
+PORTS_FREE_WAIT_S = 10.0
+"""How long the lock holder waits for a previous run's sockets (5761, 9002) to go."""
+PORTS_POLL_S = 0.1
 BOOT_TIMEOUT_S = 20.0
 """From starting the SITL to TCP 5761 accepting (about 0.1 s measured, more under load)."""
 CONNECT_RETRY_S = 0.02
@@ -376,6 +379,36 @@ def _port_accepts(port: int) -> bool:
         return s.connect_ex((HOST, port)) == 0
 
 
+async def _bind_motor_port(plant: BetaflightPlant) -> asyncio.BaseTransport:
+    """Bind UDP 9002 once no other SITL is up, waiting up to :data:`PORTS_FREE_WAIT_S`.
+
+    A SITL run that just released the lock may still be exiting (its sockets close with
+    its last process); one that never took the lock is refused with a clear message.
+    """
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + PORTS_FREE_WAIT_S
+    while True:
+        busy = ""
+        if _port_accepts(MSP_PORT):
+            busy = f"TCP {MSP_PORT} already accepts connections"
+        else:
+            try:
+                tr, _ = await loop.create_datagram_endpoint(
+                    lambda: _MotorProtocol(plant), local_addr=(HOST, MOTOR_PORT)
+                )
+                return tr
+            except OSError as exc:
+                if exc.errno != errno.EADDRINUSE:
+                    raise SitlError(f"UDP {MOTOR_PORT}: {exc.strerror}") from None
+                busy = f"UDP {MOTOR_PORT} is in use"
+        if loop.time() >= deadline:
+            raise SitlError(
+                f"{busy}: another Betaflight SITL (or its simulator) is running on this"
+                f" machine without {LOCK_PATH}"
+            )
+        await asyncio.sleep(PORTS_POLL_S)
+
+
 # ---------------------------------------------------------------------- the plant loop
 
 
@@ -547,21 +580,7 @@ async def serve_betaflight(
             return 0
         stop_task.cancel()
         lock_fd = lock_task.result()
-        if _port_accepts(MSP_PORT):
-            raise SitlError(
-                f"TCP {MSP_PORT} already accepts connections: another Betaflight SITL is"
-                " running on this machine outside the lock"
-            )
-        try:
-            motor_tr, _ = await loop.create_datagram_endpoint(
-                lambda: _MotorProtocol(plant), local_addr=(HOST, MOTOR_PORT)
-            )
-        except OSError as exc:
-            if exc.errno == errno.EADDRINUSE:
-                raise SitlError(
-                    f"UDP {MOTOR_PORT} is in use: another quad-sim --fc betaflight is running"
-                ) from None
-            raise
+        motor_tr = await _bind_motor_port(plant)
         fdm_tr, _ = await loop.create_datagram_endpoint(
             lambda: _FdmProtocol(plant.counters), remote_addr=(HOST, FDM_PORT)
         )

@@ -270,6 +270,9 @@ class _Pilot:
 
     RC_PERIOD_S = 0.02
     HOVER_US = 1364  # the 5-inch preset hovers at 36.4 % motor output
+    # near hover 1 us of throttle is 0.054 m/s^2: w_n = 1.8 rad/s, damping ratio 0.75
+    KP_US_PER_M = 60.0
+    KD_US_PER_MPS = 50.0
 
     def __init__(self, msp: MspClient) -> None:
         self.msp = msp
@@ -278,6 +281,8 @@ class _Pilot:
         self.height_sp: float | None = None
         self.height = 0.0
         self.vario = 0.0
+        self._last: tuple[float, float] | None = None
+        self.history: list[tuple[float, float, float, int]] = []
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -287,11 +292,20 @@ class _Pilot:
             k += 1
             await asyncio.sleep(max(0.0, start + k * self.RC_PERIOD_S - loop.time()))
             if self.height_sp is not None:
-                if k % 2 == 0:  # MSP_ALTITUDE at 25 Hz: i32 cm, i16 cm/s
-                    alt, vario = struct.unpack("<ih", (await self.msp.request(109))[:6])
-                    self.height, self.vario = alt / 100.0, vario / 100.0
-                thr = self.HOVER_US + 150.0 * (self.height_sp - self.height) - 80.0 * self.vario
-                self.rc[2] = round(min(1550.0, max(1200.0, thr)))
+                if k % 2 == 0:
+                    # MSP_ALTITUDE at 25 Hz: i32 cm from Betaflight's baro (the plant's ISA
+                    # pressure); its i16 vario stays 0 in this build, so differentiate
+                    alt = struct.unpack("<i", (await self.msp.request(109))[:4])[0] / 100.0
+                    now = loop.time()
+                    if self._last is not None and now > self._last[0]:
+                        v = (alt - self._last[1]) / (now - self._last[0])
+                        self.vario += 0.3 * (v - self.vario)
+                    self._last = (now, alt)
+                    self.height = alt
+                    self.history.append((round(now, 2), alt, round(self.vario, 2), self.rc[2]))
+                err = self.height_sp - self.height
+                thr = self.HOVER_US + self.KP_US_PER_M * err - self.KD_US_PER_MPS * self.vario
+                self.rc[2] = round(min(1500.0, max(1250.0, thr)))
             await self.msp.set_raw_rc(self.rc)
 
 
@@ -431,7 +445,8 @@ async def test_betaflight_flies_the_plant(tmp_path: Path) -> None:
     # yaw stick right turns clockwise seen from above: the Z-up heading decreases
     assert wrap_deg(angles(turn[-1])[2] - angles(turn[0])[2]) < -15.0
     end = recs[-1]
-    assert height(end) == 0.0 and end["armed"] is False  # landed, disarmed
+    # landed, disarmed (the message: the height hold's last samples, baro height and throttle)
+    assert height(end) == 0.0 and end["armed"] is False, pilot.history[-50::5]
 
 
 @pytest.mark.timeout(900)
