@@ -37,9 +37,9 @@ CHANNELS = 8
 """Always send at least 8 channels: Betaflight sets omitted ones to 0 µs (invalid)."""
 RATES_TYPE_ACTUAL = 3
 
-HEADING_KP_PER_S = 0.5
+HEADING_KP_PER_S = 1.0
 """Heading loop gain: commanded yaw rate (deg/s) per degree of heading error."""
-MAX_YAW_RATE_DPS = 15.0
+MAX_YAW_RATE_DPS = 30.0
 """The heading loop never asks for more than this yaw rate."""
 YAW_MIN_POWER = 0.1
 """Below this power (on the ground, spinning up) the heading loop is off: yaw centred."""

@@ -13,7 +13,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import math
+import logging
+import os
 import signal
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +27,8 @@ GROUNDSTATION = str(BIN / "groundstation")
 RELAY = str(BIN / "relay")
 SITL_HOST = "127.0.0.1"
 SITL_PORT = 5761
-READY_WITHIN_S = 60.0
-"""quad-sim waits for the machine-wide SITL lock (another SITL test may be running)."""
+READY_WITHIN_S = 300.0
+"""quad-sim waits for the machine-wide SITL lock (another SITL run may hold it for minutes)."""
 ARMABLE_WITHIN_S = 15.0
 """Betaflight's boot grace (5 s) and calibration must clear within this."""
 
@@ -139,32 +140,6 @@ class Stack:
                 out.append(json.loads(line))
         return out
 
-    def last_truth_t(self) -> float | None:
-        """The plant time of the newest complete truth record (reads the file's tail)."""
-        with self.truth_path.open("rb") as f:
-            f.seek(0, 2)
-            f.seek(max(0, f.tell() - 4096))
-            lines = f.read().splitlines()
-        for line in reversed(lines[1:] if len(lines) > 1 else lines):
-            with contextlib.suppress(ValueError):
-                t: float = json.loads(line)["t"]
-                return t
-        return None
-
-    async def plant_offset(self, within: float = 1.0) -> float:
-        """plant time - loop time, estimated from the freshest truth records: the log is
-        written in real time but flushed in chunks, so the largest offset seen is the one
-        with the least flush delay."""
-        loop = asyncio.get_running_loop()
-        best = -math.inf
-        end = loop.time() + within
-        while loop.time() < end:
-            t = self.last_truth_t()
-            if t is not None:
-                best = max(best, t - loop.time())
-            await asyncio.sleep(0.01)
-        return best
-
     async def fly(self, table: Path, *extra: str) -> asyncio.subprocess.Process:
         return await asyncio.create_subprocess_exec(
             GROUNDSTATION,
@@ -205,9 +180,27 @@ class Stack:
         return out
 
 
+class NeverArmable(AssertionError):
+    pass
+
+
 async def start_stack(tmp: Path, *relay_extra: str) -> Stack:
     """quad-sim + SITL, fc-setup on the factory-default SITL, relay --fc betaflight;
-    returns once Betaflight reports nothing that blocks arming."""
+    returns once Betaflight reports nothing that blocks arming.
+
+    Started at most twice: about one SITL start in five on this loaded machine stops
+    sending motor packets and keeps its boot-grace arming block for good (measured
+    before this project's code runs: docs/BETAFLIGHT.md, "Known limits"); a second
+    start in a fresh directory is then tried, and said so in the log."""
+    try:
+        return await _start_stack(tmp / "a", *relay_extra)
+    except NeverArmable as exc:
+        logging.getLogger(__name__).warning("SITL start failed (%s); starting it again", exc)
+        return await _start_stack(tmp / "b", *relay_extra)
+
+
+async def _start_stack(tmp: Path, *relay_extra: str) -> Stack:
+    os.makedirs(tmp, exist_ok=True)
     binary = sitl_binary()
     truth = tmp / "truth.jsonl"
     sim = await asyncio.create_subprocess_exec(
@@ -254,11 +247,15 @@ async def start_stack(tmp: Path, *relay_extra: str) -> Stack:
             *relay_extra,
         )
         stack = Stack(tmp, sim, proxy, relay, key_path, truth, setup)
-        await stack.wait_health(
-            lambda h: h.get("arming_disabled") == [] and h.get("rates_problem") is None,
-            ARMABLE_WITHIN_S,
-            "Betaflight never became armable",
-        )
+        try:
+            await stack.wait_health(
+                lambda h: h.get("arming_disabled") == [] and h.get("rates_problem") is None,
+                ARMABLE_WITHIN_S,
+                "Betaflight never became armable",
+            )
+        except TimeoutError:
+            h = await stack.health()
+            raise NeverArmable(f"not armable after {ARMABLE_WITHIN_S:g} s: {h}") from None
         return stack
     except BaseException:
         if relay is not None:

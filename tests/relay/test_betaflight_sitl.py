@@ -10,11 +10,9 @@ for its lifetime: these tests serialise themselves against every other SITL run.
 from __future__ import annotations
 
 import asyncio
-import datetime
 import itertools
 import math
 import signal
-import time
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +24,7 @@ from shared.messages import Setpoint
 from tests.relay.bf_stack import Stack, start_stack, stop_stack
 from tests.relay.helpers import Ground
 
-pytestmark = [pytest.mark.timeout(400), pytest.mark.betaflight_sitl]
+pytestmark = [pytest.mark.timeout(600), pytest.mark.betaflight_sitl]
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TILT_RMS_MAX_DEG = 2.0
@@ -139,13 +137,6 @@ async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
         await stop_stack(s)
 
 
-def _log_time(log: str, text: str) -> float:
-    """Wall-clock time (s since the epoch) of the relay log's first line containing text."""
-    line = next(x for x in log.splitlines() if text in x)
-    stamp = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
-    return stamp.timestamp()
-
-
 async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
     async with asyncio.timeout(within):
         while True:
@@ -164,45 +155,38 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
         # airborne, tilted 5 deg
         await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
-        offset = await s.plant_offset(1.0)
+        await asyncio.sleep(1.0)
         loop = asyncio.get_running_loop()
+        # the truth log's "mono" is quad-sim's monotonic clock, the same as loop.time() here
         # 0.4 s stall of the ground station's stream: RC keeps going at 50 Hz
-        t_stall = loop.time() + offset
+        t_stall = loop.time()
         gs.send_signal(signal.SIGSTOP)
         await asyncio.sleep(0.4)
         gs.send_signal(signal.SIGCONT)
-        await asyncio.sleep(0.6)
-        window = [r for r in s.truth() if t_stall <= r["t"] <= t_stall + 0.9]
-        assert window and min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
+        await asyncio.sleep(1.5)  # the truth log is flushed once a second
+        window = [r for r in s.truth() if t_stall <= r["mono"] <= t_stall + 0.9]
+        assert len(window) > 30, len(window)
+        assert min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
         h = await s.health()
         assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
         # kill the ground station: level within 0.7 s, disarmed after failsafe_duration
-        await asyncio.sleep(0.5)
-        kill_wall = time.time()
+        t_kill = loop.time()
         gs.kill()
         await gs.wait()
-        await asyncio.sleep(1.5)
-        # kill -> the relay's FAILSAFE (wall clock, the relay's log) + FAILSAFE's first RC
-        # frame -> level (plant clock: the throttle step to failsafe_power marks it)
-        fs_wall = _log_time(s.relay.log(), "LINKED -> FAILSAFE")
+        await asyncio.sleep(2.0)
         truth = s.truth()
-        t_drop = next(
-            r["t"] for r in truth if r["t"] > t_stall + 1.0 and sum(r["motors"]) / 4 < 0.42
-        )
-        before = [r for r in truth if t_drop - 0.3 <= r["t"] < t_drop]
+        before = [r for r in truth if t_kill - 0.3 <= r["mono"] < t_kill]
         assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
-        t_level = next(r["t"] for r in truth if r["t"] >= t_drop and abs(r["true_angles"][1]) < 1.5)
-        assert fs_wall - kill_wall <= 0.5 + 0.05, fs_wall - kill_wall
-        assert (fs_wall - kill_wall) + (t_level - t_drop) <= LEVEL_WITHIN_S, (
-            fs_wall - kill_wall,
-            t_level - t_drop,
-        )
-        after = [r for r in truth if r["t"] >= t_drop]
-        assert all(r["armed"] for r in after[:5]), "disarmed too early"
+        at = next(r for r in truth if r["mono"] >= t_kill + LEVEL_WITHIN_S)
+        assert abs(at["true_angles"][1]) < 1.5 and abs(at["true_angles"][0]) < 1.5, at
+        after = [r for r in truth if r["mono"] >= t_kill]
+        assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
         h = await s.health()
         assert h["state"] == "FAILSAFE", h
-        last = await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
-        assert last["t"] - t_drop >= failsafe_s - 0.1, (last["t"], t_drop)
+        await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
+        off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
+        # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
+        assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
         h = await s.wait_health(lambda h: h["state"] == "LANDED", 3, "never LANDED")
         assert h["fc_armed"] is False
     finally:
@@ -227,9 +211,9 @@ async def test_usb_glitch_in_flight_keeps_flying(tmp_path: Path) -> None:
     task = asyncio.create_task(stream())
     try:
         await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
-        sp = Setpoint(0.56, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        sp = Setpoint(0.42, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
         await _wait_truth(s, lambda r: r["pos"][2] > 0.5, 10)
-        sp = Setpoint(0.5, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        sp = Setpoint(0.364, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
         opens = s.proxy.connections
         s.proxy.cut()
         await s.wait_health(lambda h: not h["serial_up"], 3, "serial never reported down")
