@@ -1,0 +1,236 @@
+"""End to end against Betaflight's own firmware (SITL) flying the project's plant.
+
+Every part is a real process: ``groundstation fly``, ``relay --fc betaflight``,
+``relay fc-setup``, ``quad-sim --fc betaflight`` with Betaflight 4.6.0 SITL (built by
+``make betaflight-sitl``; skipped on a machine without it, a failure under CI). The SITL
+binds fixed ports, so quad-sim holds the machine-wide lock ``/tmp/quadlink-sitl.lock``
+for its lifetime: these tests serialise themselves against every other SITL run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+import signal
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared.envelope import read_key_file
+from shared.ids import SetpointFlag
+from shared.messages import Setpoint
+from tests.relay.bf_stack import Stack, start_stack, stop_stack
+from tests.relay.helpers import Ground
+
+pytestmark = [pytest.mark.timeout(600), pytest.mark.betaflight_sitl]
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+TILT_RMS_MAX_DEG = 2.0
+YAW_TUNING = (("angle_limit", 45),)
+"""A setting written over MSP before the flight (read back by the relay: the RC mapping follows)."""
+HEADING_MEAN_MAX_DEG = 5.0
+LEVEL_WITHIN_S = 0.7
+"""A dead ground station: the vehicle is level (< 1.5 deg) this long after it died."""
+SETTLE_S = 0.8
+"""Samples this soon after a setpoint change are not counted in the tracking error."""
+STEP_HALF_S = 0.15
+"""Setpoint sent -> the plant halfway through a 5 deg step (relay <= 20 ms, Betaflight's
+RC smoothing and angle loop; measured 0.1-0.2 s)."""
+
+
+def _wrap(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _table_changes(log: list[dict[str, Any]]) -> list[tuple[float, dict[str, Any]]]:
+    """(ground-station time, setpoint) of every change of the table's setpoint."""
+    out: list[tuple[float, dict[str, Any]]] = []
+    keys = ("power", "angle_x", "angle_y", "angle_z")
+    for r in log:
+        table = r["type"] == "setpoint" and r.get("source") == "table"
+        if table and (not out or any(out[-1][1][k] != r[k] for k in keys)):
+            out.append((r["t"], r))
+    return out
+
+
+def _tracking(
+    log: list[dict[str, Any]], truth: list[dict[str, Any]]
+) -> dict[tuple[float, float], list[tuple[float, float]]]:
+    """(angle_x, angle_y) setpoint -> [(err_x, err_y)] of the plant's true attitude (truth
+    log, 50 Hz) while that setpoint was held, from SETTLE_S after the change to just before
+    the next. The ground station's clock is mapped onto the plant's at the first tilt: the
+    plant crosses half of the +5 deg step STEP_HALF_S after the setpoint was sent."""
+    changes = _table_changes(log)
+    first = next(t for t, r in changes if r["angle_y"] == 5.0)
+    cross = next(r["t"] for r in truth if r["true_angles"][1] > 2.5)
+    offset = cross - STEP_HALF_S - first
+    out: dict[tuple[float, float], list[tuple[float, float]]] = {}
+    for (t0, sp), (t1, _) in itertools.pairwise(changes):
+        lo, hi = t0 + offset + SETTLE_S, t1 + offset - 0.05
+        key = (sp["angle_x"], sp["angle_y"])
+        for r in truth:
+            if lo <= r["t"] <= hi:
+                ax, ay, _h = r["true_angles"]
+                out.setdefault(key, []).append((ax - sp["angle_x"], ay - sp["angle_y"]))
+    return out
+
+
+async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
+    s = await start_stack(tmp_path)
+    try:
+        # fc-setup on a factory-default SITL: every change printed, and it is now armable
+        assert "ARM mode: none -> AUX1 1700..2100 us" in s.setup_output, s.setup_output
+        assert "saved" in s.setup_output
+        # unplug the serial link (TCP closed) and back: the relay reopens and re-identifies
+        before = s.proxy.connections
+        s.proxy.cut()
+        await s.wait_health(lambda h: not h["serial_up"], 5, "serial never reported down")
+        await s.wait_health(
+            lambda h: h["serial_up"] and h["arming_disabled"] == [] and h["fc_api"] == "1.47",
+            10,
+            "relay did not reopen and re-identify the controller",
+        )
+        assert s.proxy.connections == before + 1
+        # the parameter set over MSP: read, and the yaw tuning of the 600 mm airframe
+        rc, out_text = await s.gs("param", "list", "ATTITUDE_CTRL")
+        assert rc == 0 and "angle_limit" in out_text and "yaw_p" in out_text, out_text
+        for name, value in YAW_TUNING:
+            rc, out_text = await s.gs("param", "set", "ATTITUDE_CTRL", name, str(value))
+            assert rc == 0, out_text
+        gs = await s.fly(DATA / "betaflight-flight.csv")
+        out, _ = await asyncio.wait_for(gs.communicate(), 90)
+        assert gs.returncode == 0, out.decode(errors="replace") + s.relay.log()
+        log = s.flight_log()
+        # took off, came down and disarmed (the truth log is flushed a little later)
+        await _wait_truth(s, lambda r: not r["armed"], 3.0)
+        truth = s.truth()
+        heights = [r["pos"][2] for r in truth]
+        assert max(heights) > 0.5, max(heights)
+        assert heights[-1] < 0.05, heights[-1]
+        # +-5 deg tilts about the right axes, within 2 deg RMS on both axes
+        tr = _tracking(log, truth)
+        for want in ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (-5.0, 0.0)):
+            errs = tr.get(want)
+            assert errs and len(errs) >= 20, (want, tr.keys())
+            rms_x = math.sqrt(sum(e[0] ** 2 for e in errs) / len(errs))
+            rms_y = math.sqrt(sum(e[1] ** 2 for e in errs) / len(errs))
+            assert rms_x < TILT_RMS_MAX_DEG and rms_y < TILT_RMS_MAX_DEG, (want, rms_x, rms_y)
+        # the admin commands answer from what Betaflight offers
+        rc, text = await s.gs("modules")
+        assert rc == 0 and "ATTITUDE_CTRL" in text and "PWM_OUT" in text, text
+        rc, text = await s.gs("errors")
+        assert rc == 0 and "ARMED" in text and "DISARMED" in text, text
+        rc, text = await s.gs("reset")
+        assert rc != 0 and "NOT_ALLOWED" in text, text
+        # turned to the commanded heading (the relay's heading hold)
+        turn = [r for r in log if r["type"] == "attitude"]
+        sp45 = [r["t"] for r in log if r["type"] == "setpoint" and r.get("angle_z") == 45.0]
+        held = [a for a in turn if sp45 and sp45[0] + 3.0 <= a["t"] <= sp45[0] + 5.0]
+        assert held, "no attitude while heading 45 was commanded"
+        herrs = [_wrap(a["angle_z"] - 45.0) for a in held]
+        mean = sum(herrs) / len(herrs)
+        # Betaflight's own yaw loop keeps a residual swing on this airframe (docs/BETAFLIGHT.md)
+        assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, herrs)) < 15.0, herrs
+    finally:
+        await stop_stack(s)
+
+
+async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
+    async with asyncio.timeout(within):
+        while True:
+            t = s.truth()
+            if t and pred(t[-1]):
+                return t[-1]
+            await asyncio.sleep(0.05)
+
+
+async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarms(
+    tmp_path: Path,
+) -> None:
+    failsafe_s = 3.0
+    s = await start_stack(tmp_path, "--failsafe-duration", str(failsafe_s))
+    try:
+        gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
+        # airborne, tilted 5 deg
+        await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
+        await asyncio.sleep(1.0)
+        loop = asyncio.get_running_loop()
+        # the truth log's "mono" is quad-sim's monotonic clock, the same as loop.time() here
+        # 0.4 s stall of the ground station's stream: RC keeps going at 50 Hz
+        t_stall = loop.time()
+        gs.send_signal(signal.SIGSTOP)
+        await asyncio.sleep(0.4)
+        gs.send_signal(signal.SIGCONT)
+        await asyncio.sleep(1.5)  # the truth log is flushed once a second
+        window = [r for r in s.truth() if t_stall <= r["mono"] <= t_stall + 0.9]
+        assert len(window) > 30, len(window)
+        assert min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
+        h = await s.health()
+        assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
+        # kill the ground station: level within 0.7 s, disarmed after failsafe_duration
+        t_kill = loop.time()
+        gs.kill()
+        await gs.wait()
+        await asyncio.sleep(2.0)
+        truth = s.truth()
+        before = [r for r in truth if t_kill - 0.3 <= r["mono"] < t_kill]
+        assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
+        at = next(r for r in truth if r["mono"] >= t_kill + LEVEL_WITHIN_S)
+        assert abs(at["true_angles"][1]) < 1.5 and abs(at["true_angles"][0]) < 1.5, at
+        after = [r for r in truth if r["mono"] >= t_kill]
+        assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
+        h = await s.health()
+        assert h["state"] == "FAILSAFE", h
+        await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
+        off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
+        # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
+        assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
+        h = await s.wait_health(lambda h: h["state"] == "LANDED", 3, "never LANDED")
+        assert h["fc_armed"] is False
+    finally:
+        await stop_stack(s)
+
+
+async def test_usb_glitch_in_flight_keeps_flying(tmp_path: Path) -> None:
+    """The serial link drops for a moment while armed and airborne (a USB glitch): the
+    relay reopens it, finds Betaflight still armed and resumes control; no disarm."""
+    s = await start_stack(tmp_path)
+    ground = await Ground.open(read_key_file(s.key_path), s.relay.listen)
+    sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+
+    async def stream() -> None:
+        loop = asyncio.get_running_loop()
+        start, k = loop.time(), 0
+        while True:
+            ground.send(sp)
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+
+    task = asyncio.create_task(stream())
+    try:
+        await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
+        sp = Setpoint(0.42, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        await _wait_truth(s, lambda r: r["pos"][2] > 0.5, 10)
+        sp = Setpoint(0.364, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        opens = s.proxy.connections
+        s.proxy.cut()
+        await s.wait_health(lambda h: not h["serial_up"], 3, "serial never reported down")
+        h = await s.wait_health(
+            lambda h: h["serial_up"] and h["fc_armed"] is not None, 5, "not re-identified"
+        )
+        assert s.proxy.connections == opens + 1
+        assert h["fc_armed"] is True and h["arm_phase"] == "armed", h
+        await asyncio.sleep(1.0)
+        h = await s.health()
+        assert h["fc_armed"] is True and h["state"] == "LINKED", h
+        assert s.truth()[-1]["armed"] and s.truth()[-1]["pos"][2] > 0.3
+        assert "resuming control" not in s.relay.log()  # it never lost the ARMED phase
+    finally:
+        sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+        await asyncio.sleep(0.3)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        ground.close()
+        await stop_stack(s)
