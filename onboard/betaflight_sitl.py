@@ -117,6 +117,16 @@ STANDARD_PRESSURE_PA = 101325.0
 MSP_API_VERSION = 1
 MSP_FC_VARIANT = 2
 MSP_FC_VERSION = 3
+MSP_STATUS_EX = 150
+ARMING_DISABLED_CALIBRATING = 1 << 12
+ARMING_BOOT_GRACE = 1 << 9
+BOOT_ATTEMPTS = 3
+BOOT_CHECK_S = 2.0
+"""A healthy boot shows ``CALIB`` in its arming-disable flags from the first MSP_STATUS_EX
+on (``updateArmingStatus()`` sets it while the baro calibrates, about 3 s). In about one
+boot in ten the SITL's arming checks never run: no ``CALIB`` ever, and ``BOOTGRACE``
+never clears, so the vehicle can never arm. quad-sim restarts such a boot."""
+BOOT_CHECK_POLL_S = 0.1
 
 _C = math.cos(math.pi / 8.0)
 _S = math.sin(math.pi / 8.0)
@@ -222,6 +232,21 @@ def plant_motors(packet: bytes) -> Motors | None:
         return None
     m = [min(1.0, max(0.0, slots[i])) for i in PLANT_FROM_PACKET]
     return (m[0], m[1], m[2], m[3])
+
+
+def arming_disable_flags(status_ex: bytes) -> int:
+    """``armingDisableFlags`` from an MSP_STATUS_EX payload (-1 if it is too short).
+
+    Layout (``msp/msp.c``): u16 cycle, u16 i2c errors, u16 sensors, u32 modes, u8 PID
+    profile, u16 load, u8 profile count, u8 rate profile, u8 n, n mode bytes, u8 flag
+    count, **u32 flags**, ...
+    """
+    if len(status_ex) < 16:
+        return -1
+    at = 17 + status_ex[15]
+    if len(status_ex) < at + 4:
+        return -1
+    return int.from_bytes(status_ex[at : at + 4], "little")
 
 
 # ---------------------------------------------------------------------- the lock
@@ -409,6 +434,39 @@ async def _bind_motor_port(plant: BetaflightPlant) -> asyncio.BaseTransport:
         await asyncio.sleep(PORTS_POLL_S)
 
 
+async def _probe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> bool:
+    """Log the firmware; whether this boot's arming checks run (see :data:`BOOT_CHECK_S`)."""
+    dec = msp.MspDecoder()
+    variant = await msp_request(reader, writer, dec, MSP_FC_VARIANT)
+    version = await msp_request(reader, writer, dec, MSP_FC_VERSION)
+    api = await msp_request(reader, writer, dec, MSP_API_VERSION)
+    log.info(
+        "Betaflight SITL up: %s %s, MSP API %s",
+        variant.payload[:4].decode("ascii", "replace"),
+        ".".join(str(b) for b in version.payload[:3]),
+        ".".join(str(b) for b in api.payload[1:3]),
+    )
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + BOOT_CHECK_S
+    while True:
+        flags = arming_disable_flags(
+            (await msp_request(reader, writer, dec, MSP_STATUS_EX)).payload
+        )
+        log.debug("Betaflight arming-disable flags: 0x%08x", flags)
+        if flags >= 0 and (flags & ARMING_DISABLED_CALIBRATING or not flags & ARMING_BOOT_GRACE):
+            log.info("Betaflight arming-disable flags at boot: 0x%08x", flags)
+            return True
+        if loop.time() >= deadline:
+            log.info("Betaflight arming-disable flags at boot: 0x%08x (checks not running)", flags)
+            return False
+        await asyncio.sleep(BOOT_CHECK_POLL_S)
+
+
+async def _relay_event(src: asyncio.Event, dst: asyncio.Event) -> None:
+    await src.wait()
+    dst.set()
+
+
 # ---------------------------------------------------------------------- the plant loop
 
 
@@ -568,6 +626,8 @@ async def serve_betaflight(
     motor_tr: asyncio.BaseTransport | None = None
     fdm_tr: asyncio.DatagramTransport | None = None
     plant_task: asyncio.Task[None] | None = None
+    stop_relay: asyncio.Task[None] | None = None
+    run_stop: asyncio.Event | None = None
     plant = BetaflightPlant(config, seed, truth_log) if plant is None else plant
     rc = 0
     try:
@@ -584,34 +644,48 @@ async def serve_betaflight(
         fdm_tr, _ = await loop.create_datagram_endpoint(
             lambda: _FdmProtocol(plant.counters), remote_addr=(HOST, FDM_PORT)
         )
-        workdir = Path(tempfile.mkdtemp(prefix="quad-sim-betaflight-"))
-        sitl = SitlProcess(binary, workdir)
-        await sitl.start()
-        log.info("Betaflight SITL %s started in %s", binary, workdir)
-        # FDM before boot completes crashes the SITL (SIGSEGV in virtualAccSet): TCP 5761
-        # opens after sensor init, so only once it accepts does the plant start
-        reader, writer = await _connect_when_up(sitl, BOOT_TIMEOUT_S)
-        plant_task = asyncio.create_task(plant.run(fdm_tr, stop))
-        try:
-            dec = msp.MspDecoder()
-            variant = await msp_request(reader, writer, dec, MSP_FC_VARIANT)
-            version = await msp_request(reader, writer, dec, MSP_FC_VERSION)
-            api = await msp_request(reader, writer, dec, MSP_API_VERSION)
-            log.info(
-                "Betaflight SITL up: %s %s, MSP API %s",
-                variant.payload[:4].decode("ascii", "replace"),
-                ".".join(str(b) for b in version.payload[:3]),
-                ".".join(str(b) for b in api.payload[1:3]),
+        for attempt in range(1, BOOT_ATTEMPTS + 1):
+            workdir = Path(tempfile.mkdtemp(prefix="quad-sim-betaflight-"))
+            sitl = SitlProcess(binary, workdir)
+            await sitl.start()
+            log.info("Betaflight SITL %s started in %s", binary, workdir)
+            # FDM before boot completes crashes the SITL (SIGSEGV in virtualAccSet): TCP
+            # 5761 opens after sensor init, so only once it accepts does the plant start
+            reader, writer = await _connect_when_up(sitl, BOOT_TIMEOUT_S)
+            run_stop = asyncio.Event()
+            plant_task = asyncio.create_task(plant.run(fdm_tr, run_stop))
+            try:
+                healthy = await _probe(reader, writer)
+            except (TimeoutError, ConnectionError) as exc:
+                raise SitlError(
+                    f"Betaflight SITL: no MSP answer on TCP {MSP_PORT}: {exc}"
+                ) from None
+            finally:
+                # the SITL serves one MSP client per port: make sure ours is gone before
+                # the relay connects (it logs "[CLS]UART1" once it has processed the close)
+                sitl.closed.clear()
+                writer.close()
+                with contextlib.suppress(OSError):
+                    await writer.wait_closed()
+            if healthy:
+                break
+            log.warning(
+                "Betaflight SITL boot %d of %d: its arming checks never ran (the boot-grace"
+                " block would never clear): restarting it",
+                attempt,
+                BOOT_ATTEMPTS,
             )
-        except (TimeoutError, ConnectionError) as exc:
-            raise SitlError(f"Betaflight SITL: no MSP answer on TCP {MSP_PORT}: {exc}") from None
-        finally:
-            # the SITL serves one MSP client per port: make sure ours is gone before the
-            # relay connects (it logs "[CLS]UART1" once it has processed the close)
-            sitl.closed.clear()
-            writer.close()
-            with contextlib.suppress(OSError):
-                await writer.wait_closed()
+            run_stop.set()
+            await plant_task
+            plant_task = None
+            await sitl.stop()
+            sitl = None
+            shutil.rmtree(workdir, ignore_errors=True)
+            workdir = None
+        else:
+            raise SitlError(f"Betaflight SITL: {BOOT_ATTEMPTS} boots, none usable")
+        assert sitl is not None and plant_task is not None
+        stop_relay = asyncio.create_task(_relay_event(stop, run_stop))
         try:
             await asyncio.wait_for(sitl.closed.wait(), MSP_TIMEOUT_S)
             await asyncio.wait_for(plant.first_motors.wait(), MSP_TIMEOUT_S)
@@ -633,6 +707,10 @@ async def serve_betaflight(
         raise
     finally:
         stop.set()
+        if stop_relay is not None:
+            await stop_relay
+        if run_stop is not None:
+            run_stop.set()
         if plant_task is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(plant_task, STOP_TIMEOUT_S)
