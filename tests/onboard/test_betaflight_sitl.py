@@ -461,3 +461,44 @@ async def test_sitl_never_outlives_quad_sim(tmp_path: Path) -> None:
                 break
             await asyncio.sleep(0.05)
         assert not _msp_port_accepts(), "Betaflight SITL still running after quad-sim died"
+
+
+@pytest.mark.timeout(900)
+async def test_a_boot_whose_arming_checks_never_run_is_restarted(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The boot check's restart path, with a real SITL: the first probe reports a bad boot."""
+    binary = sitl_binary()
+    real_probe = bs._probe
+    calls = 0
+
+    async def probe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> bool:
+        nonlocal calls
+        calls += 1
+        healthy = await real_probe(reader, writer)
+        return healthy and calls > 1
+
+    monkeypatch.setattr(bs, "_probe", probe)
+    cfg = load_config(bs.PRESET_5INCH)
+    stop = asyncio.Event()
+    ready = asyncio.Event()
+    task = asyncio.create_task(
+        bs.serve_betaflight(cfg, binary, stop=stop, on_ready=lambda _: ready.set())
+    )
+    try:
+        await asyncio.wait(
+            {task, asyncio.create_task(ready.wait())},
+            timeout=bs.LOCK_TIMEOUT_S + 60,
+            return_when=asyncio.FIRST_COMPLETED,
+        )
+        assert ready.is_set()
+        assert calls == 2
+        assert "boot 1 of 3: its arming checks never ran" in caplog.text
+        msp = await MspClient.connect()  # the second SITL serves MSP
+        armed, _flags = await msp.status()
+        assert not armed
+        await msp.close()
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 30)
+    assert not _msp_port_accepts()
