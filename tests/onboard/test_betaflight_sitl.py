@@ -441,6 +441,11 @@ async def test_betaflight_flies_the_plant(tmp_path: Path) -> None:
     pitch = window(marks["pitch"] + settle, marks["pitch_end"])
     assert _rms([angles(r)[1] + 5.0 for r in pitch]) < 2.0
     assert _rms([angles(r)[0] for r in pitch]) < 1.0
+    print(  # the numbers docs/ONBOARD.md quotes (pytest -s)
+        f"roll +5: rms err {_rms([angles(r)[0] - 5.0 for r in roll]):.2f}°,"
+        f" pitch -5: rms err {_rms([angles(r)[1] + 5.0 for r in pitch]):.2f}°,"
+        f" max height {max(height(r) for r in flight):.2f} m"
+    )
     turn = window(marks["yaw"], marks["yaw_end"] + 0.5)
     # yaw stick right turns clockwise seen from above: the Z-up heading decreases
     assert wrap_deg(angles(turn[-1])[2] - angles(turn[0])[2]) < -15.0
