@@ -292,6 +292,7 @@ class _Pilot:
             k += 1
             await asyncio.sleep(max(0.0, start + k * self.RC_PERIOD_S - loop.time()))
             if self.height_sp is not None:
+                sp = self.height_sp  # the test may change it while MSP is awaited
                 if k % 2 == 0:
                     # MSP_ALTITUDE at 25 Hz: i32 cm from Betaflight's baro (the plant's ISA
                     # pressure); its i16 vario stays 0 in this build, so differentiate
@@ -303,9 +304,10 @@ class _Pilot:
                     self._last = (now, alt)
                     self.height = alt
                     self.history.append((round(now, 2), alt, round(self.vario, 2), self.rc[2]))
-                err = self.height_sp - self.height
+                err = sp - self.height
                 thr = self.HOVER_US + self.KP_US_PER_M * err - self.KD_US_PER_MPS * self.vario
-                self.rc[2] = round(min(1500.0, max(1250.0, thr)))
+                if self.height_sp is not None:  # not handed back to the test meanwhile
+                    self.rc[2] = round(min(1500.0, max(1250.0, thr)))
             await self.msp.set_raw_rc(self.rc)
 
 
