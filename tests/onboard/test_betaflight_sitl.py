@@ -20,6 +20,7 @@ import struct
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import IO
 
 import pytest
 
@@ -311,8 +312,23 @@ class _Pilot:
             await self.msp.set_raw_rc(self.rc)
 
 
+def _text(path: Path) -> str:
+    """A small file's text (quad-sim's stderr, for a failure message)."""
+    return path.read_text("utf-8", "replace")
+
+
 @contextlib.asynccontextmanager
 async def _quad_sim(truth: Path) -> AsyncIterator[asyncio.subprocess.Process]:
+    log = truth.with_name("quad-sim.log")
+    with log.open("wb") as stderr:
+        async with _started(truth, stderr, log) as proc:
+            yield proc
+
+
+@contextlib.asynccontextmanager
+async def _started(
+    truth: Path, stderr: IO[bytes], log: Path
+) -> AsyncIterator[asyncio.subprocess.Process]:
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
@@ -326,11 +342,12 @@ async def _quad_sim(truth: Path) -> AsyncIterator[asyncio.subprocess.Process]:
         "--truth-log",
         str(truth),
         stdout=asyncio.subprocess.PIPE,
+        stderr=stderr,
     )
     try:
         assert proc.stdout is not None
         line = await asyncio.wait_for(proc.stdout.readline(), bs.LOCK_TIMEOUT_S + 60)
-        assert line == b"ready socket://127.0.0.1:5761\n", line
+        assert line == b"ready socket://127.0.0.1:5761\n", (line, _text(log))
         yield proc
     finally:
         if proc.returncode is None:
