@@ -20,6 +20,7 @@ import struct
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import IO
 
 import pytest
 
@@ -292,6 +293,7 @@ class _Pilot:
             k += 1
             await asyncio.sleep(max(0.0, start + k * self.RC_PERIOD_S - loop.time()))
             if self.height_sp is not None:
+                sp = self.height_sp  # the test may change it while MSP is awaited
                 if k % 2 == 0:
                     # MSP_ALTITUDE at 25 Hz: i32 cm from Betaflight's baro (the plant's ISA
                     # pressure); its i16 vario stays 0 in this build, so differentiate
@@ -303,14 +305,30 @@ class _Pilot:
                     self._last = (now, alt)
                     self.height = alt
                     self.history.append((round(now, 2), alt, round(self.vario, 2), self.rc[2]))
-                err = self.height_sp - self.height
+                err = sp - self.height
                 thr = self.HOVER_US + self.KP_US_PER_M * err - self.KD_US_PER_MPS * self.vario
-                self.rc[2] = round(min(1500.0, max(1250.0, thr)))
+                if self.height_sp is not None:  # not handed back to the test meanwhile
+                    self.rc[2] = round(min(1500.0, max(1250.0, thr)))
             await self.msp.set_raw_rc(self.rc)
+
+
+def _text(path: Path) -> str:
+    """A small file's text (quad-sim's stderr, for a failure message)."""
+    return path.read_text("utf-8", "replace")
 
 
 @contextlib.asynccontextmanager
 async def _quad_sim(truth: Path) -> AsyncIterator[asyncio.subprocess.Process]:
+    log = truth.with_name("quad-sim.log")
+    with log.open("wb") as stderr:
+        async with _started(truth, stderr, log) as proc:
+            yield proc
+
+
+@contextlib.asynccontextmanager
+async def _started(
+    truth: Path, stderr: IO[bytes], log: Path
+) -> AsyncIterator[asyncio.subprocess.Process]:
     proc = await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
@@ -324,11 +342,12 @@ async def _quad_sim(truth: Path) -> AsyncIterator[asyncio.subprocess.Process]:
         "--truth-log",
         str(truth),
         stdout=asyncio.subprocess.PIPE,
+        stderr=stderr,
     )
     try:
         assert proc.stdout is not None
         line = await asyncio.wait_for(proc.stdout.readline(), bs.LOCK_TIMEOUT_S + 60)
-        assert line == b"ready socket://127.0.0.1:5761\n", line
+        assert line == b"ready socket://127.0.0.1:5761\n", (line, _text(log))
         yield proc
     finally:
         if proc.returncode is None:
@@ -441,6 +460,11 @@ async def test_betaflight_flies_the_plant(tmp_path: Path) -> None:
     pitch = window(marks["pitch"] + settle, marks["pitch_end"])
     assert _rms([angles(r)[1] + 5.0 for r in pitch]) < 2.0
     assert _rms([angles(r)[0] for r in pitch]) < 1.0
+    print(  # the numbers docs/ONBOARD.md quotes (pytest -s)
+        f"roll +5: rms err {_rms([angles(r)[0] - 5.0 for r in roll]):.2f}°,"
+        f" pitch -5: rms err {_rms([angles(r)[1] + 5.0 for r in pitch]):.2f}°,"
+        f" max height {max(height(r) for r in flight):.2f} m"
+    )
     turn = window(marks["yaw"], marks["yaw_end"] + 0.5)
     # yaw stick right turns clockwise seen from above: the Z-up heading decreases
     assert wrap_deg(angles(turn[-1])[2] - angles(turn[0])[2]) < -15.0
@@ -461,3 +485,44 @@ async def test_sitl_never_outlives_quad_sim(tmp_path: Path) -> None:
                 break
             await asyncio.sleep(0.05)
         assert not _msp_port_accepts(), "Betaflight SITL still running after quad-sim died"
+
+
+@pytest.mark.timeout(900)
+async def test_a_boot_whose_arming_checks_never_run_is_restarted(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The boot check's restart path, with a real SITL: the first probe reports a bad boot."""
+    binary = sitl_binary()
+    real_probe = bs._probe
+    calls = 0
+
+    async def probe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> bool:
+        nonlocal calls
+        calls += 1
+        healthy = await real_probe(reader, writer)
+        return healthy and calls > 1
+
+    monkeypatch.setattr(bs, "_probe", probe)
+    cfg = load_config(bs.PRESET_5INCH)
+    stop = asyncio.Event()
+    ready = asyncio.Event()
+    task = asyncio.create_task(
+        bs.serve_betaflight(cfg, binary, stop=stop, on_ready=lambda _: ready.set())
+    )
+    try:
+        await asyncio.wait(
+            {task, asyncio.create_task(ready.wait())},
+            timeout=bs.LOCK_TIMEOUT_S + 60,
+            return_when=asyncio.FIRST_COMPLETED,
+        )
+        assert ready.is_set()
+        assert calls == 2
+        assert "boot 1 of 3: its arming checks never ran" in caplog.text
+        msp = await MspClient.connect()  # the second SITL serves MSP
+        armed, _flags = await msp.status()
+        assert not armed
+        await msp.close()
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 30)
+    assert not _msp_port_accepts()
