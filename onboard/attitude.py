@@ -11,8 +11,10 @@ needs (docs/ONBOARD.md "Controller"):
 * yaw: heading error (setpoint - heading, wrapped to ±180°, seed eq. 69-70)
   times ``yaw_kp`` is a yaw-rate setpoint for a PI on the gyro's z rate;
 * integrators limited, conditional anti-windup, derivative on measurement,
-  output limits; integrators hold while power is below ``i_min_power`` (on the
-  ground); all state is cleared on arming (:meth:`AttitudeCtrl.reset`).
+  output limits; integrators hold while power is below ``i_min_power`` and are
+  held at zero while the land detector (:mod:`onboard.vertical`) says the
+  vehicle is on the ground; all state is cleared on arming
+  (:meth:`AttitudeCtrl.reset`).
 
 Mixer (seed geometry, NOTES.md): motor 1 on +X, 2 on +Y, 3 on -Y, 4 on -X;
 1 and 4 turn CCW, 2 and 3 CW. Thrust is ∝ command² (ESC linear in speed, thrust
@@ -36,6 +38,7 @@ from typing import ClassVar
 
 from onboard.params import Tunable, set_defaults
 from onboard.pid import Pid
+from onboard.vertical import Vertical
 from shared.quaternion import Quat, Vec3
 
 Motors = tuple[float, float, float, float]
@@ -120,6 +123,12 @@ class AttitudeCtrl:
         Tunable("max_tilt", 30.0, 1.0, 60.0, "deg", "setpoint angle_x/angle_y clamp"),
         Tunable("min_power", 0.05, 0.0, 0.5, "", "below: motors idle, controllers reset"),
         Tunable("i_min_power", 0.35, 0.0, 1.0, "", "below: integrators hold (ground)"),
+        Tunable("descent_rate", 1.0, 0.0, 5.0, "m/s", "failsafe descent speed; 0 = fixed power"),
+        Tunable("hover_prior", 0.5, 0.1, 0.9, "", "hover power until learned in flight"),
+        Tunable("hover_tau_s", 2.0, 0.1, 60.0, "s", "hover power learning time constant"),
+        Tunable("vz_kp", 2.0, 0.0, 20.0, "1/s", "descent: m/s^2 per m/s of speed error"),
+        Tunable("vz_ki", 1.0, 0.0, 20.0, "1/s^2", "descent: speed error integral gain"),
+        Tunable("land_time_s", 0.5, 0.1, 5.0, "s", "touchdown: still, below hover this long"),
     )
 
     def __init__(self) -> None:
@@ -143,7 +152,15 @@ class AttitudeCtrl:
         self.max_tilt = 0.0
         self.min_power = 0.0
         self.i_min_power = 0.0
+        self.descent_rate = 0.0
+        self.hover_prior = 0.0
+        self.hover_tau_s = 0.0
+        self.vz_kp = 0.0
+        self.vz_ki = 0.0
+        self.land_time_s = 0.0
         set_defaults(self, self.TUNABLES)
+        self.vertical = Vertical()
+        """Vertical speed/height estimate, hover power, land detector (onboard.vertical)."""
         self.angle_x_pid = Pid()
         self.angle_y_pid = Pid()
         self.rate_x_pid = Pid()
@@ -180,6 +197,14 @@ class AttitudeCtrl:
         y.kd = 0.0
         y.i_limit = self.yaw_i_limit
         y.out_limit = self.yaw_out_limit
+        v = self.vertical
+        v.descent_rate = self.descent_rate
+        v.hover_prior = self.hover_prior
+        v.hover_tau_s = self.hover_tau_s
+        v.vz_kp = self.vz_kp
+        v.vz_ki = self.vz_ki
+        v.land_time_s = self.land_time_s
+        v.params_changed()
 
     def reset(self) -> None:
         """Clear integrators and derivative memories (on arming)."""
@@ -234,6 +259,15 @@ class AttitudeCtrl:
         sp_x = lim if sp_x > lim else (nlim if sp_x < nlim else sp_x)
         sp_y = lim if sp_y > lim else (nlim if sp_y < nlim else sp_y)
         integ = power >= self.i_min_power
+        if not self.vertical.airborne:
+            # on the ground (land detector): integrators held at zero, as Betaflight and
+            # ArduPilot do; a sub-hover power for minutes leaves nothing to unwind at liftoff
+            integ = False
+            self.angle_x_pid.integ = 0.0
+            self.angle_y_pid.integ = 0.0
+            self.rate_x_pid.integ = 0.0
+            self.rate_y_pid.integ = 0.0
+            self.yaw_rate_pid.integ = 0.0
         rsx = self.angle_x_pid.update(sp_x, ax, dt, integ, rx)
         rsy = self.angle_y_pid.update(sp_y, ay, dt, integ, ry)
         ox = self.rate_x_pid.update(rsx, rx, dt, integ)

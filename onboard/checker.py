@@ -52,6 +52,8 @@ class Event(IntEnum):
     """PWM_OUT: bench OUTPUT not repeated within watchdog_timeout: motors stopped."""
     CONFIG_CHANGED = 15
     """CONFIG_PARAM: a SET_CONFIG was applied."""
+    LANDED_DISARMED = 16
+    """ATTITUDE_CTRL: failsafe descent ended on the ground (touchdown, or already down)."""
 
 
 _RATE_LIMITED = frozenset(

@@ -54,6 +54,7 @@ class PlantConfig(BaseModel):
     rotor_drag: NonNeg = 0.4
     angular_drag: NonNeg = 0.002
     start_heading_deg: Annotated[float, Field(ge=-180.0, le=180.0)] = 0.0
+    contact_s: Annotated[float, Field(gt=0.0, le=1.0)] = 0.05
 
     @property
     def hover_command(self) -> float:

@@ -82,6 +82,7 @@ the vehicle). Gains stay settable in flight (range-checked), as in the seed."""
 
 ALWAYS_ON = frozenset({Module.I2C, Module.QUATERNION, Module.CONNECTION, Module.CONFIG_PARAM})
 """Modules that can never be disabled (the controller cannot work or talk without them)."""
+_FAILSAFE = int(SetpointFlag.FAILSAFE)
 NEEDED_TO_ARM = (Module.MPU6050, Module.IMU_HORIZON, Module.ATTITUDE_CTRL, Module.PWM_OUT)
 
 
@@ -109,8 +110,8 @@ class ConnectionCfg:
 
     TUNABLES: ClassVar[tuple[Tunable, ...]] = (
         Tunable("watchdog_timeout", 1.0, 0.1, 10.0, "s", "no SETPOINT this long: failsafe"),
-        Tunable("failsafe_power", 0.3, 0.0, 1.0, "", "failsafe descent power (at most)"),
-        Tunable("failsafe_duration", 10.0, 0.0, 600.0, "s", "failsafe descent, then disarm"),
+        Tunable("failsafe_power", 0.3, 0.0, 1.0, "", "fixed failsafe power if descent_rate 0"),
+        Tunable("failsafe_duration", 120.0, 0.0, 600.0, "s", "backstop: disarm after this"),
     )
 
     def __init__(self) -> None:
@@ -237,6 +238,9 @@ class FlightController:
         self._imu_on = True
         self.armed = False
         self.failsafe = False
+        self._descending = False
+        self.power = 0.0
+        """The collective flown in the last control period (the descent's, in failsafe)."""
         self.failsafe_t = 0.0
         self.last_sp_t = 0.0
         self.setpoint: tuple[float, float, float, float, int] = (0.0, 0.0, 0.0, 0.0, 0)
@@ -276,10 +280,13 @@ class FlightController:
     def _disarm(self, t: float, event: Event) -> None:
         self.armed = False
         self.failsafe = False
+        self._descending = False
         self.pwm.motors = OFF
         self.setpoint = (0.0, 0.0, 0.0, self.setpoint[3], 0)
         self.checker.log(
-            t, Module.ATTITUDE_CTRL if event == Event.DISARMED else Module.CONNECTION, event
+            t,
+            Module.CONNECTION if event == Event.WATCHDOG_DISARMED else Module.ATTITUDE_CTRL,
+            event,
         )
         log.info("disarmed (%s)", event.name)
 
@@ -328,6 +335,7 @@ class FlightController:
         self.armed = True
         self.pwm.bench = None
         self.att.reset()
+        self.att.vertical.on_arm()
         self.setpoint = values
         self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARMED)
         log.info("armed")
@@ -376,6 +384,8 @@ class FlightController:
             q = imu.q
         pwm = self.pwm
         if not self.armed:
+            att.vertical.update(q, accel, dt, False, 0.0)
+            self.power = 0.0
             bench = pwm.bench
             if bench is not None and Module.PWM_OUT in self._enabled:
                 if t - pwm.bench_t > self.conn.watchdog_timeout:
@@ -399,16 +409,35 @@ class FlightController:
             self.failsafe = True
             self.failsafe_t = t
             p, _, _, heading, flags = self.setpoint
-            self.setpoint = (
-                min(p, conn.failsafe_power),
-                0.0,
-                0.0,
-                heading,
-                flags | int(SetpointFlag.FAILSAFE),
-            )
+            # power = the last commanded one: the cap of the descent (it lands itself)
+            self.setpoint = (p, 0.0, 0.0, heading, flags | int(SetpointFlag.FAILSAFE))
             self.checker.log(t, Module.CONNECTION, Event.WATCHDOG_FIRED)
             log.warning("watchdog: no SETPOINT for %.2f s: failsafe descent", t - self.last_sp_t)
-        power, sx, sy, sz, _ = self.setpoint
+        power, sx, sy, sz, flags = self.setpoint
+        vert = att.vertical
+        if flags & _FAILSAFE:
+            # failsafe descent (PROTOCOL.md 7): level, hold the heading, descend at
+            # descent_rate, never above the setpoint's power; disarm once down
+            if not self._descending:
+                self._descending = True
+                vert.start_descent()
+                if not vert.airborne:
+                    self._disarm(t, Event.LANDED_DISARMED)  # on the ground: nothing to land
+                    att.measure(q, gyro)
+                    return OFF
+            sx = sy = 0.0
+            if att.descent_rate > 0.0:
+                power = vert.descent_power(power, dt)
+            else:  # descent_rate 0: the old fixed-power failsafe (no vertical control)
+                power = min(power, conn.failsafe_power)
+        elif self._descending:
+            self._descending = False
+        vert.update(q, accel, dt, True, power)
+        if vert.touchdown and self._descending:
+            self._disarm(t, Event.LANDED_DISARMED)
+            att.measure(q, gyro)
+            return OFF
+        self.power = power
         out = att.update(q, gyro, power, sx, sy, sz, dt, pwm.motor_min, pwm.motor_max)
         if out is None:
             idle = pwm.motor_idle
@@ -544,7 +573,12 @@ class FlightController:
         if mod == Module.IMU_HORIZON:
             return self.imu.q
         if mod == Module.ATTITUDE_CTRL:
-            return self.att.angles + self.att.rates
+            v = self.att.vertical
+            return (
+                self.att.angles
+                + self.att.rates
+                + (v.height, v.vz, v.hover, 1.0 if v.airborne else 0.0)
+            )
         return ()
 
     def reset(self, t: float) -> None:
@@ -555,9 +589,11 @@ class FlightController:
         self.imu.reset(IDENTITY)
         self.mpu.restart_calibration(t)
         self.att.reset()
+        self.att.vertical.reset()
         self.pwm.bench = None
         self.pwm.motors = OFF
         self.failsafe = False
+        self._descending = False
         self._arm_refused = False
         self.checker.clear()
         self.checker.log(t, Module.CONNECTION, Event.RESET)

@@ -171,6 +171,10 @@ class Simulation:
             "true_angles": [round(v, 3) for v in attitude_angles(w.q)],
             "est_angles": [round(v, 3) for v in fc.att.angles],
             "position": [round(v, 3) for v in w.pos],
+            "pos": [round(v, 3) for v in w.pos],
+            "vel": [round(v, 3) for v in w.vel],
+            "est_height": round(fc.att.vertical.height, 3),
+            "est_vz": round(fc.att.vertical.vz, 3),
             "armed": fc.armed,
             "failsafe": fc.failsafe,
         }

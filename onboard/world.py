@@ -21,7 +21,10 @@ Plant, per step ``dt`` (semi-implicit Euler; docs/ONBOARD.md):
 * ground at z = 0: a perfectly inelastic, no-slip plane. A vehicle on it stays
   put (level, at rest) until the vertical thrust exceeds its weight; a vehicle
   that reaches it stops there (touch-down speed is recorded), so nothing falls
-  forever and nothing bounces.
+  forever and nothing bounces. The stop itself takes ``contact_s`` (landing gear
+  compliance) as far as the accelerometer is concerned: it reads the
+  deceleration ``v / contact_s`` for that long (the impact spike a land detector
+  sees, and what stops an integrated vertical speed with the vehicle).
 
 MPU6050 model (InvenSense PS-MPU-6000A), per plant step (the chip's internal
 1 kHz): true body rate / specific force, plus a per-run bias (optionally
@@ -85,6 +88,11 @@ class World:
         self.on_ground = True
         self.touchdown_speed = 0.0
         """Vertical speed (m/s) of the last arrival on the ground."""
+        self._contact_s = plant.contact_s
+        self._contact_n = max(1, round(plant.contact_s / dt))
+        self._impact_n = 0
+        """Plant steps of the touchdown's deceleration still to come (seen by the sensor)."""
+        self._impact_a = 0.0
         self.spec_force: Vec3 = (0.0, 0.0, 1.0)
         """True specific force in the body frame (g), last step."""
         self._phase = [rng.uniform(0.0, 2.0 * math.pi) for _ in range(4)]
@@ -232,6 +240,10 @@ class World:
         qw, qx, qy, qz = self.q
         wx, wy, wz = self.omega
         on_ground = self.on_ground
+        imp_n = self._impact_n
+        imp_a = self._impact_a
+        contact_s = self._contact_s
+        contact_n = self._contact_n
         ph = self._phase
         f1, f2, f3, f4 = ph
         ni = self._ni
@@ -315,6 +327,9 @@ class World:
                 if pz <= 0.0:
                     # touch down: inelastic, no slip; the ground levels the frame
                     self.touchdown_speed = -vz
+                    # (a deceleration still being delivered is added to: a hop)
+                    imp_a = (imp_a * imp_n * dt - vz) / contact_s
+                    imp_n = contact_n
                     pz = 0.0
                     vx = vy = vz = 0.0
                     wx = wy = wz = 0.0
@@ -325,6 +340,9 @@ class World:
                     else:
                         qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
                     on_ground = True
+            if imp_n:  # the touchdown's deceleration, spread over the contact time
+                az += imp_a
+                imp_n -= 1
             # specific force (a - g) in the body frame, in g: R^T u, R the matrix of q
             ux = ax * inv_g2
             uy = ay * inv_g2
@@ -417,6 +435,8 @@ class World:
         self.q = (qw, qx, qy, qz)
         self.omega = (wx, wy, wz)
         self.on_ground = on_ground
+        self._impact_n = imp_n
+        self._impact_a = imp_a
         self.spec_force = (fbx, fby, fbz)
         self.t += n * dt
         dx, dy, dz = self.gyro_drift

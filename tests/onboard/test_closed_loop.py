@@ -77,25 +77,30 @@ def test_heading_setpoint_is_followed() -> None:
     assert abs(attitude_angles(sim.world.q)[2] - 30.0) < 5.0
 
 
-def test_watchdog_levels_descends_then_disarms() -> None:
+def test_watchdog_levels_descends_lands_and_disarms_on_touchdown() -> None:
     sim = airborne()
     for _ in sim.run(0.5, lambda t: Setpoint(0.5, 10.0, 0, 0, ARM)):
         pass
     t_lost = sim.fc.last_sp_t
     tilts, est_tilts = [], []
+    down_t = None
     for r in sim.run(12.0, None):  # no more setpoints: link lost
-        if sim.fc.failsafe and r.t > t_lost + 2.0:
+        if sim.fc.failsafe and r.t > t_lost + 2.0 and not sim.world.on_ground:
             tilts.append(tilt_deg(r.true_q))
             est_tilts.append(tilt_deg(r.est_q))
+        if down_t is None and sim.world.on_ground:
+            down_t = r.t
     fc = sim.fc
     kinds = [e[2] for e in fc.checker.entries]
-    assert Event.WATCHDOG_FIRED in kinds and Event.WATCHDOG_DISARMED in kinds
+    assert Event.WATCHDOG_FIRED in kinds and Event.LANDED_DISARMED in kinds
+    assert Event.WATCHDOG_DISARMED not in kinds  # the duration is only the backstop
     fired = next(e for e in fc.checker.entries if e[2] == Event.WATCHDOG_FIRED)
     assert fired[0] / 1000.0 == pytest.approx(t_lost + 1.0, abs=0.05)
-    disarmed = next(e for e in fc.checker.entries if e[2] == Event.WATCHDOG_DISARMED)
-    assert disarmed[0] / 1000.0 == pytest.approx(t_lost + 11.0, abs=0.05)
+    landed = next(e for e in fc.checker.entries if e[2] == Event.LANDED_DISARMED)
+    assert down_t is not None and 0.0 < landed[0] / 1000.0 - down_t < 2.0
+    assert sim.world.touchdown_speed < 1.5
     # levelled: the controller holds its estimate level; the truth differs by the
-    # estimator's error (no accelerometer reference while descending at 0.36 g)
+    # estimator's error
     assert est_tilts and max(est_tilts) < 1.0
     assert max(tilts) < 10.0
     assert not fc.armed and fc.motors == (0.0, 0.0, 0.0, 0.0)
@@ -128,17 +133,23 @@ def test_arming_rules() -> None:
     assert not sim.fc.armed
     sim.send_setpoint(0.0, flags=ARM)
     assert sim.fc.armed
-    sim.send_setpoint(0.4, flags=ARM | FS)  # but keeps an armed vehicle flying
+    sim.send_setpoint(0.4, flags=ARM)
     sim.step_until(1.3)
     assert sim.fc.armed and sum(sim.fc.motors) / 4 > 0.3
     sim.send_setpoint(0.4, flags=0)  # ARM clear: motors off at once
     sim.step_until(1.32)
+    assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
+    sim.send_setpoint(0.0, flags=ARM)
+    sim.send_setpoint(0.4, flags=ARM | FS)  # on the ground, a failsafe disarms at once
+    sim.step_until(1.34)
     assert not sim.fc.armed and sim.fc.motors == (0.0, 0.0, 0.0, 0.0)
     assert [e[2] for e in sim.fc.checker.entries] == [
         Event.ARM_REFUSED,
         Event.ARM_REFUSED,
         Event.ARMED,
         Event.DISARMED,
+        Event.ARMED,
+        Event.LANDED_DISARMED,
     ]
 
 

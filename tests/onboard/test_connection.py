@@ -186,7 +186,11 @@ def test_watchdog_parameters_exist_with_protocol_defaults(fc: FlightController) 
     vals = {p.name: p.value for p in r.params}
     assert vals["watchdog_timeout"] == pytest.approx(1.0)
     assert vals["failsafe_power"] == pytest.approx(0.3)
-    assert vals["failsafe_duration"] == pytest.approx(10.0)
+    assert vals["failsafe_duration"] == pytest.approx(120.0)  # a backstop: it lands itself
+    r = ask(fc, ListParam(Module.ATTITUDE_CTRL, 20))
+    assert isinstance(r, ListParamResponse)
+    vals = {p.name: p.value for p in r.params}
+    assert vals["descent_rate"] == pytest.approx(1.0)  # PROTOCOL.md 7, "Failsafe descent"
 
 
 def test_i32_parameter_type_check() -> None:
@@ -240,7 +244,9 @@ def test_curr_output_and_measurements(fc: FlightController) -> None:
     m = ask(fc, RequestMeasurement(Module.IMU_HORIZON))
     assert isinstance(m, MeasurementResponse) and len(m.values) == 4
     m = ask(fc, RequestMeasurement(Module.ATTITUDE_CTRL))
-    assert isinstance(m, MeasurementResponse) and len(m.values) == 6
+    # angles, rates, then height, vertical speed, hover power, airborne (docs/PROTOCOL.md)
+    assert isinstance(m, MeasurementResponse) and len(m.values) == 10
+    assert m.values[6:] == (0.0, 0.0, pytest.approx(0.5), 0.0)
     m = ask(fc, RequestMeasurement(Module.I2C))
     assert isinstance(m, MeasurementResponse) and m.values == ()
 

@@ -1,0 +1,245 @@
+"""Vertical state from the MPU6050 alone, hover power, land detector, failsafe descent.
+
+The controller has no barometer and no GPS: what it knows about its height comes
+from the accelerometer rotated into the world frame through the attitude
+estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
+"Vertical estimate, hover power, landing"):
+
+* **vertical speed and height**: ``a = g (f_world_z - 1 - bias)`` integrated
+  twice, with ``bias`` (the accelerometer's world-Z offset) calibrated while the
+  vehicle rests disarmed. There is no absolute reference to leak towards: a
+  leak towards zero would bias exactly the steady descent the failsafe flies
+  (at 1 m/s and a 10 s leak the estimate would read ~0 after 30 s and the
+  vehicle fall at twice the rate), so the integrator runs free in the air and
+  is reset on the ground (landed: speed and height 0). Its drift comes from the
+  attitude error times the horizontal acceleration and from the residual bias:
+  measured in docs/PERFORMANCE.md.
+* **hover power**, learned in flight as ArduPilot learns MOT_THST_HOVER (a slow
+  filter while level and not climbing fast), with the accelerometer's thrust
+  reading taken into account: the thrust along body Z is ∝ power² (ESC linear
+  in speed, thrust ∝ speed²), so ``hover = power / sqrt(f_z)`` with ``f_z`` the
+  body-Z specific force in g: correct while accelerating too. Until it has
+  learned, the estimate is the ``hover_prior`` parameter.
+* **land detector** (Betaflight/ArduPilot style): landed until the estimate
+  shows the vehicle moving up (liftoff), then airborne until, for
+  ``land_time_s``, the collective is below hover, the vertical speed near 0 and
+  the acceleration small (the touchdown's impact is in the accelerometer, so the
+  integrated speed stops with the vehicle). The attitude integrators are held at
+  zero while landed (no windup on the ground).
+* **failsafe descent**: a vertical-speed PI around the hover thrust that flies
+  ``-descent_rate`` (half of it in the last 1.5 m of estimated height); the
+  firmware caps its power at the FAILSAFE setpoint's.
+
+Plain float attributes, updated once per control period (500 Hz): this runs in
+the lockstep simulator's inner loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+from shared.quaternion import Quat, Vec3
+
+G = 9.80665
+"""Standard gravity (m/s²): the accelerometer's unit."""
+
+BIAS_TAU_S = 1.0
+"""Time constant of the at-rest accelerometer bias calibration (s)."""
+BIAS_STILL_G = 0.05
+"""A disarmed sample further than this from 1 g (plus bias) is motion: no calibration."""
+ACC_LPF_TAU_S = 0.1
+"""Low-pass of the world vertical acceleration used by the land detector (s)."""
+GROUND_LEAK_TAU_S = 0.5
+"""While landed the speed/height integrators leak to 0 with this time constant (s)."""
+LIFTOFF_VZ = 0.15
+"""Landed -> airborne when the estimated vertical speed exceeds this (m/s, up)."""
+LAND_THRUST_FRACTION = 0.9
+"""Touchdown needs the collective thrust below this fraction of the hover thrust."""
+LAND_VZ = 0.3
+"""... and the estimated vertical speed within ±this (m/s) ..."""
+LAND_ACC = 1.0
+"""... and the filtered vertical acceleration within ±this (m/s²), for land_time_s."""
+HOVER_LEARN_COS = math.cos(math.radians(10.0))
+"""Hover learning only while the estimated tilt is below 10°."""
+HOVER_LEARN_VZ = 1.5
+"""... and the vertical speed below this (m/s): frame drag stays under 2 % of the weight."""
+HOVER_LEARN_ACC = 2.0
+"""... and the vertical acceleration below this (m/s²; not during a touchdown's impact),
+and not while a touchdown is being confirmed (the ground carries part of the weight)."""
+HOVER_MIN = 0.1
+HOVER_MAX = 0.9
+"""The learned hover power is kept inside these bounds."""
+DESCENT_ACC_DOWN = 3.0
+DESCENT_ACC_UP = 5.0
+"""The descent controller's acceleration command limits (m/s², down / up)."""
+DESCENT_I_LIMIT = 3.0
+"""Descent integrator limit (m/s²): covers a hover prior 15 % off."""
+DESCENT_MIN_POWER = 0.1
+"""Lowest power the descent commands (rotors keep turning until touchdown is confirmed)."""
+FINAL_HEIGHT_M = 1.5
+FINAL_RATE_FRACTION = 0.5
+"""Below FINAL_HEIGHT_M of estimated height (above the take-off point) the descent
+slows to this fraction of descent_rate, as ArduPilot's LAND_SPEED stage: a ground
+at the take-off height is met at half the speed; a higher ground at descent_rate."""
+MIN_COS_TILT = 0.7
+"""Tilt compensation of the collective stops at ~45°."""
+
+
+class Vertical:
+    """Vertical speed/height estimate, hover learner, land detector, descent controller.
+
+    Parameters (set by ATTITUDE_CTRL's ``params_changed``): ``descent_rate``,
+    ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``.
+    """
+
+    def __init__(self) -> None:
+        self.descent_rate = 1.0
+        self.hover_prior = 0.5
+        self.hover_tau_s = 2.0
+        self.vz_kp = 2.0
+        self.vz_ki = 1.0
+        self.land_time_s = 0.5
+        self.reset()
+
+    def reset(self) -> None:
+        """Fresh boot (RESET): no calibration, nothing learned; parameters kept."""
+        self.bias = 0.0
+        """Accelerometer world-Z offset (g), calibrated at rest."""
+        self._bias_n = 0
+        self.vz = 0.0
+        """Estimated vertical speed (m/s, up)."""
+        self.height = 0.0
+        """Estimated height above the take-off point (m)."""
+        self.acc = 0.0
+        """Vertical acceleration (m/s², low-passed ACC_LPF_TAU_S)."""
+        self.airborne = False
+        self.hover = self.hover_prior
+        """Hover power estimate (0..1)."""
+        self.learned_s = 0.0
+        """Seconds of hover learning since start/RESET."""
+        self._p2 = self.hover_prior * self.hover_prior
+        self._fz = 1.0
+        self._land_t = 0.0
+        self._vi = 0.0
+        self.cos_tilt = 1.0
+        self.touchdown = False
+        """Set on the step the land detector declared a touchdown (airborne -> landed)."""
+
+    def params_changed(self) -> None:
+        if not self.learned_s:
+            self.hover = self.hover_prior
+            self._p2 = self.hover_prior * self.hover_prior
+            self._fz = 1.0
+
+    def on_arm(self) -> None:
+        self.vz = 0.0
+        self.height = 0.0
+        self.acc = 0.0
+        self.airborne = False
+        self._land_t = 0.0
+        self._vi = 0.0
+        h = self.hover
+        self._p2 = h * h
+        self._fz = 1.0
+
+    def update(self, q: Quat, accel: Vec3, dt: float, armed: bool, power: float) -> None:
+        """One control period: ``accel`` in g (body), ``power`` the collective flown."""
+        w, x, y, z = q
+        xx = x * x
+        yy = y * y
+        czz = 1.0 - 2.0 * (xx + yy)  # cos(tilt): body Z . world Z
+        self.cos_tilt = czz
+        ax, ay, az = accel
+        fw = 2.0 * (x * z - w * y) * ax + 2.0 * (y * z + w * x) * ay + czz * az
+        self.touchdown = False
+        if not armed:
+            e = fw - 1.0 - self.bias
+            if -BIAS_STILL_G < e < BIAS_STILL_G:
+                # the mean of the still samples, then an exponential average over BIAS_TAU_S
+                self._bias_n += 1
+                k = dt / BIAS_TAU_S
+                k1 = 1.0 / self._bias_n
+                self.bias += e * (k1 if k1 > k else k)
+            self.vz = 0.0
+            self.height = 0.0
+            self.acc = 0.0
+            self.airborne = False
+            return
+        a = (fw - 1.0 - self.bias) * G
+        vz = self.vz + a * dt
+        self.height += vz * dt
+        self.acc += (a - self.acc) * (dt / ACC_LPF_TAU_S)
+        if not self.airborne:
+            k = dt / GROUND_LEAK_TAU_S
+            vz -= vz * k
+            self.height -= self.height * k
+            if vz > LIFTOFF_VZ:
+                self.airborne = True
+                self._land_t = 0.0
+            self.vz = vz
+            return
+        self.vz = vz
+        # hover learning: power²/f_z is the hover power² (thrust ∝ power²)
+        acc = self.acc
+        if (
+            czz > HOVER_LEARN_COS
+            and -HOVER_LEARN_VZ < vz < HOVER_LEARN_VZ
+            and -HOVER_LEARN_ACC < acc < HOVER_LEARN_ACC
+            and power > 0.05
+            and not self._land_t
+        ):
+            k = dt / self.hover_tau_s
+            self._p2 += (power * power - self._p2) * k
+            self._fz += (az - self.bias - self._fz) * k
+            self.learned_s += dt
+            if self._fz > 0.3:
+                h = math.sqrt(self._p2 / self._fz)
+                self.hover = HOVER_MIN if h < HOVER_MIN else (HOVER_MAX if h > HOVER_MAX else h)
+        # touchdown: below hover thrust, not moving, not accelerating, for land_time_s
+        h = self.hover
+        if (
+            power * power < LAND_THRUST_FRACTION * h * h
+            and -LAND_VZ < vz < LAND_VZ
+            and -LAND_ACC < acc < LAND_ACC
+        ):
+            self._land_t += dt
+            if self._land_t >= self.land_time_s:
+                self.airborne = False
+                self.touchdown = True
+                self.vz = 0.0
+                self.height = 0.0
+                self._vi = 0.0
+        else:
+            self._land_t = 0.0
+
+    def start_descent(self) -> None:
+        self._vi = 0.0
+
+    def descent_power(self, cap: float, dt: float) -> float:
+        """The collective of the failsafe descent (at most ``cap``)."""
+        rate = self.descent_rate
+        if self.height < FINAL_HEIGHT_M:
+            rate *= FINAL_RATE_FRACTION  # the last metre and a half: half the speed
+        err = -rate - self.vz
+        vi = self._vi + self.vz_ki * err * dt
+        lim = DESCENT_I_LIMIT
+        vi = lim if vi > lim else (-lim if vi < -lim else vi)
+        a = self.vz_kp * err + vi
+        if a > DESCENT_ACC_UP:
+            a = DESCENT_ACC_UP
+        elif a < -DESCENT_ACC_DOWN:
+            a = -DESCENT_ACC_DOWN
+        c = self.cos_tilt
+        if c < MIN_COS_TILT:
+            c = MIN_COS_TILT
+        h = self.hover
+        thrust = h * h * (1.0 + a / G) / c
+        p = math.sqrt(thrust) if thrust > 0.0 else 0.0
+        if p < DESCENT_MIN_POWER:
+            p = DESCENT_MIN_POWER
+        if p >= cap:
+            p = cap
+            if err > 0.0:
+                vi = self._vi  # at the cap: no integration upwards (anti-windup)
+        self._vi = vi
+        return p
