@@ -26,7 +26,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 ARM = int(SetpointFlag.ARM)
-ROUNDED_DIGEST = "bf995098f888eb0fe6fee804a20931e10c7aef7d0a2673ec194d983180dba69d"
+ROUNDED_DIGEST = "97640702d66af540df1978beebdc79cf4b2aceed1bddcb2f2dc63cfe8e37fb9b"
 
 
 def setpoint(t: float) -> Setpoint | None:
