@@ -59,6 +59,10 @@ LAND_VZ = 0.3
 """... and the estimated vertical speed within ±this (m/s) ..."""
 LAND_ACC = 1.0
 """... and the filtered vertical acceleration within ±this (m/s²), for land_time_s."""
+IMPACT_ACC = 2.0 * G
+"""An upward acceleration above this (m/s², 2 g beyond gravity) is an impact ..."""
+IMPACT_WINDOW_S = 2.0
+"""... after which the land detector does not need the speed estimate near 0 for this long."""
 HOVER_LEARN_COS = math.cos(math.radians(10.0))
 """Hover learning only while the estimated tilt is below 10°."""
 HOVER_LEARN_VZ = 1.5
@@ -120,6 +124,7 @@ class Vertical:
         self._p2 = self.hover_prior * self.hover_prior
         self._fz = 1.0
         self._land_t = 0.0
+        self._impact_s = 0.0
         self._vi = 0.0
         self.cos_tilt = 1.0
         self.touchdown = False
@@ -137,6 +142,7 @@ class Vertical:
         self.acc = 0.0
         self.airborne = False
         self._land_t = 0.0
+        self._impact_s = 0.0
         self._vi = 0.0
         h = self.hover
         self._p2 = h * h
@@ -195,11 +201,17 @@ class Vertical:
             if self._fz > 0.3:
                 h = math.sqrt(self._p2 / self._fz)
                 self.hover = HOVER_MIN if h < HOVER_MIN else (HOVER_MAX if h > HOVER_MAX else h)
-        # touchdown: below hover thrust, not moving, not accelerating, for land_time_s
+        # touchdown: below hover thrust, not moving, not accelerating, for land_time_s; an
+        # impact spike (a hard landing clips the accelerometer, so the integrated speed
+        # does not stop with the vehicle) stands in for "not moving" for IMPACT_WINDOW_S
+        if a > IMPACT_ACC:
+            self._impact_s = IMPACT_WINDOW_S
+        elif self._impact_s > 0.0:
+            self._impact_s -= dt
         h = self.hover
         if (
             power * power < LAND_THRUST_FRACTION * h * h
-            and -LAND_VZ < vz < LAND_VZ
+            and (-LAND_VZ < vz < LAND_VZ or self._impact_s > 0.0)
             and -LAND_ACC < acc < LAND_ACC
         ):
             self._land_t += dt

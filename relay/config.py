@@ -18,13 +18,14 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
 from shared.models import HostPort, parse_hostport
 
 ENV_PREFIX = "QUADLINK_RELAY_"
 DEFAULT_BAUD = 115200
 DEFAULT_LINK_TIMEOUT_S = 0.5
 DEFAULT_FAILSAFE_POWER = 0.3
-DEFAULT_FAILSAFE_DURATION_S = 10.0
+DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
 DEFAULT_STATE_DIR = Path("/var/lib/quadlink-relay")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 

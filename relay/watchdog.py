@@ -11,7 +11,8 @@ States (:class:`~shared.ids.RelayState`)::
     LINKED  --silence for link_timeout, last SETPOINT disarmed--> WAITING   (writes nothing)
     LINKED  --no SETPOINT for link_timeout after an ARM one--> FAILSAFE
     FAILSAFE: relay writes ARM|FAILSAFE, level, last heading,
-              power = min(last power, failsafe_power), at 10 Hz
+              power = the last commanded power, at 10 Hz (the controller lands
+              itself at its descent_rate, never above that power)
     FAILSAFE --failsafe_duration--> LANDED: disarm (flags 0, power 0), repeated at 10 Hz
     FAILSAFE / LANDED --3 consecutive accepted SETPOINTs--> LINKED (the 3rd is forwarded)
 
@@ -33,13 +34,17 @@ FAILSAFE_RATE_HZ = 10.0
 FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
 RECOVER_COUNT = 3
 """Consecutive accepted SETPOINTs that hand control back to the ground station."""
+QUADLINK_FAILSAFE_DURATION_S = 120.0
+"""FAILSAFE time before the relay disarms, for the project's controller (PROTOCOL.md 7): it
+lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
+is only the backstop for one that never comes down."""
 
 
 @dataclass(frozen=True, slots=True)
 class WatchdogConfig:
     link_timeout_s: float = 0.5
     failsafe_power: float = 0.3
-    failsafe_duration_s: float = 10.0
+    failsafe_duration_s: float = QUADLINK_FAILSAFE_DURATION_S
     period_s: float = FAILSAFE_PERIOD_S
     recover_count: int = RECOVER_COUNT
 
@@ -186,7 +191,7 @@ class Watchdog:
         last = self._last_sp
         assert last is not None
         self._failsafe_sp = Setpoint(
-            power=min(last.power, self.cfg.failsafe_power),
+            power=last.power,  # the hover hint: the controller lands itself (PROTOCOL.md 7)
             angle_x=0.0,
             angle_y=0.0,
             angle_z=last.angle_z,

@@ -246,7 +246,7 @@ def test_curr_output_and_measurements(fc: FlightController) -> None:
     m = ask(fc, RequestMeasurement(Module.ATTITUDE_CTRL))
     # angles, rates, then height, vertical speed, hover power, airborne (docs/PROTOCOL.md)
     assert isinstance(m, MeasurementResponse) and len(m.values) == 10
-    assert m.values[6:] == (0.0, 0.0, pytest.approx(0.5), 0.0)
+    assert m.values[6:] == pytest.approx((0.0, 0.0, 0.5, 0.0))
     m = ask(fc, RequestMeasurement(Module.I2C))
     assert isinstance(m, MeasurementResponse) and m.values == ()
 

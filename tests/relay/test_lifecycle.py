@@ -143,7 +143,7 @@ def test_config_precedence(tmp_path: Path) -> None:
     assert cfg["link_timeout"] == 0.9  # flag beats env beats file
     assert cfg["failsafe_power"] == 0.2  # env beats file
     assert cfg["baud"] == 57600  # file beats default
-    assert cfg["failsafe_duration"] == 10.0  # default
+    assert cfg["failsafe_duration"] == 120.0  # default (the project's controller lands itself)
     assert cfg["serial"] == "/dev/ttyFILE"
     assert cfg["listen"] == {"host": "0.0.0.0", "port": 5000}
 

@@ -74,7 +74,8 @@ def test_failsafe_values_rate_and_landing() -> None:
     assert len(fs) == 100  # 10 s at 10 Hz
     for i, (t, s) in enumerate(fs):
         assert t == pytest.approx(t_fs + i * 0.1, abs=0.0011)
-        assert s.power == 0.3 and s.angle_x == 0 and s.angle_y == 0 and s.angle_z == 123.0
+        # power = the last commanded one (the controller's hover hint; PROTOCOL.md 7)
+        assert s.power == 0.55 and s.angle_x == 0 and s.angle_y == 0 and s.angle_z == 123.0
     assert disarm[0][0] == pytest.approx(t_fs + 10.0, abs=0.0011)
     assert all(s == DISARM for _, s in disarm)
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(disarm)]
@@ -197,9 +198,9 @@ def test_invariants_under_any_sequence(steps: list[tuple[float, str, float, floa
                 # The relay only ever writes failsafe or disarm setpoints ...
                 assert sp == DISARM or sp.flags == ARM_FS
                 if sp.flags == ARM_FS:
-                    # ... level, limited in power, never stronger than the pilot's last.
+                    # ... level, never stronger than the pilot's last (the controller's
+                    # hover hint: it lands itself, PROTOCOL.md 7).
                     assert sp.angle_x == 0 and sp.angle_y == 0
-                    assert sp.power <= CFG.failsafe_power
                     assert last_gs is not None and sp.power <= last_gs.power
                     assert sp.angle_z == last_gs.angle_z
         elif action == "heard":

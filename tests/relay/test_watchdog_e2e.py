@@ -40,7 +40,7 @@ async def test_failsafe_timing_values_and_landing(tmp_path: Path) -> None:
         assert 0.4 <= first_delay <= 0.9, first_delay
         for _, m in fs:
             assert isinstance(m, Setpoint)
-            assert m.power == f32(0.3)  # min(0.6, failsafe_power)
+            assert m.power == f32(0.6)  # the last commanded power (PROTOCOL.md 7)
             assert m.angle_x == 0.0 and m.angle_y == 0.0
             assert m.angle_z == 45.0
         gaps = [b[0] - a[0] for a, b in itertools.pairwise(fs)]

@@ -93,7 +93,20 @@ async def test_requests_and_answers_through_relay_and_quad_sim(tmp_path: Path) -
         await sim.stop()
 
 
+def touchdown(records: list[dict[str, object]]) -> tuple[float, float, float]:
+    """(highest z, time of the first touchdown after the peak, the vertical speed just
+    before it) from truth-log records with ``pos``/``vel`` (world, z up, z = 0 ground)."""
+    zs = [float(r["pos"][2]) for r in records]  # type: ignore[index]
+    peak = max(range(len(zs)), key=zs.__getitem__)
+    down = next(i for i in range(peak, len(zs)) if zs[i] == 0.0)
+    speed = -min(float(records[i]["vel"][2]) for i in range(max(peak, down - 5), down))  # type: ignore[index]
+    return zs[peak], float(records[down]["t"]), speed  # type: ignore[arg-type]
+
+
 async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
+    """The ground station goes silent in the air: the relay's FAILSAFE setpoints (power =
+    the last commanded one) make the controller land itself and disarm on touchdown, long
+    before the relay's failsafe_duration backstop."""
     key_path, key = make_key(tmp_path)
     truth = tmp_path / "truth.jsonl"
     sim = await QuadSim.start(tmp_path / "fc", "--truth-log", str(truth))
@@ -102,59 +115,64 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
         *base_args(tmp_path, key_path),
         "--link-timeout",
         "0.3",
-        "--failsafe-power",
-        "0.3",
         "--failsafe-duration",
-        "1.0",
+        "60",
     )
     g = await Ground.open(key, relay.listen)
     try:
         await relay.notify.wait_status("serial=up")
         loop = asyncio.get_running_loop()
 
-        # Arm at zero power (the normal way) at 10 Hz until the controller's checker
-        # log shows it armed (it refuses while its start-up gyro calibration runs).
-        def armed() -> bool:
+        def logged(code: Event) -> bool:
             for _, f in g.frames():
                 msg = from_frame(f)
                 if isinstance(msg, ListCheckerResponse) and any(
-                    e.code == Event.ARMED for e in msg.entries
+                    e.code == code for e in msg.entries
                 ):
                     return True
             return False
 
+        # Arm at zero power (the normal way) at 10 Hz until the controller's checker
+        # log shows it armed (it refuses while its start-up gyro calibration runs).
         k = 0
         start = loop.time()
         async with asyncio.timeout(5.0):
-            while not armed():
+            while not logged(Event.ARMED):
                 g.send(Setpoint(0.0, 0.0, 0.0, 30.0, ARM), seq=k)
                 g.send(ListChecker(), seq=1000 + k)
                 k += 1
                 await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
-        # Then fly at 0.5 for a second.
+        # Climb, brake, then a little above hover (lockstep: ~3.7 m high).
         start = loop.time()
-        for j in range(10):
-            g.send(Setpoint(0.5, 0.0, 0.0, 30.0, ARM), seq=k + j)
+        for j in range(20):
+            p = 0.6 if j < 8 else (0.4 if j < 14 else 0.52)
+            g.send(Setpoint(p, 0.0, 0.0, 30.0, ARM), seq=k + j)
             await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
-        t_lost = time.monotonic()
-        # The link goes silent: the relay flies the failsafe, then lands (disarms).
+        # The link goes silent: the relay flies the failsafe, the controller lands itself.
+        n = 0
+        async with asyncio.timeout(20.0):
+            while not logged(Event.LANDED_DISARMED):
+                g.send(ListChecker(), seq=5000 + n)
+                n += 1
+                await asyncio.sleep(0.2)
         g.send(Hello())
-        await g.wait(lambda: any(s.state == RelayState.LANDED for _, s in g.statuses()), within=5)
-        assert time.monotonic() - t_lost < 3.0
+        st = await g.next_status()
+        assert st.state == RelayState.FAILSAFE and st.failsafe_count == 1  # not its backstop
         await asyncio.sleep(0.3)
         await sim.stop()  # flushes the truth log
         records = [json.loads(line) for line in truth.read_text().splitlines() if line]
-        flags_seen = [int(r["setpoint"][4]) for r in records]
         fs = [r for r in records if int(r["setpoint"][4]) == ARM | SetpointFlag.FAILSAFE]
-        assert fs, set(flags_seen)
+        assert fs
         for r in fs:
-            assert r["setpoint"][0] <= 0.3 + 1e-6  # min(0.5, failsafe_power)
+            assert r["setpoint"][0] == pytest.approx(0.52, abs=1e-6)  # the last commanded
             assert r["setpoint"][1] == 0.0 and r["setpoint"][2] == 0.0
             assert abs(r["setpoint"][3] - 30.0) < 1e-4
-        assert flags_seen[-1] == 0  # disarmed at the end
-        assert max(records[-1]["motors"]) <= 0.05
-        st = g.statuses()[-1][1]
-        assert st.failsafe_count == 1
+        peak, t_down, speed = touchdown(records)
+        assert peak > 1.0
+        assert speed < 1.5, speed  # the bar (target 1.0: docs/PERFORMANCE.md)
+        t_disarm = next(float(r["t"]) for r in records if r["t"] > t_down and not r["armed"])
+        assert t_disarm - t_down < 2.0
+        assert max(records[-1]["motors"]) == 0.0
     finally:
         g.close()
         await relay.stop()
