@@ -145,8 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--log", type=Path, metavar="DIR", help="flight logs (./flights)")
     g.add_argument("--dashboard", type=_hostport, metavar="HOST:PORT", help="serve the dashboard")
     g.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
-    g.add_argument("--failsafe-power", type=_unit_float, metavar="0..1", help="abort power (0.3)")
-    g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort descent (10)")
+    g.add_argument(
+        "--failsafe-power",
+        type=_unit_float,
+        metavar="0..1",
+        help="controller fixed failsafe power (0.3)",
+    )
+    g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort backstop (120)")
     g.add_argument("--no-plot", action="store_true", help="do not draw the flight picture")
 
     js = _Parser(add_help=False)

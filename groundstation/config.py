@@ -10,7 +10,7 @@ optional::
     log = "~/flights"
     max_tilt = 15.0
     failsafe_power = 0.35
-    failsafe_duration = 10.0
+    failsafe_duration = 120.0
     hello_timeout = 3.0
     dashboard = "127.0.0.1:8765"
     mapping = "~/.config/quadlink/my-pad.toml"

@@ -5,9 +5,11 @@ the :class:`Pilot` that says, at each 10 Hz tick, which setpoint to send. The
 session owns three absolute schedules (setpoints at 10 Hz, telemetry requests at
 10 Hz offset by half a period, housekeeping at 1 Hz), all cancelled on exit.
 
-Abort procedure (INTERFACES.md "Abort"): :meth:`FlightSession.interrupt` once =
-level (angle_x = angle_y = 0), keep the heading, power = min(last power, failsafe
-power), ARM, for the failsafe duration, then disarm; twice = disarm at once. A
+Abort procedure (INTERFACES.md "Abort", PROTOCOL.md 7 "Failsafe descent"):
+:meth:`FlightSession.interrupt` once = FAILSAFE setpoints (ARM|FAILSAFE, level, the
+heading kept, power = :func:`abort_power`), so the controller lands itself, until
+the controller reports itself disarmed in LIST_CHECKER (polled at 10 Hz during the
+abort); the failsafe duration is only the backstop; twice = disarm at once. A
 disarm is :data:`DISARM_SETPOINTS` setpoints with ARM clear and power 0.
 
 Arming is verified (docs/GROUNDSTATION.md "Arming"): LIST_CHECKER is read once before the
@@ -37,6 +39,7 @@ from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
 from onboard.checker import Event
+from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
     CheckerEntry,
@@ -58,7 +61,15 @@ DISARM_SETPOINTS = 5
 TELEMETRY_TIMEOUT_S = 0.5
 HOUSEKEEPING_PERIOD_S = 1.0
 DEFAULT_FAILSAFE_POWER = 0.3
-DEFAULT_FAILSAFE_DURATION_S = 10.0
+"""The controller's fixed failsafe power (CONNECTION failsafe_power; used by a controller
+without a vertical-speed estimate, or with descent_rate 0)."""
+DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
+"""The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
+ABORT_HOVER_MARGIN = 1.1
+ABORT_MAX_POWER = 0.9
+_DISARMED_CODES = frozenset(
+    {Event.DISARMED, Event.WATCHDOG_DISARMED, Event.LANDED_DISARMED, Event.RESET}
+)
 IDLE_POWER = 0.05
 """At or below this power the vehicle is on the ground: an abort disarms at once."""
 
@@ -69,7 +80,9 @@ CHECKER_TIMEOUT_S = 0.5
 """Timeout of each LIST_CHECKER request (the baseline read, then one per 10 Hz poll)."""
 CHECKER_READ_RETRIES = 1
 ARM_LIMIT = ARM_CONFIRM_LIMIT_S - 1e-9  # the tick at exactly the limit counts
-_NOT_ARMED = frozenset({Event.DISARMED, Event.WATCHDOG_DISARMED, Event.RESET})
+_NOT_ARMED = frozenset(
+    {Event.DISARMED, Event.WATCHDOG_DISARMED, Event.LANDED_DISARMED, Event.RESET}
+)
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -156,9 +169,25 @@ def refusal_message(refused: bool, answered: bool) -> str:
     return f"controller did not arm within {limit} (no ARMED in its checker log)"
 
 
-def level_descent(last: Setpoint, failsafe_power: float) -> Setpoint:
-    """The abort setpoint: level, same heading, power capped at the failsafe power."""
-    return Setpoint(min(last.power, failsafe_power), 0.0, 0.0, last.angle_z, int(SetpointFlag.ARM))
+def abort_power(last_power: float, hover: float | None) -> float:
+    """The abort's FAILSAFE setpoint power: the ceiling of the controller's own descent.
+
+    The last commanded power (PROTOCOL.md 7: the controller's hover hint), raised to
+    ABORT_HOVER_MARGIN above the hover power the controller reported (ATTITUDE_CTRL
+    measurement) when the pilot's last power was below it: a ceiling under hover
+    would turn the controlled descent into a fall. Never above ABORT_MAX_POWER unless
+    the pilot's own last power was.
+    """
+    if hover is None:
+        return last_power
+    floor = min(ABORT_MAX_POWER, hover * ABORT_HOVER_MARGIN)
+    return max(last_power, floor)
+
+
+def abort_setpoint(last: Setpoint, power: float) -> Setpoint:
+    """The abort setpoint: level, same heading, ARM|FAILSAFE: the controller lands itself."""
+    flags = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+    return Setpoint(power, 0.0, 0.0, last.angle_z, flags)
 
 
 DISARM = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
@@ -197,6 +226,12 @@ class FlightSession:
         self._link_up = True
         self.on_update = on_update
         self.attitude: tuple[float, ...] | None = None
+        self.vertical: tuple[float, float] | None = None
+        """The controller's height (m) and vertical speed (m/s) estimate, last telemetry."""
+        self.hover: float | None = None
+        """The controller's hover power estimate, last telemetry."""
+        self._abort_power = 0.0
+        self._abort_base: CheckerEntry | None = None
         self.quat: tuple[float, ...] | None = None
         self.motors: tuple[float, ...] | None = None
         self.streamer = Periodic(SETPOINT_PERIOD_S, self._setpoint_tick)
@@ -249,6 +284,8 @@ class FlightSession:
             return
         self.phase = Phase.ABORT
         self._abort_t = max(self._t, self._clock())
+        self._abort_base = self.checker_newest
+        self._abort_power = abort_power(self.last_sp.power, self.hover)
 
     def kill(self, reason: str = "kill") -> None:
         """Disarm at once (joystick kill button), and send one disarm right now."""
@@ -310,6 +347,17 @@ class FlightSession:
     def _on_checker(self, msg: ListCheckerResponse) -> None:
         if msg.entries:
             self.checker_newest = msg.entries[-1]
+        if self.phase == Phase.ABORT:
+            down = [
+                e for e in new_entries(msg.entries, self._abort_base) if e.code in _DISARMED_CODES
+            ]
+            if down:
+                e = down[-1]
+                self.flog.event(
+                    "controller_disarmed", f"{Event(e.code).name} at {e.time_ms} ms: landed"
+                )
+                self._start_disarm()
+            return
         if self._arm_t is None:
             return
         self._arm_answered = True
@@ -369,9 +417,10 @@ class FlightSession:
         if self.phase == Phase.ABORT:
             assert self._abort_t is not None
             if self._t - self._abort_t >= self.failsafe_duration:
+                self.flog.event("abort_timeout", f"no touchdown in {self.failsafe_duration:g} s")
                 self._start_disarm()
             else:
-                self._send(Command(level_descent(self.last_sp, self.failsafe_power), "abort"))
+                self._send(Command(abort_setpoint(self.last_sp, self._abort_power), "abort"))
         if self.phase == Phase.DISARM:
             if self._disarm_left <= 0:
                 self.phase = Phase.DONE
@@ -388,8 +437,8 @@ class FlightSession:
             RequestMeasurement(Module.ATTITUDE_CTRL),
             CurrOutput(Module.PWM_OUT),
         ]
-        if self._arm_t is not None:
-            msgs.append(ListChecker())
+        if self._arm_t is not None or self.phase == Phase.ABORT:
+            msgs.append(ListChecker())  # arming confirmed / the abort's touchdown disarm
         for msg in msgs:
             try:
                 timeout = CHECKER_TIMEOUT_S if isinstance(msg, ListChecker) else TELEMETRY_TIMEOUT_S
@@ -427,6 +476,12 @@ class FlightSession:
                     rate_y=v[4],
                     rate_z=v[5],
                 )
+                if len(v) >= 10:  # height, vertical speed, hover power, airborne
+                    self.vertical = (v[6], v[7])
+                    self.hover = v[8]
+                    self.flog.write(
+                        "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
+                    )
         elif isinstance(msg, CurrOutputResponse) and len(msg.values) >= 4:
             self.motors = msg.values[:4]
             self.flog.write("motors", m=list(msg.values[:4]))

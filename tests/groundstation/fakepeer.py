@@ -59,6 +59,9 @@ class FakePeer(asyncio.DatagramProtocol):
         ]
     )
     armed: bool = False
+    land_after_s: float | None = None
+    """Armed and getting FAILSAFE setpoints: lands and disarms itself (LANDED_DISARMED) this
+    long after the first one, like a controller that lands itself. None = never."""
 
     def __post_init__(self) -> None:
         self.rx = Receiver(self.key, Direction.UPLINK, ReplayGuard(None))
@@ -69,6 +72,7 @@ class FakePeer(asyncio.DatagramProtocol):
         self.failsafe_count = 0
         self._first_arm: float | None = None
         self._refusing = False
+        self._failsafe_t: float | None = None
         self._t0 = time.monotonic() - 1.0  # the log's times are after the entries above
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -153,6 +157,12 @@ class FakePeer(asyncio.DatagramProtocol):
                 self._log(Event.DISARMED)
             return
         if self.armed:
+            if sp.flags & SetpointFlag.FAILSAFE and self.land_after_s is not None:
+                if self._failsafe_t is None:
+                    self._failsafe_t = now
+                elif now - self._failsafe_t >= self.land_after_s:
+                    self.armed = False
+                    self._log(Event.LANDED_DISARMED)
             return
         if self._first_arm is None:
             self._first_arm = now

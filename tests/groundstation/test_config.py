@@ -18,7 +18,7 @@ def test_priorities(tmp_path: Path) -> None:
     f.write_text('relay = "10.0.0.2:14650"\nmax_tilt = 12\nlog = "~/fl"\nfailsafe_power = 0.25\n')
     cfg = load_config(f, {"QUADLINK_GS_MAX_TILT": "8"})
     assert str(cfg.relay) == "10.0.0.2:14650" and cfg.max_tilt == 8.0
-    assert cfg.log == Path("~/fl").expanduser() and cfg.failsafe_duration == 10.0
+    assert cfg.log == Path("~/fl").expanduser() and cfg.failsafe_duration == 120.0
     os.environ["QUADLINK_GS_CONFIG"] = str(f)
     try:
         args = build_parser().parse_args(["fly", "t.csv", "--max-tilt", "5"])

@@ -30,6 +30,7 @@ from .fakepeer import FakePeer, start_peer
 from .helpers import run_gs, start_gs, write_table
 
 ARM = int(SetpointFlag.ARM)
+FS = int(SetpointFlag.FAILSAFE)
 
 
 @pytest.fixture
@@ -180,13 +181,15 @@ async def test_ctrl_c_levels_descends_then_disarms(
     _, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1, err
     sps = [sp for _, sp in peer.setpoints]
-    flying = [sp for sp in sps if sp.power == 0.5]
+    flying = [sp for sp in sps if sp.power == 0.5 and not sp.failsafe]
     assert flying and all(sp.flags == ARM and sp.angle_x == 5 for sp in flying)
-    abort = [sp for sp in sps if sp.power == pytest.approx(0.3)]
-    assert 6 <= len(abort) <= 12  # 1 s at 10 Hz (a tick may be skipped under load)
+    abort = [sp for sp in sps if sp.flags == ARM | FS]
+    # the backstop, 1 s at 10 Hz (a tick may be skipped under load): this fake controller
+    # never reports itself disarmed
+    assert 6 <= len(abort) <= 12
     assert all(
-        sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and sp.flags == ARM for sp in abort
-    )
+        sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and sp.power == 0.5 for sp in abort
+    )  # level, the heading kept, the last commanded power (PROTOCOL.md 7)
     assert sps[-1] == Setpoint(0.0, 0.0, 0.0, 0.0, 0)
     assert sps.index(abort[-1]) < len(sps) - 1
     names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
@@ -203,8 +206,8 @@ async def test_second_ctrl_c_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_
     await asyncio.wait_for(proc.wait(), 10)
     assert proc.returncode == 1
     sps = [sp for _, sp in peer.setpoints]
-    abort = [sp for sp in sps if sp.power == pytest.approx(0.3)]
-    assert 1 <= len(abort) <= 5  # far less than the 10 s failsafe duration
+    abort = [sp for sp in sps if sp.flags == ARM | FS]
+    assert 1 <= len(abort) <= 5  # far less than the failsafe duration
     assert sps[-5:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
     names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
     assert names.count("abort") == 1 and "abort_disarm" in names
@@ -221,7 +224,7 @@ async def test_relay_failsafe_aborts_the_table_for_good(
     await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1
     after = [sp for _, sp in peer.setpoints[n:]]
-    assert all(sp.power <= 0.3 + 1e-6 for sp in after)
+    assert all(sp.power <= 0.5 + 1e-6 and sp.angle_x == 0 for sp in after)
     assert after[-1].flags == 0
     names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
     assert "failsafe" in names and "abort" in names and "control_back" in names

@@ -376,10 +376,10 @@ async def test_virtual_joystick_flight(
     code = await asyncio.wait_for(task, 15)
     assert code == 1
     after = [sp for _, sp in peer.setpoints[n0:]]
-    abort = [sp for sp in after if sp.flags == ARM]
-    assert 5 <= len(abort) <= 13  # ~1 s (failsafe duration) at 10 Hz
+    abort = [sp for sp in after if sp.flags == ARM | int(SetpointFlag.FAILSAFE)]
+    assert 5 <= len(abort) <= 13  # ~1 s (the failsafe duration backstop) at 10 Hz
     assert all(sp.angle_x == 0 and sp.angle_y == 0 for sp in abort)
-    assert all(sp.power <= min(before.power, 0.3) + 1e-6 for sp in after)  # trigger recentred
+    assert all(sp.power <= before.power + 1e-6 for sp in after)  # trigger recentred
     assert after[-1].flags == 0 and after[-1].power == 0
     session.end_record()
     session.flog.close()

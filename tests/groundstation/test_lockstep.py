@@ -7,8 +7,10 @@ from collections.abc import AsyncIterator, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
+import pytest
+
 from groundstation.client import LinkClient
-from groundstation.flight import FlightSession, Phase
+from groundstation.flight import FlightSession, Phase, abort_power
 from groundstation.flightlog import FlightLog
 from groundstation.table_pilot import TablePilot
 from groundstation.tables import Table, parse_table
@@ -21,6 +23,7 @@ from .fakepeer import FakePeer, start_peer
 from .lockstep import LockstepLoop
 
 ARM = int(SetpointFlag.ARM)
+FS = int(SetpointFlag.FAILSAFE)
 
 
 T = TypeVar("T")
@@ -83,12 +86,55 @@ def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
     assert flags_power[10:30] == [(ARM, 0.2)] * 20  # row 1, 2 s, repeated every tick
     assert flags_power[30:51] == [(ARM, 0.5)] * 21  # row 2 until the abort at 5.05 s
     abort = flags_power[51:151]
-    assert abort == [(ARM, 0.3)] * 100  # level descent: 10 s at 10 Hz
+    # FAILSAFE setpoints at the last commanded power; this controller never reports a
+    # touchdown, so the abort's backstop (failsafe_duration, 10 s here) disarms
+    assert abort == [(ARM | FS, 0.5)] * 100
     assert all(sp.angle_x == 0 and sp.angle_z == 10 for _, sp in sps[51:151])
     assert flags_power[151:] == [(0, 0.0)] * 5
     ts = [t for t, _ in sps]
     assert all(abs(t - 0.1 * k) < 1e-6 for k, t in enumerate(ts))  # exactly on the schedule
     assert 15.5 <= elapsed <= 15.7
+
+
+def test_abort_waits_for_the_controller_to_report_itself_disarmed(tmp_path: Path) -> None:
+    """The abort keeps sending FAILSAFE setpoints until LIST_CHECKER shows the controller
+    disarmed itself on touchdown (LANDED_DISARMED), then disarms; the backstop (120 s by
+    default) is not reached."""
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n55,2,0,10,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], int, list[str]]:
+        import asyncio
+        import json
+
+        async with table_session(tmp_path, table) as (peer, session):
+            assert session.failsafe_duration == 120.0
+            peer.land_after_s = 4.0
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            loop.call_at(t0 + 3.05, session.interrupt, "test")
+            code = await session.run()
+        events = [
+            json.loads(x)["name"]
+            for x in session.flog.path.read_text().splitlines()
+            if '"type":"event"' in x
+        ]
+        return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], code, events
+
+    sps, code, events = run(main)
+    assert code == 1
+    abort = [(t, sp) for t, sp in sps if sp.flags == ARM | FS]
+    assert abort and all(sp.power == pytest.approx(0.55) and sp.angle_x == 0 for _, sp in abort)
+    assert 3.9 <= abort[-1][0] - abort[0][0] <= 4.4  # until the controller said it is down
+    assert [sp for _, sp in sps[-5:]] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
+    assert "controller_disarmed" in events and "abort_timeout" not in events
+
+
+def test_abort_power_is_the_last_commanded_raised_to_the_hover() -> None:
+    assert abort_power(0.55, None) == 0.55  # no telemetry: the pilot's last power
+    assert abort_power(0.62, 0.5) == 0.62
+    assert abort_power(0.3, 0.5) == pytest.approx(0.55)  # a ceiling under hover: a fall
+    assert abort_power(0.3, 0.88) == 0.9
 
 
 def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
@@ -120,10 +166,18 @@ def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
     assert code == 1
     assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
     after = sps[31:]
-    assert [round(sp.power, 3) for sp in after[:20]] == [0.3] * 20  # 2 s of descent
-    assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])  # never resumed
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.5] * 20  # 2 s of descent
+    assert all(sp.angle_x == 0 and sp.flags == ARM | FS for sp in after[:20])  # never resumed
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
-    assert events == ["arm_requested", "armed", "failsafe", "abort", "control_back", "disarmed"]
+    assert events == [
+        "arm_requested",
+        "armed",
+        "failsafe",
+        "abort",
+        "control_back",
+        "abort_timeout",  # the backstop (2 s here): this controller never reports touchdown
+        "disarmed",
+    ]
 
 
 def test_slow_arming_extends_the_arming_phase_in_virtual_time(tmp_path: Path) -> None:

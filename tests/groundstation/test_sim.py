@@ -98,7 +98,7 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
 async def test_ctrl_c_during_sim_flight_lands_and_cleans_up(tmp_path: Path) -> None:
     proc, lines = await start_sim_flight(tmp_path, tmp_path / "logs", "--failsafe-duration", "0.5")
     # the simulated controller's own failsafe was set to the abort settings before arming
-    assert b"simulator: CONNECTION failsafe_duration 10 -> 0.5 (as the abort settings)\n" in lines
+    assert b"simulator: CONNECTION failsafe_duration 120 -> 0.5 (as the abort settings)\n" in lines
     proc.send_signal(signal.SIGINT)
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 1, err.decode()
