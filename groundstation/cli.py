@@ -18,7 +18,7 @@ import sys
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
@@ -40,6 +40,9 @@ from shared.extras import MissingExtra
 from shared.ids import Module
 from shared.messages import ParamInfo
 from shared.models import HostPort, parse_hostport
+
+if TYPE_CHECKING:
+    from groundstation.preflight import PreflightResult
 
 
 def _version() -> str:
@@ -164,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("check", help="validate a setpoint table")
     s.add_argument("table", type=Path)
     s.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
+    s.add_argument(
+        "--sim", action="store_true", help="also fly it in the simulator (lockstep, seconds)"
+    )
+    s.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
 
     s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
     s.add_argument("table", type=Path)
@@ -316,7 +323,28 @@ def cmd_check(args: argparse.Namespace) -> int:
     for col, (lo, hi) in ex.items():
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
+    if not getattr(args, "sim", False):
+        return EXIT_OK
+    from groundstation.preflight import preflight
+
+    result = preflight(table, args.seed)
+    print(f"  {result.summary()}")
+    problem = result.problem()
+    if problem is not None:
+        _err(f"{args.table}: {problem}")
+        return EXIT_ABORTED  # 1: the simulated flight does not end well
     return EXIT_OK
+
+
+def _preflight(args: argparse.Namespace, table: Table) -> PreflightResult:
+    """The preflight simulation before a table flight; one warning line when it fails."""
+    from groundstation.preflight import preflight
+
+    result = preflight(table, args.seed if args.sim else 1)
+    problem = result.problem()
+    if problem is not None:
+        _err(f"warning: preflight: {args.table}: {problem}")
+    return result
 
 
 async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) -> Publisher | None:
@@ -398,6 +426,7 @@ async def fly_session(
     make_pilot: Callable[[], Pilot],
     table_name: str | None,
     runner: Callable[[FlightSession], Awaitable[int]] | None = None,
+    preflight: PreflightResult | None = None,
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report."""
     from groundstation.progress import Progress
@@ -418,6 +447,8 @@ async def fly_session(
             version=VERSION,
         )
         link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
+        if preflight is not None:
+            flog.event("preflight", ("ok: " if preflight.ok else "FAILED: ") + preflight.summary())
         progress = Progress()
         pilot = make_pilot()
         session = FlightSession(
@@ -456,6 +487,8 @@ async def fly_session(
         rep = analyse(flog.path, truth if truth.exists() else None)
         rep.picture = picture
         print(rep.text())
+        if preflight is not None:
+            print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
     else:
         print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
     if session.error_message is not None:
@@ -470,7 +503,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     table = _load(args.table, args.max_tilt)  # the whole table, before anything is sent
     key = _check_link_args(args)
-    return asyncio.run(fly_session(args, key, "table", lambda: TablePilot(table), str(args.table)))
+    pre = _preflight(args, table)  # before anything is armed
+    return asyncio.run(
+        fly_session(args, key, "table", lambda: TablePilot(table), str(args.table), preflight=pre)
+    )
 
 
 def cmd_joystick(args: argparse.Namespace) -> int:

@@ -88,6 +88,8 @@ class World:
         self.on_ground = True
         self.touchdown_speed = 0.0
         """Vertical speed (m/s) of the last arrival on the ground."""
+        self.touchdown_peak = 0.0
+        """The fastest arrival on the ground so far (m/s; reset it to watch a landing)."""
         self._contact_s = plant.contact_s
         self._contact_n = max(1, round(plant.contact_s / dt))
         self._impact_n = 0
@@ -327,6 +329,8 @@ class World:
                 if pz <= 0.0:
                     # touch down: inelastic, no slip; the ground levels the frame
                     self.touchdown_speed = -vz
+                    if -vz > self.touchdown_peak:
+                        self.touchdown_peak = -vz
                     # (a deceleration still being delivered is added to: a hop)
                     imp_a = (imp_a * imp_n * dt - vz) / contact_s
                     imp_n = contact_n
