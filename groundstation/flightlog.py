@@ -27,6 +27,7 @@ RECORD_TYPES = frozenset(
         "start",
         "setpoint",
         "attitude",
+        "vertical",
         "quat",
         "motors",
         "relay_status",

@@ -1,13 +1,17 @@
 """``groundstation plot LOG``: one PNG per flight log, drawn with matplotlib (Agg).
 
 Panels: setpoint vs measured angle for X, Y and Z; power and the four motors;
-link round trip (p50/p95) and loss. Failsafe spans (event "failsafe" to
-"control_back" / "landed" / end) are shaded orange, abort spans ("abort" to end)
-red, in every panel.
+height and vertical speed (the controller's estimate; after a ``--sim`` flight
+also the simulator's truth from the ``LOG-truth.jsonl`` beside the log, aligned
+at the controller's ARMED time); link round trip (p50/p95) and loss. Failsafe
+spans (event "failsafe" to "control_back" / "landed" / end) are shaded orange,
+abort spans ("abort" to end) red, in every panel.
 """
 
 from __future__ import annotations
 
+import json
+import re
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -43,6 +47,42 @@ def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...
     return fs, ab
 
 
+def truth_height(
+    log: Path, records: list[dict[str, Any]]
+) -> tuple[list[float], list[float], list[float]] | None:
+    """(flight t, true z, true vz) from the truth log beside ``log``, or None.
+
+    The truth log counts the controller's time; the flight log's "armed" event names
+    the controller's ARMED time (``ARMED at N ms``), which aligns them (to the 10 Hz
+    poll that noticed it).
+    """
+    truth = log.with_name(log.stem + "-truth.jsonl")
+    if not truth.exists():
+        return None
+    offset: float | None = None
+    for r in records:
+        m = re.search(r"ARMED at (\d+) ms", str(r.get("detail", "")))
+        if r.get("type") == "event" and r.get("name") == "armed" and m:
+            offset = int(m.group(1)) / 1000.0 - float(r.get("t", 0.0))
+            break
+    if offset is None:
+        return None
+    ts: list[float] = []
+    zs: list[float] = []
+    vs: list[float] = []
+    with truth.open(encoding="utf-8", errors="replace") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+                t, z, vz = float(rec["t"]), float(rec["pos"][2]), float(rec["vel"][2])
+            except (ValueError, KeyError, TypeError, IndexError):
+                continue
+            ts.append(t - offset)
+            zs.append(z)
+            vs.append(vz)
+    return ts, zs, vs
+
+
 def plot_log(log: Path, out: Path | None = None) -> Path:
     """Draw ``log``; returns the PNG path (default: the log's name with ``.png``)."""
     matplotlib = require("matplotlib")
@@ -53,7 +93,7 @@ def plot_log(log: Path, out: Path | None = None) -> Path:
     series: dict[str, list[tuple[float, Any]]] = defaultdict(list)
     for r in records:
         series[r["type"]].append((float(r.get("t", 0.0)), r))
-    fig, axes = plt.subplots(5, 1, figsize=(11, 13), sharex=True)
+    fig, axes = plt.subplots(6, 1, figsize=(11, 15.5), sharex=True)
     title = next((r for r in records if r["type"] == "start"), {})
     fig.suptitle(
         f"{log.name}  ({title.get('mode', '?')}"
@@ -90,6 +130,18 @@ def plot_log(log: Path, out: Path | None = None) -> Path:
     ax.grid(alpha=0.3)
 
     ax = axes[4]
+    ax.plot(*xy("vertical", "height"), label="height (estimate)", color="tab:blue", lw=1.2)
+    ax.plot(*xy("vertical", "vz"), label="vertical speed (estimate)", color="tab:orange", lw=1.0)
+    truth = truth_height(log, records)
+    if truth is not None:
+        tt, tz, tv = truth
+        ax.plot(tt, tz, label="height (simulator truth)", color="tab:blue", ls=":", lw=1.2)
+        ax.plot(tt, tv, label="vertical speed (truth)", color="tab:orange", ls=":", lw=1.0)
+    ax.set_ylabel("height (m) / vertical speed (m/s)")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+
+    ax = axes[5]
     ax.plot(*xy("link", "rtt_p50_ms"), label="rtt p50", color="tab:green")
     ax.plot(*xy("link", "rtt_p95_ms"), label="rtt p95", color="tab:olive")
     ax.set_ylabel("round trip (ms)")

@@ -231,6 +231,7 @@
     m: MOTOR_COLORS.map((c, i) => new Series(`m${i + 1}`, c, { width: 1.4 })),
     rtt50: new Series("p50", "#39c5ff", { width: 2 }), rtt95: new Series("p95", "#d29922", { width: 1.5 }),
     loss: new Series("loss", "#f85149", { width: 2 }),
+    hEst: new Series("height est", "#39c5ff", { width: 2 }), vzEst: new Series("v speed est", "#d29922", { width: 1.5 }),
   };
   const charts = [
     new Chart($("chart-x"), "angle X", "°", [S.spX, S.mX], { minSpan: 10 }),
@@ -239,13 +240,14 @@
     new Chart($("chart-power"), "power & motors", "%", [S.power, ...S.m], { min: 0, max: 1, minSpan: 1, scale: 100, digits: 0 }),
     new Chart($("chart-rtt"), "link rtt", " ms", [S.rtt50, S.rtt95], { min: 0, minSpan: 50, digits: 0 }),
     new Chart($("chart-loss"), "link loss", " %", [S.loss], { min: 0, max: 5, minSpan: 5, digits: 1 }),
+    new Chart($("chart-height"), "height m, vert. speed m/s (estimate)", "", [S.hEst, S.vzEst], { minSpan: 2, digits: 1 }),
   ];
 
   // ------------------------------------------------------------------ state
   let st;
   function freshState() {
     return {
-      tNow: null, start: null, setpoint: null, attitude: null, motors: null, relay: null,
+      tNow: null, start: null, setpoint: null, attitude: null, motors: null, relay: null, vertical: null,
       relayAt: 0, link: null, progress: null, sticks: null, eventAlert: null, end: null,
       events: [], mode: null,
     };
@@ -258,8 +260,8 @@
   resetAll();
 
   const ALERT_EVENTS = {
-    failsafe: ["FAILSAFE", "the relay lost the ground station: it levels the vehicle and descends"],
-    abort: ["ABORT", "levelling and descending at the failsafe power, then disarming"],
+    failsafe: ["FAILSAFE", "the relay lost the ground station: the controller levels and lands itself"],
+    abort: ["ABORT", "the controller levels and lands itself (descent_rate), disarming on touchdown"],
     abort_disarm: ["ABORT — DISARMED", "second Ctrl-C: motors stopped at once"],
     landed: ["LANDED", "failsafe descent finished; the controller is disarmed"],
   };
@@ -289,6 +291,11 @@
         st.attitude = r;
         S.mX.push(t, r.angle_x); S.mY.push(t, r.angle_y); S.mZ.push(t, r.angle_z);
         mark(0, 1, 2);
+        break;
+      case "vertical":
+        st.vertical = r;
+        S.hEst.push(t, r.height); S.vzEst.push(t, r.vz);
+        mark(6);
         break;
       case "motors":
         st.motors = r;
@@ -378,6 +385,9 @@
     setText("rt-x", f0(a && a.rate_x, "°/s")); setText("rt-y", f0(a && a.rate_y, "°/s")); setText("rt-z", f0(a && a.rate_z, "°/s"));
     setText("sp-x", f1(sp && sp.angle_x, "°")); setText("sp-y", f1(sp && sp.angle_y, "°")); setText("sp-z", f1(sp && sp.angle_z, "°"));
     setText("sp-p", pct(sp && sp.power)); setText("sp-src", sp && sp.source ? String(sp.source) : "—");
+    const v = st.vertical;
+    setText("est-h", v && num(v.height) ? v.height.toFixed(1) + " m" : "—");
+    setText("est-vz", v && num(v.vz) ? v.vz.toFixed(1) + " m/s" : "—");
     const m = st.motors && Array.isArray(st.motors.m) ? st.motors.m.filter(num) : [];
     setText("motors-avg", m.length ? pct(m.reduce((x, y) => x + y, 0) / m.length) : "—");
 
