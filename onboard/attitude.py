@@ -259,7 +259,8 @@ class AttitudeCtrl:
         sp_x = lim if sp_x > lim else (nlim if sp_x < nlim else sp_x)
         sp_y = lim if sp_y > lim else (nlim if sp_y < nlim else sp_y)
         integ = power >= self.i_min_power
-        if not self.vertical.airborne:
+        landed = not self.vertical.airborne
+        if landed:
             # on the ground (land detector): integrators held at zero, as Betaflight and
             # ArduPilot do; a sub-hover power for minutes leaves nothing to unwind at liftoff
             integ = False
@@ -275,6 +276,10 @@ class AttitudeCtrl:
         ylim = self.yaw_rate_limit
         rsz = self.yaw_kp * ((sp_z - heading + 180.0) % 360.0 - 180.0)  # error wrapped to ±180
         rsz = ylim if rsz > ylim else (-ylim if rsz < -ylim else rsz)
+        if landed:
+            # on the ground the vehicle cannot turn: a heading error (the estimate's slow
+            # drift about Z) would only spread the motors; the heading is held from liftoff
+            rsz = 0.0
         oz = self.yaw_rate_pid.update(rsz, rz, dt, integ)
         self.rate_sp = (rsx, rsy, rsz)
         self.outputs = (ox, oy, oz)

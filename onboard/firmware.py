@@ -373,9 +373,12 @@ class FlightController:
                     self.checker.log(t, Module.MPU6050, Event.ACCEL_SATURATED)
                 self._accel_sat = sat
             if self._imu_on:
-                # in flight (armed, motors producing thrust) the accelerometer reads
-                # thrust + rotor drag, not gravity: the estimator trusts it less
-                imu.flying = self.armed and self.setpoint[0] >= att.min_power
+                # in flight (armed, motors producing thrust, off the ground: the land
+                # detector) the accelerometer reads thrust + rotor drag, not gravity: the
+                # estimator trusts it less; on the ground it is at rest and sees gravity
+                imu.flying = (
+                    self.armed and self.setpoint[0] >= att.min_power and att.vertical.airborne
+                )
                 q = imu.update(gyro, accel, dt)  # = imu.q (speed: no property call)
             else:
                 q = imu.q

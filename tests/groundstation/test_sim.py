@@ -374,3 +374,45 @@ async def test_real_controller_refusing_to_arm_ends_the_flight_exit_4(tmp_path: 
     assert not [r for r in recs if r["type"] == "setpoint" and r["power"] > 0]
     states = [json.loads(line) for line in truth.read_text().splitlines()]
     assert states and not any(x["armed"] for x in states)  # the simulator never armed
+
+
+def truth_landing(truth: Path) -> tuple[float, float, float]:
+    """(highest z, the vertical speed at the last touchdown, seconds from that touchdown
+    to the disarm) from a quad-sim truth log (``pos``, ``vel``, ``armed``)."""
+    recs = [json.loads(x) for x in truth.read_text().splitlines() if x]
+    top = max(r["pos"][2] for r in recs)
+    down = max(i for i in range(1, len(recs)) if recs[i]["pos"][2] == 0.0 < recs[i - 1]["pos"][2])
+    speed = -min(r["vel"][2] for r in recs[max(0, down - 5) : down])
+    disarm = next(r["t"] for r in recs[down:] if not r["armed"])
+    return top, speed, disarm - recs[down]["t"]
+
+
+async def test_ctrl_c_in_the_air_lands_and_waits_for_the_controller(tmp_path: Path) -> None:
+    """The abort's FAILSAFE setpoints make the simulated controller land itself; the ground
+    station stops only once LIST_CHECKER shows it disarmed on touchdown (not on a timer)."""
+    table = write_table(tmp_path / "t.csv", "55,0,0,0,1\n50,0,0,0,60\n")
+    logs = tmp_path / "logs"
+    proc = await asyncio.create_subprocess_exec(
+        GS, "fly", str(table), "--sim", "--log", str(logs), "--no-plot",
+        env=sim_env(tmp_path), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    async with asyncio.timeout(30):
+        while b"row 2/2" not in await proc.stderr.readline():
+            pass
+    await asyncio.sleep(1.0)  # a few metres up
+    proc.send_signal(signal.SIGINT)
+    _, err = await asyncio.wait_for(proc.communicate(), 60)
+    assert proc.returncode == 1, err.decode()
+    (log,) = logs.glob("*-table.jsonl")
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    names = [r["name"] for r in recs if r["type"] == "event"]
+    assert "abort" in names and "controller_disarmed" in names and "abort_timeout" not in names
+    aborts = [r for r in recs if r["type"] == "setpoint" and r["source"] == "abort"]
+    assert aborts and all(r["flags"] == 3 and r["angle_x"] == 0 for r in aborts)  # ARM|FAILSAFE
+    assert any(r["type"] == "vertical" for r in recs)
+    top, speed, disarm_s = truth_landing(log.with_name(log.stem + "-truth.jsonl"))
+    assert top > 1.5
+    assert speed < 1.5, speed  # the bar; the target (1.0) is measured in bench/
+    assert 0.0 < disarm_s < 2.0
+    assert leftovers(tmp_path) == []

@@ -246,8 +246,11 @@ def test_firmware_tells_the_estimator_when_it_flies() -> None:
     sim.send_setpoint(0.0, flags=ARM)
     sim.step_until(1.2)
     assert sim.fc.armed and not sim.fc.imu.flying  # armed, motors idle (power < min_power)
-    for _ in sim.run(0.5, lambda t: Setpoint(0.56, 0, 0, 0, ARM)):
-        assert sim.fc.imu.flying
+    for _ in sim.run(0.2, lambda t: Setpoint(0.3, 0, 0, 0, ARM)):
+        assert not sim.fc.imu.flying  # sub-hover on the ground: at rest, gravity seen
+    for r in sim.run(0.5, lambda t: Setpoint(0.56, 0, 0, 0, ARM)):
+        if r.t > 1.7:  # lifted off (the land detector): flying
+            assert sim.fc.imu.flying and sim.fc.att.vertical.airborne
     sim.send_setpoint(0.0, flags=0)  # disarm
     sim.step_until(sim.t + 0.01)
     assert not sim.fc.armed and not sim.fc.imu.flying

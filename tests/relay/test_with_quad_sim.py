@@ -179,6 +179,61 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
         await sim.stop()
 
 
+async def test_pulled_relay_the_controller_watchdog_lands_it(tmp_path: Path) -> None:
+    """The relay dies in the air (SIGKILL: nothing more on serial): the controller's own
+    watchdog (1 s) levels it and lands it the same way, disarming on touchdown."""
+    key_path, key = make_key(tmp_path)
+    truth = tmp_path / "truth.jsonl"
+    sim = await QuadSim.start(tmp_path / "fc", "--truth-log", str(truth))
+    relay = await RelayProc.start(tmp_path, *base_args(tmp_path, key_path))
+    g = await Ground.open(key, relay.listen)
+    try:
+        await relay.notify.wait_status("serial=up")
+        loop = asyncio.get_running_loop()
+        k = 0
+        start = loop.time()
+        async with asyncio.timeout(5.0):
+            while not any(
+                isinstance(m := from_frame(f), ListCheckerResponse)
+                and any(e.code == Event.ARMED for e in m.entries)
+                for _, f in g.frames()
+            ):
+                g.send(Setpoint(0.0, 0.0, 0.0, 0.0, ARM), seq=k)
+                g.send(ListChecker(), seq=1000 + k)
+                k += 1
+                await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+        start = loop.time()
+        for j in range(20):
+            p = 0.6 if j < 8 else (0.4 if j < 14 else 0.52)
+            g.send(Setpoint(p, 0.0, 0.0, 0.0, ARM), seq=k + j)
+            await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
+        relay.proc.kill()  # the cable is pulled
+        await relay.proc.wait()
+
+        def disarmed() -> bool:
+            lines = truth.read_text().splitlines()
+            return bool(lines) and not json.loads(lines[-1])["armed"]
+
+        # the relay is gone, so nothing answers on the link: the truth log (a file
+        # quad-sim flushes every second) is the only witness, polled at 2 Hz
+        async with asyncio.timeout(25.0):
+            while not disarmed():  # noqa: ASYNC110
+                await asyncio.sleep(0.5)
+        await sim.stop()
+        records = [json.loads(line) for line in truth.read_text().splitlines() if line]
+        peak, t_down, speed = touchdown(records)
+        assert peak > 1.0
+        assert speed < 1.5, speed
+        t_disarm = next(float(r["t"]) for r in records if r["t"] > t_down and not r["armed"])
+        assert 0.0 < t_disarm - t_down < 2.0
+        fs = [r for r in records if r["failsafe"]]
+        assert fs and all(r["setpoint"][0] == pytest.approx(0.52, abs=1e-6) for r in fs)
+    finally:
+        g.close()
+        await relay.stop()
+        await sim.stop()
+
+
 async def test_quad_sim_restart_is_a_replug(tmp_path: Path) -> None:
     key_path, key = make_key(tmp_path)
     sim = await QuadSim.start(tmp_path / "fc")
