@@ -107,7 +107,7 @@ def test_no_windup_on_the_ground_clean_takeoff_after_minutes() -> None:
         # the motors do not drift apart (the P terms' small static spread, from the heading
         # the start-up calibration left, stays what it was after the first second)
         assert max(spreads) - spreads[5] < 0.03
-        tilts = []
+        tilts: list[float] = []
         t_lift = None
         for r in sim.run(4.0, lambda t: Setpoint(0.65, 0, 0, 0, ARM)):
             if t_lift is None and not sim.world.on_ground:
