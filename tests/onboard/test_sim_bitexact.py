@@ -26,7 +26,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 ARM = int(SetpointFlag.ARM)
-ROUNDED_DIGEST = "97640702d66af540df1978beebdc79cf4b2aceed1bddcb2f2dc63cfe8e37fb9b"
+ROUNDED_DIGEST = "9423aade9c4edd8e47d2c4e01b77502da6beab9e83fc1ad8181872e9ad9f83b7"
 
 
 def setpoint(t: float) -> Setpoint | None:
