@@ -11,9 +11,11 @@ estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
   leak towards zero would bias exactly the steady descent the failsafe flies
   (at 1 m/s and a 10 s leak the estimate would read ~0 after 30 s and the
   vehicle fall at twice the rate), so the integrator runs free in the air and
-  is reset on the ground (landed: speed and height 0). Its drift comes from the
-  attitude error times the horizontal acceleration and from the residual bias:
-  measured in docs/PERFORMANCE.md.
+  is reset on the ground (landed: speed and height 0). The bias is the mean of
+  ``|f| - 1 g`` at rest (disarmed, or armed with the motors idle on the
+  ground). Its drift comes from the attitude error times the horizontal
+  acceleration and from what the sensor reads in flight beyond the at-rest
+  offset: measured in docs/PERFORMANCE.md.
 * **hover power**, learned in flight as ArduPilot learns MOT_THST_HOVER (a slow
   filter while level and not climbing fast), with the accelerometer's thrust
   reading taken into account: the thrust along body Z is ∝ power² (ESC linear
@@ -27,7 +29,7 @@ estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
   integrated speed stops with the vehicle). The attitude integrators are held at
   zero while landed (no windup on the ground).
 * **failsafe descent**: a vertical-speed PI around the hover thrust that flies
-  ``-descent_rate`` (half of it in the last 1.5 m of estimated height); the
+  ``-descent_rate`` (half of it in the last 3 m of estimated height); the
   firmware caps its power at the FAILSAFE setpoint's.
 
 Plain float attributes, updated once per control period (500 Hz): this runs in
@@ -45,6 +47,8 @@ G = 9.80665
 
 BIAS_TAU_S = 1.0
 """Time constant of the at-rest accelerometer bias calibration (s)."""
+IDLE_POWER = 0.05
+"""Armed below this power (the motors idle) on the ground still counts as at rest."""
 BIAS_STILL_G = 0.05
 """A disarmed sample further than this from 1 g (plus bias) is motion: no calibration."""
 ACC_LPF_TAU_S = 0.1
@@ -80,7 +84,7 @@ DESCENT_I_LIMIT = 3.0
 """Descent integrator limit (m/s²): covers a hover prior 15 % off."""
 DESCENT_MIN_POWER = 0.1
 """Lowest power the descent commands (rotors keep turning until touchdown is confirmed)."""
-FINAL_HEIGHT_M = 1.5
+FINAL_HEIGHT_M = 3.0
 FINAL_RATE_FRACTION = 0.5
 """Below FINAL_HEIGHT_M of estimated height (above the take-off point) the descent
 slows to this fraction of descent_rate, as ArduPilot's LAND_SPEED stage: a ground
@@ -158,14 +162,18 @@ class Vertical:
         ax, ay, az = accel
         fw = 2.0 * (x * z - w * y) * ax + 2.0 * (y * z + w * x) * ay + czz * az
         self.touchdown = False
-        if not armed:
-            e = fw - 1.0 - self.bias
+        if not armed or (power < IDLE_POWER and not self.airborne):
+            # at rest (disarmed, or armed on the ground with the motors idle): the specific
+            # force is 1 g up, so its magnitude (not fw: that would carry the attitude
+            # estimate's start-up levelling error) is 1 g + the world-Z offset
+            e = math.sqrt(ax * ax + ay * ay + az * az) - 1.0 - self.bias
             if -BIAS_STILL_G < e < BIAS_STILL_G:
                 # the mean of the still samples, then an exponential average over BIAS_TAU_S
                 self._bias_n += 1
                 k = dt / BIAS_TAU_S
                 k1 = 1.0 / self._bias_n
                 self.bias += e * (k1 if k1 > k else k)
+        if not armed:
             self.vz = 0.0
             self.height = 0.0
             self.acc = 0.0
@@ -231,7 +239,7 @@ class Vertical:
         """The collective of the failsafe descent (at most ``cap``)."""
         rate = self.descent_rate
         if self.height < FINAL_HEIGHT_M:
-            rate *= FINAL_RATE_FRACTION  # the last metre and a half: half the speed
+            rate *= FINAL_RATE_FRACTION  # the last 3 m: half the speed
         err = -rate - self.vz
         vi = self._vi + self.vz_ki * err * dt
         lim = DESCENT_I_LIMIT
