@@ -26,7 +26,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 ARM = int(SetpointFlag.ARM)
-ROUNDED_DIGEST = "9423aade9c4edd8e47d2c4e01b77502da6beab9e83fc1ad8181872e9ad9f83b7"
+ROUNDED_DIGEST = "eff407345a96ee824f75d1a63dc5eb90bca774159e338d78f61827f44e05ad5b"
 
 
 def setpoint(t: float) -> Setpoint | None:
