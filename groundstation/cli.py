@@ -461,6 +461,14 @@ async def fly_session(
             on_update=progress.update,
         )
         remove = _install_abort(session)
+        feed_task: asyncio.Task[None] | None = None
+        if link.sim is not None and link.sim.truth_log is not None:
+            from groundstation.schedule import Periodic
+            from groundstation.truthfeed import TRUTH_POLL_S, TruthFeed
+
+            feed = TruthFeed(link.sim.truth_log, flog)
+            ticker = Periodic(TRUTH_POLL_S, lambda k: feed.poll())
+            feed_task = asyncio.create_task(ticker.run(), name="truth feed")
         try:
             code = await (runner(session) if runner is not None else session.run())
         except BaseException as exc:
@@ -468,6 +476,10 @@ async def fly_session(
             session.result, session.exit_code = "error", EXIT_ERROR
             raise
         finally:
+            if feed_task is not None:
+                feed_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await feed_task
             remove()
             progress.finish()
             session.end_record()

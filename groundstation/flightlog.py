@@ -28,6 +28,7 @@ RECORD_TYPES = frozenset(
         "setpoint",
         "attitude",
         "vertical",
+        "truth",
         "quat",
         "motors",
         "relay_status",

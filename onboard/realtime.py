@@ -35,7 +35,7 @@ QUIET_FLUSH_S = 0.05
 """A partial frame older than this is given up (StreamDecoder.flush)."""
 MAX_CATCH_UP_S = 0.5
 """When the simulation lags the wall clock by more than this, it slips instead of racing."""
-TRUTH_FLUSH_S = 1.0
+TRUTH_FLUSH_S = 0.2
 SERIAL_OPEN_TIMEOUT_S = 5.0
 
 

@@ -411,6 +411,7 @@ async def test_ctrl_c_in_the_air_lands_and_waits_for_the_controller(tmp_path: Pa
     aborts = [r for r in recs if r["type"] == "setpoint" and r["source"] == "abort"]
     assert aborts and all(r["flags"] == 3 and r["angle_x"] == 0 for r in aborts)  # ARM|FAILSAFE
     assert any(r["type"] == "vertical" for r in recs)
+    assert any(r["type"] == "truth" for r in recs)  # the simulator's truth, live (dashboard)
     top, speed, disarm_s = truth_landing(log.with_name(log.stem + "-truth.jsonl"))
     assert top > 1.5
     assert speed < 1.5, speed  # the bar; the target (1.0) is measured in bench/

@@ -232,6 +232,7 @@
     rtt50: new Series("p50", "#39c5ff", { width: 2 }), rtt95: new Series("p95", "#d29922", { width: 1.5 }),
     loss: new Series("loss", "#f85149", { width: 2 }),
     hEst: new Series("height est", "#39c5ff", { width: 2 }), vzEst: new Series("v speed est", "#d29922", { width: 1.5 }),
+    hTrue: new Series("height truth (sim)", "#39c5ff", { width: 1.2, dash: [2, 3] }), vzTrue: new Series("v speed truth (sim)", "#d29922", { width: 1.0, dash: [2, 3] }),
   };
   const charts = [
     new Chart($("chart-x"), "angle X", "°", [S.spX, S.mX], { minSpan: 10 }),
@@ -240,7 +241,7 @@
     new Chart($("chart-power"), "power & motors", "%", [S.power, ...S.m], { min: 0, max: 1, minSpan: 1, scale: 100, digits: 0 }),
     new Chart($("chart-rtt"), "link rtt", " ms", [S.rtt50, S.rtt95], { min: 0, minSpan: 50, digits: 0 }),
     new Chart($("chart-loss"), "link loss", " %", [S.loss], { min: 0, max: 5, minSpan: 5, digits: 1 }),
-    new Chart($("chart-height"), "height m, vert. speed m/s (estimate)", "", [S.hEst, S.vzEst], { minSpan: 2, digits: 1 }),
+    new Chart($("chart-height"), "height m, vert. speed m/s (estimate; dotted: sim truth)", "", [S.hEst, S.vzEst, S.hTrue, S.vzTrue], { minSpan: 2, digits: 1 }),
   ];
 
   // ------------------------------------------------------------------ state
@@ -295,6 +296,10 @@
       case "vertical":
         st.vertical = r;
         S.hEst.push(t, r.height); S.vzEst.push(t, r.vz);
+        mark(6);
+        break;
+      case "truth":
+        S.hTrue.push(t, r.height); S.vzTrue.push(t, r.vz);
         mark(6);
         break;
       case "motors":
