@@ -18,7 +18,7 @@ import sys
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
@@ -40,6 +40,9 @@ from shared.extras import MissingExtra
 from shared.ids import Module
 from shared.messages import ParamInfo
 from shared.models import HostPort, parse_hostport
+
+if TYPE_CHECKING:
+    from groundstation.preflight import PreflightResult
 
 
 def _version() -> str:
@@ -145,8 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--log", type=Path, metavar="DIR", help="flight logs (./flights)")
     g.add_argument("--dashboard", type=_hostport, metavar="HOST:PORT", help="serve the dashboard")
     g.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
-    g.add_argument("--failsafe-power", type=_unit_float, metavar="0..1", help="abort power (0.3)")
-    g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort descent (10)")
+    g.add_argument(
+        "--failsafe-power",
+        type=_unit_float,
+        metavar="0..1",
+        help="controller fixed failsafe power (0.3)",
+    )
+    g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort backstop (120)")
     g.add_argument("--no-plot", action="store_true", help="do not draw the flight picture")
 
     js = _Parser(add_help=False)
@@ -159,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("check", help="validate a setpoint table")
     s.add_argument("table", type=Path)
     s.add_argument("--max-tilt", type=_tilt, metavar="DEG", help="maximum tilt (30)")
+    s.add_argument(
+        "--sim", action="store_true", help="also fly it in the simulator (lockstep, seconds)"
+    )
+    s.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
 
     s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
     s.add_argument("table", type=Path)
@@ -312,7 +324,28 @@ def cmd_check(args: argparse.Namespace) -> int:
     for col, (lo, hi) in ex.items():
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
+    if not getattr(args, "sim", False):
+        return EXIT_OK
+    from groundstation.preflight import preflight
+
+    result = preflight(table, args.seed)
+    print(f"  {result.summary()}")
+    problem = result.problem()
+    if problem is not None:
+        _err(f"{args.table}: {problem}")
+        return EXIT_ABORTED  # 1: the simulated flight does not end well
     return EXIT_OK
+
+
+def _preflight(args: argparse.Namespace, table: Table) -> PreflightResult:
+    """The preflight simulation before a table flight; one warning line when it fails."""
+    from groundstation.preflight import preflight
+
+    result = preflight(table, args.seed if args.sim else 1)
+    problem = result.problem()
+    if problem is not None:
+        _err(f"warning: preflight: {args.table}: {problem}")
+    return result
 
 
 async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) -> Publisher | None:
@@ -394,6 +427,7 @@ async def fly_session(
     make_pilot: Callable[[], Pilot],
     table_name: str | None,
     runner: Callable[[FlightSession], Awaitable[int]] | None = None,
+    preflight: PreflightResult | None = None,
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report."""
     from groundstation.progress import Progress
@@ -422,6 +456,8 @@ async def fly_session(
             _err(f"{flog.path}: cannot write the flight log: {flog.failure}; not arming")
             return EXIT_ERROR
         link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
+        if preflight is not None:
+            flog.event("preflight", ("ok: " if preflight.ok else "FAILED: ") + preflight.summary())
         progress = Progress()
         pilot = make_pilot()
         session = FlightSession(
@@ -434,6 +470,14 @@ async def fly_session(
             on_update=progress.update,
         )
         remove = _install_abort(session)
+        feed_task: asyncio.Task[None] | None = None
+        if link.sim is not None and link.sim.truth_log is not None:
+            from groundstation.schedule import Periodic
+            from groundstation.truthfeed import TRUTH_POLL_S, TruthFeed
+
+            feed = TruthFeed(link.sim.truth_log, flog)
+            ticker = Periodic(TRUTH_POLL_S, lambda k: feed.poll())
+            feed_task = asyncio.create_task(ticker.run(), name="truth feed")
         try:
             code = await (runner(session) if runner is not None else session.run())
         except BaseException as exc:
@@ -441,6 +485,10 @@ async def fly_session(
             session.result, session.exit_code = "error", EXIT_ERROR
             raise
         finally:
+            if feed_task is not None:
+                feed_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await feed_task
             remove()
             progress.finish()
             session.end_record()
@@ -464,6 +512,8 @@ async def fly_session(
             rep.result, rep.exit_code = session.result, code
         rep.picture = picture
         print(rep.text())
+        if preflight is not None:
+            print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
     else:
         print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
     if flog.failure_text is not None:
@@ -481,7 +531,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     table = _load(args.table, args.max_tilt)  # the whole table, before anything is sent
     key = _check_link_args(args)
-    return asyncio.run(fly_session(args, key, "table", lambda: TablePilot(table), str(args.table)))
+    pre = _preflight(args, table)  # before anything is armed
+    return asyncio.run(
+        fly_session(args, key, "table", lambda: TablePilot(table), str(args.table), preflight=pre)
+    )
 
 
 def cmd_joystick(args: argparse.Namespace) -> int:

@@ -34,6 +34,8 @@ RECORD_TYPES = frozenset(
         "start",
         "setpoint",
         "attitude",
+        "vertical",
+        "truth",
         "quat",
         "motors",
         "relay_status",

@@ -98,7 +98,7 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
 async def test_ctrl_c_during_sim_flight_lands_and_cleans_up(tmp_path: Path) -> None:
     proc, lines = await start_sim_flight(tmp_path, tmp_path / "logs", "--failsafe-duration", "0.5")
     # the simulated controller's own failsafe was set to the abort settings before arming
-    assert b"simulator: CONNECTION failsafe_duration 10 -> 0.5 (as the abort settings)\n" in lines
+    assert b"simulator: CONNECTION failsafe_duration 120 -> 0.5 (as the abort settings)\n" in lines
     proc.send_signal(signal.SIGINT)
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 1, err.decode()
@@ -372,3 +372,46 @@ async def test_real_controller_refusing_to_arm_ends_the_flight_exit_4(tmp_path: 
     assert not [r for r in recs if r["type"] == "setpoint" and r["power"] > 0]
     states = [json.loads(line) for line in truth.read_text().splitlines()]
     assert states and not any(x["armed"] for x in states)  # the simulator never armed
+
+
+def truth_landing(truth: Path) -> tuple[float, float, float]:
+    """(highest z, the vertical speed at the last touchdown, seconds from that touchdown
+    to the disarm) from a quad-sim truth log (``pos``, ``vel``, ``armed``)."""
+    recs = [json.loads(x) for x in truth.read_text().splitlines() if x]
+    top = max(r["pos"][2] for r in recs)
+    down = max(i for i in range(1, len(recs)) if recs[i]["pos"][2] == 0.0 < recs[i - 1]["pos"][2])
+    speed = -min(r["vel"][2] for r in recs[max(0, down - 5) : down])
+    disarm = next(r["t"] for r in recs[down:] if not r["armed"])
+    return top, speed, disarm - recs[down]["t"]
+
+
+async def test_ctrl_c_in_the_air_lands_and_waits_for_the_controller(tmp_path: Path) -> None:
+    """The abort's FAILSAFE setpoints make the simulated controller land itself; the ground
+    station stops only once LIST_CHECKER shows it disarmed on touchdown (not on a timer)."""
+    table = write_table(tmp_path / "t.csv", "55,0,0,0,1\n50,0,0,0,60\n")
+    logs = tmp_path / "logs"
+    proc = await asyncio.create_subprocess_exec(
+        GS, "fly", str(table), "--sim", "--log", str(logs), "--no-plot",
+        env=sim_env(tmp_path), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    async with asyncio.timeout(30):
+        while b"row 2/2" not in await proc.stderr.readline():
+            pass
+    await asyncio.sleep(1.0)  # a few metres up
+    proc.send_signal(signal.SIGINT)
+    _, err = await asyncio.wait_for(proc.communicate(), 60)
+    assert proc.returncode == 1, err.decode()
+    (log,) = logs.glob("*-table.jsonl")
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    names = [r["name"] for r in recs if r["type"] == "event"]
+    assert "abort" in names and "controller_disarmed" in names and "abort_timeout" not in names
+    aborts = [r for r in recs if r["type"] == "setpoint" and r["source"] == "abort"]
+    assert aborts and all(r["flags"] == 3 and r["angle_x"] == 0 for r in aborts)  # ARM|FAILSAFE
+    assert any(r["type"] == "vertical" for r in recs)
+    assert any(r["type"] == "truth" for r in recs)  # the simulator's truth, live (dashboard)
+    top, speed, disarm_s = truth_landing(log.with_name(log.stem + "-truth.jsonl"))
+    assert top > 1.5
+    assert speed < 1.5, speed  # the bar; the target (1.0) is measured in bench/
+    assert 0.0 < disarm_s < 2.0
+    assert leftovers(tmp_path) == []

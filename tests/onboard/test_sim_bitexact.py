@@ -26,7 +26,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 ARM = int(SetpointFlag.ARM)
-ROUNDED_DIGEST = "bf995098f888eb0fe6fee804a20931e10c7aef7d0a2673ec194d983180dba69d"
+ROUNDED_DIGEST = "eff407345a96ee824f75d1a63dc5eb90bca774159e338d78f61827f44e05ad5b"
 
 
 def setpoint(t: float) -> Setpoint | None:
