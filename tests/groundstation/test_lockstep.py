@@ -310,10 +310,19 @@ def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path)
     assert code == 1
     assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
     after = sps[31:]
-    assert [round(sp.power, 3) for sp in after[:20]] == [0.3] * 20  # never resumed
-    assert all(sp.angle_x == 0 and sp.flags == ARM for sp in after[:20])
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.5] * 20  # never resumed
+    assert all(sp.angle_x == 0 and sp.flags == ARM | FS for sp in after[:20])
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
-    assert events == ["arm_requested", "armed", "serial_down", "abort", "serial_back", "disarmed"]
+    # The fake controller never lands itself: the abort's backstop ends it.
+    assert events == [
+        "arm_requested",
+        "armed",
+        "serial_down",
+        "abort",
+        "serial_back",
+        "abort_timeout",
+        "disarmed",
+    ]
 
 
 def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import tty
 from pathlib import Path
 from typing import Any
@@ -174,6 +175,7 @@ async def test_controller_that_disarmed_itself_aborts_the_table(tmp_path: Path) 
     assert not [r for r in recs if r["type"] == "relay_status" and not r["serial_up"]]
     _checks(recs, states, "controller_disarmed")
     ev = {r["name"]: r["detail"] for r in recs if r["type"] == "event"}
-    assert "WATCHDOG_DISARMED" in ev["controller_disarmed"]
+    # Its watchdog landed it (LANDED_DISARMED on touchdown) or ran out (WATCHDOG_DISARMED).
+    assert re.search(r"\b(WATCHDOG|LANDED)_DISARMED\b", ev["controller_disarmed"]), ev
     assert "Traceback" not in err
     assert "flight aborted (controller" in err, err

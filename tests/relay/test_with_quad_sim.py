@@ -192,6 +192,7 @@ async def test_pulled_relay_the_controller_watchdog_lands_it(tmp_path: Path) -> 
     g = await Ground.open(key, relay.listen)
     try:
         await relay.notify.wait_status("serial=up")
+        assert await g.join()
         loop = asyncio.get_running_loop()
         k = 0
         start = loop.time()
