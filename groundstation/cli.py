@@ -33,6 +33,7 @@ from groundstation.flight import (
     Pilot,
 )
 from groundstation.flightlog import FlightLog, Publisher
+from groundstation.logreader import LogInvalid, read_log
 from groundstation.sim import SimError, SimStack
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, read_key_file, write_key_file
@@ -617,16 +618,13 @@ def cmd_admin(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     from groundstation.plot import plot_log
 
-    if not args.logfile.is_file():
-        raise UsageError(f"{args.logfile}: no such log file")
-    out = plot_log(args.logfile, args.out)
+    out = plot_log(args.logfile, args.out)  # LogInvalid for anything not a flight log
     print(out)
     return EXIT_OK
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    if not args.logfile.is_file():
-        raise UsageError(f"{args.logfile}: no such log file")
+    read_log(args.logfile)  # LogInvalid before anything is served
     try:  # the dashboard package's own replay command: serve, play, linger, stop
         from groundstation.dashboard.cli import run_replay
     except ImportError as exc:
@@ -685,6 +683,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except MissingExtra as exc:
         _err(str(exc))
+        return EXIT_USAGE
+    except LogInvalid as exc:
+        print(exc, file=sys.stderr)  # LOG:LINE: message, like a table's errors
         return EXIT_USAGE
     except (LinkError, SimError) as exc:
         flying = args.command in ("fly", "joystick")

@@ -13,7 +13,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any, Protocol
@@ -123,16 +123,12 @@ class FlightLog:
             self._f = None
 
 
-def read_log(path: Path) -> Iterator[dict[str, Any]]:
-    """The records of a log file; a torn or bad line is skipped (a killed writer)."""
-    with path.open(encoding="utf-8", errors="replace") as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(rec, dict) and isinstance(rec.get("type"), str):
-                yield rec
+def read_log(path: Path) -> list[dict[str, Any]]:
+    """Every record of a flight log, validated (:mod:`groundstation.logreader`).
+
+    Raises :class:`groundstation.logreader.LogInvalid` (``LOG:LINE: message``) for
+    anything that is not a flight log; a torn last line (a killed writer) is skipped.
+    """
+    from groundstation.logreader import read_log as _read
+
+    return _read(path)

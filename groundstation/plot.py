@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from groundstation.flightlog import read_log
+from groundstation.logreader import read_log
 from shared.extras import require
 
 FAILSAFE_END = frozenset({"control_back", "landed"})
@@ -44,12 +44,16 @@ def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...
 
 
 def plot_log(log: Path, out: Path | None = None) -> Path:
-    """Draw ``log``; returns the PNG path (default: the log's name with ``.png``)."""
+    """Draw ``log``; returns the PNG path (default: the log's name with ``.png``).
+
+    The log is validated first: :class:`~groundstation.logreader.LogInvalid` for
+    anything that is not a flight log.
+    """
+    records = read_log(log)
     matplotlib = require("matplotlib")
     matplotlib.use("Agg")
     plt = require("matplotlib.pyplot")
     out = out or log.with_suffix(".png")
-    records = list(read_log(log))
     series: dict[str, list[tuple[float, Any]]] = defaultdict(list)
     for r in records:
         series[r["type"]].append((float(r.get("t", 0.0)), r))

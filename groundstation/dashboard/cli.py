@@ -15,8 +15,9 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from groundstation.dashboard.replay import replay_with_stats
+from groundstation.dashboard.replay import replay_records
 from groundstation.dashboard.server import DEFAULT_HOST, DEFAULT_PORT, Dashboard
+from groundstation.logreader import LogInvalid, read_log
 from shared.models import parse_hostport
 
 EXIT_USAGE = 2
@@ -45,6 +46,11 @@ def _parser() -> argparse.ArgumentParser:
 
 
 async def run_replay(log_path: Path, host: str, port: int, speed: float, linger: float) -> int:
+    try:  # the whole log is validated before the page is served
+        records = read_log(log_path)
+    except LogInvalid as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     dash = Dashboard(host, port)
     try:
         await dash.start()
@@ -53,15 +59,8 @@ async def run_replay(log_path: Path, host: str, port: int, speed: float, linger:
         return 1
     try:
         print(f"dashboard: {dash.url}", flush=True)
-        try:
-            stats = await replay_with_stats(log_path, dash, speed)
-        except OSError as exc:
-            print(f"error: {log_path}: {exc.strerror or exc}", file=sys.stderr)
-            return 1
-        print(
-            f"replay finished: {stats.published} record(s), {stats.bad_lines} bad line(s) skipped",
-            flush=True,
-        )
+        stats = await replay_records(records, dash, speed, log_path)
+        print(f"replay finished: {stats.published} record(s)", flush=True)
         if math.isfinite(linger):
             await asyncio.sleep(max(0.0, linger))
         else:

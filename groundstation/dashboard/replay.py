@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-log = logging.getLogger(__name__)
+from groundstation.logreader import read_log
 
-BAD_LINES_LOGGED = 5
-"""Bad lines reported one by one; the rest only in the final count."""
+log = logging.getLogger(__name__)
 
 
 class _Publisher(Protocol):
@@ -26,35 +23,6 @@ class ReplayStats:
     """What the last :func:`replay` did (``replay.last_stats``-style, for callers)."""
 
     published: int = 0
-    bad_lines: int = 0
-
-
-def _records(path: Path, stats: ReplayStats) -> Iterator[tuple[float, dict[str, Any]]]:
-    """Yield (t, record) per good line; count and log bad ones with file:line."""
-    with path.open("r", encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            problem: str | None = None
-            record: Any = None
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as exc:
-                problem = f"not JSON ({exc.msg})"
-            except ValueError:
-                problem = "not JSON"
-            if problem is None and not isinstance(record, dict):
-                problem = "not a JSON object"
-            if problem is None:
-                t = record.get("t")
-                if not isinstance(t, int | float) or isinstance(t, bool) or not math.isfinite(t):
-                    problem = "t: missing or not a number"
-            if problem is not None:
-                stats.bad_lines += 1
-                if stats.bad_lines <= BAD_LINES_LOGGED:
-                    log.warning("%s:%d: skipped: %s", path, lineno, problem)
-                continue
-            yield float(record["t"]), record
 
 
 async def replay(log_path: Path, dashboard: _Publisher, speed: float = 1.0) -> None:
@@ -63,9 +31,10 @@ async def replay(log_path: Path, dashboard: _Publisher, speed: float = 1.0) -> N
     The schedule is absolute: record ``i`` is published at
     ``start + (t_i - t_0) / speed`` on the event loop's clock, so sleeps never
     accumulate drift. Records whose time went backwards are published at once.
-    Bad lines are skipped with a warning naming file and line, and counted.
-    Raises ``ValueError`` for a speed that is not a positive number and
-    ``OSError`` when the file cannot be read.
+    The whole log is validated first (:mod:`groundstation.logreader`): anything
+    that is not a flight log raises :class:`~groundstation.logreader.LogInvalid`
+    (``LOG:LINE: message``) before a record is published. Raises ``ValueError`` for a
+    speed that is not a positive number.
     """
     await replay_with_stats(log_path, dashboard, speed)
 
@@ -73,14 +42,27 @@ async def replay(log_path: Path, dashboard: _Publisher, speed: float = 1.0) -> N
 async def replay_with_stats(
     log_path: Path, dashboard: _Publisher, speed: float = 1.0
 ) -> ReplayStats:
-    """:func:`replay`, returning how many records were published and lines skipped."""
+    """:func:`replay`, returning how many records were published."""
+    _check_speed(speed)
+    return await replay_records(read_log(Path(log_path)), dashboard, speed, log_path)
+
+
+def _check_speed(speed: float) -> None:
     if not isinstance(speed, int | float) or not speed > 0 or math.isnan(speed):
         raise ValueError(f"replay: speed must be a positive number, not {speed!r}")
+
+
+async def replay_records(
+    records: list[dict[str, Any]], dashboard: _Publisher, speed: float, name: object = "log"
+) -> ReplayStats:
+    """Publish already validated records on their timing (see :func:`replay`)."""
+    _check_speed(speed)
     loop = asyncio.get_running_loop()
     stats = ReplayStats()
     start: float | None = None
     t0 = 0.0
-    for t, record in _records(Path(log_path), stats):
+    for record in records:
+        t = float(record["t"])
         if start is None:
             start, t0 = loop.time(), t
         due = start + (t - t0) / speed
@@ -89,7 +71,5 @@ async def replay_with_stats(
             await asyncio.sleep(delay)
         dashboard.publish(record)
         stats.published += 1
-    if stats.bad_lines:
-        log.warning("%s: %d bad line(s) skipped", log_path, stats.bad_lines)
-    log.info("%s: replayed %d record(s)", log_path, stats.published)
+    log.info("%s: replayed %d record(s)", name, stats.published)
     return stats

@@ -1,4 +1,4 @@
-"""Property tests: publish() and the replay line parser take anything without raising."""
+"""Property tests: publish() and the replay reader take anything without raising."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from groundstation.dashboard import Dashboard
-from groundstation.dashboard.replay import ReplayStats, _records
 from groundstation.dashboard.server import _hostname, _is_loopback_name
+from groundstation.logreader import LogInvalid, read_log
 
 json_leaf = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20)
 json_value = st.recursive(
@@ -44,16 +44,19 @@ def test_publish_never_raises_and_always_yields_strict_json(items: list[Any]) ->
 
 @settings(max_examples=60)
 @given(st.lists(st.text(max_size=40) | record.map(json.dumps), max_size=15))
-def test_replay_parser_counts_every_bad_line(tmp_path_factory: Any, lines: list[str]) -> None:
+def test_replay_reader_takes_anything_or_names_the_line(
+    tmp_path_factory: Any, lines: list[str]
+) -> None:
     path = Path(tmp_path_factory.mktemp("log")) / "f.jsonl"
     text = "\n".join(line.replace("\n", " ").replace("\r", " ") for line in lines)
     path.write_text(text, encoding="utf-8", errors="surrogatepass")
-    stats = ReplayStats()
-    good = list(_records(path, stats))
-    assert all(isinstance(t, float) and math.isfinite(t) for t, _ in good)
-    # the file's lines as open() iterates them (universal newlines; \f is no line break)
-    non_blank = [ln for ln in text.split("\n") if ln.strip()]
-    assert len(good) + stats.bad_lines == len(non_blank)
+    try:
+        good = read_log(path)
+    except LogInvalid as exc:
+        assert str(exc).startswith(str(path)) and "\n" not in str(exc)
+    else:
+        assert good[0]["type"] == "start"
+        assert all(isinstance(r["t"], float) and math.isfinite(r["t"]) for r in good)
 
 
 def test_host_header_names() -> None:

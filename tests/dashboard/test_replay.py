@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ import pytest
 from groundstation.dashboard import Dashboard, replay
 from groundstation.dashboard.cli import main as cli_main
 from groundstation.dashboard.replay import replay_with_stats
+from groundstation.logreader import LogInvalid
 from tests.dashboard.synth import event, start_record, tick_records
 
 NET_TIMEOUT_S = 5.0
@@ -30,7 +30,7 @@ class Recorder:
         self.got.append((asyncio.get_running_loop().time(), record))
 
 
-def _write_log(path: Path, seconds: float, rate_hz: float = 10.0, bad: bool = True) -> int:
+def _write_log(path: Path, seconds: float, rate_hz: float = 10.0, bad: bool = False) -> int:
     lines = [json.dumps(start_record())]
     n = int(seconds * rate_hz)
     for k in range(n + 1):
@@ -43,28 +43,21 @@ def _write_log(path: Path, seconds: float, rate_hz: float = 10.0, bad: bool = Tr
         lines.insert(11, "")
     lines.append(json.dumps(event(seconds, "disarmed")))
     path.write_text("\n".join(lines) + "\n")
-    return len([ln for ln in lines if ln.strip()]) - (4 if bad else 0)
+    return len([ln for ln in lines if ln.strip()])
 
 
 @pytest.mark.parametrize("speed", [1.0, 2.5])
 async def test_replay_keeps_the_original_timing_scaled_by_speed(
-    tmp_path: Path, speed: float, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, speed: float
 ) -> None:
     log = tmp_path / "flight.jsonl"
     good = _write_log(log, seconds=1.5)
     rec = Recorder()
     loop = asyncio.get_running_loop()
-    with caplog.at_level(logging.WARNING, logger="groundstation.dashboard.replay"):
-        t0 = loop.time()
-        stats = await replay_with_stats(log, rec, speed)
-        elapsed = loop.time() - t0
+    t0 = loop.time()
+    stats = await replay_with_stats(log, rec, speed)
+    elapsed = loop.time() - t0
     assert stats.published == good == len(rec.got)
-    assert stats.bad_lines == 4
-    # one warning per bad line, naming file and line, plus the count
-    msgs = [r.getMessage() for r in caplog.records]
-    assert sum(m.startswith(f"{log}:") and ": skipped: " in m for m in msgs) == 4
-    assert any("4 bad line(s) skipped" in m for m in msgs)
-    assert f"{log}:4: skipped: not JSON" in msgs[0]
     # the absolute schedule: record i at start + t_i / speed
     assert 1.5 / speed - 0.05 <= elapsed <= 1.5 / speed + 0.5
     start = rec.got[0][0]
@@ -73,14 +66,19 @@ async def test_replay_keeps_the_original_timing_scaled_by_speed(
     assert sorted(errors)[len(errors) // 2] < 0.05
 
 
-async def test_replay_rejects_bad_speed_and_missing_file(tmp_path: Path) -> None:
+async def test_replay_rejects_bad_speed_missing_file_and_bad_lines(tmp_path: Path) -> None:
     log = tmp_path / "f.jsonl"
     _write_log(log, 0.2)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="speed must be a positive number"):
             await replay(log, Recorder(), bad)
-    with pytest.raises(OSError):
+    with pytest.raises(LogInvalid, match="no such log file"):
         await replay(tmp_path / "missing.jsonl", Recorder())
+    _write_log(log, 0.2, bad=True)  # every line is validated before anything is published
+    rec = Recorder()
+    with pytest.raises(LogInvalid, match=r"f\.jsonl:4: not JSON"):
+        await replay(log, rec)
+    assert rec.got == []
 
 
 async def test_replay_through_a_real_dashboard_reaches_a_websocket_client(
@@ -153,8 +151,7 @@ async def test_module_cli_replay_serves_the_log(tmp_path: Path) -> None:
         assert types.count("attitude") == 21
         out, err = await asyncio.wait_for(proc.communicate(), 10)
         assert proc.returncode == 0, err
-        assert "replay finished:" in out.decode() and "4 bad line(s) skipped" in out.decode()
-        assert ":4: skipped: not JSON" in err.decode()
+        assert "replay finished: " in out.decode()
     finally:
         if proc.returncode is None:
             proc.kill()
