@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from groundstation import admin
+from groundstation import admin, operator_cli
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import (
@@ -191,6 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("plot", help="draw a flight log as a PNG")
     s.add_argument("logfile", type=Path)
     s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
+
+    s = sub.add_parser("report", help="print the flight report of a flight log")
+    s.add_argument("logfile", type=Path)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+
+    s = sub.add_parser("sim", help="keep a simulator and a relay up until Ctrl-C")
+    s.add_argument("--listen", type=_hostport, metavar="HOST:PORT", help="the relay's address")
+    s.add_argument("--key", type=Path, metavar="KEYFILE", help="key to use (created if missing)")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed")
 
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
@@ -404,7 +413,8 @@ async def fly_session(
         await _failsafe_settings(args, link)  # before anything is armed
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
-        flog = FlightLog(args.log, mode, dash)
+        label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl
+        flog = FlightLog(args.log, label, dash)
         flog.write(
             "start",
             mode=mode,
@@ -448,12 +458,9 @@ async def fly_session(
             picture = plot_log(flog.path)
         except MissingExtra as exc:
             _err(f"no picture: {exc}")
-    if args.sim:
-        rep = analyse(flog.path, truth if truth.exists() else None)
-        rep.picture = picture
-        print(rep.text())
-    else:
-        print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
+    rep = analyse(flog.path, truth if args.sim and truth.exists() else None)  # every flight
+    rep.picture = picture
+    print(rep.text())
     if session.error_message is not None:
         _err(f"{session.error_message}; nothing was flown, see {flog.path}")
     if code == EXIT_ABORTED:
@@ -612,6 +619,8 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
 
 def cmd_admin(args: argparse.Namespace) -> int:
     key = _check_link_args(args)
+    if args.sim:
+        print(operator_cli.NOTHING_PERSISTS, file=sys.stderr)
     return asyncio.run(_admin(args, key))
 
 
@@ -647,11 +656,15 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "reset": cmd_admin,
     "plot": cmd_plot,
     "replay": cmd_replay,
+    "report": operator_cli.cmd_report,
+    "sim": operator_cli.cmd_sim,
 }
 
 
 def apply_config(args: argparse.Namespace) -> None:
     """Fill the options not given on the command line from the file / environment."""
+    if args.command == "sim":
+        return  # its --listen/--key are the relay's own, not the ground station's settings
     cfg = load_config(args.config)
     # A link given on the command line (--relay, --listen or --sim) replaces the file's.
     chosen = hasattr(args, "relay") and bool(_link_modes(args))

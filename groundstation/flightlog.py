@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
@@ -49,9 +50,19 @@ def utc_stamp(ts: float | None = None) -> str:
     return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
 
 
-def log_name(mode: str, ts: float | None = None) -> str:
+LABEL_MAX_CHARS = 40
+
+
+def log_label(label: str) -> str:
+    """A table's name or a mode as a safe file-name part: [A-Za-z0-9._-], at most 40."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("._-")[:LABEL_MAX_CHARS]
+    return safe or "flight"
+
+
+def log_name(label: str, ts: float | None = None) -> str:
+    """``YYYYmmdd-HHMMSS-<label>.jsonl`` in UTC; the label is the table's name or the mode."""
     dt = datetime.fromtimestamp(time.time() if ts is None else ts, UTC)
-    return f"{dt.strftime('%Y%m%d-%H%M%S')}-{mode}.jsonl"
+    return f"{dt.strftime('%Y%m%d-%H%M%S')}-{log_label(label)}.jsonl"
 
 
 def _clean(v: Any) -> Any:
@@ -78,7 +89,7 @@ class FlightLog:
         n = 1
         while path.exists():
             n += 1
-            path = directory / name.replace(".jsonl", f"-{n}.jsonl")
+            path = directory / f"{name.removesuffix('.jsonl')}-{n}.jsonl"
         self.path = path
         self._f: IO[str] | None = path.open("x", encoding="utf-8")
         self._dashboard = dashboard

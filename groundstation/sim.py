@@ -107,8 +107,19 @@ class SimStack:
         seed: int = 1,
         extra_sim_args: list[str] | None = None,
         extra_relay_args: list[str] | None = None,
+        *,
+        listen: HostPort | None = None,
+        key_file: Path | None = None,
+        truth_log: bool = True,
     ) -> None:
+        """``listen``: the relay's UDP address (default: a free loopback port);
+        ``key_file``: an existing key to use (default: a fresh one in the private folder);
+        ``truth_log``: whether quad-sim writes one (a long-running stack may not want it).
+        """
         self.seed = seed
+        self.listen = listen
+        self.key_file = key_file
+        self.want_truth = truth_log
         self.extra_sim_args = extra_sim_args or []
         self.extra_relay_args = extra_relay_args or []
         self.dir: Path | None = None
@@ -162,10 +173,16 @@ class SimStack:
     async def _start(self) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="quadlink-sim-"))
         os.chmod(self.dir, 0o700)
-        self.key_path = self.dir / "key"
-        write_key_file(self.key_path)
+        if self.key_file is not None:
+            self.key_path = self.key_file
+        else:
+            self.key_path = self.dir / "key"
+            write_key_file(self.key_path)
         pty_link = self.dir / "fc"
-        self.truth_log = self.dir / "truth.jsonl"
+        truth_args: list[str] = []
+        if self.want_truth:
+            self.truth_log = self.dir / "truth.jsonl"
+            truth_args = ["--truth-log", str(self.truth_log)]
         await self._spawn(
             "quad-sim",
             [
@@ -173,8 +190,7 @@ class SimStack:
                 str(pty_link),
                 "--seed",
                 str(self.seed),
-                "--truth-log",
-                str(self.truth_log),
+                *truth_args,
                 *self.extra_sim_args,
             ],
         )
@@ -195,8 +211,11 @@ class SimStack:
         nsock.bind(str(notify_path))
         transport, proto = await loop.create_datagram_endpoint(_NotifyProtocol, sock=nsock)
         try:
-            port = free_udp_port()
-            self.relay = HostPort(host="127.0.0.1", port=port)
+            if self.listen is not None and self.listen.port != 0:
+                self.relay = self.listen
+            else:
+                host = "127.0.0.1" if self.listen is None else self.listen.host
+                self.relay = HostPort(host=host, port=free_udp_port(host))
             env = dict(os.environ, NOTIFY_SOCKET=str(notify_path))
             state_dir = self.dir / "state"
             state_dir.mkdir(mode=0o700)
@@ -235,6 +254,18 @@ class SimStack:
             transport.close()
         if relay.stdout is not None:
             self._drain.append(asyncio.create_task(self._drain_stdout(relay.stdout)))
+
+    async def wait_exit(self) -> str:
+        """Wait until quad-sim or the relay exits by itself; returns why, one line."""
+        waits = {asyncio.ensure_future(p.wait()): n for n, p in self._procs}
+        try:
+            done, _ = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
+        name = waits[next(iter(done))]
+        await asyncio.sleep(0.05)  # let the stderr drain catch the reason
+        return f"{name} exited{self._why(name)}"
 
     async def _drain_stdout(self, stream: asyncio.StreamReader) -> None:
         while await stream.readline():

@@ -68,7 +68,7 @@ async def test_listen_pairs_with_the_real_relay_admin_and_flight(
             await flood
     assert r.rc == 0, r.err
     assert "relay address changed" not in r.err
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     assert recs[0]["relay"] == str(stack.relay)
     assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"

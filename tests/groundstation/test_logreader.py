@@ -122,7 +122,7 @@ def test_line_numbers_count_only_newlines(tmp_path: Path) -> None:
     assert _bad(log).startswith(f"{log}:3: ")
 
 
-@pytest.mark.parametrize("command", ["plot", "replay"])
+@pytest.mark.parametrize("command", ["plot", "report", "replay"])
 @pytest.mark.parametrize(
     "content",
     [

@@ -70,10 +70,12 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
     logs = tmp_path / "logs"
     rc, out, err = await run_in(tmp_path, "fly", str(table), "--sim", "--log", str(logs))
     assert rc == 0, err
-    assert "flight report: completed (exit 0)" in out
-    for word in ("angle_x", "angle_y", "angle_z", "max tilt", "estimator error", "rtt p50"):
+    # what happened first, in words: 30-40 % is below the simulated hover power
+    assert out.startswith("flight report: completed (exit 0): armed but never left the ground")
+    assert "tracking: not shown (the vehicle did not fly)" in out
+    for word in ("max tilt", "estimator error", "rtt p50"):
         assert word in out
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     assert (logs / (log.stem + ".png")).read_bytes()[:4] == b"\x89PNG"
     assert (logs / (log.stem + "-truth.jsonl")).exists()
     recs = [json.loads(line) for line in log.read_text().splitlines()]
@@ -237,7 +239,7 @@ async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Pa
     proc.send_signal(signal.SIGCONT)
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 1, err.decode()
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     ev = [(r["t"], r["name"]) for r in recs if r["type"] == "event"]
     names = [n for _, n in ev]
@@ -368,7 +370,7 @@ async def test_real_controller_refusing_to_arm_ends_the_flight_exit_4(tmp_path: 
         assert "controller refused to arm (ARM_REFUSED)" in r.err and "Traceback" not in r.err
         e = await run_gs("errors", *link)
         assert e.rc == 0 and "ARM_REFUSED" in e.out and "ARMED" not in e.out.replace("_ARM", "")
-    (log,) = (tmp_path / "logs").glob("*-table.jsonl")
+    (log,) = (tmp_path / "logs").glob("*-t.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     assert recs[-1]["type"] == "end" and recs[-1]["exit_code"] == 4
     assert not [r for r in recs if r["type"] == "setpoint" and r["power"] > 0]

@@ -1,0 +1,105 @@
+"""``groundstation report`` and ``groundstation sim``: the operator's own commands.
+
+Kept apart from :mod:`groundstation.cli` (which parses and dispatches) so that the
+two stay small; neither imports the other's internals.
+
+* ``report LOG`` prints the flight report of any flight log (the one ``fly`` prints
+  after every flight), with the simulator's truth log when it lies beside the log.
+* ``sim`` keeps quad-sim and a real relay running on loopback until Ctrl-C, and
+  prints the ``--relay HOST:PORT --key KEYFILE`` to give every other command, so
+  that ``param set`` and the checker log persist between commands (a one-shot
+  ``--sim`` starts a fresh simulator for one command and throws it away).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from pathlib import Path
+
+from groundstation.report import analyse
+from groundstation.sim import SimError, SimStack
+from shared.envelope import KeyFileError, read_key_file, write_key_file
+
+EXIT_OK = 0
+EXIT_LINK = 3
+NOTHING_PERSISTS = (
+    "groundstation: --sim: this simulator lives for this one command, nothing persists "
+    "(for one that stays up between commands: groundstation sim)"
+)
+
+
+def truth_beside(log: Path) -> Path | None:
+    """``<name>-truth.jsonl`` next to ``<name>.jsonl`` (what ``fly --sim`` keeps), if any."""
+    cand = log.with_name(log.stem + "-truth.jsonl")
+    return cand if cand.is_file() and not log.stem.endswith("-truth") else None
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """The flight report of a log; LogInvalid (exit 2) for anything that is not one."""
+    rep = analyse(args.logfile, truth_beside(args.logfile))
+    png = args.logfile.with_suffix(".png")
+    if png.is_file():
+        rep.picture = png
+    print(json.dumps(rep.as_dict()) if args.json else rep.text())
+    return EXIT_OK
+
+
+def _sim_key(path: Path | None) -> Path | None:
+    """``--key``: an existing key file is used; a missing one is created (mode 0600)."""
+    if path is None:
+        return None
+    try:
+        if path.exists():
+            read_key_file(path)  # refuse a bad one now, not in the relay's stderr
+        else:
+            write_key_file(path)
+            print(f"wrote a new key to {path} (mode 0600)", file=sys.stderr)
+    except KeyFileError as exc:
+        raise SimError(str(exc)) from None
+    except OSError as exc:
+        raise SimError(f"{path}: {exc.strerror or exc}") from None
+    return path
+
+
+async def run_sim(args: argparse.Namespace) -> int:
+    key = _sim_key(args.key)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        async with SimStack(
+            seed=args.seed, listen=args.listen, key_file=key, truth_log=False
+        ) as stack:
+            link = f"--relay {stack.relay} --key {stack.key_path}"
+            print(
+                "groundstation sim: quad-sim and a relay are running on "
+                f"{stack.relay}; Ctrl-C stops them\n"
+                f"give every other command:  {link}\n"
+                f"  e.g. groundstation param set CONNECTION failsafe_power 0.35 {link}\n"
+                f"       groundstation fly tables/square.csv {link}",
+                flush=True,
+            )
+            stopper = asyncio.ensure_future(stop.wait())
+            died = asyncio.ensure_future(stack.wait_exit())
+            try:
+                done, _ = await asyncio.wait({stopper, died}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                stopper.cancel()
+                died.cancel()
+            if died in done:
+                print(f"groundstation sim: {died.result()}; stopping", file=sys.stderr)
+                return EXIT_LINK
+            print("groundstation sim: stopping quad-sim and the relay", file=sys.stderr)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+    return EXIT_OK
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    return asyncio.run(run_sim(args))
