@@ -317,7 +317,10 @@ def _load(path: Path, max_tilt: float) -> Table:
 def cmd_check(args: argparse.Namespace) -> int:
     table = _load(args.table, args.max_tilt)
     ex = table.extremes()
-    print(f"{args.table}: ok, {len(table.rows)} rows, {table.duration:g} s (+1 s arming)")
+    n = len(table.rows)
+    print(f"{args.table}: ok, {n} row{'s' if n != 1 else ''}, {table.duration:g} s (+1 s arming)")
+    for w in table.warnings():
+        print(w, file=sys.stderr)
     for col, (lo, hi) in ex.items():
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")

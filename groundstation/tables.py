@@ -24,6 +24,7 @@ import bisect
 import csv
 import io
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,17 +38,36 @@ MAX_ROW_DURATION_S = 3600.0
 MAX_TABLE_BYTES = 4 * 1024 * 1024
 
 
+NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+"""A plain ASCII decimal number; float() would also take ``4_0``, ``١٢``, ``１２``, ``inf``."""
+LINE_BREAK_RE = re.compile(r"\r\n|\r|\n")
+"""Line breaks as editors count them (str.splitlines also splits on \\x0b, \\x0c, \\u2028 …)."""
+FRACTION_MAX_PCT = 1.0
+"""A table whose powers are all <= this (percent) was almost surely written in 0..1."""
+
+
 @dataclass(frozen=True, slots=True)
 class TableError:
-    """One problem in a table file, printed as ``FILE:LINE: column: message``."""
+    """One problem in a table file: ``FILE:LINE: column: message``, or ``FILE: message``
+    for the whole file (``line`` None)."""
 
     path: str
-    line: int
+    line: int | None
     column: str
     message: str
 
     def __str__(self) -> str:
+        if self.line is None:
+            return f"{self.path}: {self.message}"
         return f"{self.path}:{self.line}: {self.column}: {self.message}"
+
+
+def split_lines(text: str) -> list[str]:
+    """``text`` split at \\n, \\r\\n and \\r only (the line numbers an editor shows)."""
+    lines = LINE_BREAK_RE.split(text)
+    if lines and lines[-1] == "":
+        lines.pop()
+    return lines
 
 
 class TableInvalid(Exception):
@@ -101,6 +121,22 @@ class Table:
     def row_time_left(self, index: int, t: float) -> float:
         return max(0.0, self.starts[index] + self.rows[index].duration - t)
 
+    def warnings(self) -> list[TableError]:
+        """Likely mistakes that are still valid input (``check`` prints them)."""
+        powers = [r.power_pct for r in self.rows]
+        if powers and max(powers) > 0.0 and max(powers) <= FRACTION_MAX_PCT:
+            first = next(r for r in self.rows if r.power_pct > 0.0)
+            return [
+                TableError(
+                    self.path,
+                    first.line,
+                    "power",
+                    f"warning: every power is <= {FRACTION_MAX_PCT:g} % ({first.power_pct:g} "
+                    "here): written as fractions 0..1? Tables are in percent, 0..100",
+                )
+            ]
+        return []
+
     def extremes(self) -> dict[str, tuple[float, float]]:
         """(min, max) per column; power in percent."""
         out: dict[str, tuple[float, float]] = {}
@@ -123,7 +159,9 @@ def _number(text: str, suffixes: tuple[str, ...]) -> float:
             break
     if not s:
         raise ValueError("empty")
-    v = float(s)  # ValueError on junk
+    if NUMBER_RE.fullmatch(s) is None:
+        raise ValueError("not a plain ASCII number")
+    v = float(s)
     if not math.isfinite(v):
         raise ValueError("not a finite number")
     return v
@@ -135,12 +173,12 @@ def parse_table(
     """Parse and validate ``text``; return the table (None on any error) and every error."""
     errors: list[TableError] = []
 
-    def err(line: int, column: str, message: str) -> None:
+    def err(line: int | None, column: str, message: str) -> None:
         errors.append(TableError(path, line, column, message))
 
     header: dict[str, int] | None = None
     rows: list[Row] = []
-    lines = text.splitlines()
+    lines = split_lines(text)
     for lineno, raw in enumerate(lines, start=1):
         if not raw.strip() or raw.lstrip().startswith("#"):
             continue
@@ -215,9 +253,9 @@ def parse_table(
             )
         )
     if header is None:
-        err(max(1, len(lines)), "header", "no header row (power,angle_x,angle_y,angle_z,duration)")
+        err(None, "header", "no header row (power,angle_x,angle_y,angle_z,duration)")
     elif header and not rows and not errors:
-        err(max(1, len(lines)), "row", "the table has no rows")
+        err(None, "row", "the table has no rows")
     if errors:
         return None, errors
     return Table(path, tuple(rows)), errors
@@ -230,13 +268,13 @@ def load_table(path: Path, max_tilt: float = DEFAULT_MAX_TILT_DEG) -> Table:
         with path.open("rb") as f:
             data = f.read(MAX_TABLE_BYTES + 1)
     except OSError as exc:
-        raise TableInvalid([TableError(name, 0, "file", exc.strerror or str(exc))]) from None
+        raise TableInvalid([TableError(name, None, "file", exc.strerror or str(exc))]) from None
     if len(data) > MAX_TABLE_BYTES:
-        raise TableInvalid([TableError(name, 0, "file", "larger than 4 MiB")])
+        raise TableInvalid([TableError(name, None, "file", "larger than 4 MiB")])
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
+        line = len(LINE_BREAK_RE.split(data[: exc.start].decode("utf-8", "replace")))
         raise TableInvalid([TableError(name, line, "file", "not UTF-8 text")]) from None
     table, errors = parse_table(text, name, max_tilt)
     if table is None:

@@ -183,4 +183,4 @@ async def test_usage_errors_are_one_line(tmp_path: Path) -> None:
     r = await run_gs(
         "fly", str(tmp_path / "nope.csv"), "--relay", "127.0.0.1:9", "--key", str(tmp_path / "k2")
     )
-    assert r.rc == 2 and "nope.csv:0: file:" in r.err
+    assert r.rc == 2 and "nope.csv: No such file or directory" in r.err

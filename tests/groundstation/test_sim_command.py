@@ -16,6 +16,10 @@ from .helpers import GS, run_gs, write_table
 START_TIMEOUT_S = 30.0
 
 
+def _leftovers(tmp_path: Path) -> list[Path]:
+    return list(tmp_path.glob("quadlink-sim-*"))
+
+
 async def test_sim_keeps_params_between_commands_and_stops_on_ctrl_c(tmp_path: Path) -> None:
     key = tmp_path / "sim.key"
     proc = await asyncio.create_subprocess_exec(
@@ -53,10 +57,10 @@ async def test_sim_keeps_params_between_commands_and_stops_on_ctrl_c(tmp_path: P
     finally:
         if proc.returncode is None:
             proc.send_signal(signal.SIGINT)
-        out, err = await asyncio.wait_for(proc.communicate(), 20)
+        _out, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 0, err.decode()
     assert "stopping quad-sim and the relay" in err.decode()
-    assert not list(tmp_path.glob("quadlink-sim-*")), "its private folder is removed"
+    assert not _leftovers(tmp_path), "its private folder is removed"
 
 
 async def test_one_shot_sim_admin_says_nothing_persists(tmp_path: Path) -> None:

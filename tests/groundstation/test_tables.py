@@ -118,17 +118,15 @@ def test_header_errors() -> None:
         "'angle_z', 'duration'))"
     ]
     assert errors_of("# nothing\n") == [
-        "t.csv:1: header: no header row (power,angle_x,angle_y,angle_z,duration)"
+        "t.csv: no header row (power,angle_x,angle_y,angle_z,duration)"
     ]
-    assert errors_of("power,angle_x,angle_y,angle_z,duration\n") == [
-        "t.csv:1: row: the table has no rows"
-    ]
+    assert errors_of("power,angle_x,angle_y,angle_z,duration\n") == ["t.csv: the table has no rows"]
 
 
 def test_file_errors(tmp_path: Path) -> None:
     with pytest.raises(TableInvalid) as ei:
         load_table(tmp_path / "missing.csv")
-    assert "missing.csv:0: file:" in str(ei.value)
+    assert str(ei.value) == f"{tmp_path / 'missing.csv'}: No such file or directory"
     bad = tmp_path / "bin.csv"
     bad.write_bytes(b"power,angle_x,angle_y,angle_z,duration\n\xff\xfe,0,0,0,1\n")
     with pytest.raises(TableInvalid) as ei:
@@ -142,7 +140,7 @@ def test_parser_never_raises(text: str) -> None:
     table, errors = parse_table("power,angle_x,angle_y,angle_z,duration\n" + text)
     assert (table is None) == bool(errors)
     for e in errors:
-        assert e.line >= 1 and "\n" not in e.message
+        assert (e.line is None or e.line >= 1) and "\n" not in e.message
     if table is not None:
         for r in table.rows:
             assert 0 <= r.power <= 1 and abs(r.angle_x) <= 30 and r.duration > 0
