@@ -36,10 +36,23 @@ test: lint typecheck pytest
 ## make demo: fly the thesis's table 1 against the simulator through a real relay,
 ## then a table that leaves the ground (table 1's 20-40 % is below the simulated hover power)
 demo: $(STAMP_PC)
+	@echo "demo: two table flights against quad-sim (the project's flight controller, simulated)"
+	@echo "      through a real relay on loopback, each followed by its flight report:"
+	@echo "  1/2 tables/thesis-table1.csv, the thesis's table 1: 20-40 % power, below the ~50 %"
+	@echo "      the simulated X525 needs to hover, so it stays on the ground (motors spin, no lift)"
+	@echo "  2/2 tables/square.csv: takes off to about 1 m, flies a square open loop, lands"
+	@echo
 	$(BIN)/groundstation fly tables/thesis-table1.csv --sim
 	@echo
-	@echo "demo: table 1 stays below hover power; now a square pattern that takes off and lands:"
+	@echo "demo 2/2: a table above hover power, that takes off and lands:"
 	$(BIN)/groundstation fly tables/square.csv --sim
+	@echo
+	@echo "demo: done. Next:"
+	@echo "  - look at the pictures (the 'picture:' paths above): setpoint vs measured, motors, link"
+	@echo "  - watch a flight live: $(BIN)/groundstation fly tables/square.csv --sim --dashboard 127.0.0.1:8765"
+	@echo "    and open http://127.0.0.1:8765/ ; play a log back: $(BIN)/groundstation replay LOG --dashboard 127.0.0.1:8765"
+	@echo "  - keep a simulator up for admin commands: $(BIN)/groundstation sim"
+	@echo "  - docs/OPERATOR.md for real hardware"
 
 bench: $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
