@@ -167,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
     s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
     s.add_argument(
+        "--keyboard", action="store_true", help="fly from the terminal's keyboard, no gamepad"
+    )
+    s.add_argument(
         "--list-devices", action="store_true", help="show devices, axes and buttons live"
     )
     s.add_argument(
@@ -453,16 +456,14 @@ async def fly_session(
         truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
         if link.sim is not None:
             link.sim.keep_truth_log(truth)  # copied once quad-sim has stopped and flushed it
-    picture = None
-    if not args.no_plot:
+    rep = analyse(flog.path, truth if args.sim and truth.exists() else None)  # every flight
+    if not args.no_plot and rep.armed:  # a session that never armed: one line, no picture
         try:
             from groundstation.plot import plot_log
 
-            picture = plot_log(flog.path)
+            rep.picture = plot_log(flog.path)
         except MissingExtra as exc:
             _err(f"no picture: {exc}")
-    rep = analyse(flog.path, truth if args.sim and truth.exists() else None)  # every flight
-    rep.picture = picture
     print(rep.text())
     if session.error_message is not None:
         _err(f"{session.error_message}; nothing was flown, see {flog.path}")
@@ -484,6 +485,12 @@ def cmd_joystick(args: argparse.Namespace) -> int:
 
     if args.list_devices:
         return asyncio.run(joystick_flight.list_devices(args.list_duration))
+    if args.keyboard:
+        from groundstation.keyboard import fly_keyboard
+
+        if args.mapping is not None:
+            raise UsageError("--keyboard has its own keys: leave out --mapping")
+        return asyncio.run(fly_keyboard(args, _check_link_args(args)))
     mapping = joystick_flight.load_mapping_arg(args.mapping, args.max_tilt)
     key = _check_link_args(args)
     return asyncio.run(joystick_flight.fly(args, key, mapping))

@@ -69,6 +69,12 @@ class JoystickPilot:
         self.flog: FlightLog | None = None
         self.notify: Notify = lambda _msg: None
 
+    def status_word(self, session: FlightSession) -> str:
+        """What the progress line says while the session flies: the truth, not "flying"."""
+        if not self.sticks.armed:
+            return "waiting for a device" if self.sticks.device is None else "not armed"
+        return "flying" if session.controller_armed else "arming"
+
     def command(self, t: float) -> Command | None:
         s = self.sticks.sticks(t)
         if self.flog is not None:
@@ -90,6 +96,42 @@ class JoystickPilot:
         else:
             self.sticks.controller_not_armed()  # ARM clear from the next tick on
             self.notify(f"joystick: {message}; disarmed, power held at 0 (arm again to retry)")
+
+
+def act_on(oc: Outcome, sticks: StickPilot, session: FlightSession | None, notify: Notify) -> None:
+    """What an input device's event means for the session, the log and the operator."""
+    s, flog = session, session.flog if session else None
+    a = oc.action
+    if a == Action.NONE:
+        return
+    if a in (Action.DEVICE_ADDED, Action.DEVICE_IGNORED):
+        if flog:
+            flog.event("device_added", oc.detail)
+        extra = f" (mapping: {sticks.mapping.name})" if a == Action.DEVICE_ADDED else ""
+        notify(f"joystick: {oc.detail}{extra}")
+    elif a == Action.DEVICE_REMOVED:
+        if flog:
+            flog.event("device_removed", oc.detail)
+        notify(f"joystick: {oc.detail} removed; plug a device in to continue")
+    elif a == Action.ABORT:
+        if flog:
+            flog.event("device_removed", oc.detail)
+        if s:
+            s.start_abort(oc.detail)
+        notify(f"joystick: {oc.detail}: ABORT, levelling and descending")
+    elif a == Action.KILL:
+        if s:
+            s.kill(oc.detail)
+        notify("joystick: KILL: disarmed")
+    elif a in (Action.ARM_REFUSED, Action.DISARM_REFUSED):
+        verb = "arm" if a == Action.ARM_REFUSED else "disarm"
+        if flog:
+            flog.write("error", message=f"{verb} refused: {oc.detail}")
+        notify(f"joystick: {verb} refused: {oc.detail}")
+    elif a == Action.ARMED:
+        notify("joystick: arming (power held at 0 until the controller confirms)")
+    elif a == Action.DISARMED:
+        notify(f"joystick: {a.value}")
 
 
 class JoystickInput:
@@ -129,38 +171,7 @@ class JoystickInput:
 
     def _outcome(self, oc: Outcome) -> None:
         self.outcomes.append(oc)
-        s, flog = self.session, self.session.flog if self.session else None
-        a = oc.action
-        if a == Action.NONE:
-            return
-        if a in (Action.DEVICE_ADDED, Action.DEVICE_IGNORED):
-            if flog:
-                flog.event("device_added", oc.detail)
-            extra = f" (mapping: {self.sticks.mapping.name})" if a == Action.DEVICE_ADDED else ""
-            self.notify(f"joystick: {oc.detail}{extra}")
-        elif a == Action.DEVICE_REMOVED:
-            if flog:
-                flog.event("device_removed", oc.detail)
-            self.notify(f"joystick: {oc.detail} removed; plug a device in to continue")
-        elif a == Action.ABORT:
-            if flog:
-                flog.event("device_removed", oc.detail)
-            if s:
-                s.start_abort(oc.detail)
-            self.notify(f"joystick: {oc.detail}: ABORT, levelling and descending")
-        elif a == Action.KILL:
-            if s:
-                s.kill(oc.detail)
-            self.notify("joystick: KILL: disarmed")
-        elif a in (Action.ARM_REFUSED, Action.DISARM_REFUSED):
-            verb = "arm" if a == Action.ARM_REFUSED else "disarm"
-            if flog:
-                flog.write("error", message=f"{verb} refused: {oc.detail}")
-            self.notify(f"joystick: {verb} refused: {oc.detail}")
-        elif a == Action.ARMED:
-            self.notify("joystick: arming (power held at 0 until the controller confirms)")
-        elif a == Action.DISARMED:
-            self.notify(f"joystick: {a.value}")
+        act_on(oc, self.sticks, self.session, self.notify)
 
     def poll(self, _k: int = 0) -> bool:
         pg = self.pg
@@ -248,7 +259,10 @@ async def fly(args: argparse.Namespace, key: bytes | None, mapping: Mapping | No
         if isinstance(session.pilot, JoystickPilot):
             session.pilot.notify = _say
         if pg.joystick.get_count() == 0:
-            _say("joystick: no device yet; plug one in (Ctrl-C quits)")
+            _say(
+                "joystick: no device yet; plug one in, or fly from the keyboard: "
+                "groundstation joystick --keyboard (Ctrl-C quits)"
+            )
         b = sticks.mapping.buttons
         _say(
             f"joystick: arm = button {b.arm} (power at zero, sticks centred), "

@@ -45,6 +45,9 @@ class Progress:
         else:
             row, left, frac, where = None, 0.0, 0.0, "manual"
         phase = session.phase.value
+        word = getattr(pilot, "status_word", None)  # a joystick: waiting / not armed / flying
+        if session.phase == Phase.FLYING and callable(word):
+            phase = str(word(session))
         if self.tty:
             now = time.monotonic()
             if now - self._last_draw < REDRAW_PERIOD_S and session.phase != Phase.DONE:

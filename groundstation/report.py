@@ -151,9 +151,10 @@ class FlightReport:
             head = f"took off, max height {self.max_height_m:.2f} m"
         elif lg is False:
             head = f"armed but never left the ground (highest power {top}"
-            if self.sim:
-                head += f", below the ~{SIM_HOVER_POWER_PCT:.0f} % the simulated X525 needs"
-                head += " to hover"
+            if self.sim and self.max_power is not None:
+                below = 100 * self.max_power < SIM_HOVER_POWER_PCT
+                head += f", {'below' if below else 'not long enough above'} the "
+                head += f"~{SIM_HOVER_POWER_PCT:.0f} % the simulated X525 needs to hover"
             head += ")"
         else:
             head = f"armed, highest power {top} (height not in the log)"
