@@ -51,7 +51,7 @@ async def run_replay(log_path: Path, host: str, port: int, speed: float, linger:
     except LogInvalid as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    dash = Dashboard(host, port)
+    dash = Dashboard(host, port, mode="replay")
     try:
         await dash.start()
     except OSError as exc:

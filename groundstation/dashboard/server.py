@@ -174,7 +174,13 @@ class Dashboard:
         history_s: float = HISTORY_S,
         client_queue_frames: int = CLIENT_QUEUE_FRAMES,
         client_send_timeout_s: float = CLIENT_SEND_TIMEOUT_S,
+        mode: str = "live",
     ) -> None:
+        """``mode``: "live" (a flight in progress) or "replay" (a log played back): the
+        page labels itself with it."""
+        if mode not in ("live", "replay"):
+            raise ValueError(f"dashboard: mode must be 'live' or 'replay', not {mode!r}")
+        self.mode = mode
         if send_rate_hz <= 0 or history_s <= 0 or client_queue_frames < 1:
             raise ValueError("dashboard: rates, history and queue size must be positive")
         self.host = host
@@ -374,7 +380,7 @@ class Dashboard:
                 by_seq[entry.seq] = entry
         records = ",".join(by_seq[s].text for s in sorted(by_seq))
         meta = json.dumps(
-            {"history_s": self._history_s, "send_rate_hz": 1.0 / self._period_s},
+            {"history_s": self._history_s, "send_rate_hz": 1.0 / self._period_s, "mode": self.mode},
             separators=(",", ":"),
         )
         return f'{{"type":"state","meta":{meta},"records":[{records}]}}'

@@ -227,3 +227,27 @@ async def test_joystick_flight_on_a_phone(browser: Browser, dash: Dashboard) -> 
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+async def test_a_replay_page_says_replay_not_live(browser: Browser) -> None:
+    # the dashboard's replay runner serves the page as "replay"; a flight's own as "live"
+    live = Dashboard("127.0.0.1", 0)
+    replay = Dashboard("127.0.0.1", 0, mode="replay")
+    for d in (live, replay):
+        await d.start()
+        d.publish(start_record())
+        for k in range(10):
+            for r in tick_records(k):
+                d.publish(r)
+    try:
+        for d, want in ((live, "live"), (replay, "replay")):
+            page, errors = await _open(browser, d.url, {"width": 1200, "height": 800})
+            await page.wait_for_function(f"() => __dash.mode === {want!r}", timeout=WAIT_MS)
+            assert await page.inner_text("#mode") == want
+            assert await page.inner_text("#conn") == want
+            assert await page.title() == f"quadlink · {want}"
+            assert errors == []
+            await page.close()
+    finally:
+        for d in (live, replay):
+            await d.stop()

@@ -147,6 +147,8 @@ async def test_module_cli_replay_serves_the_log(tmp_path: Path) -> None:
         async with aiohttp.ClientSession() as s, s.ws_connect(url + "ws") as ws:
             while "event" not in types:
                 msg = await asyncio.wait_for(ws.receive_json(), NET_TIMEOUT_S)
+                if msg["type"] == "state":
+                    assert msg["meta"]["mode"] == "replay"  # the page says replay, not live
                 types += [r["type"] for r in msg["records"]]
         assert types.count("attitude") == 21
         out, err = await asyncio.wait_for(proc.communicate(), 10)
@@ -186,3 +188,11 @@ async def test_module_cli_busy_port_is_one_line_error(tmp_path: Path, dash: Dash
     code, _out, err = await _run_cli("replay", str(log), "--dashboard", f"127.0.0.1:{port}")
     assert code == 1
     assert "address already in use" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_replay_runner_labels_its_page_replay() -> None:
+    assert json.loads(Dashboard("127.0.0.1", 0).snapshot_text())["meta"]["mode"] == "live"
+    replay_dash = Dashboard("127.0.0.1", 0, mode="replay")
+    assert json.loads(replay_dash.snapshot_text())["meta"]["mode"] == "replay"
+    with pytest.raises(ValueError, match="mode"):
+        Dashboard("127.0.0.1", 0, mode="recorded")

@@ -501,6 +501,15 @@
 
   // ------------------------------------------------------------------ connection
   let ws = null, backoff = BACKOFF_MIN_MS, retryTimer = null;
+  // "live" (a flight in progress) or "replay" (a log played back): the server says which.
+  let pageMode = "live";
+  function setMode(m) {
+    pageMode = m;
+    dbg.mode = m;
+    setText("mode", m);
+    document.title = "quadlink · " + m;
+    if (dbg.connected) setPill($("conn"), m, "ok");
+  }
   function setConnected(on, text) {
     dbg.connected = on;
     body.dataset.connected = on ? "true" : "false";
@@ -515,14 +524,18 @@
     sock.onopen = () => {
       dbg.connects++;
       backoff = BACKOFF_MIN_MS;
-      setConnected(true, "live");
+      setConnected(true, pageMode);
     };
     sock.onmessage = (ev) => {
       let msg;
       try { msg = JSON.parse(ev.data); } catch (e) { dbg.errors++; return; }
       dbg.messages++;
       if (!msg || !Array.isArray(msg.records)) return;
-      if (msg.type === "state") { dbg.snapshots++; resetAll(); }
+      if (msg.type === "state") {
+        dbg.snapshots++;
+        resetAll();
+        setMode(msg.meta && msg.meta.mode === "replay" ? "replay" : "live");
+      }
       else if (msg.type === "batch") dbg.batches++;
       else return;
       for (const r of msg.records) ingest(r);
