@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from groundstation import admin, operator_cli
+from groundstation import admin, helptext, operator_cli
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import (
@@ -110,6 +110,7 @@ def _tilt(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="quadlink ground station")
+    p.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     p.add_argument(
         "--config", type=Path, metavar="FILE", help=f"settings file (TOML; or ${CONFIG_ENV})"
@@ -215,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="keep serving S seconds after the log ended (default: until Ctrl-C)",
     )
+    helptext.document(p)  # help lines, positional help and examples for every subcommand
     return p
 
 

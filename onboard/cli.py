@@ -20,6 +20,15 @@ from pathlib import Path
 from typing import IO
 
 
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("quadlink")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="quad-sim",
@@ -27,6 +36,7 @@ def _parser() -> argparse.ArgumentParser:
         "plant) serving the Connection protocol on a serial link in real time. "
         "'quad-sim estimate IMU.csv' runs the estimator alone over recorded data.",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
     link = p.add_mutually_exclusive_group(required=True)
     link.add_argument("--pty-link", metavar="PATH", help="create a pty; symlink PATH to it")
     link.add_argument("--serial", metavar="PATH", help="open an existing serial device")

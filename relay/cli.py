@@ -39,6 +39,15 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("quadlink")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="relay",
@@ -49,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         argument_default=argparse.SUPPRESS,
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
     p.add_argument("--serial", metavar="PATH", help="serial device (may be absent at start)")
     p.add_argument("--baud", metavar="N", help=f"serial speed (default {DEFAULT_BAUD})")
     p.add_argument("--listen", metavar="HOST:PORT", help="UDP address for the ground station")

@@ -140,6 +140,8 @@ def load_config(
             raise ConfigError(f"{config_file}: cannot read: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{config_file}: {exc}") from None
+        except UnicodeDecodeError as exc:  # tomllib decodes UTF-8 itself and lets this out
+            raise ConfigError(f"{config_file}: not UTF-8 text (byte {exc.start})") from None
         for k, v in data.items():
             if k not in FIELDS:
                 raise ConfigError(f"{config_file}: {k}: unknown setting")
@@ -164,7 +166,7 @@ def load_config(
             field, _, text = text.partition(":")
             text = text.strip()
         where = source.get(field)
-        if field in FIELDS and where is None and text == "required":
-            where = f"give {flag_name(field)}, {env_name(field)} or {field} in --config"
         suffix = f" (from {where})" if where else ""
+        if field in FIELDS and where is None and text == "required":
+            suffix = f" (give {flag_name(field)}, {env_name(field)} or {field} in --config)"
         raise ConfigError(f"{field}: {text}{suffix}") from None

@@ -1,0 +1,125 @@
+"""Help for every ``groundstation`` subcommand: a one-line help, positional help, examples.
+
+:func:`document` walks the finished parser and fills in what :mod:`groundstation.cli`
+left out (kept here so that the parser's definition stays short and a new command only
+needs an entry below; ``tests/groundstation/test_cli_help.py`` fails for a command or
+positional argument without one).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP: dict[str, str] = {
+    "param list": "list a module's parameters with their values",
+    "param get": "read one parameter",
+    "param set": "set one parameter (checked, then read back: old -> new)",
+}
+"""Subcommands whose parser gives no help= of its own."""
+
+POSITIONALS: dict[tuple[str, str], str] = {
+    ("keygen", "keyfile"): "where to write the new key (mode 0600)",
+    ("check", "table"): "setpoint table (CSV: power,angle_x,angle_y,angle_z,duration)",
+    ("fly", "table"): "setpoint table (CSV), validated whole before anything is sent",
+    ("param list", "module"): "module name (any case) or id, from `groundstation modules`",
+    ("param get", "module"): "module name (any case) or id, from `groundstation modules`",
+    ("param get", "name"): "parameter name (any case), from `param list`",
+    ("param set", "module"): "module name (any case) or id, from `groundstation modules`",
+    ("param set", "name"): "parameter name (any case), from `param list`",
+    ("param set", "value"): "the new value (an integer for i32 parameters)",
+    ("plot", "logfile"): "flight log (flights/*.jsonl)",
+    ("replay", "logfile"): "flight log (flights/*.jsonl)",
+    ("report", "logfile"): "flight log (flights/*.jsonl); its -truth.jsonl beside it is used",
+}
+
+_LINK = "--relay 192.168.1.50:14650 --key relay.key"
+EXAMPLES: dict[str, list[str]] = {
+    "keygen": ["groundstation keygen relay.key"],
+    "check": ["groundstation check tables/square.csv", "groundstation check my.csv --max-tilt 10"],
+    "fly": [
+        "groundstation fly tables/square.csv --sim",
+        f"groundstation fly tables/hover-test.csv {_LINK} --max-tilt 10",
+        "groundstation fly tables/square.csv --sim --dashboard 127.0.0.1:8765",
+    ],
+    "joystick": [
+        "groundstation joystick --list-devices",
+        "groundstation joystick --sim",
+        "groundstation joystick --keyboard --sim",
+        f"groundstation joystick {_LINK} --max-tilt 10",
+    ],
+    "modules": ["groundstation modules --sim", f"groundstation modules {_LINK} --json"],
+    "param": [
+        f"groundstation param list ATTITUDE_CTRL {_LINK}",
+        f"groundstation param set CONNECTION failsafe_power 0.35 {_LINK}",
+    ],
+    "param list": [f"groundstation param list ATTITUDE_CTRL {_LINK}"],
+    "param get": [f"groundstation param get CONNECTION failsafe_power {_LINK}"],
+    "param set": [f"groundstation param set CONNECTION failsafe_power 0.35 {_LINK}"],
+    "errors": [f"groundstation errors {_LINK}", f"groundstation errors {_LINK} --json"],
+    "reset": [f"groundstation reset {_LINK}"],
+    "plot": [
+        "groundstation plot flights/20261216-171534-square.jsonl",
+        "groundstation plot flights/20261216-171534-square.jsonl --out square.png",
+    ],
+    "replay": [
+        "groundstation replay flights/20261216-171534-square.jsonl --dashboard 127.0.0.1:8765",
+        "groundstation replay LOG --dashboard 127.0.0.1:8765 --speed 4 --linger 0",
+    ],
+    "report": [
+        "groundstation report flights/20261216-171534-square.jsonl",
+        "groundstation report flights/20261216-171534-square.jsonl --json",
+    ],
+    "sim": [
+        "groundstation sim            # prints the --relay ... --key ... to use",
+        "groundstation sim --listen 127.0.0.1:14650 --key sim.key",
+    ],
+}
+
+
+def _subparsers(p: argparse.ArgumentParser) -> argparse._SubParsersAction[argparse.ArgumentParser]:
+    for a in p._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            return a
+    raise LookupError("no subcommands")
+
+
+def commands(
+    p: argparse.ArgumentParser, prefix: str = ""
+) -> list[tuple[str, argparse.ArgumentParser, str | None]]:
+    """(name, parser, one-line help) for every subcommand, nested ones as "param set"."""
+    out: list[tuple[str, argparse.ArgumentParser, str | None]] = []
+    try:
+        sub = _subparsers(p)
+    except LookupError:
+        return out
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    for name, sp in sub.choices.items():
+        full = f"{prefix}{name}"
+        out.append((full, sp, helps.get(name)))
+        out += commands(sp, full + " ")
+    return out
+
+
+def document(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """Fill in help lines, positional help and example epilogs on ``p``'s subcommands."""
+    try:
+        sub = _subparsers(p)
+    except LookupError:
+        return
+    listed = {a.dest for a in sub._choices_actions}
+    for name in sub.choices:  # a subcommand added without help= is not listed: list it
+        if name not in listed and f"{prefix}{name}" in HELP:
+            pseudo = sub._ChoicesPseudoAction(name, (), HELP[f"{prefix}{name}"])
+            sub._choices_actions.append(pseudo)
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    for name, sp in sub.choices.items():
+        full = f"{prefix}{name}"
+        if sp.description is None and helps.get(name):
+            sp.description = helps[name]
+        for a in sp._actions:
+            if not a.option_strings and a.help is None and (full, a.dest) in POSITIONALS:
+                a.help = POSITIONALS[(full, a.dest)]
+        if full in EXAMPLES and sp.epilog is None:
+            sp.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES[full])
+            sp.formatter_class = argparse.RawDescriptionHelpFormatter
+        document(sp, full + " ")
