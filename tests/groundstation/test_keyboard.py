@@ -12,8 +12,11 @@ import json
 import os
 import signal
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 from groundstation.joystick import Action, StickPilot
+from groundstation.joystick_flight import JoystickPilot
 from groundstation.keyboard import (
     HOLD_S,
     KEYBOARD_MAPPING,
@@ -166,3 +169,19 @@ async def test_a_keyboard_session_that_never_armed_reports_one_line(tmp_path: Pa
     assert proc.returncode == 0, err.decode()
     (line,) = out.decode().splitlines()
     assert line.startswith("flight report: ") and line.endswith("never armed (completed)")
+
+
+def test_the_progress_word_is_the_truth_for_any_joystick_device() -> None:
+    sticks = StickPilot(KEYBOARD_MAPPING)
+    pilot = JoystickPilot(sticks)
+    session: Any = SimpleNamespace(controller_armed=False)
+    assert pilot.status_word(session) == "waiting for a device"  # was "flying"
+    dev = KeyboardDevice(sticks)
+    dev.plug()
+    assert pilot.status_word(session) == "not armed"
+    _keys(dev, b"t")
+    assert pilot.status_word(session) == "arming"
+    session.controller_armed = True
+    assert pilot.status_word(session) == "flying"
+    _keys(dev, b" ")
+    assert pilot.status_word(session) == "not armed"
