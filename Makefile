@@ -27,8 +27,13 @@ lint: $(STAMP_TEST)
 typecheck: $(STAMP_TEST)
 	$(BIN)/mypy --strict .
 
+## coverage of the in-process code (pytest-cov); measured 78 % on 2026-12-16 (536 tests),
+## the floor a few points below. `make pytest COV_ARGS= PYTEST_ARGS=tests/x` runs a subset.
+COV_FLOOR ?= 75
+COV_ARGS  ?= --cov --cov-report=term --cov-fail-under=$(COV_FLOOR)
+
 pytest: $(STAMP_TEST)
-	$(BIN)/pytest $(PYTEST_ARGS)
+	$(BIN)/pytest $(COV_ARGS) $(PYTEST_ARGS)
 
 ## make test: create .venv, install the test extras, run ruff, mypy --strict and pytest
 test: lint typecheck pytest

@@ -149,7 +149,7 @@ class KeyboardDevice:
 
     def plug(self) -> Outcome:
         self.present = True
-        raw = {a: 0.0 for a in self.axes} | {AX_POWER: self._power_raw()}
+        raw = dict.fromkeys(self.axes, 0.0) | {AX_POWER: self._power_raw()}
         return self.sticks.added(KEYBOARD_INSTANCE, KEYBOARD_NAME, raw)
 
     def unplug(self) -> Outcome:

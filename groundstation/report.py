@@ -165,8 +165,10 @@ class FlightReport:
     def headline(self) -> list[str]:
         return [
             f"flight report: {self.result} (exit {self.exit_code}): {self.summary()}",
-            f"  {self.duration_s:.1f} s logged, {self.armed_s:.1f} s armed, "
-            f"{self.setpoints} setpoints",
+            (
+                f"  {self.duration_s:.1f} s logged, {self.armed_s:.1f} s armed, "
+                f"{self.setpoints} setpoints"
+            ),
         ]
 
     def height_lines(self) -> list[str]:
@@ -198,10 +200,12 @@ class FlightReport:
         if not lk:
             return [f"  link: no statistics logged; relay failsafes {self.failsafes}"]
         return [
-            f"  link: rtt p50 {_f(lk.get('rtt_p50_ms'), ' ms')} p95 "
-            f"{_f(lk.get('rtt_p95_ms'), ' ms')}, loss {lk.get('loss_pct') or 0:.1f}% "
-            f"({lk.get('responses', 0)}/{lk.get('requests', 0)} answered), "
-            f"relay failsafes {self.failsafes}"
+            (
+                f"  link: rtt p50 {_f(lk.get('rtt_p50_ms'), ' ms')} p95 "
+                f"{_f(lk.get('rtt_p95_ms'), ' ms')}, loss {lk.get('loss_pct') or 0:.1f}% "
+                f"({lk.get('responses', 0)}/{lk.get('requests', 0)} answered), "
+                f"relay failsafes {self.failsafes}"
+            )
         ]
 
     def file_lines(self) -> list[str]:

@@ -10,8 +10,11 @@ docs/PROTOCOL.md "Integrity".)
 
 from __future__ import annotations
 
+import asyncio
 import os
+from collections.abc import AsyncIterator
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -29,3 +32,39 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("ci" if os.environ.get("CI") else os.environ.get("HYPOTHESIS_PROFILE", "dev"))
+
+
+# ---------------------------------------------------------------------- leak check
+
+LEAK_GRACE_ITERATIONS = 20
+"""Loop iterations a test's clean-up may still need (cancelled tasks finishing)."""
+
+
+def _leftovers(loop: asyncio.AbstractEventLoop) -> list[str]:
+    me = asyncio.current_task()
+    tasks = [t for t in asyncio.all_tasks(loop) if t is not me and not t.done()]
+    scheduled: list[asyncio.TimerHandle] = getattr(loop, "_scheduled", [])
+    timers = [h for h in scheduled if not h.cancelled()]
+    return [f"task {t.get_name()}: {t.get_coro()!r}" for t in tasks] + [
+        f"timer {h!r}" for h in timers
+    ]
+
+
+@pytest.fixture(autouse=True)
+async def no_leaked_tasks() -> AsyncIterator[None]:
+    """Fail a test that leaves asyncio tasks or timers running when it (and its fixtures) end.
+
+    Autouse fixtures are set up first and torn down last, so every other fixture (a
+    dashboard, a simulator stack) has stopped by the time this looks.
+    """
+    yield
+    loop = asyncio.get_running_loop()
+    for _ in range(LEAK_GRACE_ITERATIONS):
+        if not _leftovers(loop):
+            return
+        await asyncio.sleep(0)
+    left = _leftovers(loop)
+    for t in asyncio.all_tasks(loop):
+        if t is not asyncio.current_task():
+            t.cancel()
+    pytest.fail("left running after the test: " + "; ".join(left[:5]), pytrace=False)

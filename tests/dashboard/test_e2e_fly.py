@@ -134,7 +134,7 @@ async def test_groundstation_replay_plays_a_log_through_the_page(
     """`groundstation replay LOG --dashboard` (the ground station's command) into Chromium."""
     log = tmp_path / "flight.jsonl"
     recs = [start_record()]
-    for k in range(0, 60):  # 6 s at 10 Hz
+    for k in range(60):  # 6 s at 10 Hz
         recs += tick_records(k, 10.0, "FAILSAFE" if 30 <= k < 45 else "LINKED")
         if k == 30:
             recs.append(event(3.0, "failsafe", "relay: link lost"))

@@ -264,7 +264,7 @@ async def test_history_keeps_last_30s_plus_latest_of_each_type_and_events(
 ) -> None:
     dash.publish(start_record())
     dash.publish(event(0.5, "armed", "power 0"))
-    for k in range(0, 40 * 20):
+    for k in range(40 * 20):
         for r in tick_records(k):
             dash.publish(r)
     async with aiohttp.ClientSession() as s, s.get(dash.url + "state.json") as resp:

@@ -26,7 +26,13 @@ def _flight(
 ) -> Path:
     flog = FlightLog(tmp_path, name)
     flog.write("start", mode="table", table=f"{name}.csv", relay="127.0.0.1:1", sim=sim)
-    sp: dict[str, Any] = dict(angle_x=0.0, angle_y=0.0, angle_z=0.0, source="arm", row=None)
+    sp: dict[str, Any] = {
+        "angle_x": 0.0,
+        "angle_y": 0.0,
+        "angle_z": 0.0,
+        "source": "arm",
+        "row": None,
+    }
     flog.write("setpoint", seq=1, power=0.0, flags=1, **sp)
     if armed:
         flog.event("armed", "controller confirmed (ARMED at 1000 ms)")

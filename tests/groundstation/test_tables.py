@@ -114,8 +114,10 @@ def test_header_errors() -> None:
         "t.csv:1: angle_x: column appears twice"
     ]
     assert errors_of("power,angle_x,angle_y,angle_z,duration,speed\n1,0,0,0,1,1\n") == [
-        "t.csv:1: speed: unknown column (expected ('power', 'angle_x', 'angle_y', "
-        "'angle_z', 'duration'))"
+        (
+            "t.csv:1: speed: unknown column (expected ('power', 'angle_x', 'angle_y', "
+            "'angle_z', 'duration'))"
+        )
     ]
     assert errors_of("# nothing\n") == [
         "t.csv: no header row (power,angle_x,angle_y,angle_z,duration)"

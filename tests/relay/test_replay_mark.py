@@ -81,6 +81,7 @@ async def test_disk_covers_every_counter_before_it_is_forwarded(tmp_path: Path) 
     assert sum(writes_in_path[1:]) == 0, writes_in_path
     assert int(mark_file.read_text()) > counter + RESERVE_US // 2
     assert all(covered)
+    await relay.shutdown()  # its watchdog timer too (tests/conftest.py fails a leak)
 
 
 async def test_shutdown_cancels_a_pending_refresh(tmp_path: Path) -> None:
