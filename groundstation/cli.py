@@ -488,10 +488,12 @@ def cmd_joystick(args: argparse.Namespace) -> int:
     if args.list_devices:
         return asyncio.run(joystick_flight.list_devices(args.list_duration))
     if args.keyboard:
-        from groundstation.keyboard import fly_keyboard
+        from groundstation.keyboard import fly_keyboard, stdin_problem
 
         if args.mapping is not None:
             raise UsageError("--keyboard has its own keys: leave out --mapping")
+        if (why := stdin_problem()) is not None:
+            raise UsageError(why)
         return asyncio.run(fly_keyboard(args, _check_link_args(args)))
     mapping = joystick_flight.load_mapping_arg(args.mapping, args.max_tilt)
     key = _check_link_args(args)

@@ -30,6 +30,7 @@ import argparse
 import asyncio
 import contextlib
 import os
+import stat
 import sys
 import termios
 import tty
@@ -246,6 +247,18 @@ class KeyboardReader:
             self._saved = None
 
 
+def stdin_problem(fd: int | None = None) -> str | None:
+    """Why keys cannot be read from stdin (None: a terminal, a pipe or a socket: fine)."""
+    fd = sys.stdin.fileno() if fd is None else fd
+    try:
+        mode = os.fstat(fd).st_mode
+    except OSError as exc:
+        return f"stdin cannot be read ({exc.strerror})"
+    if os.isatty(fd) or stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+        return None
+    return "--keyboard reads keys from a terminal (or a pipe): stdin is neither"
+
+
 def _say(msg: str) -> None:
     sys.stderr.write(msg + "\n")
     sys.stderr.flush()
@@ -269,6 +282,11 @@ async def fly_keyboard(args: argparse.Namespace, key: bytes | None) -> int:
             pilot.flog, pilot.notify = session.flog, _say
 
         def on_outcome(oc: Outcome) -> None:
+            if oc.action == Action.DEVICE_REMOVED:  # end of input while disarmed: no more keys
+                session.flog.event("device_removed", f"{oc.detail}: end of input")
+                _say("keyboard: end of input; ending the session")
+                session.start_abort("end of keyboard input")  # disarmed: a plain end
+                return
             act_on(oc, sticks, session, _say)
 
         _say(HELP)

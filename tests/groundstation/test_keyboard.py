@@ -185,3 +185,40 @@ def test_the_progress_word_is_the_truth_for_any_joystick_device() -> None:
     assert pilot.status_word(session) == "flying"
     _keys(dev, b" ")
     assert pilot.status_word(session) == "not armed"
+
+
+async def test_end_of_input_while_disarmed_ends_the_session(tmp_path: Path) -> None:
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "joystick",
+        "--keyboard",
+        "--sim",
+        "--log",
+        str(tmp_path / "logs"),
+        stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env=dict(os.environ, TMPDIR=str(tmp_path)),
+    )
+    out, err = await asyncio.wait_for(proc.communicate(b""), 60)  # no keys at all: not a hang
+    assert proc.returncode == 0, err.decode()
+    assert "keyboard: end of input; ending the session" in err.decode()
+    (line,) = out.decode().splitlines()
+    assert line.endswith("never armed (completed)")
+
+
+async def test_keyboard_refuses_a_stdin_it_cannot_read(tmp_path: Path) -> None:
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "joystick",
+        "--keyboard",
+        "--sim",
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    assert proc.returncode == 2 and out == b""
+    assert err.decode() == (
+        "groundstation: --keyboard reads keys from a terminal (or a pipe): stdin is neither\n"
+    )
