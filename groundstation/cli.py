@@ -414,7 +414,6 @@ async def fly_session(
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report."""
     from groundstation.progress import Progress
-    from groundstation.report import analyse
 
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(open_link(args, key))
@@ -458,20 +457,31 @@ async def fly_session(
         truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
         if link.sim is not None:
             link.sim.keep_truth_log(truth)  # copied once quad-sim has stopped and flushed it
-    rep = analyse(flog.path, truth if args.sim and truth.exists() else None)  # every flight
-    if not args.no_plot and rep.armed:  # a session that never armed: one line, no picture
-        try:
-            from groundstation.plot import plot_log
-
-            rep.picture = plot_log(flog.path)
-        except MissingExtra as exc:
-            _err(f"no picture: {exc}")
-    print(rep.text())
+    print_flight_report(flog.path, truth if args.sim and truth.exists() else None, args.no_plot)
     if session.error_message is not None:
         _err(f"{session.error_message}; nothing was flown, see {flog.path}")
     if code == EXIT_ABORTED:
         _err(f"flight aborted; see {flog.path}")
     return code
+
+
+def print_flight_report(log: Path, truth: Path | None, no_plot: bool) -> None:
+    """Every flight's report, from its log; a damaged log never changes the flight's result."""
+    from groundstation.report import analyse
+
+    try:
+        rep = analyse(log, truth)
+    except LogInvalid as exc:  # e.g. a disk that filled mid-line
+        _err(f"no flight report: {exc}")
+        return
+    if not no_plot and rep.armed:  # a session that never armed: one line, no picture
+        try:
+            from groundstation.plot import plot_log
+
+            rep.picture = plot_log(log)
+        except MissingExtra as exc:
+            _err(f"no picture: {exc}")
+    print(rep.text())
 
 
 def cmd_fly(args: argparse.Namespace) -> int:

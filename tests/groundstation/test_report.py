@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from groundstation.cli import main as gs_main
+from groundstation.cli import print_flight_report
 from groundstation.flightlog import FlightLog, log_name
 from groundstation.report import analyse
 
@@ -139,3 +140,17 @@ def test_logs_are_named_after_their_table_or_mode(tmp_path: Path, label: str, wa
     if again.path.name[:15] == flog.path.name[:15]:  # the same second (almost always)
         assert again.path.name == flog.path.name.removesuffix(".jsonl") + "-2.jsonl"
     assert log_name(label, 0.0) == f"19700101-000000-{want}.jsonl"
+
+
+def test_a_damaged_log_after_a_flight_is_one_line_not_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = _flight(tmp_path)
+    lines = log.read_text().splitlines()
+    lines.insert(3, '{"t": 1.0, "utc": "x", "ty')  # a line torn mid-flight (disk full, then not)
+    log.write_text("\n".join(lines) + "\n")
+    print_flight_report(log, None, no_plot=True)  # returns: the flight's exit code stands
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err.startswith(f"groundstation: no flight report: {log}:4: not JSON")
+    assert len(err.splitlines()) == 1
