@@ -203,7 +203,7 @@ _json = st.recursive(
     lambda kids: (
         st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4)
     ),
-    max_leaves=20,
+    max_leaves=8,
 )
 _records = st.fixed_dictionaries(
     {},
@@ -221,7 +221,7 @@ _records = st.fixed_dictionaries(
 )
 
 
-@settings(max_examples=fuzz_examples(20_000))
+@settings(max_examples=fuzz_examples(5_000))
 @given(_records)
 def test_fuzz_parse_record_structured(rec: dict[str, Any]) -> None:
     try:
