@@ -207,7 +207,7 @@ def parse_record(line: str) -> dict[str, Any]:
     """One validated record from one line; ``ValueError`` with the reason otherwise."""
     if len(line) > MAX_LINE_CHARS:
         raise ValueError(f"line longer than {MAX_LINE_CHARS} characters")
-    if _too_deep(line):
+    if line.count("[") + line.count("{") > MAX_DEPTH and _too_deep(line):  # scan only if it may be
         raise ValueError(f"JSON nested deeper than {MAX_DEPTH} levels")
     try:
         rec = json.loads(line, parse_constant=_reject_constant)
