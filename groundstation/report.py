@@ -81,6 +81,8 @@ class FlightReport:
     est_err_mean_deg: float | None = None
     est_err_max_deg: float | None = None
     max_height_m: float | None = None
+    final_height_m: float | None = None
+    """The last height logged (the truth log's or telemetry's): on the ground at the end?"""
     height_source: str = ""
     max_power: float | None = None
     """Highest power commanded while armed (0..1)."""
@@ -117,6 +119,7 @@ class FlightReport:
             "estimator_error_mean_deg": self.est_err_mean_deg,
             "estimator_error_max_deg": self.est_err_max_deg,
             "max_height_m": self.max_height_m,
+            "final_height_m": self.final_height_m,
             "left_ground": self.left_ground,
             "link": self.link,
             "failsafes": self.failsafes,
@@ -149,6 +152,10 @@ class FlightReport:
         if lg is True:
             assert self.max_height_m is not None
             head = f"took off, max height {self.max_height_m:.2f} m"
+            fin = self.final_height_m
+            if fin is not None:
+                up = f"still {fin:.2f} m up when the log ended"
+                head += ", landed" if fin < LIFT_OFF_HEIGHT_M else f", {up}"
         elif lg is False:
             head = f"armed but never left the ground (highest power {top}"
             if self.sim and self.max_power is not None:
@@ -281,7 +288,7 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             h = rec.get(hf)
             if isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h):
                 rep.max_height_m = max(rep.max_height_m or 0.0, float(h))
-                rep.height_source = "telemetry"
+                rep.final_height_m, rep.height_source = float(h), "telemetry"
     if have_att:
         rep.max_tilt_deg, rep.max_tilt_source = tilt_att, "measured, ATTITUDE_CTRL"
     if rep.truth is not None:
@@ -315,6 +322,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     """The simulator's truth log: true height, true tilt, estimator error (bad lines skipped)."""
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
     height: float | None = None
+    last: float | None = None
     with truth.open(encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
@@ -325,7 +333,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
                 continue
             pos = rec.get("position", rec.get("pos"))
             if isinstance(pos, list) and len(pos) == 3 and (z := _num(pos[2])) is not None:
-                height = max(height if height is not None else 0.0, z)
+                height, last = max(height if height is not None else 0.0, z), z
             tq, eq = _quat(rec.get("true_q")), _quat(rec.get("est_q"))
             if tq is None or eq is None:
                 continue
@@ -336,6 +344,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
             tilt = max(tilt, tilt_deg(tq))
     if height is not None:
         rep.max_height_m, rep.height_source = height, "simulator truth log"
+        rep.final_height_m = last
     if n:
         rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

@@ -53,12 +53,12 @@ def _flight(
     return flog.path
 
 
-def _truth(log: Path, top: float) -> Path:
+def _truth(log: Path, top: float, end: float = 0.0) -> Path:
+    """A truth log that climbs to ``top`` and comes back down to ``end``."""
     truth = log.with_name(log.stem + "-truth.jsonl")
     q = [1.0, 0.0, 0.0, 0.0]
-    rows = [
-        {"t": i / 50, "true_q": q, "est_q": q, "position": [0, 0, top * i / 9]} for i in range(10)
-    ]
+    zs = [top * i / 9 for i in range(10)] + [end]
+    rows = [{"t": i / 50, "true_q": q, "est_q": q, "position": [0, 0, z]} for i, z in enumerate(zs)]
     truth.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return truth
 
@@ -84,7 +84,7 @@ def test_a_flight_that_took_off_says_how_high_and_shows_tracking(tmp_path: Path)
     text = analyse(log, _truth(log, 1.25)).text()
     first = text.splitlines()[0]
     assert first == (
-        "flight report: completed (exit 0): took off, max height 1.25 m; "
+        "flight report: completed (exit 0): took off, max height 1.25 m, landed; "
         "completed the table and disarmed"
     )
     assert "angle_x  rms 1.00°  max 1.00°  n=5" in text
@@ -107,7 +107,7 @@ def test_an_aborted_flight_says_why(tmp_path: Path) -> None:
     events = (("failsafe", "relay failsafe #1"), ("abort", "relay FAILSAFE"))
     log = _flight(tmp_path, result="aborted", events=events)
     first, *rest = analyse(log, _truth(log, 0.8)).text().splitlines()
-    assert "took off, max height 0.80 m; aborted (relay FAILSAFE): levelled, descended" in first
+    assert "took off, max height 0.80 m, landed; aborted (relay FAILSAFE): levelled, descended" in first
     assert any("relay failsafes 1" in line for line in rest)
 
 
@@ -154,3 +154,9 @@ def test_a_damaged_log_after_a_flight_is_one_line_not_an_error(
     assert out == ""
     assert err.startswith(f"groundstation: no flight report: {log}:4: not JSON")
     assert len(err.splitlines()) == 1
+
+
+def test_a_table_that_ends_in_the_air_says_so(tmp_path: Path) -> None:
+    log = _flight(tmp_path)
+    first = analyse(log, _truth(log, 2.0, end=1.5)).text().splitlines()[0]
+    assert "took off, max height 2.00 m, still 1.50 m up when the log ended;" in first
