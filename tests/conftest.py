@@ -40,11 +40,18 @@ LEAK_GRACE_ITERATIONS = 20
 """Loop iterations a test's clean-up may still need (cancelled tasks finishing)."""
 
 
+def _closed_ws_heartbeat(h: asyncio.TimerHandle) -> bool:
+    """aiohttp (3.14) re-arms a WebSocket's heartbeat when data arrives after the close
+    cancelled it; the timer belongs to a closed socket and does nothing: not our leak."""
+    owner = getattr(getattr(h, "_callback", None), "__self__", None)
+    return type(owner).__name__ == "WebSocketResponse" and bool(getattr(owner, "closed", False))
+
+
 def _leftovers(loop: asyncio.AbstractEventLoop) -> list[str]:
     me = asyncio.current_task()
     tasks = [t for t in asyncio.all_tasks(loop) if t is not me and not t.done()]
     scheduled: list[asyncio.TimerHandle] = getattr(loop, "_scheduled", [])
-    timers = [h for h in scheduled if not h.cancelled()]
+    timers = [h for h in scheduled if not h.cancelled() and not _closed_ws_heartbeat(h)]
     return [f"task {t.get_name()}: {t.get_coro()!r}" for t in tasks] + [
         f"timer {h!r}" for h in timers
     ]

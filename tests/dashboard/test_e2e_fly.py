@@ -140,7 +140,7 @@ async def test_groundstation_replay_plays_a_log_through_the_page(
             recs.append(event(3.0, "failsafe", "relay: link lost"))
         if k == 45:
             recs.append(event(4.5, "control_back"))
-    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + "{broken line\n")
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + "{torn last line")
     proc = await asyncio.create_subprocess_exec(
         GS,
         "replay",
