@@ -107,7 +107,8 @@ def test_an_aborted_flight_says_why(tmp_path: Path) -> None:
     events = (("failsafe", "relay failsafe #1"), ("abort", "relay FAILSAFE"))
     log = _flight(tmp_path, result="aborted", events=events)
     first, *rest = analyse(log, _truth(log, 0.8)).text().splitlines()
-    assert "took off, max height 0.80 m, landed; aborted (relay FAILSAFE): levelled, descended" in first
+    want = "took off, max height 0.80 m, landed; aborted (relay FAILSAFE): levelled, descended"
+    assert want in first
     assert any("relay failsafes 1" in line for line in rest)
 
 
