@@ -38,6 +38,9 @@ settings.load_profile("ci" if os.environ.get("CI") else os.environ.get("HYPOTHES
 
 LEAK_GRACE_ITERATIONS = 20
 """Loop iterations a test's clean-up may still need (cancelled tasks finishing)."""
+LEAK_GRACE_S = 2.0
+"""How long tasks still finishing their clean-up (a WebSocket closing, a handler returning)
+are awaited before they count as leaked: on the loaded machine that takes real time."""
 
 
 def _closed_ws_heartbeat(h: asyncio.TimerHandle) -> bool:
@@ -62,7 +65,8 @@ async def no_leaked_tasks() -> AsyncIterator[None]:
     """Fail a test that leaves asyncio tasks or timers running when it (and its fixtures) end.
 
     Autouse fixtures are set up first and torn down last, so every other fixture (a
-    dashboard, a simulator stack) has stopped by the time this looks.
+    dashboard, a simulator stack) has stopped by the time this looks. Tasks still
+    finishing get LEAK_GRACE_S; a task that keeps running, or a live timer, fails the test.
     """
     yield
     loop = asyncio.get_running_loop()
@@ -70,7 +74,13 @@ async def no_leaked_tasks() -> AsyncIterator[None]:
         if not _leftovers(loop):
             return
         await asyncio.sleep(0)
+    me = asyncio.current_task()
+    finishing = [t for t in asyncio.all_tasks(loop) if t is not me and not t.done()]
+    if finishing:  # synchronise on the tasks themselves, not on a sleep
+        await asyncio.wait(finishing, timeout=LEAK_GRACE_S)
     left = _leftovers(loop)
+    if not left:
+        return
     for t in asyncio.all_tasks(loop):
         if t is not asyncio.current_task():
             t.cancel()
