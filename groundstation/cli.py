@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from groundstation import admin
+from groundstation import admin, helptext, operator_cli
 from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import (
@@ -33,6 +33,7 @@ from groundstation.flight import (
     Pilot,
 )
 from groundstation.flightlog import FlightLog, Publisher
+from groundstation.logreader import LogInvalid, read_log
 from groundstation.sim import SimError, SimStack
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, read_key_file, write_key_file
@@ -112,6 +113,7 @@ def _tilt(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="quadlink ground station")
+    p.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     p.add_argument(
         "--config", type=Path, metavar="FILE", help=f"settings file (TOML; or ${CONFIG_ENV})"
@@ -178,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
     s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
     s.add_argument(
+        "--keyboard", action="store_true", help="fly from the terminal's keyboard, no gamepad"
+    )
+    s.add_argument(
         "--list-devices", action="store_true", help="show devices, axes and buttons live"
     )
     s.add_argument(
@@ -203,6 +208,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("logfile", type=Path)
     s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
 
+    s = sub.add_parser("report", help="print the flight report of a flight log")
+    s.add_argument("logfile", type=Path)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+
+    s = sub.add_parser("sim", help="keep a simulator and a relay up until Ctrl-C")
+    s.add_argument("--listen", type=_hostport, metavar="HOST:PORT", help="the relay's address")
+    s.add_argument("--key", type=Path, metavar="KEYFILE", help="key to use (created if missing)")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed")
+
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
     s.add_argument("--dashboard", type=_hostport, required=True, metavar="HOST:PORT")
@@ -214,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="keep serving S seconds after the log ended (default: until Ctrl-C)",
     )
+    helptext.document(p)  # help lines, positional help and examples for every subcommand
     return p
 
 
@@ -320,7 +335,10 @@ def _load(path: Path, max_tilt: float) -> Table:
 def cmd_check(args: argparse.Namespace) -> int:
     table = _load(args.table, args.max_tilt)
     ex = table.extremes()
-    print(f"{args.table}: ok, {len(table.rows)} rows, {table.duration:g} s (+1 s arming)")
+    n = len(table.rows)
+    print(f"{args.table}: ok, {n} row{'s' if n != 1 else ''}, {table.duration:g} s (+1 s arming)")
+    for w in table.warnings():
+        print(w, file=sys.stderr)
     for col, (lo, hi) in ex.items():
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
@@ -431,15 +449,15 @@ async def fly_session(
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report."""
     from groundstation.progress import Progress
-    from groundstation.report import analyse
 
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(open_link(args, key))
         await _failsafe_settings(args, link)  # before anything is armed
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
+        label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl
         try:
-            flog = FlightLog(args.log, mode, dash)
+            flog = FlightLog(args.log, label, dash)
         except OSError as exc:
             _err(f"{args.log}: cannot create the flight log: {exc.strerror or exc}; not arming")
             return EXIT_ERROR
@@ -496,26 +514,15 @@ async def fly_session(
         truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
         if link.sim is not None:
             link.sim.keep_truth_log(truth)  # copied once quad-sim has stopped and flushed it
-    picture = None
-    if not args.no_plot:
-        try:
-            from groundstation.plot import plot_log
-
-            picture = plot_log(flog.path)
-        except MissingExtra as exc:
-            _err(f"no picture: {exc}")
-        except OSError as exc:  # e.g. the same full disk that stopped the log
-            _err(f"no picture: cannot write it: {exc.strerror or exc}")
-    if args.sim:
-        rep = analyse(flog.path, truth if truth.exists() else None)
-        if flog.failure is not None:  # the log stopped early: no `end` record in it
-            rep.result, rep.exit_code = session.result, code
-        rep.picture = picture
-        print(rep.text())
-        if preflight is not None:
-            print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
-    else:
-        print(f"log: {flog.path}" + (f"\npicture: {picture}" if picture else ""))
+    print_flight_report(
+        flog.path,
+        truth if args.sim and truth.exists() else None,
+        args.no_plot,
+        # the log stopped early (a full disk): no `end` record, the session knows the result
+        outcome=(session.result, code) if flog.failure is not None else None,
+    )
+    if preflight is not None:
+        print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
     if flog.failure_text is not None:
         _err(flog.failure_text)
     if session.error_message is not None:
@@ -524,6 +531,34 @@ async def fly_session(
         why = f" ({session.abort_reason})" if session.abort_reason else ""
         _err(f"flight aborted{why}; see {flog.path}")
     return code
+
+
+def print_flight_report(
+    log: Path, truth: Path | None, no_plot: bool, outcome: tuple[str, int] | None = None
+) -> None:
+    """Every flight's report, from its log; a damaged log never changes the flight's result.
+
+    ``outcome`` (result, exit code) stands in for a log that stopped before its end record.
+    """
+    from groundstation.report import analyse
+
+    try:
+        rep = analyse(log, truth)
+    except LogInvalid as exc:  # e.g. a disk that filled mid-line
+        _err(f"no flight report: {exc}")
+        return
+    if outcome is not None:
+        rep.result, rep.exit_code = outcome
+    if not no_plot and rep.armed:  # a session that never armed: one line, no picture
+        try:
+            from groundstation.plot import plot_log
+
+            rep.picture = plot_log(log)
+        except MissingExtra as exc:
+            _err(f"no picture: {exc}")
+        except OSError as exc:  # e.g. the same full disk that stopped the log
+            _err(f"no picture: cannot write it: {exc.strerror or exc}")
+    print(rep.text())
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
@@ -542,6 +577,14 @@ def cmd_joystick(args: argparse.Namespace) -> int:
 
     if args.list_devices:
         return asyncio.run(joystick_flight.list_devices(args.list_duration))
+    if args.keyboard:
+        from groundstation.keyboard import fly_keyboard, stdin_problem
+
+        if args.mapping is not None:
+            raise UsageError("--keyboard has its own keys: leave out --mapping")
+        if (why := stdin_problem()) is not None:
+            raise UsageError(why)
+        return asyncio.run(fly_keyboard(args, _check_link_args(args)))
     mapping = joystick_flight.load_mapping_arg(args.mapping, args.max_tilt)
     key = _check_link_args(args)
     return asyncio.run(joystick_flight.fly(args, key, mapping))
@@ -680,22 +723,21 @@ async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
 
 def cmd_admin(args: argparse.Namespace) -> int:
     key = _check_link_args(args)
+    if args.sim:
+        print(operator_cli.NOTHING_PERSISTS, file=sys.stderr)
     return asyncio.run(_admin(args, key))
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from groundstation.plot import plot_log
 
-    if not args.logfile.is_file():
-        raise UsageError(f"{args.logfile}: no such log file")
-    out = plot_log(args.logfile, args.out)
+    out = plot_log(args.logfile, args.out)  # LogInvalid for anything not a flight log
     print(out)
     return EXIT_OK
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    if not args.logfile.is_file():
-        raise UsageError(f"{args.logfile}: no such log file")
+    read_log(args.logfile)  # LogInvalid before anything is served
     try:  # the dashboard package's own replay command: serve, play, linger, stop
         from groundstation.dashboard.cli import run_replay
     except ImportError as exc:
@@ -718,11 +760,15 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "reset": cmd_admin,
     "plot": cmd_plot,
     "replay": cmd_replay,
+    "report": operator_cli.cmd_report,
+    "sim": operator_cli.cmd_sim,
 }
 
 
 def apply_config(args: argparse.Namespace) -> None:
     """Fill the options not given on the command line from the file / environment."""
+    if args.command == "sim":
+        return  # its --listen/--key are the relay's own, not the ground station's settings
     cfg = load_config(args.config)
     # A link given on the command line (--relay, --listen or --sim) replaces the file's.
     chosen = hasattr(args, "relay") and bool(_link_modes(args))
@@ -754,6 +800,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except MissingExtra as exc:
         _err(str(exc))
+        return EXIT_USAGE
+    except LogInvalid as exc:
+        print(exc, file=sys.stderr)  # LOG:LINE: message, like a table's errors
         return EXIT_USAGE
     except (LinkError, SimError) as exc:
         flying = args.command in ("fly", "joystick")

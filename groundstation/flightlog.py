@@ -19,8 +19,9 @@ import contextlib
 import json
 import logging
 import os
+import re
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
@@ -58,9 +59,19 @@ def utc_stamp(ts: float | None = None) -> str:
     return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
 
 
-def log_name(mode: str, ts: float | None = None) -> str:
+LABEL_MAX_CHARS = 40
+
+
+def log_label(label: str) -> str:
+    """A table's name or a mode as a safe file-name part: [A-Za-z0-9._-], at most 40."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("._-")[:LABEL_MAX_CHARS]
+    return safe or "flight"
+
+
+def log_name(label: str, ts: float | None = None) -> str:
+    """``YYYYmmdd-HHMMSS-<label>.jsonl`` in UTC; the label is the table's name or the mode."""
     dt = datetime.fromtimestamp(time.time() if ts is None else ts, UTC)
-    return f"{dt.strftime('%Y%m%d-%H%M%S')}-{mode}.jsonl"
+    return f"{dt.strftime('%Y%m%d-%H%M%S')}-{log_label(label)}.jsonl"
 
 
 def _clean(v: Any) -> Any:
@@ -87,7 +98,7 @@ class FlightLog:
         n = 1
         while path.exists():
             n += 1
-            path = directory / name.replace(".jsonl", f"-{n}.jsonl")
+            path = directory / f"{name.removesuffix('.jsonl')}-{n}.jsonl"
         self.path = path
         flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC
         self._fd: int | None = os.open(path, flags, 0o644)
@@ -176,16 +187,12 @@ class FlightLog:
                 os.close(fd)
 
 
-def read_log(path: Path) -> Iterator[dict[str, Any]]:
-    """The records of a log file; a torn or bad line is skipped (a killed writer)."""
-    with path.open(encoding="utf-8", errors="replace") as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(rec, dict) and isinstance(rec.get("type"), str):
-                yield rec
+def read_log(path: Path) -> list[dict[str, Any]]:
+    """Every record of a flight log, validated (:mod:`groundstation.logreader`).
+
+    Raises :class:`groundstation.logreader.LogInvalid` (``LOG:LINE: message``) for
+    anything that is not a flight log; a torn last line (a killed writer) is skipped.
+    """
+    from groundstation.logreader import read_log as _read
+
+    return _read(path)

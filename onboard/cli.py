@@ -28,6 +28,15 @@ if TYPE_CHECKING:
     from onboard.config import SimConfig
 
 
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("quadlink")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="quad-sim",
@@ -35,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
         "plant) serving the Connection protocol on a serial link in real time. "
         "'quad-sim estimate IMU.csv' runs the estimator alone over recorded data.",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
     p.add_argument(
         "--fc",
         choices=("quadlink", "betaflight"),

@@ -40,6 +40,15 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("quadlink")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="relay",
@@ -50,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         argument_default=argparse.SUPPRESS,
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
     p.add_argument(
         "--serial",
         metavar="PATH",

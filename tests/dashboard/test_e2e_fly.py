@@ -134,13 +134,13 @@ async def test_groundstation_replay_plays_a_log_through_the_page(
     """`groundstation replay LOG --dashboard` (the ground station's command) into Chromium."""
     log = tmp_path / "flight.jsonl"
     recs = [start_record()]
-    for k in range(0, 60):  # 6 s at 10 Hz
+    for k in range(60):  # 6 s at 10 Hz
         recs += tick_records(k, 10.0, "FAILSAFE" if 30 <= k < 45 else "LINKED")
         if k == 30:
             recs.append(event(3.0, "failsafe", "relay: link lost"))
         if k == 45:
             recs.append(event(4.5, "control_back"))
-    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + "{broken line\n")
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + "{torn last line")
     proc = await asyncio.create_subprocess_exec(
         GS,
         "replay",

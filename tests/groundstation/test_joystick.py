@@ -560,10 +560,10 @@ def test_a_device_without_the_kill_button_is_not_flown(tmp_path: Path) -> None:
     path = tmp_path / "m.toml"
     path.write_text(TEST_MAPPING, encoding="utf-8")
     pilot = StickPilot(load_mapping(path))
-    axes = {i: 0.0 for i in range(6)}
+    axes = dict.fromkeys(range(6), 0.0)
     oc = pilot.added(7, "tiny pad", axes, buttons=3)  # buttons 0..2: no kill (3)
     assert oc.action == Action.DEVICE_IGNORED and "button 3 for kill" in oc.detail
     assert pilot.device is None and pilot.try_arm().action == Action.ARM_REFUSED
-    oc = pilot.added(8, "pad without a trigger", {i: 0.0 for i in range(5)}, buttons=12)
+    oc = pilot.added(8, "pad without a trigger", dict.fromkeys(range(5), 0.0), buttons=12)
     assert oc.action == Action.DEVICE_IGNORED and "axis 5 for power" in oc.detail
     assert pilot.added(9, "full pad", axes, buttons=12).action == Action.DEVICE_ADDED
