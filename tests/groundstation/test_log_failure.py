@@ -59,7 +59,7 @@ async def test_full_log_keeps_flying_and_says_so(tmp_path: Path) -> None:
     assert "Traceback" not in err
     assert err.count("write failed") == 1, err  # warned once ...
     assert "the flight log stopped at t=" in err  # ... and said so at the end
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     raw = log.read_bytes()
     assert len(raw) <= LOG_LIMIT_BYTES and raw.endswith(b"\n")
     recs = [json.loads(line) for line in raw.decode().splitlines()]  # whole records only

@@ -136,7 +136,7 @@ async def _outage_flight(
         await relay.stop()
         await sim.stop()  # flushes the truth log
         cable.close()
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     states = [json.loads(line) for line in truth.read_text().splitlines() if line]
     return rc, err.decode(), recs, states

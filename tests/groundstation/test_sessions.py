@@ -195,7 +195,7 @@ async def test_second_ground_station_busy_while_first_flies_then_takes_over(
                 a.kill()
                 await a.wait()
         assert a.returncode == 0, err.decode()
-        (log_a,) = logs_a.glob("*-table.jsonl")
+        (log_a,) = logs_a.glob("*-a.jsonl")
         recs = _records(log_a)
         assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"
         statuses = [r for r in recs if r["type"] == "relay_status"]

@@ -404,7 +404,7 @@ async def test_ctrl_c_in_the_air_lands_and_waits_for_the_controller(tmp_path: Pa
     proc.send_signal(signal.SIGINT)
     _, err = await asyncio.wait_for(proc.communicate(), 60)
     assert proc.returncode == 1, err.decode()
-    (log,) = logs.glob("*-table.jsonl")
+    (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(x) for x in log.read_text().splitlines()]
     names = [r["name"] for r in recs if r["type"] == "event"]
     assert "abort" in names and "controller_disarmed" in names and "abort_timeout" not in names

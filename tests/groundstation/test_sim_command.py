@@ -49,7 +49,10 @@ async def test_sim_keeps_params_between_commands_and_stops_on_ctrl_c(tmp_path: P
         r = await run_gs("fly", str(table), *link, "--log", str(tmp_path / "logs"), "--no-plot")
         assert r.rc == 0, r.err
         # the report against a real relay, from the log: what happened first
-        assert r.out.startswith("flight report: completed (exit 0): armed, highest power 30 %")
+        assert r.out.startswith(
+            "flight report: completed (exit 0): armed but never left the ground"
+            " (highest power 30 %)"
+        ), r.out
         assert "link: rtt p50" in r.out and "relay failsafes 0" in r.out
         (log,) = (tmp_path / "logs").glob("*-hop.jsonl")
         r = await run_gs("report", str(log))
