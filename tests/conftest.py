@@ -61,7 +61,7 @@ def _leftovers(loop: asyncio.AbstractEventLoop) -> list[str]:
 
 
 @pytest.fixture(autouse=True)
-async def no_leaked_tasks() -> AsyncIterator[None]:
+async def no_leaked_tasks(request: pytest.FixtureRequest) -> AsyncIterator[None]:
     """Fail a test that leaves asyncio tasks or timers running when it (and its fixtures) end.
 
     Autouse fixtures are set up first and torn down last, so every other fixture (a
@@ -69,6 +69,8 @@ async def no_leaked_tasks() -> AsyncIterator[None]:
     finishing get LEAK_GRACE_S; a task that keeps running, or a live timer, fails the test.
     """
     yield
+    if request.node.get_closest_marker("known_leak") is not None:
+        return  # a leak found and reported, not fixed yet: the marker says which and why
     loop = asyncio.get_running_loop()
     for _ in range(LEAK_GRACE_ITERATIONS):
         if not _leftovers(loop):
