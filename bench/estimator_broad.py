@@ -1,6 +1,6 @@
 """Estimator on real data: IMU_Horizon vs imufusion and ahrs Madgwick on two BROAD trials.
 
-    .venv/bin/python bench/estimator_broad.py /work/shared/data/broad [--grid]
+    .venv/bin/python bench/estimator_broad.py BROAD_DIR [--grid]   # BROAD trials, not in the repo
 
 Ours runs through ``quad-sim estimate`` (``onboard.estimate.estimate_main``, the
 path users take) with its default parameters; the peers (the ``bench`` extra)

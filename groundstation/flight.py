@@ -5,7 +5,7 @@ the :class:`Pilot` that says, at each 10 Hz tick, which setpoint to send. The
 session owns three absolute schedules (setpoints at 10 Hz, telemetry requests at
 10 Hz offset by half a period, housekeeping at 1 Hz), all cancelled on exit.
 
-Abort procedure (INTERFACES.md "Abort"): :meth:`FlightSession.interrupt` once =
+Abort procedure (docs/GROUNDSTATION.md, "Abort procedure"): :meth:`FlightSession.interrupt` once =
 level (angle_x = angle_y = 0), keep the heading, power = min(last power, failsafe
 power), ARM, for the failsafe duration, then disarm; twice = disarm at once. A
 disarm is :data:`DISARM_SETPOINTS` setpoints with ARM clear and power 0.

@@ -1,6 +1,6 @@
 """Setpoint tables (CSV): parse, validate every row, and look up the active row.
 
-Format (INTERFACES.md, "Setpoint tables")::
+Format (docs/GROUNDSTATION.md, "Tables")::
 
     # lines starting with # are comments
     power,angle_x,angle_y,angle_z,duration

@@ -14,7 +14,7 @@ needs (docs/ONBOARD.md "Controller"):
   output limits; integrators hold while power is below ``i_min_power`` (on the
   ground); all state is cleared on arming (:meth:`AttitudeCtrl.reset`).
 
-Mixer (seed geometry, NOTES.md): motor 1 on +X, 2 on +Y, 3 on -Y, 4 on -X;
+Mixer (docs/ONBOARD.md "Frames and geometry"): motor 1 on +X, 2 on +Y, 3 on -Y, 4 on -X;
 1 and 4 turn CCW, 2 and 3 CW. Thrust is ∝ command² (ESC linear in speed, thrust
 ∝ speed², eq. 50), so the mixer adds the controllers' differential thrusts to
 the collective thrust ``power²`` and takes the square root (eq. 51-53)::

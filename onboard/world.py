@@ -4,7 +4,7 @@ Frames (the conventions of :mod:`shared.quaternion`): world Z up, gravity along
 -Z; the attitude ``q`` rotates body vectors into the world frame; body X points
 along the arm to motor 1, body Y along the arm to motor 2, body Z up through
 the rotor discs. Motors 1 (+X) and 4 (-X) turn counter-clockwise seen from
-above, motors 2 (+Y) and 3 (-Y) clockwise (seed, NOTES.md "Geometry").
+above, motors 2 (+Y) and 3 (-Y) clockwise (the thesis; docs/ONBOARD.md "Frames and geometry").
 
 Plant, per step ``dt`` (semi-implicit Euler; docs/ONBOARD.md):
 

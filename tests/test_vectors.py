@@ -1,6 +1,6 @@
-"""The reference frames and envelopes of ../shared/vectors, byte for byte.
+"""The protocol's reference frames and envelopes (docs/PROTOCOL.md), byte for byte.
 
-``tests/data/frames.json`` is a copy of ``../shared/vectors/frames.json`` so the
+``tests/data/frames.json`` is a copy of the project's reference vectors so the
 suite stands alone on a fresh clone.
 """
 

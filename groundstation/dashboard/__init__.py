@@ -1,4 +1,4 @@
-"""Live web dashboard of the ground station (issue 6).
+"""Live web dashboard of the ground station (docs/DASHBOARD.md).
 
 ``Dashboard`` serves a read-only page over aiohttp and streams every flight-log
 record it is given (``publish``) to the browsers over a WebSocket; ``replay``

@@ -1,4 +1,4 @@
-"""Synthetic flight-log records (the FLIGHTLOG_SCHEMA.md shapes) for dashboard tests."""
+"""Synthetic flight-log records (the docs/FLIGHTLOG.md shapes) for dashboard tests."""
 
 from __future__ import annotations
 
