@@ -1,7 +1,7 @@
 """Estimator on real data: IMU_Horizon vs imufusion, Madgwick, Mahony and VQF on BROAD.
 
-    .venv/bin/python bench/estimator_broad.py /work/shared/data/broad/*.csv.gz
-    .venv/bin/python bench/estimator_broad.py --grid /work/shared/data/broad/*.csv.gz
+    .venv/bin/python bench/estimator_broad.py BROAD_DIR/*.csv.gz   # the BROAD trials, not in the repo
+    .venv/bin/python bench/estimator_broad.py --grid BROAD_DIR/*.csv.gz
 
 Every path argument is one trial (gzip CSV, read directly, or plain CSV; a directory
 stands for the trials in it). Ours runs in-process with its default parameters (the

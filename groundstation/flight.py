@@ -5,7 +5,7 @@ the :class:`Pilot` that says, at each 10 Hz tick, which setpoint to send. The
 session owns three absolute schedules (setpoints at 10 Hz, telemetry requests at
 10 Hz offset by half a period, housekeeping at 1 Hz), all cancelled on exit.
 
-Abort procedure (INTERFACES.md "Abort", PROTOCOL.md 7 "Failsafe descent"):
+Abort procedure (docs/GROUNDSTATION.md "Abort procedure", docs/PROTOCOL.md "Failsafe descent"):
 :meth:`FlightSession.interrupt` once = FAILSAFE setpoints (ARM|FAILSAFE, level, the
 heading kept, power = :func:`abort_power`), so the controller lands itself, until
 the controller reports itself disarmed in LIST_CHECKER (polled at 10 Hz during the

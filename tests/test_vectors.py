@@ -1,9 +1,9 @@
-"""The reference frames and envelopes of ../shared/vectors, byte for byte, and the
-project's own v2 handshake and session vectors.
+"""The protocol's reference frames and envelopes (docs/PROTOCOL.md), byte for byte, and
+the project's own v2 handshake and session vectors.
 
-``tests/data/frames.json`` is a copy of ``../shared/vectors/frames.json`` so the
-suite stands alone on a fresh clone; ``tests/data/sessions.json`` holds sealed
-handshake and session datagrams for a fixed K, nonces and counters.
+``tests/data/frames.json`` is a copy of the project's reference vectors so the suite
+stands alone on a fresh clone; ``tests/data/sessions.json`` holds sealed handshake and
+session datagrams for a fixed K, nonces and counters.
 """
 
 from __future__ import annotations
