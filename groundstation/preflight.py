@@ -24,7 +24,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 MAX_TOUCHDOWN_MPS = 1.5
-"""A touchdown faster than this fails the preflight (INTERFACES.md ``check --sim``)."""
+"""A touchdown faster than this fails the preflight (docs/GROUNDSTATION.md ``check --sim``)."""
 ARM_TIME_S = 1.0
 GYRO_CAL_S = 1.0
 """The controller refuses to arm during its start-up gyro calibration."""
