@@ -1,6 +1,6 @@
 """Estimator on real data: IMU_Horizon vs imufusion, Madgwick, Mahony and VQF on BROAD.
 
-    .venv/bin/python bench/estimator_broad.py BROAD_DIR/*.csv.gz   # the BROAD trials, not in the repo
+    .venv/bin/python bench/estimator_broad.py BROAD_DIR/*.csv.gz  # BROAD_DIR: not in the repo
     .venv/bin/python bench/estimator_broad.py --grid BROAD_DIR/*.csv.gz
 
 Every path argument is one trial (gzip CSV, read directly, or plain CSV; a directory

@@ -213,7 +213,9 @@ def _worst(rows: list[dict[str, float | None]], key: str, hi: bool = True) -> st
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--baseline-src", help="checkout of the old code (e.g. a git worktree of the commit before the change)")
+    ap.add_argument(
+        "--baseline-src", help="checkout of the old code (a worktree of the commit before)"
+    )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
