@@ -402,8 +402,15 @@ class BetaflightBackend:
     # ------------------------------------------------------------ setpoints -> RC
 
     def on_setpoint(self, sp: Setpoint, t_in: float | None = None) -> None:
+        entering_failsafe = sp.failsafe and not (self.sp is not None and self.sp.failsafe)
         self.sp = sp
         self._sp_t_in = t_in
+        if entering_failsafe and sp.armed and self.phase == ArmPhase.ARMED:
+            # the watchdog's first FAILSAFE setpoint (level, failsafe power) goes out at
+            # once, like a disarm: waiting for the next tick, or for the ack of a frame
+            # the controller is slow to answer, delayed levelling by up to 0.1 s
+            self._send_rc(urgent=True)
+            return
         if not sp.armed:
             if self.phase != ArmPhase.DISARMED:
                 if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
