@@ -171,6 +171,7 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
         # kill the ground station: level within 0.7 s, disarmed after failsafe_duration
         t_kill = loop.time()
+        (s.tmp / "t_kill").write_text(f"{t_kill!r} {__import__('time').time()!r}")
         gs.kill()
         await gs.wait()
         await asyncio.sleep(2.0)
@@ -187,8 +188,12 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
         # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
         assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
-        h = await s.wait_health(lambda h: h["state"] == "LANDED", 3, "never LANDED")
-        assert h["fc_armed"] is False
+        # the relay's LANDED comes with its disarm; Betaflight's status is polled at 5 Hz
+        await s.wait_health(
+            lambda h: h["state"] == "LANDED" and h["fc_armed"] is False,
+            3,
+            "never LANDED with Betaflight reporting itself disarmed",
+        )
     finally:
         await stop_stack(s)
 
