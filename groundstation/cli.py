@@ -136,6 +136,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
     g.add_argument(
+        "--fc",
+        choices=("quadlink", "betaflight"),
+        help="with --sim: the project's controller (default) or Betaflight's own firmware (SITL)",
+    )
+    g.add_argument(
+        "--sitl",
+        type=Path,
+        metavar="BINARY",
+        help="with --sim --fc betaflight: the SITL binary (default: make betaflight-sitl's)",
+    )
+    g.add_argument(
         "--config", type=Path, metavar="FILE", default=argparse.SUPPRESS, help="settings (TOML)"
     )
     g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
@@ -224,6 +235,10 @@ def _check_link_args(args: argparse.Namespace) -> bytes | None:
     modes = _link_modes(args)
     if len(modes) > 1:
         raise UsageError(f"{' and '.join(modes)} exclude each other: give one of them")
+    if getattr(args, "fc", None) is not None and not args.sim:
+        raise UsageError("--fc chooses the simulated flight controller: it needs --sim")
+    if getattr(args, "sitl", None) is not None and getattr(args, "fc", None) != "betaflight":
+        raise UsageError("--sitl needs --sim --fc betaflight")
     if args.sim:
         if args.key is not None:
             raise UsageError("--sim starts its own relay and key: leave out --key")
@@ -249,8 +264,24 @@ async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterato
             if getattr(args, "failsafe_power", None) is not None:  # the same on both sides
                 relay_args += ["--failsafe-power", str(args.failsafe_power)]
                 relay_args += ["--failsafe-duration", str(args.failsafe_duration)]
+            fc = getattr(args, "fc", None) or "quadlink"
+            failsafe = None
+            if getattr(args, "failsafe_power", None) is not None:
+                failsafe = (args.failsafe_power, args.failsafe_duration)
+            if fc == "betaflight":
+                print(
+                    "simulator: Betaflight SITL flying quad-sim's 5-inch preset"
+                    " (hover at about 36 % power); starting, about 10 s",
+                    file=sys.stderr,
+                )
             sim = await stack.enter_async_context(
-                SimStack(seed=args.seed, extra_relay_args=relay_args)
+                SimStack(
+                    seed=args.seed,
+                    extra_relay_args=relay_args,
+                    fc=fc,
+                    sitl=getattr(args, "sitl", None),
+                    failsafe=failsafe,
+                )
             )
             assert sim.relay is not None and sim.key_path is not None
             relay, key = sim.relay, read_key_file(sim.key_path)

@@ -12,6 +12,15 @@
 4. on exit (normal, error, Ctrl-C or cancellation) sends SIGTERM to each process
    group, waits, SIGKILLs what is left, and removes the folder.
 
+With ``fc="betaflight"`` (``--sim --fc betaflight``, docs/BETAFLIGHT.md "Try it without
+hardware") step 2 is ``quad-sim --fc betaflight --sitl BINARY`` (Betaflight's own
+firmware as SITL flying the project's plant; ``BINARY`` from ``--sitl`` or the lookup of
+:func:`onboard.betaflight_sitl.sitl_path`), which prints ``ready socket://127.0.0.1:5761``;
+then ``relay fc-setup --serial URL`` configures the factory-default SITL (with the
+failsafe settings of the flight), and the relay runs with ``--fc betaflight`` and
+``--http`` on a free loopback port, whose ``/healthz`` is polled until Betaflight reports
+nothing that blocks arming (its 5 s boot grace, its calibration).
+
 Both programs run in their own session so the terminal's Ctrl-C reaches only the
 ground station, which then lands the simulated vehicle through the relay. On Linux they
 also get SIGTERM if the ground station dies without cleaning up (SIGKILL): prctl
@@ -22,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -40,6 +50,12 @@ log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 15.0
 STOP_TIMEOUT_S = 3.0
+BF_START_TIMEOUT_S = 120.0
+"""quad-sim --fc betaflight: the machine-wide SITL lock (another SITL run) and the boot."""
+BF_SETUP_TIMEOUT_S = 30.0
+BF_ARMABLE_TIMEOUT_S = 20.0
+"""Betaflight's boot grace (5 s) and calibration clear within this (measured 4.4-5 s)."""
+HEALTH_POLL_S = 0.2
 
 
 def _die_with_parent() -> None:
@@ -72,6 +88,28 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         s.bind((host, 0))
         port: int = s.getsockname()[1]
         return port
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+async def _healthz(host: str, port: int) -> dict[str, Any]:
+    """GET /healthz of the relay (HTTP/1.0 over a plain socket)."""
+    async with asyncio.timeout(2.0):
+        reader, writer = await asyncio.open_connection(host, port)
+        try:
+            writer.write(f"GET /healthz HTTP/1.0\r\nHost: {host}\r\n\r\n".encode())
+            await writer.drain()
+            data = await reader.read()
+        finally:
+            writer.close()
+    body = data.decode(errors="replace").partition("\r\n\r\n")[2]
+    out: dict[str, Any] = json.loads(body)
+    return out
 
 
 async def _read_ready(stream: asyncio.StreamReader, timeout_s: float) -> str:
@@ -107,8 +145,17 @@ class SimStack:
         seed: int = 1,
         extra_sim_args: list[str] | None = None,
         extra_relay_args: list[str] | None = None,
+        *,
+        fc: str = "quadlink",
+        sitl: Path | None = None,
+        failsafe: tuple[float, float] | None = None,
     ) -> None:
         self.seed = seed
+        self.fc = fc
+        self.sitl = sitl
+        self.failsafe = failsafe
+        """(power, duration) for ``relay fc-setup`` (Betaflight's own failsafe layer)."""
+        self.setup_output = ""
         self.extra_sim_args = extra_sim_args or []
         self.extra_relay_args = extra_relay_args or []
         self.dir: Path | None = None
@@ -164,13 +211,26 @@ class SimStack:
         os.chmod(self.dir, 0o700)
         self.key_path = self.dir / "key"
         write_key_file(self.key_path)
-        pty_link = self.dir / "fc"
         self.truth_log = self.dir / "truth.jsonl"
+        betaflight = self.fc == "betaflight"
+        if betaflight:
+            from onboard.betaflight_sitl import sitl_path, sitl_usable
+
+            binary = self.sitl if self.sitl is not None else sitl_path()
+            if not sitl_usable(binary):
+                raise SimError(
+                    f"Betaflight SITL not found at {binary}: run 'make betaflight-sitl'"
+                    " (or give --sitl BINARY)"
+                )
+            sim_args = ["--fc", "betaflight", "--sitl", str(binary)]
+            timeout = BF_START_TIMEOUT_S
+        else:
+            sim_args = ["--pty-link", str(self.dir / "fc")]
+            timeout = START_TIMEOUT_S
         await self._spawn(
             "quad-sim",
             [
-                "--pty-link",
-                str(pty_link),
+                *sim_args,
                 "--seed",
                 str(self.seed),
                 "--truth-log",
@@ -181,13 +241,21 @@ class SimStack:
         sim = self._procs[-1][1]
         assert sim.stdout is not None
         try:
-            await _read_ready(sim.stdout, START_TIMEOUT_S)
+            serial = await _read_ready(sim.stdout, timeout)
         except TimeoutError:
-            raise SimError(f"quad-sim did not get ready within {START_TIMEOUT_S:g} s") from None
+            raise SimError(f"quad-sim did not get ready within {timeout:g} s") from None
         except EOFError:
             await asyncio.sleep(0.05)  # let the stderr drain catch the reason
             raise SimError(f"quad-sim exited before it was ready{self._why('quad-sim')}") from None
         self._drain.append(asyncio.create_task(self._drain_stdout(sim.stdout)))
+        relay_fc: list[str] = []
+        http: tuple[str, int] | None = None
+        if betaflight:
+            await self._fc_setup(serial)
+            http = ("127.0.0.1", free_tcp_port())
+            relay_fc = ["--fc", "betaflight", "--http", f"{http[0]}:{http[1]}"]
+        else:
+            serial = str(self.dir / "fc")
 
         loop = asyncio.get_running_loop()
         notify_path = self.dir / "notify"
@@ -201,8 +269,9 @@ class SimStack:
             await self._spawn(
                 "relay",
                 [
+                    *relay_fc,
                     "--serial",
-                    str(pty_link),
+                    serial,
                     "--listen",
                     str(self.relay),
                     "--key",
@@ -231,6 +300,56 @@ class SimStack:
             transport.close()
         if relay.stdout is not None:
             self._drain.append(asyncio.create_task(self._drain_stdout(relay.stdout)))
+        if http is not None:
+            await self._wait_armable(*http)
+
+    async def _fc_setup(self, url: str) -> None:
+        """``relay fc-setup`` on the factory-default SITL (what a newcomer does once)."""
+        args = ["fc-setup", "--serial", url]
+        if self.failsafe is not None:
+            args += ["--failsafe-power", str(self.failsafe[0])]
+            args += ["--failsafe-duration", str(self.failsafe[1])]
+        proc = await asyncio.create_subprocess_exec(
+            script("relay"),
+            *args,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        try:
+            out, _ = await asyncio.wait_for(proc.communicate(), BF_SETUP_TIMEOUT_S)
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
+            raise SimError(
+                f"relay fc-setup did not finish within {BF_SETUP_TIMEOUT_S:g} s"
+            ) from None
+        self.setup_output = out.decode(errors="replace")
+        for line in self.setup_output.splitlines():
+            log.debug("fc-setup: %s", line)
+        if proc.returncode != 0:
+            last = (self.setup_output.strip().splitlines() or ["no output"])[-1]
+            raise SimError(f"relay fc-setup failed (exit {proc.returncode}): {last}")
+
+    async def _wait_armable(self, host: str, port: int) -> None:
+        """Until the relay reports Betaflight armable (no arming-disable flag, settings usable)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + BF_ARMABLE_TIMEOUT_S
+        h: dict[str, Any] = {}
+        while True:
+            with contextlib.suppress(OSError, ValueError, TimeoutError):
+                h = await _healthz(host, port)
+                if h.get("arming_disabled") == [] and h.get("rates_problem") is None:
+                    return
+            if loop.time() >= deadline:
+                flags = " ".join(h.get("arming_disabled") or []) or "no status"
+                raise SimError(
+                    f"Betaflight SITL not armable after {BF_ARMABLE_TIMEOUT_S:g} s ({flags})"
+                )
+            await asyncio.sleep(HEALTH_POLL_S)
 
     async def _drain_stdout(self, stream: asyncio.StreamReader) -> None:
         while await stream.readline():
