@@ -74,13 +74,16 @@ def known_ranges() -> dict[tuple[str, str], KnownRange]:
 
 
 def checker_event_name(code: int) -> str:
-    """The reference firmware's name for a LIST_CHECKER code, or the number."""
+    """The reference firmware's name for a LIST_CHECKER code, ``BF_<flag>`` for a Betaflight
+    arming-disable flag that the relay passed on (``shared.bf_arming``), or the number."""
     try:
         from onboard.checker import Event
 
         return Event(code).name
     except Exception:
-        return str(code)
+        from shared.bf_arming import event_name
+
+        return event_name(code) or str(code)
 
 
 class AdminError(Exception):

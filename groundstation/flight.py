@@ -38,7 +38,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from enum import Enum
 from typing import Any, Protocol
@@ -47,6 +47,7 @@ from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
 from onboard.checker import Event
+from shared import bf_arming
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
     CheckerEntry,
@@ -177,9 +178,24 @@ def controller_faults(
     return fired, disarmed
 
 
-def refusal_message(refused: bool, answered: bool) -> str:
+def refusal_reasons(entries: tuple[CheckerEntry, ...], base: CheckerEntry | None) -> list[str]:
+    """Betaflight's arming-disable flags that the relay logged (``shared.bf_arming``) since
+    ``base``, by name, in the order logged, each once."""
+    out: list[str] = []
+    for e in new_entries(entries, base):
+        name = bf_arming.flag_name(e.code)
+        if name is not None and name not in out:
+            out.append(name)
+    return out
+
+
+def refusal_message(refused: bool, answered: bool, reasons: Sequence[str] = ()) -> str:
     """The one line an operator reads when the controller did not arm."""
     limit = f"{ARM_CONFIRM_LIMIT_S:g} s"
+    if refused and reasons:
+        hints = "; ".join(f"{n}: {bf_arming.HINTS.get(n, 'see Betaflight docs')}" for n in reasons)
+        flags = " ".join(reasons)
+        return f"Betaflight refused to arm (ARM_REFUSED, arming disabled by {flags}): {hints}"
     if refused:
         return (
             "controller refused to arm (ARM_REFUSED); check `groundstation errors`: "
@@ -246,6 +262,7 @@ class FlightSession:
         self._arm_base: CheckerEntry | None = None
         self._arm_refused = False
         self._arm_answered = False
+        self._arm_reasons: list[str] = []
         self._fault_base: CheckerEntry | None = None
         """Newest LIST_CHECKER entry already looked at for controller faults (while armed)."""
         self._serial_up = True
@@ -330,10 +347,11 @@ class FlightSession:
         self._arm_base = self.checker_newest
         self._arm_refused = False
         self._arm_answered = False
+        self._arm_reasons = []
 
     def _arm_timeout(self) -> None:
         """No ARMED within the bound: the pilot decides (table: end; joystick: disarm)."""
-        msg = refusal_message(self._arm_refused, self._arm_answered)
+        msg = refusal_message(self._arm_refused, self._arm_answered, self._arm_reasons)
         self._arm_t = None
         self.flog.write("error", message=msg)
         self.flog.event("arm_failed", msg)
@@ -356,6 +374,9 @@ class FlightSession:
         self._arm_answered = True
         armed, refused = arm_state(msg.entries, self._arm_base)
         self._arm_refused = self._arm_refused or refused
+        for name in refusal_reasons(msg.entries, self._arm_base):
+            if name not in self._arm_reasons:
+                self._arm_reasons.append(name)
         if armed is not None and self.last_sp.armed and self.phase == Phase.FLYING:
             self._arm_t = None
             self.controller_armed = True

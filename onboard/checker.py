@@ -81,3 +81,9 @@ class Checker:
             self._last[key] = t
         ms = max(0, min(0xFFFFFFFF, int(t * 1000.0)))
         self.entries.append((ms, int(module), int(event)))
+
+    def log_code(self, t: float, module: Module, code: int) -> None:
+        """Record a code that is not one of :class:`Event` (the relay's Betaflight backend
+        passes Betaflight's arming-disable flags on this way: ``shared.bf_arming``)."""
+        ms = max(0, min(0xFFFFFFFF, int(t * 1000.0)))
+        self.entries.append((ms, int(module), code & 0xFFFF))

@@ -8,6 +8,7 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum
 
+from shared.bf_arming import ARMING_DISABLE_NAMES, flag_names
 from shared.msp import encode_request
 
 
@@ -135,54 +136,9 @@ def parse_status_ex(p: bytes) -> StatusEx:
     return StatusEx(modes, flags, count, reboot)
 
 
-ARMING_DISABLE_NAMES = (
-    "NOGYRO",
-    "FAILSAFE",
-    "RXLOSS",
-    "NOT_DISARMED",
-    "BOXFAILSAFE",
-    "RUNAWAY",
-    "CRASH",
-    "THROTTLE",
-    "ANGLE",
-    "BOOTGRACE",
-    "NOPREARM",
-    "LOAD",
-    "CALIB",
-    "CLI",
-    "CMS",
-    "BST",
-    "MSP",
-    "PARALYZE",
-    "GPS",
-    "RESCUE_SW",
-    "DSHOT_TELEM",
-    "REBOOT_REQD",
-    "DSHOT_BBANG",
-    "NO_ACC_CAL",
-    "MOTOR_PROTO",
-    "FLIP_SWITCH",
-    "ALT_HOLD_SW",
-    "POS_HOLD_SW",
-    "ARM_SWITCH",
-)
-"""Betaflight 4.6's arming-disable flag names by bit (``fc/runtime_config.c``).
-The last one, ARM_SWITCH, is always reported as the highest bit of the count the
-controller sends (earlier versions have fewer flags)."""
-
-
 def arming_disable_names(flags: int, count: int = len(ARMING_DISABLE_NAMES)) -> list[str]:
     """The names of the set bits; the top bit of ``count`` is ARM_SWITCH in every version."""
-    out = []
-    for bit in range(32):
-        if flags >> bit & 1:
-            if count and bit == count - 1:
-                out.append("ARM_SWITCH")
-            elif bit < len(ARMING_DISABLE_NAMES) - 1:
-                out.append(ARMING_DISABLE_NAMES[bit])
-            else:
-                out.append(f"FLAG{bit}")
-    return out
+    return flag_names(flags, count)
 
 
 class MspPayloadError(ValueError):

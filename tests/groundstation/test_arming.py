@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from groundstation.flight import arm_state, new_entries, refusal_message
+from groundstation.admin import checker_event_name
+from groundstation.flight import arm_state, new_entries, refusal_message, refusal_reasons
 from onboard.checker import Event
+from shared import bf_arming
 from shared.ids import Module
 from shared.messages import CheckerEntry
 
@@ -55,3 +57,33 @@ def test_controller_faults_after_the_confirming_armed() -> None:
     assert controller_faults((armed, fired, other), armed) == (fired, None)
     assert controller_faults((armed, fired, other, off), armed) == (fired, off)
     assert controller_faults((armed, fired, other, off), off) == (None, None)  # each once
+
+
+def test_betaflight_flags_after_arm_refused_name_betaflight_reasons() -> None:
+    """The relay's Betaflight backend logs one entry per arming-disable flag after its
+    ARM_REFUSED (shared.bf_arming); the operator's line names them with advice."""
+    base = e(5, Event.DISARMED)
+    codes = bf_arming.flag_codes((1 << 9) | (1 << 12), 29)  # BOOTGRACE, CALIB
+    log = (base, e(10, Event.ARM_REFUSED), *(CheckerEntry(10, A, c) for c in codes))
+    assert arm_state(log, base) == (None, True)  # the flag entries change nothing else
+    reasons = refusal_reasons(log, base)
+    assert reasons == ["BOOTGRACE", "CALIB"]
+    msg = refusal_message(True, True, reasons)
+    assert "Betaflight refused to arm" in msg and "BOOTGRACE CALIB" in msg, msg
+    assert "wait" in msg and "keep the vehicle still" in msg, msg
+    assert refusal_reasons(log, log[-1]) == []  # only entries after the baseline
+
+
+def test_flag_codes_round_trip_and_arm_switch_is_the_top_bit() -> None:
+    for i, name in enumerate(bf_arming.ARMING_DISABLE_NAMES[:-1]):
+        (code,) = bf_arming.flag_codes(1 << i, 29)
+        assert bf_arming.flag_name(code) == name
+        assert bf_arming.event_name(code) == f"BF_{name}"
+        assert bf_arming.is_flag_code(code) and code >= 0x100
+    # ARM_SWITCH is the highest bit of the count the firmware reports (4.4 has 25 flags)
+    assert bf_arming.flag_names(1 << 24, 25) == ["ARM_SWITCH"]
+    assert bf_arming.flag_names(1 << 30, 29) == ["FLAG30"]
+    assert bf_arming.flag_name(int(Event.ARMED)) is None
+    assert checker_event_name(bf_arming.flag_codes(1 << 2)[0]) == "BF_RXLOSS"
+    assert checker_event_name(int(Event.ARM_REFUSED)) == "ARM_REFUSED"
+    assert checker_event_name(0x7777) == str(0x7777)
