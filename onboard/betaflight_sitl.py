@@ -126,6 +126,8 @@ MSP_TIMEOUT_S = 2.0
 STOP_TIMEOUT_S = 3.0
 MAX_CATCH_UP_S = 0.5
 """When the plant lags the wall clock by more than this, it slips instead of racing."""
+STALL_S = 0.015
+"""A plant wake-up this late is logged (a stall of the FDM feed)."""
 TRUTH_HZ = 50.0
 TRUTH_FLUSH_S = 1.0
 ARMED_MOTOR_MIN = 0.01
@@ -497,6 +499,10 @@ class Counters:
     bad_motor_packets: int = 0
     late_steps: int = 0
     """Plant steps run in a batch because a tick came late (the plant never skips time)."""
+    stalls: int = 0
+    """Wake-ups later than :data:`STALL_S`: Betaflight saw no FDM packet (its attitude and
+    gyro froze) and the plant ran that long on the motor outputs it had."""
+    max_gap_s: float = 0.0
     slips: int = 0
     extra: dict[str, int] = field(default_factory=dict)
 
@@ -598,6 +604,12 @@ class BetaflightPlant:
                 continue
             if due > 1:
                 c.late_steps += due - 1
+                gap = due * dt
+                if gap > c.max_gap_s:
+                    c.max_gap_s = gap
+                if gap >= STALL_S:
+                    c.stalls += 1
+                    log.info("plant loop stalled %.0f ms at t=%.2f s", gap * 1e3, world.t)
             world.advance(self.motors, due)
             self.k += due
             if self.truth_log is not None and self.k >= next_truth:
@@ -676,9 +688,14 @@ async def serve_betaflight(
             try:
                 healthy = await _probe(reader, writer)
             except (TimeoutError, ConnectionError) as exc:
-                raise SitlError(
-                    f"Betaflight SITL: no MSP answer on TCP {MSP_PORT}: {exc}"
-                ) from None
+                # seen once in about 40 boots on the shared machine: TCP 5761 accepted
+                # but no MSP answer came within MSP_TIMEOUT_S; a new boot serves
+                log.warning(
+                    "Betaflight SITL: no MSP answer on TCP %d (%s)",
+                    MSP_PORT,
+                    exc or type(exc).__name__,
+                )
+                healthy = False
             finally:
                 # the SITL serves one MSP client per port: make sure ours is gone before
                 # the relay connects (it logs "[CLS]UART1" once it has processed the close)
@@ -689,8 +706,8 @@ async def serve_betaflight(
             if healthy:
                 break
             log.warning(
-                "Betaflight SITL boot %d of %d: its arming checks never ran (the boot-grace"
-                " block would never clear): restarting it",
+                "Betaflight SITL boot %d of %d: no MSP answer, or its arming checks never"
+                " ran (the boot-grace block would never clear): restarting it",
                 attempt,
                 BOOT_ATTEMPTS,
             )
@@ -749,12 +766,15 @@ async def serve_betaflight(
         c = plant.counters
         log.info(
             "stopped: %d FDM packets (%d send errors), %d motor packets (%d bad),"
-            " %d late steps, %d slips, plant t=%.2f s",
+            " %d late steps, %d stalls >= %.0f ms (longest %.0f ms), %d slips, plant t=%.2f s",
             c.fdm_sent,
             c.fdm_send_errors,
             c.motor_packets,
             c.bad_motor_packets,
             c.late_steps,
+            c.stalls,
+            STALL_S * 1e3,
+            c.max_gap_s * 1e3,
             c.slips,
             plant.world.t,
         )
