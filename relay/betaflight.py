@@ -66,6 +66,7 @@ from relay.rc_map import (
     rates_problem,
 )
 from relay.serial_link import SerialLink
+from shared.bf_arming import flag_codes
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import RESPONSE_BIT, Cmd, Module, ParamType, Status
 from shared.messages import (
@@ -402,15 +403,12 @@ class BetaflightBackend:
     # ------------------------------------------------------------ setpoints -> RC
 
     def on_setpoint(self, sp: Setpoint, t_in: float | None = None) -> None:
-        entering_failsafe = sp.failsafe and not (self.sp is not None and self.sp.failsafe)
+        # Only a disarm goes out between RC ticks. A FAILSAFE setpoint (level) waits for
+        # the next tick: Betaflight's feedforward scales a stick change by the measured
+        # interval between RC frames, so an extra frame right after a regular one makes
+        # the levelling step harsher; tried, it gained 0-50 ms (docs/BETAFLIGHT.md).
         self.sp = sp
         self._sp_t_in = t_in
-        if entering_failsafe and sp.armed and self.phase == ArmPhase.ARMED:
-            # the watchdog's first FAILSAFE setpoint (level, failsafe power) goes out at
-            # once, like a disarm: waiting for the next tick, or for the ack of a frame
-            # the controller is slow to answer, delayed levelling by up to 0.1 s
-            self._send_rc(urgent=True)
-            return
         if not sp.armed:
             if self.phase != ArmPhase.DISARMED:
                 if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
@@ -437,11 +435,24 @@ class BetaflightBackend:
         log.info("arming: switch low for %d frames, then high", ARM_LOW_FRAMES)
         self._set_phase(ArmPhase.ARM_LOW)
 
-    def _refuse(self, why: str) -> None:
+    def _refuse(self, why: str, flags: bool = False) -> None:
+        """ARM_REFUSED in LIST_CHECKER; with ``flags``, followed by one entry per
+        arming-disable flag Betaflight reports (``shared.bf_arming``), so the operator
+        reads Betaflight's reasons, not only the relay's log."""
         log.warning("arm refused: %s", why)
-        self.checker.log(self._t(), Module.ATTITUDE_CTRL, Event.ARM_REFUSED)
+        t = self._t()
+        self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARM_REFUSED)
+        if flags:
+            self._log_flags(t)
         self.last_refusal = why
         self._set_phase(ArmPhase.REFUSED)
+
+    def _log_flags(self, t: float) -> None:
+        st = self.status
+        if st is None or time.monotonic() - self.status_t > STALE_S:
+            return
+        for code in flag_codes(st.arming_disable_flags, st.arming_flag_count):
+            self.checker.log_code(t, Module.ATTITUDE_CTRL, code)
 
     def _set_phase(self, phase: ArmPhase) -> None:
         self.phase = phase
@@ -459,7 +470,10 @@ class BetaflightBackend:
                 log.info("armed (confirmed by MSP_STATUS_EX)")
                 self._set_phase(ArmPhase.ARMED)
             elif time.monotonic() >= self._arm_deadline:
-                self._refuse(f"Betaflight did not arm within {ARM_CONFIRM_S:g} s: {self._flags()}")
+                self._refuse(
+                    f"Betaflight did not arm within {ARM_CONFIRM_S:g} s: {self._flags()}",
+                    flags=True,
+                )
 
     def _flags(self) -> str:
         st = self.status
@@ -675,6 +689,7 @@ class BetaflightBackend:
             self.checker.log(t, Module.ATTITUDE_CTRL, Event.DISARMED)
             if self.phase == ArmPhase.ARMED:
                 log.warning("Betaflight disarmed itself (%s)", self._flags())
+                self._log_flags(t)  # e.g. RUNAWAY or CRASH: why it did
                 self._set_phase(ArmPhase.DISARMED)
             else:
                 log.info("Betaflight reports DISARMED")
