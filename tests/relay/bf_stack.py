@@ -16,11 +16,14 @@ import json
 import logging
 import os
 import signal
+import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tests.betaflight import sitl_binary
+from shared import msp
+from tests.betaflight import MSP_SET_RAW_RC, sitl_binary
 from tests.relay.helpers import BIN, QUAD_SIM, RelayProc, http_get, make_key
 
 GROUNDSTATION = str(BIN / "groundstation")
@@ -42,6 +45,8 @@ class Proxy:
         self.pairs: list[tuple[asyncio.StreamWriter, asyncio.StreamWriter]] = []
         self.tasks: set[asyncio.Task[None]] = set()
         self.connections = 0
+        self.rc: list[tuple[float, tuple[int, ...]]] = []
+        """(loop time, channels) of every MSP_SET_RAW_RC the relay sent through the proxy."""
 
     async def start(self) -> None:
         self.server = await asyncio.start_server(self._client, "127.0.0.1", 0)
@@ -59,16 +64,30 @@ class Proxy:
             return
         self.connections += 1
         self.pairs.append((w, uw))
-        for a, b in ((r, uw), (ur, w)):
-            t = asyncio.create_task(self._pipe(a, b))
+        for a, b, tap in ((r, uw, self._tap_rc), (ur, w, None)):
+            t = asyncio.create_task(self._pipe(a, b, tap))
             self.tasks.add(t)
             t.add_done_callback(self.tasks.discard)
 
+    def _tap_rc(self, data: bytes, decoder: msp.MspDecoder) -> None:
+        now = asyncio.get_running_loop().time()
+        for f in decoder.feed(data):
+            if f.cmd == MSP_SET_RAW_RC and len(f.payload) >= 8:
+                n = len(f.payload) // 2
+                self.rc.append((now, struct.unpack(f"<{n}H", f.payload[: 2 * n])))
+
     @staticmethod
-    async def _pipe(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+    async def _pipe(
+        r: asyncio.StreamReader,
+        w: asyncio.StreamWriter,
+        tap: Callable[[bytes, msp.MspDecoder], None] | None,
+    ) -> None:
+        decoder = msp.MspDecoder()
         with contextlib.suppress(OSError, asyncio.CancelledError):
             while data := await r.read(4096):
                 w.write(data)
+                if tap is not None:
+                    tap(data, decoder)
                 await w.drain()
         w.close()
 
@@ -184,7 +203,9 @@ class NeverArmable(AssertionError):
     pass
 
 
-async def start_stack(tmp: Path, *relay_extra: str) -> Stack:
+async def start_stack(
+    tmp: Path, *relay_extra: str, setup_extra: tuple[str, ...] = (), armable: bool = True
+) -> Stack:
     """quad-sim + SITL, fc-setup on the factory-default SITL, relay --fc betaflight;
     returns once Betaflight reports nothing that blocks arming.
 
@@ -193,13 +214,15 @@ async def start_stack(tmp: Path, *relay_extra: str) -> Stack:
     before this project's code runs: docs/BETAFLIGHT.md, "Known limits"); a second
     start in a fresh directory is then tried, and said so in the log."""
     try:
-        return await _start_stack(tmp / "a", *relay_extra)
+        return await _start_stack(tmp / "a", relay_extra, setup_extra, armable)
     except NeverArmable as exc:
         logging.getLogger(__name__).warning("SITL start failed (%s); starting it again", exc)
-        return await _start_stack(tmp / "b", *relay_extra)
+        return await _start_stack(tmp / "b", relay_extra, setup_extra, armable)
 
 
-async def _start_stack(tmp: Path, *relay_extra: str) -> Stack:
+async def _start_stack(
+    tmp: Path, relay_extra: tuple[str, ...], setup_extra: tuple[str, ...], armable: bool
+) -> Stack:
     os.makedirs(tmp, exist_ok=True)
     binary = sitl_binary()
     truth = tmp / "truth.jsonl"
@@ -226,7 +249,7 @@ async def _start_stack(tmp: Path, *relay_extra: str) -> Stack:
             (tmp / "quad-sim.log").read_text(),
         )
         await proxy.start()
-        rc, setup = await run(RELAY, "fc-setup", "--serial", proxy.url, within=30)
+        rc, setup = await run(RELAY, "fc-setup", "--serial", proxy.url, *setup_extra, within=30)
         assert rc == 0, setup
         proxy.cut()  # fc-setup has closed its side; make sure the SITL is free again
         key_path, _ = make_key(tmp)
@@ -247,6 +270,13 @@ async def _start_stack(tmp: Path, *relay_extra: str) -> Stack:
             *relay_extra,
         )
         stack = Stack(tmp, sim, proxy, relay, key_path, truth, setup)
+        if not armable:  # identified and usable, Betaflight's boot grace may still run
+            await stack.wait_health(
+                lambda h: h.get("rates_problem") is None and h.get("arming_disabled") is not None,
+                ARMABLE_WITHIN_S,
+                "the relay never identified the controller",
+            )
+            return stack
         try:
             await stack.wait_health(
                 lambda h: h.get("arming_disabled") == [] and h.get("rates_problem") is None,
