@@ -488,10 +488,12 @@ async def test_sitl_never_outlives_quad_sim(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(900)
+@pytest.mark.parametrize("bad", ["checks never run", "no MSP answer"])
 async def test_a_boot_whose_arming_checks_never_run_is_restarted(
-    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, bad: str
 ) -> None:
-    """The boot check's restart path, with a real SITL: the first probe reports a bad boot."""
+    """The boot check's restart path, with a real SITL: the first probe reports a bad boot
+    (its arming checks never run, or its MSP never answers)."""
     binary = sitl_binary()
     real_probe = bs._probe
     calls = 0
@@ -500,6 +502,8 @@ async def test_a_boot_whose_arming_checks_never_run_is_restarted(
         nonlocal calls
         calls += 1
         healthy = await real_probe(reader, writer)
+        if calls == 1 and bad == "no MSP answer":
+            raise TimeoutError
         return healthy and calls > 1
 
     monkeypatch.setattr(bs, "_probe", probe)
@@ -517,7 +521,9 @@ async def test_a_boot_whose_arming_checks_never_run_is_restarted(
         )
         assert ready.is_set()
         assert calls == 2
-        assert "boot 1 of 3: its arming checks never ran" in caplog.text
+        assert "boot 1 of 3: no MSP answer, or its arming checks never ran" in caplog.text
+        if bad == "no MSP answer":
+            assert "no MSP answer on TCP 5761" in caplog.text
         msp = await MspClient.connect()  # the second SITL serves MSP
         armed, _flags = await msp.status()
         assert not armed
