@@ -44,9 +44,9 @@ BF_LEVEL_S = 0.4
 """Betaflight: from the level RC frame to level (< LEVEL_DEG). Its serial task takes one
 MSP command per run, and this SITL runs it at about 40 Hz on this machine (RC acks at
 20/s beside 20 polls/s), so the frame waits 25-100 ms in its queue; then RC smoothing and
-the ANGLE loop take 5 deg to 1.5 deg in about 0.18 s. Measured 0.24-0.30 s. (The issue's
+the ANGLE loop take 5 deg to 1.5 deg in about 0.18 s. Measured 0.15-0.27 s. (The issue's
 "level within 0.7 s of the kill" = 0.5 s + 0.2 s leaves no room for that queue: against
-this SITL it held in about half the runs; docs/BETAFLIGHT.md.)"""
+this SITL it held in 9 of 13 runs, 0.65-0.77 s; docs/BETAFLIGHT.md.)"""
 MAX_FAILSAFE_SWING_DEG = 10.0
 """Largest tilt in the second after levelling (twice the 5 deg it levelled from)."""
 SETTLE_S = 0.8
