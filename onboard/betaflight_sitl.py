@@ -127,7 +127,8 @@ STOP_TIMEOUT_S = 3.0
 MAX_CATCH_UP_S = 0.5
 """When the plant lags the wall clock by more than this, it slips instead of racing."""
 STALL_S = 0.015
-"""A plant wake-up this late is logged (a stall of the FDM feed)."""
+"""A plant wake-up this late is a stall of the FDM feed: logged, and the plant runs only
+this much of the gap (the rest is slipped, see :meth:`BetaflightPlant.run`)."""
 TRUTH_HZ = 50.0
 TRUTH_FLUSH_S = 1.0
 ARMED_MOTOR_MIN = 0.01
@@ -603,13 +604,21 @@ class BetaflightPlant:
             if due <= 0:
                 continue
             if due > 1:
-                c.late_steps += due - 1
                 gap = due * dt
                 if gap > c.max_gap_s:
                     c.max_gap_s = gap
                 if gap >= STALL_S:
+                    # Betaflight saw no FDM packet for that long (its attitude and gyro
+                    # froze, so did its motor outputs): running the plant through the
+                    # gap on those outputs upset the vehicle (58 deg once, at a 143 ms
+                    # stall). The plant slips the gap instead, as a real airframe's
+                    # sensors never stop; its time "t" then lags the wall clock ("mono").
                     c.stalls += 1
-                    log.info("plant loop stalled %.0f ms at t=%.2f s", gap * 1e3, world.t)
+                    log.info("plant loop stalled %.0f ms at t=%.2f s: slipped", gap * 1e3, world.t)
+                    keep = max(1, round(STALL_S / dt))
+                    start += (due - keep) * dt
+                    due = keep
+                c.late_steps += due - 1
             world.advance(self.motors, due)
             self.k += due
             if self.truth_log is not None and self.k >= next_truth:
