@@ -121,6 +121,11 @@ and an ARM_SWITCH / NOT_DISARMED block clears on a low switch)."""
 ARM_CONFIRM_S = 2.0
 """Switch high this long without Betaflight reporting ARMED: the arm is refused (the
 ground station waits 3 s for ARMED)."""
+ARM_RETOGGLES = 2
+"""Within ARM_CONFIRM_S, the switch goes low and high again at most this often when
+Betaflight's only block is ARM_SWITCH (see ``_only_arm_switch``)."""
+ARM_STATUS_SETTLE_S = 0.15
+"""A status read this soon after the switch went high may predate Betaflight seeing it."""
 ARM_POWER_MAX = 0.05
 STALE_S = 0.5
 """Cached attitude / status older than this is not used (heading loop off, no answer)."""
@@ -303,6 +308,8 @@ class BetaflightBackend:
         self._sp_t_in: float | None = None
         self.phase = ArmPhase.DISARMED
         self._phase_frames = 0
+        self._phase_t0 = 0.0
+        self._retoggles = 0
         self._arm_deadline = 0.0
         self.rates: Rates | None = None
         self.rates_problem: str | None = "settings not read yet"
@@ -454,17 +461,31 @@ class BetaflightBackend:
         for code in flag_codes(st.arming_disable_flags, st.arming_flag_count):
             self.checker.log_code(t, Module.ATTITUDE_CTRL, code)
 
-    def _set_phase(self, phase: ArmPhase) -> None:
+    def _set_phase(self, phase: ArmPhase, retoggle: bool = False) -> None:
         self.phase = phase
         self._phase_frames = 0
-        if phase == ArmPhase.ARM_HIGH:
+        self._phase_t0 = time.monotonic()
+        if phase == ArmPhase.ARM_LOW and not retoggle:
+            self._retoggles = 0
+        if phase == ArmPhase.ARM_HIGH and not retoggle:
             self._arm_deadline = time.monotonic() + ARM_CONFIRM_S
+
+    def _only_arm_switch(self) -> bool:
+        """Betaflight's only arming block is ARM_SWITCH, in a status read after the switch
+        went high: another flag was set for a moment while the switch was high (RXLOSS
+        in an RC gap, LOAD on a busy SITL), which latches ARM_SWITCH until the switch is
+        seen low; a pilot would flick the switch again."""
+        st = self.status
+        if st is None or self.status_t < self._phase_t0 + ARM_STATUS_SETTLE_S:
+            return False
+        names = arming_disable_names(st.arming_disable_flags, st.arming_flag_count)
+        return names == ["ARM_SWITCH"]
 
     def _step_phase(self) -> None:
         """Advance the arming state machine by one RC frame."""
         self._phase_frames += 1
         if self.phase == ArmPhase.ARM_LOW and self._phase_frames >= ARM_LOW_FRAMES:
-            self._set_phase(ArmPhase.ARM_HIGH)
+            self._set_phase(ArmPhase.ARM_HIGH, retoggle=self._retoggles > 0)
         elif self.phase == ArmPhase.ARM_HIGH:
             if self.fc_armed:
                 log.info("armed (confirmed by MSP_STATUS_EX)")
@@ -474,6 +495,10 @@ class BetaflightBackend:
                     f"Betaflight did not arm within {ARM_CONFIRM_S:g} s: {self._flags()}",
                     flags=True,
                 )
+            elif self._retoggles < ARM_RETOGGLES and self._only_arm_switch():
+                self._retoggles += 1
+                log.info("Betaflight blocks arming with ARM_SWITCH only: switch low and high again")
+                self._set_phase(ArmPhase.ARM_LOW, retoggle=True)
 
     def _flags(self) -> str:
         st = self.status
