@@ -9,58 +9,33 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
-import json
 import logging
 import math
-import signal
 import sys
-from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from groundstation import admin, helptext, operator_cli
-from groundstation.client import ControllerError, LinkClient, LinkError, RequestTimeout
+from groundstation.admin_commands import run_admin
+from groundstation.client import ControllerError, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
-from groundstation.flight import (
-    EXIT_ABORTED,
-    EXIT_ERROR,
-    EXIT_LINK,
-    EXIT_OK,
-    EXIT_USAGE,
-    FlightSession,
-    Pilot,
-)
-from groundstation.flightlog import FlightLog, Publisher
+from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, EXIT_USAGE
 from groundstation.logreader import LogInvalid, read_log
-from groundstation.sim import SimError, SimStack
+from groundstation.options import PROG, VERSION, Options, UsageError, err
+from groundstation.session import check_link, fly_session, print_flight_report
+from groundstation.sim import SimError
 from groundstation.tables import Table, TableInvalid, load_table
-from shared.envelope import KeyFileError, read_key_file, write_key_file
+from shared.envelope import KeyFileError, write_key_file
 from shared.extras import MissingExtra
-from shared.ids import Module
-from shared.messages import ParamInfo
 from shared.models import HostPort, parse_hostport
 
 if TYPE_CHECKING:
     from groundstation.preflight import PreflightResult
 
+__all__ = ["UsageError", "apply_config", "build_parser", "main", "print_flight_report"]
 
-def _version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("quadlink")
-    except Exception:
-        return "unknown"
-
-
-VERSION = _version()
-PROG = "groundstation"
-
-
-class UsageError(Exception):
-    """Bad command-line input: one line, exit 2."""
+_err = err
 
 
 class _Parser(argparse.ArgumentParser):
@@ -232,87 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# ---------------------------------------------------------------------- link setup
-
-
-@dataclass
-class Link:
-    client: LinkClient
-    sim: SimStack | None
-    relay: HostPort
-
-
-def _link_modes(args: argparse.Namespace) -> list[str]:
-    given = (("--relay", args.relay is not None), ("--listen", args.listen is not None))
-    return [opt for opt, on in (*given, ("--sim", bool(args.sim))) if on]
-
-
-def _check_link_args(args: argparse.Namespace) -> bytes | None:
-    modes = _link_modes(args)
-    if len(modes) > 1:
-        raise UsageError(f"{' and '.join(modes)} exclude each other: give one of them")
-    if args.sim:
-        if args.key is not None:
-            raise UsageError("--sim starts its own relay and key: leave out --key")
-        return None
-    if not modes or args.key is None:
-        raise UsageError(
-            "give --relay HOST:PORT (or --listen HOST:PORT for a relay in dial mode) "
-            "and --key KEYFILE, or --sim"
-        )
-    try:
-        return read_key_file(args.key)
-    except KeyFileError as exc:
-        raise UsageError(str(exc)) from None
-
-
-@contextlib.asynccontextmanager
-async def open_link(args: argparse.Namespace, key: bytes | None) -> AsyncIterator[Link]:
-    """Start the simulator if asked, open the client, and check the link (link first)."""
-    async with contextlib.AsyncExitStack() as stack:
-        sim: SimStack | None = None
-        if args.sim:
-            relay_args: list[str] = []
-            if getattr(args, "failsafe_power", None) is not None:  # the same on both sides
-                relay_args += ["--failsafe-power", str(args.failsafe_power)]
-                relay_args += ["--failsafe-duration", str(args.failsafe_duration)]
-            sim = await stack.enter_async_context(
-                SimStack(seed=args.seed, extra_relay_args=relay_args)
-            )
-            assert sim.relay is not None and sim.key_path is not None
-            relay, key = sim.relay, read_key_file(sim.key_path)
-            client = LinkClient(relay, key)
-        elif args.listen is not None:
-            assert key is not None
-            client = LinkClient.listening(args.listen, key)
-        else:
-            assert key is not None
-            client = LinkClient(args.relay, key)
-        await stack.enter_async_context(client)
-        if client.listen is not None:
-            print(
-                f"waiting on {client.listen} for the relay to dial in "
-                f"(up to {args.listen_timeout:g} s)",
-                file=sys.stderr,
-            )
-        relay = await client.wait_for_relay(args.listen_timeout)
-        if client.listen is not None:
-            print(f"relay dialled in from {relay}", file=sys.stderr)
-        await client.check_link(args.hello_timeout)
-        client.keep_session()  # a relay restart mid-command: join again by itself
-        yield Link(client, sim, relay)
-
-
-def _err(msg: str) -> None:
-    print(f"{PROG}: {msg}", file=sys.stderr)
-
-
 # ---------------------------------------------------------------------- commands
 
 
-def cmd_keygen(args: argparse.Namespace) -> int:
+def cmd_keygen(args: Options) -> int:
     try:
-        write_key_file(args.keyfile, force=args.force)
+        write_key_file(args.need_path(args.keyfile), force=args.force)
     except KeyFileError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
@@ -332,17 +232,18 @@ def _load(path: Path, max_tilt: float) -> Table:
         raise SystemExit(EXIT_USAGE) from None
 
 
-def cmd_check(args: argparse.Namespace) -> int:
-    table = _load(args.table, args.max_tilt)
+def cmd_check(args: Options) -> int:
+    path = args.need_path(args.table)
+    table = _load(path, args.max_tilt_deg)
     ex = table.extremes()
     n = len(table.rows)
-    print(f"{args.table}: ok, {n} row{'s' if n != 1 else ''}, {table.duration:g} s (+1 s arming)")
+    print(f"{path}: ok, {n} row{'s' if n != 1 else ''}, {table.duration:g} s (+1 s arming)")
     for w in table.warnings():
         print(w, file=sys.stderr)
     for col, (lo, hi) in ex.items():
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
-    if not getattr(args, "sim", False):
+    if not args.sim:
         return EXIT_OK
     from groundstation.preflight import preflight
 
@@ -350,233 +251,40 @@ def cmd_check(args: argparse.Namespace) -> int:
     print(f"  {result.summary()}")
     problem = result.problem()
     if problem is not None:
-        _err(f"{args.table}: {problem}")
+        _err(f"{path}: {problem}")
         return EXIT_ABORTED  # 1: the simulated flight does not end well
     return EXIT_OK
 
 
-def _preflight(args: argparse.Namespace, table: Table) -> PreflightResult:
+def _preflight(args: Options, table: Table) -> PreflightResult:
     """The preflight simulation before a table flight; one warning line when it fails."""
     from groundstation.preflight import preflight
 
-    result = preflight(table, args.seed if args.sim else 1)
+    link = args.need_link()
+    result = preflight(table, link.seed if link.sim else 1)
     problem = result.problem()
     if problem is not None:
         _err(f"warning: preflight: {args.table}: {problem}")
     return result
 
 
-async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) -> Publisher | None:
-    if spec is None:
-        return None
-    try:
-        from groundstation.dashboard import Dashboard  # the dashboard engineer's package
-    except ImportError as exc:
-        raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
-    dash = Dashboard(host=spec.host, port=spec.port)
-    await dash.start()
-    stack.push_async_callback(dash.stop)
-    print(f"dashboard: {dash.url}", file=sys.stderr)
-    return dash
-
-
-def _install_abort(session: FlightSession) -> Callable[[], None]:
-    loop = asyncio.get_running_loop()
-
-    def on_sigint() -> None:
-        first = session.phase.value == "flying"
-        armed = session.last_sp.armed
-        session.interrupt("Ctrl-C")
-        if not armed:
-            msg = "\nCtrl-C: not armed, ending the session"
-        elif first and session.phase.value == "abort":
-            msg = "\nabort: levelling and descending; Ctrl-C again disarms at once"
-        else:
-            msg = "\nabort: disarming now"
-        print(msg, file=sys.stderr)
-
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    loop.add_signal_handler(signal.SIGINT, on_sigint)
-    loop.add_signal_handler(signal.SIGTERM, lambda: session.interrupt("SIGTERM"))
-
-    def remove() -> None:
-        # back to asyncio.run's own handler (it cancels the main task: clean-up still runs)
-        for sig, handler in previous.items():
-            loop.remove_signal_handler(sig)
-            if handler is not None:
-                signal.signal(sig, handler)
-
-    return remove
-
-
-async def _failsafe_settings(args: argparse.Namespace, link: Link) -> None:
-    """The controller's own failsafe (CONNECTION) against our abort settings.
-
-    ``--sim``: set to match (SET_CONFIG by name). A real controller: read once and warn
-    (one line) when it differs; the operator sets it with ``param set CONNECTION``.
-    """
-    power, duration = args.failsafe_power, args.failsafe_duration
-    if link.sim is not None:
-        changed = await admin.match_failsafe(link.client, power, duration)
-        if changed:
-            done = ", ".join(f"{n.name} {o.value:g} -> {n.value:g}" for o, n in changed)
-            print(f"simulator: CONNECTION {done} (as the abort settings)", file=sys.stderr)
-        return
-    hint = "keep them equal to --failsafe-power/--failsafe-duration"
-    try:
-        have = await admin.controller_failsafe(link.client)
-    except (ControllerError, RequestTimeout, admin.AdminError) as exc:
-        _err(f"warning: cannot read the controller's CONNECTION failsafe settings ({exc}); {hint}")
-        return
-    diffs = admin.failsafe_differences(have, power, duration)
-    if diffs:
-        what = ", ".join(
-            f"{n} {'missing' if got is None else f'{got:g}'} (ground station: {want:g})"
-            for n, got, want in diffs
-        )
-        fix = " && ".join(f"groundstation param set CONNECTION {n} {w:g}" for n, _, w in diffs)
-        _err(f"warning: the controller's failsafe differs: {what}; to match: {fix}")
-
-
-async def fly_session(
-    args: argparse.Namespace,
-    key: bytes | None,
-    mode: str,
-    make_pilot: Callable[[], Pilot],
-    table_name: str | None,
-    runner: Callable[[FlightSession], Awaitable[int]] | None = None,
-    preflight: PreflightResult | None = None,
-) -> int:
-    """Everything a flight needs: link, log, dashboard, session, report."""
-    from groundstation.progress import Progress
-
-    async with contextlib.AsyncExitStack() as stack:
-        link = await stack.enter_async_context(open_link(args, key))
-        await _failsafe_settings(args, link)  # before anything is armed
-        baseline = link.client.status
-        dash = await _dashboard(args.dashboard, stack)
-        label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl
-        try:
-            flog = FlightLog(args.log, label, dash)
-        except OSError as exc:
-            _err(f"{args.log}: cannot create the flight log: {exc.strerror or exc}; not arming")
-            return EXIT_ERROR
-        flog.write(
-            "start",
-            mode=mode,
-            table=table_name,
-            relay=str(link.relay),
-            sim=bool(args.sim),
-            version=VERSION,
-        )
-        if flog.failure is not None:  # before arming: refuse rather than fly unrecorded
-            flog.close()
-            _err(f"{flog.path}: cannot write the flight log: {flog.failure}; not arming")
-            return EXIT_ERROR
-        link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
-        if preflight is not None:
-            flog.event("preflight", ("ok: " if preflight.ok else "FAILED: ") + preflight.summary())
-        progress = Progress()
-        pilot = make_pilot()
-        session = FlightSession(
-            link.client,
-            pilot,
-            flog,
-            failsafe_power=args.failsafe_power,
-            failsafe_duration=args.failsafe_duration,
-            baseline=baseline,
-            on_update=progress.update,
-        )
-        remove = _install_abort(session)
-        feed_task: asyncio.Task[None] | None = None
-        if link.sim is not None and link.sim.truth_log is not None:
-            from groundstation.schedule import Periodic
-            from groundstation.truthfeed import TRUTH_POLL_S, TruthFeed
-
-            feed = TruthFeed(link.sim.truth_log, flog)
-            ticker = Periodic(TRUTH_POLL_S, lambda k: feed.poll())
-            feed_task = asyncio.create_task(ticker.run(), name="truth feed")
-        try:
-            code = await (runner(session) if runner is not None else session.run())
-        except BaseException as exc:
-            flog.write("error", message=str(exc) or type(exc).__name__)
-            session.result, session.exit_code = "error", EXIT_ERROR
-            raise
-        finally:
-            if feed_task is not None:
-                feed_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await feed_task
-            remove()
-            progress.finish()
-            session.end_record()
-            flog.close()
-        truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
-        if link.sim is not None:
-            link.sim.keep_truth_log(truth)  # copied once quad-sim has stopped and flushed it
-    print_flight_report(
-        flog.path,
-        truth if args.sim and truth.exists() else None,
-        args.no_plot,
-        # the log stopped early (a full disk): no `end` record, the session knows the result
-        outcome=(session.result, code) if flog.failure is not None else None,
-    )
-    if preflight is not None:
-        print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
-    if flog.failure_text is not None:
-        _err(flog.failure_text)
-    if session.error_message is not None:
-        _err(f"{session.error_message}; nothing was flown, see {flog.path}")
-    if code == EXIT_ABORTED:
-        why = f" ({session.abort_reason})" if session.abort_reason else ""
-        _err(f"flight aborted{why}; see {flog.path}")
-    return code
-
-
-def print_flight_report(
-    log: Path, truth: Path | None, no_plot: bool, outcome: tuple[str, int] | None = None
-) -> None:
-    """Every flight's report, from its log; a damaged log never changes the flight's result.
-
-    ``outcome`` (result, exit code) stands in for a log that stopped before its end record.
-    """
-    from groundstation.report import analyse
-
-    try:
-        rep = analyse(log, truth)
-    except LogInvalid as exc:  # e.g. a disk that filled mid-line
-        _err(f"no flight report: {exc}")
-        return
-    if outcome is not None:
-        rep.result, rep.exit_code = outcome
-    if not no_plot and rep.armed:  # a session that never armed: one line, no picture
-        try:
-            from groundstation.plot import plot_log
-
-            rep.picture = plot_log(log)
-        except MissingExtra as exc:
-            _err(f"no picture: {exc}")
-        except OSError as exc:  # e.g. the same full disk that stopped the log
-            _err(f"no picture: cannot write it: {exc.strerror or exc}")
-    print(rep.text())
-
-
-def cmd_fly(args: argparse.Namespace) -> int:
+def cmd_fly(args: Options) -> int:
     from groundstation.table_pilot import TablePilot
 
-    table = _load(args.table, args.max_tilt)  # the whole table, before anything is sent
-    key = _check_link_args(args)
+    path = args.need_path(args.table)
+    table = _load(path, args.need_flight().max_tilt_deg)  # the whole table, before anything is sent
+    key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
     return asyncio.run(
-        fly_session(args, key, "table", lambda: TablePilot(table), str(args.table), preflight=pre)
+        fly_session(args, key, "table", lambda: TablePilot(table), str(path), preflight=pre)
     )
 
 
-def cmd_joystick(args: argparse.Namespace) -> int:
+def cmd_joystick(args: Options) -> int:
     from groundstation import joystick_flight
 
     if args.list_devices:
-        return asyncio.run(joystick_flight.list_devices(args.list_duration))
+        return asyncio.run(joystick_flight.list_devices(args.list_duration_s))
     if args.keyboard:
         from groundstation.keyboard import fly_keyboard, stdin_problem
 
@@ -584,172 +292,44 @@ def cmd_joystick(args: argparse.Namespace) -> int:
             raise UsageError("--keyboard has its own keys: leave out --mapping")
         if (why := stdin_problem()) is not None:
             raise UsageError(why)
-        return asyncio.run(fly_keyboard(args, _check_link_args(args)))
-    mapping = joystick_flight.load_mapping_arg(args.mapping, args.max_tilt)
-    key = _check_link_args(args)
+        return asyncio.run(fly_keyboard(args, check_link(args.need_link())))
+    mapping = joystick_flight.load_mapping_arg(args.mapping, args.need_flight().max_tilt_deg)
+    key = check_link(args.need_link())
     return asyncio.run(joystick_flight.fly(args, key, mapping))
 
 
-# ---------------------------------------------------------------------- admin
-
-
-def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    cells = [[str(h) for h in headers]] + [[str(c) for c in r] for r in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    out = []
-    for n, r in enumerate(cells):
-        out.append("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
-        if n == 0:
-            out.append("  ".join("-" * w for w in widths))
-    return "\n".join(out)
-
-
-def _fmt_value(v: float | int) -> str:
-    return str(v) if isinstance(v, int) else f"{v:.6g}"
-
-
-def _param_json(module: str, p: ParamInfo) -> dict[str, Any]:
-    """One parameter for ``param list/get --json``."""
-    return {
-        "module": module,
-        "id": p.param,
-        "name": p.name,
-        "type": p.type.name.lower(),
-        "value": p.value,
-    }
-
-
-def _module_name(mid: int) -> str:
-    return Module(mid).name if mid in Module._value2member_map_ else str(mid)
-
-
-async def _admin(args: argparse.Namespace, key: bytes | None) -> int:
-    async with open_link(args, key) as link:
-        c = link.client
-        cmd = args.command if args.command != "param" else f"param {args.param_cmd}"
-        if cmd == "modules":
-            rows = await admin.modules(c)
-            if args.json:
-                print(
-                    json.dumps(
-                        [{"module": r.module, "name": r.name, "active": r.active} for r in rows]
-                    )
-                )
-            else:
-                print(
-                    _table(
-                        ["id", "module", "active"],
-                        [[r.module, r.name, "yes" if r.active else "no"] for r in rows],
-                    )
-                )
-        elif cmd == "param list":
-            mid, mname = await admin.resolve_module(c, args.module)
-            params = await admin.list_params(c, mid)
-            if args.json:
-                print(json.dumps([_param_json(mname, p) for p in params]))
-            else:
-                print(f"{mname} ({mid}): {len(params)} parameters")
-                print(
-                    _table(
-                        ["id", "name", "type", "value"],
-                        [
-                            [p.param, p.name, p.type.name.lower(), _fmt_value(p.value)]
-                            for p in params
-                        ],
-                    )
-                )
-        elif cmd == "param get":
-            mid, mname = await admin.resolve_module(c, args.module)
-            p = await admin.get_param(c, mid, args.name)
-            if args.json:
-                print(json.dumps(_param_json(mname, p)))
-            else:
-                print(f"{mname}.{p.name} = {_fmt_value(p.value)} ({p.type.name.lower()})")
-        elif cmd == "param set":
-            mid, mname = await admin.resolve_module(c, args.module)
-            old, new = await admin.set_param(c, mid, args.name, args.value)
-            if args.json:
-                print(
-                    json.dumps(
-                        {
-                            "module": mname,
-                            "name": new.name,
-                            "type": new.type.name.lower(),
-                            "old": old.value,
-                            "new": new.value,
-                        }
-                    )
-                )
-            else:
-                print(f"{mname}.{new.name}: {_fmt_value(old.value)} -> {_fmt_value(new.value)}")
-        elif cmd == "errors":
-            entries = await admin.errors(c)
-            if args.json:
-                print(
-                    json.dumps(
-                        [
-                            {
-                                "time_ms": e.time_ms,
-                                "module": _module_name(e.module),
-                                "code": e.code,
-                                "event": admin.checker_event_name(e.code),
-                            }
-                            for e in entries
-                        ]
-                    )
-                )
-            elif not entries:
-                print("no entries in the controller's checker log")
-            else:
-                print(
-                    _table(
-                        ["time (s)", "module", "code", "event"],
-                        [
-                            [
-                                f"{e.time_ms / 1000:.3f}",
-                                _module_name(e.module),
-                                e.code,
-                                admin.checker_event_name(e.code),
-                            ]
-                            for e in entries
-                        ],
-                    )
-                )
-        elif cmd == "reset":
-            await admin.reset(c)
-            print(json.dumps({"reset": "ok"}) if args.json else "controller reset: ok")
-    return EXIT_OK
-
-
-def cmd_admin(args: argparse.Namespace) -> int:
-    key = _check_link_args(args)
-    if args.sim:
+def cmd_admin(args: Options) -> int:
+    key = check_link(args.need_link())
+    if args.need_link().sim:
         print(operator_cli.NOTHING_PERSISTS, file=sys.stderr)
-    return asyncio.run(_admin(args, key))
+    return asyncio.run(run_admin(args, key))
 
 
-def cmd_plot(args: argparse.Namespace) -> int:
+def cmd_plot(args: Options) -> int:
     from groundstation.plot import plot_log
 
-    out = plot_log(args.logfile, args.out)  # LogInvalid for anything not a flight log
+    # LogInvalid for anything not a flight log
+    out = plot_log(args.need_path(args.logfile), args.out)
     print(out)
     return EXIT_OK
 
 
-def cmd_replay(args: argparse.Namespace) -> int:
-    read_log(args.logfile)  # LogInvalid before anything is served
+def cmd_replay(args: Options) -> int:
+    log = args.need_path(args.logfile)
+    read_log(log)  # LogInvalid before anything is served
     try:  # the dashboard package's own replay command: serve, play, linger, stop
         from groundstation.dashboard.cli import run_replay
     except ImportError as exc:
         raise UsageError(f"the dashboard is not available in this installation ({exc})") from None
     spec = args.dashboard
+    assert spec is not None  # required by the parser
     try:
-        return asyncio.run(run_replay(args.logfile, spec.host, spec.port, args.speed, args.linger))
+        return asyncio.run(run_replay(log, spec.host, spec.port, args.speed, args.linger_s))
     except KeyboardInterrupt:
         return EXIT_OK  # Ctrl-C is how a lingering replay ends
 
 
-COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+COMMANDS: dict[str, Callable[[Options], int]] = {
     "keygen": cmd_keygen,
     "check": cmd_check,
     "fly": cmd_fly,
@@ -763,6 +343,11 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "report": operator_cli.cmd_report,
     "sim": operator_cli.cmd_sim,
 }
+
+
+def _link_modes(args: argparse.Namespace) -> list[str]:
+    given = (("--relay", args.relay is not None), ("--listen", args.listen is not None))
+    return [opt for opt, on in (*given, ("--sim", bool(args.sim))) if on]
 
 
 def apply_config(args: argparse.Namespace) -> None:
@@ -789,12 +374,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         _err(str(exc))
         return EXIT_USAGE
+    opts = Options.from_namespace(args)
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
+        level=logging.DEBUG if opts.verbose else logging.WARNING,
         format="%(name)s: %(levelname)s: %(message)s",
     )
     try:
-        return COMMANDS[args.command](args)
+        return COMMANDS[opts.command](opts)
     except UsageError as exc:
         _err(str(exc))
         return EXIT_USAGE
@@ -805,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)  # LOG:LINE: message, like a table's errors
         return EXIT_USAGE
     except (LinkError, SimError) as exc:
-        flying = args.command in ("fly", "joystick")
+        flying = opts.command in ("fly", "joystick")
         _err(f"{exc}{'; not arming' if flying else ''}")
         return EXIT_LINK
     except admin.AdminError as exc:

@@ -13,7 +13,6 @@ the user set them.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import os
@@ -35,7 +34,9 @@ from groundstation.joystick import (
     load_mapping,
     mapping_for,
 )
+from groundstation.options import Options, UsageError
 from groundstation.schedule import Periodic
+from groundstation.session import fly_session
 from shared.extras import require
 from shared.ids import RelayState
 from shared.messages import RelayStatus
@@ -233,8 +234,6 @@ async def run_with_input(session: FlightSession, inp: JoystickInput) -> int:
 def load_mapping_arg(path: Path | None, max_tilt: float) -> Mapping | None:
     if path is None:
         return None
-    from groundstation.cli import UsageError
-
     try:
         return load_mapping(path, max_tilt)
     except MappingError as exc:
@@ -246,11 +245,11 @@ def _say(msg: str) -> None:
     sys.stderr.flush()
 
 
-async def fly(args: argparse.Namespace, key: bytes | None, mapping: Mapping | None) -> int:
-    from groundstation.cli import fly_session
+async def fly(args: Options, key: bytes | None, mapping: Mapping | None) -> int:
 
+    max_tilt = args.need_flight().max_tilt_deg
     pg = init_pygame()
-    sticks = StickPilot(mapping or mapping_for("", args.max_tilt))
+    sticks = StickPilot(mapping or mapping_for("", max_tilt))
     holder: dict[str, JoystickInput] = {}
 
     async def runner(session: FlightSession) -> int:
@@ -259,7 +258,7 @@ async def fly(args: argparse.Namespace, key: bytes | None, mapping: Mapping | No
             sticks,
             session,
             fixed_mapping=mapping is not None,
-            max_tilt=args.max_tilt,
+            max_tilt=max_tilt,
             notify=_say,
         )
         holder["inp"] = inp

@@ -26,7 +26,6 @@ armed. Nothing here uses curses.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import os
@@ -40,7 +39,9 @@ from typing import Any
 
 from groundstation.flight import FlightSession
 from groundstation.joystick import Action, Mapping, Outcome, StickPilot, mapping_from_dict
+from groundstation.options import Options
 from groundstation.schedule import Periodic
+from groundstation.session import fly_session
 
 KEYBOARD_INSTANCE = -1
 """The keyboard's device instance (SDL's are >= 0)."""
@@ -264,14 +265,14 @@ def _say(msg: str) -> None:
     sys.stderr.flush()
 
 
-async def fly_keyboard(args: argparse.Namespace, key: bytes | None) -> int:
+async def fly_keyboard(args: Options, key: bytes | None) -> int:
     """``joystick --keyboard``: the joystick session with the keyboard as its device."""
-    from groundstation.cli import fly_session
     from groundstation.joystick_flight import JoystickPilot, act_on
 
     mapping = KEYBOARD_MAPPING
-    if args.max_tilt is not None and mapping.limits.max_tilt_deg > args.max_tilt:
-        lim = mapping.limits.model_copy(update={"max_tilt_deg": args.max_tilt})
+    max_tilt = args.need_flight().max_tilt_deg
+    if mapping.limits.max_tilt_deg > max_tilt:
+        lim = mapping.limits.model_copy(update={"max_tilt_deg": max_tilt})
         mapping = mapping.model_copy(update={"limits": lim})
     sticks = StickPilot(mapping)
     device = KeyboardDevice(sticks)

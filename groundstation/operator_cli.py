@@ -13,13 +13,13 @@ two stay small; neither imports the other's internals.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import signal
 import sys
 from pathlib import Path
 
+from groundstation.options import Options
 from groundstation.report import analyse
 from groundstation.sim import SimError, SimStack
 from shared.envelope import KeyFileError, read_key_file, write_key_file
@@ -38,10 +38,11 @@ def truth_beside(log: Path) -> Path | None:
     return cand if cand.is_file() and not log.stem.endswith("-truth") else None
 
 
-def cmd_report(args: argparse.Namespace) -> int:
+def cmd_report(args: Options) -> int:
     """The flight report of a log; LogInvalid (exit 2) for anything that is not one."""
-    rep = analyse(args.logfile, truth_beside(args.logfile))
-    png = args.logfile.with_suffix(".png")
+    log = args.need_path(args.logfile)
+    rep = analyse(log, truth_beside(log))
+    png = log.with_suffix(".png")
     if png.is_file():
         rep.picture = png
     print(json.dumps(rep.as_dict()) if args.json else rep.text())
@@ -65,7 +66,7 @@ def _sim_key(path: Path | None) -> Path | None:
     return path
 
 
-async def run_sim(args: argparse.Namespace) -> int:
+async def run_sim(args: Options) -> int:
     key = _sim_key(args.key)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -101,5 +102,5 @@ async def run_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
+def cmd_sim(args: Options) -> int:
     return asyncio.run(run_sim(args))
