@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from groundstation.client import LinkClient
-from shared.ids import Module, ParamType
+from shared.ids import CheckerEvent, Module, ParamType
 from shared.messages import (
     Ack,
     CheckerEntry,
@@ -74,12 +74,10 @@ def known_ranges() -> dict[tuple[str, str], KnownRange]:
 
 
 def checker_event_name(code: int) -> str:
-    """The reference firmware's name for a LIST_CHECKER code, or the number."""
+    """The project's controller's name for a LIST_CHECKER code, or the number."""
     try:
-        from onboard.checker import Event
-
-        return Event(code).name
-    except Exception:
+        return CheckerEvent(code).name
+    except ValueError:
         return str(code)
 
 

@@ -31,8 +31,8 @@ own), or a WATCHDOG_DISARMED / DISARMED / RESET the session did not ask for, is 
 and handed to the pilot through :meth:`Pilot.relay_state` (a table aborts for good: the
 controller has run its own watchdog meanwhile, PROTOCOL.md section 7).
 
-The LIST_CHECKER codes are the protocol's; their one definition is ``onboard.checker.Event``
-(a small module: stdlib and ``shared.ids`` only), imported from there.
+The LIST_CHECKER codes are the protocol's; their one definition is
+``shared.ids.CheckerEvent`` (the controller's ``onboard.checker.Event`` is the same class).
 """
 
 from __future__ import annotations
@@ -48,10 +48,10 @@ from typing import Any, Protocol
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
-from onboard.checker import Event
 from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
-from shared.ids import Module, RelayState, SetpointFlag
+from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
+    ARM_MAX_POWER,
     CheckerEntry,
     CurrOutput,
     CurrOutputResponse,
@@ -62,6 +62,7 @@ from shared.messages import (
     RelayStatus,
     RequestMeasurement,
     Setpoint,
+    failsafe_setpoint,
 )
 
 log = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
 """The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
 ABORT_HOVER_MARGIN = 1.1
 ABORT_MAX_POWER = 0.9
-IDLE_POWER = 0.05
+IDLE_POWER = ARM_MAX_POWER
 """At or below this power the vehicle is on the ground: an abort disarms at once."""
 
 ARM_CONFIRM_LIMIT_S = 3.0
@@ -88,7 +89,12 @@ CHECKER_TIMEOUT_S = 0.5
 CHECKER_READ_RETRIES = 1
 ARM_LIMIT = ARM_CONFIRM_LIMIT_S - 1e-9  # the tick at exactly the limit counts
 _NOT_ARMED = frozenset(
-    {Event.DISARMED, Event.WATCHDOG_DISARMED, Event.LANDED_DISARMED, Event.RESET}
+    {
+        CheckerEvent.DISARMED,
+        CheckerEvent.WATCHDOG_DISARMED,
+        CheckerEvent.LANDED_DISARMED,
+        CheckerEvent.RESET,
+    }
 )
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
@@ -161,11 +167,11 @@ def arm_state(
     armed: CheckerEntry | None = None
     refused = False
     for e in new_entries(entries, base):
-        if e.code == Event.ARMED:
+        if e.code == CheckerEvent.ARMED:
             armed = e
         elif e.code in _NOT_ARMED:
             armed = None
-        elif e.code == Event.ARM_REFUSED:
+        elif e.code == CheckerEvent.ARM_REFUSED:
             refused = True
     return armed, refused
 
@@ -180,7 +186,7 @@ def controller_faults(
     fired: CheckerEntry | None = None
     disarmed: CheckerEntry | None = None
     for e in new_entries(entries, base):
-        if e.code == Event.WATCHDOG_FIRED and fired is None:
+        if e.code == CheckerEvent.WATCHDOG_FIRED and fired is None:
             fired = e
         elif e.code in _NOT_ARMED and disarmed is None:
             disarmed = e
@@ -217,8 +223,7 @@ def abort_power(last_power: float, hover: float | None) -> float:
 
 def abort_setpoint(last: Setpoint, power: float) -> Setpoint:
     """The abort setpoint: level, same heading, ARM|FAILSAFE: the controller lands itself."""
-    flags = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
-    return Setpoint(power, 0.0, 0.0, last.angle_z, flags)
+    return failsafe_setpoint(last, power)
 
 
 DISARM = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
@@ -389,7 +394,7 @@ class FlightSession:
             if down:
                 e = down[-1]
                 self.flog.event(
-                    "controller_disarmed", f"{Event(e.code).name} at {e.time_ms} ms: landed"
+                    "controller_disarmed", f"{CheckerEvent(e.code).name} at {e.time_ms} ms: landed"
                 )
                 self._start_disarm()
             return
@@ -414,7 +419,7 @@ class FlightSession:
         if entries:
             self._fault_base = entries[-1]
         if disarmed is not None:
-            what = Event(disarmed.code).name
+            what = CheckerEvent(disarmed.code).name
             msg = f"controller disarmed itself ({what} at {disarmed.time_ms} ms)"
             self.controller_armed = False
             self.flog.event("controller_disarmed", msg)

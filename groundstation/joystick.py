@@ -31,15 +31,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from groundstation.config import read_toml
 from shared.ids import SetpointFlag
-from shared.messages import Setpoint
+from shared.messages import ARM_MAX_POWER, Setpoint
 from shared.quaternion import wrap_deg
 
 POWER_ZERO = 0.02
 """Arming needs the power stick at or below this (0..1)."""
 ARM_HOLD_S = 0.5
 """After arming, power is held at 0 this long: the controller arms only on an ARM setpoint
-with power < 0.05, so the first ones must go out at zero whatever the stick does."""
-DISARM_POWER_MAX = 0.05
+with power < ARM_MAX_POWER, so the first ones must go out at zero whatever the stick does."""
+DISARM_POWER_MAX = ARM_MAX_POWER
 """The disarm button works only with the power this low (landed); kill always works."""
 
 

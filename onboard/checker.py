@@ -11,49 +11,17 @@ per (module, code); the full counts are in :attr:`Checker.counts`.
 from __future__ import annotations
 
 from collections import Counter, deque
-from enum import IntEnum
 
-from shared.ids import Module
+from shared.ids import CheckerEvent, Module
 
 CHECKER_CAPACITY = 64
 REPEAT_INTERVAL_S = 1.0
 
 
-class Event(IntEnum):
-    """Event codes (u16) of LIST_CHECKER entries; docs/ONBOARD.md lists them."""
+Event = CheckerEvent
+"""The event codes: one definition, :class:`shared.ids.CheckerEvent` (a wire fact)."""
 
-    ARMED = 1
-    """ATTITUDE_CTRL: armed on an ARM setpoint with power < 0.05."""
-    DISARMED = 2
-    """ATTITUDE_CTRL: disarmed by a setpoint with ARM clear."""
-    ARM_REFUSED = 3
-    """ATTITUDE_CTRL: ARM setpoint refused (power >= 0.05, FAILSAFE set, module disabled)."""
-    WATCHDOG_FIRED = 4
-    """CONNECTION: no SETPOINT for watchdog_timeout while armed: levelling, descending."""
-    WATCHDOG_DISARMED = 5
-    """CONNECTION: failsafe_duration elapsed: disarmed."""
-    WATCHDOG_CLEARED = 6
-    """CONNECTION: SETPOINTs came back during the failsafe descent."""
-    GYRO_SATURATED = 7
-    """MPU6050: a gyro axis at full scale."""
-    ACCEL_SATURATED = 8
-    """MPU6050: an accelerometer axis at full scale."""
-    BAD_FRAME = 9
-    """CONNECTION: bytes rejected by the frame decoder (bad length, crc, truncated)."""
-    BAD_REQUEST = 10
-    """CONNECTION: a frame answered with UNKNOWN_CMD or BAD_ARGS, or a bad SETPOINT dropped."""
-    REFUSED_COMMAND = 11
-    """CONNECTION: a command refused with NOT_ALLOWED or MODULE_DISABLED."""
-    RELAY_CMD_IGNORED = 12
-    """CONNECTION: a relay-level command (0x20..0x2F) arrived on serial and was ignored."""
-    RESET = 13
-    """CONNECTION: RESET executed (the log restarts with this entry)."""
-    BENCH_OUTPUT_TIMEOUT = 14
-    """PWM_OUT: bench OUTPUT not repeated within watchdog_timeout: motors stopped."""
-    CONFIG_CHANGED = 15
-    """CONFIG_PARAM: a SET_CONFIG was applied."""
-    LANDED_DISARMED = 16
-    """ATTITUDE_CTRL: failsafe descent ended on the ground (touchdown, or already down)."""
+__all__ = ["CHECKER_CAPACITY", "REPEAT_INTERVAL_S", "Checker", "Event"]
 
 
 _RATE_LIMITED = frozenset(

@@ -29,6 +29,7 @@ from onboard.params import Tunable, set_defaults
 from shared.frame import Frame, FrameError, RejectKind
 from shared.ids import Cmd, Module, SetpointFlag, Status, is_relay_level
 from shared.messages import (
+    ARM_MAX_POWER,
     Ack,
     CheckerEntry,
     CurrOutput,
@@ -62,8 +63,6 @@ log = logging.getLogger(__name__)
 Motors = tuple[float, float, float, float]
 OFF: Motors = (0.0, 0.0, 0.0, 0.0)
 
-ARM_MAX_POWER = 0.05
-"""A controller arms only on an ARM setpoint with power below this (PROTOCOL.md 2)."""
 SATURATION_FRACTION = 0.98
 """A sensor axis at or beyond this fraction of full scale counts as saturated."""
 

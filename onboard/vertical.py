@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 
+from shared.messages import ARM_MAX_POWER
 from shared.quaternion import Quat, Vec3
 
 G = 9.80665
@@ -47,7 +48,7 @@ G = 9.80665
 
 BIAS_TAU_S = 1.0
 """Time constant of the at-rest accelerometer bias calibration (s)."""
-IDLE_POWER = 0.05
+IDLE_POWER = ARM_MAX_POWER
 """Armed below this power (the motors idle) on the ground still counts as at rest."""
 BIAS_STILL_G = 0.05
 """A disarmed sample further than this from 1 g (plus bias) is motion: no calibration."""
@@ -199,7 +200,7 @@ class Vertical:
             czz > HOVER_LEARN_COS
             and -HOVER_LEARN_VZ < vz < HOVER_LEARN_VZ
             and -HOVER_LEARN_ACC < acc < HOVER_LEARN_ACC
-            and power > 0.05
+            and power > IDLE_POWER
             and not self._land_t
         ):
             k = dt / self.hover_tau_s

@@ -60,6 +60,7 @@ from shared.messages import (
     from_frame,
 )
 from shared.models import HostPort
+from shared.schedule import Periodic
 
 log = logging.getLogger("relay")
 
@@ -523,17 +524,16 @@ class Relay:
         )
 
     async def _status_loop(self) -> None:
-        start = self.loop.time()
-        k = 0
-        while True:
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * STATUS_PERIOD_S - self.loop.time()))
+        """RELAY_STATUS every STATUS_PERIOD_S from one period after the start (no burst)."""
+
+        def tick(_k: int) -> bool:
             for addr, hint in self._status_targets():
                 self._send_status(addr, hint)
             if self.loop.time() - self._last_reject_log >= REJECT_LOG_INTERVAL_S:
                 self._log_rejects()
-            # Catch up if the loop stalled, without bursting.
-            k = max(k, math.floor((self.loop.time() - start) / STATUS_PERIOD_S))
+            return True
+
+        await Periodic(STATUS_PERIOD_S, tick, offset_s=STATUS_PERIOD_S).run()
 
     # ================================================================ watchdog
 
@@ -575,12 +575,11 @@ class Relay:
         self.notifier.send(f"STATUS={self._status_text()}")
 
     async def _notify_watchdog_loop(self, period: float) -> None:
-        start = self.loop.time()
-        k = 0
-        while True:
+        def tick(_k: int) -> bool:
             self.notifier.send("WATCHDOG=1")
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * period - self.loop.time()))
+            return True
+
+        await Periodic(period, tick).run()
 
     # ================================================================ http
 

@@ -32,7 +32,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from shared.ids import RelayState, SetpointFlag
-from shared.messages import Setpoint
+from shared.messages import Setpoint, failsafe_setpoint
 
 FAILSAFE_RATE_HZ = 10.0
 FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
@@ -198,13 +198,8 @@ class Watchdog:
     def _enter_failsafe(self, t: float, now: float) -> Setpoint:
         last = self._last_sp
         assert last is not None
-        self._failsafe_sp = Setpoint(
-            power=last.power,  # the hover hint: the controller lands itself (PROTOCOL.md 7)
-            angle_x=0.0,
-            angle_y=0.0,
-            angle_z=last.angle_z,
-            flags=int(SetpointFlag.ARM | SetpointFlag.FAILSAFE),
-        )
+        # power: the hover hint, the controller lands itself (PROTOCOL.md 7)
+        self._failsafe_sp = failsafe_setpoint(last, last.power)
         self.failsafe_count += 1
         self._failsafe_start = t
         self._streak = 0

@@ -1,8 +1,9 @@
 """The one table of numeric identifiers of wire protocol v2.
 
 Every id that appears on the wire is defined here and nowhere else:
-command ids, status codes, module ids, setpoint flags, parameter types and
-relay states (PROTOCOL.md sections 2, 3, 4 and 6).
+command ids, status codes, module ids, setpoint flags, parameter types,
+relay states (PROTOCOL.md sections 2, 3, 4 and 6) and the LIST_CHECKER event
+codes (:class:`CheckerEvent`, the project's controller's; docs/ONBOARD.md).
 """
 
 from __future__ import annotations
@@ -91,6 +92,47 @@ class RelayState(IntEnum):
     LINKED = 1
     FAILSAFE = 2
     LANDED = 3
+
+
+class CheckerEvent(IntEnum):
+    """Event codes (u16) of LIST_CHECKER entries; docs/ONBOARD.md lists them.
+
+    The controller (``onboard.checker.Event`` is this class) logs them; the ground station
+    names them (``groundstation errors``) and waits on them (ARMED, DISARMED, ...).
+    """
+
+    ARMED = 1
+    """ATTITUDE_CTRL: armed on an ARM setpoint with power < 0.05."""
+    DISARMED = 2
+    """ATTITUDE_CTRL: disarmed by a setpoint with ARM clear."""
+    ARM_REFUSED = 3
+    """ATTITUDE_CTRL: ARM setpoint refused (power >= 0.05, FAILSAFE set, module disabled)."""
+    WATCHDOG_FIRED = 4
+    """CONNECTION: no SETPOINT for watchdog_timeout while armed: levelling, descending."""
+    WATCHDOG_DISARMED = 5
+    """CONNECTION: failsafe_duration elapsed: disarmed."""
+    WATCHDOG_CLEARED = 6
+    """CONNECTION: SETPOINTs came back during the failsafe descent."""
+    GYRO_SATURATED = 7
+    """MPU6050: a gyro axis at full scale."""
+    ACCEL_SATURATED = 8
+    """MPU6050: an accelerometer axis at full scale."""
+    BAD_FRAME = 9
+    """CONNECTION: bytes rejected by the frame decoder (bad length, crc, truncated)."""
+    BAD_REQUEST = 10
+    """CONNECTION: a frame answered with UNKNOWN_CMD or BAD_ARGS, or a bad SETPOINT dropped."""
+    REFUSED_COMMAND = 11
+    """CONNECTION: a command refused with NOT_ALLOWED or MODULE_DISABLED."""
+    RELAY_CMD_IGNORED = 12
+    """CONNECTION: a relay-level command (0x20..0x2F) arrived on serial and was ignored."""
+    RESET = 13
+    """CONNECTION: RESET executed (the log restarts with this entry)."""
+    BENCH_OUTPUT_TIMEOUT = 14
+    """PWM_OUT: bench OUTPUT not repeated within watchdog_timeout: motors stopped."""
+    CONFIG_CHANGED = 15
+    """CONFIG_PARAM: a SET_CONFIG was applied."""
+    LANDED_DISARMED = 16
+    """ATTITUDE_CTRL: failsafe descent ended on the ground (touchdown, or already down)."""
 
 
 def is_response(cmd_byte: int) -> bool:

@@ -327,6 +327,12 @@ class RequestMeasurement(_ModuleArg):
     CMD = Cmd.REQUEST_MEASUREMENT
 
 
+ARM_MAX_POWER = 0.05
+"""Arming threshold (power, 0..1): a controller arms only on an ARM setpoint with power below
+this (PROTOCOL.md 2); at or below it the vehicle counts as idle on the ground (an abort
+disarms at once, the disarm button works, the land detector counts it as at rest)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Setpoint(Message):
     """``| power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |`` (17 bytes).
@@ -376,6 +382,16 @@ class Setpoint(Message):
             return cls(*_SETPOINT.unpack(args))
         except ValueError as exc:
             raise _bad(RejectKind.BAD_VALUE, str(exc)) from None
+
+
+def failsafe_setpoint(last: Setpoint, power: float) -> Setpoint:
+    """The failsafe setpoint after ``last``: level, heading kept, ARM|FAILSAFE, ``power``.
+
+    The one rule for the relay's watchdog and the ground station's abort (PROTOCOL.md 7):
+    the controller levels and lands itself; ``power`` is its hover hint.
+    """
+    flags = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+    return Setpoint(power, 0.0, 0.0, last.angle_z, flags)
 
 
 @dataclass(frozen=True, slots=True)

@@ -42,6 +42,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from shared.httplog import http_logger
+from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 
@@ -451,29 +452,24 @@ class Dashboard:
         }
 
     async def _broadcast_loop(self) -> None:
-        loop = asyncio.get_running_loop()
-        start = loop.time()
-        k = 0
-        while True:
-            k += 1
-            deadline = start + k * self._period_s
-            now = loop.time()
-            if deadline < now:  # fell behind (e.g. a suspended laptop): skip, don't burst
-                k = int((now - start) / self._period_s) + 1
-                deadline = start + k * self._period_s
-            await asyncio.sleep(deadline - now)
-            if not self._pending:
-                continue
-            batch, self._pending = self._pending, []
-            text = _batch_text(batch)
-            self.batches += 1
-            for client in list(self._clients):
-                if batch[0].seq <= client.after_seq:  # joined mid-batch: skip what it has
-                    fresh = [e for e in batch if e.seq > client.after_seq]
-                    if fresh:
-                        self._offer(client, _batch_text(fresh))
-                else:
-                    self._offer(client, text)
+        # one period after the start; fell behind (a suspended laptop): skip, don't burst
+        await Periodic(self._period_s, self._broadcast, offset_s=self._period_s).run()
+
+    def _broadcast(self, _k: int) -> bool:
+        """One batch of the pending records to every client (a tick of the schedule)."""
+        if not self._pending:
+            return True
+        batch, self._pending = self._pending, []
+        text = _batch_text(batch)
+        self.batches += 1
+        for client in list(self._clients):
+            if batch[0].seq <= client.after_seq:  # joined mid-batch: skip what it has
+                fresh = [e for e in batch if e.seq > client.after_seq]
+                if fresh:
+                    self._offer(client, _batch_text(fresh))
+            else:
+                self._offer(client, text)
+        return True
 
     def _offer(self, client: _Client, text: str) -> None:
         if client.queue.full():
