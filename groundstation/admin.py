@@ -12,7 +12,7 @@ import struct
 from dataclasses import dataclass
 from typing import TypeVar
 
-from groundstation.client import LinkClient
+from groundstation.client import LinkClient, UnexpectedResponse
 from shared.ids import CheckerEvent, Module, ParamType
 from shared.messages import (
     Ack,
@@ -92,15 +92,17 @@ class ModuleRow:
     active: bool
 
 
-def _expect(msg: Message, cls: type[T]) -> T:
-    if not isinstance(msg, cls):
-        raise AdminError(f"unexpected answer {type(msg).__name__}, expected {cls.__name__}")
-    return msg
+async def _ask(client: LinkClient, msg: Message, cls: type[T], retries: int = 0) -> T:
+    """``msg``'s answer, of its declared response class (``shared.messages.RESPONSE_TYPES``)."""
+    try:
+        return await client.ask(msg, cls, ADMIN_TIMEOUT_S, retries=retries)
+    except UnexpectedResponse as exc:
+        raise AdminError(str(exc)) from None
 
 
 async def _read(client: LinkClient, msg: Message, cls: type[T]) -> T:
-    resp = await client.request(msg, ADMIN_TIMEOUT_S, retries=READ_RETRIES)
-    return _expect(resp, cls)
+    """An idempotent read (retried)."""
+    return await _ask(client, msg, cls, READ_RETRIES)
 
 
 async def modules(client: LinkClient) -> list[ModuleRow]:
@@ -203,7 +205,7 @@ async def set_param(
         if old.type == ParamType.I32
         else SetConfig.f32(module, old.param, float(value))
     )
-    _expect(await client.request(msg, ADMIN_TIMEOUT_S), Ack)
+    await _ask(client, msg, Ack)
     new = await get_param(client, module, old.name)
     return old, new
 
@@ -254,4 +256,4 @@ async def errors(client: LinkClient) -> list[CheckerEntry]:
 
 
 async def reset(client: LinkClient) -> None:
-    _expect(await client.request(Reset(), ADMIN_TIMEOUT_S), Ack)
+    await _ask(client, Reset(), Ack)

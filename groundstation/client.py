@@ -39,7 +39,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
@@ -64,6 +64,7 @@ from shared.messages import (
     Setpoint,
     encode,
     from_frame,
+    response_type,
 )
 from shared.models import HostPort
 
@@ -111,6 +112,13 @@ class RelayBusy(LinkError):
 
 class RequestTimeout(Exception):
     """No response to a request within its timeout (after all retries)."""
+
+
+class UnexpectedResponse(Exception):
+    """An OK answer of another class than the request's declared response type."""
+
+
+R = TypeVar("R", bound=Message)
 
 
 class ControllerError(Exception):
@@ -493,6 +501,27 @@ class LinkClient:
                         f"({retries + 1} x {timeout:g} s)"
                     ) from None
         raise AssertionError("unreachable")
+
+    async def ask(
+        self,
+        msg: Message,
+        expect: type[R],
+        timeout_s: float = REQUEST_TIMEOUT_S,
+        retries: int = 0,
+    ) -> R:
+        """:meth:`request`, its answer typed by the pairing declared in ``shared.messages``.
+
+        ``expect`` must be ``response_type(msg)`` (:data:`shared.messages.RESPONSE_TYPES`);
+        any other answer raises :class:`UnexpectedResponse`.
+        """
+        if response_type(msg) is not expect:
+            raise TypeError(f"{type(msg).__name__} is not answered by {expect.__name__}")
+        resp = await self.request(msg, timeout_s, retries)
+        if not isinstance(resp, expect):
+            raise UnexpectedResponse(
+                f"unexpected answer {type(resp).__name__}, expected {expect.__name__}"
+            )
+        return resp
 
     async def drain(self, timeout_s: float = REQUEST_TIMEOUT_S) -> None:
         """Wait (at most ``timeout_s``) for the requests still in flight to finish."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import ClassVar
 
 from onboard.attitude import AttitudeCtrl
@@ -494,76 +494,92 @@ class FlightController:
         return Module(m) if m in Module._value2member_map_ else None
 
     def _serve(self, msg: Message, t: float) -> Message:
-        cmd = msg.cmd
-
-        def err(status: Status) -> ErrorResponse:
-            return ErrorResponse(cmd, status)
-
-        if isinstance(msg, Reset):
-            if self.armed:
-                return err(Status.NOT_ALLOWED)
-            self.reset(t)
-            return Ack(Cmd.RESET)
-        if isinstance(msg, ListActive):
-            return ListActiveResponse(tuple(sorted(int(m) for m in self.enabled)))
-        if isinstance(msg, ListSupported):
-            return ListSupportedResponse(tuple(ModuleInfo(int(m), _NAMES[m]) for m in Module))
-        if isinstance(msg, ListChecker):
-            return ListCheckerResponse(tuple(CheckerEntry(*e) for e in self.checker.entries))
-        if isinstance(msg, SetConfig):
-            try:
-                ptype = self.params.param_type(msg.module, msg.param)
-                name = self.params.tunables(msg.module)[msg.param].name
-                if self.armed and (Module(msg.module), name) in LOCKED_WHILE_ARMED:
-                    return err(Status.NOT_ALLOWED)
-                t_ = self.params.set(msg.module, msg.param, msg.value_as(ptype))
-            except ParamError as exc:
-                return err(exc.status)
-            log.info("SET_CONFIG %s.%s = %s", Module(msg.module).name, t_.name, msg.value_as(ptype))
-            self.checker.log(t, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
-            return Ack(Cmd.SET_CONFIG)
-        if isinstance(msg, ListParam):
-            try:
-                return ListParamResponse.fill(self.params.infos(msg.module, msg.first))
-            except ParamError as exc:
-                return err(exc.status)
-        # the rest address a module
+        """The response to one request, from the handler table :data:`_HANDLERS`."""
+        handler = _HANDLERS.get(type(msg))
+        if handler is not None:
+            return handler(self, msg, t)
+        # the rest address a module: (handler, needs the module enabled)
+        mod_handler, needs_enabled = _MODULE_HANDLERS[type(msg)]
         assert isinstance(
             msg, EnableDevice | DisableDevice | Output | CurrOutput | RequestMeasurement
         )
         mod = self._module(msg.module)
         if mod is None:
-            return err(Status.UNKNOWN_MODULE)
-        if isinstance(msg, EnableDevice):
-            if mod not in self._enabled:
-                self.set_enabled(mod, True)
-                if mod == Module.IMU_HORIZON:
-                    self.imu.reset()
-            return Ack(Cmd.ENABLE_DEVICE)
-        if isinstance(msg, DisableDevice):
-            if mod in ALWAYS_ON or self.armed:
-                return err(Status.NOT_ALLOWED)
-            self.set_enabled(mod, False)
-            if mod == Module.PWM_OUT:
-                self.pwm.bench = None
-                self.pwm.motors = OFF
-            return Ack(Cmd.DISABLE_DEVICE)
+            return ErrorResponse(msg.cmd, Status.UNKNOWN_MODULE)
+        if needs_enabled and mod not in self._enabled:
+            return ErrorResponse(msg.cmd, Status.MODULE_DISABLED)
+        return mod_handler(self, msg, mod, t)
+
+    def _on_reset(self, msg: Message, t: float) -> Message:
+        if self.armed:
+            return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+        self.reset(t)
+        return Ack(Cmd.RESET)
+
+    def _on_list_active(self, msg: Message, t: float) -> Message:
+        return ListActiveResponse(tuple(sorted(int(m) for m in self.enabled)))
+
+    def _on_list_supported(self, msg: Message, t: float) -> Message:
+        return ListSupportedResponse(tuple(ModuleInfo(int(m), _NAMES[m]) for m in Module))
+
+    def _on_list_checker(self, msg: Message, t: float) -> Message:
+        return ListCheckerResponse(tuple(CheckerEntry(*e) for e in self.checker.entries))
+
+    def _on_set_config(self, msg: Message, t: float) -> Message:
+        assert isinstance(msg, SetConfig)
+        try:
+            ptype = self.params.param_type(msg.module, msg.param)
+            name = self.params.tunables(msg.module)[msg.param].name
+            if self.armed and (Module(msg.module), name) in LOCKED_WHILE_ARMED:
+                return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+            t_ = self.params.set(msg.module, msg.param, msg.value_as(ptype))
+        except ParamError as exc:
+            return ErrorResponse(msg.cmd, exc.status)
+        log.info("SET_CONFIG %s.%s = %s", Module(msg.module).name, t_.name, msg.value_as(ptype))
+        self.checker.log(t, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
+        return Ack(Cmd.SET_CONFIG)
+
+    def _on_list_param(self, msg: Message, t: float) -> Message:
+        assert isinstance(msg, ListParam)
+        try:
+            return ListParamResponse.fill(self.params.infos(msg.module, msg.first))
+        except ParamError as exc:
+            return ErrorResponse(msg.cmd, exc.status)
+
+    def _on_enable(self, msg: Message, mod: Module, t: float) -> Message:
         if mod not in self._enabled:
-            return err(Status.MODULE_DISABLED)
-        if isinstance(msg, Output):
-            if mod != Module.PWM_OUT or self.armed:
-                return err(Status.NOT_ALLOWED)
-            if len(msg.values) != 4:
-                return err(Status.BAD_ARGS)
-            if not all(0.0 <= v <= 1.0 for v in msg.values):
-                return err(Status.OUT_OF_RANGE)
-            v = msg.values
-            self.pwm.bench = (v[0], v[1], v[2], v[3])
-            self.pwm.bench_t = t
-            self.pwm.motors = self.pwm.bench
-            return Ack(Cmd.OUTPUT)
-        if isinstance(msg, CurrOutput):
-            return self._curr_output(mod)
+            self.set_enabled(mod, True)
+            if mod == Module.IMU_HORIZON:
+                self.imu.reset()
+        return Ack(Cmd.ENABLE_DEVICE)
+
+    def _on_disable(self, msg: Message, mod: Module, t: float) -> Message:
+        if mod in ALWAYS_ON or self.armed:
+            return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+        self.set_enabled(mod, False)
+        if mod == Module.PWM_OUT:
+            self.pwm.bench = None
+            self.pwm.motors = OFF
+        return Ack(Cmd.DISABLE_DEVICE)
+
+    def _on_output(self, msg: Message, mod: Module, t: float) -> Message:
+        assert isinstance(msg, Output)
+        if mod != Module.PWM_OUT or self.armed:
+            return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+        if len(msg.values) != 4:
+            return ErrorResponse(msg.cmd, Status.BAD_ARGS)
+        if not all(0.0 <= v <= 1.0 for v in msg.values):
+            return ErrorResponse(msg.cmd, Status.OUT_OF_RANGE)
+        v = msg.values
+        self.pwm.bench = (v[0], v[1], v[2], v[3])
+        self.pwm.bench_t = t
+        self.pwm.motors = self.pwm.bench
+        return Ack(Cmd.OUTPUT)
+
+    def _on_curr_output(self, msg: Message, mod: Module, t: float) -> Message:
+        return self._curr_output(mod)
+
+    def _on_measurement(self, msg: Message, mod: Module, t: float) -> Message:
         return MeasurementResponse(int(mod), self._measurement(mod))
 
     def _curr_output(self, mod: Module) -> Message:
@@ -604,3 +620,27 @@ class FlightController:
         self.checker.clear()
         self.checker.log(t, Module.CONNECTION, Event.RESET)
         log.info("reset")
+
+
+_Handler = Callable[[FlightController, Message, float], Message]
+_ModuleHandler = Callable[[FlightController, Message, Module, float], Message]
+
+_HANDLERS: dict[type[Message], _Handler] = {
+    Reset: FlightController._on_reset,
+    ListActive: FlightController._on_list_active,
+    ListSupported: FlightController._on_list_supported,
+    ListChecker: FlightController._on_list_checker,
+    SetConfig: FlightController._on_set_config,
+    ListParam: FlightController._on_list_param,
+}
+"""The Connection server's requests -> handler (SETPOINT is not a request: no answer)."""
+
+_MODULE_HANDLERS: dict[type[Message], tuple[_ModuleHandler, bool]] = {
+    EnableDevice: (FlightController._on_enable, False),
+    DisableDevice: (FlightController._on_disable, False),
+    Output: (FlightController._on_output, True),
+    CurrOutput: (FlightController._on_curr_output, True),
+    RequestMeasurement: (FlightController._on_measurement, True),
+}
+"""Requests that address a module -> (handler, whether the module must be enabled);
+an unknown module is UNKNOWN_MODULE, a disabled one MODULE_DISABLED, before the handler."""

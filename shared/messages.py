@@ -797,22 +797,35 @@ REQUESTS: dict[int, type[Message]] = {
 }
 """Request classes by command id."""
 
+RESPONSE_TYPES: dict[int, type[Message]] = {
+    Cmd.RESET: Ack,
+    Cmd.ENABLE_DEVICE: Ack,
+    Cmd.DISABLE_DEVICE: Ack,
+    Cmd.SET_CONFIG: Ack,
+    Cmd.OUTPUT: Ack,
+    Cmd.LIST_ACTIVE: ListActiveResponse,
+    Cmd.LIST_SUPPORTED: ListSupportedResponse,
+    Cmd.LIST_PARAM: ListParamResponse,
+    Cmd.CURR_OUTPUT: CurrOutputResponse,
+    Cmd.LIST_CHECKER: ListCheckerResponse,
+    Cmd.REQUEST_MEASUREMENT: MeasurementResponse,
+}
+"""Each answered request (by command id) -> the class of its OK response: the one
+declaration of the request/response pairing (a non-OK answer is an :class:`ErrorResponse`).
+SETPOINT and the relay-level commands have none."""
+
+
+def response_type(request: Message) -> type[Message] | None:
+    """The class of ``request``'s OK response (:data:`RESPONSE_TYPES`), None if unanswered."""
+    return RESPONSE_TYPES.get(request.cmd)
+
+
 RESPONSES: dict[int, type[Message]] = {
-    cls.CMD: cls
-    for cls in (
-        ListActiveResponse,
-        ListSupportedResponse,
-        ListParamResponse,
-        CurrOutputResponse,
-        ListCheckerResponse,
-        MeasurementResponse,
-    )
+    cls.CMD: cls for cls in RESPONSE_TYPES.values() if cls is not Ack
 }
 """OK-response classes with arguments, by response cmd byte."""
 
-ACK_COMMANDS = frozenset(
-    {Cmd.RESET, Cmd.ENABLE_DEVICE, Cmd.DISABLE_DEVICE, Cmd.SET_CONFIG, Cmd.OUTPUT}
-)
+ACK_COMMANDS = frozenset(Cmd(c) for c, cls in RESPONSE_TYPES.items() if cls is Ack)
 """Commands whose OK response has no arguments."""
 
 ANSWERED_COMMANDS = frozenset(ACK_COMMANDS | {c & ~RESPONSE_BIT for c in RESPONSES})
