@@ -224,7 +224,7 @@ async def test_client_joins_again_after_a_relay_restart(tmp_path: Path) -> None:
         await relay.notify.wait_status("serial=up")
         async with LinkClient(HostPort(host="127.0.0.1", port=port), key) as client:
             await client.check_link(5.0)
-            client.keep_session()  # as every command does (groundstation.cli.open_link)
+            client.keep_session()  # as every command does (groundstation.session.open_link)
             client.send_setpoint(Setpoint(0.0))
             await pty.wait_frames(1)
             await relay.stop(signal.SIGKILL)
