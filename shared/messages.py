@@ -327,6 +327,12 @@ class RequestMeasurement(_ModuleArg):
     CMD = Cmd.REQUEST_MEASUREMENT
 
 
+ARM_MAX_POWER = 0.05
+"""Arming threshold (power, 0..1): a controller arms only on an ARM setpoint with power below
+this (PROTOCOL.md 2); at or below it the vehicle counts as idle on the ground (an abort
+disarms at once, the disarm button works, the land detector counts it as at rest)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Setpoint(Message):
     """``| power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |`` (17 bytes).
@@ -376,6 +382,16 @@ class Setpoint(Message):
             return cls(*_SETPOINT.unpack(args))
         except ValueError as exc:
             raise _bad(RejectKind.BAD_VALUE, str(exc)) from None
+
+
+def failsafe_setpoint(last: Setpoint, power: float) -> Setpoint:
+    """The failsafe setpoint after ``last``: level, heading kept, ARM|FAILSAFE, ``power``.
+
+    The one rule for the relay's watchdog and the ground station's abort (PROTOCOL.md 7):
+    the controller levels and lands itself; ``power`` is its hover hint.
+    """
+    flags = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+    return Setpoint(power, 0.0, 0.0, last.angle_z, flags)
 
 
 @dataclass(frozen=True, slots=True)
@@ -781,22 +797,35 @@ REQUESTS: dict[int, type[Message]] = {
 }
 """Request classes by command id."""
 
+RESPONSE_TYPES: dict[int, type[Message]] = {
+    Cmd.RESET: Ack,
+    Cmd.ENABLE_DEVICE: Ack,
+    Cmd.DISABLE_DEVICE: Ack,
+    Cmd.SET_CONFIG: Ack,
+    Cmd.OUTPUT: Ack,
+    Cmd.LIST_ACTIVE: ListActiveResponse,
+    Cmd.LIST_SUPPORTED: ListSupportedResponse,
+    Cmd.LIST_PARAM: ListParamResponse,
+    Cmd.CURR_OUTPUT: CurrOutputResponse,
+    Cmd.LIST_CHECKER: ListCheckerResponse,
+    Cmd.REQUEST_MEASUREMENT: MeasurementResponse,
+}
+"""Each answered request (by command id) -> the class of its OK response: the one
+declaration of the request/response pairing (a non-OK answer is an :class:`ErrorResponse`).
+SETPOINT and the relay-level commands have none."""
+
+
+def response_type(request: Message) -> type[Message] | None:
+    """The class of ``request``'s OK response (:data:`RESPONSE_TYPES`), None if unanswered."""
+    return RESPONSE_TYPES.get(request.cmd)
+
+
 RESPONSES: dict[int, type[Message]] = {
-    cls.CMD: cls
-    for cls in (
-        ListActiveResponse,
-        ListSupportedResponse,
-        ListParamResponse,
-        CurrOutputResponse,
-        ListCheckerResponse,
-        MeasurementResponse,
-    )
+    cls.CMD: cls for cls in RESPONSE_TYPES.values() if cls is not Ack
 }
 """OK-response classes with arguments, by response cmd byte."""
 
-ACK_COMMANDS = frozenset(
-    {Cmd.RESET, Cmd.ENABLE_DEVICE, Cmd.DISABLE_DEVICE, Cmd.SET_CONFIG, Cmd.OUTPUT}
-)
+ACK_COMMANDS = frozenset(Cmd(c) for c, cls in RESPONSE_TYPES.items() if cls is Ack)
 """Commands whose OK response has no arguments."""
 
 ANSWERED_COMMANDS = frozenset(ACK_COMMANDS | {c & ~RESPONSE_BIT for c in RESPONSES})
