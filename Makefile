@@ -27,13 +27,28 @@ lint: $(STAMP_TEST)
 typecheck: $(STAMP_TEST)
 	$(BIN)/mypy --strict .
 
-## coverage of the in-process code (pytest-cov); measured 78 % on 2026-12-16 (536 tests),
-## the floor a few points below. `make pytest COV_ARGS= PYTEST_ARGS=tests/x` runs a subset.
+## coverage of the in-process code (pytest-cov), without the fuzz tests; the floor a few
+## points below the measured value. `make pytest COV_ARGS= PYTEST_ARGS=tests/x` runs a subset.
 COV_FLOOR ?= 75
 COV_ARGS  ?= --cov --cov-report=term --cov-fail-under=$(COV_FLOOR)
+FUZZ_LOG  := $(VENV)/pytest-fuzz.log
 
+## The whole suite is two pytest runs side by side, one per core: the hypothesis fuzz tests
+## (CPU-bound, CI's full budget of generated inputs; niced, no coverage tracer: they are about
+## inputs, not lines) beside every other test (coverage measured; the real-time end-to-end
+## tests keep the CPU's priority). With PYTEST_ARGS, one plain run of what it names.
 pytest: $(STAMP_TEST)
+ifeq ($(strip $(PYTEST_ARGS)),)
+	@nice -n 10 $(BIN)/pytest -m hypothesis -p no:cov -p no:cacheprovider -q > $(FUZZ_LOG) 2>&1 & fuzz=$$!; \
+	$(BIN)/pytest -m "not hypothesis" $(COV_ARGS); rc=$$?; \
+	wait $$fuzz; frc=$$?; \
+	echo "== the fuzz tests (pytest -m hypothesis), run beside the others, exit $$frc:"; \
+	cat $(FUZZ_LOG); \
+	echo "== pytest: the others exit $$rc, the fuzz tests exit $$frc"; \
+	test $$rc -eq 0 && test $$frc -eq 0
+else
 	$(BIN)/pytest $(COV_ARGS) $(PYTEST_ARGS)
+endif
 
 ## make test: create .venv, install the test extras, run ruff, mypy --strict and pytest
 test: lint typecheck pytest
