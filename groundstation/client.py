@@ -67,6 +67,7 @@ from shared.messages import (
     response_type,
 )
 from shared.models import HostPort
+from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 
@@ -392,31 +393,29 @@ class LinkClient:
             self._keeper = asyncio.create_task(self._keep(), name="link-rejoin")
 
     async def _keep(self) -> None:
-        loop = asyncio.get_running_loop()
-        start = loop.time()
-        k = 0
-        while True:
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * HELLO_RETRY_S - loop.time()))
-            if self.session is None or self._handshake is not None:
-                continue
-            if _now() - self._session_heard < REJOIN_AFTER_S:
-                continue
-            before = self.sessions
-            try:
-                await self._join_once(HELLO_RETRY_S)
-            except LinkError:
-                continue
-            if self.sessions != before:
-                self.rejoins += 1
-                log.warning(
-                    "nothing heard in session %d for %.1f s: joined the relay %s again "
-                    "(session %d)",
-                    before,
-                    _now() - self._session_heard,
-                    self.relay,
-                    self.sessions,
-                )
+        await Periodic(HELLO_RETRY_S, self._rejoin_tick, offset_s=HELLO_RETRY_S).run()
+
+    async def _rejoin_tick(self, _k: int) -> bool:
+        """One tick of the rejoin keeper: a handshake round when the session went quiet."""
+        if self.session is None or self._handshake is not None:
+            return True
+        if _now() - self._session_heard < REJOIN_AFTER_S:
+            return True
+        before = self.sessions
+        try:
+            await self._join_once(HELLO_RETRY_S)
+        except LinkError:
+            return True
+        if self.sessions != before:
+            self.rejoins += 1
+            log.warning(
+                "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",
+                before,
+                _now() - self._session_heard,
+                self.relay,
+                self.sessions,
+            )
+        return True
 
     async def join(self, timeout_s: float = HELLO_TIMEOUT_S) -> Session:
         """The handshake: HELLO -> CHALLENGE -> JOIN -> OK; the new session.

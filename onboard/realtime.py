@@ -1,10 +1,10 @@
 """Real-time runner: the lockstep :class:`~onboard.sim.Simulation`, paced by the wall clock,
 serving the Connection protocol on a serial link (a pty it creates, or a device).
 
-One asyncio loop. A periodic tick (absolute deadlines, :data:`TICK_HZ`) advances
-the simulation to the wall-clock time; bytes from the link go through
-:class:`~shared.stream.StreamDecoder` and each frame is served at the current
-simulated time; responses are written without blocking (a pty whose other end
+One asyncio loop. A periodic tick (:class:`~shared.schedule.Periodic`, absolute
+deadlines, :data:`TICK_HZ`) advances the simulation to the wall-clock time; bytes
+from the link go through :class:`~shared.stream.StreamDecoder` and each frame is
+served at the current simulated time; responses are written without blocking (a pty whose other end
 nobody reads drops what does not fit, counted).
 """
 
@@ -24,6 +24,7 @@ from typing import IO, Protocol
 
 from onboard.sim import Simulation
 from shared.frame import Frame, encode_frame
+from shared.schedule import Periodic
 from shared.stream import StreamDecoder
 
 log = logging.getLogger(__name__)
@@ -220,7 +221,7 @@ class Runner:
             self._rejects_seen = total
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Tick until ``stop`` is set."""
+        """Tick until ``stop`` is set (on the absolute schedule of :class:`Periodic`)."""
         loop = asyncio.get_running_loop()
         sim = self.sim
         period = 1.0 / TICK_HZ
@@ -229,15 +230,12 @@ class Runner:
         truth_every = max(1, round(1.0 / (TRUTH_HZ * sim.dt)))
         next_truth = sim.k
         last_flush = start
-        k = 0
-        while not stop.is_set():
-            k += 1
-            deadline = start + k * period
-            delay = deadline - loop.time()
-            # a tick is short (5 ms), so a signal is noticed within one: plain sleep
-            await asyncio.sleep(delay if delay > 0 else 0)
+
+        def tick(_k: int) -> bool:
+            nonlocal offset, next_truth, last_flush
+            # a tick is short (5 ms), so a signal is noticed within one
             if stop.is_set():
-                break
+                return False
             now = loop.time()
             target = offset + (now - start)
             if target - sim.t > MAX_CATCH_UP_S:
@@ -257,6 +255,10 @@ class Runner:
                     last_flush = now
             if self.decoder.buffered and now - self._last_rx > QUIET_FLUSH_S:
                 self._serve(self.decoder.flush())
+            return True
+
+        if not stop.is_set():
+            await Periodic(period, tick, offset_s=period).run(start)
         if self.truth_log is not None:
             self.truth_log.flush()
 

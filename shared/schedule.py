@@ -7,15 +7,22 @@ link after a stall. Lateness of every tick is recorded for the cadence bench.
 The one absolute-schedule loop of the suite: the ground station's streams (setpoints,
 telemetry, housekeeping, truth feed, joystick/keyboard ticks), the relay's RELAY_STATUS and
 systemd watchdog pings, the dashboard's broadcast. A first tick one period after the start
-is ``offset_s=period_s``.
+is ``offset_s=period_s``. Also the controller's real-time runner (``onboard/realtime.py``)
+and the client's rejoin keeper, whose tick is a coroutine (it awaits a handshake round):
+a tick that returns an awaitable is awaited before the next deadline is looked at, and
+the deadlines it overran are skipped like any other late tick's.
+
+A late tick still yields to the event loop first (``sleep(0)``): a schedule whose ticks
+always overrun can never starve the loop's I/O.
 """
 
 from __future__ import annotations
 
 import asyncio
+import inspect
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
 JITTER_SAMPLES = 100_000
@@ -28,8 +35,9 @@ class ScheduleStats:
     lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=JITTER_SAMPLES))
 
 
-TickFn = Callable[[int], bool]
-"""Called with the tick index k; return False to stop the schedule."""
+TickFn = Callable[[int], bool | Awaitable[bool]]
+"""Called with the tick index k; return (or, a coroutine, resolve to) False to stop the
+schedule."""
 
 
 class Periodic:
@@ -51,8 +59,8 @@ class Periodic:
         while True:
             deadline = self.start + k * self.period_s
             delay = deadline - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
+            # late or not, give the loop a turn (a late tick must not starve it)
+            await asyncio.sleep(delay if delay > 0 else 0)
             now = loop.time()
             late = now - deadline
             if late >= self.period_s:
@@ -63,6 +71,9 @@ class Periodic:
                 late -= skip * self.period_s
             self.stats.lateness_s.append(late)
             self.stats.ticks += 1
-            if not self._tick(k):
+            going = self._tick(k)
+            if inspect.isawaitable(going):
+                going = await going
+            if not going:
                 return
             k += 1
