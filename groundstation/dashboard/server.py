@@ -123,6 +123,11 @@ class _Client:
     sent: int = 0
     dropped: int = 0
     task: asyncio.Task[None] | None = None
+    """The sender task (made once the WebSocket is open)."""
+    handler: asyncio.Task[Any] | None = None
+    """The aiohttp handler task serving this WebSocket."""
+    ended: asyncio.Future[None] | None = None
+    """Done when the handler has finished with this client (sender ended too)."""
 
 
 def _finite(value: Any) -> Any:
@@ -212,6 +217,11 @@ class Dashboard:
         self._events: deque[_Entry] = deque(maxlen=EVENTS_KEPT)
         self._pending: list[_Entry] = []
         self._clients: set[_Client] = set()
+        """Clients broadcast to (their WebSocket open)."""
+        self._handling: set[_Client] = set()
+        """Every client whose WebSocket handler is running, opening or closing included:
+        what :meth:`stop` waits for (and cancels when it will not end)."""
+        self._stopping = False
         self._runner: web.AppRunner | None = None
         self._broadcaster: asyncio.Task[None] | None = None
         self._bound_port: int | None = None
@@ -246,6 +256,7 @@ class Dashboard:
         """Bind and serve. Port 0 picks a free port (see ``url``)."""
         if self._runner is not None:
             return
+        self._stopping = False
         app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._handle_index)
         app.router.add_get("/ws", self._handle_ws)
@@ -306,10 +317,16 @@ class Dashboard:
         return name in self._host_names
 
     async def stop(self) -> None:
-        """Close every WebSocket and the server, cancel the dashboard's tasks."""
+        """Close every WebSocket and the server, cancel the dashboard's tasks.
+
+        Owns everything it started: the broadcaster, every client's sender and WebSocket,
+        and waits for every WebSocket handler (one still opening, or closing after a page
+        reload, included) to end, cancelling one that does not within ``CLOSE_TIMEOUT_S``.
+        A WebSocket arriving once stop has begun is closed at once (1001)."""
         runner, self._runner = self._runner, None
         if runner is None:
             return
+        self._stopping = True
         if self._broadcaster is not None:
             self._broadcaster.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -338,11 +355,28 @@ class Dashboard:
                 await asyncio.wait_for(
                     client.ws.close(code=1001, message=b"dashboard stopping"), CLOSE_TIMEOUT_S
                 )
+        await self._end_handlers()
         self._clients.clear()
         self._pending.clear()
         await runner.cleanup()
         self._bound_port = None
         log.info("dashboard: stopped")
+
+    async def _end_handlers(self) -> None:
+        """Wait for every WebSocket handler to finish; cancel those that do not."""
+        me = asyncio.current_task()
+        live = [c for c in self._handling if c.handler is not me]
+        ended = [c.ended for c in live if c.ended is not None]
+        if not ended:
+            return
+        _, late = await asyncio.wait(ended, timeout=CLOSE_TIMEOUT_S)
+        if not late:
+            return
+        for c in live:
+            if c.ended in late and c.handler is not None:
+                log.warning("dashboard: client %s did not close; cancelling it", c.peer)
+                c.handler.cancel()
+        await asyncio.wait(late, timeout=CLOSE_TIMEOUT_S)
 
     async def __aenter__(self) -> Dashboard:
         await self.start()
@@ -513,26 +547,46 @@ class Dashboard:
         ws = web.WebSocketResponse(
             heartbeat=WS_HEARTBEAT_S, max_msg_size=WS_MAX_CLIENT_MSG_BYTES, compress=False
         )
-        await ws.prepare(request)
+        if self._stopping:
+            raise web.HTTPServiceUnavailable(text="dashboard: stopping\n")
         client = _Client(ws=ws, peer=str(request.remote))
-        client.queue = asyncio.Queue(maxsize=self._client_queue_frames)
-        # The snapshot goes first, before any batch can be queued for this client.
-        client.queue.put_nowait(self.snapshot_text())
-        client.after_seq = self._seq
-        self._clients.add(client)
-        self.clients_total += 1
-        client.task = asyncio.create_task(self._send_loop(client), name="dashboard-client")
-        log.info("dashboard: client %s connected (%d watching)", client.peer, len(self._clients))
+        client.handler = asyncio.current_task()
+        client.ended = asyncio.get_running_loop().create_future()
+        self._handling.add(client)
         try:
+            await ws.prepare(request)
+            if self._stopping:  # stop() began while this one was opening
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(
+                        ws.close(code=1001, message=b"dashboard stopping"), CLOSE_TIMEOUT_S
+                    )
+                return ws
+            client.queue = asyncio.Queue(maxsize=self._client_queue_frames)
+            # The snapshot goes first, before any batch can be queued for this client.
+            client.queue.put_nowait(self.snapshot_text())
+            client.after_seq = self._seq
+            self._clients.add(client)
+            self.clients_total += 1
+            client.task = asyncio.create_task(self._send_loop(client), name="dashboard-client")
+            log.info(
+                "dashboard: client %s connected (%d watching)", client.peer, len(self._clients)
+            )
             async for msg in ws:  # read-only page: whatever a client sends is discarded
                 if msg.type == WSMsgType.ERROR:
                     break
         finally:
             self._clients.discard(client)
-            if client.task is not None and not client.task.done():
-                client.task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await client.task
+            try:
+                if client.task is not None and not client.task.done():
+                    client.task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await client.task
+                if not ws.closed:
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(ws.close(code=1001), CLOSE_TIMEOUT_S)
+            finally:
+                self._handling.discard(client)
+                client.ended.set_result(None)
             log.info("dashboard: client %s left (%d watching)", client.peer, len(self._clients))
         return ws
 

@@ -66,10 +66,6 @@ async def flight_with_history(dash: Dashboard) -> AsyncIterator[Flight]:
             await task
 
 
-@pytest.mark.known_leak(
-    "in a full run a dashboard client's send task and its aiohttp handler outlive "
-    "Dashboard.stop() after the page reload (not reproduced alone)"
-)
 async def test_page_updates_live_shows_failsafe_banner_and_survives_reload(
     browser: Browser, dash: Dashboard, flight_with_history: Flight
 ) -> None:

@@ -321,6 +321,30 @@ async def test_healthz_and_stop_closes_everything(dash: Dashboard, flight: Fligh
         dash.publish({"t": 1.0, "type": "attitude"})
 
 
+async def test_stop_ends_every_websocket_handler_even_mid_reload(dash: Dashboard) -> None:
+    """A page reload as stop() begins: the old WebSocket closing, a new one opening.
+
+    stop() returns only once every handler and sender has ended (the autouse leak check
+    fails the test otherwise); the newcomer is refused or closed."""
+    async with aiohttp.ClientSession() as s:
+        old = await s.ws_connect(dash.url + "ws")
+        await _recv(old)
+        closing = asyncio.create_task(old.close())
+        opening = asyncio.create_task(s.ws_connect(dash.url + "ws"))
+        await dash.stop()
+        assert dash.client_count == 0 and not dash._handling
+        await asyncio.wait_for(closing, NET_TIMEOUT_S)
+        try:
+            new = await asyncio.wait_for(opening, NET_TIMEOUT_S)
+        except aiohttp.ClientError:
+            return  # refused (503) or the server already gone
+        async with new:
+            msg = await asyncio.wait_for(new.receive(), NET_TIMEOUT_S)
+            if msg.type == aiohttp.WSMsgType.TEXT:  # it was served just before stop began
+                msg = await asyncio.wait_for(new.receive(), NET_TIMEOUT_S)
+            assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED), msg
+
+
 async def test_records_published_just_before_stop_still_reach_clients(dash: Dashboard) -> None:
     async with aiohttp.ClientSession() as s, s.ws_connect(dash.url + "ws") as ws:
         await _recv(ws)
