@@ -1,23 +1,29 @@
-"""A small loopback UDP peer that speaks the envelope and sessions like a relay + controller.
+"""A small loopback UDP peer that speaks the envelope and sessions like a relay, in front of
+the real controller firmware.
 
 It answers the v2 handshake (HELLO -> CHALLENGE, JOIN -> OK, or BUSY while ``busy``)
-and then seals and opens with the session key.
+and then seals and opens with the session key. Every frame of the session goes to a real
+:class:`onboard.firmware.FlightController` (the class ``quad-sim`` runs, served the same
+way: ``FlightController.handle_frame`` at the controller's time), so arming, refusals,
+LIST_CHECKER, LIST_PARAM and every answer are the firmware's own. Its control loop
+(``step``) is not run: there is no plant, the vehicle stands on a bench.
 
 Only for tests that need to see or shape exactly what the ground station sends
 (cadence, refusal, SIGKILL); end-to-end tests use the real ``relay`` and ``quad-sim``.
-
-It models the controller's arming as far as LIST_CHECKER shows it: an ARM setpoint
-with power < 0.05 arms (ARMED), unless ``refuse_arm`` or within ``arm_delay_s`` of the
-first ARM setpoint (ARM_REFUSED once per refused streak); ARM clear disarms (DISARMED).
+The fault hooks are thin: drop replies (``answer``), send nothing (``mute``), BUSY,
+the relay's state and serial flag, and a few controller faults injected through the
+firmware's own state (``refuse_arm``: MPU6050 disabled; ``arm_delay_s``: a gyro
+calibration; ``land_after_s`` and :meth:`FakePeer.self_disarm`: the controller disarms
+itself as its watchdog or land detector would).
 """
 
 from __future__ import annotations
 
 import asyncio
-import time
 from dataclasses import dataclass, field
 
 from onboard.checker import Event
+from onboard.firmware import FlightController
 from shared.envelope import (
     HANDSHAKE_COUNTER,
     Direction,
@@ -27,25 +33,25 @@ from shared.envelope import (
     new_nonce,
     seal_handshake,
 )
-from shared.frame import FrameError, decode_frame
-from shared.ids import Cmd, Module, ParamType, RelayState, SetpointFlag
+from shared.frame import Frame, FrameError, decode_frame, encode_frame
+from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
     Challenge,
-    CheckerEntry,
-    CurrOutputResponse,
     Hello,
     Join,
     JoinResponse,
-    ListCheckerResponse,
-    ListParamResponse,
-    MeasurementResponse,
     Message,
-    ParamInfo,
     RelayStatus,
     Setpoint,
     encode,
     from_frame,
 )
+from shared.schedule import Periodic
+
+CLOCK_START_S = 1.5
+"""The controller's clock when the peer starts: its boot (RESET at 0), the gyro
+calibration (1 s) and an earlier flight (ARMED, DISARMED) lie before."""
+STATUS_PERIOD_S = 0.5
 
 
 @dataclass
@@ -54,31 +60,21 @@ class FakePeer(asyncio.DatagramProtocol):
     serial_up: bool = True
     state: RelayState = RelayState.LINKED
     answer: bool = True
+    """Pass requests to the controller and send its answers (False: drop every answer)."""
     mute: bool = False
     """Send nothing at all (a dead downlink)."""
-    connection: dict[str, float] = field(
-        default_factory=lambda: {"failsafe_power": 0.3, "failsafe_duration": 10.0}
-    )
-    """The controller's CONNECTION parameters (LIST_PARAM answers; the defaults match)."""
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     requests: list[int] = field(default_factory=list)
     refuse_arm: bool = False
-    """Never arm (ARM_REFUSED), like a controller with a module disabled."""
+    """Never arm (ARM_REFUSED: the controller's MPU6050 is disabled)."""
     arm_delay_s: float = 0.0
-    """Refuse ARM for this long after the first ARM setpoint (a gyro calibration)."""
-    checker: list[CheckerEntry] = field(
-        default_factory=lambda: [
-            CheckerEntry(0, int(Module.CONNECTION), int(Event.RESET)),
-            CheckerEntry(10, int(Module.ATTITUDE_CTRL), int(Event.ARMED)),  # an earlier flight
-            CheckerEntry(20, int(Module.ATTITUDE_CTRL), int(Event.DISARMED)),
-        ]
-    )
-    armed: bool = False
+    """The controller's gyro calibration restarts at the first ARM setpoint and lasts this
+    long: ARM_REFUSED until it is over, then ARMED."""
     busy: bool = False
     """Answer every JOIN with BUSY (another ground station's session)."""
     land_after_s: float | None = None
-    """Armed and getting FAILSAFE setpoints: lands and disarms itself (LANDED_DISARMED) this
-    long after the first one, like a controller that lands itself. None = never."""
+    """Armed and getting FAILSAFE setpoints: the controller lands and disarms itself
+    (LANDED_DISARMED) this long after the first one. None = never."""
 
     def __post_init__(self) -> None:
         self.k_open = Opener(self.key, Direction.UPLINK)
@@ -90,10 +86,33 @@ class FakePeer(asyncio.DatagramProtocol):
         self.peer: tuple[str, int] | None = None
         self.got_setpoint = asyncio.Event()
         self.failsafe_count = 0
-        self._first_arm: float | None = None
-        self._refusing = False
+        self._t0 = asyncio.get_running_loop().time() - CLOCK_START_S
+        self.fc = FlightController()
+        """The real controller firmware behind this relay."""
+        fc = self.fc
+        fc.reset(0.0)
+        # an earlier flight, already in the log when the ground station connects
+        fc.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM)), 1.01)
+        fc.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, 0), 1.02)
+        assert [e[2] for e in fc.checker.entries][-2:] == [Event.ARMED, Event.DISARMED]
+        self._first_arm = True
         self._failsafe_t: float | None = None
-        self._t0 = time.monotonic() - 1.0  # the log's times are after the entries above
+
+    def now(self) -> float:
+        """The controller's clock (s), on the event loop's clock (virtual in lockstep)."""
+        return asyncio.get_running_loop().time() - self._t0
+
+    @property
+    def armed(self) -> bool:
+        return self.fc.armed
+
+    def self_disarm(self, event: Event = Event.WATCHDOG_DISARMED) -> None:
+        """The controller disarms itself now (``WATCHDOG_DISARMED``: after its watchdog
+        fired; ``LANDED_DISARMED``: its land detector), through the firmware's disarm."""
+        t = self.now()
+        if event == Event.WATCHDOG_DISARMED:
+            self.fc.checker.log(t, Module.CONNECTION, Event.WATCHDOG_FIRED)
+        self.fc._disarm(t, event)
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -104,13 +123,16 @@ class FakePeer(asyncio.DatagramProtocol):
         return int(self.transport.get_extra_info("sockname")[1])
 
     def send(self, msg: Message, seq: int = 0) -> None:
+        self._send_bytes(encode(msg, seq))
+
+    def _send_bytes(self, data: bytes) -> None:
         if (
             self.transport is not None
             and self.peer is not None
             and self.session is not None
             and not self.mute
         ):
-            self.transport.sendto(self.session.seal(encode(msg, seq)), self.peer)
+            self.transport.sendto(self.session.seal(data), self.peer)
 
     def _handshake(self, data: bytes, addr: tuple[str, int]) -> None:
         try:
@@ -141,7 +163,7 @@ class FakePeer(asyncio.DatagramProtocol):
             RelayStatus(
                 self.state,
                 self.serial_up,
-                int(time.monotonic() * 1000) & 0xFFFFFFFF,
+                int(asyncio.get_running_loop().time() * 1000) & 0xFFFFFFFF,
                 failsafe_count=self.failsafe_count,
             )
         )
@@ -171,60 +193,32 @@ class FakePeer(asyncio.DatagramProtocol):
         if isinstance(msg, Setpoint):
             now = asyncio.get_running_loop().time()
             self.setpoints.append((now, msg))
-            self._arming(now, msg)
+            self._controller(frame, msg)
             self.got_setpoint.set()
             return
         self.requests.append(frame.cmd)
         if not self.answer:
             return
-        if frame.cmd == Cmd.REQUEST_MEASUREMENT:
-            mod = frame.args[0]
-            vals = (1.0, 0.0, 0.0, 0.0) if mod == Module.IMU_HORIZON else (0.0,) * 6
-            self.send(MeasurementResponse(mod, vals), frame.seq)
-        elif frame.cmd == Cmd.LIST_CHECKER:
-            self.send(ListCheckerResponse(tuple(self.checker[-64:])), frame.seq)
-        elif frame.cmd == Cmd.CURR_OUTPUT:
-            self.send(CurrOutputResponse((0.1, 0.2, 0.3, 0.4)), frame.seq)
-        elif frame.cmd == Cmd.LIST_PARAM:
-            first = frame.args[1] if len(frame.args) > 1 else 0
-            params = [
-                ParamInfo(i, ParamType.F32, v, name)
-                for i, (name, v) in enumerate(self.connection.items())
-                if frame.args[0] == Module.CONNECTION and i >= first
-            ]
-            self.send(ListParamResponse(tuple(params)), frame.seq)
+        reply = self.fc.handle_frame(frame, self.now())
+        if reply is not None:
+            self._send_bytes(encode_frame(reply))
 
-    def _log(self, event: Event) -> None:
-        ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
-        mod = Module.CONNECTION if event == Event.RESET else Module.ATTITUDE_CTRL
-        self.checker.append(CheckerEntry(ms, int(mod), int(event)))
-
-    def _arming(self, now: float, sp: Setpoint) -> None:
-        arm = bool(sp.flags & SetpointFlag.ARM)
-        if not arm:
-            self._refusing = False
-            if self.armed:
-                self.armed = False
-                self._log(Event.DISARMED)
-            return
-        if self.armed:
-            if sp.flags & SetpointFlag.FAILSAFE and self.land_after_s is not None:
-                if self._failsafe_t is None:
-                    self._failsafe_t = now
-                elif now - self._failsafe_t >= self.land_after_s:
-                    self.armed = False
-                    self._log(Event.LANDED_DISARMED)
-            return
-        if self._first_arm is None:
-            self._first_arm = now
-        if self.refuse_arm or sp.power >= 0.05 or now - self._first_arm < self.arm_delay_s:
-            if not self._refusing:
-                self._refusing = True
-                self._log(Event.ARM_REFUSED)
-            return
-        self._refusing = False
-        self.armed = True
-        self._log(Event.ARMED)
+    def _controller(self, frame: Frame, sp: Setpoint) -> None:
+        """One SETPOINT to the controller, with the fault hooks around it."""
+        fc = self.fc
+        t = self.now()
+        fc.set_enabled(Module.MPU6050, not self.refuse_arm)
+        if sp.armed and not fc.armed and self._first_arm:
+            self._first_arm = False
+            if self.arm_delay_s > 0:
+                fc.mpu.gyro_cal_s = self.arm_delay_s
+                fc.mpu.restart_calibration(t)
+        fc.handle_frame(frame, t)
+        if fc.armed and sp.failsafe and self.land_after_s is not None:
+            if self._failsafe_t is None:
+                self._failsafe_t = t
+            elif t - self._failsafe_t >= self.land_after_s:
+                self.self_disarm(Event.LANDED_DISARMED)
 
 
 async def start_peer(key: bytes, **kw: object) -> tuple[FakePeer, asyncio.Task[None]]:
@@ -235,13 +229,10 @@ async def start_peer(key: bytes, **kw: object) -> tuple[FakePeer, asyncio.Task[N
         local_addr=("127.0.0.1", 0),
     )
 
-    async def beat() -> None:
-        start = loop.time()
-        k = 0
-        while True:
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * 0.5 - loop.time()))
-            if peer.peer is not None:
-                peer.status()
+    def beat(_k: int) -> bool:
+        if peer.peer is not None:
+            peer.status()
+        return True
 
-    return peer, asyncio.create_task(beat())
+    periodic = Periodic(STATUS_PERIOD_S, beat, offset_s=STATUS_PERIOD_S)
+    return peer, asyncio.create_task(periodic.run(), name="fakepeer-status")

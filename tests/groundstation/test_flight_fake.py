@@ -174,21 +174,23 @@ async def test_ctrl_c_levels_descends_then_disarms(
     peer: FakePeer, keyfile: Path, tmp_path: Path
 ) -> None:
     proc = await fly_table(  # flying row 0
-        peer, keyfile, tmp_path, "50,5,-5,20,30", "--failsafe-power", "0.3",
+        peer, keyfile, tmp_path, "60,5,-5,20,30", "--failsafe-power", "0.3",
         "--failsafe-duration", "1", flying=20,
     )  # fmt: skip
     proc.send_signal(signal.SIGINT)
     _, err = await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1, err
     sps = [sp for _, sp in peer.setpoints]
-    flying = [sp for sp in sps if sp.power == 0.5 and not sp.failsafe]
+    # 60 %: above the controller's reported hover (0.5), so the abort keeps this power
+    flying = [sp for sp in sps if round(sp.power, 3) == 0.6 and not sp.failsafe]
     assert flying and all(sp.flags == ARM and sp.angle_x == 5 for sp in flying)
     abort = [sp for sp in sps if sp.flags == ARM | FS]
     # the backstop, 1 s at 10 Hz (a tick may be skipped under load): this fake controller
     # never reports itself disarmed
     assert 6 <= len(abort) <= 12
     assert all(
-        sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and sp.power == 0.5 for sp in abort
+        sp.angle_x == 0 and sp.angle_y == 0 and sp.angle_z == 20 and round(sp.power, 3) == 0.6
+        for sp in abort
     )  # level, the heading kept, the last commanded power (PROTOCOL.md 7)
     assert sps[-1] == Setpoint(0.0, 0.0, 0.0, 0.0, 0)
     assert sps.index(abort[-1]) < len(sps) - 1
@@ -216,7 +218,8 @@ async def test_second_ctrl_c_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_
 async def test_relay_failsafe_aborts_the_table_for_good(
     peer: FakePeer, keyfile: Path, tmp_path: Path
 ) -> None:
-    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30", "--failsafe-duration", "1")
+    # 60 %: above the controller's reported hover (0.5), so the abort keeps this power
+    proc = await fly_table(peer, keyfile, tmp_path, "60,0,0,0,30", "--failsafe-duration", "1")
     peer.report(RelayState.FAILSAFE, failsafe_count=1)
     n = len(peer.setpoints)
     await _wait_setpoints(peer, n + 3)
@@ -224,7 +227,7 @@ async def test_relay_failsafe_aborts_the_table_for_good(
     await asyncio.wait_for(proc.communicate(), 20)
     assert proc.returncode == 1
     after = [sp for _, sp in peer.setpoints[n:]]
-    assert all(sp.power <= 0.5 + 1e-6 and sp.angle_x == 0 for sp in after)
+    assert all(sp.power <= 0.6 + 1e-6 and sp.angle_x == 0 for sp in after)
     assert after[-1].flags == 0
     names = [r.get("name") for r in records(tmp_path) if r["type"] == "event"]
     assert "failsafe" in names and "abort" in names and "control_back" in names

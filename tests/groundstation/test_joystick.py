@@ -22,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from groundstation.client import LinkClient
-from groundstation.flight import FlightSession
+from groundstation.flight import FlightSession, abort_power
 from groundstation.flightlog import FlightLog
 from groundstation.joystick import (
     Action,
@@ -379,7 +379,12 @@ async def test_virtual_joystick_flight(
     abort = [sp for sp in after if sp.flags == ARM | int(SetpointFlag.FAILSAFE)]
     assert 5 <= len(abort) <= 13  # ~1 s (the failsafe duration backstop) at 10 Hz
     assert all(sp.angle_x == 0 and sp.angle_y == 0 for sp in abort)
-    assert all(sp.power <= before.power + 1e-6 for sp in after)  # trigger recentred
+    # trigger recentred: never above the last power, except the abort's raise to just
+    # above the hover power the controller reports (abort_power: a ceiling under hover
+    # would be a fall)
+    ceiling = abort_power(before.power, peer.fc.att.vertical.hover)
+    assert all(sp.power <= before.power + 1e-6 for sp in after if not sp.failsafe)
+    assert all(sp.power <= ceiling + 1e-6 for sp in abort)
     assert after[-1].flags == 0 and after[-1].power == 0
     session.end_record()
     session.flog.close()

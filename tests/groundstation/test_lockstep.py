@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import json
 from collections.abc import AsyncIterator, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
@@ -10,7 +12,7 @@ from typing import Any, TypeVar
 import pytest
 
 from groundstation.client import LinkClient
-from groundstation.flight import FlightSession, Phase, abort_power
+from groundstation.flight import FlightSession, Phase, Pilot, abort_power
 from groundstation.flightlog import FlightLog
 from groundstation.table_pilot import TablePilot
 from groundstation.tables import Table, parse_table
@@ -38,24 +40,46 @@ def run(coro_fn: Callable[[], Coroutine[Any, Any, T]]) -> T:
 
 
 @contextlib.asynccontextmanager
-async def table_session(
-    tmp_path: Path, table: Table, **kw: Any
+async def linked_session(
+    tmp_path: Path,
+    pilot: Pilot,
+    mode: str = "table",
+    peer_kw: dict[str, Any] | None = None,
+    **kw: Any,
 ) -> AsyncIterator[tuple[FakePeer, FlightSession]]:
-    """A FakePeer, a checked link to it and a table FlightSession; all closed after."""
+    """A FakePeer (``peer_kw``), a checked link to it and a FlightSession for ``pilot``
+    (``kw``), its log named ``mode``; all closed after."""
     key = generate_key()
-    peer, beat = await start_peer(key)
+    peer, beat = await start_peer(key, **(peer_kw or {}))
     client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
-    await client.open()
-    status = await client.check_link(2.0)
-    flog = FlightLog(tmp_path, "table")
     try:
-        yield peer, FlightSession(client, TablePilot(table), flog, baseline=status, **kw)
+        await client.open()
+        status = await client.check_link(2.0)
+        flog = FlightLog(tmp_path, mode)
+        try:
+            yield peer, FlightSession(client, pilot, flog, baseline=status, **kw)
+        finally:
+            flog.close()
     finally:
-        flog.close()
         client.close()
         beat.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await beat
         assert peer.transport is not None
         peer.transport.close()
+
+
+def table_session(
+    tmp_path: Path, table: Table, **kw: Any
+) -> contextlib.AbstractAsyncContextManager[tuple[FakePeer, FlightSession]]:
+    """:func:`linked_session` for a table."""
+    return linked_session(tmp_path, TablePilot(table), **kw)
+
+
+def _events(session: FlightSession) -> list[str]:
+    """The names of the flight log's events, in order."""
+    recs = [json.loads(x) for x in session.flog.path.read_text().splitlines()]
+    return [r["name"] for r in recs if r["type"] == "event"]
 
 
 def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
@@ -65,8 +89,6 @@ def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
     assert table is not None and not errors
 
     async def main() -> tuple[list[tuple[float, Setpoint]], int, float]:
-        import asyncio
-
         async with table_session(tmp_path, table, failsafe_power=0.3, failsafe_duration=10.0) as (
             peer,
             session,
@@ -86,9 +108,11 @@ def test_table_then_abort_in_virtual_time(tmp_path: Path) -> None:
     assert flags_power[10:30] == [(ARM, 0.2)] * 20  # row 1, 2 s, repeated every tick
     assert flags_power[30:51] == [(ARM, 0.5)] * 21  # row 2 until the abort at 5.05 s
     abort = flags_power[51:151]
-    # FAILSAFE setpoints at the last commanded power; this controller never reports a
-    # touchdown, so the abort's backstop (failsafe_duration, 10 s here) disarms
-    assert abort == [(ARM | FS, 0.5)] * 100
+    # FAILSAFE setpoints at the last commanded power (0.5) raised to just above the hover
+    # power the controller reports (its default estimate, 0.5: abort_power); this bench
+    # controller never reports a touchdown, so the abort's backstop (failsafe_duration,
+    # 10 s here) disarms
+    assert abort == [(ARM | FS, 0.55)] * 100
     assert all(sp.angle_x == 0 and sp.angle_z == 10 for _, sp in sps[51:151])
     assert flags_power[151:] == [(0, 0.0)] * 5
     ts = [t for t, _ in sps]
@@ -104,9 +128,6 @@ def test_abort_waits_for_the_controller_to_report_itself_disarmed(tmp_path: Path
     assert table is not None
 
     async def main() -> tuple[list[tuple[float, Setpoint]], int, list[str]]:
-        import asyncio
-        import json
-
         async with table_session(tmp_path, table) as (peer, session):
             assert session.failsafe_duration == 120.0
             peer.land_after_s = 4.0
@@ -114,11 +135,7 @@ def test_abort_waits_for_the_controller_to_report_itself_disarmed(tmp_path: Path
             t0 = loop.time()
             loop.call_at(t0 + 3.05, session.interrupt, "test")
             code = await session.run()
-        events = [
-            json.loads(x)["name"]
-            for x in session.flog.path.read_text().splitlines()
-            if '"type":"event"' in x
-        ]
+        events = _events(session)
         return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], code, events
 
     sps, code, events = run(main)
@@ -140,12 +157,11 @@ def test_abort_power_is_the_last_commanded_raised_to_the_hover() -> None:
 def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
     from shared.ids import RelayState
 
-    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    # 60 %: above the controller's reported hover (0.5), so the abort keeps this power
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n60,2,0,0,60\n")
     assert table is not None
 
     async def main() -> tuple[list[Setpoint], int, list[str]]:
-        import asyncio
-
         async with table_session(tmp_path, table, failsafe_duration=2.0) as (peer, session):
             loop = asyncio.get_running_loop()
 
@@ -153,20 +169,14 @@ def test_relay_failsafe_in_virtual_time(tmp_path: Path) -> None:
             loop.call_at(t0 + 3.02, peer.report, RelayState.FAILSAFE, 1)
             loop.call_at(t0 + 3.52, peer.report, RelayState.LINKED)
             code = await session.run()
-        import json
-
-        events = [
-            json.loads(x)["name"]
-            for x in session.flog.path.read_text().splitlines()
-            if '"type":"event"' in x
-        ]
+        events = _events(session)
         return [sp for _, sp in peer.setpoints], code, events
 
     sps, code, events = run(main)
     assert code == 1
-    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
+    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.6] * 21
     after = sps[31:]
-    assert [round(sp.power, 3) for sp in after[:20]] == [0.5] * 20  # 2 s of descent
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.6] * 20  # 2 s of descent
     assert all(sp.angle_x == 0 and sp.flags == ARM | FS for sp in after[:20])  # never resumed
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
     assert events == [
@@ -214,53 +224,34 @@ def test_joystick_arm_not_confirmed_disarms_the_pilot_then_retry(tmp_path: Path)
     said: list[str] = []
 
     async def main() -> tuple[list[tuple[float, Setpoint]], list[str]]:
-        import asyncio
-
-        key = generate_key()
-        peer, beat = await start_peer(key, refuse_arm=True)
-        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
-        await client.open()
-        status = await client.check_link(2.0)
-        flog = FlightLog(tmp_path, "joystick")
         pilot = JoystickPilot(sticks)
         pilot.notify = said.append
-        session = FlightSession(client, pilot, flog, baseline=status)
-        loop = asyncio.get_running_loop()
-        t0 = loop.time()
+        async with linked_session(tmp_path, pilot, "joystick", {"refuse_arm": True}) as (
+            peer,
+            session,
+        ):
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
 
-        def arm() -> None:
-            sticks.axis(1, pid, zero)
-            assert sticks.try_arm().action.value == "armed"
-            sticks.axis(1, pid, 1.0)  # full power at once: held at 0 until confirmed
+            def arm() -> None:
+                sticks.axis(1, pid, zero)
+                assert sticks.try_arm().action.value == "armed"
+                sticks.axis(1, pid, 1.0)  # full power at once: held at 0 until confirmed
 
-        def allow() -> None:
-            peer.refuse_arm = False
+            def allow() -> None:
+                peer.refuse_arm = False
 
-        def kill() -> None:  # what JoystickInput does on the kill button
-            sticks.button(1, sticks.mapping.buttons.kill)
-            session.kill("kill button")
+            def kill() -> None:  # what JoystickInput does on the kill button
+                sticks.button(1, sticks.mapping.buttons.kill)
+                session.kill("kill button")
 
-        loop.call_at(t0 + 0.25, arm)
-        loop.call_at(t0 + 4.0, allow)
-        loop.call_at(t0 + 5.05, arm)
-        loop.call_at(t0 + 8.05, kill)
-        loop.call_at(t0 + 8.55, session.interrupt, "test")
-        try:
+            loop.call_at(t0 + 0.25, arm)
+            loop.call_at(t0 + 4.0, allow)
+            loop.call_at(t0 + 5.05, arm)
+            loop.call_at(t0 + 8.05, kill)
+            loop.call_at(t0 + 8.55, session.interrupt, "test")
             await session.run()
-        finally:
-            flog.close()
-            client.close()
-            beat.cancel()
-            assert peer.transport is not None
-            peer.transport.close()
-        import json
-
-        events = [
-            json.loads(x)["name"]
-            for x in flog.path.read_text().splitlines()
-            if '"type":"event"' in x
-        ]
-        return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], events
+        return [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints], _events(session)
 
     sps, events = run(main)
     first = [(round(t, 2), sp) for t, sp in sps if t < 4.0]
@@ -279,20 +270,12 @@ def test_joystick_arm_not_confirmed_disarms_the_pilot_then_retry(tmp_path: Path)
     assert events.index("arm_failed") < events.index("armed")
 
 
-def _events(session: FlightSession) -> list[str]:
-    import json
-
-    recs = [json.loads(x) for x in session.flog.path.read_text().splitlines()]
-    return [r["name"] for r in recs if r["type"] == "event"]
-
-
 def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path) -> None:
-    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
+    # 60 %: above the controller's reported hover (0.5), so the abort keeps this power
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n60,2,0,0,60\n")
     assert table is not None
 
     async def main() -> tuple[list[Setpoint], int, list[str]]:
-        import asyncio
-
         async with table_session(tmp_path, table, failsafe_duration=2.0) as (peer, session):
             loop = asyncio.get_running_loop()
 
@@ -308,9 +291,9 @@ def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path)
 
     sps, code, events = run(main)
     assert code == 1
-    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.5] * 21
+    assert [round(sp.power, 3) for sp in sps[:31]] == [0.0] * 10 + [0.6] * 21
     after = sps[31:]
-    assert [round(sp.power, 3) for sp in after[:20]] == [0.5] * 20  # never resumed
+    assert [round(sp.power, 3) for sp in after[:20]] == [0.6] * 20  # never resumed
     assert all(sp.angle_x == 0 and sp.flags == ARM | FS for sp in after[:20])
     assert after[20:] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
     # The fake controller never lands itself: the abort's backstop ends it.
@@ -327,28 +310,16 @@ def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path)
 
 def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path: Path) -> None:
     from onboard.checker import Event
-    from shared.ids import Module
-    from shared.messages import CheckerEntry
 
     table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
     assert table is not None
 
     async def main() -> tuple[list[tuple[float, Setpoint]], float, int, list[str]]:
-        import asyncio
-
         async with table_session(tmp_path, table) as (peer, session):
             loop = asyncio.get_running_loop()
 
-            def self_disarm() -> None:
-                ms = peer.checker[-1].time_ms + 2000
-                peer.checker.append(CheckerEntry(ms, int(Module.CONNECTION), Event.WATCHDOG_FIRED))
-                peer.checker.append(
-                    CheckerEntry(ms + 1, int(Module.CONNECTION), Event.WATCHDOG_DISARMED)
-                )
-                peer.armed = False
-
             t0 = loop.time()
-            loop.call_at(t0 + 3.02, self_disarm)
+            loop.call_at(t0 + 3.02, peer.self_disarm, Event.WATCHDOG_DISARMED)
             code = await session.run()
         return peer.setpoints, t0, code, _events(session)
 
@@ -366,8 +337,6 @@ def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path:
     from groundstation.joystick import StickPilot, mapping_for
     from groundstation.joystick_flight import JoystickPilot
     from onboard.checker import Event
-    from shared.ids import Module
-    from shared.messages import CheckerEntry
 
     sticks = StickPilot(mapping_for(""))
     sticks.added(1, "pad", {})
@@ -375,43 +344,21 @@ def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path:
     said: list[str] = []
 
     async def main() -> tuple[list[tuple[float, Setpoint]], list[str]]:
-        import asyncio
-
-        key = generate_key()
-        peer, beat = await start_peer(key)
-        client = LinkClient(HostPort(host="127.0.0.1", port=peer.port), key)
-        await client.open()
-        status = await client.check_link(2.0)
-        flog = FlightLog(tmp_path, "joystick")
         pilot = JoystickPilot(sticks)
         pilot.notify = said.append
-        session = FlightSession(client, pilot, flog, baseline=status)
-        loop = asyncio.get_running_loop()
-        t0 = loop.time()
+        async with linked_session(tmp_path, pilot, "joystick") as (peer, session):
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
 
-        def arm() -> None:
-            sticks.axis(1, pid, -1.0)
-            assert sticks.try_arm().action.value == "armed"
-            sticks.axis(1, pid, 0.2)  # some power once the hold is over
+            def arm() -> None:
+                sticks.axis(1, pid, -1.0)
+                assert sticks.try_arm().action.value == "armed"
+                sticks.axis(1, pid, 0.2)  # some power once the hold is over
 
-        def self_disarm() -> None:
-            ms = peer.checker[-1].time_ms + 1000
-            peer.checker.append(
-                CheckerEntry(ms, int(Module.CONNECTION), int(Event.WATCHDOG_DISARMED))
-            )
-            peer.armed = False
-
-        loop.call_at(t0 + 0.25, arm)
-        loop.call_at(t0 + 3.02, self_disarm)
-        loop.call_at(t0 + 5.05, session.interrupt, "test")
-        try:
+            loop.call_at(t0 + 0.25, arm)
+            loop.call_at(t0 + 3.02, peer.self_disarm, Event.WATCHDOG_DISARMED)
+            loop.call_at(t0 + 5.05, session.interrupt, "test")
             await session.run()
-        finally:
-            flog.close()
-            client.close()
-            beat.cancel()
-            assert peer.transport is not None
-            peer.transport.close()
         return [(t - t0, sp) for t, sp in peer.setpoints], _events(session)
 
     sps, events = run(main)
