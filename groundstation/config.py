@@ -17,29 +17,30 @@ optional::
 
 Environment variables use the same names, upper case: ``QUADLINK_GS_RELAY``,
 ``QUADLINK_GS_MAX_TILT`` ... With ``--sim`` a configured relay and key are ignored.
+The layering itself is ``shared.settings.Layers`` (one home for the three programs).
 """
 
 from __future__ import annotations
 
 import os
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from groundstation.client import LISTEN_TIMEOUT_S
 from groundstation.flight import DEFAULT_FAILSAFE_DURATION_S, DEFAULT_FAILSAFE_POWER
 from shared.models import DEFAULT_MAX_TILT_DEG, HostPort, parse_hostport
+from shared.settings import Layers, SettingsError
 
 ENV_PREFIX = "QUADLINK_GS_"
 CONFIG_ENV = ENV_PREFIX + "CONFIG"
 DEFAULT_HELLO_TIMEOUT_S = 3.0
 
 
-class ConfigError(Exception):
-    """A bad setting; one line naming the file or variable and the field."""
+ConfigError = SettingsError
+"""A bad setting; one line naming the file or variable and the field."""
 
 
 class GroundConfig(BaseModel):
@@ -74,18 +75,6 @@ class GroundConfig(BaseModel):
         return Path(v).expanduser() if isinstance(v, str) else v
 
 
-def read_toml(path: Path, error: type[Exception]) -> dict[str, Any]:
-    """A TOML file as a dict, or ``error`` with one line naming the file."""
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise error(f"{path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise error(f"{path}: not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: {exc}") from None
-
-
 FIELDS = tuple(GroundConfig.model_fields)
 FLOAT_FIELDS = (
     "max_tilt",
@@ -96,35 +85,26 @@ FLOAT_FIELDS = (
 )
 
 
-def _validate(data: dict[str, Any], where: str) -> GroundConfig:
-    try:
-        return GroundConfig.model_validate(data)
-    except ValidationError as exc:
-        e = exc.errors()[0]
-        loc = ".".join(str(x) for x in e["loc"]) or "settings"
-        raise ConfigError(f"{where}: {loc}: {e['msg']}") from None
-
-
 def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> GroundConfig:
-    """Defaults, then the TOML file (if any), then the environment."""
+    """Defaults, then the TOML file (if any), then the environment (the options are
+    applied by the CLI: ``groundstation.cli.apply_config``, with the link-choice rule)."""
     env = os.environ if env is None else env
-    data: dict[str, Any] = {}
-    where = "defaults"
+    layers = Layers(ENV_PREFIX, FIELDS)
     if path is None and env.get(CONFIG_ENV):
         path = Path(env[CONFIG_ENV]).expanduser()
     if path is not None:
-        where = str(path)
-        data = read_toml(path, ConfigError)
-        _validate(data, where)  # the file's own errors name the file
-    for name in FIELDS:
-        var = ENV_PREFIX + name.upper()
-        if var in env:
-            value: Any = env[var]
-            if name in FLOAT_FIELDS:
-                try:
-                    value = float(value)
-                except ValueError:
-                    raise ConfigError(f"{var}: {value!r} is not a number") from None
-            data[name] = value
-            where = var if where == "defaults" else f"{where} / {var}"
-    return _validate(data, where)
+        layers.add_file(path)
+        layers.build(GroundConfig)  # the file's own errors name the file
+    layers.add_env(env, FLOAT_FIELDS)
+    return layers.build(GroundConfig)
+
+
+__all__ = [
+    "CONFIG_ENV",
+    "ENV_PREFIX",
+    "FIELDS",
+    "FLOAT_FIELDS",
+    "ConfigError",
+    "GroundConfig",
+    "load_config",
+]

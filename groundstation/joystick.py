@@ -29,10 +29,10 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from groundstation.config import read_toml
 from shared.ids import SetpointFlag
 from shared.messages import ARM_MAX_POWER, Setpoint
 from shared.quaternion import wrap_deg
+from shared.settings import read_toml
 
 POWER_ZERO = 0.02
 """Arming needs the power stick at or below this (0..1)."""

@@ -3,7 +3,9 @@
 Loaded from the TOML shipped in the package (``onboard/default.toml``) or from
 the file given to ``quad-sim --config``, which replaces it (keys it leaves out
 keep the built-in defaults). Every value is range checked by pydantic; a bad one
-raises :class:`ConfigError` with a one-line message naming the key.
+raises :class:`ConfigError` with a one-line message naming the key. No environment layer
+(quad-sim is a simulator, configured by its file and flags); the file reading and the
+error lines are ``shared.settings``'s, as for the ground station and the relay.
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared.settings import Invalid, Layers, SettingsError, read_toml
 
 _STRICT = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -22,8 +26,8 @@ Pos = Annotated[float, Field(gt=0.0)]
 NonNeg = Annotated[float, Field(ge=0.0)]
 
 
-class ConfigError(ValueError):
-    """A configuration that cannot be used; ``str()`` is one line naming file and key."""
+ConfigError = SettingsError
+"""A configuration that cannot be used; ``str()`` is one line naming file and key."""
 
 
 class RatesConfig(BaseModel):
@@ -87,35 +91,19 @@ class SimConfig(BaseModel):
     """Overrides of firmware tunables: ``{MODULE_NAME: {param_name: value}}``."""
 
 
-def _format_error(source: str, exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    key = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    return f"{source}: {key}: {err['msg']}"
-
-
 def parse_config(data: dict[str, object], source: str = "config") -> SimConfig:
     """Validate a TOML table; raises ConfigError naming the first bad key."""
+    layers = Layers("", ())  # no environment layer: one file, all of it from ``source``
+    layers.add(data, source)
     try:
-        return SimConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_format_error(source, exc)) from None
+        return layers.build(SimConfig)
+    except Invalid as exc:
+        raise ConfigError(f"{source}: {exc.loc or '(top level)'}: {exc.error['msg']}") from None
 
 
 def load_config(path: str | Path | None = None) -> SimConfig:
     """The default configuration, or the one in ``path`` (which replaces it)."""
     if path is None:
         text = resources.files("onboard").joinpath("default.toml").read_text("utf-8")
-        source = "onboard/default.toml"
-    else:
-        source = str(path)
-        try:
-            text = Path(path).read_text("utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{source}: cannot read: {exc.strerror}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{source}: not UTF-8 text") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
-    return parse_config(data, source)
+        return parse_config(tomllib.loads(text), "onboard/default.toml")
+    return parse_config(read_toml(Path(path)), str(path))

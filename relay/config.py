@@ -11,15 +11,15 @@ layer goes through the same model, and a bad value becomes a one-line
 from __future__ import annotations
 
 import os
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
 from shared.models import HostPort, parse_hostport
+from shared.settings import Invalid, Layers, SettingsError, flag_name
 
 ENV_PREFIX = "QUADLINK_RELAY_"
 DEFAULT_BAUD = 115200
@@ -38,8 +38,8 @@ FC_KINDS = ("quadlink", "betaflight")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
-class ConfigError(Exception):
-    """A setting that cannot be used; ``str()`` is the one-line message (without 'relay: ')."""
+ConfigError = SettingsError
+"""A setting that cannot be used; ``str()`` is the one-line message (without 'relay: ')."""
 
 
 def _hostport(v: object) -> object:
@@ -115,10 +115,6 @@ def env_name(field: str) -> str:
     return ENV_PREFIX + field.upper()
 
 
-def flag_name(field: str) -> str:
-    return "--" + field.replace("_", "-")
-
-
 def _describe(err: Mapping[str, Any]) -> str:
     kind = err.get("type", "")
     ctx = err.get("ctx") or {}
@@ -147,49 +143,26 @@ def load_config(
     env: Mapping[str, str] | None = None,
     config_file: Path | None = None,
 ) -> RelayConfig:
-    """Merge the four layers and validate them; raises :class:`ConfigError`.
+    """Merge the four layers (``shared.settings.Layers``) and validate them; raises
+    :class:`ConfigError` (``FIELD: MESSAGE (from WHERE)``).
 
     ``flags`` holds only the options given on the command line (field -> value).
     """
     env = os.environ if env is None else env
-    values: dict[str, object] = {}
-    source: dict[str, str] = {}
+    layers = Layers(ENV_PREFIX, FIELDS)
     if config_file is not None:
-        try:
-            with open(config_file, "rb") as f:
-                data = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"{config_file}: config file not found") from None
-        except OSError as exc:
-            raise ConfigError(f"{config_file}: cannot read: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{config_file}: {exc}") from None
-        except UnicodeDecodeError as exc:  # tomllib decodes UTF-8 itself and lets this out
-            raise ConfigError(f"{config_file}: not UTF-8 text (byte {exc.start})") from None
-        for k, v in data.items():
-            if k not in FIELDS:
-                raise ConfigError(f"{config_file}: {k}: unknown setting")
-            values[k] = v
-            source[k] = str(config_file)
-    for field in FIELDS:
-        name = env_name(field)
-        if name in env:
-            values[field] = env[name]
-            source[field] = name
-    for field, v in flags.items():
-        values[field] = v
-        source[field] = flag_name(field)
+        layers.add_file(config_file)
+    layers.add_env(env)
+    layers.add_flags(flags)
     try:
-        return RelayConfig(**values)  # type: ignore[arg-type]
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = err.get("loc") or ()
-        field = str(loc[0]) if loc else ""
-        text = _describe(err)
+        return layers.build(RelayConfig)
+    except Invalid as exc:
+        field = exc.field
+        text = _describe(exc.error)
         if not field and ":" in text:
             field, _, text = text.partition(":")
             text = text.strip()
-        where = source.get(field)
+        where = layers.source.get(field)
         suffix = f" (from {where})" if where else ""
         if field in FIELDS and where is None and text == "required":
             suffix = f" (give {flag_name(field)}, {env_name(field)} or {field} in --config)"
