@@ -362,19 +362,21 @@ def _link_modes(args: argparse.Namespace) -> list[str]:
 
 
 def apply_config(args: argparse.Namespace) -> None:
-    """Fill the options not given on the command line from the file / environment."""
+    """Every setting from defaults < file < environment < the options given (one model:
+    ``groundstation.config.load_config``); the result is written back into ``args``."""
     if args.command == "sim":
         return  # its --listen/--key are the relay's own, not the ground station's settings
-    cfg = load_config(args.config)
-    # A link given on the command line (--relay, --listen or --sim) replaces the file's.
-    chosen = hasattr(args, "relay") and bool(_link_modes(args))
-    for name in FIELDS:
-        if not hasattr(args, name) or getattr(args, name) is not None:
-            continue
-        if chosen and name in ("relay", "listen"):
-            continue
-        if getattr(args, "sim", False) and name == "key":
-            continue  # --sim brings its own relay and key
+    names = [n for n in FIELDS if hasattr(args, n)]
+    given = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    # A link given on the command line (--relay, --listen or --sim) replaces the file's;
+    # --sim brings its own relay and key.
+    replace: list[str] = []
+    if hasattr(args, "relay") and _link_modes(args):
+        replace += ["relay", "listen"]
+    if getattr(args, "sim", False):
+        replace.append("key")
+    cfg = load_config(args.config, flags=given, replace=replace)
+    for name in names:
         setattr(args, name, getattr(cfg, name))
 
 

@@ -23,7 +23,7 @@ The layering itself is ``shared.settings.Layers`` (one home for the three progra
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -85,9 +85,18 @@ FLOAT_FIELDS = (
 )
 
 
-def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> GroundConfig:
-    """Defaults, then the TOML file (if any), then the environment (the options are
-    applied by the CLI: ``groundstation.cli.apply_config``, with the link-choice rule)."""
+def load_config(
+    path: Path | None,
+    env: Mapping[str, str] | None = None,
+    flags: Mapping[str, object] | None = None,
+    replace: Collection[str] = (),
+) -> GroundConfig:
+    """Defaults, then the TOML file (if any), then the environment, then ``flags`` (the
+    options given on the command line). ``replace``: fields whose file and environment
+    values are dropped before the flags (the CLI's link-choice rule,
+    ``groundstation.cli.apply_config``). The file alone, and file + environment, are
+    checked before the flags: a bad file or variable is an error even where a flag
+    replaces it."""
     env = os.environ if env is None else env
     layers = Layers(ENV_PREFIX, FIELDS)
     if path is None and env.get(CONFIG_ENV):
@@ -96,6 +105,11 @@ def load_config(path: Path | None, env: Mapping[str, str] | None = None) -> Grou
         layers.add_file(path)
         layers.build(GroundConfig)  # the file's own errors name the file
     layers.add_env(env, FLOAT_FIELDS)
+    cfg = layers.build(GroundConfig)
+    if not flags and not replace:
+        return cfg
+    layers.drop(replace)
+    layers.add_flags(flags or {})
     return layers.build(GroundConfig)
 
 

@@ -113,13 +113,19 @@ class Layers:
                     raise SettingsError(f"{var}: {value!r} is not a number") from None
             self.add({field: value}, var)
 
+    def drop(self, fields: Iterable[str]) -> None:
+        """Forget the values of ``fields`` gathered so far (a flag that replaces them)."""
+        for f in fields:
+            self.values.pop(f, None)
+            self.source.pop(f, None)
+
     def add_flags(self, flags: Mapping[str, object]) -> None:
         """Options given on the command line (field -> value), named ``--field-name``."""
         self.add(flags, {k: flag_name(k) for k in flags})
 
     @property
     def origins(self) -> str:
-        """Every source used, in order of rising priority ("defaults" when none)."""
+        """The distinct sources of the values in effect ("defaults" when none)."""
         return " / ".join(dict.fromkeys(self.source.values())) or "defaults"
 
     def build(self, model: type[M]) -> M:

@@ -79,3 +79,15 @@ def test_listen_setting_and_link_choice(tmp_path: Path) -> None:
     f.write_text('relay = "10.0.0.2:14650"\nlisten = "0.0.0.0:14651"\n')
     with pytest.raises(ConfigError, match="relay and listen exclude each other"):
         load_config(f, {})
+
+
+def test_flags_are_the_top_layer_and_named_in_errors(tmp_path: Path) -> None:
+    f = tmp_path / "gs.toml"
+    f.write_text('listen = "0.0.0.0:14651"\nmax_tilt = 12\n')
+    env = {"QUADLINK_GS_MAX_TILT": "8"}
+    cfg = load_config(f, env, {"max_tilt": 5.0, "relay": "10.0.0.2:14650"}, ("relay", "listen"))
+    assert cfg.max_tilt == 5.0 and str(cfg.relay) == "10.0.0.2:14650" and cfg.listen is None
+    with pytest.raises(ConfigError, match=r"^--max-tilt: max_tilt: "):
+        load_config(f, env, {"max_tilt": 120.0})
+    with pytest.raises(ConfigError, match="relay and listen exclude each other"):
+        load_config(f, env, {"relay": "10.0.0.2:14650"})  # without the link-choice rule
