@@ -40,6 +40,8 @@ import tty
 from collections.abc import Callable
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from groundstation.sim import free_udp_port
 from shared.envelope import (
     Direction,
@@ -62,8 +64,8 @@ from shared.messages import (
     encode,
 )
 from shared.stream import StreamDecoder
+from tests.relay.helpers import RelayProc
 
-RELAY = str(Path(sys.executable).parent / "relay")
 STARTUP_TIMEOUT_S = 10.0
 SAMPLE_TIMEOUT_S = 2.0
 WARMUP_SAMPLES = 20
@@ -104,35 +106,20 @@ class PtyReader:
 
 
 async def start_relay(
-    tmp: Path, serial: str, key_path: Path | None, *extra: str
+    tmp: Path, serial: str, key_path: Path | None, *extra: str, log_name: str = "relay.log"
 ) -> tuple[asyncio.subprocess.Process, int]:
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    name = f"quadlink-bench-{os.getpid()}-{random.getrandbits(32):x}"
-    sock.bind("\0" + name)
-    sock.setblocking(False)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("QUADLINK_RELAY_")}
-    env["NOTIFY_SOCKET"] = "@" + name
+    """The real `relay`, started as the relay tests start it (``tests/relay/helpers.py``
+    ``RelayProc``: NOTIFY_SOCKET, READY, its log ``tmp/log_name``), once its serial side
+    is up."""
     args = ["--serial", serial, "--listen", "127.0.0.1:0"]
     args += ["--key", str(key_path)] if key_path else ["--insecure"]
     args += ["--log-level", "WARNING", *extra]
-    proc = await asyncio.create_subprocess_exec(
-        RELAY, *args, env=env, stderr=asyncio.subprocess.DEVNULL
-    )
-    loop = asyncio.get_running_loop()
+    relay = await RelayProc.start(tmp, *args, log_name=log_name)
     try:
-        async with asyncio.timeout(STARTUP_TIMEOUT_S):
-            while True:
-                msg = (await loop.sock_recv(sock, 4096)).decode()
-                fields = dict(line.split("=", 1) for line in msg.splitlines() if "=" in line)
-                if "READY" in fields:
-                    port = int(fields["QUADLINK_LISTEN"].rsplit(":", 1)[1])
-                    break
-            while "serial=up" not in fields.get("STATUS", ""):
-                msg = (await loop.sock_recv(sock, 4096)).decode()
-                fields = dict(line.split("=", 1) for line in msg.splitlines() if "=" in line)
+        await relay.notify.wait_status("serial=up", within=STARTUP_TIMEOUT_S)
     finally:
-        sock.close()
-    return proc, port
+        await relay.notify.close()  # nothing more to hear: the bench measures the data path
+    return relay.proc, relay.listen[1]
 
 
 async def start_socat(pty_path: str) -> tuple[asyncio.subprocess.Process, int]:
@@ -286,7 +273,9 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             else:
                 link = tmp / f"{name}.pty"
                 link.symlink_to(pty.path)
-                proc, port = await start_relay(tmp / name, str(link), key_path if sealed else None)
+                proc, port = await start_relay(
+                    tmp, str(link), key_path if sealed else None, log_name=f"{name}.log"
+                )
             if proc is not None:
                 procs.append(proc)
             targets[name] = (pty, arr, port, sealed)
