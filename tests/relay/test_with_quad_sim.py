@@ -8,6 +8,7 @@ import json
 import os
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,7 @@ from shared.messages import (
     Setpoint,
     from_frame,
 )
+from shared.schedule import Periodic, TickFn
 from tests.relay.conftest import base_args
 from tests.relay.helpers import QUAD_SIM, Ground, RelayProc, make_key
 
@@ -106,6 +108,32 @@ def touchdown(records: list[dict[str, object]]) -> tuple[float, float, float]:
     return zs[peak], float(records[down]["t"]), speed  # type: ignore[arg-type]
 
 
+def _arming(g: Ground, heading: float, armed: Callable[[], bool]) -> TickFn:
+    """A 10 Hz tick: ARM at zero power and ask LIST_CHECKER, until ``armed()``."""
+
+    def tick(k: int) -> bool:
+        if armed():
+            return False
+        g.send(Setpoint(0.0, 0.0, 0.0, heading, ARM), seq=k)
+        g.send(ListChecker(), seq=1000 + k)
+        return True
+
+    return tick
+
+
+def _climb(g: Ground, heading: float) -> TickFn:
+    """20 ticks at 10 Hz: climb, brake, then a little above hover (lockstep: ~3.7 m)."""
+
+    def tick(j: int) -> bool:
+        if j >= 20:
+            return False
+        p = 0.6 if j < 8 else (0.4 if j < 14 else 0.52)
+        g.send(Setpoint(p, 0.0, 0.0, heading, ARM), seq=500 + j)
+        return True
+
+    return tick
+
+
 async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
     """The ground station goes silent in the air: the relay's FAILSAFE setpoints (power =
     the last commanded one) make the controller land itself and disarm on touchdown, long
@@ -125,7 +153,6 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
     try:
         await relay.notify.wait_status("serial=up")
         assert await g.join()
-        loop = asyncio.get_running_loop()
 
         def logged(code: Event) -> bool:
             for _, f in g.frames():
@@ -138,20 +165,10 @@ async def test_link_loss_lands_the_simulated_vehicle(tmp_path: Path) -> None:
 
         # Arm at zero power (the normal way) at 10 Hz until the controller's checker
         # log shows it armed (it refuses while its start-up gyro calibration runs).
-        k = 0
-        start = loop.time()
         async with asyncio.timeout(5.0):
-            while not logged(Event.ARMED):
-                g.send(Setpoint(0.0, 0.0, 0.0, 30.0, ARM), seq=k)
-                g.send(ListChecker(), seq=1000 + k)
-                k += 1
-                await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+            await Periodic(0.1, _arming(g, 30.0, lambda: logged(Event.ARMED))).run()
         # Climb, brake, then a little above hover (lockstep: ~3.7 m high).
-        start = loop.time()
-        for j in range(20):
-            p = 0.6 if j < 8 else (0.4 if j < 14 else 0.52)
-            g.send(Setpoint(p, 0.0, 0.0, 30.0, ARM), seq=k + j)
-            await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
+        await Periodic(0.1, _climb(g, 30.0)).run()
         # The link goes silent: the relay flies the failsafe, the controller lands itself.
         n = 0
         async with asyncio.timeout(20.0):
@@ -193,24 +210,17 @@ async def test_pulled_relay_the_controller_watchdog_lands_it(tmp_path: Path) -> 
     try:
         await relay.notify.wait_status("serial=up")
         assert await g.join()
-        loop = asyncio.get_running_loop()
-        k = 0
-        start = loop.time()
-        async with asyncio.timeout(5.0):
-            while not any(
+
+        def armed() -> bool:
+            return any(
                 isinstance(m := from_frame(f), ListCheckerResponse)
                 and any(e.code == Event.ARMED for e in m.entries)
                 for _, f in g.frames()
-            ):
-                g.send(Setpoint(0.0, 0.0, 0.0, 0.0, ARM), seq=k)
-                g.send(ListChecker(), seq=1000 + k)
-                k += 1
-                await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
-        start = loop.time()
-        for j in range(20):
-            p = 0.6 if j < 8 else (0.4 if j < 14 else 0.52)
-            g.send(Setpoint(p, 0.0, 0.0, 0.0, ARM), seq=k + j)
-            await asyncio.sleep(max(0.0, start + (j + 1) * 0.1 - loop.time()))
+            )
+
+        async with asyncio.timeout(5.0):
+            await Periodic(0.1, _arming(g, 0.0, armed)).run()
+        await Periodic(0.1, _climb(g, 0.0)).run()
         relay.proc.kill()  # the cable is pulled
         await relay.proc.wait()
 
