@@ -60,7 +60,7 @@ class FakePeer(asyncio.DatagramProtocol):
     serial_up: bool = True
     state: RelayState = RelayState.LINKED
     answer: bool = True
-    """Pass requests to the controller and send its answers (False: drop every answer)."""
+    """Send the controller's answers (False: every answer is lost on the way back)."""
     mute: bool = False
     """Send nothing at all (a dead downlink)."""
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
@@ -96,6 +96,7 @@ class FakePeer(asyncio.DatagramProtocol):
         fc.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, 0), 1.02)
         assert [e[2] for e in fc.checker.entries][-2:] == [Event.ARMED, Event.DISARMED]
         self._first_arm = True
+        self._refusing = False
         self._failsafe_t: float | None = None
 
     def now(self) -> float:
@@ -108,7 +109,8 @@ class FakePeer(asyncio.DatagramProtocol):
 
     def self_disarm(self, event: Event = Event.WATCHDOG_DISARMED) -> None:
         """The controller disarms itself now (``WATCHDOG_DISARMED``: after its watchdog
-        fired; ``LANDED_DISARMED``: its land detector), through the firmware's disarm."""
+        fired; ``LANDED_DISARMED``: its land detector), through the firmware's own disarm
+        (``_disarm``: motors off, the event logged), which its control loop would call."""
         t = self.now()
         if event == Event.WATCHDOG_DISARMED:
             self.fc.checker.log(t, Module.CONNECTION, Event.WATCHDOG_FIRED)
@@ -197,17 +199,17 @@ class FakePeer(asyncio.DatagramProtocol):
             self.got_setpoint.set()
             return
         self.requests.append(frame.cmd)
-        if not self.answer:
-            return
         reply = self.fc.handle_frame(frame, self.now())
-        if reply is not None:
+        if reply is not None and self.answer:
             self._send_bytes(encode_frame(reply))
 
     def _controller(self, frame: Frame, sp: Setpoint) -> None:
         """One SETPOINT to the controller, with the fault hooks around it."""
         fc = self.fc
         t = self.now()
-        fc.set_enabled(Module.MPU6050, not self.refuse_arm)
+        if self.refuse_arm != self._refusing:
+            self._refusing = self.refuse_arm
+            fc.set_enabled(Module.MPU6050, not self.refuse_arm)
         if sp.armed and not fc.armed and self._first_arm:
             self._first_arm = False
             if self.arm_delay_s > 0:
