@@ -145,7 +145,10 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
             from_frame(decode_frame(out))  # a valid request frame, or this raises
         assert gate.current is not None and gate.current.session.key == ours.key
 
-    check()
+    try:
+        check()
+    finally:
+        await relay.shutdown()  # its watchdog timer, armed by an accepted SETPOINT
     assert relay.metrics.rx_rejected_total > 0
     assert relay.metrics.rx_accepted > 0
     assert forwarded
