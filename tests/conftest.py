@@ -69,8 +69,6 @@ async def no_leaked_tasks(request: pytest.FixtureRequest) -> AsyncIterator[None]
     finishing get LEAK_GRACE_S; a task that keeps running, or a live timer, fails the test.
     """
     yield
-    if request.node.get_closest_marker("known_leak") is not None:
-        return  # a leak found and reported, not fixed yet: the marker says which and why
     loop = asyncio.get_running_loop()
     for _ in range(LEAK_GRACE_ITERATIONS):
         if not _leftovers(loop):
