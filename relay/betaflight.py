@@ -10,9 +10,9 @@ Tasks (owned here, started by :meth:`run`, cancelled with it)::
     link     SerialLink with an MspDecoder (device path or socket:// URL, reconnects)
     rc       MSP_SET_RAW_RC at RC_RATE_HZ on an absolute schedule, whatever the network does
     poll     identify once per connection (API version, variant, boxes, rates), then
-             one request per POLL_RATE_HZ slot (POLL_CYCLE: attitude 10 Hz, STATUS_EX
-             5 Hz, MOTOR / ANALOG / RAW_IMU); the answers are cached, telemetry requests
-             are answered from the cache at once
+             one MSP_MULTIPLE_MSP per 1 / POLL_RATE_HZ (POLL_CMDS: attitude, STATUS_EX,
+             MOTOR, ANALOG, RAW_IMU in one command); the answers are cached, telemetry
+             requests are answered from the cache at once
 
 Arming (Betaflight arms through a switch, AUX1, with its own checks)::
 
@@ -50,9 +50,11 @@ from relay.msp import (
     MspPayloadError,
     StatusEx,
     arming_disable_names,
+    encode_multiple,
     encode_rc,
     parse_analog,
     parse_attitude,
+    parse_multiple,
     parse_status_ex,
     parse_u16s,
 )
@@ -93,25 +95,15 @@ log = logging.getLogger("relay.betaflight")
 
 RC_RATE_HZ = 50.0
 RC_PERIOD_S = 1.0 / RC_RATE_HZ
-POLL_RATE_HZ = 20.0
-"""Poll slots per second, one request each (at most: a slow reply delays the next)."""
-POLL_CYCLE = (
-    MspCmd.ATTITUDE,
-    MspCmd.STATUS_EX,
-    MspCmd.ATTITUDE,
-    MspCmd.MOTOR,
-    MspCmd.ATTITUDE,
-    MspCmd.STATUS_EX,
-    MspCmd.ATTITUDE,
-    MspCmd.ANALOG,
-    MspCmd.ATTITUDE,
-    MspCmd.STATUS_EX,
-    MspCmd.ATTITUDE,
-    MspCmd.RAW_IMU,
-)
-"""Attitude at 10 Hz (the heading loop), STATUS_EX at 5 Hz (arming), the rest at 1.7 Hz.
-With RC at 50 Hz that is 70 MSP commands a second; Betaflight handles one command per
-run of its 100 Hz serial task."""
+POLL_RATE_HZ = 10.0
+"""Telemetry polls per second: one MSP_MULTIPLE_MSP each (at most: a slow reply delays
+the next), so the poller never has more than one request in flight."""
+POLL_CMDS = (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR, MspCmd.ANALOG, MspCmd.RAW_IMU)
+"""What each poll asks for, in one MSP_MULTIPLE_MSP (Betaflight answers them in one
+reply of about 80 bytes): the attitude for the heading loop, STATUS_EX for arming, the
+rest for telemetry. Betaflight handles one MSP command per run of its serial task (this
+SITL: about 45 a second), so every command a poll does not take is left to the RC
+stream (docs/BETAFLIGHT.md "RC and polls")."""
 RC_ACK_TIMEOUT_S = 0.1
 """An RC frame not acknowledged within this is given up (the next tick sends again)."""
 IDENTIFY_RETRY_S = 1.0
@@ -330,6 +322,8 @@ class BetaflightBackend:
         self.rc_frames = 0
         self.rc_acks = 0
         self._rc_sent_at: float | None = None
+        self._rc_due = False
+        """A frame that must go out on the next acknowledgement (the relay's level frame)."""
         self.rc_last: tuple[int, ...] = ()
         self.stats: Counter[str] = Counter()
         self._tasks: list[asyncio.Task[None]] = []
@@ -410,12 +404,17 @@ class BetaflightBackend:
     # ------------------------------------------------------------ setpoints -> RC
 
     def on_setpoint(self, sp: Setpoint, t_in: float | None = None) -> None:
-        # Only a disarm goes out between RC ticks. A FAILSAFE setpoint (level) waits for
-        # the next tick: Betaflight's feedforward scales a stick change by the measured
-        # interval between RC frames, so an extra frame right after a regular one makes
-        # the levelling step harsher; tried, it gained 0-50 ms (docs/BETAFLIGHT.md).
+        # A disarm goes out at once, whatever is in flight. The relay's FAILSAFE (level)
+        # goes out at once too when Betaflight has acknowledged the previous RC frame,
+        # else the moment it does: it never waits for the next tick or behind a poll
+        # (fc-setup's feedforward_transition keeps Betaflight's feedforward out of that
+        # step to centred sticks, so its timing does not matter; docs/BETAFLIGHT.md).
+        level = sp.failsafe and sp.armed and not (self.sp is not None and self.sp.failsafe)
         self.sp = sp
         self._sp_t_in = t_in
+        if level and self.phase == ArmPhase.ARMED:
+            self._rc_due = True
+            self._send_rc()
         if not sp.armed:
             if self.phase != ArmPhase.DISARMED:
                 if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
@@ -559,6 +558,7 @@ class BetaflightBackend:
             return
         ch = self.current_channels()
         if self.link.send(encode_rc(ch), setpoint=True):
+            self._rc_due = False
             self._rc_sent_at = now
             self.rc_frames += 1
             self.rc_last = ch
@@ -590,6 +590,8 @@ class BetaflightBackend:
             if f.cmd == MspCmd.SET_RAW_RC:
                 self._rc_sent_at = None
                 self.rc_acks += 1
+                if self._rc_due:
+                    self._send_rc()
             else:
                 rest.append(f)
         if rest:
@@ -674,21 +676,23 @@ class BetaflightBackend:
         self.rates = rates if problem is None else None
 
     async def _poll_once(self, k: int) -> None:
-        """One request per slot, awaited: MSP_ATTITUDE every other slot, the others in
-        turn (POLL_CYCLE), so the poller never has more than one request in flight."""
-        cmd = POLL_CYCLE[k % len(POLL_CYCLE)]
-        data = await self.client.request(cmd)
+        """One MSP_MULTIPLE_MSP with every POLL_CMDS, awaited; the answers are cached."""
+        del k
+        got = parse_multiple(
+            await self.client.request(MspCmd.MULTIPLE_MSP, encode_multiple(POLL_CMDS)),
+            POLL_CMDS,
+        )
         now = time.monotonic()
-        if cmd == MspCmd.ATTITUDE:
+        if (data := got.get(MspCmd.ATTITUDE)) is not None:
             self.attitude = parse_attitude(data)
             self.attitude_t = now
-        elif cmd == MspCmd.STATUS_EX:
+        if (data := got.get(MspCmd.STATUS_EX)) is not None:
             self._on_status(parse_status_ex(data), now)
-        elif cmd == MspCmd.MOTOR:
+        if (data := got.get(MspCmd.MOTOR)) is not None:
             self.motors = parse_u16s(data, "MSP_MOTOR")
-        elif cmd == MspCmd.ANALOG:
+        if (data := got.get(MspCmd.ANALOG)) is not None:
             self.analog = parse_analog(data)
-        elif cmd == MspCmd.RAW_IMU and len(data) >= 12:
+        if (data := got.get(MspCmd.RAW_IMU)) is not None and len(data) >= 12:
             g = struct.unpack_from("<3h", data, 6)
             # Betaflight's gyro: roll, pitch, yaw rates (deg/s); see docs/BETAFLIGHT.md
             self.gyro_dps = (float(g[0]), float(g[1]), float(-g[2]))

@@ -15,6 +15,9 @@ value, writes only what differs, and reports the change (docs/BETAFLIGHT.md):
    ``failsafe_delay`` (1.0 s), then stage 2 AUTO-LAND: level, throttle
    ``failsafe_throttle`` (1000 + 1000 * failsafe_power µs), disarm after
    ``failsafe_landing_time`` (the relay's failsafe_duration, s).
+5. ANGLE mode: ``angle_strength`` 100 (Betaflight's default 50) and
+   ``feedforward_transition`` 100: a fast levelling without an overshoot when the relay
+   centres the sticks (its watchdog's level frame).
 """
 
 from __future__ import annotations
@@ -45,6 +48,20 @@ THROTTLE_RXFAIL_INDEX = 3
 """rxfail indexes channels in Betaflight's internal order R, P, Y, T."""
 FAILSAFE_DELAY_DS = 10
 FAILSAFE_PROCEDURE_AUTO_LAND = 0
+PID_LEVEL_P = 3 * 3
+"""MSP_PID: P, I, D bytes per axis (roll, pitch, yaw, level, ...): the level P."""
+ANGLE_STRENGTH = 100
+"""ANGLE mode's P (Betaflight's default 50): the level loop's rate per degree of error is
+this / 10 (10 deg/s per deg, a 0.1 s time constant, still far below a 5-inch quad's rate
+loop). Measured with Betaflight SITL: 5 deg -> 1.5 deg in 0.16 s instead of 0.2-0.3 s."""
+FF_TRANSITION_OFFSET = 8
+"""MSP_PID_ADVANCED: ``feedforward_transition`` (0..100, /100)."""
+FF_TRANSITION = 100
+"""Betaflight's feedforward scaled down by stick deflection (0 at centre, full at full
+stick). Its feedforward takes a stick step times the measured RC frame rate; with an
+irregular MSP RC stream (and its extrapolation of a repeated frame), a step back to
+centred sticks threw the vehicle past level, to -5..-9 deg from +5 (docs/BETAFLIGHT.md
+"The levelling overshoot"). quadlink commands small angles: little feedforward is lost."""
 CONNECT_TIMEOUT_S = 5.0
 REQUEST_TIMEOUT_S = 1.0
 
@@ -199,6 +216,20 @@ async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str],
     changed("failsafe (delay, procedure, throttle, landing time)", _fs_text(old_fs), _fs_text(fs))
     if bytes(fs) != old_fs:
         await req(MspCmd.SET_FAILSAFE_CONFIG, bytes(fs))
+
+    # 5. ANGLE mode's response to the relay's level frame
+    pid = bytearray(await req(MspCmd.PID))
+    adv = bytearray(await req(MspCmd.PID_ADVANCED))
+    if len(pid) < PID_LEVEL_P + 1 or len(adv) < FF_TRANSITION_OFFSET + 1:
+        raise SetupError(f"MSP_PID / MSP_PID_ADVANCED replies of {len(pid)} / {len(adv)} bytes")
+    changed("angle_strength (ANGLE mode P)", pid[PID_LEVEL_P], ANGLE_STRENGTH)
+    if pid[PID_LEVEL_P] != ANGLE_STRENGTH:
+        pid[PID_LEVEL_P] = ANGLE_STRENGTH
+        await req(MspCmd.SET_PID, bytes(pid))
+    changed("feedforward_transition", adv[FF_TRANSITION_OFFSET], FF_TRANSITION)
+    if adv[FF_TRANSITION_OFFSET] != FF_TRANSITION:
+        adv[FF_TRANSITION_OFFSET] = FF_TRANSITION
+        await req(MspCmd.SET_PID_ADVANCED, bytes(adv))
 
     if changes:
         await client.request(MspCmd.EEPROM_WRITE, b"", 2.0)

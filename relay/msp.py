@@ -43,6 +43,7 @@ class MspCmd(IntEnum):
     SET_RAW_RC = 200
     SET_PID = 202
     SET_RC_TUNING = 204
+    MULTIPLE_MSP = 230
     EEPROM_WRITE = 250
 
 
@@ -134,6 +135,28 @@ def parse_status_ex(p: bytes) -> StatusEx:
     flags = int.from_bytes(p[off + 1 : off + 5], "little")
     reboot = len(p) > off + 5 and bool(p[off + 5] & 1)
     return StatusEx(modes, flags, count, reboot)
+
+
+def encode_multiple(cmds: tuple[int, ...]) -> bytes:
+    """MSP_MULTIPLE_MSP's request payload: the command ids (u8 each, no payloads)."""
+    return bytes(cmds)
+
+
+def parse_multiple(p: bytes, cmds: tuple[int, ...]) -> dict[int, bytes]:
+    """MSP_MULTIPLE_MSP's reply, one ``| size u8 | payload (size) |`` per command, in
+    request order; Betaflight leaves out the commands that did not fit its reply
+    buffer (those are missing from the result)."""
+    out: dict[int, bytes] = {}
+    off = 0
+    for cmd in cmds:
+        if off >= len(p):
+            break
+        n = p[off]
+        if off + 1 + n > len(p):
+            raise MspPayloadError(f"MSP_MULTIPLE_MSP: reply for {cmd} truncated")
+        out[cmd] = p[off + 1 : off + 1 + n]
+        off += 1 + n
+    return out
 
 
 def arming_disable_names(flags: int, count: int = len(ARMING_DISABLE_NAMES)) -> list[str]:

@@ -34,19 +34,13 @@ YAW_TUNING = (("angle_limit", 45),)
 HEADING_MEAN_MAX_DEG = 5.0
 LEVEL_DEG = 1.5
 """Level: both tilt angles below this (the test flies a 5 deg tilt when the ground station dies)."""
-RELAY_LEVEL_S = 0.5 + 0.1 + 0.03
-"""A dead ground station: the relay sends the level RC frame (sticks centred, throttle at
-failsafe_power) at most this long after the kill: link_timeout (0.5 s) after the last
-setpoint (sent at most 0.1 s before the kill), then on the next RC tick whose previous
-frame Betaflight has acknowledged (RC_ACK_TIMEOUT_S 0.1 s at most; this SITL acks about
-20 frames/s), plus scheduling. Checked where the frame leaves the relay (the proxy)."""
-BF_LEVEL_S = 0.4
-"""Betaflight: from the level RC frame to level (< LEVEL_DEG). Its serial task takes one
-MSP command per run, and this SITL runs it at about 40 Hz on this machine (RC acks at
-20/s beside 20 polls/s), so the frame waits 25-100 ms in its queue; then RC smoothing and
-the ANGLE loop take 5 deg to 1.5 deg in about 0.18 s. Measured 0.15-0.27 s. (The issue's
-"level within 0.7 s of the kill" = 0.5 s + 0.2 s leaves no room for that queue: against
-this SITL it held in 9 of 13 runs, 0.65-0.77 s; docs/BETAFLIGHT.md.)"""
+KILL_LEVEL_S = 0.7
+"""The issue's bound: killing the ground station levels the vehicle (both tilt angles of
+the plant's true attitude below LEVEL_DEG) within this, from the kill to the truth log.
+It is link_timeout (0.5 s) after the last setpoint (sent 0-0.1 s before the kill), the
+relay's level frame at once (not on the next RC tick, never behind a poll), then
+Betaflight's levelling with fc-setup's angle_strength 100: measured 0.59-0.68 s
+(docs/BETAFLIGHT.md "Kill to level")."""
 MAX_FAILSAFE_SWING_DEG = 10.0
 """Largest tilt in the second after levelling (twice the 5 deg it levelled from)."""
 SETTLE_S = 0.8
@@ -201,11 +195,10 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
         fs_us = 1000 + round(1000 * 0.3)  # the relay's failsafe_power (default 0.3)
         t_level_rc = next(t for t, ch in s.proxy.rc if t > t_kill and ch[:3] == (1500, 1500, fs_us))
-        assert t_level_rc - t_kill <= RELAY_LEVEL_S, t_level_rc - t_kill
         level = next(
             r
             for r in truth
-            if r["mono"] >= t_level_rc
+            if r["mono"] >= t_kill
             and abs(r["true_angles"][0]) < LEVEL_DEG
             and abs(r["true_angles"][1]) < LEVEL_DEG
         )
@@ -213,11 +206,11 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
             f"dead ground station: level RC +{t_level_rc - t_kill:.3f} s, level"
             f" +{level['mono'] - t_kill:.3f} s after the kill"
         )
-        assert level["mono"] - t_level_rc <= BF_LEVEL_S, (level["mono"] - t_level_rc, level)
-        # no upset in the failsafe descent: Betaflight's levelling overshoots at times on
-        # this SITL (to -4.7..-8.7 deg from +5 in 4 of 20 runs: its feedforward scales
-        # the step by the irregular interval of the RC frames it processes; not found on
-        # the project's controller), never beyond the tilt it levelled from twice over
+        kill_level_s = level["mono"] - t_kill
+        assert kill_level_s <= KILL_LEVEL_S, (kill_level_s, t_level_rc - t_kill, level)
+        # no upset in the failsafe descent (before fc-setup set feedforward_transition,
+        # Betaflight's levelling overshot to -5..-9 deg from +5 in 1 run of 5: its
+        # feedforward took the step to centred sticks times an irregular RC interval)
         descent = [r for r in truth if level["mono"] <= r["mono"] <= level["mono"] + 1.0]
         swing = max(abs(a) for r in descent for a in r["true_angles"][:2])
         print(f"failsafe descent: largest tilt {swing:.1f} deg after levelling")

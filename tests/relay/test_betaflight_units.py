@@ -19,9 +19,11 @@ from relay.msp import (
     MspCmd,
     MspPayloadError,
     arming_disable_names,
+    encode_multiple,
     encode_rc,
     parse_analog,
     parse_attitude,
+    parse_multiple,
     parse_status_ex,
 )
 from relay.msp_client import MspClient, MspError, MspLinkDown, MspTimeout
@@ -137,11 +139,29 @@ def test_attitude_analog_and_rates_payloads() -> None:
         parse_rates(bytes(10), bytes(pa))
 
 
+def test_multiple_msp_request_and_reply() -> None:
+    cmds = (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR)
+    assert encode_multiple(cmds) == bytes([108, 150, 104])
+    att = struct.pack("<hhh", 100, -50, 270)
+    reply = bytes([6]) + att + bytes([0]) + bytes([4]) + b"\xe8\x03\xe8\x03"
+    assert parse_multiple(reply, cmds) == {
+        MspCmd.ATTITUDE: att,
+        MspCmd.STATUS_EX: b"",
+        MspCmd.MOTOR: b"\xe8\x03\xe8\x03",
+    }
+    # Betaflight leaves out what did not fit its reply buffer: those are missing
+    assert parse_multiple(bytes([6]) + att, cmds) == {MspCmd.ATTITUDE: att}
+    with pytest.raises(MspPayloadError):
+        parse_multiple(bytes([6]) + att[:3], cmds)
+
+
 @given(st.binary(max_size=64))
 def test_payload_parsers_never_fail_otherwise(data: bytes) -> None:
     for fn in (parse_attitude, parse_analog, parse_status_ex):
         with contextlib.suppress(MspPayloadError):
             fn(data)
+    with contextlib.suppress(MspPayloadError):
+        parse_multiple(data, (MspCmd.ATTITUDE, MspCmd.STATUS_EX))
     switches_problem(data)
 
 
