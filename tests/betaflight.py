@@ -23,7 +23,9 @@ from pathlib import Path
 import pytest
 
 from onboard.betaflight_sitl import sitl_path, sitl_usable
+from relay.msp import parse_status_ex
 from shared import msp
+from shared.bf_arming import flag_names
 
 SITL_LOCK = Path("/tmp/quadlink-sitl.lock")
 
@@ -49,39 +51,6 @@ MSP_SET_RC_TUNING = 204
 MSP_SET_MODE_RANGE = 35
 MSP_SET_RAW_RC = 200
 MSP_TIMEOUT_S = 2.0
-
-ARMING_DISABLE_NAMES = (
-    "NOGYRO",
-    "FAILSAFE",
-    "RXLOSS",
-    "NOT_DISARMED",
-    "BOXFAILSAFE",
-    "RUNAWAY",
-    "CRASH",
-    "THROTTLE",
-    "ANGLE",
-    "BOOTGRACE",
-    "NOPREARM",
-    "LOAD",
-    "CALIB",
-    "CLI",
-    "CMS",
-    "BST",
-    "MSP",
-    "PARALYZE",
-    "GPS",
-    "RESC",
-    "DSHOT_TLM",
-    "REBOOT_REQD",
-    "DSHOT_BBANG",
-    "NO_ACC_CAL",
-    "MOTOR_PROTO",
-    "CRASHFLIP",
-    "ALTHOLD",
-    "POSHOLD",
-    "ARM_SWITCH",
-)
-"""``armingDisableFlags_e`` of Betaflight 4.6 (``fc/runtime_config.h``), bit 0 first."""
 
 
 class MspClient:
@@ -121,12 +90,8 @@ class MspClient:
 
     async def status(self) -> tuple[bool, list[str]]:
         """MSP_STATUS_EX: (armed, names of the arming-disable flags set)."""
-        p = await self.request(MSP_STATUS_EX)
-        mode_flags = struct.unpack_from("<I", p, 6)[0]
-        extra = p[15]
-        flags = struct.unpack_from("<I", p, 17 + extra)[0]
-        names = [n for i, n in enumerate(ARMING_DISABLE_NAMES) if flags >> i & 1]
-        return bool(mode_flags & 1), names
+        st = parse_status_ex(await self.request(MSP_STATUS_EX))
+        return bool(st.mode_flags & 1), flag_names(st.arming_disable_flags, st.arming_flag_count)
 
     async def set_raw_rc(self, channels: list[int]) -> None:
         await self.request(MSP_SET_RAW_RC, struct.pack(f"<{len(channels)}H", *channels))
