@@ -26,8 +26,9 @@ input; every rejection is counted in :attr:`MspDecoder.rejects`.
 from __future__ import annotations
 
 import enum
-from collections import Counter
 from dataclasses import dataclass
+
+from shared.stream import ByteScanner
 
 PREAMBLE = b"$M"
 JUMBO_SIZE = 255
@@ -97,96 +98,55 @@ def encode_request(cmd: int, payload: bytes = b"") -> bytes:
 _DIRECTIONS = frozenset(int(d) for d in Direction)
 
 
-class MspDecoder:
-    """Incremental decoder: ``feed(bytes) -> list[MspFrame]``."""
+class MspReject(ValueError):
+    """A candidate that is not a frame, with the reason as a kind."""
 
-    def __init__(self) -> None:
-        self._buf = bytearray()
-        self.rejects: Counter[Reject] = Counter()
-        self.frames = 0
-        self.garbage_bytes = 0
-        """Bytes skipped while looking for ``$M`` (CLI text, noise); not rejects."""
+    def __init__(self, kind: Reject) -> None:
+        super().__init__(str(kind))
+        self.kind = kind
 
-    @property
-    def buffered(self) -> int:
-        """Bytes held back, waiting for the rest of a frame."""
-        return len(self._buf)
 
-    def reset(self) -> None:
-        """Forget any partial frame (for example after the link was reopened)."""
-        self._buf.clear()
+def _candidate(buf: bytearray, start: int) -> int:
+    """Length of the valid frame at ``start``, or 0 (need more bytes); raises
+    :class:`MspReject` when it is not a frame."""
+    n = len(buf) - start
+    if n < 3:
+        return 0
+    if buf[start + 2] not in _DIRECTIONS:
+        raise MspReject(Reject.BAD_DIRECTION)
+    if n < 5:
+        return 0
+    size = buf[start + 3]
+    head = 5
+    if size == JUMBO_SIZE:
+        if n < 7:
+            return 0
+        size = buf[start + 5] | (buf[start + 6] << 8)
+        head = 7
+    total = head + size + 1
+    if total > MAX_BUFFERED:
+        raise MspReject(Reject.TOO_LONG)
+    if n < total:
+        return 0
+    if checksum(memoryview(buf)[start + 3 : start + total - 1]) != buf[start + total - 1]:
+        raise MspReject(Reject.BAD_CHECKSUM)
+    return total
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[MspFrame]:
-        out: list[MspFrame] = []
-        view = memoryview(data)
-        for off in range(0, len(view), MAX_BUFFERED):
-            self._buf += view[off : off + MAX_BUFFERED]
-            self._scan(out)
-        return out
 
-    def flush(self) -> list[MspFrame]:
-        """Give up on a frame that never completed (the stream went quiet or ended)."""
-        out: list[MspFrame] = []
-        while len(self._buf) >= len(PREAMBLE) and self._buf.startswith(PREAMBLE):
-            self.rejects[Reject.TRUNCATED] += 1
-            del self._buf[:1]
-            self._scan(out)
-        return out
+def _parse(buf: bytearray, start: int, length: int) -> MspFrame:
+    head = 7 if buf[start + 3] == JUMBO_SIZE else 5
+    return MspFrame(
+        Direction(buf[start + 2]), buf[start + 4], bytes(buf[start + head : start + length - 1])
+    )
 
-    def _candidate(self, buf: bytearray, start: int) -> int | Reject | None:
-        """Length of the valid frame at ``start``, a reject, or None (need more bytes)."""
-        n = len(buf) - start
-        if n < 3:
-            return None
-        if buf[start + 2] not in _DIRECTIONS:
-            return Reject.BAD_DIRECTION
-        if n < 5:
-            return None
-        size = buf[start + 3]
-        head = 5
-        if size == JUMBO_SIZE:
-            if n < 7:
-                return None
-            size = buf[start + 5] | (buf[start + 6] << 8)
-            head = 7
-        total = head + size + 1
-        if total > MAX_BUFFERED:
-            return Reject.TOO_LONG
-        if n < total:
-            return None
-        if checksum(memoryview(buf)[start + 3 : start + total - 1]) != buf[start + total - 1]:
-            return Reject.BAD_CHECKSUM
-        return total
 
-    def _scan(self, out: list[MspFrame]) -> None:
-        buf = self._buf
-        pos = 0
-        while True:
-            start = buf.find(PREAMBLE, pos)
-            if start < 0:
-                keep_from = max(pos, len(buf) - (len(PREAMBLE) - 1))
-                if buf[keep_from:] != PREAMBLE[:1]:
-                    keep_from = len(buf)
-                self.garbage_bytes += keep_from - pos
-                pos = keep_from
-                break
-            self.garbage_bytes += start - pos
-            got = self._candidate(buf, start)
-            if got is None:
-                pos = start
-                break
-            if isinstance(got, Reject):
-                self.rejects[got] += 1
-                pos = start + 1
-                continue
-            head = 7 if buf[start + 3] == JUMBO_SIZE else 5
-            out.append(
-                MspFrame(
-                    Direction(buf[start + 2]),
-                    buf[start + 4],
-                    bytes(buf[start + head : start + got - 1]),
-                )
-            )
-            self.frames += 1
-            pos = start + got
-        del buf[:pos]
+class MspDecoder(ByteScanner[MspFrame, Reject]):
+    """Incremental decoder: ``feed(bytes) -> list[MspFrame]`` (the resync loop is
+    :class:`shared.stream.ByteScanner`'s, shared with the quadlink decoder)."""
+
+    MAGIC = PREAMBLE
+    CHUNK = MAX_BUFFERED
+    TRUNCATED = Reject.TRUNCATED
+    REJECT = MspReject
+    _candidate = staticmethod(_candidate)
+    _parse = staticmethod(_parse)
