@@ -67,6 +67,37 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _link_problem(args: argparse.Namespace) -> str | None:
+    """The link options, checked once for both controllers: the project's own flies on a
+    serial link (--pty-link or --serial), Betaflight's SITL serves MSP on TCP 5761 and
+    needs its binary (--sitl)."""
+    betaflight = args.fc == "betaflight"
+    serial = bool(args.pty_link or args.serial)
+    if betaflight and serial:
+        return "--fc betaflight serves MSP on TCP 5761: no --pty-link/--serial"
+    if betaflight and not args.sitl:
+        return "--fc betaflight needs --sitl BINARY (make betaflight-sitl)"
+    if not betaflight and args.sitl:
+        return "--sitl needs --fc betaflight"
+    if not betaflight and not serial:
+        return "one of the arguments --pty-link --serial is required"
+    return None
+
+
+def _open_truth_log(path: str | None) -> IO[str] | None:
+    """The truth log (``--truth-log``), or None; OSError names the file."""
+    if not path:
+        return None
+    try:
+        return open(path, "w", encoding="utf-8")
+    except OSError as exc:
+        raise OSError(f"{path}: {exc.strerror}") from None
+
+
+def _ready(name: str) -> None:
+    print(f"ready {name}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args_list = sys.argv[1:] if argv is None else argv
     if args_list and args_list[0] == "estimate":
@@ -75,16 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         return estimate_main(args_list[1:])
     parser = _parser()
     args = parser.parse_args(args_list)
-    if args.fc == "betaflight":
-        if args.pty_link or args.serial:
-            parser.error("--fc betaflight serves MSP on TCP 5761: no --pty-link/--serial")
-        if not args.sitl:
-            parser.error("--fc betaflight needs --sitl BINARY (make betaflight-sitl)")
-    else:
-        if args.sitl:
-            parser.error("--sitl needs --fc betaflight")
-        if not (args.pty_link or args.serial):
-            parser.error("one of the arguments --pty-link --serial is required")
+    if (why := _link_problem(args)) is not None:
+        parser.error(why)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="quad-sim %(levelname)s %(name)s: %(message)s",
@@ -113,16 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     except ParamError as exc:
         print(f"quad-sim: {args.config or 'config'}: controller: {exc}", file=sys.stderr)
         return 2
-    truth: IO[str] | None = None
-    if args.truth_log:
-        try:
-            truth = open(args.truth_log, "w", encoding="utf-8")  # noqa: SIM115
-        except OSError as exc:
-            print(f"quad-sim: {args.truth_log}: {exc.strerror}", file=sys.stderr)
-            return 2
-
-    def ready(name: str) -> None:
-        print(f"ready {name}", flush=True)
+    try:
+        truth = _open_truth_log(args.truth_log)
+    except OSError as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return 2
 
     rc = 0
     try:
@@ -133,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 serial_path=args.serial,
                 baud=args.baud,
                 truth_log=truth,
-                on_ready=ready,
+                on_ready=_ready,
             )
         )
     except LinkError as exc:
@@ -154,21 +172,16 @@ def _betaflight(args: argparse.Namespace, config: SimConfig) -> int:
     if not binary.is_file() or not os.access(binary, os.X_OK):
         print(f"quad-sim: {binary}: not an executable file (make betaflight-sitl)", file=sys.stderr)
         return 2
-    truth: IO[str] | None = None
-    if args.truth_log:
-        try:
-            truth = open(args.truth_log, "w", encoding="utf-8")  # noqa: SIM115
-        except OSError as exc:
-            print(f"quad-sim: {args.truth_log}: {exc.strerror}", file=sys.stderr)
-            return 2
-
-    def ready(name: str) -> None:
-        print(f"ready {name}", flush=True)
+    try:
+        truth = _open_truth_log(args.truth_log)
+    except OSError as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return 2
 
     try:
         return asyncio.run(
             serve_betaflight(
-                config, binary.resolve(), seed=args.seed, truth_log=truth, on_ready=ready
+                config, binary.resolve(), seed=args.seed, truth_log=truth, on_ready=_ready
             )
         )
     except SitlError as exc:
