@@ -4,7 +4,10 @@ betaflight), all stopped afterwards."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import os
+import signal
 import socket
 from pathlib import Path
 
@@ -13,6 +16,7 @@ import pytest
 from groundstation.flight import EXIT_LINK, EXIT_OK, EXIT_USAGE
 from tests.betaflight import sitl_binary
 
+from .helpers import GS
 from .test_sim import leftovers, run_in
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -83,3 +87,79 @@ async def test_fly_sim_betaflight_takes_off_lands_and_stops_everything(tmp_path:
     assert truth[-1]["pos"][2] < 0.05 and not truth[-1]["armed"], truth[-1]
     assert not leftovers(tmp_path)
     assert not _msp_port_open(), "the SITL is still running"
+
+
+@pytest.mark.betaflight_sitl
+@pytest.mark.timeout(400)
+async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path: Path) -> None:
+    """``groundstation joystick --keyboard --sim --fc betaflight`` on a real pty: arm, a few
+    seconds of stick input (power above Betaflight's 36.4 % hover, a tilt in the air),
+    power to zero, disarm; through the real relay (fc-setup, --fc betaflight) to
+    Betaflight SITL flying the plant."""
+    binary = sitl_binary()
+    logs = tmp_path / "logs"
+    master, slave = os.openpty()
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "joystick",
+        "--keyboard",
+        "--sim",
+        "--fc",
+        "betaflight",
+        "--sitl",
+        str(binary),
+        "--log",
+        str(logs),
+        "--no-plot",
+        stdin=slave,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env=dict(os.environ, TMPDIR=str(tmp_path)),
+    )
+    os.close(slave)
+    try:
+        await _until(proc, "not armed", 360)  # quad-sim may wait for the SITL lock
+        os.write(master, b"t")
+        await _until(proc, "controller armed", 10)
+        # the joystick path slews power (about 0.5 per second): 42.5 % after 0.85 s, then
+        # climbing (Betaflight holds no height: open loop around its 36.4 % hover)
+        os.write(master, b"w" * 17)
+        await asyncio.sleep(1.6)
+        os.write(master, b"s" * 3)  # 35 %: just below hover, the climb slows
+        for _ in range(10):  # a right tilt held for about 1 s (a terminal's key repeat)
+            os.write(master, b"l")
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(0.5)
+        os.write(master, b"x")  # power to zero (a drop from a metre or two), then disarm
+        await asyncio.sleep(2.0)
+        os.write(master, b"g")
+        await _until(proc, "not armed", 10)
+        proc.send_signal(signal.SIGINT)
+        out, err = await asyncio.wait_for(proc.communicate(), 60)
+    finally:
+        os.close(master)
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    assert proc.returncode == EXIT_OK, err.decode()
+    assert out.decode().startswith("flight report: completed"), out.decode()
+    truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
+    assert truth, "no truth log kept"
+    armed = [r["armed"] for r in truth]
+    assert True in armed and not armed[-1], "armed from the keyboard, disarmed at the end"
+    assert max(r["pos"][2] for r in truth) > 0.3, "never took off"
+    assert max(r["true_angles"][0] for r in truth) > 2.0, "the tilt key never tilted it"
+    assert truth[-1]["pos"][2] < 0.05
+    assert not _msp_port_open(), "the SITL is still running"
+
+
+async def _until(proc: asyncio.subprocess.Process, needle: str, timeout_s: float) -> str:
+    assert proc.stderr is not None
+    seen: list[str] = []
+    async with asyncio.timeout(timeout_s):
+        while True:
+            line = (await proc.stderr.readline()).decode()
+            assert line, f"exited before {needle!r}: {''.join(seen)}"
+            seen.append(line)
+            if needle in line:
+                return "".join(seen)
