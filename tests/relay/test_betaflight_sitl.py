@@ -13,6 +13,7 @@ import asyncio
 import itertools
 import math
 import signal
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,73 @@ SETTLE_S = 0.8
 STEP_HALF_S = 0.15
 """Setpoint sent -> the plant halfway through a 5 deg step (relay <= 20 ms, Betaflight's
 RC smoothing and angle loop; measured 0.1-0.2 s)."""
+
+
+StartStack = Callable[..., Awaitable[Stack]]
+
+
+@pytest.fixture
+async def stacks(tmp_path: Path) -> AsyncIterator[StartStack]:
+    """``await stacks(*relay_args, setup_extra=(), armable=True)``: the whole stack
+    (``start_stack``), stopped after the test whatever happened."""
+    started: list[Stack] = []
+
+    async def start(
+        *relay_extra: str, setup_extra: tuple[str, ...] = (), armable: bool = True
+    ) -> Stack:
+        s = await start_stack(tmp_path, *relay_extra, setup_extra=setup_extra, armable=armable)
+        started.append(s)
+        return s
+
+    yield start
+    for s in started:
+        await stop_stack(s)
+
+
+class SetpointStream:
+    """A joined ground session sending :attr:`sp` at 10 Hz on an absolute schedule (the
+    test changes it as it flies); :meth:`close` disarms, then stops."""
+
+    def __init__(self, ground: Ground) -> None:
+        self.ground = ground
+        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        self.task = asyncio.create_task(self._run())
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        start, k = loop.time(), 0
+        while True:
+            self.ground.send(self.sp)
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+
+    async def close(self) -> None:
+        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+        await asyncio.sleep(0.3)
+        self.task.cancel()
+        await asyncio.gather(self.task, return_exceptions=True)
+        self.ground.close()
+
+
+OpenStream = Callable[[Stack], Awaitable[SetpointStream]]
+
+
+@pytest.fixture
+async def streams(stacks: StartStack) -> AsyncIterator[OpenStream]:
+    """``await streams(stack)``: a ground session joined to the stack's relay, streaming an
+    ARM setpoint at zero power; closed (disarmed) before the stack stops."""
+    opened: list[SetpointStream] = []
+
+    async def open_stream(s: Stack) -> SetpointStream:
+        ground = await Ground.open(read_key_file(s.key_path), s.relay.listen)
+        assert await ground.join(), "the relay refused the session"
+        st = SetpointStream(ground)
+        opened.append(st)
+        return st
+
+    yield open_stream
+    for st in opened:
+        await st.close()
 
 
 def _wrap(a: float) -> float:
@@ -88,64 +156,61 @@ def _tracking(
     return out
 
 
-async def test_fc_setup_reconnect_and_a_table_flight(tmp_path: Path) -> None:
-    s = await start_stack(tmp_path)
-    try:
-        # fc-setup on a factory-default SITL: every change printed, and it is now armable
-        assert "ARM mode: none -> AUX1 1700..2100 us" in s.setup_output, s.setup_output
-        assert "saved" in s.setup_output
-        # unplug the serial link (TCP closed) and back: the relay reopens and re-identifies
-        before = s.proxy.connections
-        s.proxy.cut()
-        await s.wait_health(lambda h: not h["serial_up"], 5, "serial never reported down")
-        await s.wait_health(
-            lambda h: h["serial_up"] and h["arming_disabled"] == [] and h["fc_api"] == "1.47",
-            10,
-            "relay did not reopen and re-identify the controller",
-        )
-        assert s.proxy.connections == before + 1
-        # the parameter set over MSP: read, and the yaw tuning of the 600 mm airframe
-        rc, out_text = await s.gs("param", "list", "ATTITUDE_CTRL")
-        assert rc == 0 and "angle_limit" in out_text and "yaw_p" in out_text, out_text
-        for name, value in YAW_TUNING:
-            rc, out_text = await s.gs("param", "set", "ATTITUDE_CTRL", name, str(value))
-            assert rc == 0, out_text
-        gs = await s.fly(DATA / "betaflight-flight.csv")
-        out, _ = await asyncio.wait_for(gs.communicate(), 90)
-        assert gs.returncode == 0, out.decode(errors="replace") + s.relay.log()
-        log = s.flight_log()
-        # took off, came down and disarmed (the truth log is flushed a little later)
-        await _wait_truth(s, lambda r: not r["armed"], 3.0)
-        truth = s.truth()
-        heights = [r["pos"][2] for r in truth]
-        assert max(heights) > 0.5, max(heights)
-        assert heights[-1] < 0.05, heights[-1]
-        # +-5 deg tilts about the right axes, within 2 deg RMS on both axes
-        tr = _tracking(log, truth)
-        for want in ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (-5.0, 0.0)):
-            errs = tr.get(want)
-            assert errs and len(errs) >= 20, (want, tr.keys())
-            rms_x = math.sqrt(sum(e[0] ** 2 for e in errs) / len(errs))
-            rms_y = math.sqrt(sum(e[1] ** 2 for e in errs) / len(errs))
-            assert rms_x < TILT_RMS_MAX_DEG and rms_y < TILT_RMS_MAX_DEG, (want, rms_x, rms_y)
-        # the admin commands answer from what Betaflight offers
-        rc, text = await s.gs("modules")
-        assert rc == 0 and "ATTITUDE_CTRL" in text and "PWM_OUT" in text, text
-        rc, text = await s.gs("errors")
-        assert rc == 0 and "ARMED" in text and "DISARMED" in text, text
-        rc, text = await s.gs("reset")
-        assert rc != 0 and "NOT_ALLOWED" in text, text
-        # turned to the commanded heading (the relay's heading hold)
-        turn = [r for r in log if r["type"] == "attitude"]
-        sp45 = [r["t"] for r in log if r["type"] == "setpoint" and r.get("angle_z") == 45.0]
-        held = [a for a in turn if sp45 and sp45[0] + 3.0 <= a["t"] <= sp45[0] + 5.0]
-        assert held, "no attitude while heading 45 was commanded"
-        herrs = [_wrap(a["angle_z"] - 45.0) for a in held]
-        mean = sum(herrs) / len(herrs)
-        # Betaflight's own yaw loop keeps a residual swing on this airframe (docs/BETAFLIGHT.md)
-        assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, herrs)) < 15.0, herrs
-    finally:
-        await stop_stack(s)
+async def test_fc_setup_reconnect_and_a_table_flight(stacks: StartStack) -> None:
+    s = await stacks()
+    # fc-setup on a factory-default SITL: every change printed, and it is now armable
+    assert "ARM mode: none -> AUX1 1700..2100 us" in s.setup_output, s.setup_output
+    assert "saved" in s.setup_output
+    # unplug the serial link (TCP closed) and back: the relay reopens and re-identifies
+    before = s.proxy.connections
+    s.proxy.cut()
+    await s.wait_health(lambda h: not h["serial_up"], 5, "serial never reported down")
+    await s.wait_health(
+        lambda h: h["serial_up"] and h["arming_disabled"] == [] and h["fc_api"] == "1.47",
+        10,
+        "relay did not reopen and re-identify the controller",
+    )
+    assert s.proxy.connections == before + 1
+    # the parameter set over MSP: read, and the yaw tuning of the 600 mm airframe
+    rc, out_text = await s.gs("param", "list", "ATTITUDE_CTRL")
+    assert rc == 0 and "angle_limit" in out_text and "yaw_p" in out_text, out_text
+    for name, value in YAW_TUNING:
+        rc, out_text = await s.gs("param", "set", "ATTITUDE_CTRL", name, str(value))
+        assert rc == 0, out_text
+    gs = await s.fly(DATA / "betaflight-flight.csv")
+    out, _ = await asyncio.wait_for(gs.communicate(), 90)
+    assert gs.returncode == 0, out.decode(errors="replace") + s.relay.log()
+    log = s.flight_log()
+    # took off, came down and disarmed (the truth log is flushed a little later)
+    await _wait_truth(s, lambda r: not r["armed"], 3.0)
+    truth = s.truth()
+    heights = [r["pos"][2] for r in truth]
+    assert max(heights) > 0.5, max(heights)
+    assert heights[-1] < 0.05, heights[-1]
+    # +-5 deg tilts about the right axes, within 2 deg RMS on both axes
+    tr = _tracking(log, truth)
+    for want in ((0.0, 5.0), (0.0, -5.0), (5.0, 0.0), (-5.0, 0.0)):
+        errs = tr.get(want)
+        assert errs and len(errs) >= 20, (want, tr.keys())
+        rms_x = math.sqrt(sum(e[0] ** 2 for e in errs) / len(errs))
+        rms_y = math.sqrt(sum(e[1] ** 2 for e in errs) / len(errs))
+        assert rms_x < TILT_RMS_MAX_DEG and rms_y < TILT_RMS_MAX_DEG, (want, rms_x, rms_y)
+    # the admin commands answer from what Betaflight offers
+    rc, text = await s.gs("modules")
+    assert rc == 0 and "ATTITUDE_CTRL" in text and "PWM_OUT" in text, text
+    rc, text = await s.gs("errors")
+    assert rc == 0 and "ARMED" in text and "DISARMED" in text, text
+    rc, text = await s.gs("reset")
+    assert rc != 0 and "NOT_ALLOWED" in text, text
+    # turned to the commanded heading (the relay's heading hold)
+    turn = [r for r in log if r["type"] == "attitude"]
+    sp45 = [r["t"] for r in log if r["type"] == "setpoint" and r.get("angle_z") == 45.0]
+    held = [a for a in turn if sp45 and sp45[0] + 3.0 <= a["t"] <= sp45[0] + 5.0]
+    assert held, "no attitude while heading 45 was commanded"
+    herrs = [_wrap(a["angle_z"] - 45.0) for a in held]
+    mean = sum(herrs) / len(herrs)
+    # Betaflight's own yaw loop keeps a residual swing on this airframe (docs/BETAFLIGHT.md)
+    assert abs(mean) < HEADING_MEAN_MAX_DEG and max(map(abs, herrs)) < 15.0, herrs
 
 
 async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
@@ -158,130 +223,107 @@ async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
 
 
 async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarms(
-    tmp_path: Path,
+    stacks: StartStack,
 ) -> None:
     failsafe_s = 3.0
-    s = await start_stack(tmp_path, "--failsafe-duration", str(failsafe_s))
-    try:
-        gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
-        # airborne, tilted 5 deg
-        await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
-        await asyncio.sleep(1.0)
-        loop = asyncio.get_running_loop()
-        # the truth log's "mono" is quad-sim's monotonic clock, the same as loop.time() here
-        # 0.4 s stall of the ground station's stream: RC keeps going at 50 Hz
-        t_stall = loop.time()
-        gs.send_signal(signal.SIGSTOP)
-        await asyncio.sleep(0.4)
-        gs.send_signal(signal.SIGCONT)
-        await asyncio.sleep(1.5)  # the truth log is flushed once a second
-        window = [r for r in s.truth() if t_stall <= r["mono"] <= t_stall + 0.9]
-        assert len(window) > 30, len(window)
-        assert min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
-        h = await s.health()
-        assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
-        print(
-            f"RC to Betaflight: {h['rc_frames']} frames, {h['rc_acks']} acks,"
-            f" {h['rc_ticks_unacked']} ticks skipped in {h['uptime_s']:.1f} s"
-        )
-        # kill the ground station: the relay levels it at link_timeout, Betaflight
-        # follows; disarmed after failsafe_duration
-        t_kill = loop.time()
-        gs.kill()
-        await gs.wait()
-        await asyncio.sleep(2.0)
-        truth = s.truth()
-        before = [r for r in truth if t_kill - 0.3 <= r["mono"] < t_kill]
-        assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
-        fs_us = 1000 + round(1000 * 0.3)  # the relay's failsafe_power (default 0.3)
-        t_level_rc = next(t for t, ch in s.proxy.rc if t > t_kill and ch[:3] == (1500, 1500, fs_us))
-        level = next(
-            r
-            for r in truth
-            if r["mono"] >= t_kill
-            and abs(r["true_angles"][0]) < LEVEL_DEG
-            and abs(r["true_angles"][1]) < LEVEL_DEG
-        )
-        print(
-            f"dead ground station: level RC +{t_level_rc - t_kill:.3f} s, level"
-            f" +{level['mono'] - t_kill:.3f} s after the kill"
-        )
-        kill_level_s = level["mono"] - t_kill
-        assert kill_level_s <= KILL_LEVEL_S, (kill_level_s, t_level_rc - t_kill, level)
-        # no upset in the failsafe descent (before fc-setup set feedforward_transition,
-        # Betaflight's levelling overshot to -5..-9 deg from +5 in 1 run of 5: its
-        # feedforward took the step to centred sticks times an irregular RC interval)
-        descent = [r for r in truth if level["mono"] <= r["mono"] <= level["mono"] + 1.0]
-        swing = max(abs(a) for r in descent for a in r["true_angles"][:2])
-        print(f"failsafe descent: largest tilt {swing:.1f} deg after levelling")
-        stalls = [ln for ln in (s.tmp / "quad-sim.log").read_text().splitlines() if "stalled" in ln]
-        # an upset here came with quad-sim's own loop starved of CPU (FDM feed stalls of
-        # up to 148 ms while other work loaded the machine): say so in the failure
-        assert swing < MAX_FAILSAFE_SWING_DEG, (swing, f"{len(stalls)} plant stalls", stalls[-5:])
-        after = [r for r in truth if r["mono"] >= t_kill]
-        assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
-        h = await s.health()
-        assert h["state"] == "FAILSAFE", h
-        await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
-        off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
-        # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
-        assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
-        # the relay's LANDED comes with its disarm; Betaflight's status is polled at 5 Hz
-        await s.wait_health(
-            lambda h: h["state"] == "LANDED" and h["fc_armed"] is False,
-            3,
-            "never LANDED with Betaflight reporting itself disarmed",
-        )
-    finally:
-        await stop_stack(s)
+    s = await stacks("--failsafe-duration", str(failsafe_s))
+    gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
+    # airborne, tilted 5 deg
+    await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
+    await asyncio.sleep(1.0)
+    loop = asyncio.get_running_loop()
+    # the truth log's "mono" is quad-sim's monotonic clock, the same as loop.time() here
+    # 0.4 s stall of the ground station's stream: RC keeps going at 50 Hz
+    t_stall = loop.time()
+    gs.send_signal(signal.SIGSTOP)
+    await asyncio.sleep(0.4)
+    gs.send_signal(signal.SIGCONT)
+    await asyncio.sleep(1.5)  # the truth log is flushed once a second
+    window = [r for r in s.truth() if t_stall <= r["mono"] <= t_stall + 0.9]
+    assert len(window) > 30, len(window)
+    assert min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
+    h = await s.health()
+    assert h["state"] == "LINKED" and h["failsafe_count"] == 0, h
+    print(
+        f"RC to Betaflight: {h['rc_frames']} frames, {h['rc_acks']} acks,"
+        f" {h['rc_ticks_unacked']} ticks skipped in {h['uptime_s']:.1f} s"
+    )
+    # kill the ground station: the relay levels it at link_timeout, Betaflight
+    # follows; disarmed after failsafe_duration
+    t_kill = loop.time()
+    gs.kill()
+    await gs.wait()
+    await asyncio.sleep(2.0)
+    truth = s.truth()
+    before = [r for r in truth if t_kill - 0.3 <= r["mono"] < t_kill]
+    assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
+    fs_us = 1000 + round(1000 * 0.3)  # the relay's failsafe_power (default 0.3)
+    t_level_rc = next(t for t, ch in s.proxy.rc if t > t_kill and ch[:3] == (1500, 1500, fs_us))
+    level = next(
+        r
+        for r in truth
+        if r["mono"] >= t_kill
+        and abs(r["true_angles"][0]) < LEVEL_DEG
+        and abs(r["true_angles"][1]) < LEVEL_DEG
+    )
+    print(
+        f"dead ground station: level RC +{t_level_rc - t_kill:.3f} s, level"
+        f" +{level['mono'] - t_kill:.3f} s after the kill"
+    )
+    kill_level_s = level["mono"] - t_kill
+    assert kill_level_s <= KILL_LEVEL_S, (kill_level_s, t_level_rc - t_kill, level)
+    # no upset in the failsafe descent (before fc-setup set feedforward_transition,
+    # Betaflight's levelling overshot to -5..-9 deg from +5 in 1 run of 5: its
+    # feedforward took the step to centred sticks times an irregular RC interval)
+    descent = [r for r in truth if level["mono"] <= r["mono"] <= level["mono"] + 1.0]
+    swing = max(abs(a) for r in descent for a in r["true_angles"][:2])
+    print(f"failsafe descent: largest tilt {swing:.1f} deg after levelling")
+    stalls = [ln for ln in (s.tmp / "quad-sim.log").read_text().splitlines() if "stalled" in ln]
+    # an upset here came with quad-sim's own loop starved of CPU (FDM feed stalls of
+    # up to 148 ms while other work loaded the machine): say so in the failure
+    assert swing < MAX_FAILSAFE_SWING_DEG, (swing, f"{len(stalls)} plant stalls", stalls[-5:])
+    after = [r for r in truth if r["mono"] >= t_kill]
+    assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
+    h = await s.health()
+    assert h["state"] == "FAILSAFE", h
+    await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
+    off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
+    # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
+    assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
+    # the relay's LANDED comes with its disarm; Betaflight's status is polled at 5 Hz
+    await s.wait_health(
+        lambda h: h["state"] == "LANDED" and h["fc_armed"] is False,
+        3,
+        "never LANDED with Betaflight reporting itself disarmed",
+    )
 
 
-async def test_usb_glitch_in_flight_keeps_flying(tmp_path: Path) -> None:
+async def test_usb_glitch_in_flight_keeps_flying(stacks: StartStack, streams: OpenStream) -> None:
     """The serial link drops for a moment while armed and airborne (a USB glitch): the
     relay reopens it, finds Betaflight still armed and resumes control; no disarm."""
-    s = await start_stack(tmp_path)
-    ground = await Ground.open(read_key_file(s.key_path), s.relay.listen)
-    assert await ground.join(), "the relay refused the session"
-    sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-
-    async def stream() -> None:
-        loop = asyncio.get_running_loop()
-        start, k = loop.time(), 0
-        while True:
-            ground.send(sp)
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
-
-    task = asyncio.create_task(stream())
-    try:
-        await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
-        sp = Setpoint(0.42, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-        await _wait_truth(s, lambda r: r["pos"][2] > 0.5, 10)
-        sp = Setpoint(0.364, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-        opens = s.proxy.connections
-        s.proxy.cut()
-        await s.wait_health(lambda h: not h["serial_up"], 3, "serial never reported down")
-        h = await s.wait_health(
-            lambda h: h["serial_up"] and h["fc_armed"] is not None, 5, "not re-identified"
-        )
-        assert s.proxy.connections == opens + 1
-        assert h["fc_armed"] is True and h["arm_phase"] == "armed", h
-        await asyncio.sleep(1.0)
-        h = await s.health()
-        assert h["fc_armed"] is True and h["state"] == "LINKED", h
-        assert s.truth()[-1]["armed"] and s.truth()[-1]["pos"][2] > 0.3
-        assert "resuming control" not in s.relay.log()  # it never lost the ARMED phase
-    finally:
-        sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
-        await asyncio.sleep(0.3)
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        ground.close()
-        await stop_stack(s)
+    s = await stacks()
+    st = await streams(s)
+    await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
+    st.sp = Setpoint(0.42, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+    await _wait_truth(s, lambda r: r["pos"][2] > 0.5, 10)
+    st.sp = Setpoint(0.364, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+    opens = s.proxy.connections
+    s.proxy.cut()
+    await s.wait_health(lambda h: not h["serial_up"], 3, "serial never reported down")
+    h = await s.wait_health(
+        lambda h: h["serial_up"] and h["fc_armed"] is not None, 5, "not re-identified"
+    )
+    assert s.proxy.connections == opens + 1
+    assert h["fc_armed"] is True and h["arm_phase"] == "armed", h
+    await asyncio.sleep(1.0)
+    h = await s.health()
+    assert h["fc_armed"] is True and h["state"] == "LINKED", h
+    assert s.truth()[-1]["armed"] and s.truth()[-1]["pos"][2] > 0.3
+    assert "resuming control" not in s.relay.log()  # it never lost the ARMED phase
 
 
 async def test_refusal_names_betaflight_reasons_and_its_own_failsafe_lands_a_dead_relay(
-    tmp_path: Path,
+    stacks: StartStack, streams: OpenStream
 ) -> None:
     """Arming during Betaflight's boot grace is refused with Betaflight's reasons in
     LIST_CHECKER (``groundstation errors`` names them). Then armed and airborne, the relay
@@ -289,90 +331,70 @@ async def test_refusal_names_betaflight_reasons_and_its_own_failsafe_lands_a_dea
     (throttle held for failsafe_delay 1 s, then AUTO-LAND at failsafe_power for
     failsafe_landing_time), levels it, lands it and disarms it on the ground."""
     landing_s = 5.0  # long enough to come down from the hover height at failsafe_power
-    s = await start_stack(
-        tmp_path, setup_extra=("--failsafe-duration", str(landing_s)), armable=False
+    s = await stacks(setup_extra=("--failsafe-duration", str(landing_s)), armable=False)
+    st = await streams(s)
+    h = await s.health()
+    assert h["arming_disabled"], f"Betaflight already armable: no refusal to test ({h})"
+    h = await s.wait_health(
+        lambda h: h["arm_phase"] in ("refused", "armed"), 5, "neither refused nor armed"
     )
-    ground = await Ground.open(read_key_file(s.key_path), s.relay.listen)
-    assert await ground.join(), "the relay refused the session"
-    sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+    # the boot grace (5 s from power-up) normally outlasts the relay's 2 s arming
+    # window here; on a slow start it ends inside it, and Betaflight arms: then there
+    # is no refusal to read (the naming is unit-tested in tests/groundstation)
+    refused = h["arm_phase"] == "refused"
+    # LIST_CHECKER through this session (a second ground station would get BUSY),
+    # named as `groundstation errors` names them
+    st.ground.send(ListChecker(), seq=77)
 
-    async def stream() -> None:
-        loop = asyncio.get_running_loop()
-        start, k = loop.time(), 0
-        while True:
-            ground.send(sp)
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+    def checker() -> ListCheckerResponse | None:
+        for _, f in st.ground.frames():
+            m = from_frame(f)
+            if f.seq == 77 and isinstance(m, ListCheckerResponse):
+                return m
+        return None
 
-    task = asyncio.create_task(stream())
-    try:
-        h = await s.health()
-        assert h["arming_disabled"], f"Betaflight already armable: no refusal to test ({h})"
-        h = await s.wait_health(
-            lambda h: h["arm_phase"] in ("refused", "armed"), 5, "neither refused nor armed"
-        )
-        # the boot grace (5 s from power-up) normally outlasts the relay's 2 s arming
-        # window here; on a slow start it ends inside it, and Betaflight arms: then there
-        # is no refusal to read (the naming is unit-tested in tests/groundstation)
-        refused = h["arm_phase"] == "refused"
-        # LIST_CHECKER through this session (a second ground station would get BUSY),
-        # named as `groundstation errors` names them
-        ground.send(ListChecker(), seq=77)
-
-        def checker() -> ListCheckerResponse | None:
-            for _, f in ground.frames():
-                m = from_frame(f)
-                if f.seq == 77 and isinstance(m, ListCheckerResponse):
-                    return m
-            return None
-
-        await ground.wait(lambda: checker() is not None, 3)
-        reply = checker()
-        assert reply is not None
-        names = [checker_event_name(e.code) for e in reply.entries]
-        if refused:
-            assert "ARM_REFUSED" in names, names
-            flags = names[names.index("ARM_REFUSED") + 1 :]
-            assert flags and all(n.startswith("BF_") for n in flags), names
-            print(f"refused in the boot grace: {' '.join(flags)} ({h['last_arm_refusal']})")
-        else:
-            print(f"armed at once (boot grace over in the arming window): {names}")
-        # a new arm needs a new ARM edge: disarm, wait for the boot grace, arm again
-        sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
-        await s.wait_health(lambda h: h["arming_disabled"] == [], 15, "never armable")
-        sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-        await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
-        # up and stop, open loop around the 36.4 % hover (Betaflight holds no height; the
-        # truth log lags by up to its 1 s flush, too late to close a loop on): 0.42 for
-        # 0.7 s (+3.3 m/s^2), 0.30 for 0.75 s (-3.1 m/s^2), then hover at about 1.7 m.
-        # A vehicle still climbing when the relay dies would be high up when Betaflight's
-        # AUTO-LAND disarms after failsafe_landing_time, whatever the height.
-        for power, hold in ((0.42, 0.7), (0.30, 0.75), (0.364, 1.0)):
-            sp = Setpoint(power, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-            await asyncio.sleep(hold)
-        # the relay dies: no RC reaches Betaflight any more
-        loop = asyncio.get_running_loop()
-        t_kill = loop.time()
-        s.relay.proc.kill()
-        await s.relay.proc.wait()
-        hold_s, rxloss_s = 1.0, 0.15  # fc-setup's failsafe_delay; Betaflight's RX-loss time
-        await _wait_truth(s, lambda r: not r["armed"], rxloss_s + hold_s + landing_s + 3.0)
-        await asyncio.sleep(1.2)  # the truth log is flushed once a second
-        after = [r for r in s.truth() if r["mono"] >= t_kill]
-        assert after[0]["pos"][2] > 0.5 and abs(after[0]["vel"][2]) < 1.0, after[0]
-        off = next(r for r in after if not r["armed"])
-        held = [r for r in after if r["mono"] <= t_kill + hold_s]
-        assert held and min(min(r["motors"]) for r in held) > 0.2, "throttle cut at once"
-        tilt = max(abs(a) for r in after if r["armed"] for a in r["true_angles"][:2])
-        assert tilt < 5.0, tilt
-        # disarmed by Betaflight after stage 1 and its landing time, on the ground
-        dt = off["mono"] - t_kill
-        print(f"dead relay: Betaflight disarmed {dt:.2f} s after the kill, max tilt {tilt:.1f}")
-        assert hold_s <= dt <= rxloss_s + hold_s + landing_s + 1.0, dt
-        assert off["pos"][2] < 0.05, off  # landed before it disarmed
-        assert all(r["pos"][2] < 0.05 and not r["armed"] for r in after[-10:])
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        ground.close()
-        await stop_stack(s)
+    await st.ground.wait(lambda: checker() is not None, 3)
+    reply = checker()
+    assert reply is not None
+    names = [checker_event_name(e.code) for e in reply.entries]
+    if refused:
+        assert "ARM_REFUSED" in names, names
+        flags = names[names.index("ARM_REFUSED") + 1 :]
+        assert flags and all(n.startswith("BF_") for n in flags), names
+        print(f"refused in the boot grace: {' '.join(flags)} ({h['last_arm_refusal']})")
+    else:
+        print(f"armed at once (boot grace over in the arming window): {names}")
+    # a new arm needs a new ARM edge: disarm, wait for the boot grace, arm again
+    st.sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+    await s.wait_health(lambda h: h["arming_disabled"] == [], 15, "never armable")
+    st.sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+    await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
+    # up and stop, open loop around the 36.4 % hover (Betaflight holds no height; the
+    # truth log lags by up to its 1 s flush, too late to close a loop on): 0.42 for
+    # 0.7 s (+3.3 m/s^2), 0.30 for 0.75 s (-3.1 m/s^2), then hover at about 1.7 m.
+    # A vehicle still climbing when the relay dies would be high up when Betaflight's
+    # AUTO-LAND disarms after failsafe_landing_time, whatever the height.
+    for power, hold in ((0.42, 0.7), (0.30, 0.75), (0.364, 1.0)):
+        st.sp = Setpoint(power, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        await asyncio.sleep(hold)
+    # the relay dies: no RC reaches Betaflight any more
+    loop = asyncio.get_running_loop()
+    t_kill = loop.time()
+    s.relay.proc.kill()
+    await s.relay.proc.wait()
+    hold_s, rxloss_s = 1.0, 0.15  # fc-setup's failsafe_delay; Betaflight's RX-loss time
+    await _wait_truth(s, lambda r: not r["armed"], rxloss_s + hold_s + landing_s + 3.0)
+    await asyncio.sleep(1.2)  # the truth log is flushed once a second
+    after = [r for r in s.truth() if r["mono"] >= t_kill]
+    assert after[0]["pos"][2] > 0.5 and abs(after[0]["vel"][2]) < 1.0, after[0]
+    off = next(r for r in after if not r["armed"])
+    held = [r for r in after if r["mono"] <= t_kill + hold_s]
+    assert held and min(min(r["motors"]) for r in held) > 0.2, "throttle cut at once"
+    tilt = max(abs(a) for r in after if r["armed"] for a in r["true_angles"][:2])
+    assert tilt < 5.0, tilt
+    # disarmed by Betaflight after stage 1 and its landing time, on the ground
+    dt = off["mono"] - t_kill
+    print(f"dead relay: Betaflight disarmed {dt:.2f} s after the kill, max tilt {tilt:.1f}")
+    assert hold_s <= dt <= rxloss_s + hold_s + landing_s + 1.0, dt
+    assert off["pos"][2] < 0.05, off  # landed before it disarmed
+    assert all(r["pos"][2] < 0.05 and not r["armed"] for r in after[-10:])
