@@ -195,6 +195,9 @@ class ScriptedFc:
             MspCmd.ANALOG: bytes(9),
             MspCmd.RAW_IMU: bytes(18),
         }
+        if cmd == MspCmd.MULTIPLE_MSP:  # one | size | payload | per command asked for
+            parts = [answers.get(MspCmd(c), b"") for c in payload if c in MspCmd._value2member_map_]
+            return b"".join(bytes([len(a)]) + a for a in parts)
         return answers.get(MspCmd(cmd)) if cmd in MspCmd._value2member_map_ else None
 
     async def serve(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
