@@ -103,7 +103,7 @@ POLL_CMDS = (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR, MspCmd.ANALOG, Msp
 reply of about 80 bytes): the attitude for the heading loop, STATUS_EX for arming, the
 rest for telemetry. Betaflight handles one MSP command per run of its serial task (this
 SITL: about 45 a second), so every command a poll does not take is left to the RC
-stream (docs/BETAFLIGHT.md "RC and polls")."""
+stream (docs/BETAFLIGHT.md "3. Run the relay")."""
 RC_ACK_TIMEOUT_S = 0.1
 """An RC frame not acknowledged within this is given up (the next tick sends again)."""
 IDENTIFY_RETRY_S = 1.0
@@ -605,6 +605,7 @@ class BetaflightBackend:
             self._conn.clear()
             self.client.link_lost()
             self._rc_sent_at = None
+            self._rc_due = False
             self.fc_armed = None
             self.status = None
             self.attitude = None
@@ -627,7 +628,7 @@ class BetaflightBackend:
             k = 0
             while self._conn.is_set() and self._conn_id == conn:
                 try:
-                    await self._poll_once(k)
+                    await self._poll_once()
                 except (MspClientError, MspPayloadError) as exc:
                     self.stats["poll_errors"] += 1
                     log.debug("poll: %s", exc)
@@ -675,9 +676,8 @@ class BetaflightBackend:
             self.rates_problem = problem
         self.rates = rates if problem is None else None
 
-    async def _poll_once(self, k: int) -> None:
+    async def _poll_once(self) -> None:
         """One MSP_MULTIPLE_MSP with every POLL_CMDS, awaited; the answers are cached."""
-        del k
         got = parse_multiple(
             await self.client.request(MspCmd.MULTIPLE_MSP, encode_multiple(POLL_CMDS)),
             POLL_CMDS,

@@ -40,7 +40,7 @@ KILL_LEVEL_S = 0.7
 the plant's true attitude below LEVEL_DEG) within this, from the kill to the truth log.
 It is link_timeout (0.5 s) after the last setpoint (sent 0-0.1 s before the kill), the
 relay's level frame at once (not on the next RC tick, never behind a poll), then
-Betaflight's levelling with fc-setup's angle_strength 100: measured 0.59-0.68 s
+Betaflight's levelling with fc-setup's angle_strength 100: measured 0.59-0.69 s
 (docs/BETAFLIGHT.md "Kill to level")."""
 MAX_FAILSAFE_SWING_DEG = 10.0
 """Largest tilt in the second after levelling (twice the 5 deg it levelled from)."""
@@ -290,7 +290,7 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
     # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
     assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
-    # the relay's LANDED comes with its disarm; Betaflight's status is polled at 5 Hz
+    # the relay's LANDED comes with its disarm; Betaflight's status is polled at 10 Hz
     await s.wait_health(
         lambda h: h["state"] == "LANDED" and h["fc_armed"] is False,
         3,

@@ -8,6 +8,8 @@ import contextlib
 import math
 import re
 import struct
+from collections import Counter
+from collections.abc import Callable
 
 import pytest
 from hypothesis import given
@@ -295,5 +297,115 @@ async def test_fc_setup_refuses_other_or_old_firmware(
             await fc_setup(url, 115200, SetupOptions(), said.append)
         assert not said  # nothing was changed or claimed
     finally:
+        server.close()
+        await server.wait_closed()
+
+
+async def test_polls_are_one_command_and_the_level_frame_does_not_wait_for_a_tick() -> None:
+    """The backend against a controller on a real TCP socket (answers as Betaflight 4.6):
+    telemetry comes in MSP_MULTIPLE_MSP polls only; the relay's level frame (a FAILSAFE
+    setpoint, its watchdog) goes out at once on an idle link, and with an RC frame
+    unacknowledged, the moment its acknowledgement arrives (not on a later RC tick)."""
+    from relay.betaflight import ArmPhase, BetaflightBackend
+    from shared.ids import SetpointFlag
+    from shared.messages import Setpoint
+
+    cmds: Counter[int] = Counter()
+    held: list[asyncio.StreamWriter] = []
+    hold = False
+    armed = False
+    tuning = bytearray(24)
+    for off, v in ((0, 67), (12, 67), (11, 20), (2, 67), (3, 67), (4, 20), (22, 3)):
+        tuning[off] = v
+    pid_adv = bytearray(30)
+    pid_adv[17] = 45
+
+    def status() -> bytes:
+        st = bytearray(25)
+        struct.pack_into("<I", st, 6, int(armed))
+        st[16] = 29
+        return bytes(st)
+
+    answers: dict[int, bytes] = {
+        MspCmd.API_VERSION: bytes([0, 1, 47]),
+        MspCmd.FC_VARIANT: b"BTFL",
+        MspCmd.FC_VERSION: bytes([4, 6, 0]),
+        MspCmd.BOXIDS: bytes([0, 1, 2, 6, 27]),
+        MspCmd.RC_TUNING: bytes(tuning),
+        MspCmd.PID_ADVANCED: bytes(pid_adv),
+        MspCmd.MODE_RANGES: bytes([0, 0, 32, 48, 1, 1, 32, 48]) + bytes(72),
+    }
+
+    async def fc(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        nonlocal armed
+        dec = MspDecoder()
+        while data := await r.read(256):
+            for f in dec.feed(data):
+                cmds[f.cmd] += 1
+                if f.cmd == MspCmd.SET_RAW_RC:
+                    armed = struct.unpack_from("<5H", f.payload)[4] > 1700
+                    if hold:
+                        held.append(w)
+                    else:
+                        w.write(encode(f.cmd, b"", Direction.FROM_FC))
+                elif f.cmd == MspCmd.MULTIPLE_MSP:
+                    parts = [status() if c == MspCmd.STATUS_EX else bytes(6) for c in f.payload]
+                    reply = b"".join(bytes([len(p)]) + p for p in parts)
+                    w.write(encode(f.cmd, reply, Direction.FROM_FC))
+                else:
+                    w.write(encode(f.cmd, answers.get(f.cmd, b""), Direction.FROM_FC))
+        w.close()
+
+    server = await asyncio.start_server(fc, "127.0.0.1", 0)
+    url = f"socket://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+    bf = BetaflightBackend(
+        url,
+        115200,
+        failsafe_power=0.3,
+        failsafe_duration=10.0,
+        on_frames=lambda _f: None,
+        on_state=lambda _up: None,
+        on_written=lambda _t: None,
+    )
+    task = asyncio.create_task(bf.run())
+
+    async def until(pred: Callable[[], bool], within: float = 5.0) -> None:
+        """The backend's state, re-checked on every turn of the loop: the checks below
+        must see it right after the callback that changed it, before any RC tick."""
+        async with asyncio.timeout(within):
+            while not pred():  # noqa: ASYNC110
+                await asyncio.sleep(0)
+
+    arm = int(SetpointFlag.ARM)
+    level_us = (1500, 1500, 1300)  # roll, pitch centred; throttle at failsafe_power
+    try:
+        await until(lambda: bf.rates_problem is None)
+        bf.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, arm))
+        await until(lambda: bf.phase == ArmPhase.ARMED)
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm))
+        # idle link (the last frame acknowledged): the level frame leaves in on_setpoint
+        await until(lambda: bf.rc_acks == bf.rc_frames and bf.rc_last[0] != 1500)
+        n = bf.rc_frames
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
+        assert bf.rc_frames == n + 1 and bf.rc_last[:3] == level_us
+        # back to flying; then a frame in flight whose acknowledgement is held back
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm))
+        hold = True
+        await until(lambda: bool(held))
+        n = bf.rc_frames
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
+        assert bf.rc_frames == n, "sent behind an unacknowledged frame"
+        hold = False
+        acks = bf.rc_acks
+        held.pop().write(encode(MspCmd.SET_RAW_RC, b"", Direction.FROM_FC))
+        await until(lambda: bf.rc_acks > acks)
+        assert bf.rc_frames == n + 1 and bf.rc_last[:3] == level_us  # with the ack itself
+        # polls: one MSP_MULTIPLE_MSP each, never the single telemetry commands
+        assert cmds[MspCmd.MULTIPLE_MSP] >= 1
+        assert not any(cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        bf.close()
         server.close()
         await server.wait_closed()
