@@ -33,13 +33,15 @@ COV_FLOOR ?= 75
 COV_ARGS  ?= --cov --cov-report=term --cov-fail-under=$(COV_FLOOR)
 FUZZ_LOG  := $(VENV)/pytest-fuzz.log
 
-## The whole suite is two pytest runs side by side, one per core: the hypothesis fuzz tests
-## (CPU-bound, CI's full budget of generated inputs; niced, no coverage tracer: they are about
-## inputs, not lines) beside every other test (coverage measured; the real-time end-to-end
-## tests keep the CPU's priority). With PYTEST_ARGS, one plain run of what it names.
+## The whole suite is two pytest runs side by side: the hypothesis fuzz tests (CPU-bound, CI's
+## full budget of generated inputs; no coverage tracer: they are about inputs, not lines) at
+## idle priority (SCHED_IDLE, else nice 19: they only get CPU time the others leave, hence
+## the long per-test timeout), beside every other test (coverage measured; the real-time
+## end-to-end tests keep the CPU). With PYTEST_ARGS, one plain run of what it names.
 pytest: $(STAMP_TEST)
 ifeq ($(strip $(PYTEST_ARGS)),)
-	@nice -n 10 $(BIN)/pytest -m hypothesis -p no:cov -p no:cacheprovider -q > $(FUZZ_LOG) 2>&1 & fuzz=$$!; \
+	@if chrt --idle 0 true 2>/dev/null; then idle="chrt --idle 0"; else idle="nice -n 19"; fi; \
+	$$idle $(BIN)/pytest -m hypothesis -p no:cov -p no:cacheprovider -q --timeout 1800 > $(FUZZ_LOG) 2>&1 & fuzz=$$!; \
 	$(BIN)/pytest -m "not hypothesis" $(COV_ARGS); rc=$$?; \
 	wait $$fuzz; frc=$$?; \
 	echo "== the fuzz tests (pytest -m hypothesis), run beside the others, exit $$frc:"; \
