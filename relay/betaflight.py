@@ -322,8 +322,6 @@ class BetaflightBackend:
         self.rc_frames = 0
         self.rc_acks = 0
         self._rc_sent_at: float | None = None
-        self._rc_due = False
-        """A frame that must go out on the next acknowledgement (the relay's level frame)."""
         self.rc_last: tuple[int, ...] = ()
         self.stats: Counter[str] = Counter()
         self._tasks: list[asyncio.Task[None]] = []
@@ -404,17 +402,16 @@ class BetaflightBackend:
     # ------------------------------------------------------------ setpoints -> RC
 
     def on_setpoint(self, sp: Setpoint, t_in: float | None = None) -> None:
-        # A disarm goes out at once, whatever is in flight. The relay's FAILSAFE (level)
-        # goes out at once too when Betaflight has acknowledged the previous RC frame,
-        # else the moment it does: it never waits for the next tick or behind a poll
-        # (fc-setup's feedforward_transition keeps Betaflight's feedforward out of that
-        # step to centred sticks, so its timing does not matter; docs/BETAFLIGHT.md).
+        # A disarm goes out at once, whatever is in flight. So does the relay's FAILSAFE
+        # (level) frame, once on entering it: it never waits for the next tick or for the
+        # acknowledgement of a frame in flight (at most one frame more in Betaflight's
+        # queue; fc-setup's feedforward_transition keeps Betaflight's feedforward out of
+        # that step to centred sticks, so its timing does not matter; docs/BETAFLIGHT.md).
         level = sp.failsafe and sp.armed and not (self.sp is not None and self.sp.failsafe)
         self.sp = sp
         self._sp_t_in = t_in
         if level and self.phase == ArmPhase.ARMED:
-            self._rc_due = True
-            self._send_rc()
+            self._send_rc(urgent=True)
         if not sp.armed:
             if self.phase != ArmPhase.DISARMED:
                 if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
@@ -543,8 +540,8 @@ class BetaflightBackend:
         """One MSP_SET_RAW_RC with the current channels. Paced by the controller's acks:
         while the previous frame is unacknowledged (for up to RC_ACK_TIMEOUT_S) a tick is
         skipped, so a controller slower than 50 commands/s never gets a backlog (which
-        would only add latency and overflow its receive buffer). ``urgent`` (a disarm)
-        goes out regardless."""
+        would only add latency and overflow its receive buffer). ``urgent`` (a disarm,
+        the watchdog's level frame) goes out regardless."""
         if not self.link.up:
             self.stats["rc_link_down"] += 1
             return
@@ -558,7 +555,6 @@ class BetaflightBackend:
             return
         ch = self.current_channels()
         if self.link.send(encode_rc(ch), setpoint=True):
-            self._rc_due = False
             self._rc_sent_at = now
             self.rc_frames += 1
             self.rc_last = ch
@@ -590,8 +586,6 @@ class BetaflightBackend:
             if f.cmd == MspCmd.SET_RAW_RC:
                 self._rc_sent_at = None
                 self.rc_acks += 1
-                if self._rc_due:
-                    self._send_rc()
             else:
                 rest.append(f)
         if rest:
@@ -605,7 +599,6 @@ class BetaflightBackend:
             self._conn.clear()
             self.client.link_lost()
             self._rc_sent_at = None
-            self._rc_due = False
             self.fc_armed = None
             self.status = None
             self.attitude = None

@@ -301,11 +301,11 @@ async def test_fc_setup_refuses_other_or_old_firmware(
         await server.wait_closed()
 
 
-async def test_polls_are_one_command_and_the_level_frame_does_not_wait_for_a_tick() -> None:
+async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None:
     """The backend against a controller on a real TCP socket (answers as Betaflight 4.6):
     telemetry comes in MSP_MULTIPLE_MSP polls only; the relay's level frame (a FAILSAFE
-    setpoint, its watchdog) goes out at once on an idle link, and with an RC frame
-    unacknowledged, the moment its acknowledgement arrives (not on a later RC tick)."""
+    setpoint, its watchdog) goes out at once, on an idle link and with an RC frame
+    unacknowledged (never on a later RC tick or after an acknowledgement)."""
     from relay.betaflight import ArmPhase, BetaflightBackend
     from shared.ids import SetpointFlag
     from shared.messages import Setpoint
@@ -394,12 +394,15 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait_for_a_tic
         await until(lambda: bool(held))
         n = bf.rc_frames
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
-        assert bf.rc_frames == n, "sent behind an unacknowledged frame"
+        assert bf.rc_frames == n + 1, "the level frame waited for an acknowledgement"
+        assert bf.rc_last[:3] == level_us
+        # still in FAILSAFE: the next frames are paced by the acknowledgements again
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
+        assert bf.rc_frames == n + 1, "a repeated FAILSAFE setpoint jumped the pacing"
         hold = False
-        acks = bf.rc_acks
-        held.pop().write(encode(MspCmd.SET_RAW_RC, b"", Direction.FROM_FC))
-        await until(lambda: bf.rc_acks > acks)
-        assert bf.rc_frames == n + 1 and bf.rc_last[:3] == level_us  # with the ack itself
+        for w in held:
+            w.write(encode(MspCmd.SET_RAW_RC, b"", Direction.FROM_FC))
+        held.clear()
         # polls: one MSP_MULTIPLE_MSP each, never the single telemetry commands
         assert cmds[MspCmd.MULTIPLE_MSP] >= 1
         assert not any(cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
