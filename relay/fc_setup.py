@@ -15,7 +15,7 @@ value, writes only what differs, and reports the change (docs/BETAFLIGHT.md):
    ``failsafe_delay`` (1.0 s), then stage 2 AUTO-LAND: level, throttle
    ``failsafe_throttle`` (1000 + 1000 * failsafe_power µs), disarm after
    ``failsafe_landing_time`` (the relay's failsafe_duration, s).
-5. ANGLE mode: ``angle_strength`` 100 (Betaflight's default 50) and
+5. ANGLE mode: ``angle_strength`` 150 (Betaflight's default 50) and
    ``feedforward_transition`` 100: a fast levelling without an overshoot when the relay
    centres the sticks (its watchdog's level frame).
 """
@@ -50,10 +50,11 @@ FAILSAFE_DELAY_DS = 10
 FAILSAFE_PROCEDURE_AUTO_LAND = 0
 PID_LEVEL_P = 3 * 3
 """MSP_PID: P, I, D bytes per axis (roll, pitch, yaw, level, ...): the level P."""
-ANGLE_STRENGTH = 100
+ANGLE_STRENGTH = 150
 """ANGLE mode's P (Betaflight's default 50): the level loop's rate per degree of error is
-this / 10 (10 deg/s per deg, a 0.1 s time constant, still far below a 5-inch quad's rate
-loop). Measured with Betaflight SITL: 5 deg -> 1.5 deg in 0.16 s instead of 0.2-0.3 s."""
+this / 10 (15 deg/s per deg, a 67 ms time constant, still several times slower than a
+5-inch quad's rate loop). Measured with Betaflight SITL: 5 deg -> 1.5 deg in 0.13-0.16 s
+(100: 0.15-0.25 s, which left the 0.7 s kill-to-level bound no margin)."""
 FF_TRANSITION_OFFSET = 8
 """MSP_PID_ADVANCED: ``feedforward_transition`` (0..100, /100)."""
 FF_TRANSITION = 100

@@ -40,7 +40,8 @@ KILL_LEVEL_S = 0.7
 the plant's true attitude below LEVEL_DEG) within this, from the kill to the truth log.
 It is link_timeout (0.5 s) after the last setpoint (sent 0-0.1 s before the kill), the
 relay's level frame at once (not on the next RC tick, never behind a poll), then
-Betaflight's levelling with fc-setup's angle_strength 100: measured 0.56-0.69 s (22 runs)
+Betaflight's levelling with fc-setup's angle_strength 150: measured 0.59-0.68 s (see
+docs/BETAFLIGHT.md for the runs)
 (docs/BETAFLIGHT.md "Kill to level")."""
 MAX_FAILSAFE_SWING_DEG = 10.0
 """Largest tilt in the second after levelling (twice the 5 deg it levelled from)."""
