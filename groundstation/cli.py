@@ -205,7 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
-    s.add_argument("--dashboard", type=_hostport, required=True, metavar="HOST:PORT")
+    s.add_argument(
+        "--dashboard",
+        type=_hostport,
+        required=True,
+        metavar="HOST:PORT",
+        help="serve the dashboard here (127.0.0.1:8765)",
+    )
     s.add_argument("--speed", type=_positive, default=1.0, help="time scale (1.0)")
     s.add_argument(
         "--linger",

@@ -1,14 +1,19 @@
 """Help for every ``groundstation`` subcommand: a one-line help, positional help, examples.
 
 :func:`document` walks the finished parser and fills in what :mod:`groundstation.cli`
-left out (kept here so that the parser's definition stays short and a new command only
-needs an entry below; ``tests/groundstation/test_cli_help.py`` fails for a command or
-positional argument without one).
+left out, from the tables below, with the mechanism the three programs share
+(:mod:`shared.helptext`); ``tests/groundstation/test_cli_help.py`` fails for a command or
+positional argument without an entry.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from shared import helptext as shared_helptext
+from shared.helptext import HelpTables, commands
+
+__all__ = ["EXAMPLES", "HELP", "POSITIONALS", "TABLES", "commands", "document"]
 
 HELP: dict[str, str] = {
     "param list": "list a module's parameters with their values",
@@ -76,50 +81,9 @@ EXAMPLES: dict[str, list[str]] = {
 }
 
 
-def _subparsers(p: argparse.ArgumentParser) -> argparse._SubParsersAction[argparse.ArgumentParser]:
-    for a in p._actions:
-        if isinstance(a, argparse._SubParsersAction):
-            return a
-    raise LookupError("no subcommands")
+TABLES = HelpTables(HELP, POSITIONALS, EXAMPLES)
 
 
-def commands(
-    p: argparse.ArgumentParser, prefix: str = ""
-) -> list[tuple[str, argparse.ArgumentParser, str | None]]:
-    """(name, parser, one-line help) for every subcommand, nested ones as "param set"."""
-    out: list[tuple[str, argparse.ArgumentParser, str | None]] = []
-    try:
-        sub = _subparsers(p)
-    except LookupError:
-        return out
-    helps = {a.dest: a.help for a in sub._choices_actions}
-    for name, sp in sub.choices.items():
-        full = f"{prefix}{name}"
-        out.append((full, sp, helps.get(name)))
-        out += commands(sp, full + " ")
-    return out
-
-
-def document(p: argparse.ArgumentParser, prefix: str = "") -> None:
+def document(p: argparse.ArgumentParser) -> None:
     """Fill in help lines, positional help and example epilogs on ``p``'s subcommands."""
-    try:
-        sub = _subparsers(p)
-    except LookupError:
-        return
-    listed = {a.dest for a in sub._choices_actions}
-    for name in sub.choices:  # a subcommand added without help= is not listed: list it
-        if name not in listed and f"{prefix}{name}" in HELP:
-            pseudo = sub._ChoicesPseudoAction(name, (), HELP[f"{prefix}{name}"])
-            sub._choices_actions.append(pseudo)
-    helps = {a.dest: a.help for a in sub._choices_actions}
-    for name, sp in sub.choices.items():
-        full = f"{prefix}{name}"
-        if sp.description is None and helps.get(name):
-            sp.description = helps[name]
-        for a in sp._actions:
-            if not a.option_strings and a.help is None and (full, a.dest) in POSITIONALS:
-                a.help = POSITIONALS[(full, a.dest)]
-        if full in EXAMPLES and sp.epilog is None:
-            sp.epilog = "examples:\n" + "\n".join(f"  {e}" for e in EXAMPLES[full])
-            sp.formatter_class = argparse.RawDescriptionHelpFormatter
-        document(sp, full + " ")
+    shared_helptext.document(p, TABLES)

@@ -40,6 +40,11 @@ def _package_version() -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="quad-sim",
+        usage=(
+            "quad-sim (--pty-link PATH | --serial PATH) [options]\n"
+            "       quad-sim --fc betaflight --sitl BINARY [options]\n"
+            "       quad-sim estimate IMU.csv [options]"
+        ),
         description="Simulated quadlink flight controller (the seed's firmware + a physical "
         "plant) serving the Connection protocol on a serial link in real time. "
         "'quad-sim estimate IMU.csv' runs the estimator alone over recorded data.",
@@ -64,6 +69,20 @@ def _parser() -> argparse.ArgumentParser:
         help="TOML replacing the default config (with --fc betaflight: the 5-inch preset)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from onboard import estimate
+    from onboard.helptext import ESTIMATE_HELP, TABLES
+    from shared.helptext import document
+
+    sub = p.add_subparsers(dest="command", title="commands")
+    es = sub.add_parser(
+        "estimate",
+        prog=estimate.PROG,
+        help=ESTIMATE_HELP,
+        description=estimate.DESCRIPTION,
+        epilog=estimate.epilog(),
+    )
+    estimate.add_arguments(es)
+    document(p, TABLES)
     return p
 
 
@@ -75,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         return estimate_main(args_list[1:])
     parser = _parser()
     args = parser.parse_args(args_list)
+    if args.command is not None:  # `quad-sim --seed 1 estimate ...`
+        parser.error("estimate must come first: quad-sim estimate IMU.csv")
     if args.fc == "betaflight":
         if args.pty_link or args.serial:
             parser.error("--fc betaflight serves MSP on TCP 5761: no --pty-link/--serial")

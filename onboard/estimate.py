@@ -29,7 +29,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NoReturn, TextIO
 
+from onboard.helptext import TABLES
 from onboard.imu_horizon import ImuHorizon
+from shared.helptext import document_one
 from shared.quaternion import attitude_angles
 
 PROG = "quad-sim estimate"
@@ -49,13 +51,17 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{PROG}: error: {message}")
 
 
-def _parser() -> _Parser:
+DESCRIPTION = "Run the IMU_Horizon attitude estimator over a recorded IMU CSV log."
+
+
+def epilog() -> str:
+    """The parameter names ``--param`` accepts (above the examples)."""
     names = ", ".join(t.name for t in ImuHorizon.TUNABLES)
-    p = _Parser(
-        prog=PROG,
-        description="Run the IMU_Horizon attitude estimator over a recorded IMU CSV log.",
-        epilog=f"Estimator parameters (--param): {names}. See docs/ESTIMATOR.md.",
-    )
+    return f"Estimator parameters (--param): {names}. See docs/ESTIMATOR.md."
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``quad-sim estimate``'s arguments (also on its entry in ``quad-sim --help``'s tree)."""
     p.add_argument("imu", metavar="IMU.csv", help="t [s], gyro x/y/z [rad/s], accel x/y/z [g]")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write here instead of stdout")
     p.add_argument(
@@ -72,6 +78,12 @@ def _parser() -> _Parser:
         metavar="NAME=VALUE",
         help="set an estimator parameter (repeatable)",
     )
+
+
+def _parser() -> _Parser:
+    p = _Parser(prog=PROG, description=DESCRIPTION, epilog=epilog())
+    add_arguments(p)
+    document_one(p, TABLES, "estimate")
     return p
 
 

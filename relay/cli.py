@@ -32,12 +32,33 @@ from relay.config import (
     load_config,
 )
 from shared.envelope import KeyFileError, read_key_file
+from shared.helptext import HelpTables, document, subcommand
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
-        print(f"relay: {message} (see relay --help)", file=sys.stderr)
+        print(f"{self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
         raise SystemExit(2)
+
+
+_SERIAL = "/dev/quadlink-fc"
+HELP = HelpTables(
+    examples={
+        "": [
+            f"relay --serial {_SERIAL} --listen 0.0.0.0:14650 --key /etc/quadlink/relay.key",
+            "relay --config /etc/quadlink/relay.toml --http 127.0.0.1:8650",
+            "relay --config /etc/quadlink/relay.toml --print-config   # the effective settings",
+            f"relay --serial {_SERIAL} --fc betaflight --listen 0.0.0.0:14650 --key relay.key",
+            "relay --serial /tmp/ttyQUAD --listen 127.0.0.1:14650 --key relay.key  # to quad-sim",
+        ],
+        "fc-setup": [
+            "relay fc-setup --serial /dev/ttyACM0",
+            "relay fc-setup --serial /dev/ttyACM0 --failsafe-power 0.35 --failsafe-duration 10",
+            "relay fc-setup --serial socket://127.0.0.1:5761   # Betaflight SITL (quad-sim --fc)",
+        ],
+    }
+)
+"""Examples for ``relay --help`` and ``relay fc-setup --help`` (:mod:`shared.helptext`)."""
 
 
 def _package_version() -> str:
@@ -52,6 +73,10 @@ def _package_version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="relay",
+        usage=(
+            "relay --serial PATH --listen HOST:PORT --key KEYFILE [options]\n"
+            "       relay fc-setup --serial PATH_OR_URL [options]"
+        ),
         description=(
             "Relay between the ground station (authenticated UDP) and the flight "
             "controller's serial link, with a link-loss watchdog. Settings come from "
@@ -112,6 +137,21 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print the effective settings as JSON and exit",
     )
+    sub = p.add_subparsers(dest="command", title="commands")
+    _setup_arguments(
+        sub.add_parser(
+            "fc-setup",
+            prog="relay fc-setup",
+            help="Betaflight only: configure the flight controller for quadlink, once",
+            description=(
+                "One-time configuration of a Betaflight flight controller for quadlink over "
+                "MSP (receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
+                "saved without a reboot. Prints each change. It takes only the options below "
+                "and must come first: relay fc-setup --serial PATH_OR_URL."
+            ),
+        )
+    )
+    document(p, HELP)
     return p
 
 
@@ -122,16 +162,19 @@ def _install_signals(stop: asyncio.Event) -> None:
 
 
 def build_setup_parser() -> argparse.ArgumentParser:
-    p = _Parser(
-        prog="relay fc-setup",
-        description=(
-            "One-time configuration of a Betaflight flight controller for quadlink over MSP "
-            "(receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
-            "saved without a reboot. Prints each change."
-        ),
-    )
+    """``relay fc-setup``'s parser: the subcommand in :func:`build_parser`'s tree."""
+    return subcommand(build_parser(), "fc-setup")
+
+
+def _setup_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--serial", metavar="PATH_OR_URL", required=True, help="device or socket:// URL")
-    p.add_argument("--baud", metavar="N", type=int, default=DEFAULT_BAUD)
+    p.add_argument(
+        "--baud",
+        metavar="N",
+        type=int,
+        default=DEFAULT_BAUD,
+        help="serial speed (default %(default)s)",
+    )
     p.add_argument(
         "--failsafe-power",
         metavar="P",
@@ -146,7 +189,6 @@ def build_setup_parser() -> argparse.ArgumentParser:
         default=BETAFLIGHT_FAILSAFE_DURATION_S,
         help="Betaflight's landing time before it disarms, seconds (default %(default)g)",
     )
-    return p
 
 
 def setup_main(argv: list[str]) -> int:
@@ -172,7 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["fc-setup"]:
         return setup_main(argv[1:])
-    args = vars(build_parser().parse_args(argv))
+    parser = build_parser()
+    args = vars(parser.parse_args(argv))
+    if args.pop("command", None) is not None:  # `relay --serial X fc-setup ...`
+        parser.error("fc-setup must come first: relay fc-setup --serial PATH_OR_URL")
     config_file = args.pop("config", None)
     print_config = args.pop("print_config", False)
     try:
