@@ -282,6 +282,8 @@ class FlightSession:
         """The controller's height (m) and vertical speed (m/s) estimate, last telemetry."""
         self.hover: float | None = None
         """The controller's hover power estimate, last telemetry."""
+        self.airborne: bool | None = None
+        """The controller's land detector, last telemetry (None: it reports none)."""
         self._abort_power = 0.0
         self._abort_base: CheckerEntry | None = None
         self.quat: tuple[float, ...] | None = None
@@ -565,6 +567,7 @@ class FlightSession:
                 if len(v) >= 10:  # height, vertical speed, hover power, airborne
                     self.vertical = (v[6], v[7])
                     self.hover = v[8]
+                    self.airborne = v[9] >= 0.5
                     self.flog.write(
                         "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
                     )

@@ -47,7 +47,7 @@ class Progress:
         else:
             row, left, frac, where = None, 0.0, 0.0, "manual"
         phase = session.phase.value
-        word = getattr(pilot, "status_word", None)  # a joystick: waiting / not armed / flying
+        word = getattr(pilot, "status_word", None)  # not armed / on the ground / airborne ...
         if session.phase == Phase.FLYING and callable(word):
             phase = str(word(session))
         if self.tty:

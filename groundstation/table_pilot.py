@@ -54,6 +54,18 @@ class TablePilot:
     def time_left(self, t: float) -> float:
         return max(0.0, self.total_s - t)
 
+    def status_word(self, session: FlightSession) -> str:
+        """What the progress line says while the table plays: the truth, not "flying".
+
+        From the controller: its ARMED confirmation, then its land detector (telemetry);
+        a controller without one (Betaflight) is just "armed".
+        """
+        if not session.controller_armed:
+            return "not armed yet"
+        if session.airborne is None:
+            return "armed"
+        return "airborne" if session.airborne else "on the ground"
+
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         if confirmed:
             self.confirmed = True

@@ -73,6 +73,8 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
     # what happened first, in words: 30-40 % is below the simulated hover power
     assert out.startswith("flight report: completed (exit 0): armed but never left the ground")
     assert "tracking: not shown (the vehicle did not fly)" in out
+    # and the progress line said so while it played: never "flying" on the ground
+    assert "  on the ground  " in err and "  flying  " not in err and "airborne" not in err
     for word in ("max tilt", "estimator error", "rtt p50"):
         assert word in out
     (log,) = logs.glob("*-t.jsonl")
@@ -397,13 +399,16 @@ async def test_ctrl_c_in_the_air_lands_and_waits_for_the_controller(tmp_path: Pa
         env=sim_env(tmp_path), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     assert proc.stderr is not None
+    seen = b""
     async with asyncio.timeout(30):
-        while b"row 2/2" not in await proc.stderr.readline():
-            pass
+        while b"row 2/2" not in (line := await proc.stderr.readline()):
+            seen += line
     await asyncio.sleep(1.0)  # a few metres up
     proc.send_signal(signal.SIGINT)
     _, err = await asyncio.wait_for(proc.communicate(), 60)
     assert proc.returncode == 1, err.decode()
+    progress = (seen + line + err).decode()
+    assert "  on the ground  " in progress and "  airborne  " in progress, progress
     (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(x) for x in log.read_text().splitlines()]
     names = [r["name"] for r in recs if r["type"] == "event"]

@@ -1,0 +1,58 @@
+"""The progress line tells the truth about a table flight: armed? on the ground? airborne?"""
+
+from __future__ import annotations
+
+import io
+import re
+from types import SimpleNamespace
+from typing import Any
+
+from groundstation.flight import Phase
+from groundstation.progress import Progress
+from groundstation.table_pilot import TablePilot
+from groundstation.tables import parse_table
+
+
+def _table_session(**state: Any) -> tuple[TablePilot, Any]:
+    table, errors = parse_table("power,angle_x,angle_y,angle_z,duration\n40,0,0,0,2\n")
+    assert table is not None and not errors
+    pilot = TablePilot(table)
+    snap = SimpleNamespace(rtt_p50_ms=2.0, loss_pct=0.0)
+    client = SimpleNamespace(
+        status=None, link_up=False, stats=SimpleNamespace(snapshot=lambda: snap)
+    )
+    session = SimpleNamespace(
+        pilot=pilot, t=0.0, phase=Phase.FLYING, client=client, controller_armed=False,
+        airborne=None, last_sp=None,
+    )  # fmt: skip
+    for k, v in state.items():
+        setattr(session, k, v)
+    return pilot, session
+
+
+def test_the_table_word_is_the_controllers_truth_not_flying() -> None:
+    pilot, session = _table_session()
+    assert pilot.status_word(session) == "not armed yet"
+    session.controller_armed = True
+    assert pilot.status_word(session) == "armed"  # no land detector reported (Betaflight)
+    session.airborne = False
+    assert pilot.status_word(session) == "on the ground"
+    session.airborne = True
+    assert pilot.status_word(session) == "airborne"
+
+
+def test_the_plain_progress_line_writes_a_line_on_every_change_of_word() -> None:
+    out = io.StringIO()
+    progress = Progress(out, tty=False)
+    _, session = _table_session()
+    progress.update(session)
+    session.controller_armed, session.airborne = True, False
+    progress.update(session)
+    progress.update(session)  # nothing changed: no line
+    session.airborne = True
+    progress.update(session)
+    session.phase = Phase.DISARM
+    progress.update(session)
+    lines = out.getvalue().splitlines()  # "t=   0.0 s  arming  not armed yet  relay ..."
+    words = [re.split(r"\s{2,}", line)[3] for line in lines]
+    assert words == ["not armed yet", "on the ground", "airborne", "disarm"]
