@@ -229,6 +229,16 @@ def parse_record(line: str) -> dict[str, Any]:
     return rec
 
 
+def _what_it_is(path: Path, first: str) -> str:
+    """A hint for the two files users mistake for a flight log: the ones beside it."""
+    if first.startswith("{") and '"true_q"' in first and '"type"' not in first:
+        flight = path.name.removesuffix(".jsonl").removesuffix("-truth") + ".jsonl"
+        return f" (a simulator truth log, quad-sim --truth-log; its flight log is {flight})"
+    if path.suffix.lower() == ".csv" or first.lower().replace(" ", "").startswith("power,"):
+        return " (a CSV file: a setpoint table is for groundstation check and fly)"
+    return ""
+
+
 def iter_log(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
     """(line number, record) for every record; raises :class:`LogInvalid` at the first bad one.
 
@@ -263,7 +273,7 @@ def iter_log(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
         except ValueError as exc:
             if torn_last and lineno == len(lines) and seen and str(exc).startswith("not JSON"):
                 return  # the torn last line a killed writer leaves
-            hint = "" if seen else ": not a flight log"
+            hint = "" if seen else f": not a flight log{_what_it_is(path, body)}"
             raise LogInvalid(path, lineno, f"{exc}{hint}") from None
         if not seen and rec["type"] != "start":
             raise LogInvalid(

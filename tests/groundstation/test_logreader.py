@@ -93,10 +93,15 @@ def test_bad_records_name_the_line(tmp_path: Path, line: str, needle: str) -> No
 
 def test_not_flight_logs_are_refused(tmp_path: Path) -> None:
     truth = _log(tmp_path, '{"t": 0.0, "true_q": [1, 0, 0, 0], "est_q": [1, 0, 0, 0]}')
-    assert _bad(truth) == f"{truth}:1: type: missing: not a flight log"
+    truth = truth.rename(truth.with_name("20261216-171534-square-truth.jsonl"))
+    assert _bad(truth) == (
+        f"{truth}:1: type: missing: not a flight log (a simulator truth log, quad-sim "
+        "--truth-log; its flight log is 20261216-171534-square.jsonl)"
+    )
     csv = tmp_path / "square.csv"
     csv.write_bytes((TABLES / "square.csv").read_bytes())
     assert _bad(csv).startswith(f"{csv}:1: not JSON")
+    assert _bad(csv).endswith("(a CSV file: a setpoint table is for groundstation check and fly)")
     empty = _log(tmp_path, name="empty.jsonl", newline=False)
     assert _bad(empty) == f"{empty}: empty: not a flight log"
     junk = tmp_path / "junk.bin"
