@@ -11,7 +11,8 @@ Z up; the initial heading is arbitrary).
 The file is streamed row by row. After a run, one summary line goes to stderr
 (``quad-sim estimate: N rows, T s at F Hz; final angle_x/angle_y; gyro bias; at rest
 P %; K samples ignored``). Bad input gives one line
-``FILE:LINE: column: message`` on stderr and exit status 2; usage errors give
+``FILE:LINE: column: message`` on stderr (``FILE: message`` when it is about the whole
+file: it cannot be opened or written) and exit status 2; usage errors give
 one ``quad-sim estimate: error: ...`` line and exit 2.
 """
 
@@ -253,7 +254,7 @@ def estimate_main(argv: list[str]) -> int:
         try:
             stream = open(path, encoding="utf-8-sig", newline="")  # noqa: SIM115
         except OSError as exc:
-            raise InputError(f"{path}:0: file: cannot open: {exc.strerror or exc}") from None
+            raise InputError(f"{path}: cannot open: {exc.strerror or exc}") from None
         with stream:
             if args.output is None:
                 try:
@@ -283,14 +284,14 @@ def _run_to_file(
     try:
         fd, tmp = tempfile.mkstemp(prefix=".estimate-", suffix=".csv", dir=out_dir)
     except OSError as exc:
-        raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+        raise InputError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
             summary = run(est, path, stream, out, gyro_cal)
         try:
             os.replace(tmp, out_path)
         except OSError as exc:
-            raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+            raise InputError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

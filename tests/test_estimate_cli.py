@@ -102,7 +102,7 @@ def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     missing = tmp_path / "nope.csv"
     rc, _out, err = run_main([str(missing)], capsys)
     assert rc == 2
-    assert err == f"{missing}:0: file: cannot open: No such file or directory\n"
+    assert err == f"{missing}: cannot open: No such file or directory\n"  # FILE: message
 
 
 def test_not_utf8(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
