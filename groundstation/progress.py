@@ -58,8 +58,12 @@ class Progress:
             fill = int(frac * BAR_WIDTH)
             bar = "#" * fill + "-" * (BAR_WIDTH - fill)
             sp = session.last_sp
+            # a manual flight has no end to count down to: no bar, no time left
+            head = f"{where} {phase}"
+            if isinstance(pilot, TablePilot):
+                head = f"[{bar}] {head} {left:5.1f} s left"
             line = (
-                f"\r[{bar}] {where} {phase} {left:5.1f} s left  "
+                f"\r{head}  "
                 f"P {sp.power * 100:3.0f}% X {sp.angle_x:+5.1f} Y {sp.angle_y:+5.1f}  "
                 f"{link_text(session)}"
             )

@@ -7,7 +7,7 @@ import re
 from types import SimpleNamespace
 from typing import Any
 
-from groundstation.flight import Phase
+from groundstation.flight import DISARM, Phase
 from groundstation.progress import Progress
 from groundstation.table_pilot import TablePilot
 from groundstation.tables import parse_table
@@ -56,3 +56,18 @@ def test_the_plain_progress_line_writes_a_line_on_every_change_of_word() -> None
     lines = out.getvalue().splitlines()  # "t=   0.0 s  arming  not armed yet  relay ..."
     words = [re.split(r"\s{2,}", line)[3] for line in lines]
     assert words == ["not armed yet", "on the ground", "airborne", "disarm"]
+
+
+def test_the_terminal_line_counts_down_a_table_but_not_a_manual_flight() -> None:
+    _, session = _table_session(controller_armed=True, airborne=False, last_sp=DISARM)
+    out = io.StringIO()
+    Progress(out, tty=True).update(session)
+    assert out.getvalue().startswith(
+        "\r[------------------------] arming on the ground   3.0 s left"
+    )
+    session.pilot = SimpleNamespace(status_word=lambda s: "waiting for a device")
+    out = io.StringIO()
+    Progress(out, tty=True).update(session)
+    assert out.getvalue().startswith("\rmanual waiting for a device  P   0% X  +0.0"), (
+        out.getvalue()
+    )
