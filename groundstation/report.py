@@ -85,7 +85,7 @@ class FlightReport:
     """The last height logged (the truth log's or telemetry's): on the ground at the end?"""
     height_source: str = ""
     max_power: float | None = None
-    """Highest power commanded while armed (0..1)."""
+    """Highest power the table or the sticks commanded while armed (0..1)."""
     link: dict[str, Any] = field(default_factory=dict)
     failsafes: int = 0
     picture: Path | None = None
@@ -135,8 +135,11 @@ class FlightReport:
             return f"completed {what}" + (" and disarmed" if self.armed else "")
         if self.result == "aborted":
             why = f" ({self.abort_reason})" if self.abort_reason else ""
-            how = "the relay landed and disarmed it" if self.relay_landed else "levelled, descended"
-            return f"aborted{why}: {how}" + (", disarmed" if not self.relay_landed else "")
+            if self.relay_landed:
+                return f"aborted{why}: the relay landed and disarmed it"
+            # on the ground the controller has nothing to land: it disarms at once
+            how = "on the ground" if self.left_ground is False else "levelled, descended"
+            return f"aborted{why}: {how}, disarmed"
         if self.result == "error":
             why = f": {self.errors[-1]}" if self.errors else ""
             return f"ended with an error{why}"
@@ -256,7 +259,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             if armed_at is not None and sp is not None and sp["flags"] & 1:
                 rep.armed_s += max(0.0, t - float(sp["t"]))
             sp = rec
-            if rec["flags"] & 1 and rep.armed:
+            if rec["flags"] & 1 and rep.armed and rec.get("source") in FLYING_SOURCES:
+                # what the pilot commanded: not the abort's landing power (hover + 10 %)
                 rep.max_power = max(rep.max_power or 0.0, float(rec["power"]))
         elif typ == "attitude":
             have_att = True

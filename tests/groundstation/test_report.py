@@ -112,6 +112,21 @@ def test_an_aborted_flight_says_why(tmp_path: Path) -> None:
     assert any("relay failsafes 1" in line for line in rest)
 
 
+def test_an_abort_on_the_ground_says_so_and_not_the_abort_power(tmp_path: Path) -> None:
+    # Ctrl-C while a 30 % row held the vehicle on the ground: the abort's FAILSAFE setpoints
+    # carry hover + 10 % (55 %), the controller disarmed at once (nothing to land)
+    sp = {"angle_x": 0.0, "angle_y": 0.0, "angle_z": 0.0, "row": None, "source": "abort"}
+    events = (("abort", "Ctrl-C"),)
+    log = _flight(tmp_path, power=0.3, result="aborted", events=events)
+    lines = log.read_text().splitlines()
+    abort_sp = json.dumps({"t": 9.0, "utc": "x", "type": "setpoint", "seq": 99, "power": 0.55,
+                           "flags": 3, **sp})  # fmt: skip
+    log.write_text("\n".join([*lines[:-2], abort_sp, *lines[-2:]]) + "\n")
+    first = analyse(log, _truth(log, 0.0)).text().splitlines()[0]
+    assert "armed but never left the ground (highest power 30 %, below the" in first, first
+    assert first.endswith("; aborted (Ctrl-C): on the ground, disarmed"), first
+
+
 def test_report_command_prints_any_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = _flight(tmp_path)
     _truth(log, 1.0)  # found beside the log, as `fly --sim` keeps it
