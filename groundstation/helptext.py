@@ -39,6 +39,12 @@ POSITIONALS: dict[tuple[str, str], str] = {
 
 _LINK = "--relay 192.168.1.50:14650 --key relay.key"
 EXAMPLES: dict[str, list[str]] = {
+    "": [  # `groundstation --help`: the first things to try
+        "groundstation fly tables/square.csv --sim      # a table, against the simulator",
+        "groundstation joystick --keyboard --sim        # fly by hand, no gamepad needed",
+        "groundstation sim                              # a simulator for admin commands",
+        f"groundstation fly tables/hover-test.csv {_LINK}",
+    ],
     "keygen": ["groundstation keygen relay.key"],
     "check": ["groundstation check tables/square.csv", "groundstation check my.csv --max-tilt 10"],
     "fly": [

@@ -79,6 +79,13 @@ def test_help_ends_with_the_examples(argv: list[str]) -> None:
 
 
 @pytest.mark.parametrize("program", sorted(PARSERS))
+def test_the_programs_own_help_ends_with_examples(program: str) -> None:
+    out = PARSERS[program]().format_help()
+    assert out.rstrip().splitlines()[-1].startswith(f"  {program} "), out
+    assert all(e.startswith(f"{program} ") for e in _examples(PARSERS[program]()))
+
+
+@pytest.mark.parametrize("program", sorted(PARSERS))
 def test_every_example_parses(program: str) -> None:
     """Runnable as written: each example line is accepted by its program's parser."""
     top = PARSERS[program]()
