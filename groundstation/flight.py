@@ -108,6 +108,17 @@ EXIT_LINK = 3
 EXIT_ERROR = 4
 
 
+def controller_word(session: FlightSession) -> str:
+    """Once the controller confirmed arming: its land detector's word, from telemetry.
+
+    ``on the ground`` or ``airborne``; just ``armed`` for a controller that reports no
+    land detector (Betaflight). The progress line shows it instead of "flying".
+    """
+    if session.airborne is None:
+        return "armed"
+    return "airborne" if session.airborne else "on the ground"
+
+
 class Phase(Enum):
     FLYING = "flying"
     ABORT = "abort"

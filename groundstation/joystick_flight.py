@@ -23,7 +23,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from groundstation.flight import Command, FlightSession
+from groundstation.flight import Command, FlightSession, controller_word
 from groundstation.flightlog import FlightLog
 from groundstation.joystick import (
     Action,
@@ -74,7 +74,7 @@ class JoystickPilot:
         """What the progress line says while the session flies: the truth, not "flying"."""
         if not self.sticks.armed:
             return "waiting for a device" if self.sticks.device is None else "not armed"
-        return "flying" if session.controller_armed else "arming"
+        return controller_word(session) if session.controller_armed else "arming"
 
     def command(self, t: float) -> Command | None:
         s = self.sticks.sticks(t)

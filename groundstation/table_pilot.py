@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from groundstation.flight import EXIT_ERROR, Command
+from groundstation.flight import EXIT_ERROR, Command, controller_word
 from groundstation.tables import Table
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import RelayStatus, Setpoint
@@ -60,11 +60,7 @@ class TablePilot:
         From the controller: its ARMED confirmation, then its land detector (telemetry);
         a controller without one (Betaflight) is just "armed".
         """
-        if not session.controller_armed:
-            return "not armed yet"
-        if session.airborne is None:
-            return "armed"
-        return "airborne" if session.airborne else "on the ground"
+        return controller_word(session) if session.controller_armed else "not armed yet"
 
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         if confirmed:

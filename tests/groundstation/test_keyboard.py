@@ -131,11 +131,12 @@ async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
         assert "SPACE = KILL" in before and "joystick: keyboard (mapping: keyboard)" in before
         os.write(master, b"t")
         await _until(proc, "controller armed")
-        await _until(proc, "  flying  ")
+        await _until(proc, "  on the ground  ")  # armed at zero power: not "flying"
         os.write(master, b"w" * 24 + b"i")  # 60 % power: above the simulated hover
         await asyncio.sleep(3.0)  # the stimulus: 3 s of flight on the keyboard
         os.write(master, b" ")
-        await _until(proc, "KILL: disarmed")
+        flown = await _until(proc, "KILL: disarmed")
+        assert "  airborne  " in flown, flown  # the controller's land detector said so
         await _until(proc, "not armed")
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 30)
@@ -174,7 +175,7 @@ async def test_a_keyboard_session_that_never_armed_reports_one_line(tmp_path: Pa
 def test_the_progress_word_is_the_truth_for_any_joystick_device() -> None:
     sticks = StickPilot(KEYBOARD_MAPPING)
     pilot = JoystickPilot(sticks)
-    session: Any = SimpleNamespace(controller_armed=False)
+    session: Any = SimpleNamespace(controller_armed=False, airborne=None)
     assert pilot.status_word(session) == "waiting for a device"  # was "flying"
     dev = KeyboardDevice(sticks)
     dev.plug()
@@ -182,7 +183,11 @@ def test_the_progress_word_is_the_truth_for_any_joystick_device() -> None:
     _keys(dev, b"t")
     assert pilot.status_word(session) == "arming"
     session.controller_armed = True
-    assert pilot.status_word(session) == "flying"
+    assert pilot.status_word(session) == "armed"  # no land detector reported (Betaflight)
+    session.airborne = False
+    assert pilot.status_word(session) == "on the ground"
+    session.airborne = True
+    assert pilot.status_word(session) == "airborne"
     _keys(dev, b" ")
     assert pilot.status_word(session) == "not armed"
 
