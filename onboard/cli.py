@@ -71,9 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     from onboard import estimate
     from onboard.helptext import ESTIMATE_HELP, TABLES
-    from shared.helptext import document
+    from shared.helptext import FirstWordOnly, document
 
-    sub = p.add_subparsers(dest="command", title="commands")
+    sub = p.add_subparsers(title="commands", action=FirstWordOnly)  # main() dispatches it
     es = sub.add_parser(
         "estimate",
         prog=estimate.PROG,
@@ -94,8 +94,6 @@ def main(argv: list[str] | None = None) -> int:
         return estimate_main(args_list[1:])
     parser = _parser()
     args = parser.parse_args(args_list)
-    if args.command is not None:  # `quad-sim --seed 1 estimate ...`
-        parser.error("estimate must come first: quad-sim estimate IMU.csv")
     if args.fc == "betaflight":
         if args.pty_link or args.serial:
             parser.error("--fc betaflight serves MSP on TCP 5761: no --pty-link/--serial")

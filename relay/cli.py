@@ -32,7 +32,7 @@ from relay.config import (
     load_config,
 )
 from shared.envelope import KeyFileError, read_key_file
-from shared.helptext import HelpTables, document, subcommand
+from shared.helptext import FirstWordOnly, HelpTables, document, subcommand
 
 
 class _Parser(argparse.ArgumentParser):
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="print the effective settings as JSON and exit",
     )
-    sub = p.add_subparsers(dest="command", title="commands")
+    sub = p.add_subparsers(title="commands", action=FirstWordOnly)  # main() dispatches it
     _setup_arguments(
         sub.add_parser(
             "fc-setup",
@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "One-time configuration of a Betaflight flight controller for quadlink over "
                 "MSP (receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
                 "saved without a reboot. Prints each change. It takes only the options below "
-                "and must come first: relay fc-setup --serial PATH_OR_URL."
+                "and must be the first word: relay fc-setup --serial PATH_OR_URL."
             ),
         )
     )
@@ -214,10 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["fc-setup"]:
         return setup_main(argv[1:])
-    parser = build_parser()
-    args = vars(parser.parse_args(argv))
-    if args.pop("command", None) is not None:  # `relay --serial X fc-setup ...`
-        parser.error("fc-setup must come first: relay fc-setup --serial PATH_OR_URL")
+    args = vars(build_parser().parse_args(argv))
     config_file = args.pop("config", None)
     print_config = args.pop("print_config", False)
     try:

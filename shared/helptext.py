@@ -15,6 +15,12 @@ from __future__ import annotations
 import argparse
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    _SubParsersAction = argparse._SubParsersAction[argparse.ArgumentParser]
+else:
+    _SubParsersAction = argparse._SubParsersAction
 
 EXAMPLES_HEADING = "examples:\n"
 
@@ -45,6 +51,25 @@ class ExamplesHelpFormatter(argparse.HelpFormatter):
         out = super()._fill_text(head, width, indent) + "\n\n" if head.strip() else ""
         lines = (sep + examples).splitlines()
         return out + "\n".join(indent + line for line in lines)
+
+
+class FirstWordOnly(_SubParsersAction):
+    """Subcommands that ``main`` dispatches itself, before parsing, as the first word only.
+
+    They stay in the parser's tree, so ``--help`` lists them and :func:`document` fills in
+    their help; a subcommand typed after the program's own options is a usage error
+    (``add_subparsers(action=FirstWordOnly)``), never parsed into the program's options.
+    """
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        name = values[0] if isinstance(values, list) and values else str(values)
+        parser.error(f"{name} must be the first word: {parser.prog} {name} ...")
 
 
 def _subparsers(p: argparse.ArgumentParser) -> argparse._SubParsersAction[argparse.ArgumentParser]:

@@ -97,8 +97,13 @@ def test_every_example_parses(program: str) -> None:
             code = line.split("  #")[0].split(" > ")[0]  # no comment, no redirection
             words = shlex.split(code.replace('"$(make -s betaflight-sitl)"', "BINARY"))
             assert words[0] == program, line
-            ns = PARSERS[program]().parse_args(words[1:])  # SystemExit(2) on a bad example
-            assert ns is not None
+            # as main() dispatches: the subcommand its first words name, else the program
+            parser, rest = PARSERS[program](), words[1:]
+            for name, sub, _ in sorted(commands(parser), key=lambda c: -len(c[0])):
+                if rest[: len(name.split())] == name.split():
+                    parser, rest = sub, rest[len(name.split()) :]
+                    break
+            assert parser.parse_args(rest) is not None  # SystemExit(2) on a bad example
             n += 1
     assert n >= 5
 
@@ -108,8 +113,8 @@ def test_subcommand_after_options_is_one_line(capsys: pytest.CaptureFixture[str]
         relay_main(["--listen", "127.0.0.1:0", "fc-setup", "--serial", "/dev/null"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "fc-setup must come first" in err
+    assert err.count("\n") == 1 and "fc-setup must be the first word: relay fc-setup" in err
     with pytest.raises(SystemExit) as exc:
         quad_sim_main(["--seed", "3", "estimate", "imu.csv"])
     assert exc.value.code == 2
-    assert "estimate must come first" in capsys.readouterr().err
+    assert "estimate must be the first word: quad-sim estimate" in capsys.readouterr().err
