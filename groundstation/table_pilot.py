@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from groundstation.flight import EXIT_ERROR, Command
+from groundstation.flight import EXIT_ERROR, Command, controller_word
 from groundstation.tables import Table
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import RelayStatus, Setpoint
@@ -53,6 +53,14 @@ class TablePilot:
 
     def time_left(self, t: float) -> float:
         return max(0.0, self.total_s - t)
+
+    def status_word(self, session: FlightSession) -> str:
+        """What the progress line says while the table plays: the truth, not "flying".
+
+        From the controller: its ARMED confirmation, then its land detector (telemetry);
+        a controller without one (Betaflight) is just "armed".
+        """
+        return controller_word(session) if session.controller_armed else "not armed yet"
 
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         if confirmed:

@@ -11,7 +11,8 @@ Z up; the initial heading is arbitrary).
 The file is streamed row by row. After a run, one summary line goes to stderr
 (``quad-sim estimate: N rows, T s at F Hz; final angle_x/angle_y; gyro bias; at rest
 P %; K samples ignored``). Bad input gives one line
-``FILE:LINE: column: message`` on stderr and exit status 2; usage errors give
+``FILE:LINE: column: message`` on stderr (``FILE: message`` when it is about the whole
+file: it cannot be opened or written) and exit status 2; usage errors give
 one ``quad-sim estimate: error: ...`` line and exit 2.
 """
 
@@ -29,7 +30,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NoReturn, TextIO
 
+from onboard.helptext import TABLES
 from onboard.imu_horizon import ImuHorizon
+from shared.helptext import document_one
 from shared.quaternion import attitude_angles
 
 PROG = "quad-sim estimate"
@@ -49,13 +52,17 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{PROG}: error: {message}")
 
 
-def _parser() -> _Parser:
+DESCRIPTION = "Run the IMU_Horizon attitude estimator over a recorded IMU CSV log."
+
+
+def epilog() -> str:
+    """The parameter names ``--param`` accepts (above the examples)."""
     names = ", ".join(t.name for t in ImuHorizon.TUNABLES)
-    p = _Parser(
-        prog=PROG,
-        description="Run the IMU_Horizon attitude estimator over a recorded IMU CSV log.",
-        epilog=f"Estimator parameters (--param): {names}. See docs/ESTIMATOR.md.",
-    )
+    return f"Estimator parameters (--param): {names}. See docs/ESTIMATOR.md."
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``quad-sim estimate``'s arguments (also on its entry in ``quad-sim --help``'s tree)."""
     p.add_argument("imu", metavar="IMU.csv", help="t [s], gyro x/y/z [rad/s], accel x/y/z [g]")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write here instead of stdout")
     p.add_argument(
@@ -72,6 +79,12 @@ def _parser() -> _Parser:
         metavar="NAME=VALUE",
         help="set an estimator parameter (repeatable)",
     )
+
+
+def _parser() -> _Parser:
+    p = _Parser(prog=PROG, description=DESCRIPTION, epilog=epilog())
+    add_arguments(p)
+    document_one(p, TABLES, "estimate")
     return p
 
 
@@ -241,7 +254,7 @@ def estimate_main(argv: list[str]) -> int:
         try:
             stream = open(path, encoding="utf-8-sig", newline="")  # noqa: SIM115
         except OSError as exc:
-            raise InputError(f"{path}:0: file: cannot open: {exc.strerror or exc}") from None
+            raise InputError(f"{path}: cannot open: {exc.strerror or exc}") from None
         with stream:
             if args.output is None:
                 try:
@@ -271,14 +284,14 @@ def _run_to_file(
     try:
         fd, tmp = tempfile.mkstemp(prefix=".estimate-", suffix=".csv", dir=out_dir)
     except OSError as exc:
-        raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+        raise InputError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as out:
             summary = run(est, path, stream, out, gyro_cal)
         try:
             os.replace(tmp, out_path)
         except OSError as exc:
-            raise InputError(f"{out_path}:0: file: cannot write: {exc.strerror or exc}") from None
+            raise InputError(f"{out_path}: cannot write: {exc.strerror or exc}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
