@@ -130,7 +130,9 @@ STALL_S = 0.015
 """A plant wake-up this late is a stall of the FDM feed: logged, and the plant runs only
 this much of the gap (the rest is slipped, see :meth:`BetaflightPlant.run`)."""
 TRUTH_HZ = 50.0
-TRUTH_FLUSH_S = 1.0
+TRUTH_FLUSH_S = 0.2
+"""The truth log is flushed this often (as the project's own controller's): a reader
+(a test closing a loop on the true height) sees a record at most this late."""
 ARMED_MOTOR_MIN = 0.01
 """A motor output above this means armed: Betaflight outputs exactly 0 disarmed and its
 idle (``motor_idle`` 5.5 %) or more armed."""

@@ -45,3 +45,17 @@ async def run_gs(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -
 def write_table(path: Path, body: str) -> Path:
     path.write_text("power,angle_x,angle_y,angle_z,duration\n" + body, encoding="utf-8")
     return path
+
+
+async def until_stderr(proc: asyncio.subprocess.Process, needle: str, timeout_s: float = 30) -> str:
+    """Read the process's stderr line by line until one contains ``needle``; returns all
+    lines read. Fails when the process exits first or ``timeout_s`` passes."""
+    assert proc.stderr is not None
+    seen: list[str] = []
+    async with asyncio.timeout(timeout_s):
+        while True:
+            line = (await proc.stderr.readline()).decode()
+            assert line, f"exited before {needle!r}: {''.join(seen)}"
+            seen.append(line)
+            if needle in line:
+                return "".join(seen)

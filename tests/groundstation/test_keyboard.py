@@ -25,7 +25,7 @@ from groundstation.keyboard import (
     KeyDecoder,
 )
 
-from .helpers import GS
+from .helpers import GS, until_stderr
 
 STEP_POWER = KEYBOARD_MAPPING.limits.power_max / POWER_STEPS
 
@@ -112,32 +112,20 @@ async def _start(tmp_path: Path) -> tuple[asyncio.subprocess.Process, int]:
     return proc, master
 
 
-async def _until(proc: asyncio.subprocess.Process, needle: str, timeout_s: float = 30) -> str:
-    assert proc.stderr is not None
-    seen: list[str] = []
-    async with asyncio.timeout(timeout_s):
-        while True:
-            line = (await proc.stderr.readline()).decode()
-            assert line, f"exited before {needle!r}: {''.join(seen)}"
-            seen.append(line)
-            if needle in line:
-                return "".join(seen)
-
-
 async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
     proc, master = await _start(tmp_path)
     try:
-        before = await _until(proc, "not armed")  # truthfully: not "flying"
+        before = await until_stderr(proc, "not armed")  # truthfully: not "flying"
         assert "SPACE = KILL" in before and "joystick: keyboard (mapping: keyboard)" in before
         os.write(master, b"t")
-        await _until(proc, "controller armed")
-        await _until(proc, "  on the ground  ")  # armed at zero power: not "flying"
+        await until_stderr(proc, "controller armed")
+        await until_stderr(proc, "  on the ground  ")  # armed at zero power: not "flying"
         os.write(master, b"w" * 24 + b"i")  # 60 % power: above the simulated hover
         await asyncio.sleep(3.0)  # the stimulus: 3 s of flight on the keyboard
         os.write(master, b" ")
-        flown = await _until(proc, "KILL: disarmed")
+        flown = await until_stderr(proc, "KILL: disarmed")
         assert "  airborne  " in flown, flown  # the controller's land detector said so
-        await _until(proc, "not armed")
+        await until_stderr(proc, "not armed")
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 30)
     finally:
@@ -159,7 +147,7 @@ async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
 async def test_a_keyboard_session_that_never_armed_reports_one_line(tmp_path: Path) -> None:
     proc, master = await _start(tmp_path)
     try:
-        await _until(proc, "not armed")
+        await until_stderr(proc, "not armed")
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 30)
     finally:

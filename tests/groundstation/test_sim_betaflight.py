@@ -16,7 +16,7 @@ import pytest
 from groundstation.flight import EXIT_LINK, EXIT_OK, EXIT_USAGE
 from tests.betaflight import sitl_binary
 
-from .helpers import GS
+from .helpers import GS, until_stderr
 from .test_sim import leftovers, run_in
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -118,9 +118,9 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     )
     os.close(slave)
     try:
-        await _until(proc, "not armed", 360)  # quad-sim may wait for the SITL lock
+        await until_stderr(proc, "not armed", 360)  # quad-sim may wait for the SITL lock
         os.write(master, b"t")
-        await _until(proc, "controller armed", 10)
+        await until_stderr(proc, "controller armed", 10)
         # the joystick path slews power (about 0.5 per second): 42.5 % after 0.85 s, then
         # climbing (Betaflight holds no height: open loop around its 36.4 % hover)
         os.write(master, b"w" * 17)
@@ -133,7 +133,7 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
         os.write(master, b"x")  # power to zero (a drop from a metre or two), then disarm
         await asyncio.sleep(2.0)
         os.write(master, b"g")
-        await _until(proc, "not armed", 10)
+        await until_stderr(proc, "not armed", 10)
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 60)
     finally:
@@ -151,15 +151,3 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     assert max(r["true_angles"][0] for r in truth) > 2.0, "the tilt key never tilted it"
     assert truth[-1]["pos"][2] < 0.05
     assert not _msp_port_open(), "the SITL is still running"
-
-
-async def _until(proc: asyncio.subprocess.Process, needle: str, timeout_s: float) -> str:
-    assert proc.stderr is not None
-    seen: list[str] = []
-    async with asyncio.timeout(timeout_s):
-        while True:
-            line = (await proc.stderr.readline()).decode()
-            assert line, f"exited before {needle!r}: {''.join(seen)}"
-            seen.append(line)
-            if needle in line:
-                return "".join(seen)

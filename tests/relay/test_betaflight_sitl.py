@@ -239,7 +239,7 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     gs.send_signal(signal.SIGSTOP)
     await asyncio.sleep(0.4)
     gs.send_signal(signal.SIGCONT)
-    await asyncio.sleep(1.5)  # the truth log is flushed once a second
+    await asyncio.sleep(0.5)  # the truth log is flushed every 0.2 s
     window = [r for r in s.truth() if t_stall <= r["mono"] <= t_stall + 0.9]
     assert len(window) > 30, len(window)
     assert min(min(r["motors"]) for r in window) > 0.2, "throttle cut in the stall"
@@ -370,14 +370,19 @@ async def test_refusal_names_betaflight_reasons_and_its_own_failsafe_lands_a_dea
     await s.wait_health(lambda h: h["arming_disabled"] == [], 15, "never armable")
     st.sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
     await s.wait_health(lambda h: h["fc_armed"] is True, 5, "never armed")
-    # up and stop, open loop around the 36.4 % hover (Betaflight holds no height; the
-    # truth log lags by up to its 1 s flush, too late to close a loop on): 0.42 for
-    # 0.7 s (+3.3 m/s^2), 0.30 for 0.75 s (-3.1 m/s^2), then hover at about 1.7 m.
-    # A vehicle still climbing when the relay dies would be high up when Betaflight's
-    # AUTO-LAND disarms after failsafe_landing_time, whatever the height.
-    for power, hold in ((0.42, 0.7), (0.30, 0.75), (0.364, 1.0)):
-        st.sp = Setpoint(power, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-        await asyncio.sleep(hold)
+    # up and stop around the 36.4 % hover (Betaflight holds no height), closed on the
+    # truth log (flushed every 0.2 s): 0.42 (+3.3 m/s^2) until 0.6 m up, 0.30 (-3.1
+    # m/s^2) until the climb is below 0.5 m/s, then hover. (A timed open-loop profile
+    # climbed 0-1.7 m depending on when this SITL processed the RC frames.) A vehicle
+    # still climbing when the relay dies would be high up when Betaflight's AUTO-LAND
+    # disarms after failsafe_landing_time, whatever the height.
+    arm = int(SetpointFlag.ARM)
+    st.sp = Setpoint(0.42, 0.0, 0.0, 0.0, arm)
+    await _wait_truth(s, lambda r: r["pos"][2] > 0.6, 5.0)
+    st.sp = Setpoint(0.30, 0.0, 0.0, 0.0, arm)
+    await _wait_truth(s, lambda r: r["vel"][2] < 0.5, 3.0)
+    st.sp = Setpoint(0.364, 0.0, 0.0, 0.0, arm)
+    await asyncio.sleep(1.0)
     # the relay dies: no RC reaches Betaflight any more
     loop = asyncio.get_running_loop()
     t_kill = loop.time()
@@ -385,7 +390,7 @@ async def test_refusal_names_betaflight_reasons_and_its_own_failsafe_lands_a_dea
     await s.relay.proc.wait()
     hold_s, rxloss_s = 1.0, 0.15  # fc-setup's failsafe_delay; Betaflight's RX-loss time
     await _wait_truth(s, lambda r: not r["armed"], rxloss_s + hold_s + landing_s + 3.0)
-    await asyncio.sleep(1.2)  # the truth log is flushed once a second
+    await asyncio.sleep(0.3)  # the truth log is flushed every 0.2 s
     after = [r for r in s.truth() if r["mono"] >= t_kill]
     assert after[0]["pos"][2] > 0.5 and abs(after[0]["vel"][2]) < 1.0, after[0]
     off = next(r for r in after if not r["armed"])
