@@ -90,6 +90,7 @@ from shared.messages import (
     to_frame,
 )
 from shared.msp import MspDecoder, MspFrame
+from shared.schedule import Periodic
 
 log = logging.getLogger("relay.betaflight")
 
@@ -562,18 +563,14 @@ class BetaflightBackend:
             self._on_written(t_in)
 
     async def _rc_loop(self) -> None:
-        loop = asyncio.get_running_loop()
-        start = loop.time()
-        k = 0
-        while True:
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * RC_PERIOD_S - loop.time()))
-            self._step_phase()
-            self._send_rc()
-            late = math.floor((loop.time() - start) / RC_PERIOD_S)
-            if late > k:
-                self.stats["rc_ticks_skipped"] += late - k
-                k = late
+        # the first frame one period after the start; overrun deadlines are skipped,
+        # never sent in a burst
+        await Periodic(RC_PERIOD_S, self._rc_tick, offset_s=RC_PERIOD_S).run()
+
+    def _rc_tick(self, _k: int) -> bool:
+        self._step_phase()
+        self._send_rc()
+        return True
 
     # ------------------------------------------------------------ polling
 
@@ -607,7 +604,6 @@ class BetaflightBackend:
         self._on_state(up)
 
     async def _poll_loop(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             await self._conn.wait()
             conn = self._conn_id
@@ -617,17 +613,19 @@ class BetaflightBackend:
                 log.warning("controller not identified: %s; retrying", exc)
                 await asyncio.sleep(IDENTIFY_RETRY_S)
                 continue
-            start = loop.time()
-            k = 0
-            while self._conn.is_set() and self._conn_id == conn:
+
+            async def poll(_k: int, conn: int = conn) -> bool:
+                if not (self._conn.is_set() and self._conn_id == conn):
+                    return False  # the link went down or was reopened: identify again
                 try:
                     await self._poll_once()
                 except (MspClientError, MspPayloadError) as exc:
                     self.stats["poll_errors"] += 1
                     log.debug("poll: %s", exc)
-                k += 1
-                await asyncio.sleep(max(0.0, start + k / POLL_RATE_HZ - loop.time()))
-                k = max(k, math.floor((loop.time() - start) * POLL_RATE_HZ))
+                return True
+
+            # a slow reply delays the next poll; deadlines it overran are skipped
+            await Periodic(1.0 / POLL_RATE_HZ, poll).run()
 
     async def _identify(self) -> None:
         req = self.client.request

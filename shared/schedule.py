@@ -6,7 +6,8 @@ link after a stall. Lateness of every tick is recorded for the cadence bench.
 
 The one absolute-schedule loop of the suite: the ground station's streams (setpoints,
 telemetry, housekeeping, truth feed, joystick/keyboard ticks), the relay's RELAY_STATUS and
-systemd watchdog pings, the dashboard's broadcast. A first tick one period after the start
+systemd watchdog pings, the dashboard's broadcast, the Betaflight backend's 50 Hz RC and
+10 Hz polls (``relay/betaflight.py``). A first tick one period after the start
 is ``offset_s=period_s``. Also the controller's real-time runner (``onboard/realtime.py``)
 and the client's rejoin keeper, whose tick is a coroutine (it awaits a handshake round):
 a tick that returns an awaitable is awaited before the next deadline is looked at, and
