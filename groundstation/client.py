@@ -41,6 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from shared.defaults import LINK_TIMEOUT_S
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
     HANDSHAKE_COUNTER,
@@ -77,7 +78,7 @@ HELLO_TIMEOUT_S = 3.0
 """How long the link check waits for the handshake and the session's first status."""
 HELLO_RETRY_S = 0.5
 """A HELLO or JOIN without an answer for this long is sent again (a new nonce_g)."""
-RELAY_LINK_TIMEOUT_S = 0.5
+RELAY_LINK_TIMEOUT_S = LINK_TIMEOUT_S
 """The relay's default link_timeout: a session silent this long may be taken over."""
 BUSY_RETRY_FOR_S = 2 * RELAY_LINK_TIMEOUT_S
 """A BUSY JOIN is retried for this long (so one command may follow another at once)."""

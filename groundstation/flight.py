@@ -48,8 +48,8 @@ from typing import Any, Protocol
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
-from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
 from shared import bf_arming
+from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -72,7 +72,7 @@ DISARM_SETPOINTS = 5
 """Disarm setpoints sent at the end of every flight (and on a second Ctrl-C)."""
 TELEMETRY_TIMEOUT_S = 0.5
 HOUSEKEEPING_PERIOD_S = 1.0
-DEFAULT_FAILSAFE_POWER = 0.3
+DEFAULT_FAILSAFE_POWER = FAILSAFE_POWER
 """The controller's fixed failsafe power (CONNECTION failsafe_power; used by a controller
 without a vertical-speed estimate, or with descent_rate 0)."""
 DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S

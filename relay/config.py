@@ -17,23 +17,21 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from relay.watchdog import QUADLINK_FAILSAFE_DURATION_S
+from shared import defaults
 from shared.models import HostPort, parse_hostport
 from shared.settings import Invalid, Layers, SettingsError, flag_name
 
 ENV_PREFIX = "QUADLINK_RELAY_"
 DEFAULT_BAUD = 115200
-DEFAULT_LINK_TIMEOUT_S = 0.5
-DEFAULT_FAILSAFE_POWER = 0.3
-DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
+DEFAULT_LINK_TIMEOUT_S = defaults.LINK_TIMEOUT_S
+DEFAULT_FAILSAFE_POWER = defaults.FAILSAFE_POWER
+DEFAULT_FAILSAFE_DURATION_S = defaults.QUADLINK_FAILSAFE_DURATION_S
 """The default for the project's own controller (``--fc quadlink``)."""
-DEFAULT_MAX_AGE_S = 1.0
+DEFAULT_MAX_AGE_S = defaults.MAX_AGE_S
 STATE_DIR_DEPRECATED = (
     "state_dir is deprecated and ignored: protocol v2 sessions keep no replay state on disk"
 )
-BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
-"""The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
-failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md s. 7)."""
+BETAFLIGHT_FAILSAFE_DURATION_S = defaults.BETAFLIGHT_FAILSAFE_DURATION_S
 FC_KINDS = ("quadlink", "betaflight")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 

@@ -31,6 +31,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
+from shared.defaults import FAILSAFE_POWER, LINK_TIMEOUT_S, QUADLINK_FAILSAFE_DURATION_S
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import Setpoint, failsafe_setpoint
 
@@ -38,16 +39,12 @@ FAILSAFE_RATE_HZ = 10.0
 FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
 RECOVER_COUNT = 3
 """Consecutive accepted SETPOINTs that hand control back to the ground station."""
-QUADLINK_FAILSAFE_DURATION_S = 120.0
-"""FAILSAFE time before the relay disarms, for the project's controller (PROTOCOL.md 7): it
-lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
-is only the backstop for one that never comes down."""
 
 
 @dataclass(frozen=True, slots=True)
 class WatchdogConfig:
-    link_timeout_s: float = 0.5
-    failsafe_power: float = 0.3
+    link_timeout_s: float = LINK_TIMEOUT_S
+    failsafe_power: float = FAILSAFE_POWER
     failsafe_duration_s: float = QUADLINK_FAILSAFE_DURATION_S
     period_s: float = FAILSAFE_PERIOD_S
     recover_count: int = RECOVER_COUNT

@@ -44,6 +44,7 @@ from enum import IntEnum
 from hashlib import sha256
 from pathlib import Path
 
+from shared.defaults import MAX_AGE_S
 from shared.frame import (
     MAGIC_BYTES,
     MAX_FRAME_LEN,
@@ -150,7 +151,7 @@ HANDSHAKE_COUNTER = 0
 are sealed with the long-term key K and this counter; freshness comes from the nonces."""
 NONCE_LEN_BYTES = 16
 SESSION_KEY_LABEL = b"quadlink-session-v2"
-DEFAULT_MAX_AGE_S = 1.0
+DEFAULT_MAX_AGE_S = MAX_AGE_S
 """A session datagram older than this (relative to the freshest seen) is stale."""
 FRESHNESS_WINDOW = 100
 """d_min is the smallest d of the last this many accepted datagrams."""

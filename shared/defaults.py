@@ -1,0 +1,26 @@
+"""Protocol defaults that more than one program needs, each defined once.
+
+The relay's settings, the ground station's link client and abort, and the watchdog's
+state machine all read their defaults from here (docs/PROTOCOL.md section 7), so a
+change of one of them is one edit. Units are in the names.
+"""
+
+from __future__ import annotations
+
+LINK_TIMEOUT_S = 0.5
+"""The relay's ``link_timeout``: no accepted SETPOINT for this long after an armed one
+ends the ground station's control (PROTOCOL.md 7), and a session silent this long may be
+taken over by another ground station (PROTOCOL.md 5)."""
+FAILSAFE_POWER = 0.3
+"""``failsafe_power``: the fixed descent power of a controller without a vertical-speed
+estimate, and the ceiling of the relay's own failsafe descent on Betaflight."""
+MAX_AGE_S = 1.0
+"""``max_age``: a session datagram older than this (relative to the freshest seen) is
+stale and dropped (PROTOCOL.md 5)."""
+QUADLINK_FAILSAFE_DURATION_S = 120.0
+"""FAILSAFE time before the relay disarms, for the project's controller (PROTOCOL.md 7): it
+lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
+is only the backstop for one that never comes down."""
+BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
+"""The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
+failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
