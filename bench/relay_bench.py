@@ -47,17 +47,14 @@ from shared.envelope import (
     Direction,
     Opener,
     Session,
-    new_nonce,
     seal,
     seal_handshake,
     write_key_file,
 )
+from shared.handshake import Busy, ClientHandshake, Joined, Reply
+from shared.ids import PROTOCOL_V2
 from shared.messages import (
-    Challenge,
     Hello,
-    Join,
-    JoinResponse,
-    Message,
     RelayStatus,
     Setpoint,
     decode,
@@ -220,31 +217,31 @@ def udp_socket() -> socket.socket:
     return s
 
 
-async def _handshake_answer(
-    sock: socket.socket, opener: Opener, kind: type[Message], nonce_g: bytes
-) -> Message:
-    loop = asyncio.get_running_loop()
-    while True:
-        data = await loop.sock_recv(sock, 2048)
-        with contextlib.suppress(ValueError):
-            msg = decode(opener.open(data)[0])
-            if isinstance(msg, kind) and getattr(msg, "nonce_g", None) == nonce_g:
-                return msg
-
-
 async def join(sock: socket.socket, key: bytes, port: int) -> Session:
-    """The v2 handshake with the relay at ``port`` (HELLO, CHALLENGE, JOIN): the session."""
+    """The v2 handshake with the relay at ``port`` (HELLO, CHALLENGE, JOIN): the session.
+
+    The rules are the ground station's own (:class:`shared.handshake.ClientHandshake`);
+    v2, as the latency numbers in docs/PERFORMANCE.md were measured (a v3 session forwards
+    the same bytes the same way).
+    """
     dest = ("127.0.0.1", port)
     opener = Opener(key, Direction.DOWNLINK)
-    nonce_g = new_nonce()
+    hs = ClientHandshake(key, version=PROTOCOL_V2)
+    loop = asyncio.get_running_loop()
     async with asyncio.timeout(STARTUP_TIMEOUT_S):
-        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Hello(nonce_g))), dest)
-        ch = await _handshake_answer(sock, opener, Challenge, nonce_g)
-        assert isinstance(ch, Challenge)
-        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Join(nonce_g, ch.nonce_r))), dest)
-        answer = await _handshake_answer(sock, opener, JoinResponse, nonce_g)
-    assert isinstance(answer, JoinResponse) and not answer.busy
-    return Session(key, nonce_g, ch.nonce_r, Direction.DOWNLINK)
+        sock.sendto(hs.hello(loop.time()), dest)
+        while True:
+            data = await loop.sock_recv(sock, 2048)
+            try:
+                step = hs.answer(decode(opener.open(data)[0]), loop.time())
+            except ValueError:
+                continue
+            if isinstance(step, Reply):
+                sock.sendto(step.datagram, dest)
+            elif isinstance(step, Joined):
+                return step.session
+            elif isinstance(step, Busy):
+                raise RuntimeError("the relay answered BUSY")
 
 
 # --------------------------------------------------------------------------- latency

@@ -22,19 +22,11 @@ import tty
 from pathlib import Path
 from typing import NoReturn
 
-from shared.envelope import (
-    Direction,
-    Session,
-    new_nonce,
-    open_datagram,
-    seal_handshake,
-    write_key_file,
-)
+from shared.envelope import Direction, open_datagram, write_key_file
+from shared.handshake import ClientHandshake, Joined, Reply
+from shared.ids import PROTOCOL_VERSION
 from shared.messages import (
     Challenge,
-    Hello,
-    Join,
-    JoinResponse,
     RelayStatus,
     Setpoint,
     decode,
@@ -107,18 +99,22 @@ def main() -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.settimeout(TIMEOUT_S)
         relay = ("127.0.0.1", port)
-        # The v2 handshake: HELLO -> CHALLENGE -> JOIN -> OK, then a status sealed with S.
-        nonce_g = new_nonce()
-        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(Hello(nonce_g))), relay)
+        # The handshake (the ground station's own rules, shared.handshake): HELLO with
+        # version 3 -> CHALLENGE (version echoed) -> JOIN -> OK, then a status sealed with S.
+        hs = ClientHandshake(key)
+        sock.sendto(hs.hello(time.monotonic()), relay)
         challenge = decode(open_datagram(key, Direction.DOWNLINK, sock.recvfrom(1024)[0])[0])
-        if not isinstance(challenge, Challenge) or challenge.nonce_g != nonce_g:
+        step = hs.answer(challenge, time.monotonic())
+        if not isinstance(step, Reply) or not isinstance(challenge, Challenge):
             fail(f"unexpected answer to HELLO: {challenge}")
-        join = Join(nonce_g, challenge.nonce_r)
-        sock.sendto(seal_handshake(key, Direction.UPLINK, encode(join)), relay)
+        if challenge.version != PROTOCOL_VERSION:
+            fail(f"the relay offered protocol version {challenge.version}, not {PROTOCOL_VERSION}")
+        sock.sendto(step.datagram, relay)
         answer = decode(open_datagram(key, Direction.DOWNLINK, sock.recvfrom(1024)[0])[0])
-        if not isinstance(answer, JoinResponse) or answer.busy:
+        joined = hs.answer(answer, time.monotonic())
+        if not isinstance(joined, Joined):
             fail(f"unexpected answer to JOIN: {answer}")
-        session = Session(key, nonce_g, challenge.nonce_r, Direction.DOWNLINK)
+        session = joined.session
         status = decode(session.receive(sock.recvfrom(1024)[0]) or b"")
         if not isinstance(status, RelayStatus) or not status.serial_up:
             fail(f"unexpected first status of the session: {status}")

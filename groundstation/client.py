@@ -3,17 +3,21 @@
 Layers, bottom up:
 
 * :class:`_Protocol` (asyncio DatagramProtocol) hands every datagram to the client;
-* :meth:`LinkClient.check_link` runs the v2 handshake first (PROTOCOL.md section 5):
-  HELLO(nonce_g) -> CHALLENGE(nonce_g, nonce_r) -> JOIN -> OK or BUSY, each step sealed
-  with the long-term key K and counter 0, with timeouts and retries on loss; a BUSY
-  JOIN is retried for up to twice the relay's link timeout, then the client says that
-  another ground station controls the relay. Everything after is sealed with the
-  session key S both ways (:class:`shared.envelope.Session`);
+* :meth:`LinkClient.check_link` runs the handshake first (PROTOCOL.md sections 5 and 8):
+  its rules are the pure :class:`shared.handshake.ClientHandshake` (HELLO(nonce_g,
+  version) -> CHALLENGE -> JOIN -> OK or BUSY, each step sealed with the long-term key K
+  and counter 0, the version negotiated, a v2 relay answered with v2); the client adds
+  the timeouts and retries on loss; a BUSY JOIN is retried for up to twice the relay's
+  link timeout, then the client says that another ground station controls the relay.
+  Everything after is sealed with the session key S both ways
+  (:class:`shared.envelope.Session`);
 * :class:`LinkClient` opens every datagram (counter 0: K, handshake answers and dial
   mode's hint; else: S, with the session's replay and freshness rules), decodes the
-  frame, and either resolves the pending request keyed on ``(cmd | 0x80, seq)`` or, for
-  a RELAY_STATUS of the session, records the relay's state. Junk is counted in
-  :attr:`LinkClient.rejects` and dropped;
+  frame, and either resolves the pending request keyed on ``(cmd | 0x80, seq)`` (the
+  :class:`RequestTable`) or, for a RELAY_STATUS of the session, records the relay's
+  state. Junk is counted in :attr:`LinkClient.rejects` and dropped;
+* :class:`Rejoiner` (:meth:`LinkClient.keep_session`) joins again when the session goes
+  quiet (a relay restart);
 * :meth:`LinkClient.submit` returns a future with its own timeout (no task per request,
   so a 10 Hz poller can keep several requests in flight: pipelining);
   :meth:`LinkClient.request` awaits one, with retries for idempotent reads;
@@ -49,17 +53,12 @@ from shared.envelope import (
     Opener,
     Session,
     datagram_counter,
-    new_nonce,
-    seal_handshake,
 )
 from shared.frame import FrameError, RejectKind, decode_frame
-from shared.ids import RESPONSE_BIT, Cmd, RelayState, Status
+from shared.handshake import Busy, ClientHandshake, Joined, Reply, Step
+from shared.ids import PROTOCOL_VERSION, RESPONSE_BIT, Cmd, RelayState, Status
 from shared.messages import (
-    Challenge,
     ErrorResponse,
-    Hello,
-    Join,
-    JoinResponse,
     Message,
     RelayStatus,
     Setpoint,
@@ -85,10 +84,10 @@ BUSY_RETRY_FOR_S = 2 * RELAY_LINK_TIMEOUT_S
 BUSY_RETRY_S = 0.1
 """Pause between BUSY retries."""
 STATUS_STALE_S = 1.6
+"""No RELAY_STATUS for this long (the relay sends 2 per second) = link lost (v2)."""
 REJOIN_AFTER_S = STATUS_STALE_S
 """Nothing of the session heard for this long: the relay may have lost it (a restart);
 :meth:`LinkClient.keep_session` then runs the handshake again (a new session)."""
-"""No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
 LISTEN_TIMEOUT_S = 30.0
 """Dial mode: how long to wait for the relay's first authenticated RELAY_STATUS."""
 STATS_WINDOW = 200
@@ -123,12 +122,19 @@ class UnexpectedResponse(Exception):
 R = TypeVar("R", bound=Message)
 
 
+def cmd_name(cmd: int, unknown: str | None = None) -> str:
+    """The command's name (``LIST_PARAM``), or ``unknown`` / its hex id when it has none."""
+    try:
+        return Cmd(cmd).name
+    except ValueError:
+        return f"{cmd:#04x}" if unknown is None else unknown
+
+
 class ControllerError(Exception):
     """The controller (or relay) answered with a non-OK status."""
 
     def __init__(self, request: int, status: Status) -> None:
-        name = Cmd(request).name if request in Cmd._value2member_map_ else f"{request:#04x}"
-        super().__init__(f"{name} answered {status.name}")
+        super().__init__(f"{cmd_name(request)} answered {status.name}")
         self.request = request
         self.status = status
 
@@ -206,6 +212,111 @@ class _Pending:
     timer: asyncio.TimerHandle
 
 
+class RequestTable:
+    """Requests awaiting their answer, keyed on ``(cmd | 0x80, seq)`` (PROTOCOL.md 1), and
+    the sequence numbers: every datagram of the client gets the next seq not held by a
+    pending request (a set lookup, not a scan of the table)."""
+
+    def __init__(self) -> None:
+        self._pending: dict[tuple[int, int], _Pending] = {}
+        self._held: set[int] = set()
+        self._seq = 0
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    @property
+    def last_seq(self) -> int:
+        """The sequence number handed out last."""
+        return self._seq
+
+    def next_seq(self) -> int:
+        if len(self._held) >= SEQ_MODULO:
+            raise RuntimeError("no free sequence number")  # 65536 requests in flight
+        while True:
+            self._seq = (self._seq + 1) % SEQ_MODULO
+            if self._seq not in self._held:
+                return self._seq
+
+    def add(self, key: tuple[int, int], pending: _Pending) -> None:
+        self._pending[key] = pending
+        self._held.add(key[1])
+
+    def pop(self, key: tuple[int, int]) -> _Pending | None:
+        """The request ``key`` answers (it leaves the table), or None."""
+        p = self._pending.pop(key, None)
+        if p is not None:
+            self._held.discard(key[1])
+        return p
+
+    def futures(self) -> list[asyncio.Future[Message]]:
+        return [p.future for p in self._pending.values()]
+
+    def cancel_all(self) -> None:
+        for key in list(self._pending):
+            p = self.pop(key)
+            assert p is not None
+            p.timer.cancel()
+            if not p.future.done():
+                p.future.cancel()
+
+
+class Rejoiner:
+    """Joins again by itself when the client's session goes quiet (:meth:`LinkClient.keep_session`).
+
+    When nothing of the session was heard for :data:`REJOIN_AFTER_S` (the relay
+    restarted and lost it, or the link is down), one handshake round is tried every
+    :data:`HELLO_RETRY_S` until a new session starts. A BUSY answer (another ground
+    station took over) is retried the same way, and never overrides that ground station.
+    """
+
+    def __init__(self, client: LinkClient) -> None:
+        self.client = client
+        self.rejoins = 0
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(), name="link-rejoin")
+
+    def cancel(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+
+    async def wait(self) -> None:
+        """After :meth:`cancel`: the task has ended."""
+        task, self._task = self._task, None
+        if task is not None:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    async def _run(self) -> None:
+        await Periodic(HELLO_RETRY_S, self.tick, offset_s=HELLO_RETRY_S).run()
+
+    async def tick(self, _k: int = 0) -> bool:
+        """One tick: a handshake round when the session went quiet."""
+        c = self.client
+        if c.session is None or c.in_handshake:
+            return True
+        if c.quiet_for() < REJOIN_AFTER_S:
+            return True
+        before = c.sessions
+        try:
+            await c.handshake_round(HELLO_RETRY_S)
+        except LinkError:
+            return True
+        if c.sessions != before:
+            self.rejoins += 1
+            log.warning(
+                "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",
+                before,
+                c.quiet_for(),
+                c.relay,
+                c.sessions,
+            )
+        return True
+
+
 StatusCallback = Callable[[RelayStatus], None]
 MovedCallback = Callable[[HostPort, HostPort], None]
 
@@ -228,6 +339,7 @@ class LinkClient:
         *,
         listen: HostPort | None = None,
         max_age_s: float = DEFAULT_MAX_AGE_S,
+        version: int = PROTOCOL_VERSION,
     ) -> None:
         if (relay is None) == (listen is None):
             raise ValueError("give either the relay's address or a local address to listen on")
@@ -245,11 +357,13 @@ class LinkClient:
         self.session: Session | None = None
         """The current session (None before the handshake)."""
         self.sessions = 0
-        self._handshake: tuple[bytes, bytes | None, asyncio.Future[Message]] | None = None
-        """The nonce_g (and, for JOIN, nonce_r) we wait on an answer for, and its future."""
+        self._hs = ClientHandshake(key, version=version, max_age_s=max_age_s)
+        self._round: asyncio.Future[Step] | None = None
+        """The handshake round in progress: resolved by its JOIN answer."""
+        self._said_v2 = False
         self._transport: asyncio.DatagramTransport | None = None
-        self._pending: dict[tuple[int, int], _Pending] = {}
-        self._seq = 0
+        self.pending = RequestTable()
+        """Requests awaiting their answers, and the sequence numbers."""
         self.stats = LinkStats()
         self.rejects: Counter[str] = Counter()
         self.status: RelayStatus | None = None
@@ -259,8 +373,7 @@ class LinkClient:
         self.setpoints_sent = 0
         self._session_heard = 0.0
         """When a datagram of the current session was last accepted (loop clock)."""
-        self._keeper: asyncio.Task[None] | None = None
-        self.rejoins = 0
+        self._rejoiner = Rejoiner(self)
 
     @classmethod
     def listening(cls, local: HostPort, key: bytes) -> LinkClient:
@@ -298,13 +411,8 @@ class LinkClient:
         return _hostport(self._transport.get_extra_info("sockname"))
 
     def close(self) -> None:
-        if self._keeper is not None:
-            self._keeper.cancel()
-        for key, p in list(self._pending.items()):
-            p.timer.cancel()
-            if not p.future.done():
-                p.future.cancel()
-            del self._pending[key]
+        self._rejoiner.cancel()
+        self.pending.cancel_all()
         if self._transport is not None:
             self._transport.close()
             self._transport = None
@@ -314,21 +422,33 @@ class LinkClient:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
-        keeper = self._keeper
         self.close()
-        if keeper is not None:
-            with contextlib.suppress(asyncio.CancelledError):
-                await keeper
-            self._keeper = None
+        await self._rejoiner.wait()
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def version(self) -> int | None:
+        """The current session's protocol version (None before the handshake)."""
+        return None if self.session is None else self.session.version
+
+    @property
+    def rejoins(self) -> int:
+        """Sessions joined again by :meth:`keep_session` after the session went quiet."""
+        return self._rejoiner.rejoins
+
+    @property
+    def in_handshake(self) -> bool:
+        return self._round is not None
+
+    def quiet_for(self) -> float:
+        """Seconds since a datagram of the current session was last accepted."""
+        return _now() - self._session_heard
 
     # ------------------------------------------------------------------ sending
 
     def _next_seq(self) -> int:
-        for _ in range(SEQ_MODULO):
-            self._seq = (self._seq + 1) % SEQ_MODULO
-            if not any(k[1] == self._seq for k in self._pending):
-                return self._seq
-        raise RuntimeError("no free sequence number")  # 65536 requests in flight
+        return self.pending.next_seq()
 
     def _send(self, msg: Message, seq: int) -> None:
         if self.session is None:
@@ -352,71 +472,36 @@ class LinkClient:
         self.setpoints_sent += 1
         return seq
 
-    def _send_handshake(self, msg: Message) -> None:
-        self._sendto(seal_handshake(self._key, Direction.UPLINK, encode(msg, self._next_seq())))
-
-    async def _ask(self, msg: Hello | Join, timeout_s: float) -> Message | None:
-        """Send a handshake step; its answer (echoing our nonces), or None after timeout."""
+    async def handshake_round(self, timeout_s: float) -> Joined | Busy | None:
+        """One round of the handshake (fresh nonce_g): joined, BUSY, or None when a step
+        had no answer within ``timeout_s``."""
         loop = asyncio.get_running_loop()
-        fut: asyncio.Future[Message] = loop.create_future()
-        self._handshake = (msg.nonce_g, msg.nonce_r if isinstance(msg, Join) else None, fut)
+        fut: asyncio.Future[Step] = loop.create_future()
+        hs = self._hs
+        self._round = fut
         try:
-            self._send_handshake(msg)
-            return await asyncio.wait_for(fut, timeout_s)
-        except TimeoutError:
-            return None
+            self._sendto(hs.hello(_now(), self._next_seq()))
+            while not fut.done():
+                left = timeout_s - hs.waited(_now())  # each step (HELLO, JOIN) its own wait
+                if left <= 0:
+                    return None
+                await asyncio.wait([fut], timeout=left)
+            step = fut.result()
+            return step if isinstance(step, Joined | Busy) else None
         finally:
-            self._handshake = None
-
-    async def _join_once(self, timeout_s: float) -> JoinResponse | None:
-        """One round of the handshake (fresh nonce_g); the JOIN answer, None when lost."""
-        nonce_g = new_nonce()
-        ch = await self._ask(Hello(nonce_g), timeout_s)
-        if not isinstance(ch, Challenge):
-            return None
-        answer = await self._ask(Join(nonce_g, ch.nonce_r), timeout_s)
-        return answer if isinstance(answer, JoinResponse) else None
+            self._round = None
+            hs.abandon()
 
     def keep_session(self) -> None:
-        """From now on, join again by itself when the session goes quiet.
+        """From now on, join again by itself when the session goes quiet (:class:`Rejoiner`).
 
-        When nothing of the session was heard for :data:`REJOIN_AFTER_S` (the relay
-        restarted and lost it, or the link is down), one handshake round is tried
-        every :data:`HELLO_RETRY_S` until a new session starts: a pilot gets the
-        vehicle back after a relay restart (through the relay's 3-setpoint
-        hysteresis while armed). A BUSY answer (another ground station took over)
-        is retried the same way, and never overrides that ground station.
-        Requests still pending from the old session time out (their answers are
-        never delivered into the new one). The task is owned by the client:
-        cancelled by :meth:`close`, awaited by ``async with``.
+        A pilot gets the vehicle back after a relay restart (through the relay's
+        3-setpoint hysteresis while armed). Requests still pending from the old
+        session time out (their answers are never delivered into the new one). The
+        task is owned by the client: cancelled by :meth:`close`, awaited by
+        ``async with``.
         """
-        if self._keeper is None:
-            self._keeper = asyncio.create_task(self._keep(), name="link-rejoin")
-
-    async def _keep(self) -> None:
-        await Periodic(HELLO_RETRY_S, self._rejoin_tick, offset_s=HELLO_RETRY_S).run()
-
-    async def _rejoin_tick(self, _k: int) -> bool:
-        """One tick of the rejoin keeper: a handshake round when the session went quiet."""
-        if self.session is None or self._handshake is not None:
-            return True
-        if _now() - self._session_heard < REJOIN_AFTER_S:
-            return True
-        before = self.sessions
-        try:
-            await self._join_once(HELLO_RETRY_S)
-        except LinkError:
-            return True
-        if self.sessions != before:
-            self.rejoins += 1
-            log.warning(
-                "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",
-                before,
-                _now() - self._session_heard,
-                self.relay,
-                self.sessions,
-            )
-        return True
+        self._rejoiner.start()
 
     async def join(self, timeout_s: float = HELLO_TIMEOUT_S) -> Session:
         """The handshake: HELLO -> CHALLENGE -> JOIN -> OK; the new session.
@@ -442,17 +527,26 @@ class LinkClient:
                     f"relay {self.relay} did not answer HELLO within {timeout_s:g} s "
                     "(is it running? same key on both sides? UDP port open?)"
                 )
-            answer = await self._join_once(min(HELLO_RETRY_S, left))
+            answer = await self.handshake_round(min(HELLO_RETRY_S, left))
             if answer is None:
                 continue
-            if answer.busy:
+            if isinstance(answer, Busy):
                 if busy_since is None:
                     busy_since = loop.time()
                     log.info("relay %s is BUSY (another ground station); retrying", self.relay)
                 await asyncio.sleep(BUSY_RETRY_S)
                 continue
             assert self.session is not None  # made by _on_handshake, the moment OK arrived
-            log.info("session %d with relay %s", self.sessions, self.relay)
+            log.info(
+                "session %d (v%d) with relay %s", self.sessions, self.session.version, self.relay
+            )
+            if self._hs.fell_back and not self._said_v2:
+                self._said_v2 = True
+                log.warning(
+                    "relay %s speaks protocol v2 only: link loss is one stage there "
+                    "(FAILSAFE after its link_timeout), tables are streamed row by row",
+                    self.relay,
+                )
             return self.session
 
     def submit(self, msg: Message, timeout: float = REQUEST_TIMEOUT_S) -> asyncio.Future[Message]:
@@ -466,18 +560,18 @@ class LinkClient:
         key = ((int(msg.cmd) | RESPONSE_BIT) & 0xFF, seq)
         fut: asyncio.Future[Message] = loop.create_future()
         timer = loop.call_later(timeout, self._expire, key)
-        self._pending[key] = _Pending(fut, loop.time(), timer)
+        self.pending.add(key, _Pending(fut, loop.time(), timer))
         try:
             self._send(msg, seq)
         except BaseException:
             timer.cancel()
-            del self._pending[key]
+            self.pending.pop(key)
             raise
         self.stats.sent()
         return fut
 
     def _expire(self, key: tuple[int, int]) -> None:
-        p = self._pending.pop(key, None)
+        p = self.pending.pop(key)
         if p is None:
             return
         self.stats.lost()
@@ -495,7 +589,7 @@ class LinkClient:
                 return await self.submit(msg, timeout)
             except RequestTimeout:
                 if attempt == retries:
-                    name = Cmd(msg.cmd).name if msg.cmd in Cmd._value2member_map_ else "request"
+                    name = cmd_name(msg.cmd, "request")
                     raise RequestTimeout(
                         f"{name}: no response from the controller via {self.relay} "
                         f"({retries + 1} x {timeout:g} s)"
@@ -525,7 +619,7 @@ class LinkClient:
 
     async def drain(self, timeout_s: float = REQUEST_TIMEOUT_S) -> None:
         """Wait (at most ``timeout_s``) for the requests still in flight to finish."""
-        futs = [p.future for p in self._pending.values()]
+        futs = self.pending.futures()
         if futs:
             await asyncio.wait(futs, timeout=timeout_s)
 
@@ -564,7 +658,7 @@ class LinkClient:
         if not frame.is_response:
             self.rejects[str(RejectKind.UNKNOWN_CMD)] += 1
             return
-        p = self._pending.pop((frame.cmd, frame.seq), None)
+        p = self.pending.pop((frame.cmd, frame.seq))
         if p is None:
             self.rejects["unmatched"] += 1  # late (already timed out) or never asked
             return
@@ -598,28 +692,27 @@ class LinkClient:
             else:
                 self.rejects["hint"] += 1
             return
-        wanted = self._handshake
-        if (
-            wanted is None
-            or wanted[2].done()
-            or not isinstance(msg, Challenge if wanted[1] is None else JoinResponse)
-            or msg.nonce_g != wanted[0]
-            or (wanted[1] is not None and msg.nonce_r != wanted[1])
-            or (self._addr is not None and addr is not None and addr != self._addr)
-        ):
+        fut = self._round
+        step = None
+        ours = self._addr is None or addr is None or addr == self._addr
+        if fut is not None and not fut.done() and ours:
+            step = self._hs.answer(msg, _now(), self._next_seq())
+        if step is None:
             self.rejects["unexpected_handshake"] += 1  # a replay, or not ours
             return
-        if isinstance(msg, JoinResponse) and not msg.busy:
+        assert fut is not None
+        if isinstance(step, Reply):
+            self._sendto(step.datagram)  # the JOIN, at once
+            return
+        if isinstance(step, Joined):
             # The relay derived S when it answered; so do we, before the next datagram
             # (its first status in the session) is read.
-            self.session = Session(
-                self._key, msg.nonce_g, msg.nonce_r, Direction.DOWNLINK, max_age_s=self.max_age_s
-            )
+            self.session = step.session
             self.sessions += 1
             self.status = None
             self.status_at = None
             self._session_heard = _now()
-        wanted[2].set_result(msg)
+        fut.set_result(step)
 
     def _follow(self, addr: tuple[Any, ...]) -> None:
         """Dial mode: an authenticated datagram from ``addr``; make it the relay's address."""

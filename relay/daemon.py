@@ -47,7 +47,7 @@ from shared.envelope import (
 )
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.httplog import http_logger
-from shared.ids import RESPONSE_BIT, Cmd, RelayState, is_relay_level
+from shared.ids import RESPONSE_BIT, Cmd, RelayState, SetpointFlag, is_relay_level
 from shared.messages import (
     Challenge,
     Hello,
@@ -77,6 +77,7 @@ U32 = 0xFFFFFFFF
 Addr = tuple[Any, ...]
 
 _HANDSHAKE_MSGS = (Hello, Join)
+_HOLD = int(SetpointFlag.HOLD)
 MAX_OUTSTANDING_REQUESTS = 256
 """Requests of the current session awaiting the controller's answer, at most (oldest go)."""
 
@@ -294,6 +295,9 @@ class Relay:
         if frame.cmd & RESPONSE_BIT:
             self._reject(REJECT_RESPONSE)
             return
+        if type(msg) is Setpoint and msg.flags & _HOLD:
+            self._reject(RejectKind.BAD_VALUE)  # HOLD is the relay's own (PROTOCOL.md 8)
+            return
         now = self.loop.time()
         if cur is None:
             self.reply_addr = addr  # --insecure
@@ -346,12 +350,15 @@ class Relay:
             self._reject(exc.kind)
             return
         if isinstance(msg, Hello):
-            nonce_r = gate.hello(msg.nonce_g, now)
+            version = msg.session_version()
+            nonce_r = gate.hello(msg.nonce_g, now, version)
             if nonce_r is None:
                 self._reject(REJECT_CHALLENGE_RATE)
                 return
             self.metrics.relay_commands["hello"] += 1
-            self._send_handshake(Challenge(msg.nonce_g, nonce_r), frame.seq, addr)
+            # the session's version is echoed only when asked: a v2 HELLO gets v2 bytes
+            echo = None if msg.version is None else version
+            self._send_handshake(Challenge(msg.nonce_g, nonce_r, echo), frame.seq, addr)
             return
         if not isinstance(msg, Join):
             self._reject(REJECT_RESPONSE if frame.cmd & RESPONSE_BIT else REJECT_NOT_HANDSHAKE)
@@ -379,11 +386,12 @@ class Relay:
         assert cur is not None
         self.metrics.sessions += 1
         if old is None:
-            log.info("session %d started by %s", cur.number, _fmt(addr))
+            log.info("session %d (v%d) started by %s", cur.number, cur.version, _fmt(addr))
         else:
             log.warning(
-                "session %d started by %s, replacing session %d (%s, silent for %.2f s)%s",
+                "session %d (v%d) started by %s, replacing session %d (%s, silent for %.2f s)%s",
                 cur.number,
+                cur.version,
                 _fmt(addr),
                 old.number,
                 _fmt(old.addr),

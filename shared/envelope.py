@@ -19,7 +19,7 @@ HMAC, then the counter), so junk costs little.
 
 Session key and counters::
 
-    S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)
+    S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)   (v3: "-v3")
     sender:   counter = max(previous + 1, µs since it derived S)
     receiver: drop counter <= highest accepted                       (replay)
               d = µs since it derived S - counter
@@ -52,6 +52,7 @@ from shared.frame import (
     FrameError,
     RejectKind,
 )
+from shared.ids import PROTOCOL_V2, PROTOCOL_V3
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +152,8 @@ HANDSHAKE_COUNTER = 0
 are sealed with the long-term key K and this counter; freshness comes from the nonces."""
 NONCE_LEN_BYTES = 16
 SESSION_KEY_LABEL = b"quadlink-session-v2"
+SESSION_KEY_LABEL_V3 = b"quadlink-session-v3"
+"""The session key's label of a v3 session (PROTOCOL.md 8); v2 sessions keep the -v2 one."""
 DEFAULT_MAX_AGE_S = MAX_AGE_S
 """A session datagram older than this (relative to the freshest seen) is stale."""
 FRESHNESS_WINDOW = 100
@@ -168,11 +171,15 @@ def new_nonce() -> bytes:
     return secrets.token_bytes(NONCE_LEN_BYTES)
 
 
-def session_key(key: bytes, nonce_g: bytes, nonce_r: bytes) -> bytes:
-    """``S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)`` (32 bytes)."""
+def session_key(key: bytes, nonce_g: bytes, nonce_r: bytes, version: int = PROTOCOL_V2) -> bytes:
+    """``S = HMAC-SHA256(K, b"quadlink-session-v2" | nonce_g | nonce_r)`` (32 bytes); a
+    version-3 session's label is ``b"quadlink-session-v3"``."""
     if len(nonce_g) != NONCE_LEN_BYTES or len(nonce_r) != NONCE_LEN_BYTES:
         raise ValueError(f"nonces are {NONCE_LEN_BYTES} bytes")
-    return hmac.new(key, SESSION_KEY_LABEL + nonce_g + nonce_r, sha256).digest()
+    label = SESSION_KEY_LABEL if version == PROTOCOL_V2 else SESSION_KEY_LABEL_V3
+    if version not in (PROTOCOL_V2, PROTOCOL_V3):
+        raise ValueError(f"no session key for protocol version {version}")
+    return hmac.new(key, label + nonce_g + nonce_r, sha256).digest()
 
 
 class SessionCounter:
@@ -276,10 +283,13 @@ class Session:
         *,
         max_age_s: float = DEFAULT_MAX_AGE_S,
         clock_us: Callable[[], int] = monotonic_us,
+        version: int = PROTOCOL_V2,
     ) -> None:
         self.nonce_g = nonce_g
         self.nonce_r = nonce_r
-        self.key = session_key(key, nonce_g, nonce_r)
+        self.version = version
+        """The session's protocol version (2 or 3), negotiated in the handshake."""
+        self.key = session_key(key, nonce_g, nonce_r, version)
         self.inbound = inbound
         self.outbound = Direction.DOWNLINK if inbound == Direction.UPLINK else Direction.UPLINK
         self._opener = Opener(self.key, inbound)

@@ -1,4 +1,4 @@
-"""The one table of numeric identifiers of wire protocol v2.
+"""The one table of numeric identifiers of wire protocol v2 and its v3 superset.
 
 Every id that appears on the wire is defined here and nowhere else:
 command ids, status codes, module ids, setpoint flags, parameter types,
@@ -9,6 +9,11 @@ codes (:class:`CheckerEvent`, the project's controller's; docs/ONBOARD.md).
 from __future__ import annotations
 
 from enum import IntEnum, IntFlag
+
+PROTOCOL_V2 = 2
+PROTOCOL_V3 = 3
+PROTOCOL_VERSION = PROTOCOL_V3
+"""The highest protocol version this code speaks (negotiated per session, PROTOCOL.md 8)."""
 
 RESPONSE_BIT = 0x80
 """Bit 7 of the cmd byte marks a response: response cmd = request cmd | 0x80."""
@@ -73,9 +78,12 @@ class SetpointFlag(IntFlag):
     NONE = 0
     ARM = 0x01
     FAILSAFE = 0x02
+    HOLD = 0x04
+    """v3: relay -> controller during a link hold (stage 1, PROTOCOL.md 8); the relay never
+    forwards it from a ground station."""
 
 
-SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE | SetpointFlag.HOLD)
 
 
 class ParamType(IntEnum):
@@ -92,6 +100,8 @@ class RelayState(IntEnum):
     LINKED = 1
     FAILSAFE = 2
     LANDED = 3
+    HOLD = 4
+    """v3 sessions only: stage 1 of a link loss (PROTOCOL.md 8); a v2 status never carries it."""
 
 
 class CheckerEvent(IntEnum):

@@ -23,8 +23,10 @@ Argument layouts (little-endian; f32 = IEEE-754 binary32)::
     RELAY_STATUS                | state u8 | serial_up u8 | uptime_ms u32 | rx_accepted u32 |
                                 | rx_rejected u32 | serial_tx_frames u32 | serial_rx_frames u32 |
                                 | failsafe_count u32 |
-    HELLO                       | nonce_g 16 B |                     (ground station -> relay)
-    CHALLENGE                   | nonce_g 16 B | nonce_r 16 B |      (relay -> ground station)
+                                v3 sessions append (PROTOCOL.md 8):
+                                | hold_count u32 | hold_ms u32 | hold_timeout_ms u16 |
+    HELLO                       | nonce_g 16 B | [version u8] |      (ground station -> relay)
+    CHALLENGE                   | nonce_g 16 B | nonce_r 16 B | [version u8] |  (relay -> gs)
     JOIN                        | nonce_g 16 B | nonce_r 16 B |      (ground station -> relay)
 
     response (cmd | 0x80)       args
@@ -54,6 +56,8 @@ from typing import ClassVar, Self
 
 from shared.frame import MAX_ARGS_LEN, Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import (
+    PROTOCOL_V2,
+    PROTOCOL_VERSION,
     RESPONSE_BIT,
     SETPOINT_FLAGS_MASK,
     Cmd,
@@ -72,6 +76,7 @@ _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
 _SETPOINT = struct.Struct("<ffffB")
 _RELAY_STATUS = struct.Struct("<BBIIIIII")
+_RELAY_STATUS_V3 = struct.Struct("<IIH")
 _CHECKER_ENTRY = struct.Struct("<IBH")
 
 
@@ -372,6 +377,10 @@ class Setpoint(Message):
     def failsafe(self) -> bool:
         return bool(self.flags & SetpointFlag.FAILSAFE)
 
+    @property
+    def hold(self) -> bool:
+        return bool(self.flags & SetpointFlag.HOLD)
+
     def encode_args(self) -> bytes:
         return _SETPOINT.pack(self.power, self.angle_x, self.angle_y, self.angle_z, self.flags)
 
@@ -394,9 +403,37 @@ def failsafe_setpoint(last: Setpoint, power: float) -> Setpoint:
     return Setpoint(power, 0.0, 0.0, last.angle_z, flags)
 
 
+def hold_setpoint(last: Setpoint) -> Setpoint:
+    """The link-hold setpoint after ``last`` (v3 stage 1, PROTOCOL.md 8): level, heading
+    kept, ARM|HOLD, power = the last commanded power (the controller holds its height;
+    the power is the fallback of one without a height estimate)."""
+    return Setpoint(last.power, 0.0, 0.0, last.angle_z, int(SetpointFlag.ARM | SetpointFlag.HOLD))
+
+
+@dataclass(frozen=True, slots=True)
+class HoldReport:
+    """RELAY_STATUS's v3 extension (PROTOCOL.md 8): the relay's link holds. 10 bytes.
+
+    ``hold_count``: holds (stage 1) entered since the relay started; ``hold_ms``: how long
+    the current hold has lasted, or the last one lasted once it ended (0: none yet);
+    ``hold_timeout_ms``: the relay's hold_timeout, after which a hold becomes FAILSAFE.
+    """
+
+    hold_count: int = 0
+    hold_ms: int = 0
+    hold_timeout_ms: int = 0
+
+    def __post_init__(self) -> None:
+        _u32(self.hold_count, "hold_count")
+        _u32(self.hold_ms, "hold_ms")
+        if not 0 <= self.hold_timeout_ms <= 0xFFFF:
+            raise ValueError(f"hold_timeout_ms {self.hold_timeout_ms} does not fit in u16")
+
+
 @dataclass(frozen=True, slots=True)
 class RelayStatus(Message):
-    """Relay -> ground station, twice a second (PROTOCOL.md section 6). 26 bytes."""
+    """Relay -> ground station, twice a second (PROTOCOL.md section 6). 26 bytes; in a v3
+    session 36, with :class:`HoldReport` appended (``hold``; None = the v2 form)."""
 
     CMD = Cmd.RELAY_STATUS
     state: RelayState
@@ -407,8 +444,11 @@ class RelayStatus(Message):
     serial_tx_frames: int = 0
     serial_rx_frames: int = 0
     failsafe_count: int = 0
+    hold: HoldReport | None = None
 
     def __post_init__(self) -> None:
+        if self.hold is None and self.state == RelayState.HOLD:
+            raise ValueError("state HOLD exists in v3 statuses only")
         for name in (
             "uptime_ms",
             "rx_accepted",
@@ -420,7 +460,7 @@ class RelayStatus(Message):
             _u32(getattr(self, name), name)
 
     def encode_args(self) -> bytes:
-        return _RELAY_STATUS.pack(
+        v2 = _RELAY_STATUS.pack(
             int(self.state),
             int(self.serial_up),
             self.uptime_ms,
@@ -430,14 +470,27 @@ class RelayStatus(Message):
             self.serial_rx_frames,
             self.failsafe_count,
         )
+        h = self.hold
+        if h is None:
+            return v2
+        return v2 + _RELAY_STATUS_V3.pack(h.hold_count, h.hold_ms, h.hold_timeout_ms)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
+        hold: HoldReport | None = None
+        if len(args) > _RELAY_STATUS.size:
+            _expect_len(args, _RELAY_STATUS.size + _RELAY_STATUS_V3.size, "RELAY_STATUS v3")
+            hold = HoldReport(*_RELAY_STATUS_V3.unpack_from(args, _RELAY_STATUS.size))
+            args = args[: _RELAY_STATUS.size]
         _expect_len(args, _RELAY_STATUS.size, "RELAY_STATUS")
-        state, up, *rest = _RELAY_STATUS.unpack(args)
-        if state not in RelayState._value2member_map_ or up > 1:
+        state, up, uptime, accepted, rejected, tx, rx, failsafes = _RELAY_STATUS.unpack(args)
+        valid = state in _RELAY_STATES and (hold is not None or state != RelayState.HOLD)
+        if not valid or up > 1:
             raise _bad(RejectKind.BAD_VALUE, f"RELAY_STATUS: state {state} / serial_up {up}")
-        return cls(RelayState(state), bool(up), *rest)
+        return cls(RelayState(state), bool(up), uptime, accepted, rejected, tx, rx, failsafes, hold)
+
+
+_RELAY_STATES = frozenset(int(s) for s in RelayState)
 
 
 NONCE_BYTES = 16
@@ -449,26 +502,50 @@ def _nonce(v: bytes, what: str) -> None:
         raise ValueError(f"{what} must be {NONCE_BYTES} bytes")
 
 
+def _version(v: int | None) -> None:
+    if v is not None and not PROTOCOL_V2 <= v <= 0xFF:
+        raise ValueError(f"protocol version {v}: below {PROTOCOL_V2} or not a u8")
+
+
+def _take_version(args: bytes, n: int, what: str) -> int | None:
+    """The optional version byte after ``n`` bytes of ``args`` (None when absent)."""
+    if len(args) <= n:
+        _expect_len(args, n, what)
+        return None
+    _expect_len(args, n + 1, what)
+    if args[n] < PROTOCOL_V2:
+        raise _bad(RejectKind.BAD_VALUE, f"{what}: protocol version {args[n]}")
+    return args[n]
+
+
 @dataclass(frozen=True, slots=True)
 class Hello(Message):
-    """``| nonce_g 16 B |``: ground station -> relay, the first step of the handshake.
+    """``| nonce_g 16 B | [version u8] |``: ground station -> relay, the first step of the
+    handshake.
 
-    Sealed with the long-term key K and counter 0; answered with a CHALLENGE.
+    Sealed with the long-term key K and counter 0; answered with a CHALLENGE. A v2
+    ground station sends no version byte (``version`` None); a v3 one asks for its
+    highest version (PROTOCOL.md 8).
     """
 
     CMD = Cmd.HELLO
     nonce_g: bytes
+    version: int | None = None
 
     def __post_init__(self) -> None:
         _nonce(self.nonce_g, "nonce_g")
+        _version(self.version)
 
     def encode_args(self) -> bytes:
-        return self.nonce_g
+        return self.nonce_g if self.version is None else self.nonce_g + bytes([self.version])
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        _expect_len(args, NONCE_BYTES, "HELLO")
-        return cls(bytes(args))
+        return cls(bytes(args[:NONCE_BYTES]), _take_version(args, NONCE_BYTES, "HELLO"))
+
+    def session_version(self, ours: int = PROTOCOL_VERSION) -> int:
+        """The version of the session this HELLO opens with a peer that speaks ``ours``."""
+        return PROTOCOL_V2 if self.version is None else min(ours, self.version)
 
 
 @dataclass(frozen=True, slots=True)
@@ -492,13 +569,37 @@ class _Nonces(Message):
 
 
 @dataclass(frozen=True, slots=True)
-class Challenge(_Nonces):
-    """Relay -> ground station: the answer to HELLO, with the relay's fresh nonce_r.
+class Challenge(Message):
+    """``| nonce_g 16 B | nonce_r 16 B | [version u8] |``: relay -> ground station, the
+    answer to HELLO, with the relay's fresh nonce_r.
 
-    Sealed with K, counter 0. Single use, valid for 2 s.
+    Sealed with K, counter 0. Single use, valid for 2 s. ``version`` (the session's) is
+    there only when the HELLO carried one: a v2 ground station sees v2 bytes.
     """
 
     CMD = Cmd.CHALLENGE
+    nonce_g: bytes
+    nonce_r: bytes
+    version: int | None = None
+
+    def __post_init__(self) -> None:
+        _nonce(self.nonce_g, "nonce_g")
+        _nonce(self.nonce_r, "nonce_r")
+        _version(self.version)
+
+    def encode_args(self) -> bytes:
+        v = b"" if self.version is None else bytes([self.version])
+        return self.nonce_g + self.nonce_r + v
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        n = 2 * NONCE_BYTES
+        version = _take_version(args, n, "CHALLENGE")
+        return cls(bytes(args[:NONCE_BYTES]), bytes(args[NONCE_BYTES:n]), version)
+
+    @property
+    def session_version(self) -> int:
+        return PROTOCOL_V2 if self.version is None else self.version
 
 
 @dataclass(frozen=True, slots=True)

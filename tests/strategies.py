@@ -27,7 +27,7 @@ setpoints = st.builds(
     angle_x=_f32_in(-90.0, 90.0),
     angle_y=_f32_in(-90.0, 90.0),
     angle_z=_f32_in(-180.0, 180.0),
-    flags=st.integers(0, 3),
+    flags=st.integers(0, 7),
 )
 
 param_infos = st.one_of(
@@ -53,10 +53,30 @@ requests = st.one_of(
     st.builds(m.RequestMeasurement, u8),
     setpoints,
     st.builds(
-        m.RelayStatus, st.sampled_from(RelayState), st.booleans(), u32, u32, u32, u32, u32, u32
+        m.RelayStatus,
+        st.sampled_from([s for s in RelayState if s != RelayState.HOLD]),
+        st.booleans(),
+        u32,
+        u32,
+        u32,
+        u32,
+        u32,
+        u32,
     ),
-    st.builds(m.Hello, nonces),
-    st.builds(m.Challenge, nonces, nonces),
+    st.builds(  # v3 sessions: HOLD and the hold report
+        m.RelayStatus,
+        st.sampled_from(RelayState),
+        st.booleans(),
+        u32,
+        u32,
+        u32,
+        u32,
+        u32,
+        u32,
+        hold=st.builds(m.HoldReport, u32, u32, st.integers(0, 0xFFFF)),
+    ),
+    st.builds(m.Hello, nonces, st.none() | st.integers(2, 255)),
+    st.builds(m.Challenge, nonces, nonces, st.none() | st.integers(2, 255)),
     st.builds(m.Join, nonces, nonces),
 )
 

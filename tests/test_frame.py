@@ -76,7 +76,12 @@ def test_id_helpers() -> None:
         (Frame(cmd=Cmd.ENABLE_DEVICE), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.SET_CONFIG, args=b"\x05\x03\x00"), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.SETPOINT, args=bytes(16)), RejectKind.SHORT_ARGS),
-        (Frame(cmd=Cmd.SETPOINT, args=bytes(16) + b"\x04"), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.SETPOINT, args=bytes(16) + b"\x08"), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.HELLO, args=bytes(16) + b"\x01"), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.HELLO, args=bytes(18)), RejectKind.LONG_ARGS),
+        (Frame(cmd=Cmd.CHALLENGE, args=bytes(34)), RejectKind.LONG_ARGS),
+        (Frame(cmd=Cmd.RELAY_STATUS, args=b"\x04" + bytes(25)), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.RELAY_STATUS, args=bytes(27)), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.OUTPUT, args=b"\x06\x02" + bytes(4)), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.LIST_PARAM, args=b"\x05\x00\x00"), RejectKind.LONG_ARGS),
         (Frame(cmd=0x85, args=b"\x03\x01"), RejectKind.SHORT_ARGS),
@@ -100,7 +105,7 @@ def test_message_layer_rejects(frame: Frame, kind: RejectKind) -> None:
         {"power": 0.5, "angle_x": 91.0},
         {"power": 0.5, "angle_y": math.inf},
         {"power": 0.5, "angle_z": 181.0},
-        {"power": 0.5, "flags": 4},
+        {"power": 0.5, "flags": 8},
     ],
 )
 def test_bad_setpoints_cannot_be_built_or_decoded(values: dict[str, float]) -> None:

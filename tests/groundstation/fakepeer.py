@@ -34,7 +34,7 @@ from shared.envelope import (
     seal_handshake,
 )
 from shared.frame import Frame, FrameError, decode_frame, encode_frame
-from shared.ids import Module, RelayState, SetpointFlag
+from shared.ids import PROTOCOL_V2, Module, RelayState, SetpointFlag
 from shared.messages import (
     Challenge,
     Hello,
@@ -80,6 +80,10 @@ class FakePeer(asyncio.DatagramProtocol):
         self.k_open = Opener(self.key, Direction.UPLINK)
         self.session: Session | None = None
         self.challenges: dict[bytes, bytes] = {}
+        self.versions: dict[bytes, int] = {}
+        """nonce_r -> the session version its HELLO negotiated."""
+        self.v2_only = False
+        """Behave as a version-2 relay: drop HELLOs with a version byte."""
         self.handshakes: list[int] = []
         """Cmd of every handshake datagram received (HELLO, JOIN)."""
         self.transport: asyncio.DatagramTransport | None = None
@@ -145,18 +149,26 @@ class FakePeer(asyncio.DatagramProtocol):
         self.handshakes.append(frame.cmd)
         if self.mute or self.transport is None:
             return
+        version = PROTOCOL_V2
         if isinstance(msg, Hello):
+            if self.v2_only and msg.version is not None:
+                return  # a v2 relay drops a HELLO with a version byte (long_args)
             nonce_r = new_nonce()
             self.challenges[nonce_r] = msg.nonce_g
-            reply: Message = Challenge(msg.nonce_g, nonce_r)
+            self.versions[nonce_r] = msg.session_version()
+            echo = None if msg.version is None else msg.session_version()
+            reply: Message = Challenge(msg.nonce_g, nonce_r, echo)
         elif isinstance(msg, Join) and self.challenges.pop(msg.nonce_r, None) == msg.nonce_g:
+            version = self.versions.pop(msg.nonce_r)
             reply = JoinResponse(msg.nonce_g, msg.nonce_r, busy=self.busy)
         else:
             return
         self.transport.sendto(seal_handshake(self.key, Direction.DOWNLINK, encode(reply)), addr)
         if isinstance(reply, JoinResponse) and not reply.busy:
             assert isinstance(msg, Join)
-            self.session = Session(self.key, msg.nonce_g, msg.nonce_r, Direction.UPLINK)
+            self.session = Session(
+                self.key, msg.nonce_g, msg.nonce_r, Direction.UPLINK, version=version
+            )
             self.peer = addr
             self.status()
 

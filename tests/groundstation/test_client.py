@@ -28,7 +28,7 @@ from shared.envelope import (
     session_key,
     write_key_file,
 )
-from shared.ids import Cmd, Module, RelayState, Status
+from shared.ids import PROTOCOL_V2, PROTOCOL_V3, Cmd, Module, RelayState, Status
 from shared.messages import (
     ErrorResponse,
     ListActive,
@@ -84,13 +84,33 @@ async def test_timeout_retry_and_error_status(peer: FakePeer, client: LinkClient
     assert peer.transport is not None and peer.peer is not None
     peer.answer = True
     fut = client.submit(ListActive(), 1.0)
-    seq = client._seq
+    seq = client.pending.last_seq
     peer.send(ErrorResponse(Cmd.LIST_ACTIVE, Status.NOT_ALLOWED), seq)
     with pytest.raises(ControllerError, match="LIST_ACTIVE answered NOT_ALLOWED"):
         await fut
     peer.send(ListActiveResponse((1, 2)), seq)  # a duplicate
     await client.wait_status(1.0)
     assert client.rejects["unmatched"] >= 1
+
+
+async def test_v3_session_with_a_v3_relay(peer: FakePeer, client: LinkClient) -> None:
+    await client.check_link(2.0)
+    assert client.version == PROTOCOL_V3
+    assert peer.session is not None and peer.session.key == client.session.key  # type: ignore[union-attr]
+
+
+async def test_v3_client_falls_back_to_a_v2_relay_and_says_so_once(
+    peer: FakePeer, client: LinkClient, caplog: pytest.LogCaptureFixture
+) -> None:
+    peer.v2_only = True
+    await client.check_link(3.0)
+    assert client.version == PROTOCOL_V2
+    said = [r for r in caplog.records if "speaks protocol v2 only" in r.getMessage()]
+    assert len(said) == 1
+    hellos = peer.handshakes.count(Cmd.HELLO)
+    await client.join(2.0)  # a rejoin asks v2 at once, and says nothing again
+    assert client.version == PROTOCOL_V2 and peer.handshakes.count(Cmd.HELLO) == hellos + 1
+    assert len([r for r in caplog.records if "speaks protocol v2 only" in r.getMessage()]) == 1
 
 
 async def test_silent_relay_and_junk_are_refused(peer: FakePeer, client: LinkClient) -> None:

@@ -19,17 +19,16 @@ from shared.envelope import (
     Direction,
     Session,
     datagram_counter,
-    new_nonce,
     open_datagram,
     seal,
     seal_handshake,
     write_key_file,
 )
 from shared.frame import Frame, decode_frame
+from shared.handshake import ClientHandshake, Joined, Reply, Step
+from shared.ids import PROTOCOL_V2
 from shared.messages import (
     Challenge,
-    Hello,
-    Join,
     JoinResponse,
     Message,
     RelayStatus,
@@ -239,12 +238,18 @@ class _GroundProto(asyncio.DatagramProtocol):
 class Ground:
     """A UDP ground station on loopback that seals uplink and opens downlink datagrams.
 
-    :meth:`join` runs the v2 handshake; after it every datagram is sealed with the
-    session key both ways. Downlink datagrams with counter 0 are opened with K.
+    :meth:`join` runs the handshake (``version`` 2 by default: these rigs are the proof
+    that a v2 ground station sees v2; ``version=3`` for v3 sessions); after it every
+    datagram is sealed with the session key both ways. Downlink datagrams with counter 0
+    are opened with K.
     """
 
-    def __init__(self, key: bytes | None) -> None:
+    def __init__(self, key: bytes | None, version: int = PROTOCOL_V2) -> None:
         self.key = key
+        self.version = version
+        """The protocol version this ground station asks for (2: no version byte)."""
+        self.hs = ClientHandshake(key or bytes(32), version=version)
+        self._join_datagram: bytes | None = None
         self.session: Session | None = None
         self.joins: list[JoinResponse] = []
         self._last_counter = 0
@@ -259,9 +264,13 @@ class Ground:
 
     @classmethod
     async def open(
-        cls, key: bytes | None, relay: tuple[str, int] | None = None, port: int = 0
+        cls,
+        key: bytes | None,
+        relay: tuple[str, int] | None = None,
+        port: int = 0,
+        version: int = PROTOCOL_V2,
     ) -> Ground:
-        self = cls(key)
+        self = cls(key, version)
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _GroundProto(self), local_addr=("127.0.0.1", port)
@@ -298,45 +307,51 @@ class Ground:
         return data
 
     async def challenge(self, within: float = TIMEOUT_S) -> Challenge:
-        """HELLO with a fresh nonce_g; the relay's CHALLENGE for it."""
-        nonce_g = new_nonce()
+        """HELLO with a fresh nonce_g (and our version byte unless v2); the relay's
+        CHALLENGE for it. The handshake's rules are the client's own
+        (:class:`shared.handshake.ClientHandshake`)."""
+        hs = self.hs
         n = len(self.frames())
-        self.handshake(Hello(nonce_g))
+        self.send_raw(hs.hello(time.monotonic()))
+        ch: list[Challenge] = []
 
-        def got() -> Challenge | None:
+        def seen() -> bool:
             for _, f in self.frames()[n:]:
                 msg = from_frame(f)
-                if isinstance(msg, Challenge) and msg.nonce_g == nonce_g:
-                    return msg
-            return None
+                if ch or not isinstance(msg, Challenge):
+                    continue
+                step = hs.answer(msg, time.monotonic())
+                if isinstance(step, Reply):
+                    ch.append(msg)
+                    self._join_datagram = step.datagram
+            return bool(ch)
 
-        await self.wait(lambda: got() is not None, within)
-        ch = got()
-        assert ch is not None
-        return ch
+        await self.wait(seen, within)
+        return ch[0]
 
     async def join(self, within: float = TIMEOUT_S, status: bool = True) -> bool:
         """The whole handshake; True when the relay answered OK (the session starts),
         False for BUSY. With ``status``, also waits for the session's first status."""
         ch = await self.challenge(within)
         n = len(self.frames())
-        self.handshake(Join(ch.nonce_g, ch.nonce_r))
+        assert self._join_datagram is not None
+        self.send_raw(self._join_datagram)
+        step: list[Step] = []
 
-        def answer() -> JoinResponse | None:
+        def answer() -> bool:
             for _, f in self.frames()[n:]:
                 msg = from_frame(f)
-                if isinstance(msg, JoinResponse) and msg.nonce_g == ch.nonce_g:
-                    return msg
-            return None
+                if isinstance(msg, JoinResponse) and msg.nonce_g == ch.nonce_g and not step:
+                    got = self.hs.answer(msg, time.monotonic())
+                    if got is not None:
+                        self.joins.append(msg)
+                        step.append(got)
+            return bool(step)
 
-        await self.wait(lambda: answer() is not None, within)
-        resp = answer()
-        assert resp is not None and resp.nonce_r == ch.nonce_r
-        self.joins.append(resp)
-        if resp.busy:
+        await self.wait(answer, within)
+        if not isinstance(step[0], Joined):
             return False
-        assert self.key is not None
-        self.session = Session(self.key, ch.nonce_g, ch.nonce_r, Direction.DOWNLINK)
+        self.session = step[0].session
         if status:
             n = len(self.session_statuses())
             await self.wait(lambda: len(self.session_statuses()) > n, within)
