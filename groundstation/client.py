@@ -45,7 +45,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from shared.defaults import LINK_TIMEOUT_S
+from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
     HANDSHAKE_COUNTER,
@@ -56,7 +56,7 @@ from shared.envelope import (
 )
 from shared.frame import FrameError, RejectKind, decode_frame
 from shared.handshake import Busy, ClientHandshake, Joined, Reply, Step
-from shared.ids import PROTOCOL_VERSION, RESPONSE_BIT, Cmd, RelayState, Status
+from shared.ids import PROTOCOL_V3, PROTOCOL_VERSION, RESPONSE_BIT, Cmd, RelayState, Status
 from shared.messages import (
     ErrorResponse,
     Message,
@@ -85,6 +85,10 @@ BUSY_RETRY_S = 0.1
 """Pause between BUSY retries."""
 STATUS_STALE_S = 1.6
 """No RELAY_STATUS for this long (the relay sends 2 per second) = link lost (v2)."""
+SILENCE_MARGIN_S = 1.5
+"""v3 sessions: the ground station gives up on a silent relay (no RELAY_STATUS) after the
+relay's hold_timeout plus this (its link_timeout, before the hold began, and 1 s for
+the last status's age at 2 Hz and its jitter): the relay has landed the vehicle by then."""
 REJOIN_AFTER_S = STATUS_STALE_S
 """Nothing of the session heard for this long: the relay may have lost it (a restart);
 :meth:`LinkClient.keep_session` then runs the handshake again (a new session)."""
@@ -753,8 +757,34 @@ class LinkClient:
 
     @property
     def link_up(self) -> bool:
+        """A RELAY_STATUS within :data:`STATUS_STALE_S` (what the progress line shows)."""
         age = self.status_age
         return age is not None and age < STATUS_STALE_S
+
+    @property
+    def hold_timeout_s(self) -> float:
+        """The relay's hold_timeout (v3 statuses report it; the default until one did)."""
+        st = self.status
+        if st is None or st.hold is None:
+            return HOLD_TIMEOUT_S
+        return st.hold.hold_timeout_ms / 1000.0
+
+    @property
+    def silence_limit_s(self) -> float:
+        """No RELAY_STATUS for this long = the link is lost for good: v2
+        :data:`STATUS_STALE_S`; v3 the relay's hold_timeout + :data:`SILENCE_MARGIN_S`
+        (a hold shorter than that is ridden through, PROTOCOL.md 8)."""
+        if self.version is None or self.version < PROTOCOL_V3:
+            return STATUS_STALE_S
+        return self.hold_timeout_s + SILENCE_MARGIN_S
+
+    @property
+    def link_lost(self) -> bool:
+        """No RELAY_STATUS for :attr:`silence_limit_s` (a table flight aborts on it)."""
+        age = self.status_age
+        if age is None:  # none yet in this session (a rejoin): as quiet as the session
+            return self.quiet_for() >= self.silence_limit_s
+        return age >= self.silence_limit_s
 
     async def wait_status(self, timeout_s: float) -> RelayStatus | None:
         """The next RELAY_STATUS to arrive, or None after ``timeout_s``."""

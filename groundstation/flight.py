@@ -31,6 +31,10 @@ own), or a WATCHDOG_DISARMED / DISARMED / RESET the session did not ask for, is 
 and handed to the pilot through :meth:`Pilot.relay_state` (a table aborts for good: the
 controller has run its own watchdog meanwhile, PROTOCOL.md section 7).
 
+Link holds (v3 sessions, PROTOCOL.md 8): a RELAY_STATUS in HOLD is not a failure; the
+session logs ``hold`` records (and events) from the relay's hold report and tells the
+operator once each hold is over (``link hold 0.7 s, resumed``, :attr:`FlightSession.on_notice`).
+
 The LIST_CHECKER codes are the protocol's; their one definition is
 ``shared.ids.CheckerEvent`` (the controller's ``onboard.checker.Event`` is the same class).
 """
@@ -318,6 +322,12 @@ class FlightSession:
         self._serial_up = True
         self.abort_reason: str | None = None
         """Why the abort procedure started (for the operator's last line)."""
+        self.on_notice: Callable[[str], None] | None = None
+        """Where one-line notices for the operator go (the CLI prints them)."""
+        self._holds_seen: int | None = None
+        """The relay's hold count as last reported (v3), None before its first report."""
+        self.holds: list[float] = []
+        """Durations (s) of the link holds ridden through in this flight."""
 
     # ------------------------------------------------------------------ control
 
@@ -619,6 +629,7 @@ class FlightSession:
         elif st.serial_up and not self._serial_up:
             self._serial_up = True
             self.flog.event("serial_back", "relay: serial link to the controller up again")
+        self._watch_holds(st, prev)
         if st.state != prev and fresh:
             if st.state == RelayState.FAILSAFE:
                 self.flog.event("failsafe", f"relay failsafe #{st.failsafe_count}")
@@ -627,6 +638,28 @@ class FlightSession:
             elif st.state == RelayState.LINKED and prev in (RelayState.FAILSAFE, RelayState.LANDED):
                 self.flog.event("control_back", "relay handed control back")
         self.pilot.relay_state(self, st, fresh)
+
+    def _watch_holds(self, st: RelayStatus, prev: RelayState | None) -> None:
+        """v3: the relay's holds, from its hold report: logged, and said once each is over
+        (one shorter than the status period shows only as a higher count)."""
+        h = st.hold
+        if h is None:
+            return
+        seen, self._holds_seen = self._holds_seen, h.hold_count
+        if seen is None:
+            return  # the first report: the baseline
+        if st.state == RelayState.HOLD and (prev != RelayState.HOLD or h.hold_count > seen):
+            self.flog.event("hold", f"relay hold #{h.hold_count}: level, holding height")
+        ended = st.state == RelayState.LINKED and (prev == RelayState.HOLD or h.hold_count > seen)
+        if ended:
+            self.holds.append(h.hold_ms / 1000.0)
+            msg = f"link hold {h.hold_ms / 1000.0:.1f} s, resumed"
+            self.flog.write("hold", count=h.hold_count, hold_s=h.hold_ms / 1000.0, resumed=True)
+            self.flog.event("hold_end", msg)
+            if self.on_notice is not None:
+                self.on_notice(msg)
+        elif st.state == RelayState.FAILSAFE and prev == RelayState.HOLD:
+            self.flog.write("hold", count=h.hold_count, hold_s=h.hold_ms / 1000.0, resumed=False)
 
     # ------------------------------------------------------------------ run
 

@@ -23,6 +23,8 @@ def link_text(session: FlightSession) -> str:
     state = "NO LINK" if st is None or not session.client.link_up else st.state.name
     if st is not None and session.client.link_up and not st.serial_up:
         state += " SERIAL DOWN"
+    if st is not None and st.hold is not None and st.state.name == "HOLD":
+        state += f" {st.hold.hold_ms / 1000.0:.1f} s (link hold: level, height held)"
     snap = session.client.stats.snapshot()
     rtt = "-" if snap.rtt_p50_ms is None else f"{snap.rtt_p50_ms:.0f}"
     return f"relay {state} rtt {rtt} ms loss {snap.loss_pct:.0f}%"

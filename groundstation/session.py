@@ -144,6 +144,11 @@ async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) ->
     return dash
 
 
+def _notice(msg: str) -> None:
+    """One line for the operator, also between redraws of the progress line."""
+    print(("\r\x1b[K" if sys.stderr.isatty() else "") + msg, file=sys.stderr)
+
+
 def _install_abort(session: FlightSession) -> Callable[[], None]:
     loop = asyncio.get_running_loop()
 
@@ -253,6 +258,7 @@ async def fly_session(
             baseline=baseline,
             on_update=progress.update,
         )
+        session.on_notice = _notice
         remove = _install_abort(session)
         feed_task: asyncio.Task[None] | None = None
         if link.sim is not None and link.sim.truth_log is not None:

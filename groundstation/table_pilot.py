@@ -11,7 +11,10 @@ FAILSAFE or LANDED during the flight, or the serial link to the controller down
 (``serial_up = 0``) while ARM is being sent, aborts the table for good (PROTOCOL.md
 section 7): the session lands the vehicle itself once the link is back. So does a
 controller that ran its own watchdog (one that disarmed itself gets the disarm at once),
-and a link that stays silent (no RELAY_STATUS for 1.6 s): the table is not played on blind.
+and a link that stays silent (no RELAY_STATUS for 1.6 s in a v2 session; in a v3 one for
+the relay's hold_timeout plus a margin, 4.5 s by default): the table is not played on
+blind. In a v3 session the relay's HOLD (stage 1 of a link loss, PROTOCOL.md 8) is not a
+failure: the table goes on; only stage 2 (FAILSAFE, LANDED) aborts it.
 """
 
 from __future__ import annotations
@@ -119,7 +122,9 @@ class TablePilot:
 
     def housekeeping(self, session: FlightSession, t: float) -> None:
         session.flog.write("progress", **self.progress(t))
-        if not session.client.link_up:
-            # No RELAY_STATUS for STATUS_STALE_S: the relay's watchdog has most likely fired
+        if session.client.link_lost:
+            # No RELAY_STATUS for silence_limit_s: the relay's watchdog has most likely fired
             # (or will); never play on blind. If the uplink still works, we land it ourselves.
-            session.start_abort("link lost: no relay status")
+            age = session.client.status_age
+            why = "" if age is None else f" for {age:.1f} s"
+            session.start_abort(f"link lost: no relay status{why}")

@@ -408,7 +408,9 @@ class BetaflightBackend:
         # acknowledgement of a frame in flight (at most one frame more in Betaflight's
         # queue; fc-setup's feedforward_transition keeps Betaflight's feedforward out of
         # that step to centred sticks, so its timing does not matter; docs/BETAFLIGHT.md).
-        level = sp.failsafe and sp.armed and not (self.sp is not None and self.sp.failsafe)
+        # v3's HOLD (level, last throttle: PROTOCOL.md 8) is flown as it comes, entered the same way
+        entering = self.sp is None or self.sp.flags != sp.flags
+        level = (sp.failsafe or sp.hold) and sp.armed and entering
         self.sp = sp
         self._sp_t_in = t_in
         if level and self.phase == ArmPhase.ARMED:

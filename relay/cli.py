@@ -23,6 +23,7 @@ from relay.config import (
     DEFAULT_BAUD,
     DEFAULT_FAILSAFE_DURATION_S,
     DEFAULT_FAILSAFE_POWER,
+    DEFAULT_HOLD_TIMEOUT_S,
     DEFAULT_LINK_TIMEOUT_S,
     DEFAULT_MAX_AGE_S,
     ENV_PREFIX,
@@ -102,7 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--link-timeout",
         metavar="S",
-        help=f"silence before FAILSAFE, seconds (default {DEFAULT_LINK_TIMEOUT_S})",
+        help=f"silence before FAILSAFE (v3: HOLD), seconds (default {DEFAULT_LINK_TIMEOUT_S})",
+    )
+    p.add_argument(
+        "--hold-timeout",
+        metavar="S",
+        help=f"v3 sessions: link hold before FAILSAFE, seconds, 1..10 "
+        f"(default {DEFAULT_HOLD_TIMEOUT_S:g})",
     )
     p.add_argument(
         "--failsafe-power",

@@ -28,6 +28,7 @@ DEFAULT_FAILSAFE_POWER = defaults.FAILSAFE_POWER
 DEFAULT_FAILSAFE_DURATION_S = defaults.QUADLINK_FAILSAFE_DURATION_S
 """The default for the project's own controller (``--fc quadlink``)."""
 DEFAULT_MAX_AGE_S = defaults.MAX_AGE_S
+DEFAULT_HOLD_TIMEOUT_S = defaults.HOLD_TIMEOUT_S
 STATE_DIR_DEPRECATED = (
     "state_dir is deprecated and ignored: protocol v2 sessions keep no replay state on disk"
 )
@@ -61,6 +62,10 @@ class RelayConfig(BaseModel):
     peer: HostPort | None = None
     """Dial mode: also send RELAY_STATUS here from start-up (relay behind a carrier NAT)."""
     link_timeout: Annotated[float, Field(gt=0, le=60)] = DEFAULT_LINK_TIMEOUT_S
+    hold_timeout: Annotated[
+        float, Field(ge=defaults.HOLD_TIMEOUT_MIN_S, le=defaults.HOLD_TIMEOUT_MAX_S)
+    ] = DEFAULT_HOLD_TIMEOUT_S
+    """v3 sessions: a link hold (stage 1) lasting this long becomes FAILSAFE (stage 2)."""
     failsafe_power: Annotated[float, Field(ge=0, le=1)] = DEFAULT_FAILSAFE_POWER
     failsafe_duration: Annotated[float, Field(ge=0, le=600)] = DEFAULT_FAILSAFE_DURATION_S
     """Filled in per ``fc`` when not given (see :func:`default_failsafe_duration`)."""

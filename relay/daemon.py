@@ -47,10 +47,18 @@ from shared.envelope import (
 )
 from shared.frame import Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.httplog import http_logger
-from shared.ids import RESPONSE_BIT, Cmd, RelayState, SetpointFlag, is_relay_level
+from shared.ids import (
+    PROTOCOL_V3,
+    RESPONSE_BIT,
+    Cmd,
+    RelayState,
+    SetpointFlag,
+    is_relay_level,
+)
 from shared.messages import (
     Challenge,
     Hello,
+    HoldReport,
     Join,
     JoinResponse,
     Message,
@@ -109,7 +117,12 @@ class Relay:
         self.loop = asyncio.get_running_loop()
         self.started = self.loop.time()
         self.wd = Watchdog(
-            WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
+            WatchdogConfig(
+                cfg.link_timeout,
+                cfg.failsafe_power,
+                cfg.failsafe_duration,
+                hold_timeout_s=cfg.hold_timeout,
+            ),
             self.started,
         )
         self.serial = make_backend(  # the controller side (relay.backend)
@@ -165,11 +178,13 @@ class Relay:
         c = self.cfg
         log.info(
             "settings: %s controller on serial %s at %d baud, link_timeout %g s, "
+            "hold_timeout %g s (v3 sessions), "
             "failsafe_power %g, failsafe_duration %g s, max_age %g s",
             c.fc,
             c.serial,
             c.baud,
             c.link_timeout,
+            c.hold_timeout,
             c.failsafe_power,
             c.failsafe_duration,
             c.max_age,
@@ -399,6 +414,9 @@ class Relay:
                 "; control returns after 3 setpoints" if self.wd.armed else "",
             )
         self.metrics.rx_accepted += 1
+        sp = self.wd.set_two_stage(cur.version >= PROTOCOL_V3, now)  # the session's rules
+        if sp is not None:
+            self._write_own(sp)
         self.wd.heard(now)
         self._take_events()
         self._arm_watchdog()
@@ -481,17 +499,31 @@ class Relay:
 
     # ================================================================ status
 
-    def status_message(self) -> RelayStatus:
+    def status_message(self, v3: bool = False) -> RelayStatus:
+        """The RELAY_STATUS: the v2 form (26 bytes, states 0..3) unless ``v3`` (PROTOCOL.md
+        8: HOLD, and the hold report appended)."""
         m = self.metrics
+        now = self.loop.time()
+        state = self.wd.state
+        hold: HoldReport | None = None
+        if v3:
+            hold = HoldReport(
+                hold_count=self.wd.hold_count & U32,
+                hold_ms=min(round(self.wd.hold_s(now) * 1000), U32),
+                hold_timeout_ms=round(self.cfg.hold_timeout * 1000),
+            )
+        elif state == RelayState.HOLD:
+            state = RelayState.FAILSAFE  # only a pre-session hint: the v2 word for it
         return RelayStatus(
-            state=self.wd.state,
+            state=state,
             serial_up=self.serial.up,
-            uptime_ms=int((self.loop.time() - self.started) * 1000) & U32,
+            uptime_ms=int((now - self.started) * 1000) & U32,
             rx_accepted=m.rx_accepted & U32,
             rx_rejected=m.rx_rejected_total & U32,
             serial_tx_frames=m.serial_tx_frames & U32,
             serial_rx_frames=m.serial_rx_frames & U32,
             failsafe_count=self.wd.failsafe_count & U32,
+            hold=hold,
         )
 
     def _send_status(self, addr: Addr, handshake: bool = False) -> None:
@@ -501,7 +533,9 @@ class Relay:
         if handshake:
             self._send_handshake(self.status_message(), self._status_seq, addr)
         else:
-            self._send_down(encode(self.status_message(), self._status_seq), addr)
+            cur = self.gate.current if self.gate is not None else None
+            v3 = cur is not None and cur.version >= PROTOCOL_V3
+            self._send_down(encode(self.status_message(v3), self._status_seq), addr)
         self.metrics.status_sent += 1
 
     def _status_targets(self) -> list[tuple[Addr, bool]]:
@@ -551,9 +585,13 @@ class Relay:
         sp = self.wd.poll(self.loop.time())
         self._take_events()
         if sp is not None:
-            self.metrics.failsafe_frames += 1
-            self.serial.send(encode(sp), setpoint=True)
+            self._write_own(sp)
         self._arm_watchdog()
+
+    def _write_own(self, sp: Setpoint) -> None:
+        """A setpoint of the relay's own (HOLD, FAILSAFE, the disarm) to the controller."""
+        self.metrics.failsafe_frames += 1
+        self.serial.send(encode(sp), setpoint=True)
 
     def _arm_watchdog(self) -> None:
         """Make sure a timer fires at the watchdog's deadline (an earlier one re-arms it).
@@ -578,6 +616,12 @@ class Relay:
             if ev.new == RelayState.FAILSAFE:
                 fs = self.wd.failsafe_setpoint
                 extra = f" (power {fs.power:.2f}, heading {fs.angle_z:.1f} deg)"
+            elif ev.new == RelayState.HOLD:
+                hs = self.wd.hold_setpoint
+                extra = (
+                    f" (level, power {hs.power:.2f}, heading {hs.angle_z:.1f} deg; "
+                    f"FAILSAFE in {self.cfg.hold_timeout:g} s)"
+                )
             log.info("state %s -> %s: %s%s", ev.old.name, ev.new.name, ev.reason, extra)
         self.wd.events.clear()
         self.notifier.send(f"STATUS={self._status_text()}")
@@ -631,6 +675,10 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
+            "hold_count": self.wd.hold_count,
+            "session_version": None
+            if self.gate is None or self.gate.current is None
+            else self.gate.current.version,
             **getattr(self.serial, "health", dict)(),
         }
 

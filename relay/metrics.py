@@ -177,7 +177,7 @@ def render(
         m.downlink_unmatched,
     )
     lines += [
-        f"# HELP {p}state Relay state (0 WAITING, 1 LINKED, 2 FAILSAFE, 3 LANDED).",
+        f"# HELP {p}state Relay state (0 WAITING, 1 LINKED, 2 FAILSAFE, 3 LANDED, 4 HOLD).",
         f"# TYPE {p}state gauge",
         f"{p}state {int(state)}",
     ]

@@ -1,4 +1,4 @@
-"""The link-loss watchdog of PROTOCOL.md section 7, as a pure state machine.
+"""The link-loss watchdog of PROTOCOL.md sections 7 and 8, as a pure state machine.
 
 No asyncio and no clock inside: every method takes ``now`` (seconds, any
 monotonic origin), so the unit tests drive it in virtual time and the relay's
@@ -9,13 +9,24 @@ States (:class:`~shared.ids.RelayState`)::
 
     WAITING --any accepted datagram--> LINKED
     LINKED  --silence for link_timeout, last SETPOINT disarmed--> WAITING   (writes nothing)
-    LINKED  --no SETPOINT for link_timeout after an ARM one--> FAILSAFE
+    LINKED  --no SETPOINT for link_timeout after an ARM one--> FAILSAFE    (v2 session)
+    LINKED  --the same, in a v3 session (two_stage)--> HOLD                 (stage 1)
+    HOLD: relay writes ARM|HOLD, level, last heading, power = the last commanded
+          power, at 10 Hz (the controller holds its height)
+    HOLD --any accepted SETPOINT--> LINKED (forwarded at once: no hysteresis)
+    HOLD --hold_timeout--> FAILSAFE                                          (stage 2)
     FAILSAFE: relay writes ARM|FAILSAFE, level, last heading,
               power = the last commanded power, at 10 Hz (the controller lands
               itself at its descent_rate, never above that power)
     FAILSAFE --failsafe_duration--> LANDED: disarm (flags 0, power 0), repeated at 10 Hz
     FAILSAFE / LANDED --3 consecutive accepted SETPOINTs--> LINKED (the 3rd is forwarded)
     FAILSAFE --a SETPOINT with ARM clear--> LANDED (forwarded at once)
+
+A v3 session goes straight to FAILSAFE, without a hold, when there is nothing to hold:
+the last SETPOINT carried FAILSAFE (the ground station was already landing it) or
+its power was at most ``ARM_MAX_POWER`` (idle on the ground; a HOLD setpoint never
+arms anything either way). A session change to v2 while in HOLD (a takeover) turns the
+hold into FAILSAFE at once: a v2 ground station gets exactly the v2 rules.
 
 "Consecutive" means each one within ``link_timeout`` of the previous; a longer
 gap starts the count again. While FAILSAFE or LANDED the ground station's ARM
@@ -31,9 +42,14 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from shared.defaults import FAILSAFE_POWER, LINK_TIMEOUT_S, QUADLINK_FAILSAFE_DURATION_S
+from shared.defaults import (
+    FAILSAFE_POWER,
+    HOLD_TIMEOUT_S,
+    LINK_TIMEOUT_S,
+    QUADLINK_FAILSAFE_DURATION_S,
+)
 from shared.ids import RelayState, SetpointFlag
-from shared.messages import Setpoint, failsafe_setpoint
+from shared.messages import ARM_MAX_POWER, Setpoint, failsafe_setpoint, hold_setpoint
 
 FAILSAFE_RATE_HZ = 10.0
 FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
@@ -48,6 +64,8 @@ class WatchdogConfig:
     failsafe_duration_s: float = QUADLINK_FAILSAFE_DURATION_S
     period_s: float = FAILSAFE_PERIOD_S
     recover_count: int = RECOVER_COUNT
+    hold_timeout_s: float = HOLD_TIMEOUT_S
+    """v3 sessions: how long a hold (stage 1) lasts before FAILSAFE (stage 2)."""
 
     def __post_init__(self) -> None:
         if not self.link_timeout_s > 0:
@@ -58,6 +76,8 @@ class WatchdogConfig:
             raise ValueError("failsafe_duration_s must be >= 0")
         if not self.period_s > 0 or self.recover_count < 1:
             raise ValueError("bad period or recover count")
+        if not self.hold_timeout_s > 0:
+            raise ValueError("hold_timeout_s must be > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +109,13 @@ class Watchdog:
         self._failsafe_start = 0.0
         self._landed_at = 0.0
         self._next_tick = 0.0
+        self.two_stage = False
+        """The current session is v3: link loss holds first (set by :meth:`set_two_stage`)."""
+        self.hold_count = 0
+        """Holds entered so far."""
+        self._hold_start = 0.0
+        self._hold_sp = DISARM
+        self._last_hold_s = 0.0
 
     # ---------------------------------------------------------------- queries
 
@@ -105,6 +132,16 @@ class Watchdog:
     def failsafe_setpoint(self) -> Setpoint:
         return self._failsafe_sp
 
+    @property
+    def hold_setpoint(self) -> Setpoint:
+        return self._hold_sp
+
+    def hold_s(self, now: float) -> float:
+        """How long the current hold has lasted, or the last one lasted (0: none yet)."""
+        if self.state == RelayState.HOLD:
+            return max(0.0, now - self._hold_start)
+        return self._last_hold_s
+
     def deadline(self) -> float:
         """When :meth:`poll` next has something to do (may be ``inf``)."""
         if self.state == RelayState.WAITING:
@@ -115,9 +152,20 @@ class Watchdog:
             return self._last_heard + self.cfg.link_timeout_s
         if self.state == RelayState.FAILSAFE:
             return min(self._next_tick, self._failsafe_start + self.cfg.failsafe_duration_s)
+        if self.state == RelayState.HOLD:
+            return min(self._next_tick, self._hold_start + self.cfg.hold_timeout_s)
         return self._next_tick
 
     # ---------------------------------------------------------------- inputs
+
+    def set_two_stage(self, on: bool, now: float) -> Setpoint | None:
+        """The current session's version decides (v3: two stages); a change to v2 in
+        HOLD becomes FAILSAFE at once, whose setpoint the relay writes (returned)."""
+        self.two_stage = on
+        if not on and self.state == RelayState.HOLD:
+            self._end_hold(now)
+            return self._enter_failsafe(now, now, "a v2 session took over during a hold")
+        return None
 
     def heard(self, now: float) -> None:
         """Any accepted datagram (SETPOINT, HELLO, a request) from the ground station."""
@@ -137,7 +185,10 @@ class Watchdog:
             self._streak = 1
         self._last_sp_time = now
         self.heard(now)
-        if self.state in (RelayState.FAILSAFE, RelayState.LANDED):
+        if self.state == RelayState.HOLD:  # fresh: control resumes at once (stage 1 only)
+            held = self._end_hold(now)
+            self._go(now, RelayState.LINKED, f"setpoint after a hold of {held:.2f} s")
+        elif self.state in (RelayState.FAILSAFE, RelayState.LANDED):
             if not sp.armed and self._streak < self.cfg.recover_count:
                 if self.state == RelayState.FAILSAFE:
                     self._land(now, now, "disarm from the ground station")
@@ -159,9 +210,20 @@ class Watchdog:
             if self.armed and self._last_sp_time is not None:
                 t = self._last_sp_time + self.cfg.link_timeout_s
                 if now >= t:
+                    if self._can_hold():
+                        return self._enter_hold(t, now)
                     return self._enter_failsafe(t, now)
             elif now >= self._last_heard + self.cfg.link_timeout_s:
                 self._go(now, RelayState.WAITING, "silence while disarmed")
+            return None
+        if st == RelayState.HOLD:
+            end = self._hold_start + self.cfg.hold_timeout_s
+            if now >= end:
+                self._end_hold(end)
+                return self._enter_failsafe(end, now, f"hold for {self.cfg.hold_timeout_s:g} s")
+            if now >= self._next_tick:
+                self._advance_tick(now)
+                return self._hold_sp
             return None
         if st == RelayState.FAILSAFE:
             end = self._failsafe_start + self.cfg.failsafe_duration_s
@@ -188,11 +250,41 @@ class Watchdog:
 
     def _advance_tick(self, now: float) -> None:
         p = self.cfg.period_s
-        base = self._landed_at if self.state == RelayState.LANDED else self._failsafe_start
+        if self.state == RelayState.LANDED:
+            base = self._landed_at
+        elif self.state == RelayState.HOLD:
+            base = self._hold_start
+        else:
+            base = self._failsafe_start
         k = math.floor((now - base) / p + 1e-9) + 1
         self._next_tick = base + k * p
 
-    def _enter_failsafe(self, t: float, now: float) -> Setpoint:
+    def _can_hold(self) -> bool:
+        """Stage 1 applies: a v3 session, and something in the air to hold."""
+        last = self._last_sp
+        return (
+            self.two_stage and last is not None and not last.failsafe and last.power > ARM_MAX_POWER
+        )
+
+    def _enter_hold(self, t: float, now: float) -> Setpoint:
+        last = self._last_sp
+        assert last is not None
+        self._hold_sp = hold_setpoint(last)
+        self.hold_count += 1
+        self._hold_start = t
+        self._go(now, RelayState.HOLD, f"no setpoint for {self.cfg.link_timeout_s:g} s")
+        if now >= t + self.cfg.hold_timeout_s:  # polled very late: the hold is over
+            end = t + self.cfg.hold_timeout_s
+            self._end_hold(end)
+            return self._enter_failsafe(end, now, f"hold for {self.cfg.hold_timeout_s:g} s")
+        self._advance_tick(now)
+        return self._hold_sp
+
+    def _end_hold(self, t: float) -> float:
+        self._last_hold_s = max(0.0, t - self._hold_start)
+        return self._last_hold_s
+
+    def _enter_failsafe(self, t: float, now: float, reason: str = "") -> Setpoint:
         last = self._last_sp
         assert last is not None
         # power: the hover hint, the controller lands itself (PROTOCOL.md 7)
@@ -200,7 +292,8 @@ class Watchdog:
         self.failsafe_count += 1
         self._failsafe_start = t
         self._streak = 0
-        self._go(now, RelayState.FAILSAFE, f"no setpoint for {self.cfg.link_timeout_s:g} s")
+        why = reason or f"no setpoint for {self.cfg.link_timeout_s:g} s"
+        self._go(now, RelayState.FAILSAFE, why)
         if now >= t + self.cfg.failsafe_duration_s:
             return self._land(t + self.cfg.failsafe_duration_s, now)
         self._advance_tick(now)

@@ -24,3 +24,11 @@ is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 """The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
 failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+HOLD_TIMEOUT_S = 3.0
+"""``hold_timeout`` (v3 sessions, PROTOCOL.md 8): a link hold (stage 1, entered after
+``link_timeout`` without a setpoint) that lasts this long becomes FAILSAFE (stage 2). Long
+enough for the 2-3 s outages of a cellular link, short enough that a vehicle out of
+control of its pilot holds no longer than Betaflight's own guard plus a margin."""
+HOLD_TIMEOUT_MIN_S = 1.0
+HOLD_TIMEOUT_MAX_S = 10.0
+"""The allowed range of ``hold_timeout``, seconds."""
