@@ -34,10 +34,11 @@ from shared.envelope import (
     seal_handshake,
 )
 from shared.frame import Frame, FrameError, decode_frame, encode_frame
-from shared.ids import PROTOCOL_V2, Module, RelayState, SetpointFlag
+from shared.ids import PROTOCOL_V2, PROTOCOL_V3, Module, RelayState, SetpointFlag
 from shared.messages import (
     Challenge,
     Hello,
+    HoldReport,
     Join,
     JoinResponse,
     Message,
@@ -82,6 +83,9 @@ class FakePeer(asyncio.DatagramProtocol):
         self.challenges: dict[bytes, bytes] = {}
         self.versions: dict[bytes, int] = {}
         """nonce_r -> the session version its HELLO negotiated."""
+        self.hold_count = 0
+        self.hold_ms = 0
+        """The hold report of a v3 session's statuses (set by a test)."""
         self.v2_only = False
         """Behave as a version-2 relay: drop HELLOs with a version byte."""
         self.handshakes: list[int] = []
@@ -173,12 +177,14 @@ class FakePeer(asyncio.DatagramProtocol):
             self.status()
 
     def status(self) -> None:
+        v3 = self.session is not None and self.session.version >= PROTOCOL_V3
         self.send(
             RelayStatus(
                 self.state,
                 self.serial_up,
                 int(asyncio.get_running_loop().time() * 1000) & 0xFFFFFFFF,
                 failsafe_count=self.failsafe_count,
+                hold=HoldReport(self.hold_count, self.hold_ms, 3000) if v3 else None,
             )
         )
 

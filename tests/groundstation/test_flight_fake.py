@@ -297,6 +297,28 @@ async def test_relay_landed_disarms_at_once(peer: FakePeer, keyfile: Path, tmp_p
     assert "landed" in names and "abort" in names
 
 
+async def test_a_relay_hold_is_ridden_through_and_told(
+    peer: FakePeer, keyfile: Path, tmp_path: Path
+) -> None:
+    """v3: HOLD from the relay is not a failure; the table goes on, the operator reads
+    one line when it is over, the log has the hold record; only stage 2 aborts."""
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,3")
+    peer.hold_count, peer.hold_ms = 1, 400
+    peer.report(RelayState.HOLD)
+    peer.hold_ms = 700
+    peer.report(RelayState.LINKED)
+    peer.hold_count, peer.hold_ms = 2, 200  # a hold between two statuses: only the count
+    peer.report(RelayState.LINKED)
+    _, err = await asyncio.wait_for(proc.communicate(), 20)
+    assert proc.returncode == 0, err
+    text = err.decode()
+    assert "link hold 0.7 s, resumed" in text and "link hold 0.2 s, resumed" in text
+    recs = records(tmp_path)
+    holds = [(r["count"], r["hold_s"], r["resumed"]) for r in recs if r["type"] == "hold"]
+    assert holds == [(1, 0.7, True), (2, 0.2, True)]
+    assert "abort" not in [r.get("name") for r in recs if r["type"] == "event"]
+
+
 async def test_silent_link_aborts_the_table(peer: FakePeer, keyfile: Path, tmp_path: Path) -> None:
     proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,30", "--failsafe-duration", "1")
     peer.mute = True  # the downlink goes silent (no status, no answers); the uplink still works

@@ -71,3 +71,14 @@ def test_the_terminal_line_counts_down_a_table_but_not_a_manual_flight() -> None
     assert out.getvalue().startswith("\rmanual waiting for a device  P   0% X  +0.0"), (
         out.getvalue()
     )
+
+
+def test_a_link_hold_is_shown_plainly() -> None:
+    from groundstation.progress import link_text
+    from shared.ids import RelayState
+    from shared.messages import HoldReport, RelayStatus
+
+    _, session = _table_session()
+    session.client.link_up = True
+    session.client.status = RelayStatus(RelayState.HOLD, True, hold=HoldReport(1, 700, 3000))
+    assert "relay HOLD 0.7 s (link hold: level, height held)" in link_text(session)

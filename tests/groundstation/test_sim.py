@@ -232,12 +232,35 @@ async def test_plot_draws_a_recorded_log(tmp_path: Path) -> None:
     assert r.rc == 2 and "no such log file" in r.err
 
 
+async def test_a_short_silence_is_a_link_hold_and_the_table_goes_on(tmp_path: Path) -> None:
+    """v3 (PROTOCOL.md 8): freeze the ground station (SIGSTOP) for 1.5 s, shorter than
+    link_timeout + hold_timeout (3.5 s): the real relay holds, hands control back at the
+    first fresh setpoint, and the table completes; the operator is told of the hold."""
+    logs = tmp_path / "logs"
+    proc, _ = await start_sim_flight(tmp_path, logs, row="40,0,0,0,5")
+    proc.send_signal(signal.SIGSTOP)
+    await asyncio.sleep(1.5)  # the stimulus: 1.5 s of silence
+    proc.send_signal(signal.SIGCONT)
+    _, err = await asyncio.wait_for(proc.communicate(), 30)
+    assert proc.returncode == 0, err.decode()
+    assert "link hold 1." in err.decode() and ", resumed" in err.decode()
+    (log,) = logs.glob("*-t.jsonl")
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    names = [r["name"] for r in recs if r["type"] == "event"]
+    assert "hold_end" in names and "failsafe" not in names and "abort" not in names
+    (hold,) = [r for r in recs if r["type"] == "hold"]
+    assert hold["resumed"] and 0.8 <= hold["hold_s"] <= 1.4
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"
+
+
 async def test_relay_failsafe_aborts_table_and_ground_station_lands(tmp_path: Path) -> None:
-    """Freeze the ground station (SIGSTOP) until the real relay's watchdog fires."""
+    """Freeze the ground station (SIGSTOP) until the real relay's watchdog reaches stage 2
+    (v3: link_timeout 0.5 s + hold_timeout 3 s), shorter than the ground station's own
+    silence limit (hold_timeout + 1.5 s): it sees FAILSAFE and lands."""
     logs = tmp_path / "logs"
     proc, _ = await start_sim_flight(tmp_path, logs, "--failsafe-duration", "1")
     proc.send_signal(signal.SIGSTOP)
-    await asyncio.sleep(1.5)  # the stimulus: 1.5 s of silence (relay link timeout 0.5 s)
+    await asyncio.sleep(4.0)  # the stimulus: 4 s of silence
     proc.send_signal(signal.SIGCONT)
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 1, err.decode()
