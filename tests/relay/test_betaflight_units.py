@@ -403,6 +403,11 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         for w in held:
             w.write(encode(MspCmd.SET_RAW_RC, b"", Direction.FROM_FC))
         held.clear()
+        # v3 HOLD (PROTOCOL.md 8): level at the last throttle, its first frame at once
+        bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm))
+        n = bf.rc_frames
+        bf.on_setpoint(Setpoint(0.5, 0.0, 0.0, 0.0, arm | int(SetpointFlag.HOLD)))
+        assert bf.rc_frames == n + 1 and bf.rc_last[:3] == (1500, 1500, 1500)
         # polls: one MSP_MULTIPLE_MSP each, never the single telemetry commands
         assert cmds[MspCmd.MULTIPLE_MSP] >= 1
         assert not any(cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
