@@ -617,7 +617,9 @@ class FlightSession:
         self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
 
     def _on_status(self, st: RelayStatus) -> None:
-        self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})
+        rec = {**asdict(st), "state": st.state.name}
+        hold = rec.pop("hold")  # v3: hold_count, hold_ms, hold_timeout_ms, flat
+        self.flog.write("relay_status", **rec, **(hold or {}))
         if st.state == RelayState.LINKED:
             self._seen_linked = True
         fresh = st.failsafe_count > self._baseline_failsafes or self._seen_linked

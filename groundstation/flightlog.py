@@ -40,6 +40,7 @@ RECORD_TYPES = frozenset(
         "quat",
         "motors",
         "relay_status",
+        "hold",
         "link",
         "progress",
         "sticks",
