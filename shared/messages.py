@@ -48,9 +48,9 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Self
+from typing import Any, ClassVar, Generic, Self, TypeVar
 
 from shared.frame import MAX_ARGS_LEN, Frame, FrameError, RejectKind, decode_frame, encode_frame
 from shared.ids import (
@@ -106,18 +106,6 @@ def f32(value: float) -> float:
     return float(_F32.unpack(_F32.pack(value))[0])
 
 
-def _pack_floats(values: Sequence[float]) -> bytes:
-    return struct.pack(f"<{len(values)}f", *values)
-
-
-def _unpack_counted_floats(args: bytes, off: int, what: str) -> tuple[float, ...]:
-    if len(args) < off + 1:
-        raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing count")
-    count = args[off]
-    _expect_len(args, off + 1 + 4 * count, what)
-    return struct.unpack_from(f"<{count}f", args, off + 1)
-
-
 def _name_bytes(name: str) -> bytes:
     raw = name.encode("utf-8")
     if len(raw) > MAX_NAME_BYTES:
@@ -138,10 +126,83 @@ def _take_name(args: bytes, off: int, what: str) -> tuple[str, int]:
         raise _bad(RejectKind.BAD_VALUE, f"{what}: name is not UTF-8") from None
 
 
-def _check_count(args: bytes, what: str) -> int:
-    if not args:
-        raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing count")
-    return args[0]
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class Counted(Generic[T]):
+    """The protocol's one list layout, ``| count u8 | item x count |``, declared per list.
+
+    An item is a fixed ``head`` (a :class:`struct.Struct`), followed by a
+    ``| name_len u8 | name |`` when ``named``. ``make`` builds an item from the head's
+    values (and the name, last); ``fields`` gives them back in the same order. A list of
+    plain numbers (``scalar``: a one-value head, the item is the value) packs and unpacks
+    in one call. Decoding checks the count against the bytes (``short_args``,
+    ``long_args``) and every name (``bad_value`` for bad UTF-8).
+    """
+
+    head: struct.Struct
+    make: Callable[..., T]
+    fields: Callable[[T], tuple[Any, ...]]
+    named: bool = False
+    scalar: bool = False
+    max_count: int = 255
+
+    def check(self, items: Sequence[T]) -> None:
+        if len(items) > self.max_count:
+            raise ValueError(f"at most {self.max_count} items")
+
+    def encode(self, items: Sequence[T]) -> bytes:
+        if self.scalar:
+            code = self.head.format[-1]
+            return bytes([len(items)]) + struct.pack(f"<{len(items)}{code}", *items)
+        out = bytearray([len(items)])
+        for item in items:
+            values = self.fields(item)
+            if self.named:
+                out += self.head.pack(*values[:-1])
+                out += _name_bytes(values[-1])
+            else:
+                out += self.head.pack(*values)
+        return bytes(out)
+
+    def decode(self, args: bytes, off: int, what: str) -> tuple[T, ...]:
+        """The items of the list that starts at ``args[off]`` and runs to the end of args."""
+        if len(args) <= off:
+            raise _bad(RejectKind.SHORT_ARGS, f"{what}: missing count")
+        count = args[off]
+        off += 1
+        size = self.head.size
+        if not self.named:
+            _expect_len(args, off + count * size, what)
+            if self.scalar:
+                code = self.head.format[-1]
+                return struct.unpack_from(f"<{count}{code}", args, off)
+            return tuple(self.make(*v) for v in self.head.iter_unpack(args[off:]))
+        items: list[T] = []
+        for _ in range(count):
+            if off + size > len(args):
+                raise _bad(RejectKind.SHORT_ARGS, f"{what}: entry cut short")
+            head = self.head.unpack_from(args, off)
+            name, off = _take_name(args, off + size, what)
+            items.append(self.make(*head, name))
+        if off != len(args):
+            raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args) - off} bytes left over")
+        return tuple(items)
+
+
+def _same(value: T) -> T:
+    return value
+
+
+def _one(value: Any) -> tuple[Any, ...]:
+    return (value,)
+
+
+F32_LIST: Counted[float] = Counted(struct.Struct("<f"), _same, _one, scalar=True)
+"""``| count u8 | f32 x count |``: OUTPUT, CURR_OUTPUT and measurement values."""
+U8_LIST: Counted[int] = Counted(struct.Struct("<B"), _same, _one, scalar=True)
+"""``| count u8 | u8 x count |``: LIST_ACTIVE's modules."""
 
 
 # --------------------------------------------------------------------------- base
@@ -299,13 +360,13 @@ class Output(Message):
             raise ValueError("output values must be finite")
 
     def encode_args(self) -> bytes:
-        return bytes([self.module, len(self.values)]) + _pack_floats(self.values)
+        return bytes([self.module]) + F32_LIST.encode(self.values)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
         if not args:
             raise _bad(RejectKind.SHORT_ARGS, "OUTPUT: missing module")
-        values = _unpack_counted_floats(args, 1, "OUTPUT")
+        values = F32_LIST.decode(args, 1, "OUTPUT")
         try:
             return cls(args[0], values)
         except ValueError as exc:
@@ -555,17 +616,14 @@ class ListActiveResponse(Message):
     def __post_init__(self) -> None:
         for m in self.modules:
             _u8(m, "module")
-        if len(self.modules) > 255:
-            raise ValueError("at most 255 modules")
+        U8_LIST.check(self.modules)
 
     def encode_args(self) -> bytes:
-        return bytes([len(self.modules), *self.modules])
+        return U8_LIST.encode(self.modules)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        count = _check_count(args, "LIST_ACTIVE response")
-        _expect_len(args, 1 + count, "LIST_ACTIVE response")
-        return cls(tuple(args[1:]))
+        return cls(U8_LIST.decode(args, 0, "LIST_ACTIVE response"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -574,33 +632,27 @@ class ModuleInfo:
     name: str
 
 
+def _module_info_fields(m: ModuleInfo) -> tuple[Any, ...]:
+    return (_u8(m.module, "module"), m.name)
+
+
+MODULE_LIST: Counted[ModuleInfo] = Counted(
+    struct.Struct("<B"), ModuleInfo, _module_info_fields, named=True
+)
+"""``| count u8 | { module u8 | name_len u8 | name } x count |`` (LIST_SUPPORTED)."""
+
+
 @dataclass(frozen=True, slots=True)
 class ListSupportedResponse(Message):
     CMD = Cmd.LIST_SUPPORTED | RESPONSE_BIT
     modules: tuple[ModuleInfo, ...]
 
     def encode_args(self) -> bytes:
-        out = bytearray([len(self.modules)])
-        for m in self.modules:
-            out.append(_u8(m.module, "module"))
-            out += _name_bytes(m.name)
-        return bytes(out)
+        return MODULE_LIST.encode(self.modules)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        what = "LIST_SUPPORTED response"
-        count = _check_count(args, what)
-        off = 1
-        mods: list[ModuleInfo] = []
-        for _ in range(count):
-            if off >= len(args):
-                raise _bad(RejectKind.SHORT_ARGS, f"{what}: entry cut short")
-            module = args[off]
-            name, off = _take_name(args, off + 1, what)
-            mods.append(ModuleInfo(module, name))
-        if off != len(args):
-            raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args) - off} bytes left over")
-        return cls(tuple(mods))
+        return cls(MODULE_LIST.decode(args, 0, "LIST_SUPPORTED response"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -612,9 +664,32 @@ class ParamInfo:
     value: float | int
     name: str
 
+    def raw_value(self) -> bytes:
+        """The value's 4 wire bytes, f32 or i32 by the parameter's type."""
+        return _F32.pack(self.value) if self.type == ParamType.F32 else _I32.pack(int(self.value))
+
     def encode(self) -> bytes:
-        raw = _F32.pack(self.value) if self.type == ParamType.F32 else _I32.pack(int(self.value))
-        return bytes([_u8(self.param, "param"), int(self.type)]) + raw + _name_bytes(self.name)
+        return PARAM_LIST.encode((self,))[1:]
+
+
+def _param_info(param: int, ptype: int, raw: bytes, name: str) -> ParamInfo:
+    if ptype not in ParamType._value2member_map_:
+        raise _bad(RejectKind.BAD_VALUE, f"LIST_PARAM response: unknown parameter type {ptype}")
+    t = ParamType(ptype)
+    value: float | int = (
+        float(_F32.unpack(raw)[0]) if t == ParamType.F32 else int(_I32.unpack(raw)[0])
+    )
+    return ParamInfo(param, t, value, name)
+
+
+def _param_info_fields(p: ParamInfo) -> tuple[Any, ...]:
+    return (_u8(p.param, "param"), int(p.type), p.raw_value(), p.name)
+
+
+PARAM_LIST: Counted[ParamInfo] = Counted(
+    struct.Struct("<BB4s"), _param_info, _param_info_fields, named=True
+)
+"""``| count u8 | { param u8 | type u8 | value 4 | name_len u8 | name } x count |``."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -636,31 +711,11 @@ class ListParamResponse(Message):
         return cls(tuple(taken))
 
     def encode_args(self) -> bytes:
-        return bytes([len(self.params)]) + b"".join(p.encode() for p in self.params)
+        return PARAM_LIST.encode(self.params)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        what = "LIST_PARAM response"
-        count = _check_count(args, what)
-        off = 1
-        out: list[ParamInfo] = []
-        for _ in range(count):
-            if off + 6 > len(args):
-                raise _bad(RejectKind.SHORT_ARGS, f"{what}: entry cut short")
-            param, ptype = args[off], args[off + 1]
-            if ptype not in ParamType._value2member_map_:
-                raise _bad(RejectKind.BAD_VALUE, f"{what}: unknown parameter type {ptype}")
-            t = ParamType(ptype)
-            value: float | int
-            if t == ParamType.F32:
-                value = float(_F32.unpack_from(args, off + 2)[0])
-            else:
-                value = int(_I32.unpack_from(args, off + 2)[0])
-            name, off = _take_name(args, off + 6, what)
-            out.append(ParamInfo(param, t, value, name))
-        if off != len(args):
-            raise _bad(RejectKind.LONG_ARGS, f"{what}: {len(args) - off} bytes left over")
-        return cls(tuple(out))
+        return cls(PARAM_LIST.decode(args, 0, "LIST_PARAM response"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -673,11 +728,11 @@ class CurrOutputResponse(Message):
             raise ValueError(f"at most {MAX_FLOATS} values")
 
     def encode_args(self) -> bytes:
-        return bytes([len(self.values)]) + _pack_floats(self.values)
+        return F32_LIST.encode(self.values)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        return cls(_unpack_counted_floats(args, 0, "CURR_OUTPUT response"))
+        return cls(F32_LIST.decode(args, 0, "CURR_OUTPUT response"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -692,30 +747,30 @@ class CheckerEntry:
 MAX_CHECKER_ENTRIES = (MAX_ARGS_LEN - 1) // _CHECKER_ENTRY.size  # 71
 
 
+def _checker_fields(e: CheckerEntry) -> tuple[Any, ...]:
+    return (e.time_ms, e.module, e.code)
+
+
+CHECKER_LIST: Counted[CheckerEntry] = Counted(
+    _CHECKER_ENTRY, CheckerEntry, _checker_fields, max_count=MAX_CHECKER_ENTRIES
+)
+"""``| count u8 | { time_ms u32 | module u8 | code u16 } x count |`` (LIST_CHECKER)."""
+
+
 @dataclass(frozen=True, slots=True)
 class ListCheckerResponse(Message):
     CMD = Cmd.LIST_CHECKER | RESPONSE_BIT
     entries: tuple[CheckerEntry, ...]
 
     def __post_init__(self) -> None:
-        if len(self.entries) > MAX_CHECKER_ENTRIES:
-            raise ValueError(f"at most {MAX_CHECKER_ENTRIES} checker entries")
+        CHECKER_LIST.check(self.entries)
 
     def encode_args(self) -> bytes:
-        return bytes([len(self.entries)]) + b"".join(
-            _CHECKER_ENTRY.pack(e.time_ms, e.module, e.code) for e in self.entries
-        )
+        return CHECKER_LIST.encode(self.entries)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        count = _check_count(args, "LIST_CHECKER response")
-        _expect_len(args, 1 + count * _CHECKER_ENTRY.size, "LIST_CHECKER response")
-        return cls(
-            tuple(
-                CheckerEntry(*_CHECKER_ENTRY.unpack_from(args, 1 + i * _CHECKER_ENTRY.size))
-                for i in range(count)
-            )
-        )
+        return cls(CHECKER_LIST.decode(args, 0, "LIST_CHECKER response"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -730,13 +785,13 @@ class MeasurementResponse(Message):
             raise ValueError(f"at most {MAX_FLOATS} values")
 
     def encode_args(self) -> bytes:
-        return bytes([self.module, len(self.values)]) + _pack_floats(self.values)
+        return bytes([self.module]) + F32_LIST.encode(self.values)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
         if not args:
             raise _bad(RejectKind.SHORT_ARGS, "REQUEST_MEASUREMENT response: missing module")
-        return cls(args[0], _unpack_counted_floats(args, 1, "REQUEST_MEASUREMENT response"))
+        return cls(args[0], F32_LIST.decode(args, 1, "REQUEST_MEASUREMENT response"))
 
 
 @dataclass(frozen=True, slots=True)
