@@ -38,7 +38,6 @@ The LIST_CHECKER codes are the protocol's; their one definition is
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -78,6 +77,9 @@ without a vertical-speed estimate, or with descent_rate 0)."""
 DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
 """The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
 ABORT_HOVER_MARGIN = 1.1
+TASK_RESTARTS = 3
+"""How often a crashed helper loop of a flight (telemetry, housekeeping) is started again;
+the first crash aborts the flight (FlightSession.task_failed)."""
 ABORT_MAX_POWER = 0.9
 IDLE_POWER = ARM_MAX_POWER
 """At or below this power the vehicle is on the ground: an abort disarms at once."""
@@ -630,24 +632,68 @@ class FlightSession:
 
     # ------------------------------------------------------------------ run
 
+    def task_failed(self, name: str, exc: BaseException) -> None:
+        """A task of the flight crashed: abort the safe way (level, land) and say why.
+
+        The setpoint stream goes on: the abort's FAILSAFE setpoints make the controller
+        land itself and disarm on touchdown (or the disarm follows at once on the ground).
+        """
+        why = f"the {name} task failed: {type(exc).__name__}: {exc}"
+        log.error("%s", why, exc_info=exc)
+        self.flog.write("error", message=why)
+        if self.phase == Phase.FLYING:
+            self.start_abort(why)
+            if self.abort_reason is None:  # disarmed: a plain end, but not a clean one
+                self.abort_reason = why
+                self.result = "aborted"
+                self.exit_code = EXIT_ABORTED
+
+    async def _supervised(self, loop: Periodic, start: float, name: str) -> None:
+        """Run one of the flight's helper loops; a crash aborts the flight (:meth:`task_failed`).
+
+        The loop is then started again on its schedule (the abort needs the telemetry to
+        see the touchdown), at most TASK_RESTARTS times; after that it stays down and the
+        abort ends by the controller's own disarm and the failsafe-duration backstop.
+        """
+        for _ in range(TASK_RESTARTS + 1):
+            try:
+                await loop.run(start)
+                return
+            except Exception as exc:
+                self.task_failed(name, exc)
+        log.error("the %s task failed %d times: not restarted", name, TASK_RESTARTS + 1)
+
     async def run(self) -> int:
-        """Fly until the pilot is done or the abort finished; returns the exit code."""
+        """Fly until the pilot is done or the abort finished; returns the exit code.
+
+        Structured: the telemetry poller and the housekeeping loop are tasks of one
+        :class:`asyncio.TaskGroup` around the setpoint stream. A helper that crashes aborts
+        the flight at once (:meth:`task_failed`); when the stream ends, they are cancelled,
+        and nothing of the flight outlives this call. An exception of the stream itself
+        propagates (its setpoints stop: the relay's watchdog lands the vehicle).
+        """
         await self.read_checker_baseline()
         self.client.status_callbacks.append(self._on_status)
         loop = asyncio.get_running_loop()
         start = self._start = loop.time()
-        tasks = [
-            asyncio.create_task(self.poller.run(start), name="telemetry"),
-            asyncio.create_task(self.house.run(start), name="housekeeping"),
-        ]
         try:
-            await self.streamer.run(start)
+            async with asyncio.TaskGroup() as tg:
+                helpers = [
+                    tg.create_task(
+                        self._supervised(self.poller, start, "telemetry"), name="telemetry"
+                    ),
+                    tg.create_task(
+                        self._supervised(self.house, start, "housekeeping"), name="housekeeping"
+                    ),
+                ]
+                try:
+                    await self.streamer.run(start)
+                finally:
+                    for task in helpers:
+                        task.cancel()
+        except BaseExceptionGroup as group:
+            raise group.exceptions[0] from None  # the stream's own error (helpers never raise)
         finally:
-            for task in tasks:
-                task.cancel()
-            for task in tasks:
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
             await self.client.drain(TELEMETRY_TIMEOUT_S)  # the last answers, for the log
             self._write_link()
             self.client.status_callbacks.remove(self._on_status)

@@ -367,3 +367,38 @@ def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path:
     assert not sticks.armed
     assert "controller_disarmed" in events
     assert len([m for m in said if "disarmed itself" in m and "arm again" in m]) == 1
+
+
+def test_a_crashed_telemetry_task_aborts_the_flight_and_says_why(tmp_path: Path) -> None:
+    """Task supervision: the telemetry poller crashing mid-flight starts the abort at once
+    (FAILSAFE setpoints from the next tick, not when the stream ends), names the task and
+    the error, and the restarted poller still sees the controller disarm on touchdown."""
+    table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n55,2,0,10,60\n")
+    assert table is not None
+
+    async def main() -> tuple[list[tuple[float, Setpoint]], int, list[str], str | None]:
+        async with table_session(tmp_path, table) as (peer, session):
+            peer.land_after_s = 2.0
+            tick = session._poll_tick
+            crashed = False
+
+            def failing_tick(k: int) -> bool:
+                nonlocal crashed
+                if k == 30 and not crashed:  # 3.05 s into the stream, once
+                    crashed = True
+                    raise RuntimeError("boom")
+                return tick(k)
+
+            session.poller._tick = failing_tick
+            code = await session.run()
+        events = _events(session)
+        sps = [(t - peer.setpoints[0][0], sp) for t, sp in peer.setpoints]
+        return sps, code, events, session.abort_reason
+
+    sps, code, events, reason = run(main)
+    assert code == 1
+    assert reason == "the telemetry task failed: RuntimeError: boom"
+    abort = [t for t, sp in sps if sp.flags == ARM | FS]
+    assert abort and 3.0 <= abort[0] <= 3.2  # the next setpoint tick after the crash
+    assert "controller_disarmed" in events and "abort_timeout" not in events
+    assert [sp for _, sp in sps[-5:]] == [Setpoint(0.0, 0.0, 0.0, 0.0, 0)] * 5
