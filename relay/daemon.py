@@ -1,6 +1,9 @@
 """The relay itself: UDP <-> serial forwarding, watchdog driver, status, readiness.
 
-One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
+One event loop; every task is a child of the one :class:`asyncio.TaskGroup` of
+:meth:`Relay.serve` and is cancelled on shutdown; a task that crashes is logged by name and
+shuts the relay down (exit status 1: the controller's own watchdog then lands an armed
+vehicle, PROTOCOL.md 7).
 Uplink path of a datagram (cheapest checks first, so junk costs little)::
 
     counter field 0 -> handshake (k = K): HELLO -> CHALLENGE; JOIN -> OK (new session) or BUSY
@@ -26,7 +29,7 @@ import os
 import socket
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from aiohttp import web
@@ -127,6 +130,8 @@ class Relay:
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._group: asyncio.TaskGroup | None = None
+        """The task group of :meth:`serve` that owns every task."""
         self._wd_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
         self.failed = False
@@ -209,7 +214,9 @@ class Relay:
             raise OSError(f"{setting}: cannot resolve {host}")
         return list(infos)
 
-    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        """A task of :meth:`serve`'s group; one that crashes is logged and stops the relay."""
+
         async def guarded() -> None:
             try:
                 await coro
@@ -220,7 +227,31 @@ class Relay:
                 self.failed = True
                 self.stop.set()
 
-        self._tasks.append(asyncio.create_task(guarded(), name=name))
+        if self._group is None:
+            coro.close()
+            raise RuntimeError("Relay tasks run inside Relay.serve()")
+        self._tasks.append(self._group.create_task(guarded(), name=name))
+
+    async def serve(self) -> None:
+        """Start (raises OSError), run until :attr:`stop` is set, shut down.
+
+        Every task is a child of one :class:`asyncio.TaskGroup`: when ``stop`` is set they
+        are cancelled, and none outlives this call.
+        """
+        try:
+            async with asyncio.TaskGroup() as group:
+                self._group = group
+                try:
+                    await self.start()
+                    await self.stop.wait()
+                finally:
+                    for task in self._tasks:
+                        task.cancel()
+        except BaseExceptionGroup as errors:
+            raise errors.exceptions[0] from None  # start()'s OSError (tasks never raise)
+        finally:
+            self._group = None
+            await self.shutdown()
 
     async def shutdown(self) -> None:
         """STOPPING=1, cancel every task, close serial and sockets."""
@@ -673,9 +704,7 @@ async def run_relay(
     relay = Relay(cfg, key, notifier)
     install_signals(relay.stop)
     try:
-        await relay.start()
-        await relay.stop.wait()
+        await relay.serve()
     finally:
-        await relay.shutdown()
         notifier.close()
     return 1 if relay.failed else 0
