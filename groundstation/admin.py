@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from groundstation.client import LinkClient, UnexpectedResponse
+from groundstation.errors import GroundStationError
 from shared.ids import CheckerEvent, Module, ParamType
 from shared.messages import (
     Ack,
@@ -84,7 +85,7 @@ def checker_event_name(code: int) -> str:
         return event_name(code) or str(code)
 
 
-class AdminError(Exception):
+class AdminError(GroundStationError):
     """A bad name or value, or an unexpected answer; one line for the user."""
 
 

@@ -27,6 +27,7 @@ from groundstation.session import check_link, fly_session, print_flight_report
 from groundstation.sim import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
+from shared.errors import QuadlinkError
 from shared.extras import MissingExtra
 from shared.models import HostPort, parse_hostport
 
@@ -425,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         _err("interrupted")
         return 130
+    except QuadlinkError as exc:  # any other error of the project: its one line
+        _err(str(exc))
+        return EXIT_ERROR
     except OSError as exc:
         _err(f"{exc}")
         return EXIT_ERROR

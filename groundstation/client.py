@@ -41,6 +41,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from groundstation.errors import GroundStationError
 from shared.defaults import LINK_TIMEOUT_S
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
@@ -104,7 +105,7 @@ def _now() -> float:
         return time.monotonic()
 
 
-class LinkError(Exception):
+class LinkError(GroundStationError):
     """The relay cannot be reached or refuses; the message is one line for the user."""
 
 
@@ -112,18 +113,18 @@ class RelayBusy(LinkError):
     """Another ground station's session controls the relay (JOIN answered BUSY)."""
 
 
-class RequestTimeout(Exception):
+class RequestTimeout(GroundStationError):
     """No response to a request within its timeout (after all retries)."""
 
 
-class UnexpectedResponse(Exception):
+class UnexpectedResponse(GroundStationError):
     """An OK answer of another class than the request's declared response type."""
 
 
 R = TypeVar("R", bound=Message)
 
 
-class ControllerError(Exception):
+class ControllerError(GroundStationError):
     """The controller (or relay) answered with a non-OK status."""
 
     def __init__(self, request: int, status: Status) -> None:

@@ -29,6 +29,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from groundstation.errors import GroundStationError
 from shared.ids import SetpointFlag
 from shared.messages import ARM_MAX_POWER, Setpoint
 from shared.quaternion import wrap_deg
@@ -52,7 +53,7 @@ MAX_POWER_RISE_PER_S = 5.0
 """Power may rise from 0 to 1 in 0.2 s at the fastest (a bump on the trigger is not a jump)."""
 
 
-class MappingError(Exception):
+class MappingError(GroundStationError):
     """A mapping file that cannot be used; one line naming the file and field."""
 
 

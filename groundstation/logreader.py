@@ -29,6 +29,8 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr
 from pydantic import ValidationError as _ValidationError
 
+from groundstation.errors import GroundStationError
+
 MAX_LOG_BYTES = 512 * 1024 * 1024
 """A flight log is ~1 MB per 10 minutes; half a GiB is far beyond any real flight."""
 MAX_LINE_CHARS = 64 * 1024
@@ -38,7 +40,7 @@ MAX_FLIGHT_S = 7 * 24 * 3600.0
 """``t`` beyond a week is not a flight: refused rather than waited for."""
 
 
-class LogInvalid(Exception):
+class LogInvalid(GroundStationError):
     """Not a (valid) flight log; ``str()`` is the one line to print."""
 
     def __init__(self, path: Path, line: int | None, message: str) -> None:

@@ -20,6 +20,7 @@ from typing import Any
 
 from groundstation.client import LISTEN_TIMEOUT_S
 from groundstation.config import DEFAULT_HELLO_TIMEOUT_S
+from groundstation.errors import GroundStationError
 from groundstation.flight import DEFAULT_FAILSAFE_DURATION_S, DEFAULT_FAILSAFE_POWER
 from shared.models import DEFAULT_MAX_TILT_DEG, HostPort
 
@@ -37,7 +38,7 @@ VERSION = _version()
 PROG = "groundstation"
 
 
-class UsageError(Exception):
+class UsageError(GroundStationError):
     """Bad command-line input: one line, exit 2."""
 
 

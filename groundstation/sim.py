@@ -43,6 +43,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from groundstation.errors import GroundStationError
 from shared.envelope import write_key_file
 from shared.models import HostPort
 
@@ -68,7 +69,7 @@ def _die_with_parent() -> None:
             ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
 
 
-class SimError(Exception):
+class SimError(GroundStationError):
     """The simulator or relay did not start; the message is one line."""
 
 

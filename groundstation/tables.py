@@ -28,6 +28,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from groundstation.errors import GroundStationError
 from shared.models import DEFAULT_MAX_TILT_DEG
 
 COLUMNS = ("power", "angle_x", "angle_y", "angle_z", "duration")
@@ -70,7 +71,7 @@ def split_lines(text: str) -> list[str]:
     return lines
 
 
-class TableInvalid(Exception):
+class TableInvalid(GroundStationError):
     """A table with at least one error; ``errors`` lists all of them."""
 
     def __init__(self, errors: list[TableError]) -> None:

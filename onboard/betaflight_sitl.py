@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import IO
 
 from onboard.config import SimConfig
+from onboard.errors import OnboardError
 from onboard.world import Motors, World
 from shared import msp
 from shared.quaternion import Quat, Vec3, attitude_angles
@@ -164,7 +165,7 @@ plant 1 (front right) = Betaflight motor 2 = slot 0, plant 2 (front left) = moto
 slot 2, plant 3 (rear right) = motor 1 = slot 3, plant 4 (rear left) = motor 3 = slot 1."""
 
 
-class SitlError(RuntimeError):
+class SitlError(OnboardError, RuntimeError):
     """The SITL could not be started or stopped working; ``str()`` is one line."""
 
 

@@ -24,6 +24,9 @@ import sys
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
+from onboard.errors import OnboardError
+from shared.errors import QuadlinkError
+
 if TYPE_CHECKING:
     from onboard.config import SimConfig
 
@@ -117,7 +120,31 @@ def _ready(name: str) -> None:
     print(f"ready {name}", flush=True)
 
 
+EXIT_USAGE = 2
+"""A bad option, configuration, link path or file (nothing was simulated)."""
+EXIT_FAILED = 1
+"""The simulation could not go on (Betaflight SITL failed)."""
+
+
+def _exit_code(exc: BaseException) -> int:
+    """The exit status for an error that ends quad-sim (the one table of them)."""
+    from onboard.betaflight_sitl import SitlError
+
+    return EXIT_FAILED if isinstance(exc, SitlError) else EXIT_USAGE
+
+
 def main(argv: list[str] | None = None) -> int:
+    """quad-sim's entry point: every error it ends on becomes one line here."""
+    try:
+        return _main(argv)
+    except (QuadlinkError, OSError) as exc:
+        print(f"quad-sim: {exc}", file=sys.stderr)
+        return _exit_code(exc)
+    except KeyboardInterrupt:
+        return 0
+
+
+def _main(argv: list[str] | None) -> int:
     args_list = sys.argv[1:] if argv is None else argv
     if args_list and args_list[0] == "estimate":
         from onboard.estimate import estimate_main
@@ -132,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         format="quad-sim %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    from onboard.config import ConfigError, load_config
+    from onboard.config import load_config
     from onboard.configparam import ParamError
 
     config_path = args.config
@@ -140,27 +167,17 @@ def main(argv: list[str] | None = None) -> int:
         from onboard.betaflight_sitl import PRESET_5INCH
 
         config_path = str(PRESET_5INCH)
-    try:
-        config = load_config(config_path)
-    except ConfigError as exc:
-        print(f"quad-sim: {exc}", file=sys.stderr)
-        return 2
+    config = load_config(config_path)
     if args.fc == "betaflight":
         return _betaflight(args, config)
-    from onboard.realtime import LinkError, serve
+    from onboard.realtime import serve
     from onboard.sim import Simulation
 
     try:
         sim = Simulation(config, seed=args.seed)
     except ParamError as exc:
-        print(f"quad-sim: {args.config or 'config'}: controller: {exc}", file=sys.stderr)
-        return 2
-    try:
-        truth = _open_truth_log(args.truth_log)
-    except OSError as exc:
-        print(f"quad-sim: {exc}", file=sys.stderr)
-        return 2
-
+        raise OnboardError(f"{args.config or 'config'}: controller: {exc}") from None
+    truth = _open_truth_log(args.truth_log)
     rc = 0
     try:
         rc = asyncio.run(
@@ -173,11 +190,6 @@ def main(argv: list[str] | None = None) -> int:
                 on_ready=_ready,
             )
         )
-    except LinkError as exc:
-        print(f"quad-sim: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        pass
     finally:
         if truth is not None:
             truth.close()
@@ -185,29 +197,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _betaflight(args: argparse.Namespace, config: SimConfig) -> int:
-    from onboard.betaflight_sitl import SitlError, serve_betaflight
+    from onboard.betaflight_sitl import serve_betaflight
 
     binary = Path(args.sitl)
     if not binary.is_file() or not os.access(binary, os.X_OK):
-        print(f"quad-sim: {binary}: not an executable file (make betaflight-sitl)", file=sys.stderr)
-        return 2
-    try:
-        truth = _open_truth_log(args.truth_log)
-    except OSError as exc:
-        print(f"quad-sim: {exc}", file=sys.stderr)
-        return 2
-
+        raise OnboardError(f"{binary}: not an executable file (make betaflight-sitl)")
+    truth = _open_truth_log(args.truth_log)
     try:
         return asyncio.run(
             serve_betaflight(
                 config, binary.resolve(), seed=args.seed, truth_log=truth, on_ready=_ready
             )
         )
-    except SitlError as exc:
-        print(f"quad-sim: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 0
     finally:
         if truth is not None:
             truth.close()

@@ -11,12 +11,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+from onboard.errors import OnboardError
 from onboard.params import Tunable
 from shared.ids import Module, ParamType, Status
 from shared.messages import ParamInfo
 
 
-class ParamError(ValueError):
+class ParamError(OnboardError, ValueError):
     def __init__(self, status: Status, message: str) -> None:
         super().__init__(message)
         self.status = status

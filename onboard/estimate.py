@@ -30,6 +30,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NoReturn, TextIO
 
+from onboard.errors import OnboardError
 from onboard.helptext import TABLES
 from onboard.imu_horizon import ImuHorizon
 from shared.helptext import document_one
@@ -43,7 +44,7 @@ EXIT_USAGE = 2
 EXIT_BROKEN_PIPE = 1
 
 
-class InputError(Exception):
+class InputError(OnboardError):
     """A problem in the input file, already formatted as ``FILE:LINE: column: message``."""
 
 

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Protocol
 
+from onboard.errors import OnboardError
 from onboard.sim import Simulation
 from shared.frame import Frame, encode_frame
 from shared.schedule import Periodic
@@ -40,7 +41,7 @@ TRUTH_FLUSH_S = 0.2
 SERIAL_OPEN_TIMEOUT_S = 5.0
 
 
-class LinkError(OSError):
+class SerialLinkError(OnboardError, OSError):
     """The serial link could not be set up; ``str()`` is one line."""
 
 
@@ -60,7 +61,7 @@ class PtyLink:
         self.on_data = on_data
         self.dropped_bytes = 0
         if path.exists() and not path.is_symlink():
-            raise LinkError(f"{path}: exists and is not a symbolic link; not replacing it")
+            raise SerialLinkError(f"{path}: exists and is not a symbolic link; not replacing it")
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         tty.setraw(self.master)
@@ -75,7 +76,7 @@ class PtyLink:
         except OSError as exc:
             os.close(self.master)
             os.close(self.slave)
-            raise LinkError(f"{path}: cannot create symbolic link: {exc.strerror}") from None
+            raise SerialLinkError(f"{path}: cannot create symbolic link: {exc.strerror}") from None
         self._out = bytearray()
         self._writing = False
         loop.add_reader(self.master, self._readable)
@@ -175,9 +176,9 @@ class SerialLink:
                     loop, lambda: proto, url=path, baudrate=baud
                 )
         except TimeoutError:
-            raise LinkError(f"{path}: opening the serial device timed out") from None
+            raise SerialLinkError(f"{path}: opening the serial device timed out") from None
         except Exception as exc:  # pyserial raises SerialException (an OSError subclass)
-            raise LinkError(f"{path}: cannot open serial device: {exc}") from None
+            raise SerialLinkError(f"{path}: cannot open serial device: {exc}") from None
         return cls(proto)
 
     def write(self, data: bytes) -> None:

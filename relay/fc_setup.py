@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from relay.betaflight import BOX_ANGLE, BOX_ARM, MIN_API
+from relay.errors import RelayError
 from relay.msp import MspCmd, parse_status_ex
 from relay.msp_client import MspClient, MspClientError
 from relay.serial_link import SerialLink
@@ -67,7 +68,7 @@ CONNECT_TIMEOUT_S = 5.0
 REQUEST_TIMEOUT_S = 1.0
 
 
-class SetupError(Exception):
+class SetupError(RelayError):
     """fc-setup cannot continue; ``str()`` is the one-line reason."""
 
 

@@ -45,6 +45,7 @@ from hashlib import sha256
 from pathlib import Path
 
 from shared.defaults import MAX_AGE_S
+from shared.errors import SharedError
 from shared.frame import (
     MAGIC_BYTES,
     MAX_FRAME_LEN,
@@ -368,7 +369,7 @@ def atomic_write(path: Path, data: bytes, mode: int = 0o600) -> None:
 # --------------------------------------------------------------------------- key files
 
 
-class KeyFileError(Exception):
+class KeyFileError(SharedError):
     """A key file that cannot be used; the message names the file and the fix."""
 
 

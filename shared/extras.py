@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from shared.errors import SharedError
+
 EXTRA_OF: dict[str, str] = {
     "pygame": "pc",
     "matplotlib": "pc",
@@ -14,7 +16,7 @@ EXTRA_OF: dict[str, str] = {
 }
 
 
-class MissingExtra(Exception):
+class MissingExtra(SharedError):
     """An optional dependency is not installed; the message says what to install."""
 
 

@@ -23,6 +23,7 @@ import struct
 from dataclasses import dataclass
 from enum import StrEnum
 
+from shared.errors import SharedError
 from shared.ids import RESPONSE_BIT
 
 MAGIC = 0xA5B7C957
@@ -59,7 +60,7 @@ class RejectKind(StrEnum):
     STALE = "stale"
 
 
-class FrameError(ValueError):
+class FrameError(SharedError, ValueError):
     """A frame or message that cannot be accepted, with the reason as a kind."""
 
     def __init__(self, kind: RejectKind, message: str) -> None:

@@ -25,10 +25,12 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
+from shared.errors import SharedError
+
 M = TypeVar("M", bound=BaseModel)
 
 
-class SettingsError(ValueError):
+class SettingsError(SharedError, ValueError):
     """A setting that cannot be used; ``str()`` is one line naming the file or variable."""
 
 

@@ -41,6 +41,7 @@ from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
+from groundstation.errors import GroundStationError
 from shared.httplog import http_logger
 from shared.schedule import Periodic
 
@@ -94,7 +95,7 @@ _STATIC_TYPES = {
 }
 
 
-class DashboardBindError(OSError):
+class DashboardBindError(GroundStationError, OSError):
     """The dashboard's port cannot be bound; ``str()`` is the one-line message alone."""
 
     def __str__(self) -> str:
