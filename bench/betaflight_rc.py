@@ -36,13 +36,13 @@ import tty
 from pathlib import Path
 
 from relay.msp import MspCmd
+from shared.defaults import SETPOINT_PERIOD_S
 from shared.messages import Setpoint, encode
 from shared.msp import Direction, MspDecoder
 from shared.msp import encode as msp_encode
 from shared.stream import StreamDecoder
 
 RELAY = str(Path(sys.executable).parent / "relay")
-SETPOINT_PERIOD_S = 0.1
 
 
 def pct(values: list[float], q: float) -> float:

@@ -19,10 +19,11 @@ import statistics
 import time
 
 from groundstation.client import LinkClient
-from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
+from shared.defaults import SETPOINT_PERIOD_S
 from shared.envelope import Direction, Session, generate_key, new_nonce
 from shared.messages import Setpoint
 from shared.models import HostPort
+from shared.schedule import Periodic
 
 
 class Sink(asyncio.DatagramProtocol):

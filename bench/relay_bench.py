@@ -42,7 +42,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from groundstation.sim import free_udp_port
+from groundstation.simstack import free_udp_port
 from shared.envelope import (
     Direction,
     Opener,

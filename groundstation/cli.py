@@ -24,7 +24,7 @@ from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, E
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.options import PROG, VERSION, Options, UsageError, err
 from groundstation.session import check_link, fly_session, print_flight_report
-from groundstation.sim import SimError
+from groundstation.simstack import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
 from shared.errors import QuadlinkError

@@ -46,9 +46,8 @@ from typing import Any, Protocol
 
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
-from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
 from shared import bf_arming
-from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S
+from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -64,6 +63,7 @@ from shared.messages import (
     Setpoint,
     failsafe_setpoint,
 )
+from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 

@@ -35,11 +35,11 @@ from groundstation.joystick import (
     mapping_for,
 )
 from groundstation.options import Options, UsageError
-from groundstation.schedule import Periodic
 from groundstation.session import fly_session
 from shared.extras import require
 from shared.ids import RelayState
 from shared.messages import RelayStatus
+from shared.schedule import Periodic
 
 INPUT_RATE_HZ = 100.0
 """pygame events are polled this often (the setpoints still go out at 10 Hz)."""

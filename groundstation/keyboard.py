@@ -40,8 +40,8 @@ from typing import Any
 from groundstation.flight import FlightSession
 from groundstation.joystick import Action, Mapping, Outcome, StickPilot, mapping_from_dict
 from groundstation.options import Options
-from groundstation.schedule import Periodic
 from groundstation.session import fly_session
+from shared.schedule import Periodic
 
 KEYBOARD_INSTANCE = -1
 """The keyboard's device instance (SDL's are >= 0)."""

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from groundstation.options import Options
 from groundstation.report import analyse
-from groundstation.sim import SimError, SimStack
+from groundstation.simstack import SimError, SimStack
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 
 EXIT_OK = 0

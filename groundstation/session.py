@@ -30,7 +30,7 @@ from groundstation.options import (
     UsageError,
     err,
 )
-from groundstation.sim import SimStack
+from groundstation.simstack import SimStack
 from shared.envelope import KeyFileError, read_key_file
 from shared.extras import MissingExtra
 from shared.models import HostPort
@@ -256,8 +256,8 @@ async def fly_session(
         remove = _install_abort(session)
         feed_task: asyncio.Task[None] | None = None
         if link.sim is not None and link.sim.truth_log is not None:
-            from groundstation.schedule import Periodic
             from groundstation.truthfeed import TRUTH_POLL_S, TruthFeed
+            from shared.schedule import Periodic
 
             feed = TruthFeed(link.sim.truth_log, flog)
             ticker = Periodic(TRUTH_POLL_S, lambda k: feed.poll())

@@ -114,14 +114,14 @@ class Relay:
             WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
             self.started,
         )
-        self.serial = make_backend(  # the controller side (relay.backend)
+        self.backend = make_backend(  # the controller side (relay.backend): serial or MSP
             cfg,
             on_frames=self._on_serial_frames,
             on_state=self._on_serial_state,
             on_written=self._on_written,
         )
-        self.metrics.serial_rx_rejected = self.serial.decoder.rejects
-        self.metrics.serial_tx_dropped = self.serial.dropped
+        self.metrics.serial_rx_rejected = self.backend.decoder.rejects
+        self.metrics.serial_tx_dropped = self.backend.dropped
         self.reply_addr: Addr | None = None
         """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
@@ -191,7 +191,7 @@ class Relay:
         if self.http_addr:
             ready.append(f"QUADLINK_HTTP={self.http_addr}")
         self.notifier.send(*ready)
-        self._spawn(self.serial.run(), "serial")
+        self._spawn(self.backend.run(), "serial")
         self._spawn(self._status_loop(), "status")
         period = watchdog_period_s()
         if period is not None:
@@ -262,7 +262,7 @@ class Relay:
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        self.serial.close()
+        self.backend.close()
         if self.udp is not None:
             self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
@@ -340,7 +340,7 @@ class Relay:
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
-                self.serial.send(frame_bytes, setpoint=True, t_in=t_in)
+                self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
         else:
             self.wd.heard(now)
             if is_relay_level(frame.cmd):
@@ -353,7 +353,7 @@ class Relay:
                     out[((frame.cmd | RESPONSE_BIT) & 0xFF, frame.seq)] = now
                     if len(out) > MAX_OUTSTANDING_REQUESTS:
                         del out[next(iter(out))]
-                self.serial.send(frame_bytes, t_in=t_in)
+                self.backend.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
 
@@ -499,7 +499,7 @@ class Relay:
             log.debug("udp send to %s: %s", addr, exc)
 
     def _on_serial_state(self, up: bool) -> None:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         self.notifier.send(f"STATUS={self._status_text(up)}")
 
     # ================================================================ status
@@ -508,7 +508,7 @@ class Relay:
         m = self.metrics
         return RelayStatus(
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_ms=int((self.loop.time() - self.started) * 1000) & U32,
             rx_accepted=m.rx_accepted & U32,
             rx_rejected=m.rx_rejected_total & U32,
@@ -548,7 +548,7 @@ class Relay:
         return out
 
     def _status_text(self, up: bool | None = None) -> str:
-        up = self.serial.up if up is None else up
+        up = self.backend.up if up is None else up
         return (
             f"{self.wd.state.name} serial={'up' if up else 'down'} "
             f"accepted={self.metrics.rx_accepted} rejected={self.metrics.rx_rejected_total}"
@@ -575,7 +575,7 @@ class Relay:
         self._take_events()
         if sp is not None:
             self.metrics.failsafe_frames += 1
-            self.serial.send(encode(sp), setpoint=True)
+            self.backend.send(encode(sp), setpoint=True)
         self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
@@ -644,8 +644,8 @@ class Relay:
     def health(self) -> dict[str, object]:
         m = self.metrics
         return {
-            "status": "ok" if self.serial.up else "serial_down",
-            "serial_up": self.serial.up,
+            "status": "ok" if self.backend.up else "serial_down",
+            "serial_up": self.backend.up,
             "serial": self.cfg.serial,
             "state": self.wd.state.name,
             "uptime_s": round(self.loop.time() - self.started, 3),
@@ -654,22 +654,22 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
-            **getattr(self.serial, "health", dict)(),
+            **getattr(self.backend, "health", dict)(),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:
         return web.Response(
             text=json.dumps(self.health()) + "\n",
-            status=200 if self.serial.up else 503,
+            status=200 if self.backend.up else 503,
             content_type="application/json",
         )
 
     async def _metrics(self, request: web.Request) -> web.Response:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         text = render(
             self.metrics,
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_s=self.loop.time() - self.started,
             failsafe_count=self.wd.failsafe_count,
             transitions=self.wd.transitions,

@@ -31,12 +31,16 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from shared.defaults import FAILSAFE_POWER, LINK_TIMEOUT_S, QUADLINK_FAILSAFE_DURATION_S
+from shared.defaults import (
+    FAILSAFE_POWER,
+    LINK_TIMEOUT_S,
+    QUADLINK_FAILSAFE_DURATION_S,
+    SETPOINT_PERIOD_S,
+)
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import Setpoint, failsafe_setpoint
 
-FAILSAFE_RATE_HZ = 10.0
-FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
+FAILSAFE_PERIOD_S = SETPOINT_PERIOD_S
 RECOVER_COUNT = 3
 """Consecutive accepted SETPOINTs that hand control back to the ground station."""
 

@@ -24,3 +24,7 @@ is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 """The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
 failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+SETPOINT_RATE_HZ = 10.0
+"""The ground station's SETPOINT rate, and the relay's own while it writes failsafe
+setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
+SETPOINT_PERIOD_S = 1.0 / SETPOINT_RATE_HZ

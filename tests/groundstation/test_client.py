@@ -19,7 +19,6 @@ from groundstation.client import (
     RequestTimeout,
     percentile,
 )
-from groundstation.schedule import Periodic
 from shared.envelope import (
     Direction,
     generate_key,
@@ -39,6 +38,7 @@ from shared.messages import (
     encode,
 )
 from shared.models import HostPort
+from shared.schedule import Periodic
 
 from .fakepeer import FakePeer, start_peer
 from .helpers import TABLES, run_gs

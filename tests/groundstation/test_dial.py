@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from groundstation.client import LinkClient
-from groundstation.sim import SimStack, free_udp_port
+from groundstation.simstack import SimStack, free_udp_port
 from shared.envelope import (
     Direction,
     Opener,

@@ -407,7 +407,7 @@ async def test_virtual_joystick_flight(
 
 async def test_virtual_joystick_against_real_relay_and_quad_sim(pg: object, tmp_path: Path) -> None:
     """The same pygame path, flying the real simulator through a real relay."""
-    from groundstation.sim import SimStack
+    from groundstation.simstack import SimStack
     from shared.envelope import read_key_file
 
     truth_copy = tmp_path / "truth.jsonl"

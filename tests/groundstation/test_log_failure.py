@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from groundstation.flightlog import FlightLog
-from groundstation.sim import SimStack
+from groundstation.simstack import SimStack
 
 from .helpers import GS, write_table
 

@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 
 from groundstation.client import LinkClient
-from groundstation.sim import SimStack, free_udp_port
+from groundstation.simstack import SimStack, free_udp_port
 from shared.envelope import Direction, new_nonce, read_key_file, seal, seal_handshake, session_key
 from shared.messages import Hello, Setpoint, encode
 from shared.models import HostPort

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from groundstation.flightlog import FlightLog
-from groundstation.sim import SimStack
+from groundstation.simstack import SimStack
 
 from .helpers import GS, run_gs, write_table
 
@@ -309,7 +309,7 @@ async def test_refuses_to_arm_when_the_real_relay_has_no_serial_link(tmp_path: P
     """A real relay whose flight controller is absent reports serial down: no arming."""
     import socket
 
-    from groundstation.sim import _NotifyProtocol, free_udp_port, script
+    from groundstation.simstack import _NotifyProtocol, free_udp_port, script
     from shared.envelope import write_key_file
 
     key = tmp_path / "key"

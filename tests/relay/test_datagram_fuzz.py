@@ -74,7 +74,7 @@ async def test_datagram_path_never_forwards_unsealed_or_invalid(tmp_path: Path) 
         forwarded.append(data)
         return True
 
-    relay.serial.send = fake_send  # type: ignore[method-assign]
+    relay.backend.send = fake_send  # type: ignore[method-assign]
     gate = relay.gate
     assert gate is not None
     addr = ("127.0.0.1", 40000)
