@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import contextlib
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,28 +37,32 @@ def base_args(tmp: Path, key_path: Path, http: bool = True) -> list[str]:
     return args
 
 
-async def make_rig(tmp: Path, *extra: str, join: bool = True) -> Rig:
-    """A relay on a pty and a ground station that has joined it (a session)."""
+@contextlib.asynccontextmanager
+async def running_rig(tmp: Path, *extra: str, join: bool = True) -> AsyncIterator[Rig]:
+    """A relay (``extra`` options) on a pty and a ground station that has joined it (a
+    session, unless ``join`` is False); after, the rig's relay (a test may have replaced
+    it with a restarted one) is stopped and everything closed."""
     key_path, key = make_key(tmp)
     pty = Pty(tmp / "fc")
-    relay = await RelayProc.start(tmp, *base_args(tmp, key_path), *extra)
-    ground = await Ground.open(key, relay.listen)
-    if join:
-        assert await ground.join()
-    return Rig(tmp, key_path, key, pty, relay, ground)
-
-
-async def close_rig(rig: Rig) -> int:
-    rc = await rig.relay.stop()
-    rig.ground.close()
-    rig.pty.close()
-    return rc
+    rig: Rig | None = None
+    try:
+        relay = await RelayProc.start(tmp, *base_args(tmp, key_path), *extra)
+        try:
+            rig = Rig(tmp, key_path, key, pty, relay, await Ground.open(key, relay.listen))
+        finally:
+            if rig is None:
+                await relay.stop()
+        if join:
+            assert await rig.ground.join()
+        yield rig
+    finally:
+        if rig is not None:
+            await rig.relay.stop()
+            rig.ground.close()
+        pty.close()
 
 
 @pytest.fixture
 async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
-    r = await make_rig(tmp_path)
-    try:
+    async with running_rig(tmp_path) as r:
         yield r
-    finally:
-        await close_rig(r)

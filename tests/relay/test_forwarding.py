@@ -25,7 +25,7 @@ from shared.messages import (
     Setpoint,
     encode,
 )
-from tests.relay.conftest import Rig, base_args, close_rig, make_rig
+from tests.relay.conftest import Rig, base_args, running_rig
 from tests.relay.helpers import Ground, Pty, RelayProc, http_get, make_key
 
 
@@ -167,20 +167,19 @@ async def test_downlink_is_sealed_and_byte_exact(rig: Rig) -> None:
 async def test_join_answered_at_once_with_a_status_and_then_twice_a_second(
     tmp_path: Path,
 ) -> None:
-    rig = await make_rig(tmp_path, join=False)
-    g = rig.ground
-    t0 = time.monotonic()
-    assert await g.join(within=2)
-    assert time.monotonic() - t0 < 0.3
-    first = g.session_statuses()[0]
-    assert first.state == RelayState.LINKED
-    await asyncio.sleep(2.2)
-    times = [t for t, _ in g.statuses() if t > t0 + 0.05]
-    assert 3 <= len(times) <= 6, times
-    # Silence while disarmed: back to WAITING.
-    assert g.statuses()[-1][1].state == RelayState.WAITING
-    assert rig.pty.raw == b""
-    await close_rig(rig)
+    async with running_rig(tmp_path, join=False) as rig:
+        g = rig.ground
+        t0 = time.monotonic()
+        assert await g.join(within=2)
+        assert time.monotonic() - t0 < 0.3
+        first = g.session_statuses()[0]
+        assert first.state == RelayState.LINKED
+        await asyncio.sleep(2.2)
+        times = [t for t, _ in g.statuses() if t > t0 + 0.05]
+        assert 3 <= len(times) <= 6, times
+        # Silence while disarmed: back to WAITING.
+        assert g.statuses()[-1][1].state == RelayState.WAITING
+        assert rig.pty.raw == b""
 
 
 async def test_dial_mode_sends_status_to_peer_from_start(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ import pytest
 from shared.envelope import write_key_file
 from shared.ids import Module
 from shared.messages import RequestMeasurement, Setpoint, encode
-from tests.relay.conftest import Rig, base_args, close_rig, make_rig
+from tests.relay.conftest import Rig, base_args, running_rig
 from tests.relay.helpers import RELAY, Ground, Pty, RelayProc, http_get, make_key
 
 
@@ -51,8 +51,7 @@ async def test_replug_reopens_within_a_second(rig: Rig) -> None:
 async def test_restart_never_accepts_a_replay(tmp_path: Path, sig: int) -> None:
     """No state on disk, and still nothing recorded before a restart is ever accepted:
     the restarted relay has no session, and the next session has a new key."""
-    rig = await make_rig(tmp_path)
-    try:
+    async with running_rig(tmp_path) as rig:
         await rig.relay.notify.wait_status("serial=up")
         g = rig.ground
         captured = [g.sealed(encode(RequestMeasurement(Module.MPU6050), seq)) for seq in range(3)]
@@ -76,23 +75,18 @@ async def test_restart_never_accepts_a_replay(tmp_path: Path, sig: int) -> None:
         _, text = await http_get(rig.relay.http, "/metrics")
         assert 'quadlink_relay_datagrams_rejected_total{reason="no_session"} 3' in text
         assert 'quadlink_relay_datagrams_rejected_total{reason="bad_tag"} 3' in text
-    finally:
-        await close_rig(rig)
 
 
 async def test_state_dir_is_deprecated_but_works(tmp_path: Path) -> None:
     """An old command line or unit file with --state-dir keeps starting the relay."""
     state = tmp_path / "state"
-    rig = await make_rig(tmp_path, "--state-dir", str(state))
-    try:
+    async with running_rig(tmp_path, "--state-dir", str(state)) as rig:
         await rig.relay.notify.wait_status("serial=up")
         sent = rig.ground.send(Setpoint(0.0), seq=3)
         assert await rig.pty.wait_bytes(len(sent)) == sent
         log = rig.relay.log()
         assert log.count("state_dir is deprecated and ignored") == 1, log
         assert "WARNING" in log and not state.exists()
-    finally:
-        await close_rig(rig)
     r = run_relay(
         "--serial", "/dev/null", "--listen", "127.0.0.1:0", "--key", str(rig.key_path),
         "--state-dir", str(state), "--print-config",

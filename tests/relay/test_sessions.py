@@ -18,7 +18,7 @@ from shared.messages import (
     encode,
     from_frame,
 )
-from tests.relay.conftest import Rig, close_rig, make_rig
+from tests.relay.conftest import Rig, running_rig
 from tests.relay.helpers import Ground, http_get
 from tests.relay.test_forwarding import metric
 
@@ -58,8 +58,7 @@ async def test_held_back_arm_setpoint_is_dropped_as_stale(rig: Rig) -> None:
 
 
 async def test_max_age_option_sets_the_window(tmp_path: Path) -> None:
-    rig = await make_rig(tmp_path, "--max-age", "3")
-    try:
+    async with running_rig(tmp_path, "--max-age", "3") as rig:
         await rig.relay.notify.wait_status("serial=up")
         g = rig.ground
         await _stream(g, Setpoint(0.0), 3)
@@ -69,8 +68,6 @@ async def test_max_age_option_sets_the_window(tmp_path: Path) -> None:
         await rig.pty.wait_frames(4)
         assert rig.pty.frames[-1][1].seq == 50
         assert "max_age 3 s" in rig.relay.log()
-    finally:
-        await close_rig(rig)
 
 
 async def test_far_future_counter_of_another_session_locks_nobody_out(rig: Rig) -> None:
@@ -110,65 +107,66 @@ async def test_second_ground_station_busy_then_takes_over(tmp_path: Path) -> Non
     """One session at a time: BUSY while the first flies (nothing of the second on serial,
     the first keeps its status and replies); a takeover once the first has been silent
     for link_timeout, with control handed over like a returning link (3 setpoints)."""
-    rig = await make_rig(tmp_path, "--failsafe-duration", "30")
-    a = rig.ground
-    b = await Ground.open(rig.key, rig.relay.listen)
-    try:
-        await rig.relay.notify.wait_status("serial=up")
-        flying = asyncio.create_task(_stream(a, Setpoint(0.3, 0.0, 0.0, 10.0, ARM), 15))
-        await asyncio.sleep(0.3)
-        assert not await b.join()
-        assert b.joins[-1].busy and isinstance(b.joins[-1], JoinResponse)
-        assert b.session is None
-        # B goes on anyway with the key it would have derived: nothing reaches serial.
-        busy = b.joins[-1]
-        would_be = session_key(rig.key, busy.nonce_g, busy.nonce_r)
-        for k in range(5):
-            forged = encode(Setpoint(0.9, flags=ARM), 500 + k)
-            b.send_raw(seal(would_be, Direction.UPLINK, forged, k + 1))
-        a.send(RequestMeasurement(Module.MPU6050), seq=1000)
-        await rig.pty.wait_frames(1)
-        asked = [f for _, f in rig.pty.frames if f.seq == 1000]
-        async with asyncio.timeout(5):
-            while not asked:
-                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
-                asked = [f for _, f in rig.pty.frames if f.seq == 1000]
-        rig.pty.write(encode(MeasurementResponse(Module.MPU6050, (1.0,) * 6), 1000))
-        await a.wait(
-            lambda: any(f.seq == 1000 and not is_relay_level(f.cmd) for _, f in a.frames())
-        )
-        sent = await flying
-        setpoint_seqs = [f.seq for _, f in rig.pty.frames if f.seq < 1000]
-        assert setpoint_seqs == list(range(len(sent)))  # A's only: no interleaving
-        assert not [f for _, f in b.frames() if not is_relay_level(f.cmd)]  # no reply to B
-        assert {f.cmd for _, f in b.frames()} == {Cmd.CHALLENGE, Cmd.JOIN | 0x80}
-        assert not b.session_statuses()
-        n_a = len(a.session_statuses())
-        await a.wait(lambda: len(a.session_statuses()) > n_a)  # A keeps its status
-        # A falls silent (armed): FAILSAFE after link_timeout; then B may take over.
-        await rig.relay.notify.wait_status("FAILSAFE", within=3)
-        assert await b.join()
-        assert b.session_statuses()[-1].state == RelayState.FAILSAFE
-        n = len(rig.pty.frames)
-        await _stream(b, Setpoint(0.3, 0.0, 0.0, 20.0, ARM), 3, seq0=700)
-        async with asyncio.timeout(3):
-            while 702 not in [f.seq for _, f in rig.pty.frames[n:]]:
-                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
-        ours = [f.seq for _, f in rig.pty.frames[n:] if not Setpoint.decode_args(f.args).failsafe]
-        assert ours == [702]  # the first two held back: the hysteresis of a returning link
-        # A's datagrams are of an old session now: never on serial again.
-        m = len(rig.pty.frames)
-        a.send(Setpoint(0.9, flags=ARM), seq=900)
-        await b.next_status()
-        assert 900 not in [f.seq for _, f in rig.pty.frames[m:]]
-        log = rig.relay.log()
-        assert "answered BUSY" in log and "replacing session 1" in log
-        _, text = await http_get(rig.relay.http, "/metrics")
-        assert metric(text, "quadlink_relay_joins_busy_total") == 1
-        assert metric(text, "quadlink_relay_sessions_total") == 2
-    finally:
-        b.close()
-        await close_rig(rig)
+    async with running_rig(tmp_path, "--failsafe-duration", "30") as rig:
+        a = rig.ground
+        b = await Ground.open(rig.key, rig.relay.listen)
+        try:
+            await rig.relay.notify.wait_status("serial=up")
+            flying = asyncio.create_task(_stream(a, Setpoint(0.3, 0.0, 0.0, 10.0, ARM), 15))
+            await asyncio.sleep(0.3)
+            assert not await b.join()
+            assert b.joins[-1].busy and isinstance(b.joins[-1], JoinResponse)
+            assert b.session is None
+            # B goes on anyway with the key it would have derived: nothing reaches serial.
+            busy = b.joins[-1]
+            would_be = session_key(rig.key, busy.nonce_g, busy.nonce_r)
+            for k in range(5):
+                forged = encode(Setpoint(0.9, flags=ARM), 500 + k)
+                b.send_raw(seal(would_be, Direction.UPLINK, forged, k + 1))
+            a.send(RequestMeasurement(Module.MPU6050), seq=1000)
+            await rig.pty.wait_frames(1)
+            asked = [f for _, f in rig.pty.frames if f.seq == 1000]
+            async with asyncio.timeout(5):
+                while not asked:
+                    await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+                    asked = [f for _, f in rig.pty.frames if f.seq == 1000]
+            rig.pty.write(encode(MeasurementResponse(Module.MPU6050, (1.0,) * 6), 1000))
+            await a.wait(
+                lambda: any(f.seq == 1000 and not is_relay_level(f.cmd) for _, f in a.frames())
+            )
+            sent = await flying
+            setpoint_seqs = [f.seq for _, f in rig.pty.frames if f.seq < 1000]
+            assert setpoint_seqs == list(range(len(sent)))  # A's only: no interleaving
+            assert not [f for _, f in b.frames() if not is_relay_level(f.cmd)]  # no reply to B
+            assert {f.cmd for _, f in b.frames()} == {Cmd.CHALLENGE, Cmd.JOIN | 0x80}
+            assert not b.session_statuses()
+            n_a = len(a.session_statuses())
+            await a.wait(lambda: len(a.session_statuses()) > n_a)  # A keeps its status
+            # A falls silent (armed): FAILSAFE after link_timeout; then B may take over.
+            await rig.relay.notify.wait_status("FAILSAFE", within=3)
+            assert await b.join()
+            assert b.session_statuses()[-1].state == RelayState.FAILSAFE
+            n = len(rig.pty.frames)
+            await _stream(b, Setpoint(0.3, 0.0, 0.0, 20.0, ARM), 3, seq0=700)
+            async with asyncio.timeout(3):
+                while 702 not in [f.seq for _, f in rig.pty.frames[n:]]:
+                    await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+            ours = [
+                f.seq for _, f in rig.pty.frames[n:] if not Setpoint.decode_args(f.args).failsafe
+            ]
+            assert ours == [702]  # the first two held back: the hysteresis of a returning link
+            # A's datagrams are of an old session now: never on serial again.
+            m = len(rig.pty.frames)
+            a.send(Setpoint(0.9, flags=ARM), seq=900)
+            await b.next_status()
+            assert 900 not in [f.seq for _, f in rig.pty.frames[m:]]
+            log = rig.relay.log()
+            assert "answered BUSY" in log and "replacing session 1" in log
+            _, text = await http_get(rig.relay.http, "/metrics")
+            assert metric(text, "quadlink_relay_joins_busy_total") == 1
+            assert metric(text, "quadlink_relay_sessions_total") == 2
+        finally:
+            b.close()
 
 
 async def test_handshake_limits_against_the_real_relay(rig: Rig) -> None:

@@ -9,16 +9,15 @@ from pathlib import Path
 
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import Setpoint, f32
-from tests.relay.conftest import close_rig, make_rig
+from tests.relay.conftest import running_rig
 
 ARM_FS = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
 
 
 async def test_failsafe_timing_values_and_landing(tmp_path: Path) -> None:
-    rig = await make_rig(
+    async with running_rig(
         tmp_path, "--link-timeout", "0.5", "--failsafe-power", "0.3", "--failsafe-duration", "1.0"
-    )
-    try:
+    ) as rig:
         await rig.relay.notify.wait_status("serial=up")
         g, pty = rig.ground, rig.pty
         loop = asyncio.get_running_loop()
@@ -56,26 +55,20 @@ async def test_failsafe_timing_values_and_landing(tmp_path: Path) -> None:
         assert st.state == RelayState.LANDED and st.failsafe_count == 1
         log = rig.relay.log()
         assert "LINKED -> FAILSAFE" in log and "FAILSAFE -> LANDED" in log
-    finally:
-        await close_rig(rig)
 
 
 async def test_power_below_failsafe_power_is_kept(tmp_path: Path) -> None:
-    rig = await make_rig(tmp_path, "--failsafe-power", "0.5", "--link-timeout", "0.3")
-    try:
+    async with running_rig(tmp_path, "--failsafe-power", "0.5", "--link-timeout", "0.3") as rig:
         await rig.relay.notify.wait_status("serial=up")
         rig.ground.send(Setpoint(0.2, 0.0, 0.0, -90.0, 1))
         await rig.pty.wait_frames(2)
         m = rig.pty.messages()[1]
         assert isinstance(m, Setpoint)
         assert m.power == f32(0.2) and m.angle_z == -90.0 and m.flags == ARM_FS
-    finally:
-        await close_rig(rig)
 
 
 async def test_recovery_needs_three_consecutive_setpoints(tmp_path: Path) -> None:
-    rig = await make_rig(tmp_path, "--link-timeout", "0.3", "--failsafe-duration", "30")
-    try:
+    async with running_rig(tmp_path, "--link-timeout", "0.3", "--failsafe-duration", "30") as rig:
         await rig.relay.notify.wait_status("serial=up")
         g, pty = rig.ground, rig.pty
         g.send(Setpoint(0.5, 0.0, 0.0, 10.0, 1), seq=1)
@@ -102,13 +95,10 @@ async def test_recovery_needs_three_consecutive_setpoints(tmp_path: Path) -> Non
         await asyncio.sleep(0.6)
         assert len(pty.frames) == n + 1
         assert "FAILSAFE -> LINKED: 3 consecutive setpoints" in rig.relay.log()
-    finally:
-        await close_rig(rig)
 
 
 async def test_landed_hands_back_only_after_three(tmp_path: Path) -> None:
-    rig = await make_rig(tmp_path, "--link-timeout", "0.2", "--failsafe-duration", "0.2")
-    try:
+    async with running_rig(tmp_path, "--link-timeout", "0.2", "--failsafe-duration", "0.2") as rig:
         await rig.relay.notify.wait_status("serial=up")
         g, pty = rig.ground, rig.pty
         g.send(Setpoint(0.5, flags=1), seq=1)
@@ -126,14 +116,11 @@ async def test_landed_hands_back_only_after_three(tmp_path: Path) -> None:
         seqs = [f.seq for _, f in pty.frames]
         assert 10 not in seqs and 11 not in seqs
         assert "LANDED -> LINKED" in rig.relay.log()
-    finally:
-        await close_rig(rig)
 
 
 async def test_disarm_during_failsafe_is_forwarded_at_once(tmp_path: Path) -> None:
     """One disarm on a marginal link gets through: no 3-setpoint hysteresis for a kill."""
-    rig = await make_rig(tmp_path, "--link-timeout", "0.3", "--failsafe-duration", "30")
-    try:
+    async with running_rig(tmp_path, "--link-timeout", "0.3", "--failsafe-duration", "30") as rig:
         await rig.relay.notify.wait_status("serial=up")
         g, pty = rig.ground, rig.pty
         g.send(Setpoint(0.5, 0.0, 0.0, 10.0, 1), seq=1)
@@ -152,5 +139,3 @@ async def test_disarm_during_failsafe_is_forwarded_at_once(tmp_path: Path) -> No
         assert len(pty.frames) > n
         await g.wait(lambda: any(s.state == RelayState.LANDED for _, s in g.statuses()))
         assert "FAILSAFE -> LANDED: disarm from the ground station" in rig.relay.log()
-    finally:
-        await close_rig(rig)
