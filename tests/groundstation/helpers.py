@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
 import sys
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,3 +62,37 @@ async def until_stderr(proc: asyncio.subprocess.Process, needle: str, timeout_s:
             seen.append(line)
             if needle in line:
                 return "".join(seen)
+
+
+@contextlib.asynccontextmanager
+async def keyboard_gs(
+    tmp_path: Path, *extra: str
+) -> AsyncIterator[tuple[asyncio.subprocess.Process, int]]:
+    """``groundstation joystick --keyboard --sim EXTRA`` with its stdin on a real pty, its
+    log under ``tmp_path/logs``; yields the process and the pty's master (write keys to it).
+    After: the pty closed, the process killed if it still runs."""
+    master, slave = os.openpty()
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            GS,
+            "joystick",
+            "--keyboard",
+            "--sim",
+            *extra,
+            "--log",
+            str(tmp_path / "logs"),
+            "--no-plot",
+            stdin=slave,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+            env=dict(os.environ, TMPDIR=str(tmp_path)),
+        )
+    finally:
+        os.close(slave)
+    try:
+        yield proc, master
+    finally:
+        os.close(master)
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()

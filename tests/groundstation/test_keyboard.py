@@ -25,7 +25,7 @@ from groundstation.keyboard import (
     KeyDecoder,
 )
 
-from .helpers import GS, until_stderr
+from .helpers import GS, keyboard_gs, until_stderr
 
 STEP_POWER = KEYBOARD_MAPPING.limits.power_max / POWER_STEPS
 
@@ -93,28 +93,8 @@ def test_terminal_gone_while_armed_is_an_abort() -> None:
 # ---------------------------------------------------------------------- real terminal
 
 
-async def _start(tmp_path: Path) -> tuple[asyncio.subprocess.Process, int]:
-    master, slave = os.openpty()
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "joystick",
-        "--keyboard",
-        "--sim",
-        "--log",
-        str(tmp_path / "logs"),
-        "--no-plot",
-        stdin=slave,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-        env=dict(os.environ, TMPDIR=str(tmp_path)),
-    )
-    os.close(slave)
-    return proc, master
-
-
 async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
-    proc, master = await _start(tmp_path)
-    try:
+    async with keyboard_gs(tmp_path) as (proc, master):
         before = await until_stderr(proc, "not armed")  # truthfully: not "flying"
         assert "SPACE = KILL" in before and "joystick: keyboard (mapping: keyboard)" in before
         os.write(master, b"t")
@@ -128,11 +108,6 @@ async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
         await until_stderr(proc, "not armed")
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 30)
-    finally:
-        os.close(master)
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
     assert proc.returncode == 0, err.decode()
     assert out.decode().startswith("flight report: completed (exit 0): took off")
     (log,) = (tmp_path / "logs").glob("*-joystick.jsonl")
@@ -145,16 +120,10 @@ async def test_keyboard_flight_arms_flies_and_kills(tmp_path: Path) -> None:
 
 
 async def test_a_keyboard_session_that_never_armed_reports_one_line(tmp_path: Path) -> None:
-    proc, master = await _start(tmp_path)
-    try:
+    async with keyboard_gs(tmp_path) as (proc, _):
         await until_stderr(proc, "not armed")
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 30)
-    finally:
-        os.close(master)
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
     assert proc.returncode == 0, err.decode()
     (line,) = out.decode().splitlines()
     assert line.startswith("flight report: ") and line.endswith("never armed (completed)")

@@ -16,7 +16,7 @@ import pytest
 from groundstation.flight import EXIT_LINK, EXIT_OK, EXIT_USAGE
 from tests.betaflight import sitl_binary
 
-from .helpers import GS, until_stderr
+from .helpers import keyboard_gs, until_stderr
 from .test_sim import leftovers, run_in
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -98,26 +98,10 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     Betaflight SITL flying the plant."""
     binary = sitl_binary()
     logs = tmp_path / "logs"
-    master, slave = os.openpty()
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "joystick",
-        "--keyboard",
-        "--sim",
-        "--fc",
-        "betaflight",
-        "--sitl",
-        str(binary),
-        "--log",
-        str(logs),
-        "--no-plot",
-        stdin=slave,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-        env=dict(os.environ, TMPDIR=str(tmp_path)),
-    )
-    os.close(slave)
-    try:
+    async with keyboard_gs(tmp_path, "--fc", "betaflight", "--sitl", str(binary)) as (
+        proc,
+        master,
+    ):
         await until_stderr(proc, "not armed", 360)  # quad-sim may wait for the SITL lock
         os.write(master, b"t")
         await until_stderr(proc, "controller armed", 10)
@@ -136,11 +120,6 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
         await until_stderr(proc, "not armed", 10)
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 60)
-    finally:
-        os.close(master)
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
     assert proc.returncode == EXIT_OK, err.decode()
     assert out.decode().startswith("flight report: completed"), out.decode()
     truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
