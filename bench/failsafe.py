@@ -21,7 +21,8 @@ estimate's RMS error against the truth over a 10 s failsafe from 10 m, and the h
 power learned after 10 s of level flight from a prior 20 % off.
 
 ``--baseline-src DIR`` (a checkout of the code before the change, e.g. main) runs the
-same scenarios on that code in a subprocess, side by side in this run.
+same scenarios on that code in a subprocess, side by side in this run (a checkout from
+2026-12-22 on: the climb to the fault's height is ``onboard.steptest.climb_to``).
 """
 
 from __future__ import annotations
@@ -50,20 +51,6 @@ def _is_new() -> bool:
     return any(t.name == "descent_rate" for t in AttitudeCtrl.TUNABLES)
 
 
-def hold(sim: Any, height: float) -> None:
-    """Climb to ``height`` on a pilot holding it on the truth; settled, hovering."""
-    from shared.messages import Setpoint
-
-    w = sim.world
-
-    def pilot(t: float) -> Setpoint:
-        p = 0.5 + 0.05 * (height - w.pos[2]) - 0.15 * w.vel[2]
-        return Setpoint(min(0.65, max(0.35, p)), 0.0, 0.0, 0.0, ARM)
-
-    for _ in sim.run(height / 1.5 + 8.0, pilot, every=50):
-        pass
-
-
 def armed_sim(seed: int) -> Any:
     from onboard.sim import Simulation
 
@@ -74,10 +61,11 @@ def armed_sim(seed: int) -> Any:
 
 
 def fault(seed: int, height: float, kind: str, new: bool) -> dict[str, float | None]:
+    from onboard.steptest import climb_to
     from shared.messages import Setpoint
 
     sim = armed_sim(seed)
-    hold(sim, height)
+    climb_to(sim, height, settle_s=8.0)
     w = sim.world
     last = sim.fc.setpoint[0]
     heading = sim.fc.setpoint[3]
@@ -150,10 +138,11 @@ def takeoff_tilt(seed: int) -> float:
 
 
 def estimate_rms(seed: int) -> dict[str, float]:
+    from onboard.steptest import climb_to
     from shared.messages import Setpoint
 
     sim = armed_sim(seed)
-    hold(sim, 10.0)
+    climb_to(sim, 10.0, settle_s=8.0)
     v = sim.fc.att.vertical
     errs, herr = [], 0.0
     for _ in sim.run(10.0, lambda t: Setpoint(0.55, 0, 0, 0, ARM | FS), every=5):

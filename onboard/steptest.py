@@ -125,3 +125,19 @@ def hover_stats(resp: StepResponse) -> dict[str, float]:
         "angle_std_deg": statistics.pstdev(resp.hover_est),
         "rate_std_dps": statistics.pstdev(resp.hover_rate),
     }
+
+
+def climb_to(sim: Simulation, height_m: float, settle_s: float = 6.0) -> None:
+    """Fly an armed ``sim`` to ``height_m`` on a pilot that holds it on the truth (P on
+    height and speed around HOVER_POWER, 35-65 %), for the climb plus ``settle_s``.
+
+    The experiments' way up to a hover at a known height (bench/failsafe.py, the vertical
+    tests); not the controller's own height control."""
+    w = sim.world
+
+    def pilot(t: float) -> Setpoint:
+        p = HOVER_POWER + 0.05 * (height_m - w.pos[2]) - 0.15 * w.vel[2]
+        return Setpoint(min(0.65, max(0.35, p)), 0.0, 0.0, 0.0, ARM)
+
+    for _ in sim.run(height_m / 1.5 + settle_s, pilot, every=50):
+        pass

@@ -7,6 +7,7 @@ import math
 
 import pytest
 
+from onboard import steptest
 from onboard.checker import Event
 from onboard.sim import Simulation
 from shared.ids import SetpointFlag
@@ -26,15 +27,9 @@ def armed(seed: int = 1) -> Simulation:
 
 
 def climb_to(sim: Simulation, height: float) -> None:
-    """A pilot holding ``height`` on the truth (P on height and speed), settled."""
+    """The experiments' pilot (:func:`onboard.steptest.climb_to`), checked settled."""
+    steptest.climb_to(sim, height)
     w = sim.world
-
-    def pilot(t: float) -> Setpoint:
-        p = 0.5 + 0.05 * (height - w.pos[2]) - 0.15 * w.vel[2]
-        return Setpoint(min(0.65, max(0.35, p)), 0.0, 0.0, 0.0, ARM)
-
-    for _ in sim.run(height / 1.5 + 6.0, pilot, every=50):
-        pass
     assert abs(w.pos[2] - height) < 0.5 and abs(w.vel[2]) < 0.3
 
 
