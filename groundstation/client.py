@@ -45,6 +45,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from groundstation.errors import GroundStationError
 from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
@@ -107,7 +108,7 @@ def _now() -> float:
         return time.monotonic()
 
 
-class LinkError(Exception):
+class LinkError(GroundStationError):
     """The relay cannot be reached or refuses; the message is one line for the user."""
 
 
@@ -115,11 +116,11 @@ class RelayBusy(LinkError):
     """Another ground station's session controls the relay (JOIN answered BUSY)."""
 
 
-class RequestTimeout(Exception):
+class RequestTimeout(GroundStationError):
     """No response to a request within its timeout (after all retries)."""
 
 
-class UnexpectedResponse(Exception):
+class UnexpectedResponse(GroundStationError):
     """An OK answer of another class than the request's declared response type."""
 
 
@@ -134,7 +135,7 @@ def cmd_name(cmd: int, unknown: str | None = None) -> str:
         return f"{cmd:#04x}" if unknown is None else unknown
 
 
-class ControllerError(Exception):
+class ControllerError(GroundStationError):
     """The controller (or relay) answered with a non-OK status."""
 
     def __init__(self, request: int, status: Status) -> None:

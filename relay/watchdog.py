@@ -47,12 +47,12 @@ from shared.defaults import (
     HOLD_TIMEOUT_S,
     LINK_TIMEOUT_S,
     QUADLINK_FAILSAFE_DURATION_S,
+    SETPOINT_PERIOD_S,
 )
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import ARM_MAX_POWER, Setpoint, failsafe_setpoint, hold_setpoint
 
-FAILSAFE_RATE_HZ = 10.0
-FAILSAFE_PERIOD_S = 1.0 / FAILSAFE_RATE_HZ
+FAILSAFE_PERIOD_S = SETPOINT_PERIOD_S
 RECOVER_COUNT = 3
 """Consecutive accepted SETPOINTs that hand control back to the ground station."""
 

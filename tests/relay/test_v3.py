@@ -5,13 +5,15 @@ negotiation both ways, a v2 ground station that sees v2 bytes only, the link hol
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 from shared.frame import Frame
 from shared.ids import PROTOCOL_V2, PROTOCOL_V3, Cmd, RelayState, SetpointFlag
 from shared.messages import Challenge, Setpoint, f32, from_frame
-from tests.relay.conftest import Rig, close_rig, make_rig
+from tests.relay.conftest import Rig, running_rig
 from tests.relay.helpers import Ground
 from tests.relay.test_sessions import _rejected
 
@@ -58,12 +60,17 @@ async def test_negotiation_v2_and_v3_with_the_real_relay(rig: Rig) -> None:
         v3.close()
 
 
-async def _v3_rig(tmp_path: Path, *extra: str) -> tuple[Rig, Ground]:
-    rig = await make_rig(tmp_path, "--hold-timeout", "1", *extra, join=False)
-    g = await Ground.open(rig.key, rig.relay.listen, version=PROTOCOL_V3)
-    assert await g.join()
-    await rig.relay.notify.wait_status("serial=up")
-    return rig, g
+@contextlib.asynccontextmanager
+async def v3_rig(tmp_path: Path, *extra: str) -> AsyncIterator[tuple[Rig, Ground]]:
+    """The rig with ``--hold-timeout 1`` and a v3 ground station joined (not the rig's)."""
+    async with running_rig(tmp_path, "--hold-timeout", "1", *extra, join=False) as rig:
+        g = await Ground.open(rig.key, rig.relay.listen, version=PROTOCOL_V3)
+        try:
+            assert await g.join()
+            await rig.relay.notify.wait_status("serial=up")
+            yield rig, g
+        finally:
+            g.close()
 
 
 def _own(pty_frames: list[tuple[float, Frame]], flags: int) -> list[tuple[float, Setpoint]]:
@@ -79,8 +86,7 @@ async def test_hold_resume_and_a_disarm_during_a_hold(tmp_path: Path) -> None:
     """v3 through the real process: HOLD (level, last power and heading, 10 Hz) after
     link_timeout; the first fresh setpoint resumes at once; a disarm during the next
     hold reaches serial at once and nothing armed follows it."""
-    rig, g = await _v3_rig(tmp_path)
-    try:
+    async with v3_rig(tmp_path) as (rig, g):
         pty = rig.pty
         t_last = time.monotonic()
         g.send(Setpoint(0.5, 3.0, 0.0, 45.0, ARM), seq=1)
@@ -95,8 +101,7 @@ async def test_hold_resume_and_a_disarm_during_a_hold(tmp_path: Path) -> None:
         async with asyncio.timeout(3):
             while 2 not in [f.seq for _, f in pty.frames]:
                 await pty.wait_frames(len(pty.frames) + 1)
-        st = await g.next_status()
-        assert st.state == RelayState.LINKED and st.hold is not None and st.hold.hold_ms > 0
+        await g.wait(lambda: "state HOLD -> LINKED: setpoint after a hold of" in rig.relay.log())
         n = len(pty.frames)
         await pty.wait_frames(n + 2)  # the second hold
         assert Setpoint.decode_args(pty.frames[-1][1].args).hold
@@ -108,14 +113,10 @@ async def test_hold_resume_and_a_disarm_during_a_hold(tmp_path: Path) -> None:
         assert not any(Setpoint.decode_args(f.args).armed for _, f in pty.frames[i:])
         st = await g.next_status()
         assert st.state == RelayState.LINKED and st.failsafe_count == 0
-    finally:
-        g.close()
-        await close_rig(rig)
 
 
 async def test_a_hold_becomes_failsafe_after_hold_timeout(tmp_path: Path) -> None:
-    rig, g = await _v3_rig(tmp_path)
-    try:
+    async with v3_rig(tmp_path) as (rig, g):
         pty = rig.pty
         g.send(Setpoint(0.6, 0.0, 0.0, -30.0, ARM), seq=1)
         async with asyncio.timeout(5):
@@ -129,6 +130,3 @@ async def test_a_hold_becomes_failsafe_after_hold_timeout(tmp_path: Path) -> Non
         st = await g.next_status()
         assert st.state == RelayState.FAILSAFE and st.failsafe_count == 1
         assert st.hold is not None and st.hold.hold_ms == 1000
-    finally:
-        g.close()
-        await close_rig(rig)
