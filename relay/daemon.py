@@ -38,6 +38,7 @@ from relay.backend import make_backend
 from relay.config import RelayConfig
 from relay.metrics import Metrics, render
 from relay.notify import Notifier, watchdog_period_s
+from relay.player import Player, Upload, UploadError
 from relay.sessions import Gate, RelaySession
 from relay.watchdog import Watchdog, WatchdogConfig
 from shared.envelope import (
@@ -53,24 +54,38 @@ from shared.httplog import http_logger
 from shared.ids import (
     PROTOCOL_V3,
     RESPONSE_BIT,
+    V3_RELAY_CMDS,
     Cmd,
+    PlayerState,
     RelayState,
     SetpointFlag,
+    Status,
     is_relay_level,
 )
 from shared.messages import (
+    NO_ROW,
+    RELAY_ANSWERED,
+    Ack,
     Challenge,
+    ErrorResponse,
+    Heartbeat,
     Hello,
-    HoldReport,
     Join,
     JoinResponse,
     Message,
     RelayStatus,
     Setpoint,
+    StatusV3,
+    TableChunk,
+    TableChunkResponse,
+    TableLoad,
+    TableStart,
+    TableStartResponse,
     encode,
     from_frame,
 )
 from shared.models import HostPort
+from shared.onboard_table import MAX_TABLE_BYTES
 from shared.schedule import Periodic
 
 log = logging.getLogger("relay")
@@ -147,6 +162,11 @@ class Relay:
         self._group: asyncio.TaskGroup | None = None
         """The task group of :meth:`serve` that owns every task."""
         self._wd_timer: asyncio.TimerHandle | None = None
+        self.upload: Upload | None = None
+        """v3: the table being uploaded in the current session."""
+        self.player: Player | None = None
+        """v3: the table playing (or last played) on the relay."""
+        self._player_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
         self.failed = False
         """True when a task died of an unexpected error (the exit status is then 1)."""
@@ -275,6 +295,9 @@ class Relay:
         if self._wd_timer is not None:
             self._wd_timer.cancel()
             self._wd_timer = None
+        if self._player_timer is not None:
+            self._player_timer.cancel()
+            self._player_timer = None
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -344,6 +367,9 @@ class Relay:
         if type(msg) is Setpoint and msg.flags & _HOLD:
             self._reject(RejectKind.BAD_VALUE)  # HOLD is the relay's own (PROTOCOL.md 8)
             return
+        if frame.cmd in V3_RELAY_CMDS and (cur is None or cur.version < PROTOCOL_V3):
+            self._reject(RejectKind.UNKNOWN_CMD)  # what a v2 relay does with them
+            return
         now = self.loop.time()
         if cur is None:
             self.reply_addr = addr  # --insecure
@@ -356,16 +382,23 @@ class Relay:
             gate.heard(addr, now)
         self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
+            if self.player is not None and self.player.playing:
+                self._stop_player("a setpoint of the ground station took over")
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
                 self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
         else:
-            self.wd.heard(now)
+            if type(msg) is Heartbeat:
+                self.wd.heartbeat(now)
+            else:
+                self.wd.heard(now)
             if is_relay_level(frame.cmd):
                 self.metrics.relay_commands[_cmd_name(frame.cmd)] += 1
                 if cur is None and isinstance(msg, Hello):
                     self._send_status(addr)  # --insecure: no handshake, a status at once
+                elif cur is not None and frame.cmd in RELAY_ANSWERED:
+                    self._send_down(encode(self._table_request(msg, now), frame.seq), addr)
             else:
                 if cur is not None:
                     out = cur.outstanding
@@ -445,6 +478,8 @@ class Relay:
                 "; control returns after 3 setpoints" if self.wd.armed else "",
             )
         self.metrics.rx_accepted += 1
+        self.upload = None  # a table belongs to the session that uploaded it
+        self._stop_player(f"session {cur.number} took over")
         sp = self.wd.set_two_stage(cur.version >= PROTOCOL_V3, now)  # the session's rules
         if sp is not None:
             self._write_own(sp)
@@ -452,6 +487,77 @@ class Relay:
         self._take_events()
         self._arm_watchdog()
         self._send_status(addr)  # the new session's first sealed datagram: link check
+
+    # ================================================================ tables (v3)
+
+    def _table_request(self, msg: Message, now: float) -> Message:
+        """TABLE_LOAD, TABLE_CHUNK, TABLE_START of a v3 session: the relay's answer."""
+        playing = self.player is not None and self.player.playing
+        if isinstance(msg, TableLoad):
+            if playing:
+                return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+            if not 1 <= msg.size <= MAX_TABLE_BYTES:
+                return ErrorResponse(msg.cmd, Status.OUT_OF_RANGE)
+            self.upload = Upload(msg.size, msg.digest)
+            log.info("table upload: %d bytes announced", msg.size)
+            return Ack(Cmd.TABLE_LOAD)
+        up = self.upload
+        if isinstance(msg, TableChunk):
+            if up is None or playing:
+                return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+            return TableChunkResponse(up.chunk(msg.offset, msg.data))
+        assert isinstance(msg, TableStart)
+        if up is None or playing or not up.complete:
+            return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+        try:
+            rows = up.rows(msg.digest)
+        except UploadError as exc:
+            log.warning("table refused: %s", exc)
+            self.upload = None
+            return ErrorResponse(msg.cmd, Status.BAD_ARGS)
+        if not (self.wd.armed and self.wd.state == RelayState.LINKED and self.wd.two_stage):
+            log.warning("table refused: not armed and linked in a v3 session")
+            return ErrorResponse(msg.cmd, Status.NOT_ALLOWED)
+        self.player = Player(rows, now)
+        self.upload = None  # consumed: a new table needs a new upload
+        self.wd.start_playback(now)
+        log.info(
+            "table: playing %d rows (%.1f s), %d chunks ignored on the way",
+            len(rows),
+            self.player.duration_s,
+            up.ignored,
+        )
+        self._player_poll()
+        return TableStartResponse(len(rows), round(self.player.duration_s * 1000))
+
+    def _player_poll(self) -> None:
+        """Timer callback at the player's deadline: write its row, re-arm."""
+        self._player_timer = None
+        p = self.player
+        if p is None or not p.playing:
+            return
+        frame = p.poll(self.loop.time())
+        if frame is not None:
+            self.metrics.failsafe_frames += 1
+            self.backend.send(frame, setpoint=True)
+            if p.setpoint is not None:
+                self.wd.played(p.setpoint)
+        if not p.playing:
+            self.wd.stop_playback()
+            log.info("table: %s", p.state.name.lower())
+            return
+        self._player_timer = self.loop.call_at(p.deadline(), self._player_poll)
+
+    def _stop_player(self, why: str) -> None:
+        p = self.player
+        if p is None or not p.playing:
+            return
+        p.stop(why)
+        self.wd.stop_playback()
+        if self._player_timer is not None:
+            self._player_timer.cancel()
+            self._player_timer = None
+        log.warning("table stopped at row %s: %s", "-" if p.row is None else p.row + 1, why)
 
     def _reject(self, kind: str) -> None:
         self.metrics.rx_rejected[str(kind)] += 1
@@ -536,12 +642,18 @@ class Relay:
         m = self.metrics
         now = self.loop.time()
         state = self.wd.state
-        hold: HoldReport | None = None
+        hold: StatusV3 | None = None
         if v3:
-            hold = HoldReport(
+            p = self.player
+            player = PlayerState.NONE if p is None else p.state
+            if self.upload is not None and (p is None or not p.playing):
+                player = PlayerState.LOADED if self.upload.complete else PlayerState.LOADING
+            hold = StatusV3(
                 hold_count=self.wd.hold_count & U32,
                 hold_ms=min(round(self.wd.hold_s(now) * 1000), U32),
                 hold_timeout_ms=round(self.cfg.hold_timeout * 1000),
+                player=int(player),
+                row=NO_ROW if p is None or p.row is None else p.row,
             )
         elif state == RelayState.HOLD:
             state = RelayState.FAILSAFE  # only a pre-session hint: the v2 word for it
@@ -614,6 +726,8 @@ class Relay:
         """Timer callback at the watchdog's deadline: poll, write what it says, re-arm."""
         self._wd_timer = None
         sp = self.wd.poll(self.loop.time())
+        if self.wd.state in (RelayState.FAILSAFE, RelayState.LANDED):
+            self._stop_player("supervision lost: no heartbeat for the whole hold")
         self._take_events()
         if sp is not None:
             self._write_own(sp)

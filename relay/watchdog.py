@@ -28,6 +28,13 @@ its power was at most ``ARM_MAX_POWER`` (idle on the ground; a HOLD setpoint nev
 arms anything either way). A session change to v2 while in HOLD (a takeover) turns the
 hold into FAILSAFE at once: a v2 ground station gets exactly the v2 rules.
 
+A table played on the relay (v3, :mod:`relay.player`; :meth:`Watchdog.start_playback`)
+is supervised the same way: the ground station's heartbeats take the place of its
+setpoints (:meth:`Watchdog.heartbeat`), the player's setpoints are what the vehicle
+flies (:meth:`Watchdog.played`: the power and heading of a hold or a failsafe). In HOLD
+the table goes on (the relay writes no hold setpoints of its own); a heartbeat ends the
+hold; after hold_timeout it is FAILSAFE, and the driver stops the player.
+
 "Consecutive" means each one within ``link_timeout`` of the previous; a longer
 gap starts the count again. While FAILSAFE or LANDED the ground station's ARM
 SETPOINTs are not forwarded until the third one; a SETPOINT with ARM clear (a
@@ -116,6 +123,8 @@ class Watchdog:
         self._hold_start = 0.0
         self._hold_sp = DISARM
         self._last_hold_s = 0.0
+        self.playing = False
+        """A table plays on the relay: supervised by heartbeats, no hold setpoints."""
 
     # ---------------------------------------------------------------- queries
 
@@ -166,6 +175,30 @@ class Watchdog:
             self._end_hold(now)
             return self._enter_failsafe(now, now, "a v2 session took over during a hold")
         return None
+
+    def start_playback(self, now: float) -> None:
+        """A table starts playing on the relay (LINKED, v3): supervised from ``now``."""
+        self.playing = True
+        self._last_sp_time = now
+
+    def stop_playback(self) -> None:
+        self.playing = False
+
+    def played(self, sp: Setpoint) -> None:
+        """The relay's player wrote ``sp``: what the vehicle flies now."""
+        if self.playing and self.state in (RelayState.LINKED, RelayState.HOLD):
+            self._last_sp = sp
+
+    def heartbeat(self, now: float) -> None:
+        """The ground station supervises the table: as a setpoint does, for the stages."""
+        if not self.playing:
+            self.heard(now)
+            return
+        self._last_sp_time = now
+        self.heard(now)
+        if self.state == RelayState.HOLD:
+            held = self._end_hold(now)
+            self._go(now, RelayState.LINKED, f"heartbeat after a hold of {held:.2f} s")
 
     def heard(self, now: float) -> None:
         """Any accepted datagram (SETPOINT, HELLO, a request) from the ground station."""
@@ -223,7 +256,7 @@ class Watchdog:
                 return self._enter_failsafe(end, now, f"hold for {self.cfg.hold_timeout_s:g} s")
             if now >= self._next_tick:
                 self._advance_tick(now)
-                return self._hold_sp
+                return None if self.playing else self._hold_sp  # a table goes on
             return None
         if st == RelayState.FAILSAFE:
             end = self._failsafe_start + self.cfg.failsafe_duration_s
@@ -266,19 +299,20 @@ class Watchdog:
             self.two_stage and last is not None and not last.failsafe and last.power > ARM_MAX_POWER
         )
 
-    def _enter_hold(self, t: float, now: float) -> Setpoint:
+    def _enter_hold(self, t: float, now: float) -> Setpoint | None:
         last = self._last_sp
         assert last is not None
         self._hold_sp = hold_setpoint(last)
         self.hold_count += 1
         self._hold_start = t
-        self._go(now, RelayState.HOLD, f"no setpoint for {self.cfg.link_timeout_s:g} s")
+        what = "heartbeat" if self.playing else "setpoint"
+        self._go(now, RelayState.HOLD, f"no {what} for {self.cfg.link_timeout_s:g} s")
         if now >= t + self.cfg.hold_timeout_s:  # polled very late: the hold is over
             end = t + self.cfg.hold_timeout_s
             self._end_hold(end)
             return self._enter_failsafe(end, now, f"hold for {self.cfg.hold_timeout_s:g} s")
         self._advance_tick(now)
-        return self._hold_sp
+        return None if self.playing else self._hold_sp
 
     def _end_hold(self, t: float) -> float:
         self._last_hold_s = max(0.0, t - self._hold_start)

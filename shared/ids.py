@@ -42,6 +42,14 @@ class Cmd(IntEnum):
     HELLO = 0x21
     CHALLENGE = 0x22
     JOIN = 0x23
+    TABLE_LOAD = 0x24
+    """v3: begin the upload of a table into the session (PROTOCOL.md 8)."""
+    TABLE_CHUNK = 0x25
+    """v3: bytes of the table being uploaded, at an offset."""
+    TABLE_START = 0x26
+    """v3: check the uploaded table's hash and rows, and play it on the relay now."""
+    HEARTBEAT = 0x27
+    """v3: the ground station supervises an onboard table (never answered)."""
 
 
 class Status(IntEnum):
@@ -84,6 +92,25 @@ class SetpointFlag(IntFlag):
 
 
 SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE | SetpointFlag.HOLD)
+
+
+V3_RELAY_CMDS = frozenset({0x24, 0x25, 0x26, 0x27})
+"""Relay-level commands of version 3: in a v2 session they are unknown (``unknown_cmd``)."""
+
+
+class PlayerState(IntEnum):
+    """The relay's table player, in a v3 RELAY_STATUS (PROTOCOL.md 8)."""
+
+    NONE = 0
+    LOADING = 1
+    """An upload is in progress."""
+    LOADED = 2
+    """A complete upload waits for TABLE_START."""
+    PLAYING = 3
+    DONE = 4
+    """The last row was played; the player disarmed the vehicle."""
+    STOPPED = 5
+    """Stopped before its end: a ground-station setpoint took over, or supervision was lost."""
 
 
 class ParamType(IntEnum):

@@ -62,6 +62,7 @@ from shared.ids import (
     SETPOINT_FLAGS_MASK,
     Cmd,
     ParamType,
+    PlayerState,
     RelayState,
     SetpointFlag,
     Status,
@@ -76,7 +77,9 @@ _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
 _SETPOINT = struct.Struct("<ffffB")
 _RELAY_STATUS = struct.Struct("<BBIIIIII")
-_RELAY_STATUS_V3 = struct.Struct("<IIH")
+_RELAY_STATUS_V3 = struct.Struct("<IIHBH")
+_TABLE_CHUNK = struct.Struct("<I")
+_TABLE_START = struct.Struct("<HI")
 _CHECKER_ENTRY = struct.Struct("<IBH")
 
 
@@ -472,29 +475,45 @@ def hold_setpoint(last: Setpoint) -> Setpoint:
 
 
 @dataclass(frozen=True, slots=True)
-class HoldReport:
-    """RELAY_STATUS's v3 extension (PROTOCOL.md 8): the relay's link holds. 10 bytes.
+class StatusV3:
+    """RELAY_STATUS's v3 extension (PROTOCOL.md 8): link holds and the table player. 13 bytes.
 
     ``hold_count``: holds (stage 1) entered since the relay started; ``hold_ms``: how long
     the current hold has lasted, or the last one lasted once it ended (0: none yet);
-    ``hold_timeout_ms``: the relay's hold_timeout, after which a hold becomes FAILSAFE.
+    ``hold_timeout_ms``: the relay's hold_timeout, after which a hold becomes FAILSAFE;
+    ``player``: :class:`~shared.ids.PlayerState`; ``row``: the row the player is on (or
+    ended on), :data:`NO_ROW` for none.
     """
 
     hold_count: int = 0
     hold_ms: int = 0
     hold_timeout_ms: int = 0
+    player: int = 0
+    row: int = 0xFFFF
 
     def __post_init__(self) -> None:
         _u32(self.hold_count, "hold_count")
         _u32(self.hold_ms, "hold_ms")
-        if not 0 <= self.hold_timeout_ms <= 0xFFFF:
-            raise ValueError(f"hold_timeout_ms {self.hold_timeout_ms} does not fit in u16")
+        for name in ("hold_timeout_ms", "row"):
+            if not 0 <= getattr(self, name) <= 0xFFFF:
+                raise ValueError(f"{name} {getattr(self, name)} does not fit in u16")
+        if self.player not in _PLAYER_STATES:
+            raise ValueError(f"player state {self.player}")
+
+    @property
+    def row_index(self) -> int | None:
+        return None if self.row == NO_ROW else self.row
+
+
+NO_ROW = 0xFFFF
+"""StatusV3.row when the player is on no row."""
+_PLAYER_STATES = frozenset(int(s) for s in PlayerState)
 
 
 @dataclass(frozen=True, slots=True)
 class RelayStatus(Message):
     """Relay -> ground station, twice a second (PROTOCOL.md section 6). 26 bytes; in a v3
-    session 36, with :class:`HoldReport` appended (``hold``; None = the v2 form)."""
+    session 39, with :class:`StatusV3` appended (``hold``; None = the v2 form)."""
 
     CMD = Cmd.RELAY_STATUS
     state: RelayState
@@ -505,7 +524,7 @@ class RelayStatus(Message):
     serial_tx_frames: int = 0
     serial_rx_frames: int = 0
     failsafe_count: int = 0
-    hold: HoldReport | None = None
+    hold: StatusV3 | None = None
 
     def __post_init__(self) -> None:
         if self.hold is None and self.state == RelayState.HOLD:
@@ -534,14 +553,19 @@ class RelayStatus(Message):
         h = self.hold
         if h is None:
             return v2
-        return v2 + _RELAY_STATUS_V3.pack(h.hold_count, h.hold_ms, h.hold_timeout_ms)
+        return v2 + _RELAY_STATUS_V3.pack(
+            h.hold_count, h.hold_ms, h.hold_timeout_ms, h.player, h.row
+        )
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        hold: HoldReport | None = None
+        hold: StatusV3 | None = None
         if len(args) > _RELAY_STATUS.size:
             _expect_len(args, _RELAY_STATUS.size + _RELAY_STATUS_V3.size, "RELAY_STATUS v3")
-            hold = HoldReport(*_RELAY_STATUS_V3.unpack_from(args, _RELAY_STATUS.size))
+            try:
+                hold = StatusV3(*_RELAY_STATUS_V3.unpack_from(args, _RELAY_STATUS.size))
+            except ValueError as exc:
+                raise _bad(RejectKind.BAD_VALUE, f"RELAY_STATUS v3: {exc}") from None
             args = args[: _RELAY_STATUS.size]
         _expect_len(args, _RELAY_STATUS.size, "RELAY_STATUS")
         state, up, uptime, accepted, rejected, tx, rx, failsafes = _RELAY_STATUS.unpack(args)
@@ -928,6 +952,133 @@ class JoinResponse(Message):
         return cls(bytes(args[:NONCE_BYTES]), bytes(args[NONCE_BYTES:]), status == Status.BUSY)
 
 
+# --------------------------------------------------------------------------- v3 tables
+
+TABLE_DIGEST_BYTES = 32
+"""A table's hash: SHA-256 of its bytes (PROTOCOL.md 8)."""
+MAX_CHUNK_BYTES = MAX_ARGS_LEN - _TABLE_CHUNK.size
+"""Bytes of table data in one TABLE_CHUNK (496)."""
+
+
+def _digest(v: bytes) -> None:
+    if not isinstance(v, bytes) or len(v) != TABLE_DIGEST_BYTES:
+        raise ValueError(f"digest must be {TABLE_DIGEST_BYTES} bytes")
+
+
+@dataclass(frozen=True, slots=True)
+class TableLoad(Message):
+    """``| size u32 | digest 32 B |``: v3, begin uploading a table of ``size`` bytes whose
+    SHA-256 is ``digest`` (any earlier upload is dropped). Answered by the relay (Ack)."""
+
+    CMD = Cmd.TABLE_LOAD
+    size: int
+    digest: bytes
+
+    def __post_init__(self) -> None:
+        _u32(self.size, "size")
+        _digest(self.digest)
+
+    def encode_args(self) -> bytes:
+        return _TABLE_CHUNK.pack(self.size) + self.digest
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, 4 + TABLE_DIGEST_BYTES, "TABLE_LOAD")
+        return cls(_TABLE_CHUNK.unpack_from(args)[0], bytes(args[4:]))
+
+
+@dataclass(frozen=True, slots=True)
+class TableChunk(Message):
+    """``| offset u32 | data 1..496 B |``: v3, table bytes at ``offset``. Answered with the
+    bytes the relay holds in one piece from 0 (:class:`TableChunkResponse`)."""
+
+    CMD = Cmd.TABLE_CHUNK
+    offset: int
+    data: bytes
+
+    def __post_init__(self) -> None:
+        _u32(self.offset, "offset")
+        if not 1 <= len(self.data) <= MAX_CHUNK_BYTES:
+            raise ValueError(f"a chunk holds 1..{MAX_CHUNK_BYTES} bytes")
+
+    def encode_args(self) -> bytes:
+        return _TABLE_CHUNK.pack(self.offset) + self.data
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        if len(args) <= _TABLE_CHUNK.size:
+            raise _bad(RejectKind.SHORT_ARGS, "TABLE_CHUNK: no data")
+        return cls(_TABLE_CHUNK.unpack_from(args)[0], bytes(args[_TABLE_CHUNK.size :]))
+
+
+@dataclass(frozen=True, slots=True)
+class TableStart(Message):
+    """``| digest 32 B |``: v3, play the uploaded table now, if its bytes hash to
+    ``digest`` and its rows are valid (:class:`TableStartResponse`)."""
+
+    CMD = Cmd.TABLE_START
+    digest: bytes
+
+    def __post_init__(self) -> None:
+        _digest(self.digest)
+
+    def encode_args(self) -> bytes:
+        return self.digest
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, TABLE_DIGEST_BYTES, "TABLE_START")
+        return cls(bytes(args))
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat(Message):
+    """v3, no args, never answered: the ground station supervises an onboard table."""
+
+    CMD = Cmd.HEARTBEAT
+
+
+@dataclass(frozen=True, slots=True)
+class TableChunkResponse(Message):
+    """``| received u32 |``: the table bytes the relay holds, contiguous from offset 0."""
+
+    CMD = Cmd.TABLE_CHUNK | RESPONSE_BIT
+    received: int
+
+    def __post_init__(self) -> None:
+        _u32(self.received, "received")
+
+    def encode_args(self) -> bytes:
+        return _TABLE_CHUNK.pack(self.received)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, _TABLE_CHUNK.size, "TABLE_CHUNK response")
+        return cls(_TABLE_CHUNK.unpack(args)[0])
+
+
+@dataclass(frozen=True, slots=True)
+class TableStartResponse(Message):
+    """``| rows u16 | duration_ms u32 |``: the table the relay now plays."""
+
+    CMD = Cmd.TABLE_START | RESPONSE_BIT
+    rows: int
+    duration_ms: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.rows <= 0xFFFF:
+            raise ValueError("rows does not fit in u16")
+        _u32(self.duration_ms, "duration_ms")
+
+    def encode_args(self) -> bytes:
+        return _TABLE_START.pack(self.rows, self.duration_ms)
+
+    @classmethod
+    def decode_args(cls, args: bytes) -> Self:
+        _expect_len(args, _TABLE_START.size, "TABLE_START response")
+        return cls(*_TABLE_START.unpack(args))
+
+
 # --------------------------------------------------------------------------- registry
 
 REQUESTS: dict[int, type[Message]] = {
@@ -949,6 +1100,10 @@ REQUESTS: dict[int, type[Message]] = {
         Hello,
         Challenge,
         Join,
+        TableLoad,
+        TableChunk,
+        TableStart,
+        Heartbeat,
     )
 }
 """Request classes by command id."""
@@ -971,21 +1126,36 @@ declaration of the request/response pairing (a non-OK answer is an :class:`Error
 SETPOINT and the relay-level commands have none."""
 
 
+RELAY_RESPONSE_TYPES: dict[int, type[Message]] = {
+    Cmd.TABLE_LOAD: Ack,
+    Cmd.TABLE_CHUNK: TableChunkResponse,
+    Cmd.TABLE_START: TableStartResponse,
+}
+"""The v3 relay-level requests the relay itself answers (PROTOCOL.md 8), the same way."""
+
+
 def response_type(request: Message) -> type[Message] | None:
-    """The class of ``request``'s OK response (:data:`RESPONSE_TYPES`), None if unanswered."""
-    return RESPONSE_TYPES.get(request.cmd)
+    """The class of ``request``'s OK response (:data:`RESPONSE_TYPES`,
+    :data:`RELAY_RESPONSE_TYPES`), None if unanswered."""
+    return RESPONSE_TYPES.get(request.cmd) or RELAY_RESPONSE_TYPES.get(request.cmd)
 
 
 RESPONSES: dict[int, type[Message]] = {
-    cls.CMD: cls for cls in RESPONSE_TYPES.values() if cls is not Ack
+    cls.CMD: cls
+    for cls in (*RESPONSE_TYPES.values(), *RELAY_RESPONSE_TYPES.values())
+    if cls is not Ack
 }
 """OK-response classes with arguments, by response cmd byte."""
 
 ACK_COMMANDS = frozenset(Cmd(c) for c, cls in RESPONSE_TYPES.items() if cls is Ack)
 """Commands whose OK response has no arguments."""
 
-ANSWERED_COMMANDS = frozenset(ACK_COMMANDS | {c & ~RESPONSE_BIT for c in RESPONSES})
+ANSWERED_COMMANDS = frozenset(
+    ACK_COMMANDS | {c for c, cls in RESPONSE_TYPES.items() if cls is not Ack}
+)
 """Commands that the controller answers (everything but SETPOINT and relay-level ones)."""
+RELAY_ANSWERED = frozenset(Cmd(c) for c in RELAY_RESPONSE_TYPES)
+"""v3 relay-level commands that the relay answers."""
 
 
 def to_frame(msg: Message, seq: int = 0) -> Frame:
@@ -1011,14 +1181,14 @@ def from_frame(frame: Frame) -> Message:
     base = frame.base_cmd
     if base == Cmd.JOIN:
         return JoinResponse.decode_with_status(frame.status, frame.args)
-    if base not in ANSWERED_COMMANDS:
+    if base not in ANSWERED_COMMANDS and base not in RELAY_ANSWERED:
         raise _bad(RejectKind.UNKNOWN_CMD, f"unknown response {frame.cmd:#04x}")
     if frame.status != Status.OK:
         if frame.status not in Status._value2member_map_ or frame.status == Status.BUSY:
             raise _bad(RejectKind.BAD_STATUS, f"unknown status {frame.status}")
         _expect_len(frame.args, 0, "error response")
         return ErrorResponse(base, Status(frame.status))
-    if base in ACK_COMMANDS:
+    if base in ACK_COMMANDS or RELAY_RESPONSE_TYPES.get(base) is Ack:
         _expect_len(frame.args, 0, f"{Cmd(base).name} response")
         return Ack(Cmd(base))
     return RESPONSES[frame.cmd].decode_args(frame.args)

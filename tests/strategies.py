@@ -73,7 +73,7 @@ requests = st.one_of(
         u32,
         u32,
         u32,
-        hold=st.builds(m.HoldReport, u32, u32, st.integers(0, 0xFFFF)),
+        hold=st.builds(m.StatusV3, u32, u32, st.integers(0, 0xFFFF)),
     ),
     st.builds(m.Hello, nonces, st.none() | st.integers(2, 255)),
     st.builds(m.Challenge, nonces, nonces, st.none() | st.integers(2, 255)),

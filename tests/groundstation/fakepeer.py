@@ -38,12 +38,12 @@ from shared.ids import PROTOCOL_V2, PROTOCOL_V3, Module, RelayState, SetpointFla
 from shared.messages import (
     Challenge,
     Hello,
-    HoldReport,
     Join,
     JoinResponse,
     Message,
     RelayStatus,
     Setpoint,
+    StatusV3,
     encode,
     from_frame,
 )
@@ -184,7 +184,7 @@ class FakePeer(asyncio.DatagramProtocol):
                 self.serial_up,
                 int(asyncio.get_running_loop().time() * 1000) & 0xFFFFFFFF,
                 failsafe_count=self.failsafe_count,
-                hold=HoldReport(self.hold_count, self.hold_ms, 3000) if v3 else None,
+                hold=StatusV3(self.hold_count, self.hold_ms, 3000) if v3 else None,
             )
         )
 

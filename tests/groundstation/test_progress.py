@@ -76,9 +76,9 @@ def test_the_terminal_line_counts_down_a_table_but_not_a_manual_flight() -> None
 def test_a_link_hold_is_shown_plainly() -> None:
     from groundstation.progress import link_text
     from shared.ids import RelayState
-    from shared.messages import HoldReport, RelayStatus
+    from shared.messages import RelayStatus, StatusV3
 
     _, session = _table_session()
     session.client.link_up = True
-    session.client.status = RelayStatus(RelayState.HOLD, True, hold=HoldReport(1, 700, 3000))
+    session.client.status = RelayStatus(RelayState.HOLD, True, hold=StatusV3(1, 700, 3000))
     assert "relay HOLD 0.7 s (link hold: level, height held)" in link_text(session)

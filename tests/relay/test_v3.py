@@ -6,13 +6,37 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 from shared.frame import Frame
-from shared.ids import PROTOCOL_V2, PROTOCOL_V3, Cmd, RelayState, SetpointFlag
-from shared.messages import Challenge, Setpoint, f32, from_frame
+from shared.ids import (
+    PROTOCOL_V2,
+    PROTOCOL_V3,
+    Cmd,
+    PlayerState,
+    RelayState,
+    SetpointFlag,
+    Status,
+)
+from shared.messages import (
+    Ack,
+    Challenge,
+    ErrorResponse,
+    Heartbeat,
+    Message,
+    Setpoint,
+    TableChunk,
+    TableChunkResponse,
+    TableLoad,
+    TableStart,
+    TableStartResponse,
+    f32,
+    from_frame,
+)
+from shared.onboard_table import encode_rows, setpoint_row, table_digest
 from tests.relay.conftest import Rig, running_rig
 from tests.relay.helpers import Ground
 from tests.relay.test_sessions import _rejected
@@ -49,6 +73,10 @@ async def test_negotiation_v2_and_v3_with_the_real_relay(rig: Rig) -> None:
     await v2.next_status()
     assert 7 not in [f.seq for _, f in rig.pty.frames]
     assert await _rejected(rig, "bad_value") == 1  # as in v2: a reserved bit, dropped
+    v2.send(TableLoad(len(TABLE), table_digest(TABLE)), seq=8)  # v3 only: unknown in v2
+    await v2.next_status()
+    assert not [f for _, f in v2.frames() if f.base_cmd == Cmd.TABLE_LOAD]
+    assert await _rejected(rig, "unknown_cmd") == 1
     v3 = await Ground.open(rig.key, rig.relay.listen, version=PROTOCOL_V3)
     try:
         await _join(v3, rig)
@@ -130,3 +158,129 @@ async def test_a_hold_becomes_failsafe_after_hold_timeout(tmp_path: Path) -> Non
         st = await g.next_status()
         assert st.state == RelayState.FAILSAFE and st.failsafe_count == 1
         assert st.hold is not None and st.hold.hold_ms == 1000
+
+
+# ---------------------------------------------------------------------- tables onboard
+
+
+TABLE = encode_rows(
+    [
+        setpoint_row(0.6, Setpoint(0.5, 0.0, 0.0, 10.0, ARM)),
+        setpoint_row(1.4, Setpoint(0.55, 4.0, 0.0, 10.0, ARM)),
+    ]
+)
+
+
+async def _ask(g: Ground, msg: Message, seq: int) -> Message:
+    """A relay-level request of the v3 session and the relay's answer to it."""
+    g.send(msg, seq=seq)
+
+    def answer() -> Message | None:
+        for _, f in g.frames():
+            if f.is_response and f.seq == seq and f.base_cmd == msg.cmd:
+                return from_frame(f)
+        return None
+
+    await g.wait(lambda: answer() is not None, 3.0)
+    got = answer()
+    assert got is not None
+    return got
+
+
+async def _upload_and_start(g: Ground) -> TableStartResponse:
+    digest = table_digest(TABLE)
+    assert await _ask(g, TableLoad(len(TABLE), digest), 10) == Ack(Cmd.TABLE_LOAD)
+    half = len(TABLE) // 2
+    assert await _ask(g, TableChunk(0, TABLE[:half]), 11) == TableChunkResponse(half)
+    assert await _ask(g, TableChunk(0, TABLE[:half]), 12) == TableChunkResponse(half)  # dup
+    assert await _ask(g, TableChunk(half, TABLE[half:]), 13) == TableChunkResponse(len(TABLE))
+    started = await _ask(g, TableStart(digest), 14)
+    assert isinstance(started, TableStartResponse), started
+    return started
+
+
+async def _heartbeats(g: Ground, seconds: float, seq0: int = 100) -> None:
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    for k in range(round(seconds * 10)):
+        g.send(Heartbeat(), seq=seq0 + k)
+        await asyncio.sleep(max(0.0, start + (k + 1) * 0.1 - loop.time()))
+
+
+def _table_frames(pty_frames: list[tuple[float, Frame]]) -> list[tuple[float, Setpoint]]:
+    return [(t, sp) for t, sp in _own(pty_frames, ARM) if sp.power > 0.4]
+
+
+async def test_table_upload_refusals_then_play_through_a_short_supervision_gap(
+    tmp_path: Path,
+) -> None:
+    """Upload (a duplicated chunk, a bad hash refused and the upload dropped), play: the
+    rows on serial at 10 Hz on the relay's own schedule, row reports in the status; 0.8 s
+    without heartbeats (a hold shorter than hold_timeout 1 s): the table goes on; its
+    end: the relay disarms."""
+    async with v3_rig(tmp_path) as (rig, g):
+        g.send(Setpoint(0.0, 0.0, 0.0, 10.0, ARM), seq=1)  # armed at zero power
+        await rig.pty.wait_frames(1)
+        digest = table_digest(TABLE)
+        assert await _ask(g, TableLoad(len(TABLE), digest), 2) == Ack(Cmd.TABLE_LOAD)
+        assert await _ask(g, TableChunk(0, TABLE), 3) == TableChunkResponse(len(TABLE))
+        refused = await _ask(g, TableStart(bytes(32)), 4)  # not the hash announced
+        assert refused == ErrorResponse(Cmd.TABLE_START, Status.BAD_ARGS)
+        assert await _ask(g, TableStart(digest), 5) == ErrorResponse(
+            Cmd.TABLE_START, Status.NOT_ALLOWED
+        )  # the refused upload is gone
+        n = len(rig.pty.frames)
+        started = await _upload_and_start(g)
+        assert started == TableStartResponse(2, 2000)
+        await _heartbeats(g, 0.8)
+        await asyncio.sleep(0.8)  # the stimulus: 0.8 s without heartbeats
+        await _heartbeats(g, 0.6, seq0=200)
+        async with asyncio.timeout(5):
+            while not any(sp.flags == 0 for _, sp in _own(rig.pty.frames[n:], 0)):
+                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+        played = _table_frames(rig.pty.frames[n:])
+        assert 18 <= len(played) <= 21  # 2 s at 10 Hz, through the gap
+        gaps = [b[0] - a[0] for a, b in itertools.pairwise(played)]
+        assert max(gaps) < 0.25
+        assert not _own(rig.pty.frames[n:], ARM_HOLD) and not _own(rig.pty.frames[n:], ARM_FS)
+        statuses = [s.hold for s in g.session_statuses() if s.hold is not None]
+        assert {h.row for h in statuses if h.player == PlayerState.PLAYING} <= {0, 1}
+        assert any(s.hold_count >= 1 for s in statuses)  # the supervision hold
+        st = await g.next_status()
+        assert st.hold is not None and st.hold.player == PlayerState.DONE
+        assert st.failsafe_count == 0
+
+
+async def test_abort_during_play_and_supervision_lost_mid_table(tmp_path: Path) -> None:
+    """A ground-station setpoint (the abort's FAILSAFE) stops the table at once and is
+    forwarded; a second table with no heartbeats for the whole hold: FAILSAFE (land)
+    after link_timeout + hold_timeout, the player stopped."""
+    async with v3_rig(tmp_path) as (rig, g):
+        g.send(Setpoint(0.0, 0.0, 0.0, 10.0, ARM), seq=1)
+        await rig.pty.wait_frames(1)
+        await _upload_and_start(g)
+        await _heartbeats(g, 0.3)
+        g.send(Setpoint(0.5, 0.0, 0.0, 10.0, ARM_FS), seq=50)  # abort = land
+        async with asyncio.timeout(3):
+            while 50 not in [f.seq for _, f in rig.pty.frames]:
+                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+        i = [f.seq for _, f in rig.pty.frames].index(50)
+        assert not _table_frames(rig.pty.frames[i + 1 :])
+        st = await g.next_status()
+        assert st.hold is not None and st.hold.player == PlayerState.STOPPED
+        # control back (3 setpoints, the gs's own FAILSAFE set none: LINKED), a new table
+        for seq in (51, 52, 53):
+            g.send(Setpoint(0.0, 0.0, 0.0, 10.0, ARM), seq=seq)
+        await g.wait(lambda: "table stopped" in rig.relay.log())
+        await _upload_and_start(g)
+        n = len(rig.pty.frames)
+        t0 = time.monotonic()
+        async with asyncio.timeout(5):  # no heartbeat at all from now on
+            while not _own(rig.pty.frames[n:], ARM_FS):
+                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+        fs = _own(rig.pty.frames[n:], ARM_FS)
+        assert 1.3 <= fs[0][0] - t0 <= 1.5 + 0.4  # 0.5 + 1.0 s
+        st = await g.next_status()
+        assert st.state == RelayState.FAILSAFE
+        assert st.hold is not None and st.hold.player == PlayerState.STOPPED
+        assert "supervision lost" in rig.relay.log()
