@@ -20,7 +20,14 @@ from groundstation import admin, helptext, operator_cli
 from groundstation.admin_commands import run_admin
 from groundstation.client import ControllerError, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
-from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, EXIT_USAGE
+from groundstation.flight import (
+    EXIT_ABORTED,
+    EXIT_ERROR,
+    EXIT_LINK,
+    EXIT_OK,
+    EXIT_USAGE,
+    FlightSession,
+)
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.options import PROG, VERSION, Options, UsageError, err
 from groundstation.session import check_link, fly_session, print_flight_report
@@ -29,6 +36,7 @@ from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
 from shared.errors import QuadlinkError
 from shared.extras import MissingExtra
+from shared.ids import PROTOCOL_V3
 from shared.models import HostPort, parse_hostport
 
 if TYPE_CHECKING:
@@ -163,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
     s.add_argument("table", type=Path)
+    s.add_argument(
+        "--stream",
+        action="store_true",
+        help="send the rows from here at 10 Hz (default over a v3 relay: the relay plays it)",
+    )
 
     s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
     s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
@@ -293,8 +306,22 @@ def cmd_fly(args: Options) -> int:
     table = _load(path, args.need_flight().max_tilt_deg)  # the whole table, before anything is sent
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
+
+    async def runner(session: FlightSession) -> int:
+        client = session.client
+        if not args.stream and (client.version or 0) >= PROTOCOL_V3:
+            from groundstation.onboard_pilot import OnboardTablePilot, table_bytes, upload_table
+
+            data = table_bytes(table)
+            await upload_table(client, data)  # before anything is armed
+            session.pilot = OnboardTablePilot(table, client, data)
+            msg = f"table uploaded to the relay ({len(table.rows)} rows, {len(data)} bytes)"
+            session.flog.event("table_uploaded", msg)
+            print(f"{msg}; the relay plays it, this station supervises", file=sys.stderr)
+        return await session.run()
+
     return asyncio.run(
-        fly_session(args, key, "table", lambda: TablePilot(table), str(path), preflight=pre)
+        fly_session(args, key, "table", lambda: TablePilot(table), str(path), runner, preflight=pre)
     )
 
 

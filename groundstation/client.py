@@ -60,6 +60,7 @@ from shared.handshake import Busy, ClientHandshake, Joined, Reply, Step
 from shared.ids import PROTOCOL_V3, PROTOCOL_VERSION, RESPONSE_BIT, Cmd, RelayState, Status
 from shared.messages import (
     ErrorResponse,
+    Heartbeat,
     Message,
     RelayStatus,
     Setpoint,
@@ -475,6 +476,13 @@ class LinkClient:
         seq = self._next_seq()
         self._send(sp, seq)
         self.setpoints_sent += 1
+        return seq
+
+    def send_heartbeat(self) -> int:
+        """Send one HEARTBEAT (v3: the supervision of a table played on the relay; never
+        answered); returns its seq."""
+        seq = self._next_seq()
+        self._send(Heartbeat(), seq)
         return seq
 
     async def handshake_round(self, timeout_s: float) -> Joined | Busy | None:

@@ -139,6 +139,9 @@ class Command:
     setpoint: Setpoint
     source: str
     row: int | None = None
+    heartbeat: bool = False
+    """The relay plays ``setpoint`` itself (a v3 onboard table): send a HEARTBEAT instead;
+    the log's setpoint record (source ``onboard``) is the row the relay flies."""
 
 
 class Pilot(Protocol):
@@ -387,7 +390,7 @@ class FlightSession:
     def _send(self, cmd: Command) -> None:
         sp = cmd.setpoint
         try:
-            seq = self.client.send_setpoint(sp)
+            seq = self.client.send_heartbeat() if cmd.heartbeat else self.client.send_setpoint(sp)
         except Exception as exc:  # a socket error must not stop the stream
             log.warning("setpoint not sent: %s", exc)
             return

@@ -96,6 +96,7 @@ class Options:
     flight: FlightOptions | None = None
     # the commands' own arguments
     table: Path | None = None  # check, fly
+    stream: bool = False  # fly: stream the rows (not played by a v3 relay)
     max_tilt_deg: float = DEFAULT_MAX_TILT_DEG  # check
     sim: bool = False  # check --sim; the link's own is link.sim
     seed: int = 1  # check --sim, sim
@@ -171,6 +172,7 @@ class Options:
             link=link,
             flight=flight,
             table=get("table"),
+            stream=bool(getattr(ns, "stream", False)),
             max_tilt_deg=get("max_tilt", DEFAULT_MAX_TILT_DEG),
             sim=bool(get("sim", False)),
             seed=get("seed", 1),

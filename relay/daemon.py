@@ -534,7 +534,7 @@ class Relay:
         """Timer callback at the player's deadline: write its row, re-arm."""
         self._player_timer = None
         p = self.player
-        if p is None or not p.playing:
+        if p is None or not p.active:
             return
         frame = p.poll(self.loop.time())
         if frame is not None:
@@ -542,7 +542,7 @@ class Relay:
             self.backend.send(frame, setpoint=True)
             if p.setpoint is not None:
                 self.wd.played(p.setpoint)
-        if not p.playing:
+        if not p.active:
             self.wd.stop_playback()
             log.info("table: %s", p.state.name.lower())
             return

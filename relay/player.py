@@ -106,10 +106,16 @@ class Player:
 
     @property
     def playing(self) -> bool:
+        """Rows still to play (a ground-station setpoint stops the table only then)."""
         return self.state == PlayerState.PLAYING
 
+    @property
+    def active(self) -> bool:
+        """Still writing: rows, or the disarms after the last one."""
+        return self.playing or (self.state == PlayerState.DONE and self._disarms < END_DISARMS)
+
     def deadline(self) -> float:
-        return self._next if self.playing else math.inf
+        return self._next if self.active else math.inf
 
     def stop(self, why: str) -> None:
         if self.playing:
@@ -123,16 +129,15 @@ class Player:
 
     def poll(self, now: float) -> bytes | None:
         """The frame to write at ``now`` (None: not yet, or done)."""
-        if not self.playing or now < self._next:
+        if not self.active or now < self._next:
             return None
         k = math.floor((now - self.start) / self.period_s + 1e-9)
         self._next = self.start + (k + 1) * self.period_s
         i = self.row_at(k * self.period_s)
-        if i is None:
+        if i is None:  # the table is over: DONE, and the disarm, END_DISARMS times
             self._disarms += 1
             self.setpoint = DISARM
-            if self._disarms >= END_DISARMS:
-                self.state = PlayerState.DONE
+            self.state = PlayerState.DONE
             return encode(DISARM)
         row = self.rows[i]
         self.row = i

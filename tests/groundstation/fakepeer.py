@@ -88,6 +88,9 @@ class FakePeer(asyncio.DatagramProtocol):
         """The hold report of a v3 session's statuses (set by a test)."""
         self.v2_only = False
         """Behave as a version-2 relay: drop HELLOs with a version byte."""
+        self.version = PROTOCOL_V2
+        """The highest version it offers to a HELLO with a version byte (3: link holds in
+        its statuses; it plays no tables, so a table flight needs ``--stream``)."""
         self.handshakes: list[int] = []
         """Cmd of every handshake datagram received (HELLO, JOIN)."""
         self.transport: asyncio.DatagramTransport | None = None
@@ -159,8 +162,8 @@ class FakePeer(asyncio.DatagramProtocol):
                 return  # a v2 relay drops a HELLO with a version byte (long_args)
             nonce_r = new_nonce()
             self.challenges[nonce_r] = msg.nonce_g
-            self.versions[nonce_r] = msg.session_version()
-            echo = None if msg.version is None else msg.session_version()
+            self.versions[nonce_r] = msg.session_version(self.version)
+            echo = None if msg.version is None else msg.session_version(self.version)
             reply: Message = Challenge(msg.nonce_g, nonce_r, echo)
         elif isinstance(msg, Join) and self.challenges.pop(msg.nonce_r, None) == msg.nonce_g:
             version = self.versions.pop(msg.nonce_r)

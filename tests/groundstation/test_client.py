@@ -94,6 +94,7 @@ async def test_timeout_retry_and_error_status(peer: FakePeer, client: LinkClient
 
 
 async def test_v3_session_with_a_v3_relay(peer: FakePeer, client: LinkClient) -> None:
+    peer.version = PROTOCOL_V3
     await client.check_link(2.0)
     assert client.version == PROTOCOL_V3
     assert peer.session is not None and peer.session.key == client.session.key  # type: ignore[union-attr]

@@ -23,7 +23,7 @@ import pytest
 
 from shared.envelope import Direction, Opener, write_key_file
 from shared.frame import decode_frame
-from shared.ids import Cmd, RelayState, SetpointFlag
+from shared.ids import PROTOCOL_V3, Cmd, RelayState, SetpointFlag
 from shared.messages import Setpoint
 
 from .fakepeer import FakePeer, start_peer
@@ -302,7 +302,8 @@ async def test_a_relay_hold_is_ridden_through_and_told(
 ) -> None:
     """v3: HOLD from the relay is not a failure; the table goes on, the operator reads
     one line when it is over, the log has the hold record; only stage 2 aborts."""
-    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,3")
+    peer.version = PROTOCOL_V3
+    proc = await fly_table(peer, keyfile, tmp_path, "50,0,0,0,3", "--stream")
     peer.hold_count, peer.hold_ms = 1, 400
     peer.report(RelayState.HOLD)
     peer.hold_ms = 700

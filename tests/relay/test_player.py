@@ -66,7 +66,7 @@ def test_player_writes_each_row_on_its_exact_grid_then_disarms() -> None:
     p = Player(ROWS, 100.0)
     out = []
     t = 100.0
-    while p.playing:
+    while p.active:
         frame = p.poll(t)
         if frame is not None:
             out.append((round(t - 100.0, 3), p.row, decode(frame)))
