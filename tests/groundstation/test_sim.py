@@ -65,10 +65,38 @@ async def start_sim_flight(
     return proc, lines
 
 
-async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
+async def test_table_played_by_the_relay_end_to_end(tmp_path: Path) -> None:
+    """v3 (PROTOCOL.md 8): the table is uploaded and the real relay plays it; the flight
+    log has the upload, the start and the relay's row reports; the relay's own disarm at
+    the end is the table's end."""
     table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n40,0,5,0,1\n")
     logs = tmp_path / "logs"
-    rc, out, err = await run_in(tmp_path, "fly", str(table), "--sim", "--log", str(logs))
+    rc, out, err = await run_in(
+        tmp_path, "fly", str(table), "--sim", "--log", str(logs), "--no-plot"
+    )
+    assert rc == 0, err
+    assert "table uploaded to the relay (2 rows, 46 bytes)" in err
+    assert out.startswith("flight report: completed (exit 0)")
+    (log,) = logs.glob("*-t.jsonl")
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    names = [r["name"] for r in recs if r["type"] == "event"]
+    assert names.index("armed") < names.index("table_started")
+    assert "table_uploaded" in names and "abort" not in names
+    src = [r["source"] for r in recs if r["type"] == "setpoint"]
+    assert "table" not in src and 18 <= src.count("onboard") <= 30
+    rows = [r["row"] for r in recs if r["type"] == "relay_status" and r.get("player") == 3]
+    assert set(rows) <= {0, 1} and rows == sorted(rows) and 1 in rows
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"
+    assert leftovers(tmp_path) == []
+
+
+async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
+    """--stream: the rows sent from here at 10 Hz (what a v2 relay gets)."""
+    table = write_table(tmp_path / "t.csv", "30,0,0,0,1\n40,0,5,0,1\n")
+    logs = tmp_path / "logs"
+    rc, out, err = await run_in(
+        tmp_path, "fly", str(table), "--sim", "--log", str(logs), "--stream"
+    )
     assert rc == 0, err
     # what happened first, in words: 30-40 % is below the simulated hover power
     assert out.startswith("flight report: completed (exit 0): armed but never left the ground")
