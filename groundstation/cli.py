@@ -22,6 +22,7 @@ from groundstation.client import ControllerError, LinkError, RequestTimeout
 from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, EXIT_USAGE
 from groundstation.logreader import LogInvalid, read_log
+from groundstation.mavlink_udp import MavlinkUrl, MavlinkUrlError, parse_mavlink_url
 from groundstation.options import PROG, VERSION, Options, UsageError, err
 from groundstation.session import check_link, fly_session, print_flight_report
 from groundstation.sim import SimError
@@ -86,6 +87,23 @@ def _tilt(text: str) -> float:
     return v
 
 
+def _mavlink_url(text: str) -> MavlinkUrl:
+    try:
+        return parse_mavlink_url(text)
+    except MavlinkUrlError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _sysid(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"{text}: a MAVLink system id is 1..255")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="quadlink ground station")
     p.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
@@ -145,6 +163,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--failsafe-duration", type=_positive, metavar="S", help="abort backstop (120)")
     g.add_argument("--no-plot", action="store_true", help="do not draw the flight picture")
 
+    mav = _Parser(add_help=False)
+    g = mav.add_argument_group('MAVLink (docs/OPERATOR.md "With QGroundControl or MAVProxy")')
+    g.add_argument(
+        "--mavlink",
+        type=_mavlink_url,
+        metavar="URL",
+        help="also a MAVLink 2 endpoint for a GCS (telemetry, parameters, DISARM): "
+        "udpout:HOST:PORT or udpin:HOST:PORT",
+    )
+    g.add_argument("--sysid", type=_sysid, metavar="N", help="the vehicle's MAVLink system id (1)")
+
     js = _Parser(add_help=False)
     js.add_argument("--json", action="store_true", help="machine-readable output")
 
@@ -160,10 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
 
-    s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
+    s = sub.add_parser("fly", parents=[link, fly, mav], help="fly a setpoint table")
     s.add_argument("table", type=Path)
 
-    s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
+    s = sub.add_parser("joystick", parents=[link, fly, mav], help="fly from a gamepad")
     s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
     s.add_argument(
         "--keyboard", action="store_true", help="fly from the terminal's keyboard, no gamepad"
@@ -174,6 +203,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--list-duration", type=_positive, metavar="S", help="stop --list-devices after S seconds"
     )
+
+    s = sub.add_parser(
+        "mavlink", parents=[link, fly], help="a MAVLink GCS (QGroundControl, MAVProxy) flies"
+    )
+    s.add_argument("url", type=_mavlink_url)
+    s.add_argument("--sysid", type=_sysid, metavar="N", help="the vehicle's MAVLink system id (1)")
 
     sub.add_parser("modules", parents=[link, js], help="list the controller's modules")
     s = sub.add_parser("param", help="list, read and set controller parameters")
@@ -315,6 +350,16 @@ def cmd_joystick(args: Options) -> int:
     return asyncio.run(joystick_flight.fly(args, key, mapping))
 
 
+def cmd_mavlink(args: Options) -> int:
+    from groundstation.mavlink_pilot import MavlinkPilot, mavlink_mapping
+    from groundstation.mavlink_translate import mavlink_module
+
+    mavlink_module()  # the [mavlink] extra, before anything starts
+    mapping = mavlink_mapping(args.need_flight().max_tilt_deg)
+    key = check_link(args.need_link())
+    return asyncio.run(fly_session(args, key, "mavlink", lambda: MavlinkPilot(mapping), None))
+
+
 def cmd_admin(args: Options) -> int:
     key = check_link(args.need_link())
     if args.need_link().sim:
@@ -351,6 +396,7 @@ COMMANDS: dict[str, Callable[[Options], int]] = {
     "check": cmd_check,
     "fly": cmd_fly,
     "joystick": cmd_joystick,
+    "mavlink": cmd_mavlink,
     "modules": cmd_admin,
     "param": cmd_admin,
     "errors": cmd_admin,
@@ -410,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)  # LOG:LINE: message, like a table's errors
         return EXIT_USAGE
     except (LinkError, SimError) as exc:
-        flying = opts.command in ("fly", "joystick")
+        flying = opts.command in ("fly", "joystick", "mavlink")
         _err(f"{exc}{'; not arming' if flying else ''}")
         return EXIT_LINK
     except admin.AdminError as exc:

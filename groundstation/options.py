@@ -21,6 +21,7 @@ from typing import Any
 from groundstation.client import LISTEN_TIMEOUT_S
 from groundstation.config import DEFAULT_HELLO_TIMEOUT_S
 from groundstation.flight import DEFAULT_FAILSAFE_DURATION_S, DEFAULT_FAILSAFE_POWER
+from groundstation.mavlink_udp import MavlinkUrl
 from shared.models import DEFAULT_MAX_TILT_DEG, HostPort
 
 
@@ -82,6 +83,10 @@ class FlightOptions:
     failsafe_power: float = DEFAULT_FAILSAFE_POWER
     failsafe_duration_s: float = DEFAULT_FAILSAFE_DURATION_S
     no_plot: bool = False
+    mavlink: MavlinkUrl | None = None
+    """``--mavlink URL`` (``groundstation mavlink URL``): the MAVLink endpoint of the flight."""
+    sysid: int = 1
+    """The vehicle's MAVLink system id (``--sysid``)."""
 
 
 @dataclass(frozen=True)
@@ -162,6 +167,8 @@ class Options:
                 failsafe_power=get("failsafe_power", DEFAULT_FAILSAFE_POWER),
                 failsafe_duration_s=get("failsafe_duration", DEFAULT_FAILSAFE_DURATION_S),
                 no_plot=bool(ns.no_plot),
+                mavlink=get("mavlink", get("url")),
+                sysid=get("sysid", 1),
             )
         return cls(
             command=ns.command,

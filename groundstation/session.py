@@ -36,6 +36,7 @@ from shared.extras import MissingExtra
 from shared.models import HostPort
 
 if TYPE_CHECKING:
+    from groundstation.mavlink import MavlinkEndpoint
     from groundstation.preflight import PreflightResult
 
 _err = err
@@ -144,6 +145,22 @@ async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) ->
     return dash
 
 
+async def _mavlink(args: FlightOptions, stack: contextlib.AsyncExitStack) -> MavlinkEndpoint | None:
+    """``--mavlink URL``: the flight's MAVLink endpoint (groundstation/mavlink.py), open."""
+    if args.mavlink is None:
+        return None
+    from groundstation.mavlink import MavlinkEndpoint
+    from groundstation.mavlink_udp import MavlinkSocketError
+
+    ep = MavlinkEndpoint(args.mavlink, args.sysid)
+    try:
+        await ep.open()
+    except MavlinkSocketError as exc:
+        raise UsageError(str(exc)) from None
+    stack.push_async_callback(ep.close)
+    return ep
+
+
 def _install_abort(session: FlightSession) -> Callable[[], None]:
     loop = asyncio.get_running_loop()
 
@@ -217,11 +234,14 @@ async def fly_session(
     link_opts, args = opts.need_link(), opts.need_flight()
 
     async with contextlib.AsyncExitStack() as stack:
+        mav = await _mavlink(args, stack)  # its socket before anything starts
         link = await stack.enter_async_context(open_link(link_opts, key, args))
         await _failsafe_settings(args, link)  # before anything is armed
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
         label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl
+        if mav is not None:
+            mav.also, dash = dash, mav  # the GCS gets every record, then the dashboard
         try:
             flog = FlightLog(args.log, label, dash)
         except OSError as exc:
@@ -253,6 +273,9 @@ async def fly_session(
             baseline=baseline,
             on_update=progress.update,
         )
+        if mav is not None:
+            mav.attach(session)
+            print(f"mavlink: {mav.url} (system {mav.sysid}): {mav.control_line()}", file=sys.stderr)
         remove = _install_abort(session)
         feed_task: asyncio.Task[None] | None = None
         if link.sim is not None and link.sim.truth_log is not None:

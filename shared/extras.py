@@ -11,6 +11,7 @@ EXTRA_OF: dict[str, str] = {
     "imufusion": "bench",
     "ahrs": "bench",
     "numpy": "bench",
+    "pymavlink": "mavlink",
 }
 
 
