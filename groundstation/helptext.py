@@ -34,6 +34,8 @@ POSITIONALS: dict[tuple[str, str], str] = {
     ("param set", "value"): "the new value (an integer for i32 parameters)",
     ("plot", "logfile"): "flight log (flights/*.jsonl)",
     ("replay", "logfile"): "flight log (flights/*.jsonl)",
+    ("mavlink", "url"): "where the GCS is: udpout:HOST:PORT (QGroundControl/MAVProxy listening "
+    "there, 14550 by default) or udpin:HOST:PORT (wait here for a GCS to send first)",
     ("report", "logfile"): "flight log (flights/*.jsonl); its -truth.jsonl beside it is used",
 }
 
@@ -51,12 +53,19 @@ EXAMPLES: dict[str, list[str]] = {
         "groundstation fly tables/square.csv --sim",
         f"groundstation fly tables/hover-test.csv {_LINK} --max-tilt 10",
         "groundstation fly tables/square.csv --sim --dashboard 127.0.0.1:8765",
+        "groundstation fly tables/square.csv --sim --mavlink udpout:127.0.0.1:14550  # QGC watches",
+    ],
+    "mavlink": [
+        "groundstation mavlink udpout:127.0.0.1:14550 --sim  # QGC/MAVProxy on this PC flies",
+        f"groundstation mavlink udpout:127.0.0.1:14550 {_LINK} --max-tilt 10",
+        "groundstation mavlink udpin:0.0.0.0:14551 --sim --sysid 2   # a GCS sends to :14551",
     ],
     "joystick": [
         "groundstation joystick --list-devices",
         "groundstation joystick --sim",
         "groundstation joystick --keyboard --sim",
         f"groundstation joystick {_LINK} --max-tilt 10",
+        "groundstation joystick --keyboard --sim --mavlink udpout:127.0.0.1:14550",
     ],
     "modules": ["groundstation modules --sim", f"groundstation modules {_LINK} --json"],
     "param": [

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 
 from groundstation.flight import (
+    DEFAULT_FAILSAFE_DURATION_S,
     Command,
     FlightSession,
     Phase,
@@ -188,7 +189,7 @@ class MavlinkPilot:
         silent = self.silent_for()
         if self.landing:
             session = self.session
-            duration = session.failsafe_duration if session is not None else 0.0
+            duration = session.failsafe_duration if session else DEFAULT_FAILSAFE_DURATION_S
             if self.now() - self._land_t >= duration:
                 self._event("abort_timeout", f"no touchdown in {duration:g} s: disarming")
                 self.disarm()
