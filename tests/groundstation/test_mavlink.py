@@ -258,12 +258,14 @@ def test_manual_control_tilts_the_vehicle_and_its_silence_holds_then_lands_it(ri
     gcs.recv(["HEARTBEAT"], 2.0, sticks=(0.0, 0.0))
     gcs.command(ARM_DISARM, 1)
     assert gcs.ack().result == ACCEPTED
-    # climb to a metre (the controller's own height, VFR_HUD), then roll right on the stick
-    gcs.recv(["VFR_HUD"], 15.0, lambda m: m.alt > 1.0, (0.72, 0.0))
+    # climb (hover is about 50 % power: thrust 70 % is 55 %) to 0.3 m of the controller's
+    # own height (VFR_HUD), then roll right on the stick at a little below hover, so that
+    # the hold and the landing that follow start low (the descent is 1 m/s)
+    gcs.recv(["VFR_HUD"], 15.0, lambda m: m.alt > 0.3, (0.70, 0.0))
     rolls: list[float] = []
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 1.5:
-        rolls.append(gcs.recv(["ATTITUDE"], 2.0, sticks=(0.68, 0.7)).roll)
+    while time.monotonic() - t0 < 1.2:
+        rolls.append(gcs.recv(["ATTITUDE"], 2.0, sticks=(0.63, 0.7)).roll)
     assert max(rolls) > math.radians(6.0), [round(math.degrees(r), 1) for r in rolls]
     # silence: hold (CRITICAL), then land (EMERGENCY), then the controller disarms itself
     gcs.said(lambda t: t.startswith("mavlink_hold"), 3.0)
@@ -281,7 +283,7 @@ def test_manual_control_tilts_the_vehicle_and_its_silence_holds_then_lands_it(ri
     est_x = max(r["est_angles"][0] for r in armed)
     assert abs(math.degrees(max(rolls)) - est_x) < 2.0, (math.degrees(max(rolls)), est_x)
     assert abs(math.degrees(max(rolls)) - true_x) < 3.0, (math.degrees(max(rolls)), true_x)
-    assert max(r["position"][2] for r in recs) > 1.0
+    assert max(r["position"][2] for r in recs) > 0.5
     last = recs[-1]
     assert not last["armed"] and last["position"][2] < 0.3
     assert abs(last["true_angles"][0]) < 3.0

@@ -129,7 +129,7 @@ def roundtrip(msgs: list[Any]) -> list[Any]:
     """Pack with the vehicle's codec, parse as a GCS would."""
     codec = MavCodec(1)
     gcs = m.MAVLink(None)
-    out = []
+    out: list[Any] = []
     for msg in msgs:
         data = codec.encode(msg)
         assert data[0] == 0xFD, "MAVLink 2"
