@@ -86,8 +86,9 @@ async def main() -> int:
             await say("param show ATC_ANGLE_KP")
             m = await _until(mp.stdout, r"ATC_ANGLE_KP\s+(\S+)", seen)
             step("param show", f"ATC_ANGLE_KP = {m.group(1)}")
-            await say("param set ATC_ANGLE_KP 8.5")
-            await say("param fetch ATC_ANGLE_KP")
+            await say("param set ATC_ANGLE_KP 8.5")  # MAVProxy sends it from its idle loop
+            await _until(mp.stdout, r"AP: mavlink_param_set: .*\(ATC_ANGLE_KP\)", seen)
+            await say("param fetch ATC_ANGLE_KP")  # then read it back from the controller
             m = await _until(mp.stdout, r"ATC_ANGLE_KP = (\S+)", seen)
             applied = float(m.group(1))
             ok = ok and abs(applied - 8.5) < 1e-4

@@ -30,7 +30,7 @@ from groundstation.logreader import read_log
 from shared.quaternion import normalize, tilt_deg, tilt_error_deg, wrap_deg
 
 AXES = ("angle_x", "angle_y", "angle_z")
-FLYING_SOURCES = frozenset({"table", "joystick"})
+FLYING_SOURCES = frozenset({"table", "joystick", "mavlink"})
 LIFT_OFF_HEIGHT_M = 0.05
 """A vehicle whose height never reaches this stayed on the ground."""
 SIM_HOVER_POWER_PCT = 50.0
