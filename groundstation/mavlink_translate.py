@@ -256,6 +256,7 @@ class Translator:
         self._t0 = clock()
         self.view = VehicleView()
         self._text_id = 0
+        self._last_error = ""
 
     def _boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000.0) & 0xFFFFFFFF
@@ -348,7 +349,8 @@ class Translator:
         elif kind == "event":
             return self._event(str(rec.get("name", "")), str(rec.get("detail", "")))
         elif kind == "error":
-            return self.statustext(ERROR, str(rec.get("message", "")))
+            self._last_error = str(rec.get("message", ""))
+            return self.statustext(ERROR, self._last_error)
         return []
 
     def _event(self, name: str, detail: str) -> list[Any]:
@@ -363,6 +365,8 @@ class Translator:
             v.hold = True
         elif name == "mavlink_control_back":
             v.hold = False
+        if detail and detail == self._last_error:
+            return []  # the error record just before said it (arm_failed repeats it)
         return self.event_text(name, detail)
 
     def _attitude(self) -> list[Any]:

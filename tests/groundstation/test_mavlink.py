@@ -326,3 +326,55 @@ def test_fly_with_mavlink_the_table_flies_and_the_gcs_may_only_disarm(tmp_path: 
     text = err.read_text()
     assert "mavlink: udpout:127.0.0.1" in text and "the table flies" in text
     assert "flight aborted (MAVLink DISARM from system 255)" in text
+
+
+def test_joystick_with_mavlink_the_keyboard_flies_and_the_gcs_may_only_disarm(
+    tmp_path: Path,
+) -> None:
+    port = free_udp_port()
+    conn = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{port}", source_system=255, source_component=190
+    )
+    err = tmp_path / "stderr.txt"
+    logs = tmp_path / "logs"
+    with err.open("wb") as f:
+        proc = subprocess.Popen(
+            [
+                *(GS, "joystick", "--keyboard", "--sim", "--mavlink", f"udpout:127.0.0.1:{port}"),
+                *("--log", str(logs), "--no-plot"),
+            ],
+            stdin=subprocess.PIPE,  # keys through a pipe (the keyboard pilot reads one)
+            stdout=subprocess.DEVNULL,
+            stderr=f,
+            env=dict(os.environ, TMPDIR=str(tmp_path)),
+        )
+    assert proc.stdin is not None
+    gcs = Gcs(conn)
+    try:
+        gcs.recv(["HEARTBEAT"], 30.0, lambda m: m.get_srcSystem() == 1)
+        gcs.command(ARM_DISARM, 1)
+        assert gcs.ack(sticks=(0.0, 0.0)).result == DENIED  # the keyboard has control
+        gcs.said(lambda t: t.startswith("mavlink_ignored"), 3.0, (0.0, 0.0))
+        proc.stdin.write(b"t")  # arm from the keyboard
+        proc.stdin.flush()
+        gcs.said(lambda t: t.startswith("armed"), 10.0)
+        proc.stdin.write(b"wwwwwwww")  # 20 % power: DISARM still at once
+        proc.stdin.flush()
+        gcs.recv(["VFR_HUD"], 5.0, lambda m: m.throttle >= 15)
+        gcs.command(ARM_DISARM, 0)
+        assert gcs.ack().result == ACCEPTED
+        gcs.recv(["HEARTBEAT"], 3.0, lambda m: not m.base_mode & 128)
+        proc.stdin.close()  # end of input, disarmed: the session ends
+        assert proc.wait(30) == 0, err.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        conn.close()
+    assert "the ground station's pilot flies" in err.read_text()
+    (log,) = logs.glob("*-joystick.jsonl")
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    (kill,) = [r for r in recs if r.get("name") == "kill"]
+    assert kill["detail"] == "MAVLink DISARM from system 255"
+    after = [r for r in recs if r["type"] == "setpoint" and r["t"] > kill["t"]]
+    assert after and all(r["flags"] == 0 for r in after), "nothing armed after the disarm"

@@ -230,6 +230,11 @@ def test_events_become_statustext_with_severities() -> None:
     assert t.severity == CRITICAL and t.text == "link_lost"
     (t,) = roundtrip(tr.on_record({"type": "error", "message": "arm refused: power"}))
     assert t.severity == m.MAV_SEVERITY_ERROR
+    # the session's arm_failed event repeats its error record: one STATUSTEXT, not two
+    assert (
+        tr.on_record({"type": "event", "name": "arm_failed", "detail": "arm refused: power"}) == []
+    )
+    assert not tr.view.armed
 
 
 @pytest.mark.parametrize("n", [49, 50, 51, 100, 120])
