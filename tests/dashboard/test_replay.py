@@ -16,6 +16,7 @@ from groundstation.dashboard.cli import main as cli_main
 from groundstation.dashboard.replay import replay_with_stats
 from groundstation.logreader import LogInvalid
 from tests.dashboard.synth import event, start_record, tick_records
+from tests.groundstation.helpers import run_module
 
 NET_TIMEOUT_S = 5.0
 
@@ -102,22 +103,8 @@ async def test_replay_through_a_real_dashboard_reaches_a_websocket_client(
 
 
 async def _run_cli(*args: str, limit_s: float = 20.0) -> tuple[int, str, str]:
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "groundstation.dashboard",
-        *args,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-    )
-    try:
-        out, err = await asyncio.wait_for(proc.communicate(), limit_s)
-    except TimeoutError:
-        proc.kill()
-        await proc.wait()
-        raise
-    assert proc.returncode is not None
-    return proc.returncode, out.decode(), err.decode()
+    r = await run_module("groundstation.dashboard", *args, timeout_s=limit_s)
+    return r.rc, r.out, r.err
 
 
 async def test_module_cli_replay_serves_the_log(tmp_path: Path) -> None:

@@ -45,6 +45,26 @@ async def run_gs(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -
     return Result(proc.returncode, out.decode(), err.decode())
 
 
+async def run_module(module: str, *args: str, timeout_s: float = 20.0) -> Result:
+    """``python -m MODULE ARGS`` to its end (killed after ``timeout_s``)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        module,
+        *args,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), timeout_s)
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
+        raise
+    assert proc.returncode is not None
+    return Result(proc.returncode, out.decode(), err.decode())
+
+
 def write_table(path: Path, body: str) -> Path:
     path.write_text("power,angle_x,angle_y,angle_z,duration\n" + body, encoding="utf-8")
     return path

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +28,7 @@ from groundstation.logreader import (
     read_log,
 )
 from tests.fuzzing import fuzz_examples
-from tests.groundstation.helpers import TABLES
+from tests.groundstation.helpers import TABLES, run_module
 
 START = '{"t":0.0,"utc":"2026-12-16T17:15:34.000Z","type":"start","mode":"table","table":"x.csv"}'
 END = '{"t":2.0,"utc":"2026-12-16T17:15:36.000Z","type":"end","result":"completed","exit_code":0}'
@@ -169,22 +168,13 @@ async def test_replay_of_1e300_is_refused_at_once(tmp_path: Path) -> None:
 
 async def test_dashboard_module_replay_refuses_a_bad_log(tmp_path: Path) -> None:
     log = _log(tmp_path, START, '{"t": 1e300, "utc": "x", "type": "event", "name": "a"}')
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "groundstation.dashboard",
-        "replay",
-        str(log),
-        "--dashboard",
-        "127.0.0.1:0",
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
+    r = await run_module(
+        "groundstation.dashboard", "replay", str(log), "--dashboard", "127.0.0.1:0", timeout_s=30
     )
-    out, err = await asyncio.wait_for(proc.communicate(), 30)
-    assert proc.returncode == 2, err
+    assert r.rc == 2, r.err
     want = f"error: {log}:2: t: input should be less than or equal to 604800"
-    assert err.decode().strip() == want
-    assert b"dashboard:" not in out
+    assert r.err.strip() == want
+    assert "dashboard:" not in r.out
 
 
 @settings(max_examples=fuzz_examples(20_000))

@@ -28,8 +28,12 @@ def _msp_port_open() -> bool:
         return s.connect_ex(("127.0.0.1", 5761)) == 0
 
 
-async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> None:
-    rc, out, err = await run_in(
+async def fly_betaflight_short(
+    tmp_path: Path, sitl: Path, *extra: str, timeout_s: float = 60.0
+) -> tuple[int, str, str]:
+    """``fly tests/data/betaflight-short.csv --sim --fc betaflight --sitl SITL``, logs in
+    ``tmp_path/flights``."""
+    return await run_in(
         tmp_path,
         "fly",
         str(DATA / "betaflight-short.csv"),
@@ -37,10 +41,16 @@ async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> No
         "--fc",
         "betaflight",
         "--sitl",
-        str(tmp_path / "no-such-sitl"),
+        str(sitl),
         "--log",
         str(tmp_path / "flights"),
+        *extra,
+        timeout_s=timeout_s,
     )
+
+
+async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> None:
+    rc, out, err = await fly_betaflight_short(tmp_path, tmp_path / "no-such-sitl")
     lines = [ln for ln in err.splitlines() if not ln.startswith("simulator:")]
     assert rc == EXIT_LINK, (out, err)
     assert len(lines) == 1 and "make betaflight-sitl" in lines[0], err
@@ -65,20 +75,8 @@ async def test_fc_and_sitl_need_sim(tmp_path: Path, args: tuple[str, ...], messa
 async def test_fly_sim_betaflight_takes_off_lands_and_stops_everything(tmp_path: Path) -> None:
     binary = sitl_binary()
     logs = tmp_path / "flights"
-    rc, out, err = await run_in(
-        tmp_path,
-        "fly",
-        str(DATA / "betaflight-short.csv"),
-        "--sim",
-        "--fc",
-        "betaflight",
-        "--sitl",
-        str(binary),
-        "--log",
-        str(logs),
-        "--no-plot",
-        timeout_s=360,  # quad-sim may wait for another SITL run's machine-wide lock
-    )
+    # quad-sim may wait for another SITL run's machine-wide lock
+    rc, out, err = await fly_betaflight_short(tmp_path, binary, "--no-plot", timeout_s=360)
     assert rc == EXIT_OK, out + err
     assert "flight report: completed" in out, out
     truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
