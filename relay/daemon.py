@@ -1,6 +1,9 @@
 """The relay itself: UDP <-> serial forwarding, watchdog driver, status, readiness.
 
-One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
+One event loop; every task is a child of the one :class:`asyncio.TaskGroup` of
+:meth:`Relay.serve` and is cancelled on shutdown; a task that crashes is logged by name and
+shuts the relay down (exit status 1: the controller's own watchdog then lands an armed
+vehicle, PROTOCOL.md 7).
 Uplink path of a datagram (cheapest checks first, so junk costs little)::
 
     counter field 0 -> handshake (k = K): HELLO -> CHALLENGE; JOIN -> OK (new session) or BUSY
@@ -26,7 +29,7 @@ import os
 import socket
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from aiohttp import web
@@ -111,14 +114,14 @@ class Relay:
             WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
             self.started,
         )
-        self.serial = make_backend(  # the controller side (relay.backend)
+        self.backend = make_backend(  # the controller side (relay.backend): serial or MSP
             cfg,
             on_frames=self._on_serial_frames,
             on_state=self._on_serial_state,
             on_written=self._on_written,
         )
-        self.metrics.serial_rx_rejected = self.serial.decoder.rejects
-        self.metrics.serial_tx_dropped = self.serial.dropped
+        self.metrics.serial_rx_rejected = self.backend.decoder.rejects
+        self.metrics.serial_tx_dropped = self.backend.dropped
         self.reply_addr: Addr | None = None
         """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
@@ -127,6 +130,8 @@ class Relay:
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._group: asyncio.TaskGroup | None = None
+        """The task group of :meth:`serve` that owns every task."""
         self._wd_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
         self.failed = False
@@ -186,7 +191,7 @@ class Relay:
         if self.http_addr:
             ready.append(f"QUADLINK_HTTP={self.http_addr}")
         self.notifier.send(*ready)
-        self._spawn(self.serial.run(), "serial")
+        self._spawn(self.backend.run(), "serial")
         self._spawn(self._status_loop(), "status")
         period = watchdog_period_s()
         if period is not None:
@@ -209,7 +214,9 @@ class Relay:
             raise OSError(f"{setting}: cannot resolve {host}")
         return list(infos)
 
-    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        """A task of :meth:`serve`'s group; one that crashes is logged and stops the relay."""
+
         async def guarded() -> None:
             try:
                 await coro
@@ -220,7 +227,31 @@ class Relay:
                 self.failed = True
                 self.stop.set()
 
-        self._tasks.append(asyncio.create_task(guarded(), name=name))
+        if self._group is None:
+            coro.close()
+            raise RuntimeError("Relay tasks run inside Relay.serve()")
+        self._tasks.append(self._group.create_task(guarded(), name=name))
+
+    async def serve(self) -> None:
+        """Start (raises OSError), run until :attr:`stop` is set, shut down.
+
+        Every task is a child of one :class:`asyncio.TaskGroup`: when ``stop`` is set they
+        are cancelled, and none outlives this call.
+        """
+        try:
+            async with asyncio.TaskGroup() as group:
+                self._group = group
+                try:
+                    await self.start()
+                    await self.stop.wait()
+                finally:
+                    for task in self._tasks:
+                        task.cancel()
+        except BaseExceptionGroup as errors:
+            raise errors.exceptions[0] from None  # start()'s OSError (tasks never raise)
+        finally:
+            self._group = None
+            await self.shutdown()
 
     async def shutdown(self) -> None:
         """STOPPING=1, cancel every task, close serial and sockets."""
@@ -231,7 +262,7 @@ class Relay:
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        self.serial.close()
+        self.backend.close()
         if self.udp is not None:
             self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
@@ -309,7 +340,7 @@ class Relay:
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
-                self.serial.send(frame_bytes, setpoint=True, t_in=t_in)
+                self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
         else:
             self.wd.heard(now)
             if is_relay_level(frame.cmd):
@@ -322,7 +353,7 @@ class Relay:
                     out[((frame.cmd | RESPONSE_BIT) & 0xFF, frame.seq)] = now
                     if len(out) > MAX_OUTSTANDING_REQUESTS:
                         del out[next(iter(out))]
-                self.serial.send(frame_bytes, t_in=t_in)
+                self.backend.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
 
@@ -468,7 +499,7 @@ class Relay:
             log.debug("udp send to %s: %s", addr, exc)
 
     def _on_serial_state(self, up: bool) -> None:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         self.notifier.send(f"STATUS={self._status_text(up)}")
 
     # ================================================================ status
@@ -477,7 +508,7 @@ class Relay:
         m = self.metrics
         return RelayStatus(
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_ms=int((self.loop.time() - self.started) * 1000) & U32,
             rx_accepted=m.rx_accepted & U32,
             rx_rejected=m.rx_rejected_total & U32,
@@ -517,7 +548,7 @@ class Relay:
         return out
 
     def _status_text(self, up: bool | None = None) -> str:
-        up = self.serial.up if up is None else up
+        up = self.backend.up if up is None else up
         return (
             f"{self.wd.state.name} serial={'up' if up else 'down'} "
             f"accepted={self.metrics.rx_accepted} rejected={self.metrics.rx_rejected_total}"
@@ -544,7 +575,7 @@ class Relay:
         self._take_events()
         if sp is not None:
             self.metrics.failsafe_frames += 1
-            self.serial.send(encode(sp), setpoint=True)
+            self.backend.send(encode(sp), setpoint=True)
         self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
@@ -613,8 +644,8 @@ class Relay:
     def health(self) -> dict[str, object]:
         m = self.metrics
         return {
-            "status": "ok" if self.serial.up else "serial_down",
-            "serial_up": self.serial.up,
+            "status": "ok" if self.backend.up else "serial_down",
+            "serial_up": self.backend.up,
             "serial": self.cfg.serial,
             "state": self.wd.state.name,
             "uptime_s": round(self.loop.time() - self.started, 3),
@@ -623,22 +654,22 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
-            **getattr(self.serial, "health", dict)(),
+            **getattr(self.backend, "health", dict)(),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:
         return web.Response(
             text=json.dumps(self.health()) + "\n",
-            status=200 if self.serial.up else 503,
+            status=200 if self.backend.up else 503,
             content_type="application/json",
         )
 
     async def _metrics(self, request: web.Request) -> web.Response:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         text = render(
             self.metrics,
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_s=self.loop.time() - self.started,
             failsafe_count=self.wd.failsafe_count,
             transitions=self.wd.transitions,
@@ -673,9 +704,7 @@ async def run_relay(
     relay = Relay(cfg, key, notifier)
     install_signals(relay.stop)
     try:
-        await relay.start()
-        await relay.stop.wait()
+        await relay.serve()
     finally:
-        await relay.shutdown()
         notifier.close()
     return 1 if relay.failed else 0
