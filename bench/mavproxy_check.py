@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from groundstation.sim import free_udp_port
+from groundstation.simstack import free_udp_port
 
 BIN = Path(sys.executable).parent
 STEP_TIMEOUT_S = 30.0

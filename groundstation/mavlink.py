@@ -57,7 +57,7 @@ from groundstation.mavlink_translate import (
     Unsupported,
 )
 from groundstation.mavlink_udp import MavlinkUdp, MavlinkUrl
-from groundstation.schedule import Periodic
+from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 

@@ -28,7 +28,7 @@ from typing import Any
 
 import pytest
 
-from groundstation.sim import free_udp_port
+from groundstation.simstack import free_udp_port
 from onboard.firmware import module_tunables
 
 from .helpers import GS, write_table
