@@ -19,6 +19,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -378,3 +379,29 @@ def test_joystick_with_mavlink_the_keyboard_flies_and_the_gcs_may_only_disarm(
     assert kill["detail"] == "MAVLink DISARM from system 255"
     after = [r for r in recs if r["type"] == "setpoint" and r["t"] > kill["t"]]
     assert after and all(r["flags"] == 0 for r in after), "nothing armed after the disarm"
+
+
+def test_a_busy_port_or_a_bad_url_is_one_line_before_anything_starts(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        r = subprocess.run(
+            [GS, "mavlink", f"udpin:127.0.0.1:{port}", "--sim", "--log", str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            env=dict(os.environ, TMPDIR=str(tmp_path)),
+            check=False,
+        )
+    assert r.returncode == 2, r.stderr
+    (line,) = r.stderr.splitlines()
+    assert line.startswith(f"groundstation: --mavlink udpin:127.0.0.1:{port}: cannot open")
+    assert not list(tmp_path.glob("quadlink-sim-*")) and not list(tmp_path.glob("*.jsonl"))
+    r = subprocess.run(
+        [GS, "fly", "tables/square.csv", "--sim", "--mavlink", "tcp:127.0.0.1:5760"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert r.returncode == 2 and "give udpout:HOST:PORT" in r.stderr
