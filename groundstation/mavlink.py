@@ -27,7 +27,6 @@ Any other command is answered UNSUPPORTED; a mission list is answered empty.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from collections.abc import Coroutine, Mapping
 from typing import Any
@@ -98,6 +97,7 @@ class MavlinkEndpoint:
         self.session: FlightSession | None = None
         self.table: ParamTable | None = None
         self._param_lock = asyncio.Lock()
+        self._tg: asyncio.TaskGroup | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._arm_pending: Source | None = None
         self._told: set[Source] = set()
@@ -107,8 +107,23 @@ class MavlinkEndpoint:
 
     # ------------------------------------------------------------------ lifecycle
 
-    async def open(self) -> None:
+    async def __aenter__(self) -> MavlinkEndpoint:
+        """Open the socket; the endpoint's tasks (heartbeat, parameter requests) belong to
+        its own task group from here until the end of the ``async with``."""
         await self.udp.open()
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        for t in list(self._tasks):
+            t.cancel()  # the heartbeat never ends by itself
+        try:
+            if self._tg is not None:
+                await self._tg.__aexit__(*exc)
+        finally:
+            self._tg = None
+            self.udp.close()
 
     def attach(self, session: FlightSession) -> None:
         """Bridge ``session`` from now on: heartbeat, commands, parameters."""
@@ -119,15 +134,6 @@ class MavlinkEndpoint:
         self._spawn(Periodic(HEARTBEAT_PERIOD_S, self._heartbeat).run(), "mavlink-heartbeat")
         self._say(NOTICE, f"quadlink: {self.control_line()}")
 
-    async def close(self) -> None:
-        tasks = list(self._tasks)
-        for t in tasks:
-            t.cancel()
-        for t in tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await t
-        self.udp.close()
-
     def control_line(self) -> str:
         """Who flies, in one line (stderr at the start, STATUSTEXT to every new GCS)."""
         pilot = self.session.pilot if self.session is not None else None
@@ -137,14 +143,21 @@ class MavlinkEndpoint:
         return f"{who} flies; MAVLink has telemetry, parameters and DISARM"
 
     def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
-        task = asyncio.create_task(coro, name=name)
+        """A child of the endpoint's task group; its failure is logged, never the flight's:
+        a GCS that cannot be served must not stop a table or the log."""
+        if self._tg is None:
+            coro.close()
+            return
+        task = self._tg.create_task(self._guarded(coro, name), name=name)
         self._tasks.add(task)
-        task.add_done_callback(self._done)
+        task.add_done_callback(self._tasks.discard)
 
-    def _done(self, task: asyncio.Task[None]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.error("MAVLink task %s failed", task.get_name(), exc_info=task.exception())
+    @staticmethod
+    async def _guarded(coro: Coroutine[Any, Any, None], name: str) -> None:
+        try:
+            await coro
+        except Exception:
+            log.exception("MAVLink task %s failed", name)
 
     # ------------------------------------------------------------------ out
 

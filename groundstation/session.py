@@ -152,13 +152,10 @@ async def _mavlink(args: FlightOptions, stack: contextlib.AsyncExitStack) -> Mav
     from groundstation.mavlink import MavlinkEndpoint
     from groundstation.mavlink_udp import MavlinkSocketError
 
-    ep = MavlinkEndpoint(args.mavlink, args.sysid)
     try:
-        await ep.open()
+        return await stack.enter_async_context(MavlinkEndpoint(args.mavlink, args.sysid))
     except MavlinkSocketError as exc:
         raise UsageError(str(exc)) from None
-    stack.push_async_callback(ep.close)
-    return ep
 
 
 def _install_abort(session: FlightSession) -> Callable[[], None]:
