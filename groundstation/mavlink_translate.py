@@ -79,6 +79,12 @@ EVENT_SEVERITY: dict[str, int] = {
 
 SETPOINT_ARM = int(SetpointFlag.ARM)
 SETPOINT_FAILSAFE = int(SetpointFlag.FAILSAFE)
+EVENT_TEXT: dict[str, str] = {
+    "arm_requested": "arming: power held at 0 until the controller confirms",
+    "disarmed": "disarmed",
+}
+"""Events whose ``detail`` is only a setpoint source name: the text a GCS shows instead."""
+
 _DISARMING_EVENTS = frozenset({"disarmed", "controller_disarmed", "arm_failed", "kill"})
 
 
@@ -320,7 +326,7 @@ class Translator:
         ]
 
     def event_text(self, name: str, detail: str) -> list[Any]:
-        text = f"{name}: {detail}" if detail else name
+        text = EVENT_TEXT.get(name) or (f"{name}: {detail}" if detail else name)
         return self.statustext(EVENT_SEVERITY.get(name, INFO), text)
 
     def on_record(self, rec: Mapping[str, Any]) -> list[Any]:

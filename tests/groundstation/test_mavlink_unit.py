@@ -226,6 +226,8 @@ def test_events_become_statustext_with_severities() -> None:
     assert t.severity == ALERT and t.text == "failsafe: relay #1" and t.id == 0
     (t,) = roundtrip(tr.on_record({"type": "event", "name": "something_new", "detail": "x"}))
     assert t.severity == INFO
+    (t,) = roundtrip(tr.on_record({"type": "event", "name": "disarmed", "detail": "arm_wait"}))
+    assert t.text == "disarmed"  # not the setpoint source's name
     (t,) = roundtrip(tr.on_record({"type": "event", "name": "link_lost", "detail": ""}))
     assert t.severity == CRITICAL and t.text == "link_lost"
     (t,) = roundtrip(tr.on_record({"type": "error", "message": "arm refused: power"}))
@@ -404,3 +406,44 @@ def test_a_missing_extra_names_the_pip_command() -> None:
     assert EXTRA_OF["pymavlink"] == "mavlink"
     with pytest.raises(MissingExtra, match=r"pip install 'quadlink\[mavlink\]'"):
         require("pymavlink.no_such_dialect", "mavlink")
+
+
+# ---------------------------------------------------------------------- the socket
+
+
+async def test_udpin_answers_the_last_sender_and_udpout_its_gcs() -> None:
+    import asyncio
+    import socket
+
+    from groundstation.mavlink_udp import MavlinkUdp
+
+    loop = asyncio.get_running_loop()
+    got: asyncio.Queue[bytes] = asyncio.Queue()
+    ep = MavlinkUdp(parse_mavlink_url("udpin:127.0.0.1:0"), got.put_nowait)
+    await ep.open()
+    gcs = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    out = MavlinkUdp(parse_mavlink_url("udpout:127.0.0.1:9"), got.put_nowait)
+    try:
+        assert ep.local is not None
+        ep.send(b"before anyone")  # nowhere to send yet: counted, not sent
+        assert (ep.sent, ep.unsent) == (0, 1)
+        for i, g in enumerate(gcs):
+            g.bind(("127.0.0.1", 0))
+            g.setblocking(False)
+            await loop.sock_sendto(g, b"hello %d" % i, ep.local.pair)
+            assert await asyncio.wait_for(got.get(), 5) == b"hello %d" % i
+            ep.send(b"answer %d" % i)  # to the last sender
+            assert await asyncio.wait_for(loop.sock_recv(g, 100), 5) == b"answer %d" % i
+        port = gcs[0].getsockname()[1]
+        out = MavlinkUdp(parse_mavlink_url(f"udpout:127.0.0.1:{port}"), got.put_nowait)
+        await out.open()
+        out.send(b"to the gcs")
+        data, addr = await asyncio.wait_for(loop.sock_recvfrom(gcs[0], 100), 5)
+        assert data == b"to the gcs"
+        await loop.sock_sendto(gcs[0], b"reply", addr)  # to where it came from
+        assert await asyncio.wait_for(got.get(), 5) == b"reply"
+    finally:
+        out.close()
+        ep.close()
+        for g in gcs:
+            g.close()
