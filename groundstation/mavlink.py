@@ -128,6 +128,7 @@ class MavlinkEndpoint:
     def attach(self, session: FlightSession) -> None:
         """Bridge ``session`` from now on: heartbeat, commands, parameters."""
         self.session = session
+        self.tr.boot()
         if isinstance(session.pilot, MavlinkPilot):
             session.pilot.session = session
             session.pilot.on_arm_result = self._arm_done

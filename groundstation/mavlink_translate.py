@@ -264,6 +264,11 @@ class Translator:
         self._text_id = 0
         self._last_error = ""
 
+    def boot(self) -> None:
+        """``time_boot_ms`` counts from now (the session's start: a simulator may take
+        minutes to start before it, Betaflight SITL waiting for its lock)."""
+        self._t0 = self._clock()
+
     def _boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000.0) & 0xFFFFFFFF
 
