@@ -13,7 +13,9 @@ MANUAL_CONTROL silence is link loss, never "keep the last stick": after
 :data:`MANUAL_CONTROL_TIMEOUT_S` armed the vehicle **holds** (level, heading kept, the
 last power) for :data:`MANUAL_HOLD_S`, then **lands** (the abort's FAILSAFE setpoint:
 level, ARM|FAILSAFE, power :func:`~groundstation.flight.abort_power`, so the controller
-descends at its ``descent_rate`` and disarms on touchdown). Sticks coming back during
+descends at its ``descent_rate`` and disarms on touchdown); before the controller
+confirmed arming, or at idle power (on the ground), it disarms at once instead, as the
+session's abort does. Sticks coming back during
 the hold take over again; the landing is not taken back (a GCS that flickers does not
 fly a vehicle that has started down); it ends with the controller's LANDED_DISARMED (or
 the failsafe duration, the backstop), and the pilot may arm again. Each step is a
@@ -32,6 +34,7 @@ from dataclasses import asdict
 
 from groundstation.flight import (
     DEFAULT_FAILSAFE_DURATION_S,
+    IDLE_POWER,
     Command,
     FlightSession,
     Phase,
@@ -98,6 +101,8 @@ class MavlinkPilot:
         self.last_input: float | None = None
         self.holding = False
         self.landing = False
+        self.confirmed = False
+        """The controller confirmed the current arming (the session's check)."""
         self._land_t = 0.0
         self._land_power = 0.0
         self.on_arm_result: Callable[[bool, str], None] | None = None
@@ -170,7 +175,7 @@ class MavlinkPilot:
     def disarm(self) -> None:
         """Disarmed here at once (the session's kill sends the disarm): arm again to fly."""
         self.sticks.relay_landed()
-        self.holding = self.landing = False
+        self.holding = self.landing = self.confirmed = False
 
     # ------------------------------------------------------------------ the session's Pilot
 
@@ -196,6 +201,10 @@ class MavlinkPilot:
             else:
                 last = session.last_sp if session is not None else Setpoint(0.0)
                 return Command(abort_setpoint(last, self._land_power), "mavlink_land")
+        elif s.armed and silent > MANUAL_CONTROL_TIMEOUT_S and not self._flying():
+            # not confirmed yet, or at idle power on the ground: nothing to hold or land
+            self._event("mavlink_lost", f"no MANUAL_CONTROL for {silent:.1f} s: disarmed")
+            self.disarm()
         elif s.armed and silent > MANUAL_CONTROL_TIMEOUT_S:
             if silent > MANUAL_CONTROL_TIMEOUT_S + MANUAL_HOLD_S:
                 return self._start_landing(silent)
@@ -217,6 +226,11 @@ class MavlinkPilot:
         if self.session is not None:
             self.session.flog.write("sticks", **asdict(st))
         return Command(s.setpoint(st), "mavlink")
+
+    def _flying(self) -> bool:
+        """Armed as the controller confirmed, above idle power: what a hold is for (the
+        session's abort rule: at or below idle power it disarms at once)."""
+        return self.confirmed and self.sticks.power > IDLE_POWER
 
     def _start_landing(self, silent: float) -> Command:
         session = self.session
@@ -240,6 +254,7 @@ class MavlinkPilot:
         pass
 
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
+        self.confirmed = confirmed
         if confirmed:
             self.sticks.controller_armed()
         else:

@@ -73,6 +73,7 @@ EVENT_SEVERITY: dict[str, int] = {
     "mavlink_hold": CRITICAL,
     "mavlink_land": ALERT,
     "mavlink_control_back": NOTICE,
+    "mavlink_lost": WARNING,
     "device_removed": WARNING,
 }
 """Event name (flight-log ``event`` records) -> MAV_SEVERITY; any other event is INFO."""

@@ -295,6 +295,8 @@ def test_incoming_intents() -> None:
 # ---------------------------------------------------------------------- the MANUAL_CONTROL pilot
 
 GCS = Source(255, 190)
+NO_SESSION: Any = None
+"""The pilot's callbacks without a session (the unit tests fly it alone)."""
 
 
 def pilot_at(clock: Clock) -> MavlinkPilot:
@@ -336,7 +338,7 @@ def test_the_sticks_fly_through_the_mapping() -> None:
     p = pilot_at(clock)
     fly(p, clock, 0.3, z=0.0)
     assert p.arm()[0] == "in_progress"
-    p.sticks.controller_armed()
+    p.arm_result(NO_SESSION, True, "")
     sp = fly(p, clock, 3.0, z=0.7, y=1.0)  # right stick full right, thrust 70 %
     assert sp.angle_x == pytest.approx(20.0)  # the default mapping's 20 deg, full deflection
     assert sp.angle_y == 0.0
@@ -350,7 +352,7 @@ def test_silence_holds_then_lands_and_never_resumes_the_landing() -> None:
     p = pilot_at(clock)
     fly(p, clock, 0.3, z=0.0)
     p.arm()
-    p.sticks.controller_armed()
+    p.arm_result(NO_SESSION, True, "")
     fly(p, clock, 2.0, z=0.7, y=0.8)
     power = p.sticks.power
     clock.t += MANUAL_CONTROL_TIMEOUT_S + 0.05
@@ -373,6 +375,24 @@ def test_silence_holds_then_lands_and_never_resumes_the_landing() -> None:
     p.disarm()
     sp = fly(p, clock, 0.2, z=0.0)
     assert not sp.armed and not p.landing
+
+
+def test_silence_before_the_controller_confirmed_or_on_the_ground_disarms() -> None:
+    clock = Clock()
+    p = pilot_at(clock)
+    fly(p, clock, 0.3, z=0.0)
+    assert p.arm() == ("in_progress", "")
+    fly(p, clock, 0.3, z=0.5)  # not confirmed yet: nothing flies (the session holds power 0)
+    clock.t += MANUAL_CONTROL_TIMEOUT_S + 0.05
+    cmd = p.command(clock.t)
+    assert cmd is not None and not cmd.setpoint.armed and not p.landing
+    fly(p, clock, 0.3, z=0.0)
+    p.arm()
+    p.arm_result(NO_SESSION, True, "")
+    fly(p, clock, 1.0, z=0.0)  # confirmed, at zero power on the ground
+    clock.t += MANUAL_CONTROL_TIMEOUT_S + 0.05
+    cmd = p.command(clock.t)
+    assert cmd is not None and not cmd.setpoint.armed and not p.holding
 
 
 def test_one_gcs_flies() -> None:
