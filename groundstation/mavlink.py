@@ -143,6 +143,21 @@ class MavlinkEndpoint:
         who = "the table" if getattr(pilot, "mode", "") == "table" else "the ground station's pilot"
         return f"{who} flies; MAVLink has telemetry, parameters and DISARM"
 
+    def exposure_warning(self) -> str | None:
+        """MAVLink here is not authenticated: a ``udpin`` socket on more than loopback
+        takes commands from anybody who can reach it (``udpout`` is a connected socket:
+        the kernel drops datagrams from any other address than the GCS's)."""
+        if self.url.mode != "udpin" or self.url.addr.host in ("127.0.0.1", "localhost", "::1"):
+            return None
+        what = "fly and disarm" if isinstance(self._pilot(), MavlinkPilot) else "disarm"
+        return (
+            f"warning: MAVLink is not authenticated: anyone who can send UDP to {self.url} "
+            f"can {what} the vehicle; bind 127.0.0.1, use a VPN, or udpout to the GCS"
+        )
+
+    def _pilot(self) -> object:
+        return self.session.pilot if self.session is not None else None
+
     def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
         """A child of the endpoint's task group; its failure is logged, never the flight's:
         a GCS that cannot be served must not stop a table or the log."""

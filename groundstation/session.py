@@ -273,6 +273,8 @@ async def fly_session(
         if mav is not None:
             mav.attach(session)
             print(f"mavlink: {mav.url} (system {mav.sysid}): {mav.control_line()}", file=sys.stderr)
+            if (warning := mav.exposure_warning()) is not None:
+                _err(warning)
         remove = _install_abort(session)
         feed_task: asyncio.Task[None] | None = None
         if link.sim is not None and link.sim.truth_log is not None:

@@ -460,10 +460,24 @@ async def test_udpin_answers_the_last_sender_and_udpout_its_gcs() -> None:
         out.send(b"to the gcs")
         data, addr = await asyncio.wait_for(loop.sock_recvfrom(gcs[0], 100), 5)
         assert data == b"to the gcs"
+        await loop.sock_sendto(gcs[1], b"not the gcs", addr)  # a connected socket: dropped
         await loop.sock_sendto(gcs[0], b"reply", addr)  # to where it came from
         assert await asyncio.wait_for(got.get(), 5) == b"reply"
+        assert got.empty()
     finally:
         out.close()
         ep.close()
         for g in gcs:
             g.close()
+
+
+async def test_a_udpin_beyond_loopback_is_warned_about() -> None:
+    from groundstation.mavlink import MavlinkEndpoint
+
+    def warning(url: str) -> str | None:
+        return MavlinkEndpoint(parse_mavlink_url(url), 1).exposure_warning()
+
+    assert warning("udpin:127.0.0.1:14551") is None
+    assert warning("udpout:192.168.1.20:14550") is None  # connected: only the GCS's datagrams
+    text = warning("udpin:0.0.0.0:14551")
+    assert text is not None and "not authenticated" in text and "udpin:0.0.0.0:14551" in text
