@@ -14,6 +14,8 @@ pymavlink's connections are blocking: every wait here is a ``recv_match`` with a
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import itertools
 import json
 import math
@@ -88,17 +90,21 @@ class Gcs:
                 return msg
         raise AssertionError(f"no {types} within {timeout_s} s; texts: {self.texts[-5:]}")
 
-    def said(self, pred: Callable[[str], bool], timeout_s: float, sticks: Any = None) -> str:
-        """Wait for a whole STATUSTEXT (chunks put together) for which ``pred`` holds."""
-        found: list[str] = []
-
-        def check(_m: Any) -> bool:
-            found.extend(t for t in self.texts[seen:] if pred(t))
-            return bool(found)
-
-        seen = len(self.texts)
-        self.recv(["STATUSTEXT"], timeout_s, check, sticks)
+    def said(
+        self, pred: Callable[[str], bool], timeout_s: float, sticks: Any = None, since: int = 0
+    ) -> str:
+        """A whole STATUSTEXT (chunks put together) for which ``pred`` holds, among those
+        from index ``since`` on (one that came in while waiting for something else counts)."""
+        found = [t for t in self.texts[since:] if pred(t)]
+        if not found:
+            self.recv(
+                ["HEARTBEAT", "STATUSTEXT"], timeout_s, lambda _m: self._has(pred, since), sticks
+            )
+            found = [t for t in self.texts[since:] if pred(t)]
         return found[0]
+
+    def _has(self, pred: Callable[[str], bool], since: int) -> bool:
+        return any(pred(t) for t in self.texts[since:])
 
     def stick(self, z: float, y: float = 0.0) -> None:
         self.conn.mav.manual_control_send(1, 0, round(y * 1000), round(z * 1000), 0, 0)
@@ -231,10 +237,11 @@ def test_one_parameter_set_end_to_end_and_read_back(rig: Rig) -> None:
 def test_arm_refused_above_zero_power(rig: Rig) -> None:
     gcs = rig.gcs
     gcs.recv(["HEARTBEAT"], 2.0, sticks=(0.5, 0.0))  # thrust at half for a while
+    mark = len(gcs.texts)
     gcs.command(ARM_DISARM, 1)
     ack = gcs.ack(sticks=(0.5, 0.0))
     assert ack.command == ARM_DISARM and ack.result == DENIED
-    gcs.said(lambda t: "power is not at zero" in t, 3.0, (0.5, 0.0))
+    gcs.said(lambda t: "power is not at zero" in t, 3.0, (0.5, 0.0), mark)
     assert gcs.state() == (mavutil.mavlink.MAV_STATE_STANDBY, False)
 
 
@@ -257,6 +264,7 @@ def test_arm_and_disarm_accepted_at_zero_power(rig: Rig) -> None:
 def test_manual_control_tilts_the_vehicle_and_its_silence_holds_then_lands_it(rig: Rig) -> None:
     gcs = rig.gcs
     gcs.recv(["HEARTBEAT"], 2.0, sticks=(0.0, 0.0))
+    mark = len(gcs.texts)
     gcs.command(ARM_DISARM, 1)
     assert gcs.ack().result == ACCEPTED
     # climb (hover is about 50 % power: thrust 70 % is 55 %) to 0.3 m of the controller's
@@ -269,11 +277,11 @@ def test_manual_control_tilts_the_vehicle_and_its_silence_holds_then_lands_it(ri
         rolls.append(gcs.recv(["ATTITUDE"], 2.0, sticks=(0.63, 0.7)).roll)
     assert max(rolls) > math.radians(6.0), [round(math.degrees(r), 1) for r in rolls]
     # silence: hold (CRITICAL), then land (EMERGENCY), then the controller disarms itself
-    gcs.said(lambda t: t.startswith("mavlink_hold"), 3.0)
+    gcs.said(lambda t: t.startswith("mavlink_hold"), 3.0, since=mark)
     assert gcs.state()[0] == mavutil.mavlink.MAV_STATE_CRITICAL
-    gcs.said(lambda t: t.startswith("mavlink_land"), 3.0)
+    gcs.said(lambda t: t.startswith("mavlink_land"), 3.0, since=mark)
     assert gcs.state() == (mavutil.mavlink.MAV_STATE_EMERGENCY, True)
-    gcs.said(lambda t: "LANDED_DISARMED" in t, 30.0)
+    gcs.said(lambda t: "LANDED_DISARMED" in t, 30.0, since=mark)
     gcs.recv(["HEARTBEAT"], 3.0, lambda m: not m.base_mode & 128)
     assert rig.stop() == 0, rig.err.read_text()
     # the simulator's truth log: it tilted as ATTITUDE said, levelled, and is down, disarmed
@@ -405,3 +413,108 @@ def test_a_busy_port_or_a_bad_url_is_one_line_before_anything_starts(tmp_path: P
         check=False,
     )
     assert r.returncode == 2 and "give udpout:HOST:PORT" in r.stderr
+
+
+class AsyncGcs(asyncio.DatagramProtocol):
+    """A GCS on the event loop (pymavlink as its codec) for tests beside an in-process peer."""
+
+    def __init__(self) -> None:
+        from groundstation.mavlink_translate import MavCodec
+
+        self.codec = MavCodec(255, 190)
+        self.m = self.codec.m
+        self.inbox: asyncio.Queue[Any] = asyncio.Queue()
+        self.addr: tuple[Any, ...] | None = None
+        self.transport: asyncio.DatagramTransport | None = None
+        self.texts: list[str] = []
+        self._chunks: dict[int, str] = {}
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self.addr = addr
+        for msg in self.codec.decode(data):
+            if msg.get_type() == "STATUSTEXT":
+                text = self._chunks.pop(msg.id, "") + msg.text
+                if msg.id and len(msg.text) == 50:
+                    self._chunks[msg.id] = text
+                else:
+                    self.texts.append(text)
+            self.inbox.put_nowait(msg)
+
+    def send(self, msg: Any) -> None:
+        if self.transport is not None and self.addr is not None:
+            self.transport.sendto(self.codec.encode(msg), self.addr)
+
+    async def recv(self, kind: str, pred: Callable[[Any], bool], timeout_s: float) -> Any:
+        async with asyncio.timeout(timeout_s):
+            while True:
+                msg = await self.inbox.get()
+                if msg.get_type() == kind and pred(msg):
+                    return msg
+
+
+async def test_the_controllers_refusal_and_a_relay_failsafe_deny_arm(tmp_path: Path) -> None:
+    from shared.envelope import read_key_file, write_key_file
+    from shared.ids import RelayState, SetpointFlag
+    from shared.schedule import Periodic
+
+    from .fakepeer import start_peer
+
+    keyfile = tmp_path / "k.key"
+    write_key_file(keyfile)
+    peer, beat = await start_peer(read_key_file(keyfile))
+    peer.refuse_arm = True  # the firmware's ARM_REFUSED (a module disabled), never ARMED
+    loop = asyncio.get_running_loop()
+    port = free_udp_port()
+    transport, gcs = await loop.create_datagram_endpoint(AsyncGcs, local_addr=("127.0.0.1", port))
+    m = gcs.m
+    proc = await asyncio.create_subprocess_exec(
+        *(GS, "mavlink", f"udpout:127.0.0.1:{port}", "--relay", f"127.0.0.1:{peer.port}"),
+        *("--key", str(keyfile), "--log", str(tmp_path), "--no-plot"),
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+    )
+
+    def sticks(_k: int) -> bool:
+        gcs.send(m.MAVLink_manual_control_message(1, 0, 0, 0, 0, 0))
+        return True
+
+    stick_task = asyncio.create_task(Periodic(0.05, sticks).run(), name="gcs-sticks")
+    try:
+        sticks_seen = lambda _m: any(t.startswith("device_added") for t in gcs.texts)  # noqa: E731
+        await gcs.recv("HEARTBEAT", sticks_seen, 30)  # (texts are kept whatever recv skips)
+        gcs.send(m.MAVLink_command_long_message(1, 1, ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        assert (await gcs.recv("COMMAND_ACK", lambda _m: True, 5)).result == IN_PROGRESS
+        ack = await gcs.recv("COMMAND_ACK", lambda _m: True, 10)  # the 3 s arm check
+        assert ack.result == DENIED
+        assert any("controller refused to arm (ARM_REFUSED)" in t for t in gcs.texts), gcs.texts
+        # a relay in FAILSAFE: denied at once, the heartbeat says EMERGENCY
+        peer.refuse_arm = False
+        peer.report(RelayState.FAILSAFE)
+        await gcs.recv("HEARTBEAT", lambda h: h.system_status == m.MAV_STATE_EMERGENCY, 5)
+        gcs.send(m.MAVLink_command_long_message(1, 1, ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        assert (await gcs.recv("COMMAND_ACK", lambda _m: True, 5)).result == DENIED
+        said = lambda _m: any("relay is in FAILSAFE" in t for t in gcs.texts)  # noqa: E731
+        await gcs.recv("STATUSTEXT", said, 5)  # why, right after the ACK
+    finally:
+        stick_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await stick_task
+        if proc.returncode is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                await asyncio.wait_for(proc.communicate(), 20)
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
+        transport.close()
+        beat.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await beat
+        if peer.transport is not None:
+            peer.transport.close()
+    arm = int(SetpointFlag.ARM)
+    assert not [sp for _, sp in peer.setpoints if sp.flags & arm and sp.power > 0]
