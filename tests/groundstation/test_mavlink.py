@@ -3,7 +3,7 @@
 One rig for the module: ``groundstation mavlink udpout:127.0.0.1:PORT --sim`` (quad-sim
 and a real relay behind it, as subprocesses) and a pymavlink ``mavutil`` connection on
 ``udpin:127.0.0.1:PORT``, MAVLink 2, as QGroundControl or MAVProxy would sit there. The
-tests run in order on that one vehicle (about 40 s in all on the shared machine); the last
+tests run in order on that one vehicle (about 25 s on the shared machine); the last
 one flies it from MANUAL_CONTROL, lets the sticks go silent, and checks the simulator's
 truth log after the ground station stopped. One more process: ``fly --mavlink``, where
 the table flies and MAVLink may only watch and disarm.
