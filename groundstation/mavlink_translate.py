@@ -69,7 +69,8 @@ EVENT_SEVERITY: dict[str, int] = {
     "link_back": NOTICE,
     "serial_down": CRITICAL,
     "serial_back": NOTICE,
-    "hold": CRITICAL,
+    "hold": CRITICAL,  # protocol v3: the relay holds (its RELAY_STATUS state HOLD)
+    "hold_end": NOTICE,
     "mavlink_hold": CRITICAL,
     "mavlink_land": ALERT,
     "mavlink_control_back": NOTICE,
