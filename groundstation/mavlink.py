@@ -40,6 +40,7 @@ from groundstation.mavlink_params import MavParam, ParamTable
 from groundstation.mavlink_pilot import MavlinkPilot
 from groundstation.mavlink_translate import (
     HEARTBEAT_PERIOD_S,
+    MAV_CMD_COMPONENT_ARM_DISARM,
     NOTICE,
     WARNING,
     Arm,
@@ -60,7 +61,6 @@ from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 
-MAV_CMD_COMPONENT_ARM_DISARM = 400
 _PARAM_ERRORS = (admin.AdminError, ControllerError, RequestTimeout, LinkError)
 
 

@@ -38,6 +38,7 @@ from shared.extras import require
 from shared.ids import SetpointFlag
 
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+"""MAVLink's command id (common.xml), here once for the endpoint and its tests."""
 FORCE_MAGIC = 21196
 """param2 of ARM_DISARM that asks to skip checks: never honoured here."""
 STATUSTEXT_CHUNK = 50

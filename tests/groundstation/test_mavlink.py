@@ -31,6 +31,7 @@ from typing import Any
 
 import pytest
 
+from groundstation.mavlink_translate import MAV_CMD_COMPONENT_ARM_DISARM
 from groundstation.simstack import free_udp_port
 from onboard.firmware import module_tunables
 
@@ -39,8 +40,11 @@ from .helpers import GS, write_table
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported: a MAVLink 2 GCS
 mavutil = pytest.importorskip("pymavlink.mavutil")
 
-ARM_DISARM = 400
-DENIED, UNSUPPORTED, IN_PROGRESS, ACCEPTED = 2, 3, 5, 0
+ARM_DISARM = MAV_CMD_COMPONENT_ARM_DISARM
+DENIED = mavutil.mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+IN_PROGRESS = mavutil.mavlink.MAV_RESULT_IN_PROGRESS
+ACCEPTED = mavutil.mavlink.MAV_RESULT_ACCEPTED
 
 
 @dataclass
