@@ -2,7 +2,7 @@
 ``relay --fc betaflight`` against ``relay --fc quadlink`` in the same run
 (docs/PERFORMANCE.md, "Betaflight backend"):
 
-    .venv/bin/python bench/betaflight_rc.py [--seconds 20] [--stall 0.4]
+    .venv/bin/python bench/betaflight_rc.py [--seconds 20] [--stall 0.4] [--garbage 1e6]
 
 Both relays are the real console script (``--insecure``: the envelope costs the same
 for both and is measured by bench/relay_bench.py). The ground station side sends
@@ -10,10 +10,12 @@ SETPOINTs at 10 Hz with one ``--stall`` gap every 5 s (a cellular hiccup).
 
 * quadlink: the relay forwards each SETPOINT to a pty; latency = the frame's arrival
   on the pty - the datagram's send time; cadence = intervals between frames.
-* betaflight: the relay talks MSP to a scripted controller on a TCP socket
-  (``socket://`` URL, as to the SITL) that answers the identification and status
-  requests, acknowledges each MSP_SET_RAW_RC and reports itself armed while AUX1 is
-  high. Latency = the first RC frame carrying a setpoint's throttle - its send time;
+* betaflight: the relay talks MSP to the scripted controller of
+  tests/relay/scripted_fc.py on a TCP socket (``socket://`` URL, as to the SITL): it
+  answers the identification and status requests, acknowledges each MSP_SET_RAW_RC
+  and reports itself armed while AUX1 is high. ``--garbage BPS`` adds that many bytes
+  a second of MSP-looking garbage (bad checksums) to its replies (issue 20.6).
+  Latency = the first RC frame carrying a setpoint's throttle - its send time;
   cadence = intervals between RC frames (the 50 Hz stream).
 """
 
@@ -35,11 +37,9 @@ import time
 import tty
 from pathlib import Path
 
-from relay.msp import MspCmd
 from shared.messages import Setpoint, encode
-from shared.msp import Direction, MspDecoder
-from shared.msp import encode as msp_encode
 from shared.stream import StreamDecoder
+from tests.relay.scripted_fc import ScriptedFc
 
 RELAY = str(Path(sys.executable).parent / "relay")
 SETPOINT_PERIOD_S = 0.1
@@ -154,93 +154,56 @@ async def bench_quadlink(seconds: float, stall: float, tmp: Path) -> dict[str, o
     return summary("quadlink (pty)", lat, [b - a for a, b in itertools.pairwise(times[1:])])
 
 
-class ScriptedFc:
-    """Answers the Betaflight backend's MSP requests like Betaflight 4.6 does."""
-
-    def __init__(self) -> None:
-        self.armed = False
-        self.armed_event: asyncio.Event | None = None
-        self.rc_times: list[float] = []
-        self.on_rc: list[tuple[float, int]] = []
-
-    def reply(self, cmd: int, payload: bytes) -> bytes | None:
-        if cmd == MspCmd.SET_RAW_RC:
-            ch = struct.unpack(f"<{len(payload) // 2}H", payload)
-            now = time.perf_counter()
-            self.rc_times.append(now)
-            self.on_rc.append((now, ch[2]))
-            self.armed = ch[4] > 1700
-            if self.armed and self.armed_event is not None:
-                self.armed_event.set()
-            return b""
-        status = bytearray(25)
-        struct.pack_into("<I", status, 6, 1 if self.armed else 0)
-        status[16] = 29
-        tuning = bytearray(24)
-        for off, v in ((0, 67), (12, 67), (11, 20), (2, 67), (3, 67), (4, 20), (22, 3)):
-            tuning[off] = v
-        pid_adv = bytearray(30)
-        pid_adv[17] = 45
-        answers = {
-            MspCmd.API_VERSION: bytes([0, 1, 47]),
-            MspCmd.FC_VARIANT: b"BTFL",
-            MspCmd.FC_VERSION: bytes([4, 6, 0]),
-            MspCmd.BOXIDS: bytes([0, 1, 2, 6, 27]),
-            MspCmd.RC_TUNING: bytes(tuning),
-            MspCmd.PID_ADVANCED: bytes(pid_adv),
-            MspCmd.MODE_RANGES: bytes([0, 0, 32, 48, 1, 1, 32, 48]) + bytes(72),
-            MspCmd.STATUS_EX: bytes(status),
-            MspCmd.ATTITUDE: bytes(6),
-            MspCmd.MOTOR: bytes(16),
-            MspCmd.ANALOG: bytes(9),
-            MspCmd.RAW_IMU: bytes(18),
-        }
-        if cmd == MspCmd.MULTIPLE_MSP:  # one | size | payload | per command asked for
-            parts = [answers.get(MspCmd(c), b"") for c in payload if c in MspCmd._value2member_map_]
-            return b"".join(bytes([len(a)]) + a for a in parts)
-        return answers.get(MspCmd(cmd)) if cmd in MspCmd._value2member_map_ else None
-
-    async def serve(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        dec = MspDecoder()
-        while data := await r.read(4096):
-            for f in dec.feed(data):
-                out = self.reply(f.cmd, f.payload)
-                w.write(
-                    msp_encode(
-                        f.cmd, out or b"", Direction.FROM_FC if out is not None else Direction.ERROR
-                    )
-                )
-        w.close()
-
-
-async def bench_betaflight(seconds: float, stall: float, tmp: Path) -> dict[str, object]:
+async def bench_betaflight(
+    seconds: float, stall: float, tmp: Path, garbage_bps: float = 0.0
+) -> dict[str, object]:
     fc = ScriptedFc()
-    server = await asyncio.start_server(fc.serve, "127.0.0.1", 0)
-    port = server.sockets[0].getsockname()[1]
-    relay = await start_relay(
-        "--serial", f"socket://127.0.0.1:{port}", "--fc", "betaflight", tmp=tmp
-    )
     armed = asyncio.Event()
-    sent: dict[int, float] = {}
 
+    def on_rc(ch: tuple[int, ...]) -> None:
+        if fc.armed:
+            armed.set()
+
+    url = await fc.start()
+    relay = await start_relay("--serial", url, "--fc", "betaflight", tmp=tmp)
+    sent: dict[int, float] = {}
+    flood = asyncio.create_task(garbage(fc, garbage_bps)) if garbage_bps > 0 else None
     try:
         await asyncio.sleep(1.5)
-        fc.armed_event = armed
+        fc.on_rc = on_rc
         await ground(seconds, stall, sent, armed)
     finally:
+        if flood is not None:
+            flood.cancel()
+            await asyncio.gather(flood, return_exceptions=True)
         relay.terminate()
         await relay.wait()
-        server.close()
-        await server.wait_closed()
+        await fc.close()
     lat = []
     for thr, t0 in sent.items():
-        hits = [t for t, th in fc.on_rc if th == thr and t >= t0]
+        hits = [t for t, ch in fc.rc if ch[2] == thr and t >= t0]
         if hits:
             lat.append(hits[0] - t0)
-    rc = fc.rc_times
-    return summary(
-        "betaflight (MSP over TCP)", lat, [b - a for a, b in itertools.pairwise(rc[50:])]
-    )
+    rc = [t for t, _ in fc.rc]
+    name = "betaflight (MSP over TCP)" + (f", {garbage_bps:.0f} B/s garbage" if garbage_bps else "")
+    return summary(name, lat, [b - a for a, b in itertools.pairwise(rc[50:])])
+
+
+async def garbage(fc: ScriptedFc, bps: float) -> None:
+    """MSP-looking garbage (``$M>`` frames with bad checksums, random bytes) to the relay,
+    in 10 ms bursts, on every connection the relay has open."""
+    rng = random.Random(1)
+    chunk = max(1, round(bps / 100))
+    while True:
+        await asyncio.sleep(0.01)
+        junk = bytearray()
+        while len(junk) < chunk:
+            n = rng.randrange(0, 40)
+            junk += b"$M>" + bytes([n, rng.randrange(256)]) + rng.randbytes(n) + b"\x00"
+            junk += rng.randbytes(rng.randrange(0, 16))
+        for w in fc.writers:
+            if not w.is_closing():
+                w.write(bytes(junk))
 
 
 async def main_async(args: argparse.Namespace) -> list[dict[str, object]]:
@@ -250,7 +213,11 @@ async def main_async(args: argparse.Namespace) -> list[dict[str, object]]:
         q = await bench_quadlink(args.seconds, args.stall, tmp)
         PORTS["udp"] = free_port(socket.SOCK_DGRAM)
         b = await bench_betaflight(args.seconds, args.stall, tmp)
-    return [q, b]
+        out = [q, b]
+        if args.garbage:
+            PORTS["udp"] = free_port(socket.SOCK_DGRAM)
+            out.append(await bench_betaflight(args.seconds, args.stall, tmp, args.garbage))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -259,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--stall", type=float, default=0.4, help="ground-station gap every 5 s (s)")
+    p.add_argument(
+        "--garbage", type=float, default=0.0, help="also a run with this many B/s of garbage"
+    )
     args = p.parse_args(argv)
     for row in asyncio.run(main_async(args)):
         print(json.dumps(row))

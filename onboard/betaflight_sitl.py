@@ -58,14 +58,16 @@ import socket
 import struct
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from onboard.config import SimConfig
+from onboard.errors import OnboardError
 from onboard.world import Motors, World
-from shared import msp
+from shared.msp import MspCmd, MspPayloadError, parse_status_ex
+from shared.msp_client import MspClientError, request_over_stream
 from shared.quaternion import Quat, Vec3, attitude_angles
 from shared.quaternion import mul as quat_mul
 
@@ -138,10 +140,6 @@ ARMED_MOTOR_MIN = 0.01
 idle (``motor_idle`` 5.5 %) or more armed."""
 STANDARD_PRESSURE_PA = 101325.0
 
-MSP_API_VERSION = 1
-MSP_FC_VARIANT = 2
-MSP_FC_VERSION = 3
-MSP_STATUS_EX = 150
 ARMING_DISABLED_CALIBRATING = 1 << 12
 ARMING_BOOT_GRACE = 1 << 9
 BOOT_ATTEMPTS = 3
@@ -164,7 +162,7 @@ plant 1 (front right) = Betaflight motor 2 = slot 0, plant 2 (front left) = moto
 slot 2, plant 3 (rear right) = motor 1 = slot 3, plant 4 (rear left) = motor 3 = slot 1."""
 
 
-class SitlError(RuntimeError):
+class SitlError(OnboardError):
     """The SITL could not be started or stopped working; ``str()`` is one line."""
 
 
@@ -256,21 +254,6 @@ def plant_motors(packet: bytes) -> Motors | None:
         return None
     m = [min(1.0, max(0.0, slots[i])) for i in PLANT_FROM_PACKET]
     return (m[0], m[1], m[2], m[3])
-
-
-def arming_disable_flags(status_ex: bytes) -> int:
-    """``armingDisableFlags`` from an MSP_STATUS_EX payload (-1 if it is too short).
-
-    Layout (``msp/msp.c``): u16 cycle, u16 i2c errors, u16 sensors, u32 modes, u8 PID
-    profile, u16 load, u8 profile count, u8 rate profile, u8 n, n mode bytes, u8 flag
-    count, **u32 flags**, ...
-    """
-    if len(status_ex) < 16:
-        return -1
-    at = 17 + status_ex[15]
-    if len(status_ex) < at + 4:
-        return -1
-    return int.from_bytes(status_ex[at : at + 4], "little")
 
 
 # ---------------------------------------------------------------------- the lock
@@ -378,26 +361,6 @@ class SitlProcess:
 # ---------------------------------------------------------------------- MSP probe
 
 
-async def msp_request(
-    reader: asyncio.StreamReader,
-    writer: asyncio.StreamWriter,
-    decoder: msp.MspDecoder,
-    cmd: int,
-    payload: bytes = b"",
-    limit_s: float = MSP_TIMEOUT_S,
-) -> msp.MspFrame:
-    """Send one MSP v1 request and wait for the reply to that command (or raise)."""
-    writer.write(msp.encode_request(cmd, payload))
-    async with asyncio.timeout(limit_s):
-        while True:
-            data = await reader.read(4096)
-            if not data:
-                raise ConnectionError("MSP connection closed")
-            for f in decoder.feed(data):
-                if f.cmd == cmd and f.direction != msp.Direction.TO_FC:
-                    return f
-
-
 async def _connect_when_up(
     sitl: SitlProcess, within_s: float
 ) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
@@ -460,22 +423,26 @@ async def _bind_motor_port(plant: BetaflightPlant) -> asyncio.BaseTransport:
 
 async def _probe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> bool:
     """Log the firmware; whether this boot's arming checks run (see :data:`BOOT_CHECK_S`)."""
-    dec = msp.MspDecoder()
-    variant = await msp_request(reader, writer, dec, MSP_FC_VARIANT)
-    version = await msp_request(reader, writer, dec, MSP_FC_VERSION)
-    api = await msp_request(reader, writer, dec, MSP_API_VERSION)
+
+    async def req(cmd: MspCmd) -> bytes:
+        return await request_over_stream(reader, writer, cmd, timeout=MSP_TIMEOUT_S)
+
+    variant = await req(MspCmd.FC_VARIANT)
+    version = await req(MspCmd.FC_VERSION)
+    api = await req(MspCmd.API_VERSION)
     log.info(
         "Betaflight SITL up: %s %s, MSP API %s",
-        variant.payload[:4].decode("ascii", "replace"),
-        ".".join(str(b) for b in version.payload[:3]),
-        ".".join(str(b) for b in api.payload[1:3]),
+        variant[:4].decode("ascii", "replace"),
+        ".".join(str(b) for b in version[:3]),
+        ".".join(str(b) for b in api[1:3]),
     )
     loop = asyncio.get_running_loop()
     deadline = loop.time() + BOOT_CHECK_S
     while True:
-        flags = arming_disable_flags(
-            (await msp_request(reader, writer, dec, MSP_STATUS_EX)).payload
-        )
+        try:
+            flags = parse_status_ex(await req(MspCmd.STATUS_EX)).arming_disable_flags
+        except MspPayloadError:
+            flags = -1
         log.debug("Betaflight arming-disable flags: 0x%08x", flags)
         if flags >= 0 and (flags & ARMING_DISABLED_CALIBRATING or not flags & ARMING_BOOT_GRACE):
             log.info("Betaflight arming-disable flags at boot: 0x%08x", flags)
@@ -484,11 +451,6 @@ async def _probe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> 
             log.info("Betaflight arming-disable flags at boot: 0x%08x (checks not running)", flags)
             return False
         await asyncio.sleep(BOOT_CHECK_POLL_S)
-
-
-async def _relay_event(src: asyncio.Event, dst: asyncio.Event) -> None:
-    await src.wait()
-    dst.set()
 
 
 # ---------------------------------------------------------------------- the plant loop
@@ -655,57 +617,96 @@ async def serve_betaflight(
 
     ``plant`` and ``stop`` are for tests that run this in their own loop: a plant they
     can inspect, and an event that stops it (then no signal handlers are installed).
+
+    Everything acquired (signal handlers, the machine-wide lock, the two UDP ports, the
+    SITL and its scratch directory, the plant task) is released by one
+    :class:`contextlib.AsyncExitStack`, newest first; the plant and the SITL's exit
+    watch run in one :class:`asyncio.TaskGroup`, so a crash of either ends the run.
     """
     loop = asyncio.get_running_loop()
     signals = stop is None
     stop = asyncio.Event() if stop is None else stop
-    if signals:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-    lock_fd: int | None = None
-    workdir: Path | None = None
-    sitl: SitlProcess | None = None
-    motor_tr: asyncio.BaseTransport | None = None
-    fdm_tr: asyncio.DatagramTransport | None = None
-    plant_task: asyncio.Task[None] | None = None
-    stop_relay: asyncio.Task[None] | None = None
-    run_stop: asyncio.Event | None = None
     plant = BetaflightPlant(config, seed, truth_log) if plant is None else plant
-    rc = 0
     try:
-        lock_task = asyncio.create_task(acquire_lock())
-        stop_task = asyncio.create_task(stop.wait())
-        await asyncio.wait({lock_task, stop_task}, return_when=asyncio.FIRST_COMPLETED)
-        if not lock_task.done():
-            lock_task.cancel()
-            stop_task.cancel()
-            return 0
-        stop_task.cancel()
-        lock_fd = lock_task.result()
-        motor_tr = await _bind_motor_port(plant)
-        fdm_tr, _ = await loop.create_datagram_endpoint(
-            lambda: _FdmProtocol(plant.counters), remote_addr=(HOST, FDM_PORT)
-        )
-        for attempt in range(1, BOOT_ATTEMPTS + 1):
+        async with contextlib.AsyncExitStack() as stack:
+            stack.callback(_log_counters, plant)
+            if signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.add_signal_handler(sig, stop.set)
+                    stack.callback(loop.remove_signal_handler, sig)
+            lock_fd = await _unless_stopped(acquire_lock(), stop)
+            if lock_fd is None:
+                return 0
+            stack.callback(os.close, lock_fd)
+            motor_tr = await _bind_motor_port(plant)
+            stack.callback(motor_tr.close)
+            fdm_tr, _ = await loop.create_datagram_endpoint(
+                lambda: _FdmProtocol(plant.counters), remote_addr=(HOST, FDM_PORT)
+            )
+            stack.callback(fdm_tr.close)
+            async with asyncio.TaskGroup() as tg:
+                sitl, run_stop = await _boot(stack, tg, plant, fdm_tr, binary)
+                try:
+                    try:
+                        await asyncio.wait_for(sitl.closed.wait(), MSP_TIMEOUT_S)
+                        await asyncio.wait_for(plant.first_motors.wait(), MSP_TIMEOUT_S)
+                    except TimeoutError:
+                        raise SitlError("Betaflight SITL: no motor packets on UDP 9002") from None
+                    if on_ready is not None:
+                        on_ready(READY_URL)
+                    tg.create_task(_exit_watch(sitl, stop), name="sitl-exit-watch")
+                    await stop.wait()
+                finally:
+                    stop.set()
+                    run_stop.set()
+    except* SitlError as eg:
+        raise eg.exceptions[0] from None
+    return 0
+
+
+async def _unless_stopped(aw: Coroutine[Any, Any, int], stop: asyncio.Event) -> int | None:
+    """``aw``'s result, or None when ``stop`` is set first (``aw`` is cancelled)."""
+    async with asyncio.TaskGroup() as tg:
+        task = tg.create_task(aw)
+        stopped = tg.create_task(stop.wait())
+        await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        if not task.done():
+            task.cancel()
+            return None
+        stopped.cancel()
+    return task.result()
+
+
+async def _boot(
+    stack: contextlib.AsyncExitStack,
+    tg: asyncio.TaskGroup,
+    plant: BetaflightPlant,
+    fdm_tr: asyncio.DatagramTransport,
+    binary: Path,
+) -> tuple[SitlProcess, asyncio.Event]:
+    """Start the SITL (up to BOOT_ATTEMPTS boots, see :data:`BOOT_CHECK_S`) with the plant
+    feeding it; the usable boot's clean-up moves to ``stack``. Returns the SITL and the
+    event that stops the plant."""
+    for attempt in range(1, BOOT_ATTEMPTS + 1):
+        async with contextlib.AsyncExitStack() as boot:
             workdir = Path(tempfile.mkdtemp(prefix="quad-sim-betaflight-"))
+            boot.callback(shutil.rmtree, workdir, ignore_errors=True)
             sitl = SitlProcess(binary, workdir)
+            boot.push_async_callback(_stop_sitl, sitl)
             await sitl.start()
             log.info("Betaflight SITL %s started in %s", binary, workdir)
             # FDM before boot completes crashes the SITL (SIGSEGV in virtualAccSet): TCP
             # 5761 opens after sensor init, so only once it accepts does the plant start
             reader, writer = await _connect_when_up(sitl, BOOT_TIMEOUT_S)
             run_stop = asyncio.Event()
-            plant_task = asyncio.create_task(plant.run(fdm_tr, run_stop))
+            plant_task = tg.create_task(plant.run(fdm_tr, run_stop), name="plant")
+            boot.push_async_callback(_end_plant, plant_task, run_stop)
             try:
                 healthy = await _probe(reader, writer)
-            except (TimeoutError, ConnectionError) as exc:
+            except MspClientError as exc:
                 # seen once in about 40 boots on the shared machine: TCP 5761 accepted
                 # but no MSP answer came within MSP_TIMEOUT_S; a new boot serves
-                log.warning(
-                    "Betaflight SITL: no MSP answer on TCP %d (%s)",
-                    MSP_PORT,
-                    exc or type(exc).__name__,
-                )
+                log.warning("Betaflight SITL: no MSP answer on TCP %d (%s)", MSP_PORT, exc)
                 healthy = False
             finally:
                 # the SITL serves one MSP client per port: make sure ours is gone before
@@ -715,78 +716,52 @@ async def serve_betaflight(
                 with contextlib.suppress(OSError):
                     await writer.wait_closed()
             if healthy:
-                break
+                await stack.enter_async_context(boot.pop_all())
+                return sitl, run_stop
             log.warning(
                 "Betaflight SITL boot %d of %d: no MSP answer, or its arming checks never"
                 " ran (the boot-grace block would never clear): restarting it",
                 attempt,
                 BOOT_ATTEMPTS,
             )
-            run_stop.set()
-            await plant_task
-            plant_task = None
-            await sitl.stop()
-            sitl = None
-            shutil.rmtree(workdir, ignore_errors=True)
-            workdir = None
-        else:
-            raise SitlError(f"Betaflight SITL: {BOOT_ATTEMPTS} boots, none usable")
-        assert sitl is not None and plant_task is not None
-        stop_relay = asyncio.create_task(_relay_event(stop, run_stop))
-        try:
-            await asyncio.wait_for(sitl.closed.wait(), MSP_TIMEOUT_S)
-            await asyncio.wait_for(plant.first_motors.wait(), MSP_TIMEOUT_S)
-        except TimeoutError:
-            raise SitlError("Betaflight SITL: no motor packets on UDP 9002") from None
-        if on_ready is not None:
-            on_ready(READY_URL)
-        died = asyncio.create_task(sitl.wait())
-        stopped = asyncio.create_task(stop.wait())
-        await asyncio.wait({died, stopped, plant_task}, return_when=asyncio.FIRST_COMPLETED)
-        stopped.cancel()
-        if died.done():
-            raise SitlError(f"Betaflight SITL exited with status {died.result()}")
-        died.cancel()
-        if plant_task.done():
-            plant_task.result()  # re-raise what stopped it
-    except SitlError:
-        rc = 1
-        raise
-    finally:
-        stop.set()
-        if stop_relay is not None:
-            await stop_relay
-        if run_stop is not None:
-            run_stop.set()
-        if plant_task is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(plant_task, STOP_TIMEOUT_S)
-        if sitl is not None:
-            code = await sitl.stop()
-            log.info("Betaflight SITL stopped (status %s)", code)
-        for tr in (motor_tr, fdm_tr):
-            if tr is not None:
-                tr.close()
-        if workdir is not None:
-            shutil.rmtree(workdir, ignore_errors=True)
-        if lock_fd is not None:
-            os.close(lock_fd)
-        if signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                loop.remove_signal_handler(sig)
-        c = plant.counters
-        log.info(
-            "stopped: %d FDM packets (%d send errors), %d motor packets (%d bad),"
-            " %d late steps, %d stalls >= %.0f ms (longest %.0f ms), %d slips, plant t=%.2f s",
-            c.fdm_sent,
-            c.fdm_send_errors,
-            c.motor_packets,
-            c.bad_motor_packets,
-            c.late_steps,
-            c.stalls,
-            STALL_S * 1e3,
-            c.max_gap_s * 1e3,
-            c.slips,
-            plant.world.t,
-        )
-    return rc
+    raise SitlError(f"Betaflight SITL: {BOOT_ATTEMPTS} boots, none usable")
+
+
+async def _end_plant(task: asyncio.Task[None], run_stop: asyncio.Event) -> None:
+    run_stop.set()
+    with contextlib.suppress(Exception, asyncio.CancelledError):
+        await asyncio.wait_for(asyncio.shield(task), STOP_TIMEOUT_S)
+
+
+async def _stop_sitl(sitl: SitlProcess) -> None:
+    code = await sitl.stop()
+    log.info("Betaflight SITL stopped (status %s)", code)
+
+
+async def _exit_watch(sitl: SitlProcess, stop: asyncio.Event) -> None:
+    """Raise :class:`SitlError` when the SITL exits before ``stop``."""
+    async with asyncio.TaskGroup() as tg:
+        died = tg.create_task(sitl.wait())
+        stopped = tg.create_task(stop.wait())
+        await asyncio.wait({died, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        (stopped if died.done() else died).cancel()
+    if died.done() and not died.cancelled() and not stop.is_set():
+        raise SitlError(f"Betaflight SITL exited with status {died.result()}")
+
+
+def _log_counters(plant: BetaflightPlant) -> None:
+    c = plant.counters
+    log.info(
+        "stopped: %d FDM packets (%d send errors), %d motor packets (%d bad),"
+        " %d late steps, %d stalls >= %.0f ms (longest %.0f ms), %d slips, plant t=%.2f s",
+        c.fdm_sent,
+        c.fdm_send_errors,
+        c.motor_packets,
+        c.bad_motor_packets,
+        c.late_steps,
+        c.stalls,
+        STALL_S * 1e3,
+        c.max_gap_s * 1e3,
+        c.slips,
+        plant.world.t,
+    )

@@ -5,28 +5,34 @@ quadlink controller (:meth:`BetaflightBackend.send`); the answers come back
 through ``on_frames`` as quadlink response frames, so the daemon, the watchdog
 and the ground station do not know which controller flies.
 
-Tasks (owned here, started by :meth:`run`, cancelled with it)::
+The parts, each testable on its own::
 
-    link     SerialLink with an MspDecoder (device path or socket:// URL, reconnects)
-    rc       MSP_SET_RAW_RC at RC_RATE_HZ on an absolute schedule, whatever the network does
-    poll     identify once per connection (API version, variant, boxes, rates), then
-             one MSP_MULTIPLE_MSP per 1 / POLL_RATE_HZ (POLL_CMDS: attitude, STATUS_EX,
-             MOTOR, ANALOG, RAW_IMU in one command); the answers are cached, telemetry
-             requests are answered from the cache at once
+    relay/arm_switch.py   the arming state machine (pure, clock injected)
+    relay/rc_map.py       setpoint -> RC channels (pure)
+    shared/msp.py         MSP framing, command ids, reply parsers (pure)
+    shared/msp_client.py  request/reply pairing over any byte link
+    this module           the wiring: a SerialLink (device or socket:// URL) and, under
+                          one asyncio.TaskGroup, the link, the RC loop and the poll loop;
+                          the quadlink requests answered through a handler table
 
-Arming (Betaflight arms through a switch, AUX1, with its own checks)::
+Tasks (owned by :meth:`BetaflightBackend.run`'s TaskGroup)::
 
-    DISARMED --ARM setpoint, power < 0.05, no FAILSAFE, settings usable--> ARM_LOW
-    ARM_LOW  (switch low for ARM_LOW_FRAMES frames: ARM_SWITCH / NOT_DISARMED rules) --> ARM_HIGH
-    ARM_HIGH (switch high) --STATUS_EX says armed--> ARMED   (LIST_CHECKER: ARMED)
-             --ARM_CONFIRM_S without--> REFUSED (switch low; ARM_REFUSED, Betaflight's
-               arming-disable flags named in the log)
-    any      --ARM clear--> DISARMED at once (an RC frame goes out immediately, not on
-               the next tick; Betaflight disarms after > 3 frames low)
-    REFUSED  --ARM clear--> DISARMED (a new arm request needs a new ARM edge)
+    bf-link  SerialLink with an MspDecoder (reconnects)
+    bf-rc    MSP_SET_RAW_RC at RC_RATE_HZ on an absolute schedule (shared.schedule.Periodic)
+    bf-poll  identify once per connection (API version, variant, boxes, rates, switches),
+             then one MSP_MULTIPLE_MSP per 1 / POLL_RATE_HZ (POLL_CMDS); each answer is
+             kept with its time (:class:`Telemetry`), requests are answered from it
+    bf-request-*  a parameter list/set answered over MSP (an error is answered, logged)
 
-LIST_CHECKER entries come from what the controller reports: ARMED / DISARMED when
-STATUS_EX's ARM mode flag changes, ARM_REFUSED from the state machine above.
+A task that crashes ends :meth:`run` (the error names the task): the RC stream stops,
+so Betaflight's own RX-loss failsafe levels and lands the vehicle, as when the relay
+dies (docs/BETAFLIGHT.md "5. The failsafe layers"); nothing is disarmed in the air.
+
+The setpoint path (for the abort and HOLD work built on it): :meth:`BetaflightBackend.send`
+-> :meth:`on_setpoint` (the arm switch decides; a disarm or the level frame goes out at
+once) -> every RC tick :meth:`current_channels` -> ``rc_map.channels`` (flying with
+trusted rates), ``rc_map.level_channels`` (flying without: level at
+min(power, failsafe_power)) or the safe frame (not armed).
 """
 
 from __future__ import annotations
@@ -34,62 +40,79 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
-from enum import Enum
 from typing import Any
 
 from onboard.checker import Checker, Event
-from relay.msp import (
-    Analog,
-    Attitude,
-    MspCmd,
-    MspPayloadError,
-    StatusEx,
-    arming_disable_names,
-    encode_multiple,
-    encode_rc,
-    parse_analog,
-    parse_attitude,
-    parse_multiple,
-    parse_status_ex,
-    parse_u16s,
-)
-from relay.msp_client import MspClient, MspClientError, MspError
+from relay.arm_switch import ArmPhase, ArmSwitch, Report
 from relay.rc_map import (
     YAW_MIN_POWER,
-    Rates,
     bf_heading,
     channels,
     heading_rate,
+    level_channels,
     rates_problem,
 )
 from relay.serial_link import SerialLink
-from shared.bf_arming import flag_codes
 from shared.frame import Frame, FrameError, decode_frame
-from shared.ids import RESPONSE_BIT, Cmd, Module, ParamType, Status
+from shared.ids import Cmd, Module, ParamType, Status
 from shared.messages import (
     Ack,
     CheckerEntry,
+    CurrOutput,
     CurrOutputResponse,
+    DisableDevice,
+    EnableDevice,
     ErrorResponse,
+    ListActive,
     ListActiveResponse,
+    ListChecker,
     ListCheckerResponse,
+    ListParam,
     ListParamResponse,
+    ListSupported,
     ListSupportedResponse,
     MeasurementResponse,
     Message,
     ModuleInfo,
+    Output,
     ParamInfo,
+    RequestMeasurement,
+    Reset,
     SetConfig,
     Setpoint,
     from_frame,
     to_frame,
 )
-from shared.msp import MspDecoder, MspFrame
+from shared.msp import (
+    BOX_ARM,
+    BOX_FAILSAFE,
+    Analog,
+    Attitude,
+    MspCmd,
+    MspDecoder,
+    MspDirection,
+    MspFailure,
+    MspFrame,
+    MspPayloadError,
+    Rates,
+    Reject,
+    encode_multiple,
+    encode_rc,
+    euler_to_quat,
+    parse_analog,
+    parse_attitude,
+    parse_gyro_dps,
+    parse_multiple,
+    parse_rates,
+    parse_status_ex,
+    parse_u16s,
+    switches_problem,
+)
+from shared.msp_client import MspClient, MspError
 from shared.schedule import Periodic
 
 log = logging.getLogger("relay.betaflight")
@@ -106,36 +129,23 @@ rest for telemetry. Betaflight handles one MSP command per run of its serial tas
 SITL: about 45 a second), so every command a poll does not take is left to the RC
 stream (docs/BETAFLIGHT.md "3. Run the relay")."""
 RC_ACK_TIMEOUT_S = 0.1
-"""An RC frame not acknowledged within this is given up (the next tick sends again)."""
+"""An RC frame not acknowledged within this is given up (the next tick may send again)."""
+ACKS_LOST_S = 0.5
+"""No RC acknowledgement for this long while the controller sends bytes: its replies
+cannot pace the stream (garbled, refused), RC goes on the 50 Hz clock alone."""
+FC_SILENT_S = 0.5
+"""No valid MSP reply for this long (link up): the controller is not answering, a fault
+(WARNING, LIST_CHECKER FC_NOT_ANSWERING, /healthz status ``fc_not_answering``)."""
+SILENT_PROBE_S = 1.0
+"""While the controller sends nothing at all, the poller asks at most this often (a
+stalled reader would fly every queued command after the stall)."""
 IDENTIFY_RETRY_S = 1.0
-ARM_LOW_FRAMES = 5
-"""RC frames with the switch low before it goes high (Betaflight needs > 3 to disarm,
-and an ARM_SWITCH / NOT_DISARMED block clears on a low switch)."""
-ARM_CONFIRM_S = 2.0
-"""Switch high this long without Betaflight reporting ARMED: the arm is refused (the
-ground station waits 3 s for ARMED)."""
-ARM_RETOGGLES = 2
-"""Within ARM_CONFIRM_S, the switch goes low and high again at most this often when
-Betaflight's only block is ARM_SWITCH (see ``_only_arm_switch``)."""
-ARM_STATUS_SETTLE_S = 0.15
-"""A status read this soon after the switch went high may predate Betaflight seeing it."""
-ARM_POWER_MAX = 0.05
 STALE_S = 0.5
-"""Cached attitude / status older than this is not used (heading loop off, no answer)."""
+"""A polled value older than this is not used or answered (heading loop off,
+MODULE_DISABLED to the ground station, ``fc_armed`` unknown)."""
 MIN_API = (1, 45)
 """MSP API of Betaflight 4.4, the oldest this backend (and ``relay fc-setup``) accepts."""
-BOX_ARM = 0
-BOX_ANGLE = 1
-BOX_FAILSAFE = 27
 PID_AXES = ("roll", "pitch", "yaw", "level")
-
-
-class ArmPhase(Enum):
-    DISARMED = "disarmed"
-    ARM_LOW = "arm_low"
-    ARM_HIGH = "arm_high"
-    ARMED = "armed"
-    REFUSED = "refused"
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,77 +206,59 @@ MODULES = (
 )
 
 
-def parse_rates(rc_tuning: bytes, pid_advanced: bytes) -> Rates:
-    """Rates from MSP_RC_TUNING (API >= 1.43) and MSP_PID_ADVANCED (angle_limit at 17)."""
-    if len(rc_tuning) < 23 or len(pid_advanced) < 18:
-        raise MspPayloadError(
-            f"MSP_RC_TUNING {len(rc_tuning)} B / MSP_PID_ADVANCED {len(pid_advanced)} B: too short"
-        )
-    t = rc_tuning
-    return Rates(
-        angle_limit_deg=float(pid_advanced[17]),
-        rc_rate=(t[0], t[12], t[11]),
-        srate=(t[2], t[3], t[4]),
-        expo=(t[1], t[13], t[10]),
-        rates_type=t[22],
-    )
+KNOWN_MODULES = frozenset(m.module for m in MODULES)
 
 
-ARM_AUX = 0
-ANGLE_AUX = 1
-SWITCH_HIGH_STEP = (2000 - 900) // 25
-SWITCH_LOW_STEP = (1000 - 900) // 25
+@dataclass(slots=True)
+class Telemetry:
+    """The poll's answers, each with the time it came (so nothing is a cache that never
+    expires: :meth:`fresh` is None past STALE_S)."""
+
+    attitude: Attitude | None = None
+    attitude_t: float = -math.inf
+    gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gyro_t: float = -math.inf
+    motors: tuple[int, ...] = ()
+    motors_t: float = -math.inf
+    analog: Analog | None = None
+    analog_t: float = -math.inf
+
+    def clear(self) -> None:
+        self.attitude, self.motors, self.analog = None, (), None
+        self.attitude_t = self.gyro_t = self.motors_t = self.analog_t = -math.inf
+
+    @staticmethod
+    def fresh(t: float, now: float) -> bool:
+        return now - t <= STALE_S
+
+    def ages(self, now: float) -> dict[str, float | None]:
+        out: dict[str, float | None] = {}
+        for name, t in (
+            ("attitude", self.attitude_t),
+            ("motors", self.motors_t),
+            ("analog", self.analog_t),
+        ):
+            out[name] = round(now - t, 3) if math.isfinite(t) else None
+        return out
 
 
-def switches_problem(mode_ranges: bytes) -> str | None:
-    """None when ARM is on AUX1 and ANGLE on AUX2 (on at 2000 µs, off at 1000 µs) and no
-    other mode uses those channels (MSP_MODE_RANGES: 4 bytes per slot: permanent id,
-    aux index, start step, end step; step = (µs - 900) / 25)."""
-    found = {BOX_ARM: False, BOX_ANGLE: False}
-    want = {BOX_ARM: ARM_AUX, BOX_ANGLE: ANGLE_AUX}
-    for i in range(0, len(mode_ranges) - 3, 4):
-        perm, aux, start, end = mode_ranges[i : i + 4]
-        if start >= end:
-            continue
-        on_hi = start <= SWITCH_HIGH_STEP < end
-        on_lo = start <= SWITCH_LOW_STEP < end
-        if perm in want and aux == want[perm] and on_hi and not on_lo:
-            found[perm] = True
-        elif aux in (ARM_AUX, ANGLE_AUX):
-            return f"mode {perm} also uses AUX{aux + 1}"
-    missing = [
-        n for n, k in (("ARM on AUX1", BOX_ARM), ("ANGLE on AUX2", BOX_ANGLE)) if not found[k]
-    ]
-    return "no " + " and ".join(missing) + " mode range" if missing else None
+class _CountingDecoder(MspDecoder):
+    """The MSP decoder, counting every byte the controller sent (garbage too): "silent"
+    means no byte at all, not only no valid frame."""
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.bytes_in = 0
 
-def euler_to_quat(roll_deg: float, pitch_deg: float, yaw_bf_deg: float) -> tuple[float, ...]:
-    """Betaflight attitude -> quadlink's attitude quaternion (body to world, Z up).
-
-    quadlink angles: angle_x = roll, angle_y = pitch (both agree with Betaflight),
-    heading = -yaw; the quaternion is yaw(heading) * pitch(angle_y) * roll(angle_x)
-    about Z, Y, X."""
-    r = math.radians(roll_deg) / 2
-    p = math.radians(pitch_deg) / 2
-    y = math.radians(-yaw_bf_deg) / 2
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(r),
-        math.sin(r),
-        math.cos(p),
-        math.sin(p),
-        math.cos(y),
-        math.sin(y),
-    )
-    return (
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    )
+    def feed(self, data: bytes | bytearray | memoryview) -> list[MspFrame]:
+        self.bytes_in += len(data)
+        return super().feed(data)
 
 
 class BetaflightBackend:
-    """Drives an unmodified Betaflight flight controller over MSP (see the module doc)."""
+    """Drives an unmodified Betaflight flight controller over MSP (see the module doc).
+
+    ``clock`` is the one clock of the backend (``time.monotonic``, the event loop's)."""
 
     def __init__(
         self,
@@ -278,55 +270,56 @@ class BetaflightBackend:
         on_frames: Callable[[list[Frame]], None],
         on_state: Callable[[bool], None],
         on_written: Callable[[float | None], None],
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.failsafe_power = failsafe_power
         self.failsafe_duration = failsafe_duration
         self._on_frames = on_frames
         self._on_state = on_state
         self._on_written = on_written
+        self.clock = clock
+        self.decoder = _CountingDecoder()
         self.link = SerialLink(
             path,
             baud,
             on_frames=self._on_msp,
             on_state=self._link_state,
             on_written=lambda _t: None,
-            decoder=MspDecoder(),
+            decoder=self.decoder,
         )
-        self.decoder = self.link.decoder
         self.dropped = self.link.dropped
-        self.client = MspClient(self._write)
+        self.client = MspClient(self.link.send)
         self.checker = Checker()
-        self.t0 = time.monotonic()
-        self.sp: Setpoint | None = None
+        self.t0 = clock()
+        self.arm = ArmSwitch(self.t0)
+        self.telemetry = Telemetry()
         self._sp_t_in: float | None = None
-        self.phase = ArmPhase.DISARMED
-        self._phase_frames = 0
-        self._phase_t0 = 0.0
-        self._retoggles = 0
-        self._arm_deadline = 0.0
         self.rates: Rates | None = None
         self.rates_problem: str | None = "settings not read yet"
-        self.last_refusal = ""
+        self.unsafe_settings: str | None = None
+        """Set when the controller came back armed with settings the relay cannot fly:
+        then it flies level at min(power, failsafe_power) until disarmed (issue 20.2)."""
         self.api: tuple[int, int] | None = None
         self.variant = ""
         self.version = ""
         self.arm_bit: int | None = None
         self.failsafe_bit: int | None = None
-        self.attitude: Attitude | None = None
-        self.attitude_t = -math.inf
-        self.gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.status: StatusEx | None = None
-        self.status_t = -math.inf
-        self.fc_armed: bool | None = None
-        self.motors: tuple[int, ...] = ()
-        self.analog: Analog | None = None
         self.rc_frames = 0
         self.rc_acks = 0
         self._rc_sent_at: float | None = None
+        self._rc_sent_rx = 0
+        self._last_ack_t = -math.inf
+        self._last_reply_t = -math.inf
+        self._last_rx_t = -math.inf
+        self._last_rx_bytes = 0
+        self._up_t = -math.inf
+        self.answering = True
+        """False while the controller gives no valid reply (see FC_SILENT_S)."""
+        self.not_answering_total = 0
+        self._last_probe_t = -math.inf
         self.rc_last: tuple[int, ...] = ()
         self.stats: Counter[str] = Counter()
-        self._tasks: list[asyncio.Task[None]] = []
-        self._requests: set[asyncio.Task[None]] = set()
+        self._tg: asyncio.TaskGroup | None = None
         self._conn = asyncio.Event()
         self._conn_id = 0
 
@@ -340,23 +333,33 @@ class BetaflightBackend:
     def opens(self) -> int:
         return self.link.opens
 
+    @property
+    def phase(self) -> ArmPhase:
+        return self.arm.phase
+
     async def run(self) -> None:
-        """Run the link, the RC stream and the poller until cancelled."""
-        self._tasks = [
-            asyncio.create_task(self.link.run(), name="bf-link"),
-            asyncio.create_task(self._rc_loop(), name="bf-rc"),
-            asyncio.create_task(self._poll_loop(), name="bf-poll"),
-        ]
+        """Run the link, the RC stream and the poller until cancelled (module doc)."""
         try:
-            done, _ = await asyncio.wait(self._tasks, return_when=asyncio.FIRST_EXCEPTION)
-            for t in done:
-                t.result()
+            async with asyncio.TaskGroup() as tg:
+                self._tg = tg
+                tg.create_task(self._guard("bf-link", self.link.run()), name="bf-link")
+                tg.create_task(self._guard("bf-rc", self._rc_loop()), name="bf-rc")
+                tg.create_task(self._guard("bf-poll", self._poll_loop()), name="bf-poll")
         finally:
-            tasks = [*self._tasks, *self._requests]
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-            self._tasks = []
+            self._tg = None
+
+    async def _guard(self, name: str, coro: Coroutine[Any, Any, None]) -> None:
+        """Say which task crashed and why, then let the TaskGroup end the backend."""
+        try:
+            await coro
+        except Exception:
+            log.critical(
+                "Betaflight backend task %s crashed: RC stops, Betaflight's own failsafe"
+                " levels and lands the vehicle",
+                name,
+                exc_info=True,
+            )
+            raise
 
     def close(self) -> None:
         self.link.close()
@@ -376,156 +379,84 @@ class BetaflightBackend:
             self.dropped["serial_down"] += 1
             return False
         self._on_written(t_in)
-        reply = self._answer_now(frame, msg)
+        reply = self._answer(frame, msg)
         if reply is not None:
             self._reply(frame, reply)
         return True
 
     def health(self) -> dict[str, object]:
-        st = self.status
-        return {
+        now = self.clock()
+        rep = self.arm.fresh_report(now, STALE_S)
+        out: dict[str, object] = {
             "fc": "betaflight",
             "fc_version": f"{self.variant} {self.version}".strip(),
             "fc_api": ".".join(map(str, self.api)) if self.api else None,
-            "fc_armed": self.fc_armed,
-            "arm_phase": self.phase.value,
-            "arming_disabled": arming_disable_names(st.arming_disable_flags, st.arming_flag_count)
-            if st is not None
+            "fc_armed": self.arm.fc_armed if rep is not None else None,
+            "fc_answering": self.answering,
+            "fc_reply_age_s": round(now - self._last_reply_t, 3)
+            if math.isfinite(self._last_reply_t)
             else None,
+            "fc_not_answering_total": self.not_answering_total,
+            "telemetry_age_s": self.telemetry.ages(now),
+            "arm_phase": self.arm.phase.value,
+            "arming_disabled": rep.flag_names() if rep is not None else None,
             "rates_problem": self.rates_problem,
-            "last_arm_refusal": self.last_refusal or None,
+            "unsafe_settings": self.unsafe_settings,
+            "last_arm_refusal": self.arm.last_refusal or None,
             "rc_frames": self.rc_frames,
             "rc_acks": self.rc_acks,
             "rc_ticks_unacked": self.stats["rc_ticks_unacked"],
+            "rc_held_silent": self.stats["rc_held_silent"],
             "poll_errors": self.stats["poll_errors"],
+            "bad_replies": self.stats["bad_replies"],
         }
+        if self.link.up and not self.answering:
+            out["status"] = "fc_not_answering"
+        return out
 
     # ------------------------------------------------------------ setpoints -> RC
 
     def on_setpoint(self, sp: Setpoint, t_in: float | None = None) -> None:
-        # A disarm goes out at once, whatever is in flight. So does the relay's FAILSAFE
-        # (level) frame, once on entering it: it never waits for the next tick or for the
-        # acknowledgement of a frame in flight (at most one frame more in Betaflight's
-        # queue; fc-setup's feedforward_transition keeps Betaflight's feedforward out of
-        # that step to centred sticks, so its timing does not matter; docs/BETAFLIGHT.md).
-        level = sp.failsafe and sp.armed and not (self.sp is not None and self.sp.failsafe)
-        self.sp = sp
+        """A setpoint for the controller. A disarm goes out at once, whatever is in
+        flight. So does the relay's FAILSAFE (level) frame, once on entering it: it never
+        waits for the next tick or for the acknowledgement of a frame in flight (at most
+        one frame more in Betaflight's queue; fc-setup's feedforward_transition keeps
+        Betaflight's feedforward out of that step to centred sticks; docs/BETAFLIGHT.md)."""
+        now = self.clock()
+        was = self.arm.phase
         self._sp_t_in = t_in
-        if level and self.phase == ArmPhase.ARMED:
-            self._send_rc(urgent=True)
-        if not sp.armed:
-            if self.phase != ArmPhase.DISARMED:
-                if self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
-                    log.info("disarm requested")
-                self._set_phase(ArmPhase.DISARMED)
-                self._send_rc(urgent=True)  # a disarm is never delayed to the next tick
-            return
-        if self.phase == ArmPhase.DISARMED:
-            self._arm_request(sp)
+        urgent = self.arm.setpoint(sp, now)
+        if self.arm.phase == ArmPhase.DISARMED and was != ArmPhase.DISARMED:
+            self.unsafe_settings = None  # disarmed: the next arm checks the settings again
+        self._drain_events()
+        if urgent:
+            self._send_rc(now, urgent=True)
 
-    def _arm_request(self, sp: Setpoint) -> None:
-        why = None
-        if sp.failsafe:
-            why = "a FAILSAFE setpoint never arms"
-        elif not sp.power < ARM_POWER_MAX:
-            why = f"power {sp.power:.2f} >= {ARM_POWER_MAX}"
-        elif self.rates_problem is not None:
-            why = f"settings: {self.rates_problem} (run `relay fc-setup`)"
-        elif self.arm_bit is None:
-            why = "controller not identified yet"
-        if why is not None:
-            self._refuse(why)
-            return
-        log.info("arming: switch low for %d frames, then high", ARM_LOW_FRAMES)
-        self._set_phase(ArmPhase.ARM_LOW)
-
-    def _refuse(self, why: str, flags: bool = False) -> None:
-        """ARM_REFUSED in LIST_CHECKER; with ``flags``, followed by one entry per
-        arming-disable flag Betaflight reports (``shared.bf_arming``), so the operator
-        reads Betaflight's reasons, not only the relay's log."""
-        log.warning("arm refused: %s", why)
-        t = self._t()
-        self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARM_REFUSED)
-        if flags:
-            self._log_flags(t)
-        self.last_refusal = why
-        self._set_phase(ArmPhase.REFUSED)
-
-    def _log_flags(self, t: float) -> None:
-        st = self.status
-        if st is None or time.monotonic() - self.status_t > STALE_S:
-            return
-        for code in flag_codes(st.arming_disable_flags, st.arming_flag_count):
-            self.checker.log_code(t, Module.ATTITUDE_CTRL, code)
-
-    def _set_phase(self, phase: ArmPhase, retoggle: bool = False) -> None:
-        self.phase = phase
-        self._phase_frames = 0
-        self._phase_t0 = time.monotonic()
-        if phase == ArmPhase.ARM_LOW and not retoggle:
-            self._retoggles = 0
-        if phase == ArmPhase.ARM_HIGH and not retoggle:
-            self._arm_deadline = time.monotonic() + ARM_CONFIRM_S
-
-    def _only_arm_switch(self) -> bool:
-        """Betaflight's only arming block is ARM_SWITCH, in a status read after the switch
-        went high: another flag was set for a moment while the switch was high (RXLOSS
-        in an RC gap, LOAD on a busy SITL), which latches ARM_SWITCH until the switch is
-        seen low; a pilot would flick the switch again."""
-        st = self.status
-        if st is None or self.status_t < self._phase_t0 + ARM_STATUS_SETTLE_S:
-            return False
-        names = arming_disable_names(st.arming_disable_flags, st.arming_flag_count)
-        return names == ["ARM_SWITCH"]
-
-    def _step_phase(self) -> None:
-        """Advance the arming state machine by one RC frame."""
-        self._phase_frames += 1
-        if self.phase == ArmPhase.ARM_LOW and self._phase_frames >= ARM_LOW_FRAMES:
-            self._set_phase(ArmPhase.ARM_HIGH, retoggle=self._retoggles > 0)
-        elif self.phase == ArmPhase.ARM_HIGH:
-            if self.fc_armed:
-                log.info("armed (confirmed by MSP_STATUS_EX)")
-                self._set_phase(ArmPhase.ARMED)
-            elif time.monotonic() >= self._arm_deadline:
-                self._refuse(
-                    f"Betaflight did not arm within {ARM_CONFIRM_S:g} s: {self._flags()}",
-                    flags=True,
-                )
-            elif self._retoggles < ARM_RETOGGLES and self._only_arm_switch():
-                self._retoggles += 1
-                log.info("Betaflight blocks arming with ARM_SWITCH only: switch low and high again")
-                self._set_phase(ArmPhase.ARM_LOW, retoggle=True)
-
-    def _flags(self) -> str:
-        st = self.status
-        if st is None or time.monotonic() - self.status_t > STALE_S:
-            return "no status from the controller"
-        names = arming_disable_names(st.arming_disable_flags, st.arming_flag_count)
-        return "arming disabled by " + " ".join(names) if names else "no arming-disable flag set"
-
-    def current_channels(self) -> tuple[int, ...]:
-        sp = self.sp
-        armed_out = self.phase == ArmPhase.ARMED and sp is not None and sp.armed
-        switch = self.phase in (ArmPhase.ARM_HIGH, ArmPhase.ARMED)
-        if not armed_out or sp is None:
+    def current_channels(self, now: float) -> tuple[int, ...]:
+        """The RC frame for this tick (module doc: "The setpoint path")."""
+        sp = self.arm.sp
+        switch = self.arm.switch_high
+        if not self.arm.flying or sp is None:
             return channels(
                 power=0.0,
                 angle_x=0.0,
                 angle_y=0.0,
                 yaw_rate_dps=None,
                 arm_switch=switch,
-                rates=self.rates,
+                rates=None,
             )
         power, ax, ay = sp.power, sp.angle_x, sp.angle_y
-        if sp.failsafe:  # PROTOCOL.md s. 7: the relay applies min(last power, failsafe_power)
-            power, ax, ay = min(power, self.failsafe_power), 0.0, 0.0
+        if sp.failsafe or self.rates is None or self.unsafe_settings is not None:
+            # PROTOCOL.md s. 7: the relay applies min(last power, failsafe_power); so it
+            # does without rates it can trust (issue 20.2): centred sticks are level
+            # whatever the rates curve
+            return level_channels(power=min(power, self.failsafe_power), arm_switch=switch)
         yaw: float | None = None
-        att = self.attitude
+        att = self.telemetry.attitude
         if (
             power >= YAW_MIN_POWER
             and att is not None
-            and time.monotonic() - self.attitude_t <= STALE_S
+            and Telemetry.fresh(self.telemetry.attitude_t, now)
         ):
             yaw = heading_rate(bf_heading(sp.angle_z), att.yaw_deg)
         return channels(
@@ -537,26 +468,37 @@ class BetaflightBackend:
             rates=self.rates,
         )
 
-    def _send_rc(self, urgent: bool = False) -> None:
-        """One MSP_SET_RAW_RC with the current channels. Paced by the controller's acks:
-        while the previous frame is unacknowledged (for up to RC_ACK_TIMEOUT_S) a tick is
-        skipped, so a controller slower than 50 commands/s never gets a backlog (which
-        would only add latency and overflow its receive buffer). ``urgent`` (a disarm,
-        the watchdog's level frame) goes out regardless."""
+    def _rc_hold(self, now: float) -> str | None:
+        """Why this tick sends no RC frame (None: it sends). Paced by the controller's
+        acknowledgements: while the previous frame is unacknowledged (up to
+        RC_ACK_TIMEOUT_S) a tick is skipped, so a controller slower than 50 commands/s
+        never gets a backlog. A controller that sends bytes but no acknowledgement
+        (garbled or refused replies) does not slow the stream (50 Hz on the clock); one
+        that sends nothing at all gets nothing more after the frame in flight: a stalled
+        reader would fly every queued frame after the stall (issue 20.3)."""
+        sent = self._rc_sent_at
+        if sent is None:
+            return None
+        talked = self.decoder.bytes_in > self._rc_sent_rx
+        if now - sent < RC_ACK_TIMEOUT_S:
+            if now - self._last_ack_t <= ACKS_LOST_S or not talked:
+                return "rc_ticks_unacked"
+            return None
+        return None if talked else "rc_held_silent"
+
+    def _send_rc(self, now: float, urgent: bool = False) -> None:
+        """One MSP_SET_RAW_RC with the current channels (``urgent``: a disarm, the
+        watchdog's level frame: regardless of the pacing)."""
         if not self.link.up:
             self.stats["rc_link_down"] += 1
             return
-        now = time.monotonic()
-        if (
-            not urgent
-            and self._rc_sent_at is not None
-            and now - self._rc_sent_at < RC_ACK_TIMEOUT_S
-        ):
-            self.stats["rc_ticks_unacked"] += 1
+        if not urgent and (why := self._rc_hold(now)) is not None:
+            self.stats[why] += 1
             return
-        ch = self.current_channels()
+        ch = self.current_channels(now)
         if self.link.send(encode_rc(ch), setpoint=True):
             self._rc_sent_at = now
+            self._rc_sent_rx = self.decoder.bytes_in
             self.rc_frames += 1
             self.rc_last = ch
             t_in, self._sp_t_in = self._sp_t_in, None
@@ -568,40 +510,88 @@ class BetaflightBackend:
         await Periodic(RC_PERIOD_S, self._rc_tick, offset_s=RC_PERIOD_S).run()
 
     def _rc_tick(self, _k: int) -> bool:
-        self._step_phase()
-        self._send_rc()
+        now = self.clock()
+        self.arm.tick(now)
+        self._drain_events()
+        self._check_answering(now)
+        self._send_rc(now)
         return True
 
-    # ------------------------------------------------------------ polling
-
-    def _write(self, data: bytes) -> bool:
-        return self.link.send(data)
+    # ------------------------------------------------------------ the controller's side
 
     def _on_msp(self, frames: list[MspFrame]) -> None:
+        now = self.clock()
         rest = []
         for f in frames:
+            if f.direction == MspDirection.TO_FC:
+                # our own request echoed (a loop back on the wire): never an answer
+                self.decoder.rejects[Reject.ECHO] += 1
+                continue
             if f.cmd == MspCmd.SET_RAW_RC:
-                self._rc_sent_at = None
-                self.rc_acks += 1
+                if f.direction == MspDirection.FROM_FC:
+                    self._rc_sent_at = None
+                    self._last_ack_t = now
+                    self.rc_acks += 1
+                else:
+                    self.stats["rc_refused"] += 1  # $M!: not an acknowledgement
+                    continue
             else:
                 rest.append(f)
+            self._last_reply_t = now
         if rest:
             self.client.on_frames(rest)
 
+    def _check_answering(self, now: float) -> None:
+        """The controller-not-answering fault (issue 20.6): raised once per episode."""
+        if self.decoder.bytes_in != self._last_rx_bytes:
+            self._last_rx_bytes = self.decoder.bytes_in
+            self._last_rx_t = now
+        if not self.link.up:
+            return
+        since = max(self._last_reply_t, self._up_t)
+        if self.answering and now - since > FC_SILENT_S:
+            self.answering = False
+            self.not_answering_total += 1
+            silent = now - max(self._last_rx_t, self._up_t) > FC_SILENT_S
+            log.warning(
+                "the flight controller is not answering: no valid MSP reply for %.1f s (%s;"
+                " bad frames so far: %s); its telemetry is stale",
+                now - since,
+                "no bytes at all" if silent else "bytes, but no valid reply",
+                dict(self.decoder.rejects) or "none",
+            )
+            self.checker.log(now - self.t0, Module.CONNECTION, Event.FC_NOT_ANSWERING)
+        elif not self.answering and now - self._last_reply_t <= FC_SILENT_S:
+            self.answering = True
+            log.warning("the flight controller answers again")
+
+    def _silent(self, now: float) -> bool:
+        return now - max(self._last_rx_t, self._up_t) > FC_SILENT_S
+
     def _link_state(self, up: bool) -> None:
+        now = self.clock()
         if up:
             self._conn_id += 1
+            self._up_t = now
+            self.answering = True
             self._conn.set()
         else:
             self._conn.clear()
             self.client.link_lost()
             self._rc_sent_at = None
-            self.fc_armed = None
-            self.status = None
-            self.attitude = None
-            if self.phase != ArmPhase.DISARMED:
-                log.warning("serial link lost while %s", self.phase.value)
+            self.telemetry.clear()
+            self.arm.link_lost(now)
         self._on_state(up)
+
+    def _drain_events(self) -> None:
+        for t, code in self.arm.events:
+            if code < 0x100:
+                self.checker.log(t - self.t0, Module.ATTITUDE_CTRL, Event(code))
+            else:
+                self.checker.log_code(t - self.t0, Module.ATTITUDE_CTRL, code)
+        self.arm.events.clear()
+
+    # ------------------------------------------------------------ polling
 
     async def _poll_loop(self) -> None:
         while True:
@@ -609,7 +599,7 @@ class BetaflightBackend:
             conn = self._conn_id
             try:
                 await self._identify()
-            except (MspClientError, MspPayloadError) as exc:
+            except MspFailure as exc:
                 log.warning("controller not identified: %s; retrying", exc)
                 await asyncio.sleep(IDENTIFY_RETRY_S)
                 continue
@@ -617,9 +607,14 @@ class BetaflightBackend:
             async def poll(_k: int, conn: int = conn) -> bool:
                 if not (self._conn.is_set() and self._conn_id == conn):
                     return False  # the link went down or was reopened: identify again
+                now = self.clock()
+                if self._silent(now) and now - self._last_probe_t < SILENT_PROBE_S:
+                    self.stats["polls_held_silent"] += 1
+                    return True
+                self._last_probe_t = now
                 try:
                     await self._poll_once()
-                except (MspClientError, MspPayloadError) as exc:
+                except MspFailure as exc:
                     self.stats["poll_errors"] += 1
                     log.debug("poll: %s", exc)
                 return True
@@ -636,204 +631,209 @@ class BetaflightBackend:
         self.variant = (await req(MspCmd.FC_VARIANT)).decode("ascii", "replace")
         ver = await req(MspCmd.FC_VERSION)
         self.version = ".".join(str(b) for b in ver[:3])
+        problem: str | None = None
         if self.variant != "BTFL":
-            self.rates_problem = f"controller firmware is {self.variant!r}, not Betaflight (BTFL)"
+            problem = f"controller firmware is {self.variant!r}, not Betaflight (BTFL)"
         elif self.api < MIN_API:
-            self.rates_problem = (
+            problem = (
                 f"MSP API {self.api[0]}.{self.api[1]} (Betaflight {self.version}) is older than "
                 f"{MIN_API[0]}.{MIN_API[1]} (Betaflight 4.4)"
             )
         boxes = list(await req(MspCmd.BOXIDS))
         self.arm_bit = boxes.index(BOX_ARM) if BOX_ARM in boxes else None
         self.failsafe_bit = boxes.index(BOX_FAILSAFE) if BOX_FAILSAFE in boxes else None
-        await self._read_rates()
-        if self.rates_problem is None:
-            self.rates_problem = switches_problem(await req(MspCmd.MODE_RANGES))
+        if self.arm_bit is None and problem is None:
+            problem = "MSP_BOXIDS has no ARM box"
+        before = self.rates
+        rates, rproblem = await self._read_rates()
+        problem = problem or rproblem
+        if problem is None:
+            problem = switches_problem(await req(MspCmd.MODE_RANGES))
+        self._settings_read(rates, problem, before)
         log.info(
             "controller: %s %s, MSP API %d.%d, %s",
             self.variant,
             self.version,
             *self.api,
-            self.rates_problem or "settings usable",
+            problem or "settings usable",
         )
 
-    async def _read_rates(self) -> None:
+    def _settings_read(self, rates: Rates, problem: str | None, before: Rates | None) -> None:
+        """What the relay flies with after (re)reading the settings. Armed (a reconnect,
+        a controller back from a reboot) with settings it cannot fly: level at
+        min(power, failsafe_power) until the ground station disarms, loudly (issue 20.2);
+        with other usable settings: the new ones, said so."""
+        self.rates_problem = problem
+        self.rates = rates if problem is None else None
+        self.arm.blocker = (
+            None if problem is None else f"settings: {problem} (run `relay fc-setup`)"
+        )
+        flying = self.arm.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH)
+        now = self.clock()
+        if flying and problem is not None and self.unsafe_settings is None:
+            self.unsafe_settings = problem
+            log.warning(
+                "controller settings unusable while armed (%s): flying level at"
+                " min(power, failsafe_power %.2f) until disarmed",
+                problem,
+                self.failsafe_power,
+            )
+            self.checker.log(now - self.t0, Module.ATTITUDE_CTRL, Event.FC_SETTINGS_UNSAFE)
+        elif flying and before is not None and self.rates is not None and self.rates != before:
+            log.warning("controller settings changed while armed: flying with the new rates")
+            self.checker.log(now - self.t0, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
+
+    async def _read_rates(self) -> tuple[Rates, str | None]:
         rates = parse_rates(
             await self.client.request(MspCmd.RC_TUNING),
             await self.client.request(MspCmd.PID_ADVANCED),
         )
-        problem = rates_problem(rates)
-        if self.variant == "BTFL" and self.api is not None and self.api >= MIN_API:
-            self.rates_problem = problem
-        self.rates = rates if problem is None else None
+        return rates, rates_problem(rates)
 
     async def _poll_once(self) -> None:
-        """One MSP_MULTIPLE_MSP with every POLL_CMDS, awaited; the answers are cached."""
+        """One MSP_MULTIPLE_MSP with every POLL_CMDS, awaited; each answer kept with its
+        time. A payload out of range or short is a bad reply (counted), never a value."""
         got = parse_multiple(
             await self.client.request(MspCmd.MULTIPLE_MSP, encode_multiple(POLL_CMDS)),
             POLL_CMDS,
         )
-        now = time.monotonic()
-        if (data := got.get(MspCmd.ATTITUDE)) is not None:
-            self.attitude = parse_attitude(data)
-            self.attitude_t = now
-        if (data := got.get(MspCmd.STATUS_EX)) is not None:
-            self._on_status(parse_status_ex(data), now)
-        if (data := got.get(MspCmd.MOTOR)) is not None:
-            self.motors = parse_u16s(data, "MSP_MOTOR")
-        if (data := got.get(MspCmd.ANALOG)) is not None:
-            self.analog = parse_analog(data)
-        if (data := got.get(MspCmd.RAW_IMU)) is not None and len(data) >= 12:
-            g = struct.unpack_from("<3h", data, 6)
-            # Betaflight's gyro: roll, pitch, yaw rates (deg/s); see docs/BETAFLIGHT.md
-            self.gyro_dps = (float(g[0]), float(g[1]), float(-g[2]))
+        now = self.clock()
+        tel = self.telemetry
+        for cmd, data in got.items():
+            try:
+                if cmd == MspCmd.ATTITUDE:
+                    tel.attitude, tel.attitude_t = parse_attitude(data), now
+                elif cmd == MspCmd.STATUS_EX:
+                    self._on_status(data, now)
+                elif cmd == MspCmd.MOTOR:
+                    tel.motors, tel.motors_t = parse_u16s(data, "MSP_MOTOR"), now
+                elif cmd == MspCmd.ANALOG:
+                    tel.analog, tel.analog_t = parse_analog(data), now
+                elif cmd == MspCmd.RAW_IMU:
+                    tel.gyro_dps, tel.gyro_t = parse_gyro_dps(data), now
+            except MspPayloadError as exc:
+                self.stats["bad_replies"] += 1
+                self.decoder.rejects[Reject.BAD_PAYLOAD] += 1
+                log.debug("poll: %s", exc)
 
-    def _on_status(self, st: StatusEx, now: float) -> None:
-        self.status = st
-        self.status_t = now
+    def _on_status(self, data: bytes, now: float) -> None:
+        st = parse_status_ex(data)
         if self.arm_bit is None:
             return
         armed = bool(st.mode_flags >> self.arm_bit & 1)
-        was = self.fc_armed
-        self.fc_armed = armed
-        if was is None:
-            self._first_status(armed)
-            return
-        if was == armed:
-            return
-        t = self._t()
-        if armed:
-            self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARMED)
-            log.info("Betaflight reports ARMED")
-        else:
-            self.checker.log(t, Module.ATTITUDE_CTRL, Event.DISARMED)
-            if self.phase == ArmPhase.ARMED:
-                log.warning("Betaflight disarmed itself (%s)", self._flags())
-                self._log_flags(t)  # e.g. RUNAWAY or CRASH: why it did
-                self._set_phase(ArmPhase.DISARMED)
-            else:
-                log.info("Betaflight reports DISARMED")
-
-    def _first_status(self, armed: bool) -> None:
-        """The first status after (re)connecting: carry on with what the controller is.
-
-        A short USB glitch leaves Betaflight armed and flying: the relay resumes (the
-        switch stays high when the ground station still asks for ARM; never a disarm in
-        the air because the relay lost track). After a longer outage Betaflight went
-        through its own failsafe and disarmed: the relay logs DISARMED and needs a new
-        arm at zero power, as Betaflight does (NOT_DISARMED)."""
-        sp = self.sp
-        if armed and sp is not None and sp.armed:
-            if self.phase != ArmPhase.ARMED:
-                log.warning("Betaflight is armed at (re)connection: resuming control")
-            self._set_phase(ArmPhase.ARMED)
-        elif not armed and self.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH):
-            log.warning("Betaflight disarmed while the link was down (%s)", self._flags())
-            self.checker.log(self._t(), Module.ATTITUDE_CTRL, Event.DISARMED)
-            self._set_phase(ArmPhase.DISARMED)
+        self.arm.status(Report(armed, st.arming_disable_flags, st.arming_flag_count), now)
+        self._drain_events()
 
     # ------------------------------------------------------------ requests
-
-    def _t(self) -> float:
-        return time.monotonic() - self.t0
 
     def _reply(self, req: Frame, msg: Message) -> None:
         self._on_frames([to_frame(msg, req.seq)])
 
-    def _answer_now(self, frame: Frame, msg: Message) -> Message | None:
-        """The answer to a request, or None when it is answered later (a task)."""
-        cmd = frame.cmd & ~RESPONSE_BIT
+    def _answer(self, frame: Frame, msg: Message) -> Message | None:
+        """The answer to a request from :data:`_HANDLERS` (None: answered later by a task)."""
+        handler = _HANDLERS.get(type(msg))
+        if handler is None:
+            return ErrorResponse(frame.cmd, Status.UNKNOWN_CMD)
+        return handler(self, frame, msg)
 
-        def err(s: Status) -> Message:
-            return ErrorResponse(cmd, s)
+    def _not_on_betaflight(self, frame: Frame, msg: Message) -> Message:
+        log.info("%s: not available on Betaflight (NOT_ALLOWED)", Cmd(frame.cmd).name)
+        return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)
 
-        if cmd == Cmd.LIST_SUPPORTED:
-            return ListSupportedResponse(MODULES)
-        if cmd == Cmd.LIST_ACTIVE:
-            return ListActiveResponse(tuple(m.module for m in MODULES))
-        if cmd == Cmd.LIST_CHECKER:
-            entries = list(self.checker.entries)[-70:]
-            return ListCheckerResponse(tuple(CheckerEntry(*e) for e in entries))
-        if cmd in (Cmd.RESET, Cmd.ENABLE_DEVICE, Cmd.DISABLE_DEVICE, Cmd.OUTPUT):
-            log.info("%s: not available on Betaflight (NOT_ALLOWED)", Cmd(cmd).name)
-            return err(Status.NOT_ALLOWED)
-        module = getattr(msg, "module", None)
-        known = {m.module for m in MODULES}
-        if cmd == Cmd.REQUEST_MEASUREMENT:
-            return (
-                self._measurement(int(module or 0))
-                if module in known
-                else err(Status.UNKNOWN_MODULE)
-            )
-        if cmd == Cmd.CURR_OUTPUT:
-            if module not in known:
-                return err(Status.UNKNOWN_MODULE)
-            if module == Module.PWM_OUT:
-                if not self.motors:
-                    return err(Status.MODULE_DISABLED)
-                return CurrOutputResponse(
-                    tuple(max(0.0, min(1.0, (m - 1000) / 1000)) for m in self.motors[:4])
-                )
-            return CurrOutputResponse(())
-        if cmd == Cmd.LIST_PARAM:
-            first = getattr(msg, "first", 0)
-            if module == Module.CONNECTION:
-                ps = [
-                    ParamInfo(0, ParamType.F32, self.failsafe_power, "failsafe_power"),
-                    ParamInfo(1, ParamType.F32, self.failsafe_duration, "failsafe_duration"),
-                ]
-                return ListParamResponse.fill(p for p in ps if p.param >= first)
-            if module == Module.ATTITUDE_CTRL:
-                self._spawn(self._list_params(frame, first))
-                return None
-            if module in known:
-                return ListParamResponse(())
-            return err(Status.UNKNOWN_MODULE)
-        if cmd == Cmd.SET_CONFIG:
-            assert isinstance(msg, SetConfig)
-            if msg.module == Module.ATTITUDE_CTRL:
-                if msg.param >= len(BF_PARAMS):
-                    return err(Status.UNKNOWN_PARAM)
-                if self.fc_armed is not False:
-                    return err(Status.NOT_ALLOWED)  # never rewrite settings in flight
-                self._spawn(self._set_param(frame, msg))
-                return None
-            if msg.module == Module.CONNECTION:
-                log.info("CONNECTION parameters are the relay's settings: set them in its config")
-                return err(Status.NOT_ALLOWED)
-            return err(Status.UNKNOWN_MODULE if msg.module not in known else Status.UNKNOWN_PARAM)
-        return err(Status.UNKNOWN_CMD)
+    def _list_supported(self, frame: Frame, msg: Message) -> Message:
+        return ListSupportedResponse(MODULES)
 
-    def _measurement(self, module: int) -> Message:
-        att = self.attitude
-        fresh = att is not None and time.monotonic() - self.attitude_t <= STALE_S
-        if module in (Module.IMU_HORIZON, Module.ATTITUDE_CTRL) and not fresh:
-            return ErrorResponse(int(Cmd.REQUEST_MEASUREMENT), Status.MODULE_DISABLED)
+    def _list_active(self, frame: Frame, msg: Message) -> Message:
+        return ListActiveResponse(tuple(m.module for m in MODULES))
+
+    def _list_checker(self, frame: Frame, msg: Message) -> Message:
+        entries = list(self.checker.entries)[-70:]
+        return ListCheckerResponse(tuple(CheckerEntry(*e) for e in entries))
+
+    def _measurement(self, frame: Frame, msg: Message) -> Message:
+        assert isinstance(msg, RequestMeasurement)
+        module = msg.module
+        if module not in KNOWN_MODULES:
+            return ErrorResponse(frame.cmd, Status.UNKNOWN_MODULE)
+        now = self.clock()
+        tel = self.telemetry
+        att = tel.attitude if Telemetry.fresh(tel.attitude_t, now) else None
+        if module in (Module.IMU_HORIZON, Module.ATTITUDE_CTRL) and att is None:
+            return ErrorResponse(frame.cmd, Status.MODULE_DISABLED)
         if module == Module.IMU_HORIZON and att is not None:
             return MeasurementResponse(
                 module, euler_to_quat(att.roll_deg, att.pitch_deg, att.yaw_deg)
             )
         if module == Module.ATTITUDE_CTRL and att is not None:
             heading = -((att.yaw_deg + 180.0) % 360.0 - 180.0)
-            return MeasurementResponse(
-                module, (att.roll_deg, att.pitch_deg, heading, *self.gyro_dps)
-            )
-        if module == Module.PWM_OUT and self.analog is not None:
+            gyro = tel.gyro_dps if Telemetry.fresh(tel.gyro_t, now) else (0.0, 0.0, 0.0)
+            return MeasurementResponse(module, (att.roll_deg, att.pitch_deg, heading, *gyro))
+        if module == Module.PWM_OUT:
+            if tel.analog is None or not Telemetry.fresh(tel.analog_t, now):
+                return ErrorResponse(frame.cmd, Status.MODULE_DISABLED)
             # Betaflight extra: battery voltage (V) and current (A) from MSP_ANALOG
-            return MeasurementResponse(module, (self.analog.voltage_v, self.analog.current_a))
+            return MeasurementResponse(module, (tel.analog.voltage_v, tel.analog.current_a))
         return MeasurementResponse(module, ())
 
-    def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
-        """A request answered over MSP (param list/set): owned here, cancelled by run()'s
-        shutdown; an unexpected error is logged, never lost."""
-        t = asyncio.create_task(coro, name="bf-request")
-        self._requests.add(t)
-        t.add_done_callback(self._request_done)
+    def _curr_output(self, frame: Frame, msg: Message) -> Message:
+        assert isinstance(msg, CurrOutput)
+        if msg.module not in KNOWN_MODULES:
+            return ErrorResponse(frame.cmd, Status.UNKNOWN_MODULE)
+        if msg.module != Module.PWM_OUT:
+            return CurrOutputResponse(())
+        tel = self.telemetry
+        if not tel.motors or not Telemetry.fresh(tel.motors_t, self.clock()):
+            return ErrorResponse(frame.cmd, Status.MODULE_DISABLED)
+        return CurrOutputResponse(
+            tuple(max(0.0, min(1.0, (m - 1000) / 1000)) for m in tel.motors[:4])
+        )
 
-    def _request_done(self, t: asyncio.Task[None]) -> None:
-        self._requests.discard(t)
-        if not t.cancelled() and t.exception() is not None:
-            log.error("request failed", exc_info=t.exception())
+    def _list_param(self, frame: Frame, msg: Message) -> Message | None:
+        assert isinstance(msg, ListParam)
+        if msg.module == Module.CONNECTION:
+            ps = [
+                ParamInfo(0, ParamType.F32, self.failsafe_power, "failsafe_power"),
+                ParamInfo(1, ParamType.F32, self.failsafe_duration, "failsafe_duration"),
+            ]
+            return ListParamResponse.fill(p for p in ps if p.param >= msg.first)
+        if msg.module == Module.ATTITUDE_CTRL:
+            self._spawn(frame, self._list_params(frame, msg.first))
+            return None
+        if msg.module in KNOWN_MODULES:
+            return ListParamResponse(())
+        return ErrorResponse(frame.cmd, Status.UNKNOWN_MODULE)
+
+    def _set_config(self, frame: Frame, msg: Message) -> Message | None:
+        assert isinstance(msg, SetConfig)
+        if msg.module == Module.ATTITUDE_CTRL:
+            if msg.param >= len(BF_PARAMS):
+                return ErrorResponse(frame.cmd, Status.UNKNOWN_PARAM)
+            if self.arm.fc_armed is not False:
+                return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)  # never in flight
+            self._spawn(frame, self._set_param(frame, msg))
+            return None
+        if msg.module == Module.CONNECTION:
+            log.info("CONNECTION parameters are the relay's settings: set them in its config")
+            return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)
+        status = Status.UNKNOWN_MODULE if msg.module not in KNOWN_MODULES else Status.UNKNOWN_PARAM
+        return ErrorResponse(frame.cmd, status)
+
+    def _spawn(self, frame: Frame, coro: Coroutine[Any, Any, None]) -> None:
+        """A request answered over MSP (param list/set), owned by run()'s TaskGroup; an
+        unexpected error is logged and answered (NOT_ALLOWED), never lost, never fatal."""
+        if self._tg is None:
+            coro.close()
+            self._reply(frame, ErrorResponse(frame.cmd, Status.NOT_ALLOWED))
+            return
+
+        async def answered() -> None:
+            try:
+                await coro
+            except Exception:
+                log.error("request %s failed", Cmd(frame.cmd).name, exc_info=True)
+                self._reply(frame, ErrorResponse(frame.cmd, Status.NOT_ALLOWED))
+
+        self._tg.create_task(answered(), name=f"bf-request-{Cmd(frame.cmd).name.lower()}")
 
     async def _read_param_sources(self) -> dict[MspCmd, bytes]:
         out: dict[MspCmd, bytes] = {}
@@ -851,21 +851,19 @@ class BetaflightBackend:
         return out
 
     async def _list_params(self, frame: Frame, first: int) -> None:
-        cmd = int(Cmd.LIST_PARAM)
         try:
             infos = self._param_infos(await self._read_param_sources())
-        except (MspClientError, MspPayloadError) as exc:
+        except MspFailure as exc:
             log.warning("param list: %s", exc)
-            self._reply(frame, ErrorResponse(cmd, Status.NOT_ALLOWED))
+            self._reply(frame, ErrorResponse(frame.cmd, Status.NOT_ALLOWED))
             return
         self._reply(frame, ListParamResponse.fill(p for p in infos if p.param >= first))
 
     async def _set_param(self, frame: Frame, msg: SetConfig) -> None:
-        cmd = int(Cmd.SET_CONFIG)
         p = BF_PARAMS[msg.param]
         value = msg.as_i32()
         if not p.lo <= value <= p.hi:
-            self._reply(frame, ErrorResponse(cmd, Status.OUT_OF_RANGE))
+            self._reply(frame, ErrorResponse(frame.cmd, Status.OUT_OF_RANGE))
             return
         try:
             data = bytearray(await self.client.request(p.get))
@@ -875,11 +873,38 @@ class BetaflightBackend:
             data[p.offset] = value
             await self.client.request(p.set, bytes(data))
             await self.client.request(MspCmd.EEPROM_WRITE, timeout=1.0)
-            await self._read_rates()
-        except (MspClientError, MspPayloadError) as exc:
+            rates, problem = await self._read_rates()
+            self._settings_read(rates, problem or self._identity_problem(), self.rates)
+        except MspFailure as exc:
             log.warning("param set %s: %s", p.name, exc)
-            self._reply(frame, ErrorResponse(cmd, Status.NOT_ALLOWED))
+            self._reply(frame, ErrorResponse(frame.cmd, Status.NOT_ALLOWED))
             return
         log.info("Betaflight %s: %d -> %d (saved)", p.name, old, value)
-        self.checker.log(self._t(), Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
+        self.checker.log(self.clock() - self.t0, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
         self._reply(frame, Ack(Cmd.SET_CONFIG))
+
+    def _identity_problem(self) -> str | None:
+        if self.variant != "BTFL":
+            return f"controller firmware is {self.variant!r}, not Betaflight (BTFL)"
+        if self.api is not None and self.api < MIN_API:
+            return f"MSP API {self.api[0]}.{self.api[1]} is older than Betaflight 4.4"
+        return None
+
+
+_Handler = Callable[[BetaflightBackend, Frame, Message], "Message | None"]
+
+_HANDLERS: dict[type[Message], _Handler] = {
+    ListSupported: BetaflightBackend._list_supported,
+    ListActive: BetaflightBackend._list_active,
+    ListChecker: BetaflightBackend._list_checker,
+    Reset: BetaflightBackend._not_on_betaflight,
+    EnableDevice: BetaflightBackend._not_on_betaflight,
+    DisableDevice: BetaflightBackend._not_on_betaflight,
+    Output: BetaflightBackend._not_on_betaflight,
+    RequestMeasurement: BetaflightBackend._measurement,
+    CurrOutput: BetaflightBackend._curr_output,
+    ListParam: BetaflightBackend._list_param,
+    SetConfig: BetaflightBackend._set_config,
+}
+"""The ground station's requests -> handler (SETPOINT is not a request: :meth:`send`
+hands it to the arm switch). Anything else: UNKNOWN_CMD."""

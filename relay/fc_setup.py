@@ -27,11 +27,10 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from relay.betaflight import BOX_ANGLE, BOX_ARM, MIN_API
-from relay.msp import MspCmd, parse_status_ex
-from relay.msp_client import MspClient, MspClientError
+from relay.betaflight import MIN_API
 from relay.serial_link import SerialLink
-from shared.msp import MspDecoder
+from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, parse_status_ex
+from shared.msp_client import MspClient, MspClientError
 
 FEATURE_RX_MSP = 1 << 14
 RX_FEATURES = (1 << 0) | (1 << 3) | (1 << 13) | (1 << 25)

@@ -25,7 +25,8 @@ expo are refused before arming (:func:`rates_problem`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+
+from shared.msp import RATES_TYPE_ACTUAL, Rates
 
 RC_MID_US = 1500
 RC_MIN_US = 1000
@@ -35,7 +36,6 @@ AUX_LOW_US = 1000
 AUX_HIGH_US = 2000
 CHANNELS = 8
 """Always send at least 8 channels: Betaflight sets omitted ones to 0 µs (invalid)."""
-RATES_TYPE_ACTUAL = 3
 
 HEADING_KP_PER_S = 1.0
 """Heading loop gain: commanded yaw rate (deg/s) per degree of heading error."""
@@ -43,23 +43,6 @@ MAX_YAW_RATE_DPS = 30.0
 """The heading loop never asks for more than this yaw rate."""
 YAW_MIN_POWER = 0.1
 """Below this power (on the ground, spinning up) the heading loop is off: yaw centred."""
-
-
-@dataclass(frozen=True, slots=True)
-class Rates:
-    """What the mapping needs of the controller's settings (MSP_RC_TUNING, MSP_PID_ADVANCED)."""
-
-    angle_limit_deg: float
-    rc_rate: tuple[int, int, int]
-    """roll, pitch, yaw ``rc_rate`` (centre sensitivity / 10 deg/s)."""
-    srate: tuple[int, int, int]
-    """roll, pitch, yaw ``srate`` (max rate / 10 deg/s)."""
-    expo: tuple[int, int, int] = (0, 0, 0)
-    rates_type: int = RATES_TYPE_ACTUAL
-
-    def max_rate(self, axis: int) -> float:
-        c = 10.0 * self.rc_rate[axis]
-        return max(c, 10.0 * self.srate[axis])
 
 
 def rates_problem(r: Rates) -> str | None:
@@ -146,3 +129,20 @@ def channels(
         thr = throttle_us(power)
     aux1 = AUX_HIGH_US if arm_switch else AUX_LOW_US
     return (roll, pitch, thr, yaw, aux1, AUX_HIGH_US, RC_MID_US, RC_MID_US)
+
+
+def level_channels(*, power: float, arm_switch: bool) -> tuple[int, ...]:
+    """Sticks centred (level in ANGLE mode, no yaw rate, whatever the rates curve) at
+    ``power``: what the relay flies when it cannot trust the controller's rates
+    (docs/BETAFLIGHT.md "What the relay trusts")."""
+    aux1 = AUX_HIGH_US if arm_switch else AUX_LOW_US
+    return (
+        RC_MID_US,
+        RC_MID_US,
+        throttle_us(power),
+        RC_MID_US,
+        aux1,
+        AUX_HIGH_US,
+        RC_MID_US,
+        RC_MID_US,
+    )

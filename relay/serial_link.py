@@ -62,7 +62,7 @@ def is_pty(fd: int) -> bool:
 
 class ByteDecoder(Protocol):
     """What the link needs of a stream decoder (:class:`shared.stream.StreamDecoder`,
-    :class:`relay.msp.MspDecoder`)."""
+    :class:`shared.msp.MspDecoder`)."""
 
     @property
     def buffered(self) -> int: ...

@@ -133,6 +133,12 @@ class CheckerEvent(IntEnum):
     """CONFIG_PARAM: a SET_CONFIG was applied."""
     LANDED_DISARMED = 16
     """ATTITUDE_CTRL: failsafe descent ended on the ground (touchdown, or already down)."""
+    FC_NOT_ANSWERING = 17
+    """CONNECTION (relay, Betaflight): no valid MSP reply from the flight controller for
+    the relay's FC_SILENT_S; telemetry from it is stale from then on."""
+    FC_SETTINGS_UNSAFE = 18
+    """ATTITUDE_CTRL (relay, Betaflight): the controller came back (reconnect, reboot)
+    armed with settings the relay cannot fly: level at min(power, failsafe_power)."""
 
 
 def is_response(cmd_byte: int) -> bool:

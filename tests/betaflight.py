@@ -23,9 +23,9 @@ from pathlib import Path
 import pytest
 
 from onboard.betaflight_sitl import sitl_path, sitl_usable
-from relay.msp import parse_status_ex
 from shared import msp
 from shared.bf_arming import flag_names
+from shared.msp import MspCmd, parse_status_ex
 
 SITL_LOCK = Path("/tmp/quadlink-sitl.lock")
 
@@ -44,12 +44,12 @@ def sitl_binary() -> Path:
 # ---------------------------------------------------------------------- a minimal MSP client
 # (for the plant-side tests only; the relay has its own, full client)
 
-MSP_STATUS_EX = 150
-MSP_ATTITUDE = 108
-MSP_RC_TUNING = 111
-MSP_SET_RC_TUNING = 204
-MSP_SET_MODE_RANGE = 35
-MSP_SET_RAW_RC = 200
+MSP_STATUS_EX = MspCmd.STATUS_EX
+MSP_ATTITUDE = MspCmd.ATTITUDE
+MSP_RC_TUNING = MspCmd.RC_TUNING
+MSP_SET_RC_TUNING = MspCmd.SET_RC_TUNING
+MSP_SET_MODE_RANGE = MspCmd.SET_MODE_RANGE
+MSP_SET_RAW_RC = MspCmd.SET_RAW_RC
 MSP_TIMEOUT_S = 2.0
 
 
@@ -79,7 +79,7 @@ class MspClient:
                     for f in self.decoder.feed(data):
                         if f.cmd != cmd:
                             continue
-                        if f.direction == msp.Direction.ERROR:
+                        if f.direction == msp.MspDirection.ERROR:
                             raise ValueError(f"MSP command {cmd} refused")
                         return f.payload
 

@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.msp import (
-    Direction,
     MspDecoder,
+    MspDirection,
     MspFrame,
     Reject,
     checksum,
@@ -24,7 +24,7 @@ from tests.fuzzing import fuzz_examples
 
 frames = st.builds(
     MspFrame,
-    st.sampled_from(list(Direction)),
+    st.sampled_from(list(MspDirection)),
     st.integers(0, 255),
     st.one_of(st.binary(max_size=40), st.binary(min_size=250, max_size=600)),
 )
@@ -42,17 +42,17 @@ def test_known_frames() -> None:
     assert raw == b"$M<\x04\xc8\xdc\x05\xe8\x03" + bytes((0x04 ^ 0xC8 ^ 0xDC ^ 0x05 ^ 0xE8 ^ 0x03,))
     # Betaflight 4.6.0 SITL's reply to MSP_API_VERSION: protocol 0, API 1.47
     reply = b"$M>\x03\x01\x00\x01\x2f" + bytes((0x03 ^ 0x01 ^ 0x00 ^ 0x01 ^ 0x2F,))
-    assert MspDecoder().feed(reply) == [MspFrame(Direction.FROM_FC, 1, b"\x00\x01\x2f")]
+    assert MspDecoder().feed(reply) == [MspFrame(MspDirection.FROM_FC, 1, b"\x00\x01\x2f")]
     # an error reply (unknown command) has no payload
-    assert MspDecoder().feed(b"$M!\x00\x63\x63") == [MspFrame(Direction.ERROR, 99, b"")]
+    assert MspDecoder().feed(b"$M!\x00\x63\x63") == [MspFrame(MspDirection.ERROR, 99, b"")]
 
 
 def test_jumbo_frame_layout() -> None:
     payload = bytes(range(256)) * 2
-    raw = encode(116, payload, Direction.FROM_FC)
+    raw = encode(116, payload, MspDirection.FROM_FC)
     assert raw[3] == 255 and raw[4] == 116 and raw[5:7] == (512).to_bytes(2, "little")
     assert raw[-1] == checksum(raw[3:-1])
-    assert MspDecoder().feed(raw) == [MspFrame(Direction.FROM_FC, 116, payload)]
+    assert MspDecoder().feed(raw) == [MspFrame(MspDirection.FROM_FC, 116, payload)]
 
 
 def test_encode_rejects_bad_arguments() -> None:
@@ -63,12 +63,12 @@ def test_encode_rejects_bad_arguments() -> None:
 
 
 def test_resync_after_garbage_and_bad_checksum() -> None:
-    good = encode(108, b"\x01\x00\x02\x00\x03\x00", Direction.FROM_FC)
+    good = encode(108, b"\x01\x00\x02\x00\x03\x00", MspDirection.FROM_FC)
     bad = bytearray(good)
     bad[-1] ^= 0xFF
     dec = MspDecoder()
     out = dec.feed(b"CLI text $M? $" + bytes(bad) + good + b"$M")
-    assert out == [MspFrame(Direction.FROM_FC, 108, b"\x01\x00\x02\x00\x03\x00")]
+    assert out == [MspFrame(MspDirection.FROM_FC, 108, b"\x01\x00\x02\x00\x03\x00")]
     assert dec.rejects[Reject.BAD_DIRECTION] == 1
     assert dec.rejects[Reject.BAD_CHECKSUM] == 1
     assert dec.buffered == 2  # "$M" may begin the next frame
@@ -76,19 +76,19 @@ def test_resync_after_garbage_and_bad_checksum() -> None:
 
 
 def test_a_bogus_jumbo_length_does_not_stall_the_stream() -> None:
-    good = encode(101, b"\x00" * 11, Direction.FROM_FC)
+    good = encode(101, b"\x00" * 11, MspDirection.FROM_FC)
     dec = MspDecoder()
     out = dec.feed(b"$M>\xff\x65\xff\xff" + good)
-    assert out == [MspFrame(Direction.FROM_FC, 101, b"\x00" * 11)]
+    assert out == [MspFrame(MspDirection.FROM_FC, 101, b"\x00" * 11)]
     assert dec.rejects[Reject.TOO_LONG] == 1
 
 
 def test_flush_gives_up_a_truncated_frame_and_finds_what_follows() -> None:
-    good = encode(105, b"\x05\x06", Direction.FROM_FC)
+    good = encode(105, b"\x05\x06", MspDirection.FROM_FC)
     # a size byte claiming 200 bytes swallows the good frame until the stream goes quiet
     dec = MspDecoder()
     assert dec.feed(b"$M>\xc8\x01" + good) == []
-    assert dec.flush() == [MspFrame(Direction.FROM_FC, 105, b"\x05\x06")]
+    assert dec.flush() == [MspFrame(MspDirection.FROM_FC, 105, b"\x05\x06")]
     assert dec.rejects[Reject.TRUNCATED] == 1
 
 
@@ -113,7 +113,7 @@ def test_split_at_every_byte_boundary(fs: list[MspFrame]) -> None:
 def test_random_bytes_never_raise(data: bytes) -> None:
     dec = MspDecoder()
     for f in dec.feed(data) + dec.flush():
-        assert isinstance(f.direction, Direction) and 0 <= f.cmd <= 255
+        assert isinstance(f.direction, MspDirection) and 0 <= f.cmd <= 255
     assert dec.buffered <= 1
 
 

@@ -1,5 +1,6 @@
 """Unit tests of the Betaflight backend's pure parts: RC mapping, MSP payloads, the MSP
-client over a real TCP socket (pyserial's socket:// URL, as the relay opens the SITL)."""
+client over a real TCP socket (pyserial's socket:// URL, as the relay opens the SITL),
+against the scripted controller of tests/relay/scripted_fc.py."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import contextlib
 import math
 import re
 import struct
-from collections import Counter
 from collections.abc import Callable
 
 import pytest
@@ -16,25 +16,29 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from relay import rc_map
-from relay.betaflight import euler_to_quat, parse_rates, switches_problem
-from relay.msp import (
+from relay.serial_link import SerialLink
+from shared.msp import (
     MspCmd,
+    MspDecoder,
     MspPayloadError,
+    Rates,
     arming_disable_names,
     encode_multiple,
     encode_rc,
+    euler_to_quat,
     parse_analog,
     parse_attitude,
     parse_multiple,
+    parse_rates,
     parse_status_ex,
+    switches_problem,
 )
-from relay.msp_client import MspClient, MspError, MspLinkDown, MspTimeout
-from relay.serial_link import SerialLink
-from shared.msp import Direction, MspDecoder, encode
+from shared.msp_client import MspClient, MspError, MspLinkDown, MspTimeout
 from shared.quaternion import attitude_angles
+from tests.relay.scripted_fc import ScriptedFc
 
-LINEAR = rc_map.Rates(45.0, (67, 67, 20), (67, 67, 20))
-DEFAULT_BF = rc_map.Rates(60.0, (7, 7, 7), (67, 67, 67))
+LINEAR = Rates(45.0, (67, 67, 20), (67, 67, 20))
+DEFAULT_BF = Rates(60.0, (7, 7, 7), (67, 67, 67))
 
 
 def test_linear_rates_give_the_linear_angle_mapping() -> None:
@@ -56,12 +60,8 @@ def test_nonlinear_rates_are_inverted_exactly() -> None:
 
 def test_rates_problems_are_named() -> None:
     assert rc_map.rates_problem(LINEAR) is None
-    assert "not ACTUAL" in str(
-        rc_map.rates_problem(rc_map.Rates(45, (1, 1, 1), (1, 1, 1), rates_type=0))
-    )
-    assert "expo" in str(
-        rc_map.rates_problem(rc_map.Rates(45, (1, 1, 1), (1, 1, 1), expo=(5, 0, 0)))
-    )
+    assert "not ACTUAL" in str(rc_map.rates_problem(Rates(45, (1, 1, 1), (1, 1, 1), rates_type=0)))
+    assert "expo" in str(rc_map.rates_problem(Rates(45, (1, 1, 1), (1, 1, 1), expo=(5, 0, 0))))
 
 
 def test_heading_signs_and_limits() -> None:
@@ -189,22 +189,9 @@ def test_attitude_quaternion_round_trip() -> None:
 
 async def test_msp_client_over_a_tcp_serial_url() -> None:
     """A real TCP server plays the controller: replies by cmd, $M! errors, silence, unplug."""
-    conns: list[asyncio.StreamWriter] = []
-
-    async def fc(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        conns.append(w)
-        dec = MspDecoder()
-        while data := await r.read(256):
-            for f in dec.feed(data):
-                if f.cmd == MspCmd.FC_VARIANT:
-                    w.write(encode(f.cmd, b"BTFL", Direction.FROM_FC))
-                elif f.cmd == MspCmd.EEPROM_WRITE:
-                    w.write(encode(f.cmd, b"", Direction.ERROR))
-                # MSP_ATTITUDE: never answered
-        w.close()
-
-    server = await asyncio.start_server(fc, "127.0.0.1", 0)
-    port = server.sockets[0].getsockname()[1]
+    fc = ScriptedFc({MspCmd.FC_VARIANT: b"BTFL"})  # EEPROM_WRITE: $M!
+    fc.respond = lambda f: b"" if f.cmd == MspCmd.ATTITUDE else None  # never answered
+    url = await fc.start()
     up = asyncio.Event()
     client: MspClient
 
@@ -216,7 +203,7 @@ async def test_msp_client_over_a_tcp_serial_url() -> None:
             client.link_lost()
 
     link = SerialLink(
-        f"socket://127.0.0.1:{port}",
+        url,
         115200,
         on_frames=lambda fs: client.on_frames(fs),
         on_state=on_state,
@@ -240,7 +227,7 @@ async def test_msp_client_over_a_tcp_serial_url() -> None:
         # unplug: the request in flight fails at once, the link comes back by itself
         pending = asyncio.create_task(client.request(MspCmd.ATTITUDE, timeout=5))
         await asyncio.sleep(0.05)
-        conns[-1].close()
+        fc.writers[-1].close()
         with pytest.raises(MspLinkDown):
             await asyncio.wait_for(pending, 2)
         await asyncio.wait_for(up.wait(), 5)
@@ -250,25 +237,7 @@ async def test_msp_client_over_a_tcp_serial_url() -> None:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         link.close()
-        server.close()
-        await server.wait_closed()
-
-
-async def _scripted_fc(answers: dict[int, bytes]) -> tuple[asyncio.Server, str]:
-    """A controller that answers from a table (for firmware this machine has no SITL of)."""
-
-    async def serve(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        dec = MspDecoder()
-        while data := await r.read(256):
-            for f in dec.feed(data):
-                a = answers.get(f.cmd)
-                w.write(
-                    encode(f.cmd, a or b"", Direction.FROM_FC if a is not None else Direction.ERROR)
-                )
-        w.close()
-
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
-    return server, f"socket://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+        await fc.close()
 
 
 @pytest.mark.parametrize(
@@ -288,17 +257,17 @@ async def test_fc_setup_refuses_other_or_old_firmware(
 ) -> None:
     from relay.fc_setup import SetupError, SetupOptions, fc_setup
 
-    server, url = await _scripted_fc(
+    fc = ScriptedFc(
         {MspCmd.FC_VARIANT: variant, MspCmd.API_VERSION: api, MspCmd.FC_VERSION: version}
     )
+    url = await fc.start()
     said: list[str] = []
     try:
         with pytest.raises(SetupError, match=re.escape(message)):
             await fc_setup(url, 115200, SetupOptions(), said.append)
         assert not said  # nothing was changed or claimed
     finally:
-        server.close()
-        await server.wait_closed()
+        await fc.close()
 
 
 async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None:
@@ -306,58 +275,13 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
     telemetry comes in MSP_MULTIPLE_MSP polls only; the relay's level frame (a FAILSAFE
     setpoint, its watchdog) goes out at once, on an idle link and with an RC frame
     unacknowledged (never on a later RC tick or after an acknowledgement)."""
-    from relay.betaflight import ArmPhase, BetaflightBackend
+    from relay.arm_switch import ArmPhase
+    from relay.betaflight import BetaflightBackend
     from shared.ids import SetpointFlag
     from shared.messages import Setpoint
 
-    cmds: Counter[int] = Counter()
-    held: list[asyncio.StreamWriter] = []
-    hold = False
-    armed = False
-    tuning = bytearray(24)
-    for off, v in ((0, 67), (12, 67), (11, 20), (2, 67), (3, 67), (4, 20), (22, 3)):
-        tuning[off] = v
-    pid_adv = bytearray(30)
-    pid_adv[17] = 45
-
-    def status() -> bytes:
-        st = bytearray(25)
-        struct.pack_into("<I", st, 6, int(armed))
-        st[16] = 29
-        return bytes(st)
-
-    answers: dict[int, bytes] = {
-        MspCmd.API_VERSION: bytes([0, 1, 47]),
-        MspCmd.FC_VARIANT: b"BTFL",
-        MspCmd.FC_VERSION: bytes([4, 6, 0]),
-        MspCmd.BOXIDS: bytes([0, 1, 2, 6, 27]),
-        MspCmd.RC_TUNING: bytes(tuning),
-        MspCmd.PID_ADVANCED: bytes(pid_adv),
-        MspCmd.MODE_RANGES: bytes([0, 0, 32, 48, 1, 1, 32, 48]) + bytes(72),
-    }
-
-    async def fc(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        nonlocal armed
-        dec = MspDecoder()
-        while data := await r.read(256):
-            for f in dec.feed(data):
-                cmds[f.cmd] += 1
-                if f.cmd == MspCmd.SET_RAW_RC:
-                    armed = struct.unpack_from("<5H", f.payload)[4] > 1700
-                    if hold:
-                        held.append(w)
-                    else:
-                        w.write(encode(f.cmd, b"", Direction.FROM_FC))
-                elif f.cmd == MspCmd.MULTIPLE_MSP:
-                    parts = [status() if c == MspCmd.STATUS_EX else bytes(6) for c in f.payload]
-                    reply = b"".join(bytes([len(p)]) + p for p in parts)
-                    w.write(encode(f.cmd, reply, Direction.FROM_FC))
-                else:
-                    w.write(encode(f.cmd, answers.get(f.cmd, b""), Direction.FROM_FC))
-        w.close()
-
-    server = await asyncio.start_server(fc, "127.0.0.1", 0)
-    url = f"socket://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+    fc = ScriptedFc()
+    url = await fc.start()
     bf = BetaflightBackend(
         url,
         115200,
@@ -390,8 +314,8 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         assert bf.rc_frames == n + 1 and bf.rc_last[:3] == level_us
         # back to flying; then a frame in flight whose acknowledgement is held back
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm))
-        hold = True
-        await until(lambda: bool(held))
+        fc.hold_acks = True
+        await until(lambda: bool(fc.held))
         n = bf.rc_frames
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
         assert bf.rc_frames == n + 1, "the level frame waited for an acknowledgement"
@@ -399,16 +323,12 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         # still in FAILSAFE: the next frames are paced by the acknowledgements again
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
         assert bf.rc_frames == n + 1, "a repeated FAILSAFE setpoint jumped the pacing"
-        hold = False
-        for w in held:
-            w.write(encode(MspCmd.SET_RAW_RC, b"", Direction.FROM_FC))
-        held.clear()
+        fc.release_acks()
         # polls: one MSP_MULTIPLE_MSP each, never the single telemetry commands
-        assert cmds[MspCmd.MULTIPLE_MSP] >= 1
-        assert not any(cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
+        assert fc.cmds[MspCmd.MULTIPLE_MSP] >= 1
+        assert not any(fc.cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         bf.close()
-        server.close()
-        await server.wait_closed()
+        await fc.close()

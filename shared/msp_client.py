@@ -6,7 +6,12 @@ flight (a second caller of the same command waits its turn, inside its own
 timeout), fails a request on a ``$M!`` reply (:class:`MspError`), on its
 timeout (:class:`MspTimeout`) and when the link goes down (:class:`MspLinkDown`).
 A reply that nothing waits for (the acks of the fire-and-forget RC stream, a
-late reply after a timeout) is counted and dropped.
+late reply after a timeout) is counted and dropped; so is a ``$M<`` frame (our own
+request echoed back by the wire: never an answer).
+
+The client does no I/O itself: ``write`` queues a frame, :meth:`MspClient.on_frames`
+takes the decoded frames, so it runs over the relay's :class:`relay.serial_link.SerialLink`
+and over an asyncio stream (quad-sim's SITL probe, :func:`request_over_stream`) alike.
 """
 
 from __future__ import annotations
@@ -16,8 +21,7 @@ import logging
 from collections import Counter
 from collections.abc import Callable, Iterable
 
-from relay.msp import MspCmd
-from shared.msp import Direction, MspFrame, encode_request
+from shared.msp import MspDecoder, MspDirection, MspFailure, MspFrame, cmd_name, encode_request
 
 log = logging.getLogger(__name__)
 
@@ -25,9 +29,11 @@ MSP_TIMEOUT_S = 0.25
 """Default time for one MSP request's reply (SITL over TCP: p50 10 ms, max ~130 ms)."""
 
 
-class MspClientError(Exception):
+class MspClientError(MspFailure):
+    """A request that got no usable answer; ``cmd`` is its command id."""
+
     def __init__(self, cmd: int, message: str) -> None:
-        super().__init__(f"{_name(cmd)}: {message}")
+        super().__init__(f"{cmd_name(cmd)}: {message}")
         self.cmd = cmd
 
 
@@ -36,18 +42,11 @@ class MspError(MspClientError):
 
 
 class MspTimeout(MspClientError):
-    pass
+    """No reply within the request's timeout."""
 
 
 class MspLinkDown(MspClientError):
-    pass
-
-
-def _name(cmd: int) -> str:
-    try:
-        return f"MSP_{MspCmd(cmd).name}"
-    except ValueError:
-        return f"MSP {cmd}"
+    """The link was down, or went down with the request in flight."""
 
 
 class MspClient:
@@ -88,11 +87,14 @@ class MspClient:
 
     def on_frames(self, frames: Iterable[MspFrame]) -> None:
         for f in frames:
+            if f.direction == MspDirection.TO_FC:
+                self.unmatched[f.cmd] += 1  # an echo of a request, never its answer
+                continue
             fut = self._pending.get(f.cmd)
             if fut is None or fut.done():
                 self.unmatched[f.cmd] += 1
                 continue
-            if f.direction == Direction.ERROR:
+            if f.direction == MspDirection.ERROR:
                 fut.set_exception(MspError(f.cmd, "refused by the controller ($M!)"))
             else:
                 fut.set_result(f.payload)
@@ -103,3 +105,35 @@ class MspClient:
             if not fut.done():
                 fut.set_exception(MspLinkDown(cmd, "serial link lost"))
         self._pending.clear()
+
+
+async def request_over_stream(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    cmd: int,
+    payload: bytes = b"",
+    timeout: float = MSP_TIMEOUT_S,  # noqa: ASYNC109
+) -> bytes:
+    """One request over an asyncio stream that nothing else reads (a probe): the
+    reply's payload, or :class:`MspClientError` (closed connection: MspLinkDown)."""
+    decoder = MspDecoder()
+
+    def write(data: bytes) -> bool:
+        if writer.is_closing():
+            return False
+        writer.write(data)
+        return True
+
+    client = MspClient(write)
+
+    async def pump() -> None:
+        while data := await reader.read(4096):
+            client.on_frames(decoder.feed(data))
+        client.link_lost()
+
+    async with asyncio.TaskGroup() as tg:
+        reading = tg.create_task(pump())
+        try:
+            return await client.request(cmd, payload, timeout)
+        finally:
+            reading.cancel()
