@@ -37,6 +37,8 @@ import time
 import tty
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.relay.scripted_fc
+
 from shared.messages import Setpoint, encode
 from shared.stream import StreamDecoder
 from tests.relay.scripted_fc import ScriptedFc

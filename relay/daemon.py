@@ -627,9 +627,10 @@ class Relay:
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:
+        h = self.health()  # a backend may say why it is not ok (fc_not_answering)
         return web.Response(
-            text=json.dumps(self.health()) + "\n",
-            status=200 if self.serial.up else 503,
+            text=json.dumps(h) + "\n",
+            status=200 if h["status"] == "ok" else 503,
             content_type="application/json",
         )
 
