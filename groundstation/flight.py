@@ -97,6 +97,12 @@ _NOT_ARMED = frozenset(
         CheckerEvent.RESET,
     }
 )
+_DEGRADED: dict[int, str] = {
+    CheckerEvent.FC_NOT_ANSWERING: "the relay got no valid reply from the flight controller",
+    CheckerEvent.FC_SETTINGS_UNSAFE: "the relay flies level at failsafe power",
+}
+"""Faults the relay reports about a Betaflight controller while the flight goes on: each
+is logged (event ``controller_degraded``) and named in the report."""
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
 controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
@@ -450,6 +456,12 @@ class FlightSession:
         if not (self.controller_armed and self.last_sp.armed) or self.phase == Phase.DONE:
             return
         fired, disarmed = controller_faults(entries, self._fault_base)
+        for e in new_entries(entries, self._fault_base):
+            if e.code in _DEGRADED:  # flown on, but said: the report names it
+                name = CheckerEvent(e.code).name
+                msg = f"controller fault {name} at {e.time_ms} ms ({_DEGRADED[e.code]})"
+                log.warning("%s", msg)
+                self.flog.event("controller_degraded", msg)
         if entries:
             self._fault_base = entries[-1]
         if disarmed is not None:

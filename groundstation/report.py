@@ -74,6 +74,8 @@ class FlightReport:
     arm_failure: str | None = None
     abort_reason: str | None = None
     relay_landed: bool = False
+    faults: list[str] = field(default_factory=list)
+    """Controller faults the flight went on through (``controller_degraded`` events)."""
     errors: list[str] = field(default_factory=list)
     tracking: dict[str, AxisError] = field(default_factory=lambda: {a: AxisError() for a in AXES})
     max_tilt_deg: float | None = None
@@ -123,6 +125,7 @@ class FlightReport:
             "left_ground": self.left_ground,
             "link": self.link,
             "failsafes": self.failsafes,
+            "controller_faults": self.faults,
             "picture": None if self.picture is None else str(self.picture),
             "truth_log": None if self.truth is None else str(self.truth),
         }
@@ -132,7 +135,10 @@ class FlightReport:
     def _ending(self) -> str:
         what = "the table" if self.mode == "table" else "the session"
         if self.result == "completed":
-            return f"completed {what}" + (" and disarmed" if self.armed else "")
+            out = f"completed {what}" + (" and disarmed" if self.armed else "")
+            if self.faults:
+                out += f", with {len(self.faults)} controller fault(s): {self.faults[0]}"
+            return out
         if self.result == "aborted":
             why = f" ({self.abort_reason})" if self.abort_reason else ""
             if self.relay_landed:
@@ -286,6 +292,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 rep.failsafes += 1
             elif name == "landed":
                 rep.relay_landed = True
+            elif name == "controller_degraded":
+                rep.faults.append(str(rec.get("detail") or name))
             elif name in ("abort", "kill") and rep.abort_reason is None:
                 rep.abort_reason = rec.get("detail") or name
         for hf in HEIGHT_FIELDS:  # height telemetry, when the log has it

@@ -34,10 +34,12 @@ from shared.messages import (
     from_frame,
 )
 from shared.msp import MspCmd, MspDirection, MspFrame, encode, encode_rc
-from tests.relay.helpers import Ground, RelayProc, http_get, make_key
+from tests.relay.helpers import BIN, Ground, RelayProc, http_get, make_key
 from tests.relay.scripted_fc import ScriptedFc, rc_tuning
 
 pytestmark = pytest.mark.timeout(120)
+
+GROUNDSTATION = str(BIN / "groundstation")
 
 ARM = int(SetpointFlag.ARM)
 FAILSAFE_POWER = 0.3
@@ -51,6 +53,7 @@ class Rig:
     relay: RelayProc
     ground: Ground
     sp: Setpoint
+    key_path: Path
     task: asyncio.Task[None] | None = None
 
     async def health(self) -> tuple[int, dict[str, Any]]:
@@ -92,7 +95,9 @@ class Rig:
         return [r for r in self.fc.rc if r[0] >= t]
 
     async def fly(self) -> None:
-        """Arm at zero power (the relay's switch sequence), then fly :data:`FLY`."""
+        """Join, arm at zero power (the relay's switch sequence), then fly :data:`FLY`."""
+        assert await self.ground.join(), "the relay refused the session"
+        self.task = asyncio.create_task(self._stream())
         self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, ARM)
         await self.until_health(lambda h: h["arm_phase"] == "armed", 8, "never armed")
         self.sp = FLY
@@ -152,10 +157,8 @@ async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
         str(FAILSAFE_POWER),
     )
     ground = await Ground.open(read_key_file(key_path), relay.listen)
-    r = Rig(fc, relay, ground, Setpoint(0.0, 0.0, 0.0, 0.0, 0))
+    r = Rig(fc, relay, ground, Setpoint(0.0, 0.0, 0.0, 0.0, 0), key_path)
     try:
-        assert await ground.join(), "the relay refused the session"
-        r.task = asyncio.create_task(r._stream())
         await r.until_health(lambda h: h.get("rates_problem") is None, 5, "not identified")
         yield r
     finally:
@@ -343,3 +346,36 @@ async def test_echoes_and_error_replies_are_not_rc_acknowledgements(rig: Rig) ->
     _, h1 = await rig.health()
     assert h1["rc_frames"] - h0["rc_frames"] >= 30, (h0, h1)
     assert h1["rc_acks"] - h0["rc_acks"] <= 1, (h0, h1)  # at most one already on its way
+
+
+async def test_a_flight_through_a_silent_spell_does_not_just_say_completed(
+    rig: Rig, tmp_path: Path
+) -> None:
+    """20.6: ``groundstation fly`` through a second of controller silence completes, and
+    its report says the controller did not answer."""
+    table = tmp_path / "hover.csv"
+    table.write_text("power,angle_x,angle_y,angle_z,duration\n30,0,0,0,3\n0,0,0,0,0.5\n")
+    gs = await asyncio.create_subprocess_exec(
+        GROUNDSTATION,
+        "fly",
+        str(table),
+        "--relay",
+        f"{rig.relay.listen[0]}:{rig.relay.listen[1]}",
+        "--key",
+        str(rig.key_path),
+        "--log",
+        str(tmp_path / "flights"),
+        "--no-plot",
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.STDOUT,
+    )
+    assert gs.stdout is not None
+    await rig.until(lambda: bool(rig.fc.rc) and rig.fc.rc[-1][1][2] == 1300, 15, "never flew")
+    rig.fc.respond = lambda f: b""
+    await rig.until_health(lambda h: h["fc_answering"] is False, 3, "silence not noticed")
+    await asyncio.sleep(0.5)
+    rig.fc.respond = None
+    out, _ = await asyncio.wait_for(gs.communicate(), 30)
+    text = out.decode(errors="replace")
+    assert gs.returncode == 0, text + rig.relay.log()
+    assert "controller fault(s): controller fault FC_NOT_ANSWERING" in text, text
