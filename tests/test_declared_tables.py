@@ -33,6 +33,12 @@ def test_the_controller_serves_every_request_from_its_table() -> None:
     assert not set(firmware._HANDLERS) & set(firmware._MODULE_HANDLERS)
 
 
+def test_the_betaflight_backend_answers_every_request_from_its_table() -> None:
+    from relay import betaflight
+
+    assert set(betaflight._HANDLERS) == set(_controller_requests())
+
+
 def test_admin_table_matches_the_parser() -> None:
     p = build_parser()
     names = set()

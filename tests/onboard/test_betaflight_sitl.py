@@ -29,6 +29,8 @@ from onboard.cli import main as quad_sim_main
 from onboard.config import SimConfig, load_config
 from onboard.world import World
 from shared.models import TruthRecord
+from shared.msp import MspCmd
+from shared.msp_client import MspTimeout
 from shared.quaternion import attitude_angles, from_axis_angle, mul, wrap_deg
 from tests.betaflight import (
     MSP_RC_TUNING,
@@ -503,7 +505,7 @@ async def test_a_boot_whose_arming_checks_never_run_is_restarted(
         calls += 1
         healthy = await real_probe(reader, writer)
         if calls == 1 and bad == "no MSP answer":
-            raise TimeoutError
+            raise MspTimeout(MspCmd.FC_VARIANT, "no reply")  # what the probe's client raises
         return healthy and calls > 1
 
     monkeypatch.setattr(bs, "_probe", probe)

@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Any
 
 from shared import msp
+from shared.ids import SetpointFlag
+from shared.messages import Setpoint
 from tests.betaflight import MSP_SET_RAW_RC, sitl_binary
-from tests.relay.helpers import BIN, QUAD_SIM, RelayProc, http_get, make_key
+from tests.relay.helpers import BIN, QUAD_SIM, Ground, RelayProc, http_get, make_key
 
 GROUNDSTATION = str(BIN / "groundstation")
 RELAY = str(BIN / "relay")
@@ -105,6 +107,31 @@ class Proxy:
         if self.server is not None:
             self.server.close()
             await self.server.wait_closed()
+
+
+class SetpointStream:
+    """A joined ground session sending :attr:`sp` at 10 Hz on an absolute schedule (the
+    test changes it as it flies); :meth:`close` disarms, then stops."""
+
+    def __init__(self, ground: Ground) -> None:
+        self.ground = ground
+        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
+        self.task = asyncio.create_task(self._run())
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        start, k = loop.time(), 0
+        while True:
+            self.ground.send(self.sp)
+            k += 1
+            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
+
+    async def close(self) -> None:
+        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
+        await asyncio.sleep(0.3)
+        self.task.cancel()
+        await asyncio.gather(self.task, return_exceptions=True)
+        self.ground.close()
 
 
 async def run(*args: str, within: float) -> tuple[int, str]:

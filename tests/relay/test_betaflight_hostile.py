@@ -34,6 +34,7 @@ from shared.messages import (
     from_frame,
 )
 from shared.msp import MspCmd, MspDirection, MspFrame, encode, encode_rc
+from tests.relay.bf_stack import SetpointStream
 from tests.relay.helpers import BIN, Ground, RelayProc, http_get, make_key
 from tests.relay.scripted_fc import ScriptedFc, rc_tuning
 
@@ -52,9 +53,18 @@ class Rig:
     fc: ScriptedFc
     relay: RelayProc
     ground: Ground
-    sp: Setpoint
     key_path: Path
-    task: asyncio.Task[None] | None = None
+    stream: SetpointStream | None = None
+
+    @property
+    def sp(self) -> Setpoint:
+        assert self.stream is not None
+        return self.stream.sp
+
+    @sp.setter
+    def sp(self, sp: Setpoint) -> None:
+        assert self.stream is not None
+        self.stream.sp = sp
 
     async def health(self) -> tuple[int, dict[str, Any]]:
         code, body = await http_get(self.relay.http, "/healthz")
@@ -83,22 +93,13 @@ class Rig:
                 return
         raise AssertionError(f"{what}\n{self.relay.log()}")
 
-    async def _stream(self) -> None:
-        loop = asyncio.get_running_loop()
-        start, k = loop.time(), 0
-        while True:
-            self.ground.send(self.sp)
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
-
     def rc_since(self, t: float) -> list[tuple[float, tuple[int, ...]]]:
         return [r for r in self.fc.rc if r[0] >= t]
 
     async def fly(self) -> None:
         """Join, arm at zero power (the relay's switch sequence), then fly :data:`FLY`."""
         assert await self.ground.join(), "the relay refused the session"
-        self.task = asyncio.create_task(self._stream())
-        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, ARM)
+        self.stream = SetpointStream(self.ground)  # ARM at zero power
         await self.until_health(lambda h: h["arm_phase"] == "armed", 8, "never armed")
         self.sp = FLY
         await self.until(lambda: bool(self.fc.rc) and self.fc.rc[-1][1][2] == 1500, 3, "never flew")
@@ -157,14 +158,13 @@ async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
         str(FAILSAFE_POWER),
     )
     ground = await Ground.open(read_key_file(key_path), relay.listen)
-    r = Rig(fc, relay, ground, Setpoint(0.0, 0.0, 0.0, 0.0, 0), key_path)
+    r = Rig(fc, relay, ground, key_path)
     try:
         await r.until_health(lambda h: h.get("rates_problem") is None, 5, "not identified")
         yield r
     finally:
-        if r.task is not None:
-            r.task.cancel()
-            await asyncio.gather(r.task, return_exceptions=True)
+        if r.stream is not None:
+            await r.stream.close()  # disarms, then stops (and closes the ground session)
         ground.close()
         await relay.stop()
         await fc.close()

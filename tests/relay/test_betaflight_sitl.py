@@ -23,7 +23,7 @@ from groundstation.admin import checker_event_name
 from shared.envelope import read_key_file
 from shared.ids import SetpointFlag
 from shared.messages import ListChecker, ListCheckerResponse, Setpoint, from_frame
-from tests.relay.bf_stack import Stack, start_stack, stop_stack
+from tests.relay.bf_stack import SetpointStream, Stack, start_stack, stop_stack
 from tests.relay.helpers import Ground
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.betaflight_sitl]
@@ -71,31 +71,6 @@ async def stacks(tmp_path: Path) -> AsyncIterator[StartStack]:
     yield start
     for s in started:
         await stop_stack(s)
-
-
-class SetpointStream:
-    """A joined ground session sending :attr:`sp` at 10 Hz on an absolute schedule (the
-    test changes it as it flies); :meth:`close` disarms, then stops."""
-
-    def __init__(self, ground: Ground) -> None:
-        self.ground = ground
-        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM))
-        self.task = asyncio.create_task(self._run())
-
-    async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
-        start, k = loop.time(), 0
-        while True:
-            self.ground.send(self.sp)
-            k += 1
-            await asyncio.sleep(max(0.0, start + k * 0.1 - loop.time()))
-
-    async def close(self) -> None:
-        self.sp = Setpoint(0.0, 0.0, 0.0, 0.0, 0)
-        await asyncio.sleep(0.3)
-        self.task.cancel()
-        await asyncio.gather(self.task, return_exceptions=True)
-        self.ground.close()
 
 
 OpenStream = Callable[[Stack], Awaitable[SetpointStream]]
