@@ -332,3 +332,39 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         await asyncio.gather(task, return_exceptions=True)
         bf.close()
         await fc.close()
+
+
+async def test_a_crashed_task_ends_the_backend_and_says_which(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A task that dies (here the poller, with a bug) ends run() with its error, the log
+    names the task; the RC stream stops with it (Betaflight's own failsafe lands)."""
+    from relay.betaflight import BetaflightBackend
+
+    fc = ScriptedFc()
+    url = await fc.start()
+    bf = BetaflightBackend(
+        url,
+        115200,
+        failsafe_power=0.3,
+        failsafe_duration=10.0,
+        on_frames=lambda _f: None,
+        on_state=lambda _up: None,
+        on_written=lambda _t: None,
+    )
+
+    async def broken() -> None:
+        raise RuntimeError("a bug in the poller")
+
+    bf._poll_once = broken  # type: ignore[method-assign]
+    try:
+        with pytest.raises(ExceptionGroup) as got:
+            await asyncio.wait_for(bf.run(), 10)
+        assert got.group_contains(RuntimeError, match="a bug in the poller")
+        assert "task bf-poll crashed" in caplog.text
+        n = len(fc.rc)
+        await asyncio.sleep(0.1)
+        assert len(fc.rc) == n, "RC went on after the backend ended"
+    finally:
+        bf.close()
+        await fc.close()
