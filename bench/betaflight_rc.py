@@ -39,12 +39,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.relay.scripted_fc
 
+from shared.defaults import SETPOINT_PERIOD_S
 from shared.messages import Setpoint, encode
 from shared.stream import StreamDecoder
 from tests.relay.scripted_fc import ScriptedFc
 
 RELAY = str(Path(sys.executable).parent / "relay")
-SETPOINT_PERIOD_S = 0.1
 
 
 def pct(values: list[float], q: float) -> float:

@@ -162,7 +162,7 @@ plant 1 (front right) = Betaflight motor 2 = slot 0, plant 2 (front left) = moto
 slot 2, plant 3 (rear right) = motor 1 = slot 3, plant 4 (rear left) = motor 3 = slot 1."""
 
 
-class SitlError(OnboardError):
+class SitlError(OnboardError, RuntimeError):
     """The SITL could not be started or stopped working; ``str()`` is one line."""
 
 

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from relay.betaflight import MIN_API
+from relay.errors import RelayError
 from relay.serial_link import SerialLink
 from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, parse_status_ex
 from shared.msp_client import MspClient, MspClientError
@@ -66,7 +67,7 @@ CONNECT_TIMEOUT_S = 5.0
 REQUEST_TIMEOUT_S = 1.0
 
 
-class SetupError(Exception):
+class SetupError(RelayError):
     """fc-setup cannot continue; ``str()`` is the one-line reason."""
 
 
