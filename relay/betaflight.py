@@ -808,8 +808,10 @@ class BetaflightBackend:
         if msg.module == Module.ATTITUDE_CTRL:
             if msg.param >= len(BF_PARAMS):
                 return ErrorResponse(frame.cmd, Status.UNKNOWN_PARAM)
-            if self.arm.fc_armed is not False:
-                return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)  # never in flight
+            fresh = self.arm.fresh_report(self.clock(), STALE_S)
+            if fresh is None or fresh.armed or self.arm.fc_armed is not False:
+                # never in flight, nor on a status too old to say it is not
+                return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)
             self._spawn(frame, self._set_param(frame, msg))
             return None
         if msg.module == Module.CONNECTION:
