@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from relay.betaflight import MIN_API
 from relay.errors import RelayError
 from relay.serial_link import SerialLink
-from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, parse_status_ex
-from shared.msp_client import MspClient, MspClientError
+from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, MspFailure, parse_status_ex
+from shared.msp_client import MspClient
 
 FEATURE_RX_MSP = 1 << 14
 RX_FEATURES = (1 << 0) | (1 << 3) | (1 << 13) | (1 << 25)
@@ -98,7 +98,7 @@ async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str],
             raise SetupError(f"{url}: cannot open within {CONNECT_TIMEOUT_S:g} s") from None
         try:
             return await _configure(client, opts, say)
-        except MspClientError as exc:
+        except MspFailure as exc:  # no answer, or an answer too short to use
             raise SetupError(str(exc)) from None
     finally:
         task.cancel()
