@@ -368,3 +368,18 @@ async def test_a_crashed_task_ends_the_backend_and_says_which(
     finally:
         bf.close()
         await fc.close()
+
+
+async def test_an_echoed_request_is_never_its_answer() -> None:
+    """Issue 20.10: a ``$M<`` frame read back (the wire echoing our request) does not
+    answer the request; the real ``$M>`` reply does."""
+    from shared.msp import MspDirection, MspFrame
+
+    client = MspClient(lambda _data: True)
+    pending = asyncio.create_task(client.request(MspCmd.FC_VARIANT, timeout=2))
+    await asyncio.sleep(0)
+    client.on_frames([MspFrame(MspDirection.TO_FC, MspCmd.FC_VARIANT, b"")])
+    await asyncio.sleep(0.01)
+    assert not pending.done() and client.unmatched[MspCmd.FC_VARIANT] == 1
+    client.on_frames([MspFrame(MspDirection.FROM_FC, MspCmd.FC_VARIANT, b"BTFL")])
+    assert await pending == b"BTFL"
