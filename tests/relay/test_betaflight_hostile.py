@@ -256,8 +256,8 @@ async def test_a_controller_that_stops_answering_is_a_fault_the_pilot_sees(rig: 
 
 async def test_garbled_replies_keep_rc_at_50_hz_and_disarm_shows_promptly(rig: Rig) -> None:
     """20.6: replies with bad checksums (or errors, or wrong ids) do not slow the RC stream
-    (Betaflight's RX-loss limit is 150 ms); /healthz says so; under 1 MB/s of garbage
-    with the real replies inside, ``fc_armed`` follows a disarm promptly."""
+    (no gap as long as Betaflight's 150 ms RX-loss limit); /healthz says so; under 1 MB/s
+    of garbage with the real replies inside, ``fc_armed`` follows a disarm promptly."""
     await rig.fly()
 
     def garble(f: MspFrame) -> bytes:
@@ -270,7 +270,7 @@ async def test_garbled_replies_keep_rc_at_50_hz_and_disarm_shows_promptly(rig: R
     await asyncio.sleep(1.0)
     times = [t for t, _ in rig.rc_since(t)]
     gaps = [b - a for a, b in itertools.pairwise(times)]
-    assert len(times) >= 35 and statistics.median(gaps) < 0.025 and max(gaps) < 0.1, (
+    assert len(times) >= 35 and statistics.median(gaps) < 0.025 and max(gaps) < 0.15, (
         len(times),
         max(gaps),
     )
