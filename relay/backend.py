@@ -8,7 +8,10 @@ flight controller flies:
   and come from the serial link unchanged;
 * ``--fc betaflight``: :class:`relay.betaflight.BetaflightBackend`, which turns
   SETPOINTs into RC channels re-sent at 50 Hz over MSP and answers the ground
-  station's requests from what Betaflight reports.
+  station's requests from what Betaflight reports. Its setpoint path, the one place
+  to change what a setpoint flies: ``send`` -> ``on_setpoint`` (the pure arm switch,
+  :mod:`relay.arm_switch`, decides; a disarm or the level frame goes out at once) ->
+  each 20 ms tick ``current_channels(now)`` (:mod:`relay.rc_map`).
 """
 
 from __future__ import annotations
