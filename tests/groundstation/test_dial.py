@@ -71,7 +71,7 @@ async def test_listen_pairs_with_the_real_relay_admin_and_flight(
     assert stack.key_path is not None
     flood = asyncio.create_task(_forge(port, read_key_file(stack.key_path)))
     try:  # forged datagrams all through the flight
-        r = await run_gs("fly", str(table), *link, "--log", str(logs), "--no-plot")
+        r = await run_gs("fly", str(table), *link, "--log", str(logs), "--no-plot", "--stream")
     finally:
         flood.cancel()
         with contextlib.suppress(asyncio.CancelledError):

@@ -198,6 +198,7 @@ class Stack:
             "--log",
             str(self.tmp / "flights"),
             "--no-plot",
+            "--stream",  # tracking is measured on this station's clock: rows sent from here
             *extra,
             stdout=asyncio.subprocess.PIPE,
             stderr=asyncio.subprocess.STDOUT,
