@@ -270,7 +270,7 @@ class RequestTable:
 class Rejoiner:
     """Joins again by itself when the client's session goes quiet (:meth:`LinkClient.keep_session`).
 
-    When nothing of the session was heard for :data:`REJOIN_AFTER_S` (the relay
+    When nothing of the session was heard for :attr:`LinkClient.rejoin_after_s` (the relay
     restarted and lost it, or the link is down), one handshake round is tried every
     :data:`HELLO_RETRY_S` until a new session starts. A BUSY answer (another ground
     station took over) is retried the same way, and never overrides that ground station.
@@ -304,7 +304,7 @@ class Rejoiner:
         c = self.client
         if c.session is None or c.in_handshake:
             return True
-        if c.quiet_for() < REJOIN_AFTER_S:
+        if c.quiet_for() < c.rejoin_after_s:
             return True
         before = c.sessions
         try:
@@ -699,7 +699,7 @@ class LinkClient:
                 self.listen is not None
                 and addr is not None
                 and addr != self._addr
-                and (self._addr is None or _now() - self._session_heard >= REJOIN_AFTER_S)
+                and (self._addr is None or self.quiet_for() >= self.rejoin_after_s)
             ):
                 self._follow(addr)  # first pairing, or a quiet session: rejoin there
             else:
@@ -786,6 +786,15 @@ class LinkClient:
         if self.version is None or self.version < PROTOCOL_V3:
             return STATUS_STALE_S
         return self.hold_timeout_s + SILENCE_MARGIN_S
+
+    @property
+    def rejoin_after_s(self) -> float:
+        """A session quiet this long is joined again (:class:`Rejoiner`): v2
+        :data:`REJOIN_AFTER_S`; v3 :attr:`silence_limit_s`, as a new session would take the
+        relay over in the middle of a hold and stop a table it plays (PROTOCOL.md 8)."""
+        if self.version is None or self.version < PROTOCOL_V3:
+            return REJOIN_AFTER_S
+        return max(REJOIN_AFTER_S, self.silence_limit_s)
 
     @property
     def link_lost(self) -> bool:
