@@ -73,5 +73,10 @@ def make_backend(
     from relay.serial_link import SerialLink
 
     return SerialLink(
-        cfg.serial, cfg.baud, on_frames=on_frames, on_state=on_state, on_written=on_written
+        cfg.serial,
+        cfg.baud,
+        on_frames=on_frames,
+        on_state=on_state,
+        on_written=on_written,
+        max_age_s=cfg.max_age,
     )
