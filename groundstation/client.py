@@ -104,6 +104,27 @@ def _now() -> float:
         return time.monotonic()
 
 
+def hello_diagnosis(relay: str, timeout_s: float, seen: Counter[str]) -> str:
+    """The one line for a handshake that got no answer, saying what did arrive while
+    it waited (``seen``: the client's rejects in that time): answers to other HELLOs
+    (another ground station joining, or a recorded HELLO replayed), datagrams that did
+    not verify, or nothing at all (issue 20.4)."""
+    head = f"relay {relay} did not answer HELLO within {timeout_s:g} s"
+    other, unverified = seen["unexpected_handshake"], seen["envelope"]
+    if other:
+        return (
+            f"{head}: it is answering other HELLOs ({other} handshake answer(s) for nonces "
+            "this ground station did not send: another ground station joining, or a "
+            "recorded HELLO replayed); try again"
+        )
+    if unverified:
+        return (
+            f"{head}: {unverified} datagram(s) came back that did not verify "
+            "(same key on both sides?)"
+        )
+    return f"{head}: nothing came back (is it running? same key on both sides? UDP port open?)"
+
+
 class LinkError(Exception):
     """The relay cannot be reached or refuses; the message is one line for the user."""
 
@@ -403,6 +424,7 @@ class LinkClient:
         if _now() - self._session_heard < REJOIN_AFTER_S:
             return True
         before = self.sessions
+        quiet_since = self._session_heard  # the join below moves it to now
         try:
             await self._join_once(HELLO_RETRY_S)
         except LinkError:
@@ -412,7 +434,7 @@ class LinkClient:
             log.warning(
                 "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",
                 before,
-                _now() - self._session_heard,
+                _now() - quiet_since,
                 self.relay,
                 self.sessions,
             )
@@ -428,6 +450,7 @@ class LinkClient:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         busy_since: float | None = None
+        rejects_before = Counter(self.rejects)
         while True:
             now = loop.time()
             if busy_since is not None and now - busy_since >= BUSY_RETRY_FOR_S:
@@ -438,10 +461,9 @@ class LinkClient:
                 )
             left = deadline - now if busy_since is None else busy_since + BUSY_RETRY_FOR_S - now
             if left <= 0:
-                raise LinkError(
-                    f"relay {self.relay} did not answer HELLO within {timeout_s:g} s "
-                    "(is it running? same key on both sides? UDP port open?)"
-                )
+                seen = Counter(self.rejects)
+                seen.subtract(rejects_before)
+                raise LinkError(hello_diagnosis(str(self.relay), timeout_s, seen))
             answer = await self._join_once(min(HELLO_RETRY_S, left))
             if answer is None:
                 continue

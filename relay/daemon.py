@@ -91,7 +91,7 @@ REJECT_HANDSHAKE_IN_SESSION = "handshake_in_session"
 REJECT_UNKNOWN_CHALLENGE = "unknown_challenge"
 """A JOIN whose nonce_r is not outstanding (replayed, expired, evicted or forged)."""
 REJECT_CHALLENGE_RATE = "challenge_rate"
-"""A HELLO beyond the 20 challenges a second."""
+"""A HELLO beyond its source address's budget (20 a second) or everybody's (2,000)."""
 
 
 class Relay:
@@ -331,11 +331,11 @@ class Relay:
         gate = self.gate
         assert gate is not None and self._open_k is not None
         now = self.loop.time()
-        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(now):
-            # Beyond 20 challenges a second: dropped before the HMAC, so a flood of
-            # replayed HELLOs costs less than any other junk. Only genuine HELLOs
-            # (checked tags) are ever issued a challenge, so forged ones cannot use
-            # up the rate.
+        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(addr, now):
+            # Beyond this address's budget (or everybody's): dropped before the HMAC,
+            # so a flood of replayed HELLOs costs less than any other junk. Only
+            # genuine HELLOs (checked tags) count towards a budget, so forged ones
+            # cannot use it up (relay.sessions.Challenges).
             self._reject(REJECT_CHALLENGE_RATE)
             return
         try:
@@ -346,7 +346,7 @@ class Relay:
             self._reject(exc.kind)
             return
         if isinstance(msg, Hello):
-            nonce_r = gate.hello(msg.nonce_g, now)
+            nonce_r = gate.hello(msg.nonce_g, now, addr)
             if nonce_r is None:
                 self._reject(REJECT_CHALLENGE_RATE)
                 return

@@ -5,11 +5,11 @@ monotonic origin), so the rules are tested in virtual time and the daemon only
 feeds it datagrams.
 
 * :class:`Challenges`: challenges are single-use, expire after
-  :data:`CHALLENGE_TTL_S`, at most :data:`MAX_OUTSTANDING` are outstanding (a new
-  one evicts the oldest, so a flood of replayed HELLOs cannot lock a ground
-  station out of the table for 2 s) and at most :data:`MAX_PER_SECOND` are issued
-  in any second (a replayed HELLO costs one HMAC and one reply, nothing else;
-  beyond the rate, not even the HMAC: :meth:`Challenges.can_issue` is checked first).
+  :data:`CHALLENGE_TTL_S`; a replayed HELLO (a nonce_g with an outstanding
+  challenge) gets that challenge again and costs nothing new; budgets are per source
+  address (answers a second, challenges outstanding), so a flood from some addresses
+  leaves a ground station at another one its share; beyond a budget not even the
+  HMAC is spent (:meth:`Challenges.can_issue` is checked first).
 * :class:`Gate`: at most one session. A JOIN is answered OK when there is no
   session or the current one had no accepted datagram for ``link_timeout``;
   otherwise BUSY.
@@ -25,59 +25,130 @@ from typing import Any
 from shared.envelope import Direction, Session, monotonic_us, new_nonce
 
 CHALLENGE_TTL_S = 2.0
-MAX_OUTSTANDING = 8
-MAX_PER_SECOND = 20
+MAX_OUTSTANDING = 32
+"""Challenges outstanding at most; when full, the heaviest source address loses its oldest."""
+MAX_OUTSTANDING_PER_ADDR = 2
+"""A source address holds at most this many; a new one evicts its own oldest."""
+ADDR_RATE_PER_S = 20
+"""HELLOs with a valid tag answered per source address in any second (a ground station
+retrying a BUSY JOIN sends 10 a second); beyond, dropped before the HMAC."""
+GLOBAL_RATE_PER_S = 2000
+"""HELLOs answered in any second from all addresses together (the CPU's ceiling)."""
+MAX_ADDRS = 256
+"""Source addresses whose budget is tracked (the least recently heard is forgotten)."""
 RATE_WINDOW_S = 1.0
 
 Addr = tuple[Any, ...]
 
 
+@dataclass(slots=True)
+class _Challenge:
+    nonce_g: bytes
+    at: float
+    addr: Addr
+
+
 class Challenges:
-    """Outstanding challenges: nonce_r -> (nonce_g, issued at)."""
+    """Outstanding challenges, and what answering HELLOs may cost (issue 20.4).
+
+    * A HELLO whose nonce_g has an outstanding challenge gets **that** challenge again
+      (same nonce_r): a replayed HELLO takes no slot and issues nothing new.
+    * Budgets are per source address (:data:`ADDR_RATE_PER_S` answers a second,
+      :data:`MAX_OUTSTANDING_PER_ADDR` challenges), so a flood from some addresses
+      cannot use up what a ground station at another address needs; the table of
+      :data:`MAX_OUTSTANDING` evicts from the address that was answered most in the
+      last second. :data:`GLOBAL_RATE_PER_S` caps the CPU a flood can cost.
+    """
 
     def __init__(self, nonce: Callable[[], bytes] = new_nonce) -> None:
         self._nonce = nonce
-        self._out: OrderedDict[bytes, tuple[bytes, float]] = OrderedDict()
-        self._issued: deque[float] = deque()
+        self._out: OrderedDict[bytes, _Challenge] = OrderedDict()
+        self._by_g: dict[bytes, bytes] = {}
+        self._addrs: OrderedDict[Addr, deque[float]] = OrderedDict()
+        self._answered: deque[float] = deque()
         self.evicted = 0
+        self.repeated = 0
+        """HELLOs answered with an outstanding challenge (replays, or a retransmission)."""
 
     def __len__(self) -> int:
         return len(self._out)
 
+    def _drop(self, nonce_r: bytes) -> None:
+        ch = self._out.pop(nonce_r)
+        if self._by_g.get(ch.nonce_g) == nonce_r:
+            del self._by_g[ch.nonce_g]
+
     def _expire(self, now: float) -> None:
         while self._out:
-            nonce_r, (_, at) = next(iter(self._out.items()))
-            if now - at < CHALLENGE_TTL_S:
+            nonce_r, ch = next(iter(self._out.items()))
+            if now - ch.at < CHALLENGE_TTL_S:
                 break
-            del self._out[nonce_r]
-        while self._issued and now - self._issued[0] >= RATE_WINDOW_S:
-            self._issued.popleft()
+            self._drop(nonce_r)
+        while self._answered and now - self._answered[0] >= RATE_WINDOW_S:
+            self._answered.popleft()
 
-    def can_issue(self, now: float) -> bool:
-        """False while :data:`MAX_PER_SECOND` challenges were issued in the last second."""
-        self._expire(now)
-        return len(self._issued) < MAX_PER_SECOND
+    def _window(self, addr: Addr, now: float) -> deque[float] | None:
+        times = self._addrs.get(addr)
+        if times is not None:
+            while times and now - times[0] >= RATE_WINDOW_S:
+                times.popleft()
+        return times
 
-    def issue(self, nonce_g: bytes, now: float) -> bytes | None:
-        """A fresh nonce_r for ``nonce_g``, or None when the rate limit is reached."""
+    def can_issue(self, addr: Addr, now: float) -> bool:
+        """False while ``addr`` (or everybody together) used up the last second's budget:
+        checked before the HELLO's tag, so a flood beyond it costs no HMAC."""
         self._expire(now)
-        if len(self._issued) >= MAX_PER_SECOND:
+        if len(self._answered) >= GLOBAL_RATE_PER_S:
+            return False
+        times = self._window(addr, now)
+        return times is None or len(times) < ADDR_RATE_PER_S
+
+    def issue(self, nonce_g: bytes, now: float, addr: Addr = ()) -> bytes | None:
+        """The nonce_r to answer a HELLO from ``addr`` with: the outstanding one for
+        ``nonce_g``, else a fresh one; None when a budget is used up."""
+        if not self.can_issue(addr, now):
             return None
-        if len(self._out) >= MAX_OUTSTANDING:
-            self._out.popitem(last=False)
+        times = self._window(addr, now)
+        if times is None:
+            times = self._addrs[addr] = deque()
+            if len(self._addrs) > MAX_ADDRS:
+                self._addrs.popitem(last=False)
+        self._addrs.move_to_end(addr)
+        times.append(now)
+        self._answered.append(now)
+        known = self._by_g.get(nonce_g)
+        if known is not None:
+            self.repeated += 1
+            return known
+        mine = [r for r, ch in self._out.items() if ch.addr == addr]
+        if len(mine) >= MAX_OUTSTANDING_PER_ADDR:
+            self._drop(mine[0])
+            self.evicted += 1
+        elif len(self._out) >= MAX_OUTSTANDING:
+            self._drop(self._heaviest_oldest(now))
             self.evicted += 1
         nonce_r = self._nonce()
-        self._out[nonce_r] = (nonce_g, now)
-        self._issued.append(now)
+        self._out[nonce_r] = _Challenge(nonce_g, now, addr)
+        self._by_g[nonce_g] = nonce_r
         return nonce_r
+
+    def _heaviest_oldest(self, now: float) -> bytes:
+        """The oldest challenge of the address answered most in the last second."""
+
+        def load(ch: _Challenge) -> int:
+            times = self._window(ch.addr, now)
+            return 0 if times is None else len(times)
+
+        heaviest = max(self._out.values(), key=load)
+        return next(r for r, ch in self._out.items() if ch.addr == heaviest.addr)
 
     def consume(self, nonce_g: bytes, nonce_r: bytes, now: float) -> bool:
         """True (and the challenge is gone) when ``nonce_r`` is outstanding for ``nonce_g``."""
         self._expire(now)
         entry = self._out.get(nonce_r)
-        if entry is None or entry[0] != nonce_g:
+        if entry is None or entry.nonce_g != nonce_g:
             return False
-        del self._out[nonce_r]
+        self._drop(nonce_r)
         return True
 
 
@@ -116,9 +187,9 @@ class Gate:
         self.sessions = 0
         """Sessions started so far (1 for the first)."""
 
-    def hello(self, nonce_g: bytes, now: float) -> bytes | None:
-        """The nonce_r to answer a HELLO with, or None (rate limit)."""
-        return self.challenges.issue(nonce_g, now)
+    def hello(self, nonce_g: bytes, now: float, addr: Addr = ()) -> bytes | None:
+        """The nonce_r to answer a HELLO from ``addr`` with, or None (a budget is used up)."""
+        return self.challenges.issue(nonce_g, now, addr)
 
     def join(self, nonce_g: bytes, nonce_r: bytes, addr: Addr, now: float) -> bool | None:
         """None: not an outstanding challenge (drop); True: a new session started

@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 
-from groundstation.client import LinkClient
+from groundstation.client import REJOIN_AFTER_S, LinkClient
 from groundstation.sim import SimStack, free_udp_port
 from shared.envelope import Direction, new_nonce, read_key_file, seal, seal_handshake, session_key
 from shared.messages import Hello, Setpoint, encode
@@ -211,7 +211,9 @@ async def test_second_ground_station_busy_while_first_flies_then_takes_over(
         assert r.rc == 0, r.err
 
 
-async def test_client_joins_again_after_a_relay_restart(tmp_path: Path) -> None:
+async def test_client_joins_again_after_a_relay_restart(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """The relay forgets its session when it restarts (no state on disk); the ground
     station notices the silence and joins again by itself, so a pilot gets the link back."""
     key_path, key = make_key(tmp_path)
@@ -235,6 +237,9 @@ async def test_client_joins_again_after_a_relay_restart(tmp_path: Path) -> None:
                 while client.rejoins == 0:
                     await client.wait_status(1.0)
             assert client.sessions == 2 and client.session is not None
+            (line,) = [r.getMessage() for r in caplog.records if "joined the relay" in r.msg]
+            quiet = float(line.split(" for ")[1].split(" s:")[0])  # the real silence
+            assert REJOIN_AFTER_S <= quiet < REJOIN_AFTER_S + 3.0, line
             client.send_setpoint(Setpoint(0.0, 0.0, 0.0, 45.0))
             await pty.wait_frames(2)
             assert Setpoint.decode_args(pty.frames[-1][1].args).angle_z == 45.0
