@@ -282,6 +282,8 @@ class LinkClient:
         """When a datagram of the current session was last accepted (loop clock)."""
         self._keeper: asyncio.Task[None] | None = None
         self.rejoins = 0
+        self.held_out = False
+        """A rejoin was answered BUSY: another ground station holds the relay."""
 
     @classmethod
     def listening(cls, local: HostPort, key: bytes) -> LinkClient:
@@ -426,10 +428,18 @@ class LinkClient:
         before = self.sessions
         quiet_since = self._session_heard  # the join below moves it to now
         try:
-            await self._join_once(HELLO_RETRY_S)
+            answer = await self._join_once(HELLO_RETRY_S)
         except LinkError:
             return True
+        if answer is not None and answer.busy and not self.held_out:
+            self.held_out = True
+            log.warning(
+                "the relay %s answered BUSY: another ground station holds it (it joined "
+                "while this ground station's link was down, and flies); retrying",
+                self.relay,
+            )
         if self.sessions != before:
+            self.held_out = False
             self.rejoins += 1
             log.warning(
                 "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",

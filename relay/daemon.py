@@ -306,6 +306,8 @@ class Relay:
             gate.heard(addr, now)
         self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
+            if cur is not None:
+                cur.setpoints += 1
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
@@ -359,7 +361,7 @@ class Relay:
         if self.wd.deadline() <= now:
             self._watchdog_poll()  # a takeover sees the watchdog's state as of now
         old = gate.current
-        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now)
+        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now, vehicle_armed=self.wd.armed)
         if joined is None:
             self._reject(REJECT_UNKNOWN_CHALLENGE)
             return
@@ -368,11 +370,13 @@ class Relay:
         self._send_handshake(reply, frame.seq, addr)
         if not joined:
             self.metrics.joins_busy += 1
+            assert old is not None
             log.info(
-                "JOIN from %s answered BUSY: session %d (%s) is active",
+                "JOIN from %s answered BUSY: session %d (%s) is active, %s",
                 _fmt(addr),
-                old.number if old else 0,
-                _fmt(old.addr) if old else "-",
+                old.number,
+                _fmt(old.addr),
+                f"flying ({old.setpoints} setpoints)" if old.setpoints else "requests only",
             )
             return
         cur = gate.current
@@ -381,13 +385,16 @@ class Relay:
         if old is None:
             log.info("session %d started by %s", cur.number, _fmt(addr))
         else:
+            quiet = now - old.last_accepted
             log.warning(
-                "session %d started by %s, replacing session %d (%s, silent for %.2f s)%s",
+                "session %d started by %s, replacing session %d (%s, %s)%s",
                 cur.number,
                 _fmt(addr),
                 old.number,
                 _fmt(old.addr),
-                now - old.last_accepted,
+                f"silent for {quiet:.2f} s"
+                if quiet >= gate.link_timeout_s
+                else "never sent a setpoint while the vehicle is armed",
                 "; control returns after 3 setpoints" if self.wd.armed else "",
             )
         self.metrics.rx_accepted += 1
@@ -623,7 +630,20 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
+            "session": self._session_health(),
             **getattr(self.serial, "health", dict)(),
+        }
+
+    def _session_health(self) -> dict[str, object] | None:
+        """Who holds the relay: the current session, where from, whether it flies."""
+        cur = self.gate.current if self.gate is not None else None
+        if cur is None:
+            return None
+        return {
+            "number": cur.number,
+            "from": _fmt(cur.addr),
+            "setpoints": cur.setpoints,
+            "quiet_s": round(self.loop.time() - cur.last_accepted, 3),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:

@@ -11,8 +11,8 @@ feeds it datagrams.
   leaves a ground station at another one its share; beyond a budget not even the
   HMAC is spent (:meth:`Challenges.can_issue` is checked first).
 * :class:`Gate`: at most one session. A JOIN is answered OK when there is no
-  session or the current one had no accepted datagram for ``link_timeout``;
-  otherwise BUSY.
+  session or the current one had no accepted datagram for ``link_timeout``, or
+  never sent a setpoint while the vehicle is armed; otherwise BUSY.
 """
 
 from __future__ import annotations
@@ -165,6 +165,9 @@ class RelaySession:
     outstanding: dict[tuple[int, int], float] = field(default_factory=dict)
     """Requests forwarded to serial in this session, (response cmd, seq) -> when;
     a controller response goes back only when it answers one of them."""
+    setpoints: int = 0
+    """Accepted SETPOINTs of this session: one that never sent any does not hold the
+    relay against a JOIN while the vehicle is armed (:meth:`Gate.join`)."""
 
 
 class Gate:
@@ -191,13 +194,30 @@ class Gate:
         """The nonce_r to answer a HELLO from ``addr`` with, or None (a budget is used up)."""
         return self.challenges.issue(nonce_g, now, addr)
 
-    def join(self, nonce_g: bytes, nonce_r: bytes, addr: Addr, now: float) -> bool | None:
+    def holds(self, now: float, vehicle_armed: bool) -> bool:
+        """True when the current session keeps the relay against a JOIN (BUSY): it had
+        an accepted datagram within ``link_timeout``, and it flies (sent setpoints) or
+        the vehicle is not armed. While the vehicle is armed (flying, or in the relay's
+        FAILSAFE) a session that never sent a setpoint (requests only) holds nothing:
+        it cannot keep the pilot who was flying from rejoining (issue 20.5)."""
+        cur = self.current
+        if cur is None or now - cur.last_accepted >= self.link_timeout_s:
+            return False
+        return cur.setpoints > 0 or not vehicle_armed
+
+    def join(
+        self,
+        nonce_g: bytes,
+        nonce_r: bytes,
+        addr: Addr,
+        now: float,
+        vehicle_armed: bool = False,
+    ) -> bool | None:
         """None: not an outstanding challenge (drop); True: a new session started
-        (it replaced any earlier one); False: BUSY."""
+        (it replaced any earlier one); False: BUSY (:meth:`holds`)."""
         if not self.challenges.consume(nonce_g, nonce_r, now):
             return None
-        cur = self.current
-        if cur is not None and now - cur.last_accepted < self.link_timeout_s:
+        if self.holds(now, vehicle_armed):
             return False
         self.sessions += 1
         self.current = RelaySession(
