@@ -50,6 +50,7 @@ from groundstation.flightlog import FlightLog
 from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
 from shared import bf_arming
 from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S
+from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -65,6 +66,7 @@ from shared.messages import (
     Setpoint,
     failsafe_setpoint,
 )
+from shared.ranges import motors_in_range
 
 log = logging.getLogger(__name__)
 
@@ -583,6 +585,9 @@ class FlightSession:
                         "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
                     )
         elif isinstance(msg, CurrOutputResponse) and len(msg.values) >= 4:
+            if not motors_in_range(msg.values[:4]):
+                self.client.rejects[str(RejectKind.BAD_VALUE)] += 1  # never shown as measured
+                return
             self.motors = msg.values[:4]
             self.flog.write("motors", m=list(msg.values[:4]))
 
@@ -604,7 +609,13 @@ class FlightSession:
 
     def _write_link(self) -> None:
         snap = asdict(self.client.stats.snapshot())
-        self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
+        rejects = self.client.rejects
+        self.flog.write(
+            "link",
+            **snap,
+            unauthenticated=rejects["envelope"],
+            bad_value=rejects[str(RejectKind.BAD_VALUE)],
+        )
 
     def _on_status(self, st: RelayStatus) -> None:
         self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})

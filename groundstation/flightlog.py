@@ -108,6 +108,8 @@ class FlightLog:
         self.records = 0
         self._good_bytes = 0
         """Bytes of whole records on disk (what the file is cut back to on a failure)."""
+        self.refused = 0
+        """Records not written because they held a NaN or an infinity."""
         self.failure: str | None = None
         """Why the log stopped being written (None while it is fine)."""
         self.failure_t: float | None = None
@@ -120,7 +122,12 @@ class FlightLog:
         rec: dict[str, Any] = {"t": round(self.now(), 4), "utc": utc_stamp(), "type": type_}
         rec.update({k: _clean(v) for k, v in fields.items()})
         if self._fd is not None:
-            data = (json.dumps(rec, separators=(",", ":")) + "\n").encode("utf-8")
+            try:  # never write what the reader will not read back (issue 20.8)
+                line = json.dumps(rec, separators=(",", ":"), allow_nan=False)
+            except ValueError:
+                self._refuse(rec)
+                return rec
+            data = (line + "\n").encode("utf-8")
             try:
                 view = memoryview(data)
                 while view:  # one write() per record; a short one is retried
@@ -135,6 +142,19 @@ class FlightLog:
         if self._dashboard is not None:
             self._dashboard.publish(rec)
         return rec
+
+    def _refuse(self, rec: dict[str, Any]) -> None:
+        """A record with a NaN or an infinity: not written (JSON has no such numbers and
+        the reader refuses them), counted, warned about once. The decoder keeps
+        non-finite telemetry out (shared.ranges); this is the last line."""
+        self.refused += 1
+        if self.refused == 1:
+            log.warning(
+                "flight log %s: a %r record with a non-finite number was not written "
+                "(the log stays readable); further ones are only counted",
+                self.path,
+                rec["type"],
+            )
 
     def event(self, name: str, detail: str = "") -> None:
         self.write("event", name=name, detail=detail)

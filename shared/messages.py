@@ -62,6 +62,7 @@ from shared.ids import (
     SetpointFlag,
     Status,
 )
+from shared.ranges import measurement_problem, output_problem
 
 MAX_FLOATS = (MAX_ARGS_LEN - 2) // 4  # 124 f32 values after module and count
 MAX_NAME_BYTES = 255
@@ -677,7 +678,11 @@ class CurrOutputResponse(Message):
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
-        return cls(_unpack_counted_floats(args, 0, "CURR_OUTPUT response"))
+        values = _unpack_counted_floats(args, 0, "CURR_OUTPUT response")
+        problem = output_problem(values)
+        if problem is not None:
+            raise _bad(RejectKind.BAD_VALUE, f"CURR_OUTPUT response: {problem}")
+        return cls(values)
 
 
 @dataclass(frozen=True, slots=True)
@@ -736,7 +741,11 @@ class MeasurementResponse(Message):
     def decode_args(cls, args: bytes) -> Self:
         if not args:
             raise _bad(RejectKind.SHORT_ARGS, "REQUEST_MEASUREMENT response: missing module")
-        return cls(args[0], _unpack_counted_floats(args, 1, "REQUEST_MEASUREMENT response"))
+        values = _unpack_counted_floats(args, 1, "REQUEST_MEASUREMENT response")
+        problem = measurement_problem(args[0], values)  # shared.ranges: what can be measured
+        if problem is not None:
+            raise _bad(RejectKind.BAD_VALUE, f"REQUEST_MEASUREMENT response: {problem}")
+        return cls(args[0], values)
 
 
 @dataclass(frozen=True, slots=True)

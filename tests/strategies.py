@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 from shared import messages as m
 from shared.frame import MAX_ARGS_LEN, Frame
 from shared.ids import Cmd, ParamType, RelayState, Status
+from shared.ranges import OUTPUT_MAX_ABS, measurement_problem
 
 u8 = st.integers(0, 255)
 u16 = st.integers(0, 0xFFFF)
@@ -74,14 +75,19 @@ responses = st.one_of(
         st.lists(st.builds(m.ModuleInfo, u8, names), max_size=10).map(tuple),
     ),
     st.lists(param_infos, max_size=30).map(lambda ps: m.ListParamResponse.fill(ps)),
-    st.builds(m.CurrOutputResponse, st.lists(f32, max_size=m.MAX_FLOATS).map(tuple)),
+    st.builds(  # what a decoder accepts as outputs (shared.ranges)
+        m.CurrOutputResponse,
+        st.lists(_f32_in(-OUTPUT_MAX_ABS, OUTPUT_MAX_ABS), max_size=m.MAX_FLOATS).map(tuple),
+    ),
     st.builds(
         m.ListCheckerResponse,
         st.lists(st.builds(m.CheckerEntry, u32, u8, u16), max_size=m.MAX_CHECKER_ENTRIES).map(
             tuple
         ),
     ),
-    st.builds(m.MeasurementResponse, u8, st.lists(f32, max_size=12).map(tuple)),
+    st.builds(  # measurements within their physical ranges (shared.ranges)
+        m.MeasurementResponse, u8, st.lists(_f32_in(-1.0, 1.0), max_size=12).map(tuple)
+    ).filter(lambda r: measurement_problem(r.module, r.values) is None),
 )
 
 messages = st.one_of(requests, responses)
