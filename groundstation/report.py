@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from groundstation.logreader import read_log
+from groundstation.logreader import iter_log
+from groundstation.touchdown import Descent, Landing
 from shared.quaternion import normalize, tilt_deg, tilt_error_deg, wrap_deg
 
 AXES = ("angle_x", "angle_y", "angle_z")
@@ -35,6 +37,9 @@ LIFT_OFF_HEIGHT_M = 0.05
 """A vehicle whose height never reaches this stayed on the ground."""
 SIM_HOVER_POWER_PCT = 50.0
 """About what the simulated X525 needs to hover (onboard's airframe)."""
+MAX_TILT_DEG = math.hypot(180.0, 180.0)
+"""The report's tilt is the hypot of angle_x and angle_y, each within +-180 (shared.ranges):
+beyond that it cannot have been measured."""
 HEIGHT_FIELDS = ("height_m", "height")
 """Record fields read as the vehicle's height above the take-off point (m), when logged."""
 
@@ -90,6 +95,9 @@ class FlightReport:
     failsafes: int = 0
     picture: Path | None = None
     truth: Path | None = None
+    landing: Landing | None = None
+    """How it came down (touchdown speed, height of fall, a disarm in the air), from the
+    best height source the flight has (groundstation.touchdown)."""
 
     @property
     def left_ground(self) -> bool | None:
@@ -123,23 +131,54 @@ class FlightReport:
             "left_ground": self.left_ground,
             "link": self.link,
             "failsafes": self.failsafes,
+            "touchdown": None if self.landing is None else self._landing_dict(self.landing),
             "picture": None if self.picture is None else str(self.picture),
             "truth_log": None if self.truth is None else str(self.truth),
         }
 
+    @staticmethod
+    def _landing_dict(ld: Landing) -> dict[str, Any]:
+        return {
+            "kind": ld.kind,
+            "speed_m_s": ld.speed_m_s,
+            "fall_height_m": ld.fall_height_m,
+            "hardest_m_s": ld.hardest_m_s,
+            "disarm_in_air_m": ld.disarm_in_air_m,
+            "source": ld.source,
+        }
+
     # ------------------------------------------------------------------ words
+
+    def _in_air(self) -> str:
+        ld = self.landing
+        if ld is None or ld.disarm_in_air_m is None:
+            return ""
+        return f"disarmed in the air at {ld.disarm_in_air_m:.2f} m"
 
     def _ending(self) -> str:
         what = "the table" if self.mode == "table" else "the session"
+        in_air = self._in_air()
         if self.result == "completed":
+            if in_air:
+                return f"completed {what}; {in_air}"
             return f"completed {what}" + (" and disarmed" if self.armed else "")
         if self.result == "aborted":
             why = f" ({self.abort_reason})" if self.abort_reason else ""
+            if in_air:
+                return f"aborted{why}: {in_air}"
             if self.relay_landed:
                 return f"aborted{why}: the relay landed and disarmed it"
-            # on the ground the controller has nothing to land: it disarms at once
-            how = "on the ground" if self.left_ground is False else "levelled, descended"
-            return f"aborted{why}: {how}, disarmed"
+            if self.left_ground is False:
+                # on the ground the controller has nothing to land: it disarms at once
+                return f"aborted{why}: on the ground, disarmed"
+            ld = self.landing
+            if ld is None:
+                return f"aborted{why}: levelled, disarmed (no height in the log: touchdown unknown)"
+            if ld.kind == "none":
+                return f"aborted{why}: levelled and descending, no touchdown in the log"
+            if not ld.gentle:
+                return f"aborted{why}: levelled and descended, but {ld.words()}; disarmed"
+            return f"aborted{why}: levelled, descended, disarmed"
         if self.result == "error":
             why = f": {self.errors[-1]}" if self.errors else ""
             return f"ended with an error{why}"
@@ -156,9 +195,15 @@ class FlightReport:
             assert self.max_height_m is not None
             head = f"took off, max height {self.max_height_m:.2f} m"
             fin = self.final_height_m
+            ld = self.landing
             if fin is not None:
                 up = f"still {fin:.2f} m up when the log ended"
-                head += ", landed" if fin < LIFT_OFF_HEIGHT_M else f", {up}"
+                if fin >= LIFT_OFF_HEIGHT_M:
+                    head += f", {up}"
+                elif ld is not None and ld.kind != "none":
+                    head += f", {ld.words()}"
+                else:
+                    head += ", on the ground at the end"
         elif lg is False:
             head = f"armed but never left the ground (highest power {top}"
             if self.sim and self.max_power is not None:
@@ -184,7 +229,23 @@ class FlightReport:
     def height_lines(self) -> list[str]:
         if self.max_height_m is None:
             return []
-        return [f"  max height: {_f(self.max_height_m, ' m')} ({self.height_source})"]
+        out = [f"  max height: {_f(self.max_height_m, ' m')} ({self.height_source})"]
+        ld = self.landing
+        if ld is not None and self.left_ground:
+            if ld.speed_m_s is None:
+                out.append(f"  touchdown: none in the log ({ld.source})")
+            else:
+                line = f"  touchdown: {ld.speed_m_s:.2f} m/s"
+                if ld.kind != "landing":
+                    line += f": {ld.kind.upper()}"
+                    if ld.fall_height_m is not None:
+                        line += f", fall from {ld.fall_height_m:.2f} m"
+                if ld.disarm_in_air_m is not None:
+                    line += f", disarmed in the air at {ld.disarm_in_air_m:.2f} m"
+                if ld.hardest_m_s is not None and ld.hardest_m_s > ld.speed_m_s + 0.05:
+                    line += f" (hardest of its touchdowns {ld.hardest_m_s:.2f} m/s)"
+                out.append(f"{line} ({ld.source})")
+        return out
 
     def tracking_lines(self) -> list[str]:
         if self.left_ground is False:
@@ -237,9 +298,27 @@ class FlightReport:
         ]
 
     def text(self) -> str:
+        """The report for a terminal: strings from the log (reasons, errors, names) have
+        their control characters escaped (:func:`printable`), so a hostile log cannot
+        drive the terminal (``completed\\x1b[8m hidden``)."""
         if not self.armed:
-            return f"flight report: {self.log}: {self.summary()}"
-        return "\n".join(line for sec in self.sections() for line in sec)
+            return printable(f"flight report: {self.log}: {self.summary()}")
+        return "\n".join(printable(line) for sec in self.sections() for line in sec)
+
+
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u200b-\u200f\u2028-\u202e\u2066-\u2069]")
+"""C0 and C1 controls (ESC, CSI, BEL, CR, ...) and the invisible and bidirectional
+formatting characters that can make a line read as something else."""
+
+
+def printable(line: str) -> str:
+    """``line`` with every control character shown as an escape (``\\x1b``, ``\\u202e``)."""
+
+    def esc(m: re.Match[str]) -> str:
+        c = ord(m.group())
+        return f"\\x{c:02x}" if c < 0x100 else f"\\u{c:04x}"
+
+    return _CONTROL.sub(esc, line)
 
 
 def analyse(log: Path, truth: Path | None = None) -> FlightReport:
@@ -249,7 +328,9 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
     tilt_att = 0.0
     have_att = False
     armed_at: float | None = None
-    for rec in read_log(log):
+    by_truth = Descent("simulator truth, flight log")
+    by_estimate = Descent("controller's vertical estimate")
+    for _, rec in iter_log(log):  # streamed: memory does not grow with the log
         typ, t = rec["type"], rec["t"]
         rep.duration_s = max(rep.duration_s, t)
         if typ == "start":
@@ -258,6 +339,9 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             rep.setpoints += 1
             if armed_at is not None and sp is not None and sp["flags"] & 1:
                 rep.armed_s += max(0.0, t - float(sp["t"]))
+                if not rec["flags"] & 1:  # the ground station disarmed here
+                    by_truth.disarmed(t)
+                    by_estimate.disarmed(t)
             sp = rec
             if rec["flags"] & 1 and rep.armed and rec.get("source") in FLYING_SOURCES:
                 # what the pilot commanded: not the abort's landing power (hover + 10 %)
@@ -270,6 +354,10 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 for a in AXES:
                     e = float(rec[a]) - float(sp[a])
                     rep.tracking[a].add(wrap_deg(e) if a == "angle_z" else e)
+        elif typ == "truth" and _num(rec.get("height")) is not None:
+            by_truth.sample(t, float(rec["height"]), _num(rec.get("vz")) or 0.0)
+        elif typ == "vertical" and _num(rec.get("height")) is not None:
+            by_estimate.sample(t, float(rec["height"]), _num(rec.get("vz")) or 0.0)
         elif typ == "link":
             rep.link = {k: v for k, v in rec.items() if k not in ("t", "utc", "type")}
         elif typ == "end":
@@ -293,8 +381,15 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             if isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h):
                 rep.max_height_m = max(rep.max_height_m or 0.0, float(h))
                 rep.final_height_m, rep.height_source = float(h), "telemetry"
-    if have_att:
+    if have_att and tilt_att <= MAX_TILT_DEG:
         rep.max_tilt_deg, rep.max_tilt_source = tilt_att, "measured, ATTITUDE_CTRL"
+    elif have_att:  # a log from before the decoder's range checks (shared.ranges)
+        rep.max_tilt_deg, rep.max_tilt_source = None, ""
+        rep.errors.append(f"impossible attitude values in the log (tilt {tilt_att:.3g} deg)")
+    for d in (by_truth, by_estimate):
+        if d.samples:
+            rep.landing = d.result()
+            break
     if rep.truth is not None:
         _truth(rep, rep.truth)
     return rep
@@ -327,6 +422,8 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
     height: float | None = None
     last: float | None = None
+    descent = Descent("simulator truth log")
+    prev: tuple[float, float] | None = None
     with truth.open(encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
@@ -338,6 +435,14 @@ def _truth(rep: FlightReport, truth: Path) -> None:
             pos = rec.get("position", rec.get("pos"))
             if isinstance(pos, list) and len(pos) == 3 and (z := _num(pos[2])) is not None:
                 height, last = max(height if height is not None else 0.0, z), z
+                vel, ts = rec.get("vel"), _num(rec.get("t"))
+                vz = _num(vel[2]) if isinstance(vel, list) and len(vel) == 3 else None
+                if vz is None and ts is not None and prev is not None and ts > prev[0]:
+                    vz = (z - prev[1]) / (ts - prev[0])  # an older truth log: no velocity
+                armed = rec.get("armed")
+                if ts is not None:
+                    prev = (ts, z)
+                    descent.sample(ts, z, vz or 0.0, armed if isinstance(armed, bool) else None)
             tq, eq = _quat(rec.get("true_q")), _quat(rec.get("est_q"))
             if tq is None or eq is None:
                 continue
@@ -349,6 +454,8 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     if height is not None:
         rep.max_height_m, rep.height_source = height, "simulator truth log"
         rep.final_height_m = last
+    if descent.samples:
+        rep.landing = descent.result()
     if n:
         rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

@@ -54,11 +54,12 @@ def _flight(
 
 
 def _truth(log: Path, top: float, end: float = 0.0) -> Path:
-    """A truth log that climbs to ``top`` and comes back down to ``end``."""
+    """A truth log that climbs to ``top`` and comes back down to ``end`` (0.1 s apart,
+    gently: the descent takes 5 s)."""
     truth = log.with_name(log.stem + "-truth.jsonl")
     q = [1.0, 0.0, 0.0, 0.0]
-    zs = [top * i / 9 for i in range(10)] + [end]
-    rows = [{"t": i / 50, "true_q": q, "est_q": q, "position": [0, 0, z]} for i, z in enumerate(zs)]
+    zs = [top * i / 9 for i in range(10)] + [end + (top - end) * (49 - i) / 50 for i in range(50)]
+    rows = [{"t": i / 10, "true_q": q, "est_q": q, "position": [0, 0, z]} for i, z in enumerate(zs)]
     truth.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return truth
 
@@ -84,7 +85,7 @@ def test_a_flight_that_took_off_says_how_high_and_shows_tracking(tmp_path: Path)
     text = analyse(log, _truth(log, 1.25)).text()
     first = text.splitlines()[0]
     assert first == (
-        "flight report: completed (exit 0): took off, max height 1.25 m, landed; "
+        "flight report: completed (exit 0): took off, max height 1.25 m, landed at 0.25 m/s; "
         "completed the table and disarmed"
     )
     assert "angle_x  rms 1.00°  max 1.00°  n=5" in text
@@ -107,7 +108,10 @@ def test_an_aborted_flight_says_why(tmp_path: Path) -> None:
     events = (("failsafe", "relay failsafe #1"), ("abort", "relay FAILSAFE"))
     log = _flight(tmp_path, result="aborted", events=events)
     first, *rest = analyse(log, _truth(log, 0.8)).text().splitlines()
-    want = "took off, max height 0.80 m, landed; aborted (relay FAILSAFE): levelled, descended"
+    want = (
+        "took off, max height 0.80 m, landed at 0.16 m/s; aborted (relay FAILSAFE): "
+        "levelled, descended, disarmed"
+    )
     assert want in first
     assert any("relay failsafes 1" in line for line in rest)
 
@@ -176,3 +180,11 @@ def test_a_table_that_ends_in_the_air_says_so(tmp_path: Path) -> None:
     log = _flight(tmp_path)
     first = analyse(log, _truth(log, 2.0, end=1.5)).text().splitlines()[0]
     assert "took off, max height 2.00 m, still 1.50 m up when the log ended;" in first
+
+
+def test_terminal_control_sequences_from_the_log_are_escaped(tmp_path: Path) -> None:
+    events = (("abort", "Ctrl-C\x1b[8m hidden\x07\u202e"),)
+    log = _flight(tmp_path, result="aborted", events=events)
+    text = analyse(log, _truth(log, 0.8)).text()
+    assert "\x1b" not in text and "\x07" not in text and "\u202e" not in text
+    assert "Ctrl-C\\x1b[8m hidden\\x07\\u202e" in text
