@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, BinaryIO
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr
 from pydantic import ValidationError as _ValidationError
@@ -253,25 +253,43 @@ def iter_log(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
     if size > MAX_LOG_BYTES:
         raise LogInvalid(path, None, f"larger than {MAX_LOG_BYTES // 2**20} MiB: not a flight log")
     try:
-        data = path.read_bytes()
+        f = path.open("rb")
     except OSError as exc:
         raise LogInvalid(path, None, exc.strerror or str(exc)) from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise LogInvalid(path, line, "not UTF-8 text: not a flight log") from None
-    lines = text.split("\n")
-    torn_last = not text.endswith("\n")
+    with f:
+        yield from _records(path, f)
+
+
+_LINE_LIMIT_BYTES = 4 * MAX_LINE_CHARS + 2
+"""One line read at most this many bytes (UTF-8: up to 4 per character, CR LF)."""
+
+
+def _records(path: Path, f: BinaryIO) -> Iterator[tuple[int, dict[str, Any]]]:
+    """The file line by line (memory bounded by one line, whatever the log's size)."""
     seen = 0
-    for lineno, raw in enumerate(lines, start=1):
-        body = raw.removesuffix("\r")
+    lineno = 0
+    while True:
+        try:
+            raw = f.readline(_LINE_LIMIT_BYTES)
+        except OSError as exc:
+            raise LogInvalid(path, lineno + 1, exc.strerror or str(exc)) from None
+        if not raw:
+            break
+        lineno += 1
+        torn = not raw.endswith(b"\n")
+        if torn and len(raw) == _LINE_LIMIT_BYTES:
+            raise LogInvalid(path, lineno, f"line longer than {MAX_LINE_CHARS} characters")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise LogInvalid(path, lineno, "not UTF-8 text: not a flight log") from None
+        body = text.removesuffix("\n").removesuffix("\r")
         if not body.strip():
             continue
         try:
             rec = parse_record(body)
         except ValueError as exc:
-            if torn_last and lineno == len(lines) and seen and str(exc).startswith("not JSON"):
+            if torn and seen and str(exc).startswith("not JSON"):
                 return  # the torn last line a killed writer leaves
             hint = "" if seen else f": not a flight log{_what_it_is(path, body)}"
             raise LogInvalid(path, lineno, f"{exc}{hint}") from None

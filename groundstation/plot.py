@@ -20,6 +20,21 @@ from groundstation.logreader import read_log
 from shared.extras import require
 
 FAILSAFE_END = frozenset({"control_back", "landed"})
+PLOT_MAX_ABS = 1e6
+"""A value beyond this is no measurement of anything a flight log holds (angles, heights,
+motors, round trips are far below; the decoder's ranges, shared/ranges.py, are <= 20,000):
+it is left out of the picture (a gap), never drawn, so an axis cannot overflow."""
+
+
+def plottable(v: object) -> float | None:
+    """``v`` as a float to draw, or None (not a number, not finite, beyond PLOT_MAX_ABS)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if abs(f) <= PLOT_MAX_ABS else None  # NaN fails the comparison too
 
 
 def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...]:
@@ -75,7 +90,9 @@ def truth_height(
             try:
                 rec = json.loads(line)
                 t, z, vz = float(rec["t"]), float(rec["pos"][2]), float(rec["vel"][2])
-            except (ValueError, KeyError, TypeError, IndexError):
+            except (ValueError, KeyError, TypeError, IndexError, OverflowError):
+                continue
+            if plottable(t) is None or plottable(z) is None or plottable(vz) is None:
                 continue
             ts.append(t - offset)
             zs.append(z)
@@ -108,10 +125,10 @@ def plot_log(log: Path, out: Path | None = None) -> Path:
     def xy(kind: str, field: str) -> tuple[list[float], list[float]]:
         xs, ys = [], []
         for t, r in series.get(kind, []):
-            v = r.get(field)
-            if isinstance(v, int | float):
+            v = plottable(r.get(field))
+            if v is not None:
                 xs.append(t)
-                ys.append(float(v))
+                ys.append(v)
         return xs, ys
 
     for ax, axis in zip(axes[:3], ("angle_x", "angle_y", "angle_z"), strict=True):
@@ -125,8 +142,13 @@ def plot_log(log: Path, out: Path | None = None) -> Path:
     ts, ps = xy("setpoint", "power")
     ax.step(ts, ps, where="post", label="power setpoint", color="black", lw=1.2)
     for i in range(4):
-        mt = [t for t, r in series.get("motors", []) if len(r.get("m") or []) == 4]
-        mv = [float(r["m"][i]) for _, r in series.get("motors", []) if len(r.get("m") or []) == 4]
+        pts = [
+            (t, plottable(r["m"][i]))
+            for t, r in series.get("motors", [])
+            if len(r.get("m") or []) == 4
+        ]
+        mt = [t for t, v in pts if v is not None]
+        mv = [v for _, v in pts if v is not None]
         ax.plot(mt, mv, label=f"motor {i + 1}", lw=0.8)
     ax.set_ylabel("power / motors (0..1)")
     ax.set_ylim(-0.05, 1.05)
