@@ -2,6 +2,8 @@
 
     .venv/bin/python bench/relay_bench.py latency [--samples 500]
     .venv/bin/python bench/relay_bench.py flood   [--seconds 10 --junk-rate 20000]
+                                                  [--senders 1 --ports 1]
+    .venv/bin/python bench/relay_bench.py knee    [--seconds 5 --rates 20000,...]
     .venv/bin/python bench/relay_bench.py idle    [--seconds 30]
 
 latency: added latency UDP in -> bytes out of a pty, for the real `relay` (datagrams
@@ -16,6 +18,10 @@ latency: added latency UDP in -> bytes out of a pty, for the real `relay` (datag
 flood:   junk datagrams at --junk-rate per second (random bytes, oversize, forged
          tags, replayed HELLOs) plus a session's valid armed SETPOINTs at 10 Hz: every
          valid one must arrive, no failsafe may fire; p99 of the valid.
+         --senders N processes share the rate, each sending from --ports source
+         ports in turn (a flood from many ports, as in issue 20.9).
+knee:    flood at each of --rates (total, --senders 2 --ports 64), valid setpoints at
+         10 Hz: how many arrive, failsafes, the relay's CPU; one line per rate.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).
 
 Every process is real: the `relay` console script next to sys.executable, socat
@@ -439,19 +445,24 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
     junk_secs = 1.0
     dest = ("127.0.0.1", port)
 
-    junk_proc = None
-    if junk_rate:
-        # A separate process, so that the flood does not slow down our own measuring loop.
-        junk_proc = await asyncio.create_subprocess_exec(
-            sys.executable,
-            __file__,
-            "junk",
-            str(port),
-            str(junk_rate),
-            str(args.seconds + 1.0),
-            str(key_path),
-            stdout=asyncio.subprocess.PIPE,
+    junk_procs = []
+    senders = getattr(args, "senders", 1)
+    for _ in range(senders if junk_rate else 0):
+        # Separate processes, so that the flood does not slow down our own measuring loop.
+        junk_procs.append(
+            await asyncio.create_subprocess_exec(
+                sys.executable,
+                __file__,
+                "junk",
+                str(port),
+                str(junk_rate // senders),
+                str(args.seconds + 1.0),
+                str(key_path),
+                str(getattr(args, "ports", 1)),
+                stdout=asyncio.subprocess.PIPE,
+            )
         )
+    if junk_procs:
         await asyncio.sleep(0.5)  # let the flood reach its rate first
 
     try:
@@ -470,9 +481,10 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
         # Disarm at once (the next 10 Hz slot), so that the watchdog has no reason to fire.
         sock.sendto(session.seal(encode(Setpoint(0.0), 60000)), dest)
         rss = rss_kib(proc.pid or 0)
-        if junk_proc is not None:
-            out, _ = await asyncio.wait_for(junk_proc.communicate(), 10)
-            junk_sent, junk_secs = json.loads(out)
+        for jp in junk_procs:
+            out, _ = await asyncio.wait_for(jp.communicate(), 10)
+            n_sent, junk_secs = json.loads(out)
+            junk_sent += n_sent
         await asyncio.sleep(0.05)
         for s in [s for s in list(sent) if s in arr.by_seq]:
             lat.append(arr.by_seq.pop(s) - sent.pop(s))
@@ -502,12 +514,13 @@ async def bench_stream(args: argparse.Namespace, junk_rate: int) -> dict[str, ob
     }
 
 
-async def send_junk(port: int, rate: int, seconds: float, key_path: Path) -> None:
-    """The flood: ``rate`` junk datagrams per second on a 1 ms absolute schedule."""
+async def send_junk(port: int, rate: int, seconds: float, key_path: Path, ports: int) -> None:
+    """The flood: ``rate`` junk datagrams per second on a 1 ms absolute schedule, from
+    ``ports`` source ports in turn."""
     from shared.envelope import read_key_file
 
     junk = junk_datagrams(read_key_file(key_path), 3000)
-    sock = udp_socket()
+    socks = [udp_socket() for _ in range(ports)]
     loop = asyncio.get_running_loop()
     tick = 0.001
     start = loop.time()
@@ -517,7 +530,7 @@ async def send_junk(port: int, rate: int, seconds: float, key_path: Path) -> Non
         k += 1
         for _ in range(round(rate * k * tick) - sent):
             with contextlib.suppress(BlockingIOError):
-                sock.sendto(junk[sent % len(junk)], ("127.0.0.1", port))
+                socks[sent % ports].sendto(junk[sent % len(junk)], ("127.0.0.1", port))
             sent += 1
         await asyncio.sleep(max(0.0, start + k * tick - loop.time()))
     print(json.dumps([sent, loop.time() - start]))
@@ -532,6 +545,13 @@ def main(argv: list[str] | None = None) -> int:
     fl = sub.add_parser("flood")
     fl.add_argument("--seconds", type=float, default=10.0)
     fl.add_argument("--junk-rate", type=int, default=20000)
+    fl.add_argument("--senders", type=int, default=1, help="flood processes")
+    fl.add_argument("--ports", type=int, default=1, help="source ports per flood process")
+    kn = sub.add_parser("knee")
+    kn.add_argument("--seconds", type=float, default=5.0)
+    kn.add_argument("--rates", default="20000,40000,60000,80000,100000,150000")
+    kn.add_argument("--senders", type=int, default=2)
+    kn.add_argument("--ports", type=int, default=64)
     idle = sub.add_parser("idle")
     idle.add_argument("--seconds", type=float, default=30.0)
     junk = sub.add_parser("junk", help="(internal) the flood sender of 'flood'")
@@ -539,11 +559,30 @@ def main(argv: list[str] | None = None) -> int:
     junk.add_argument("rate", type=int)
     junk.add_argument("seconds", type=float)
     junk.add_argument("key", type=Path)
-    for sp in (lat, fl, idle):
+    junk.add_argument("ports", type=int, nargs="?", default=1)
+    for sp in (lat, fl, idle, kn):
         sp.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     if args.scenario == "junk":
-        asyncio.run(send_junk(args.port, args.rate, args.seconds, args.key))
+        asyncio.run(send_junk(args.port, args.rate, args.seconds, args.key, args.ports))
+        return 0
+    if args.scenario == "knee":
+        for rate in (int(r) for r in args.rates.split(",")):
+            d = asyncio.run(bench_stream(args, rate))
+            line = {
+                k: d[k]
+                for k in (
+                    "junk_rate_requested",
+                    "junk_rate_sent",
+                    "valid_sent",
+                    "valid_lost",
+                    "failsafe_count",
+                    "relay_cpu_percent",
+                    "valid_p99_us",
+                )
+            }
+            line["junk_seen_by_relay"] = d["junk_seen_by_relay"]
+            print(json.dumps(line), flush=True)
         return 0
     if args.scenario == "latency":
         result = asyncio.run(bench_latency(args))

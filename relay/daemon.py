@@ -123,6 +123,8 @@ class Relay:
         """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
         self.udp: socket.socket | None = None
+        self._session_sock: _SessionSocket | None = None
+        """The current session's own socket (see _SessionSocket), None without one."""
         self.listen_addr = ""
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
@@ -148,6 +150,11 @@ class Relay:
             # Room for a burst (best effort: the kernel caps it at net.core.rmem_max).
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            if self.gate is not None and hasattr(socket, "SO_REUSEPORT"):
+                # The session's own socket shares the port (_SessionSocket); a probe
+                # without SO_REUSEPORT first, so a port in use is still refused.
+                bind_addr = _probe_bind(family, bind_addr)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.bind(bind_addr)
         except OSError as exc:
             sock.close()
@@ -232,6 +239,9 @@ class Relay:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self.serial.close()
+        if self._session_sock is not None:
+            self._session_sock.close(self.loop)
+            self._session_sock = None
         if self.udp is not None:
             self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
@@ -260,6 +270,46 @@ class Relay:
                 log.debug("udp receive: %s", exc)
                 return
             self.on_datagram(data, addr)
+
+    def _session_readable(self) -> None:
+        """The session's own socket (connected to its ground station's address): read
+        first and apart from the main socket's queue, so a flood there never costs the
+        session a datagram (the kernel drops from a full queue, whichever it is)."""
+        ss = self._session_sock
+        for _ in range(UDP_BATCH):
+            if ss is None or ss.sock is None:
+                return
+            try:
+                data, addr = ss.sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP port unreachable from the peer
+                log.debug("udp receive (session socket): %s", exc)
+                return
+            self.on_datagram(data, addr)
+            ss = self._session_sock
+
+    def _follow_session(self) -> None:
+        """Keep the session socket connected to where the current session is heard from
+        (a new session, a NAT rebinding); none without a session."""
+        gate = self.gate
+        cur = gate.current if gate is not None else None
+        want = None if cur is None else cur.addr
+        ss = self._session_sock
+        if ss is not None and ss.peer == want:
+            return
+        if ss is not None:
+            ss.close(self.loop)
+            self._session_sock = None
+        if want is None or self.udp is None:
+            return
+        try:
+            self._session_sock = _SessionSocket.open(self.udp, want)
+        except OSError as exc:  # no share of the port: the main socket gets everything
+            log.debug("session socket for %s: %s", _fmt(want), exc)
+            return
+        assert self._session_sock.sock is not None
+        self.loop.add_reader(self._session_sock.sock.fileno(), self._session_readable)
 
     def on_datagram(self, data: bytes, addr: Addr) -> None:
         """One datagram, start to end (the hot path: kept flat and short).
@@ -303,7 +353,11 @@ class Relay:
                 return
             cur.session.accept(counter)
             assert gate is not None
-            gate.heard(addr, now)
+            if addr != cur.addr:
+                gate.heard(addr, now)
+                self._follow_session()  # a NAT rebinding: the session socket follows
+            else:
+                gate.heard(addr, now)
         self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
             if cur is not None:
@@ -381,6 +435,7 @@ class Relay:
             return
         cur = gate.current
         assert cur is not None
+        self._follow_session()
         self.metrics.sessions += 1
         if old is None:
             log.info("session %d started by %s", cur.number, _fmt(addr))
@@ -545,8 +600,14 @@ class Relay:
     # ================================================================ watchdog
 
     def _watchdog_poll(self) -> None:
-        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm."""
+        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm.
+
+        What the session's own socket holds is read first: after a stall of the relay
+        (a busy CPU) the loop may run a due timer before it looks at the sockets again,
+        and a setpoint that has arrived must not be judged missing."""
         self._wd_timer = None
+        if self._session_sock is not None:
+            self._session_readable()
         sp = self.wd.poll(self.loop.time())
         self._take_events()
         if sp is not None:
@@ -664,6 +725,49 @@ class Relay:
             transitions=self.wd.transitions,
         )
         return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+def _probe_bind(family: int, addr: Addr) -> Addr:
+    """Bind a socket without SO_REUSEPORT to ``addr`` (raises OSError when the port is in
+    use, also by another process that set SO_REUSEPORT) and free it; the address it got
+    (port 0: the port the kernel picked)."""
+    with socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as probe:
+        probe.bind(addr)
+        got: Addr = probe.getsockname()
+    return got
+
+
+class _SessionSocket:
+    """A second UDP socket on the listen port, connected to the current session's
+    ground station (SO_REUSEPORT; the kernel delivers a datagram to the connected
+    socket whose 4-tuple matches before the unconnected one). The session's datagrams
+    so have their own receive queue, which a flood from other addresses cannot fill
+    (issue 20.9); everything is checked the same way (Relay.on_datagram)."""
+
+    def __init__(self, sock: socket.socket, peer: Addr) -> None:
+        self.sock: socket.socket | None = sock
+        self.peer = peer
+
+    @classmethod
+    def open(cls, main: socket.socket, peer: Addr) -> _SessionSocket:
+        sock = socket.socket(main.family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind(main.getsockname())
+            sock.connect(peer)
+        except (OSError, AttributeError) as exc:
+            sock.close()
+            raise OSError(str(exc)) from None
+        return cls(sock, peer)
+
+    def close(self, loop: asyncio.AbstractEventLoop) -> None:
+        sock, self.sock = self.sock, None
+        if sock is not None:
+            loop.remove_reader(sock.fileno())
+            sock.close()
 
 
 def _why(exc: OSError) -> str:
