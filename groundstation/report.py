@@ -196,10 +196,11 @@ class FlightReport:
             head = f"took off, max height {self.max_height_m:.2f} m"
             fin = self.final_height_m
             ld = self.landing
-            if fin is not None:
-                up = f"still {fin:.2f} m up when the log ended"
+            if ld is not None and ld.expected_m_s is not None:
+                head += f", {ld.words()}"  # disarmed in the air; the log ends in the fall
+            elif fin is not None:
                 if fin >= LIFT_OFF_HEIGHT_M:
-                    head += f", {up}"
+                    head += f", still {fin:.2f} m up when the log ended"
                 elif ld is not None and ld.kind != "none":
                     head += f", {ld.words()}"
                 else:
@@ -232,7 +233,13 @@ class FlightReport:
         out = [f"  max height: {_f(self.max_height_m, ' m')} ({self.height_source})"]
         ld = self.landing
         if ld is not None and self.left_ground:
-            if ld.speed_m_s is None:
+            if ld.speed_m_s is None and ld.expected_m_s is not None:
+                out.append(
+                    f"  touchdown: not in the log: {ld.kind.upper()} expected, disarmed in "
+                    f"the air at {ld.disarm_in_air_m:.2f} m, ~{ld.expected_m_s:.1f} m/s in "
+                    f"free fall ({ld.source})"
+                )
+            elif ld.speed_m_s is None:
                 out.append(f"  touchdown: none in the log ({ld.source})")
             else:
                 line = f"  touchdown: {ld.speed_m_s:.2f} m/s"

@@ -15,11 +15,14 @@ telemetry (its own estimate, 10 Hz). :meth:`Descent.result` says what happened:
   :data:`CRASH_M_S` a **crash**;
 * a **disarm in the air**: armed -> disarmed while the height was ≥ :data:`AIR_M` (the
   truth log's ``armed``; or, from the flight log, the ground station's disarm at a height
-  the samples put in the air).
+  the samples put in the air). When the log ends during that fall (the simulator is
+  stopped right after the ground station's disarm), the fall is classified by the speed
+  of a free fall from that height (:attr:`Landing.expected_m_s`), and said to be that.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -34,6 +37,7 @@ CRASH_M_S = 3.0
 IMPACT_WINDOW_S = 0.3
 """The touchdown speed is the fastest descent this long before (and after) the contact."""
 DESCENDING_M_S = 0.1
+G_M_S2 = 9.81
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,13 +55,23 @@ class Landing:
     source: str
 
     @property
+    def expected_m_s(self) -> float | None:
+        """A disarm in the air with no touchdown in the log (the log ended during the
+        fall): the speed of a free fall from that height, sqrt(2 g h)."""
+        if self.speed_m_s is not None or self.disarm_in_air_m is None:
+            return None
+        return math.sqrt(2.0 * G_M_S2 * self.disarm_in_air_m)
+
+    @property
     def kind(self) -> str:
-        """'none', 'landing', 'hard landing' or 'crash'."""
-        if self.speed_m_s is None:
+        """'none', 'landing', 'hard landing' or 'crash' (for a fall that the log does
+        not see end: what its free fall would be)."""
+        v = self.speed_m_s if self.speed_m_s is not None else self.expected_m_s
+        if v is None:
             return "none"
-        if self.speed_m_s > CRASH_M_S:
+        if v > CRASH_M_S:
             return "crash"
-        if self.speed_m_s > HARD_LANDING_M_S:
+        if v > HARD_LANDING_M_S:
             return "hard landing"
         return "landing"
 
@@ -71,6 +85,12 @@ class Landing:
         fall from 1.19 m', ..."""
         v, h = self.speed_m_s, self.fall_height_m
         if v is None:
+            expected = self.expected_m_s
+            if expected is not None and self.disarm_in_air_m is not None:
+                return (
+                    f"fell from {self.disarm_in_air_m:.2f} m ({self.kind}: the log ends "
+                    f"before the touchdown, ~{expected:.1f} m/s in free fall)"
+                )
             return "no touchdown in the log"
         fall = f" after a fall from {h:.2f} m" if h is not None and h >= AIR_M else ""
         if self.kind == "crash":

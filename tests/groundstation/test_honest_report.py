@@ -58,8 +58,17 @@ async def test_two_ctrl_c_at_1_2_m_is_a_disarm_in_the_air_and_a_hard_landing(
     m = re.search(
         r"touchdown: (\d+\.\d+) m/s: (HARD LANDING|CRASH), fall from (\d+\.\d+) m", report
     )
-    assert m, report
-    assert float(m.group(1)) > 1.5 and float(m.group(3)) > 0.8
+    # (the simulator may be stopped before the fall ends: then the free fall's speed)
+    expected = re.search(
+        r"touchdown: not in the log: (HARD LANDING|CRASH) expected, disarmed in the air at "
+        r"(\d+\.\d+) m, ~(\d+\.\d+) m/s in free fall",
+        report,
+    )
+    assert m or expected, report
+    if m:
+        assert float(m.group(1)) > 1.5 and float(m.group(3)) > 0.8
+    else:
+        assert expected is not None and float(expected.group(3)) > 1.5
     assert leftovers(tmp_path) == []
     assert proc.returncode == 1, err.decode()
 

@@ -14,7 +14,7 @@ import asyncio
 import socket
 from pathlib import Path
 
-from groundstation.sim import SimStack
+from groundstation.simstack import SimStack
 from shared.envelope import Direction, new_nonce, read_key_file, seal_handshake
 from shared.messages import Challenge, Hello, encode
 from tests.relay.helpers import make_key

@@ -19,7 +19,7 @@ from groundstation.client import LinkClient
 from shared.ids import Module, RelayState
 from shared.messages import RequestMeasurement, Setpoint
 from shared.models import HostPort
-from tests.relay.conftest import close_rig, make_rig
+from tests.relay.conftest import running_rig
 from tests.relay.helpers import Ground, http_get
 from tests.relay.test_sessions import _stream
 
@@ -37,35 +37,34 @@ async def _requests(g: Ground, stop: asyncio.Event) -> None:
 async def test_a_session_that_never_flew_does_not_hold_out_the_pilot_in_failsafe(
     tmp_path: Path,
 ) -> None:
-    rig = await make_rig(tmp_path, "--failsafe-duration", "30")
-    a = rig.ground
-    b = await Ground.open(rig.key, rig.relay.listen)
-    stop = asyncio.Event()
-    watcher: asyncio.Task[None] | None = None
-    try:
-        await rig.relay.notify.wait_status("serial=up")
-        await _stream(a, Setpoint(0.4, 0.0, 0.0, 10.0, ARM), 5)
-        await rig.relay.notify.wait_status("FAILSAFE", within=3)  # A's link is down
-        assert await b.join()  # B joins during the failsafe (A silent > link_timeout)
-        watcher = asyncio.create_task(_requests(b, stop))
-        await b.next_status()
-        # A's link returns: its old session is gone, it joins again at once.
-        assert await a.join(), "A was answered BUSY by a session that never flew"
-        n = len(rig.pty.frames)
-        await _stream(a, Setpoint(0.4, 0.0, 0.0, 33.0, ARM), 4, seq0=300)
-        async with asyncio.timeout(3):
-            while 302 not in [f.seq for _, f in rig.pty.frames[n:]]:
-                await rig.pty.wait_frames(len(rig.pty.frames) + 1)
-        status = await a.next_status()
-        assert status.state == RelayState.LINKED  # A has the vehicle again
-        log = rig.relay.log()
-        assert "replacing session 2" in log and "never sent a setpoint" in log, log
-    finally:
-        stop.set()
-        if watcher is not None:
-            await watcher
-        b.close()
-        await close_rig(rig)
+    async with running_rig(tmp_path, "--failsafe-duration", "30") as rig:
+        a = rig.ground
+        b = await Ground.open(rig.key, rig.relay.listen)
+        stop = asyncio.Event()
+        watcher: asyncio.Task[None] | None = None
+        try:
+            await rig.relay.notify.wait_status("serial=up")
+            await _stream(a, Setpoint(0.4, 0.0, 0.0, 10.0, ARM), 5)
+            await rig.relay.notify.wait_status("FAILSAFE", within=3)  # A's link is down
+            assert await b.join()  # B joins during the failsafe (A silent > link_timeout)
+            watcher = asyncio.create_task(_requests(b, stop))
+            await b.next_status()
+            # A's link returns: its old session is gone, it joins again at once.
+            assert await a.join(), "A was answered BUSY by a session that never flew"
+            n = len(rig.pty.frames)
+            await _stream(a, Setpoint(0.4, 0.0, 0.0, 33.0, ARM), 4, seq0=300)
+            async with asyncio.timeout(3):
+                while 302 not in [f.seq for _, f in rig.pty.frames[n:]]:
+                    await rig.pty.wait_frames(len(rig.pty.frames) + 1)
+            status = await a.next_status()
+            assert status.state == RelayState.LINKED  # A has the vehicle again
+            log = rig.relay.log()
+            assert "replacing session 2" in log and "never sent a setpoint" in log, log
+        finally:
+            stop.set()
+            if watcher is not None:
+                await watcher
+            b.close()
 
 
 async def test_a_session_that_flies_keeps_the_relay_and_both_operators_are_told(
@@ -74,10 +73,9 @@ async def test_a_session_that_flies_keeps_the_relay_and_both_operators_are_told(
     """B rescued the vehicle (its setpoints have control): A's rejoin is BUSY, A's
     ground station says another one holds the relay, the relay's log and /healthz
     name the session that holds it."""
-    rig = await make_rig(tmp_path, "--failsafe-duration", "30", join=False)
-    b = rig.ground
-    host, port = rig.relay.listen
-    try:
+    async with running_rig(tmp_path, "--failsafe-duration", "30", join=False) as rig:
+        b = rig.ground
+        host, port = rig.relay.listen
         await rig.relay.notify.wait_status("serial=up")
         async with LinkClient(HostPort(host=host, port=port), rig.key) as a:
             await a.check_link(5.0)
@@ -100,5 +98,3 @@ async def test_a_session_that_flies_keeps_the_relay_and_both_operators_are_told(
         session = json.loads(body)["session"]
         assert session["number"] == 2 and session["setpoints"] > 0
         assert session["from"] == f"127.0.0.1:{b.addr[1]}"
-    finally:
-        await close_rig(rig)
