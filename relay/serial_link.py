@@ -49,7 +49,8 @@ RETRY_INTERVAL_S = 0.2
 """How often a missing device is tried again (the relay reopens within 1 s of its return)."""
 QUIET_FLUSH_S = 0.05
 WRITE_HIGH_WATER_BYTES = 256
-"""Transport buffer size above which no more bytes are handed over (~22 ms at 115200 baud)."""
+"""Bytes the OS may hold for a device (TIOCOUTQ), or a ``socket://`` transport may buffer,
+before no more are handed over (~22 ms at 115200 baud)."""
 FLAP_LOG_INTERVAL_S = 10.0
 """A device that keeps vanishing is reported at most once per this many seconds."""
 MAX_QUEUE_FRAMES = 32
