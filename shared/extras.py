@@ -13,6 +13,7 @@ EXTRA_OF: dict[str, str] = {
     "imufusion": "bench",
     "ahrs": "bench",
     "numpy": "bench",
+    "pymavlink": "mavlink",
 }
 
 
