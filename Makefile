@@ -23,6 +23,7 @@ lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/hadolint Dockerfile
+	$(BIN)/lint-imports  # the layering contracts: pyproject.toml [tool.importlinter]
 
 typecheck: $(STAMP_TEST)
 	$(BIN)/mypy --strict .

@@ -29,7 +29,7 @@ from pathlib import Path
 from groundstation.client import LinkClient
 from groundstation.flight import abort_power, abort_setpoint
 from groundstation.sim import SimStack
-from onboard.checker import Event
+from shared.checker import Event
 from shared.envelope import read_key_file
 from shared.ids import Module
 from shared.messages import ListChecker, ListCheckerResponse, MeasurementResponse, Setpoint

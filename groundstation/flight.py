@@ -32,7 +32,7 @@ and handed to the pilot through :meth:`Pilot.relay_state` (a table aborts for go
 controller has run its own watchdog meanwhile, PROTOCOL.md section 7).
 
 The LIST_CHECKER codes are the protocol's; their one definition is
-``shared.ids.CheckerEvent`` (the controller's ``onboard.checker.Event`` is the same class).
+``shared.ids.CheckerEvent`` (the controller's ``shared.checker.Event`` is the same class).
 """
 
 from __future__ import annotations

@@ -22,10 +22,10 @@ from collections.abc import Callable, Mapping
 from typing import ClassVar
 
 from onboard.attitude import AttitudeCtrl
-from onboard.checker import Checker, Event
 from onboard.configparam import ConfigParam, ParamError
 from onboard.imu_horizon import ImuHorizon
 from onboard.params import Tunable, set_defaults
+from shared.checker import Checker, Event
 from shared.frame import Frame, FrameError, RejectKind
 from shared.ids import Cmd, Module, SetpointFlag, Status, is_relay_level
 from shared.messages import (

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
-from onboard.checker import Checker, Event
 from relay.msp import (
     Analog,
     Attitude,
@@ -69,6 +68,7 @@ from relay.rc_map import (
 )
 from relay.serial_link import SerialLink
 from shared.bf_arming import flag_codes
+from shared.checker import Checker, Event
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import RESPONSE_BIT, Cmd, Module, ParamType, Status
 from shared.messages import (

@@ -12,7 +12,7 @@ ATTITUDE_CTRL, same ``time_ms``, code::
     0x0100 + i    flag i of ARMING_DISABLE_NAMES (Betaflight 4.6's order, bit i)
     0x0140 + bit  a flag this table does not name (a newer firmware), by its bit
 
-The project's own codes (``onboard.checker.Event``) stay below 0x0100. Pure data and
+The project's own codes (``shared.checker.Event``) stay below 0x0100. Pure data and
 functions, no I/O.
 """
 

@@ -97,7 +97,7 @@ class RelayState(IntEnum):
 class CheckerEvent(IntEnum):
     """Event codes (u16) of LIST_CHECKER entries; docs/ONBOARD.md lists them.
 
-    The controller (``onboard.checker.Event`` is this class) logs them; the ground station
+    The controller (``shared.checker.Event`` is this class) logs them; the ground station
     names them (``groundstation errors``) and waits on them (ARMED, DISARMED, ...).
     """
 

@@ -10,7 +10,7 @@ from groundstation.admin_commands import ADMIN_COMMANDS
 from groundstation.cli import build_parser
 from groundstation.options import Options
 from onboard import firmware
-from onboard.checker import Event
+from shared.checker import Event
 from shared.ids import RELAY_CMD_FIRST, RESPONSE_BIT, CheckerEvent, Cmd
 from shared.messages import REQUESTS, RESPONSE_TYPES, Ack, Message, Setpoint, response_type
 

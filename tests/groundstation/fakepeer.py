@@ -22,8 +22,8 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass, field
 
-from onboard.checker import Event
 from onboard.firmware import FlightController
+from shared.checker import Event
 from shared.envelope import (
     HANDSHAKE_COUNTER,
     Direction,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from groundstation.admin import checker_event_name
 from groundstation.flight import arm_state, new_entries, refusal_message, refusal_reasons
-from onboard.checker import Event
 from shared import bf_arming
+from shared.checker import Event
 from shared.ids import Module
 from shared.messages import CheckerEntry
 

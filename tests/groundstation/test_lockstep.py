@@ -309,7 +309,7 @@ def test_serial_down_while_armed_aborts_for_good_in_virtual_time(tmp_path: Path)
 
 
 def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path: Path) -> None:
-    from onboard.checker import Event
+    from shared.checker import Event
 
     table, _ = parse_table("power,angle_x,angle_y,angle_z,duration\n50,2,0,0,60\n")
     assert table is not None
@@ -336,7 +336,7 @@ def test_controller_that_disarmed_itself_ends_the_table_in_virtual_time(tmp_path
 def test_joystick_pilot_is_disarmed_when_the_controller_disarms_itself(tmp_path: Path) -> None:
     from groundstation.joystick import StickPilot, mapping_for
     from groundstation.joystick_flight import JoystickPilot
-    from onboard.checker import Event
+    from shared.checker import Event
 
     sticks = StickPilot(mapping_for(""))
     sticks.added(1, "pad", {})

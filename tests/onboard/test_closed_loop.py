@@ -7,10 +7,10 @@ import statistics
 
 import pytest
 
-from onboard.checker import Event
 from onboard.config import load_config
 from onboard.sim import Simulation
 from onboard.steptest import hover_stats, step_metrics, step_response
+from shared.checker import Event
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 from shared.quaternion import attitude_angles, rotate_inv, tilt_deg

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.checker import CHECKER_CAPACITY, Event
 from onboard.firmware import FlightController
+from shared.checker import CHECKER_CAPACITY, Event
 from shared.frame import Frame
 from shared.ids import Cmd, Module, ParamType, SetpointFlag, Status
 from shared.messages import (

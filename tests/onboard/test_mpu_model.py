@@ -8,10 +8,10 @@ import statistics
 
 import pytest
 
-from onboard.checker import Event
 from onboard.config import PlantConfig, SensorConfig
 from onboard.firmware import FlightController
 from onboard.world import World
+from shared.checker import Event
 
 FS = 1000.0
 

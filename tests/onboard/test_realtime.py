@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import serial_asyncio
 
-from onboard.checker import Event
+from shared.checker import Event
 from shared.frame import Frame, encode_frame
 from shared.ids import Cmd, Module, SetpointFlag, Status
 from shared.messages import (

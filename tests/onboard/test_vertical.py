@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from onboard.checker import Event
 from onboard.sim import Simulation
+from shared.checker import Event
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 from shared.quaternion import tilt_deg

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from onboard.checker import Event
+from shared.checker import Event
 from shared.ids import Module, RelayState, SetpointFlag
 from shared.messages import (
     CurrOutput,
