@@ -51,6 +51,14 @@ HELP = HelpTables(
             f"relay --serial {_SERIAL} --fc betaflight --listen 0.0.0.0:14650 --key relay.key",
             "relay --serial /tmp/ttyQUAD --listen 127.0.0.1:14650 --key relay.key  # to quad-sim",
         ],
+        "doctor": [
+            "relay doctor --config /etc/quadlink/relay.toml",
+            (
+                "relay doctor --fc betaflight --serial /dev/quadlink-fc "
+                "--listen 0.0.0.0:14650 --key relay.key"
+            ),
+            "relay doctor --config /etc/quadlink/relay.toml --peer reflector.example.org:14700",
+        ],
         "fc-setup": [
             "relay fc-setup --serial /dev/ttyACM0",
             "relay fc-setup --serial /dev/ttyACM0 --failsafe-power 0.35 --failsafe-duration 10",
@@ -75,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="relay",
         usage=(
             "relay --serial PATH --listen HOST:PORT --key KEYFILE [options]\n"
-            "       relay fc-setup --serial PATH_OR_URL [options]"
+            "       relay fc-setup --serial PATH_OR_URL [options]\n"
+            "       relay doctor [the relay's options]"
         ),
         description=(
             "Relay between the ground station (authenticated UDP) and the flight "
@@ -85,6 +94,45 @@ def build_parser() -> argparse.ArgumentParser:
         argument_default=argparse.SUPPRESS,
     )
     p.add_argument("--version", action="version", version=f"%(prog)s {_package_version()}")
+    _relay_arguments(p)
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the effective settings as JSON and exit",
+    )
+    sub = p.add_subparsers(title="commands", action=FirstWordOnly)  # main() dispatches it
+    _setup_arguments(
+        sub.add_parser(
+            "fc-setup",
+            prog="relay fc-setup",
+            help="Betaflight only: configure the flight controller for quadlink, once",
+            description=(
+                "One-time configuration of a Betaflight flight controller for quadlink over "
+                "MSP (receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
+                "saved without a reboot. Prints each change. It takes only the options below "
+                "and must be the first word: relay fc-setup --serial PATH_OR_URL."
+            ),
+        )
+    )
+    doctor = sub.add_parser(
+        "doctor",
+        prog="relay doctor",
+        help="preflight on the Pi: serial device, controller, fc-setup, key, network",
+        description=(
+            "A preflight before a flight, with the relay's own settings (the same options, "
+            "--config and environment as the relay): one line per check, exit 1 on a "
+            "blocker. Stop the relay first (it holds the serial device and the listen port). "
+            "It must be the first word: relay doctor --config FILE."
+        ),
+        argument_default=argparse.SUPPRESS,
+    )
+    _relay_arguments(doctor)
+    document(p, HELP)
+    return p
+
+
+def _relay_arguments(p: argparse.ArgumentParser) -> None:
+    """The relay's settings as options (the relay and ``relay doctor`` take the same)."""
     p.add_argument(
         "--serial",
         metavar="PATH",
@@ -132,27 +180,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="bench use only: bare frames, no authentication",
     )
     p.add_argument("--log-level", metavar="LEVEL", help="DEBUG, INFO (default), WARNING, ERROR")
-    p.add_argument(
-        "--print-config",
-        action="store_true",
-        help="print the effective settings as JSON and exit",
-    )
-    sub = p.add_subparsers(title="commands", action=FirstWordOnly)  # main() dispatches it
-    _setup_arguments(
-        sub.add_parser(
-            "fc-setup",
-            prog="relay fc-setup",
-            help="Betaflight only: configure the flight controller for quadlink, once",
-            description=(
-                "One-time configuration of a Betaflight flight controller for quadlink over "
-                "MSP (receiver, ARM/ANGLE switches, linear rates, Betaflight's own failsafe), "
-                "saved without a reboot. Prints each change. It takes only the options below "
-                "and must be the first word: relay fc-setup --serial PATH_OR_URL."
-            ),
-        )
-    )
-    document(p, HELP)
-    return p
 
 
 def _install_signals(stop: asyncio.Event) -> None:
@@ -210,17 +237,36 @@ def setup_main(argv: list[str]) -> int:
     return 0
 
 
+def doctor_main(argv: list[str]) -> int:
+    from relay.doctor import doctor
+
+    args = vars(subcommand(build_parser(), "doctor").parse_args(argv))
+    cfg = _config(args, "relay doctor")
+    if cfg is None:
+        return 2
+    logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
+    return asyncio.run(doctor(cfg, print))
+
+
+def _config(args: dict[str, Any], prog: str) -> RelayConfig | None:
+    config_file = args.pop("config", None)
+    try:
+        return load_config(args, os.environ, Path(config_file) if config_file else None)
+    except ConfigError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["fc-setup"]:
         return setup_main(argv[1:])
+    if argv[:1] == ["doctor"]:
+        return doctor_main(argv[1:])
     args = vars(build_parser().parse_args(argv))
-    config_file = args.pop("config", None)
     print_config = args.pop("print_config", False)
-    try:
-        cfg = load_config(args, os.environ, Path(config_file) if config_file else None)
-    except ConfigError as exc:
-        print(f"relay: {exc}", file=sys.stderr)
+    cfg = _config(args, "relay")
+    if cfg is None:
         return 2
     if print_config:
         print(json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))

@@ -23,8 +23,9 @@ value, writes only what differs, and reports the change (docs/BETAFLIGHT.md):
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import struct
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
 from relay.betaflight import BOX_ANGLE, BOX_ARM, MIN_API
@@ -77,8 +78,11 @@ class SetupOptions:
     failsafe_duration_s: float = 10.0
 
 
-async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str], None]) -> int:
-    """Configure the controller at ``url``; returns the number of changed settings."""
+@contextlib.asynccontextmanager
+async def msp_connection(url: str, baud: int) -> AsyncIterator[MspClient]:
+    """An MSP client on the controller at ``url`` (device path or socket:// URL), open
+    within :data:`CONNECT_TIMEOUT_S` (else :class:`SetupError`); closed on exit.
+    ``relay fc-setup`` and ``relay doctor`` reach the controller through this alone."""
     up = asyncio.Event()
     client: MspClient
     link = SerialLink(
@@ -90,20 +94,26 @@ async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str],
         decoder=MspDecoder(),
     )
     client = MspClient(link.send)
-    task = asyncio.create_task(link.run(), name="fc-setup-link")
+    task = asyncio.create_task(link.run(), name="msp-link")
     try:
         try:
             await asyncio.wait_for(up.wait(), CONNECT_TIMEOUT_S)
         except TimeoutError:
             raise SetupError(f"{url}: cannot open within {CONNECT_TIMEOUT_S:g} s") from None
-        try:
-            return await _configure(client, opts, say)
-        except MspClientError as exc:
-            raise SetupError(str(exc)) from None
+        yield client
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         link.close()
+
+
+async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str], None]) -> int:
+    """Configure the controller at ``url``; returns the number of changed settings."""
+    async with msp_connection(url, baud) as client:
+        try:
+            return await _configure(client, opts, say)
+        except MspClientError as exc:
+            raise SetupError(str(exc)) from None
 
 
 async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str], None]) -> int:
@@ -138,7 +148,7 @@ async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str],
 
     # 1. receiver
     (features,) = struct.unpack("<I", (await req(MspCmd.FEATURE_CONFIG))[:4])
-    want = (features & ~RX_FEATURES) | FEATURE_RX_MSP
+    want = want_features(features)
     changed("receiver", _rx_name(features), _rx_name(want))
     reboot = want != features
     if reboot:
@@ -182,13 +192,7 @@ async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str],
     if len(t) < 23:
         raise SetupError(f"MSP_RC_TUNING reply of {len(t)} bytes is too short")
     old_t = bytes(t)
-    for off, v in ((0, TILT_RATE), (12, TILT_RATE), (11, YAW_RATE)):  # rc_rate R, P, Y
-        t[off] = v
-    for off, v in ((2, TILT_RATE), (3, TILT_RATE), (4, YAW_RATE)):  # srate R, P, Y
-        t[off] = v
-    for off in (1, 13, 10):  # expo R, P, Y
-        t[off] = 0
-    t[22] = RATES_TYPE_ACTUAL
+    t = bytearray(want_rates(old_t))
     changed("rates (rc_rate/srate/expo R P Y, type)", _rates_text(old_t), _rates_text(bytes(t)))
     if bytes(t) != old_t:
         await req(MspCmd.SET_RC_TUNING, bytes(t))
@@ -208,12 +212,7 @@ async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str],
     if len(fs) < 8:
         raise SetupError(f"MSP_FAILSAFE_CONFIG reply of {len(fs)} bytes is too short")
     old_fs = bytes(fs)
-    thr = round(1000 + 1000 * opts.failsafe_power)
-    landing = max(1, min(250, round(opts.failsafe_duration_s)))
-    fs[0] = FAILSAFE_DELAY_DS
-    fs[1] = landing
-    struct.pack_into("<H", fs, 2, thr)
-    fs[7] = FAILSAFE_PROCEDURE_AUTO_LAND
+    fs = bytearray(want_failsafe(old_fs, opts))
     changed("failsafe (delay, procedure, throttle, landing time)", _fs_text(old_fs), _fs_text(fs))
     if bytes(fs) != old_fs:
         await req(MspCmd.SET_FAILSAFE_CONFIG, bytes(fs))
@@ -240,6 +239,103 @@ async def _configure(client: MspClient, opts: SetupOptions, say: Callable[[str],
     if reboot:
         say("the receiver changed: power-cycle the controller once for it to take effect")
     return changes
+
+
+def want_features(features: int) -> int:
+    """The feature bits with MSP as the one receiver."""
+    return (features & ~RX_FEATURES) | FEATURE_RX_MSP
+
+
+def want_rates(t: bytes) -> bytes:
+    """MSP_RC_TUNING with quadlink's linear ACTUAL rates (the rest kept)."""
+    out = bytearray(t)
+    for off, v in ((0, TILT_RATE), (12, TILT_RATE), (11, YAW_RATE)):  # rc_rate R, P, Y
+        out[off] = v
+    for off, v in ((2, TILT_RATE), (3, TILT_RATE), (4, YAW_RATE)):  # srate R, P, Y
+        out[off] = v
+    for off in (1, 13, 10):  # expo R, P, Y
+        out[off] = 0
+    out[22] = RATES_TYPE_ACTUAL
+    return bytes(out)
+
+
+def want_failsafe(fs: bytes, opts: SetupOptions) -> bytes:
+    """MSP_FAILSAFE_CONFIG with quadlink's stage 1 delay, AUTO-LAND, landing throttle
+    and landing time (the rest kept)."""
+    out = bytearray(fs)
+    out[0] = FAILSAFE_DELAY_DS
+    out[1] = max(1, min(250, round(opts.failsafe_duration_s)))
+    struct.pack_into("<H", out, 2, round(1000 + 1000 * opts.failsafe_power))
+    out[7] = FAILSAFE_PROCEDURE_AUTO_LAND
+    return bytes(out)
+
+
+def mode_range_problems(raw: bytes) -> list[str]:
+    """What is wrong with MSP_MODE_RANGES for quadlink (empty: ARM on AUX1 and ANGLE on
+    AUX2, 1700..2100 us, nothing else on those channels)."""
+    slots = [tuple(raw[i : i + 4]) for i in range(0, len(raw) - 3, 4)]
+    used = [s for s in slots if s[2] < s[3]]
+    problems = []
+    for box, aux, name in ((BOX_ARM, ARM_AUX, "ARM"), (BOX_ANGLE, ANGLE_AUX, "ANGLE")):
+        want = (box, aux, SWITCH_START_STEP, SWITCH_END_STEP)
+        if want not in used:
+            have = [_range_text(s) for s in used if s[0] == box]
+            problems.append(f"{name} mode {', '.join(have) or 'none'}, not {_range_text(want)}")
+    wanted = {(BOX_ARM, ARM_AUX), (BOX_ANGLE, ANGLE_AUX)}
+    for s in used:
+        if s[1] in (ARM_AUX, ANGLE_AUX) and (s[0], s[1]) not in wanted:
+            problems.append(f"box {s[0]} also on AUX{s[1] + 1} ({_range_text(s)})")
+    return problems
+
+
+async def verify(client: MspClient, opts: SetupOptions) -> list[tuple[str, str | None]]:
+    """fc-setup's settings as the controller has them now, each ``(what, problem)``
+    (problem None: in place). Reads only; raises :class:`MspClientError`."""
+
+    async def req(cmd: MspCmd) -> bytes:
+        return await client.request(cmd, b"", REQUEST_TIMEOUT_S)
+
+    out: list[tuple[str, str | None]] = []
+    (features,) = struct.unpack("<I", (await req(MspCmd.FEATURE_CONFIG))[:4])
+    rx = _rx_name(features)
+    out.append((f"receiver {rx}", None if want_features(features) == features else "not MSP"))
+    problems = mode_range_problems(await req(MspCmd.MODE_RANGES))
+    out.append(("ARM on AUX1, ANGLE on AUX2", "; ".join(problems) or None))
+    t = await req(MspCmd.RC_TUNING)
+    ok = len(t) >= 23 and want_rates(t) == t
+    out.append((f"rates {_rates_text(t) if len(t) >= 23 else '?'}", None if ok else "not linear"))
+    rxf = await req(MspCmd.RXFAIL_CONFIG)
+    off = 3 * THROTTLE_RXFAIL_INDEX
+    mode = rxf[off] if len(rxf) > off else -1
+    out.append(
+        (f"rxfail throttle {_rxfail_text(mode)}", None if mode == RXFAIL_HOLD else "not hold")
+    )
+    fs = await req(MspCmd.FAILSAFE_CONFIG)
+    if len(fs) < 8:
+        out.append(("failsafe", f"MSP_FAILSAFE_CONFIG reply of {len(fs)} bytes"))
+    else:
+        want = want_failsafe(fs, opts)
+        bad = []
+        if fs[7] != FAILSAFE_PROCEDURE_AUTO_LAND:
+            bad.append("procedure not AUTO-LAND")
+        if fs[0] != want[0]:
+            bad.append(f"delay not {want[0] / 10:g} s")
+        if fs[1:4] != want[1:4]:
+            bad.append(f"throttle/landing time not {_fs_text(want).split(', ', 2)[2]}")
+        out.append((f"failsafe {_fs_text(fs)}", "; ".join(bad) or None))
+    pid = await req(MspCmd.PID)
+    adv = await req(MspCmd.PID_ADVANCED)
+    level = pid[PID_LEVEL_P] if len(pid) > PID_LEVEL_P else -1
+    fft = adv[FF_TRANSITION_OFFSET] if len(adv) > FF_TRANSITION_OFFSET else -1
+    out.append(
+        (
+            f"angle_strength {level}, feedforward_transition {fft}",
+            None
+            if (level, fft) == (ANGLE_STRENGTH, FF_TRANSITION)
+            else f"not {ANGLE_STRENGTH}, {FF_TRANSITION}",
+        )
+    )
+    return out
 
 
 def _rx_name(features: int) -> str:

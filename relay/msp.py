@@ -18,6 +18,7 @@ class MspCmd(IntEnum):
     API_VERSION = 1
     FC_VARIANT = 2
     FC_VERSION = 3
+    BOARD_INFO = 4
     MODE_RANGES = 34
     SET_MODE_RANGE = 35
     FEATURE_CONFIG = 36

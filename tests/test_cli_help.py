@@ -29,7 +29,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "relay": relay_parser,
     "quad-sim": quad_sim_parser,
 }
-SUBCOMMANDS = {"relay": {"fc-setup"}, "quad-sim": {"estimate"}}
+SUBCOMMANDS = {"relay": {"fc-setup", "doctor"}, "quad-sim": {"estimate"}}
 
 
 def _examples(p: argparse.ArgumentParser) -> list[str]:
@@ -58,6 +58,7 @@ def test_every_subcommand_option_and_positional_has_help_and_examples(program: s
     [
         ["relay", "--help"],
         ["relay", "fc-setup", "--help"],
+        ["relay", "doctor", "--help"],
         ["quad-sim", "--help"],
         ["quad-sim", "estimate", "--help"],
     ],
