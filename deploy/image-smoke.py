@@ -5,6 +5,12 @@ Standard library plus the image's own ``shared`` package: starts the image's
 checks the bytes on the serial side and the sealed RELAY_STATUS, runs the
 image's health-check command while the serial link is up (exit 0) and after
 it vanished (exit 1), then SIGTERM (clean exit 0 within a second).
+
+For a foreign-architecture image tried from the host (deploy/image-foreign.sh):
+``QUADLINK_SMOKE_PYTHON`` is the command that runs the image's Python (e.g.
+``qemu-aarch64-static -L ROOT ROOT/usr/bin/python3.11``): the relay and its health check
+then run as ``$QUADLINK_SMOKE_PYTHON -m relay.cli`` / ``-m relay.healthcheck``, and
+``QUADLINK_SMOKE_TIMEOUT_S`` scales every wait (emulation is slow) and the SIGTERM bound.
 """
 
 # ruff: noqa: T201
@@ -12,6 +18,7 @@ from __future__ import annotations
 
 import os
 import select
+import shlex
 import signal
 import socket
 import subprocess
@@ -41,7 +48,11 @@ from shared.messages import (
     encode,
 )
 
-TIMEOUT_S = 10.0
+TIMEOUT_S = float(os.environ.get("QUADLINK_SMOKE_TIMEOUT_S", "10"))
+SIGTERM_WITHIN_S = TIMEOUT_S / 10
+PYTHON = shlex.split(os.environ.get("QUADLINK_SMOKE_PYTHON", ""))
+"""The image's Python as a command; empty: this one (inside the image)."""
+RELAY = [*PYTHON, "-m", "relay.cli"] if PYTHON else ["relay"]
 
 
 def fail(msg: str) -> NoReturn:
@@ -81,7 +92,10 @@ class Lines:
 def healthcheck(http: str) -> int:
     env = dict(os.environ, QUADLINK_RELAY_HTTP=http)
     return subprocess.run(
-        [sys.executable, "-m", "relay.healthcheck"], env=env, timeout=TIMEOUT_S, check=False
+        [*(PYTHON or [sys.executable]), "-m", "relay.healthcheck"],
+        env=env,
+        timeout=TIMEOUT_S,
+        check=False,
     ).returncode
 
 
@@ -98,7 +112,7 @@ def main() -> None:
         QUADLINK_RELAY_LISTEN="127.0.0.1:0",
         QUADLINK_RELAY_HTTP="127.0.0.1:0",
     )
-    proc = subprocess.Popen(["relay"], env=env, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(RELAY, env=env, stderr=subprocess.PIPE)
     lines = Lines(proc)
     try:
         http = lines.wait("http on ").split("http on ")[1].split()[0]
@@ -144,9 +158,9 @@ def main() -> None:
         print("image smoke test: health check 1 without the serial link")
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=5)
+        rc = proc.wait(timeout=TIMEOUT_S)
         took = time.monotonic() - t0
-        if rc != 0 or took > 1.0:
+        if rc != 0 or took > SIGTERM_WITHIN_S:
             fail(f"SIGTERM: exit {rc} after {took:.2f} s")
         print(f"image smoke test: ok (SIGTERM exit 0 in {took:.2f} s)")
     finally:
