@@ -4,9 +4,15 @@
 #   1. a local Debian bookworm base made with debootstrap (cached: $QUADLINK_CACHE,
 #      default /var/cache/quadlink), imported as localhost/quadlink-base;
 #   2. podman build --isolation chroot of ./Dockerfile on that base;
-#   3. buildah from + buildah run --isolation chroot: relay --help, the image's
-#      HEALTHCHECK present, and deploy/image-smoke.py (forwarding, HELLO, health
-#      check up/down, SIGTERM) inside the image, as the image's non-root user.
+#   3. buildah from + buildah run --isolation chroot: relay --help (and fc-setup's,
+#      doctor's), the image's HEALTHCHECK present, and deploy/image-smoke.py (forwarding,
+#      HELLO, health check up/down, SIGTERM) inside the image, as the image's non-root user;
+#   4. Betaflight: quad-sim --fc betaflight (Betaflight 4.6 SITL and its plant) on the
+#      host, and deploy/image-bf-smoke.py inside the image, as its user, against the
+#      SITL's MSP port socket://127.0.0.1:5761 (buildah run shares the host's loopback):
+#      relay fc-setup, relay doctor, relay --fc betaflight: session, arm, setpoints that
+#      reach Betaflight as RC, disarm. Needs the host's .venv (quad-sim) and the SITL build
+#      (make betaflight-sitl); without them it is skipped, except under CI (CI set): fails.
 #
 # --format docker keeps HEALTHCHECK (the OCI format has no such field).
 # `podman run` does not work in this sandbox (its runtime cannot set resource
@@ -51,8 +57,11 @@ podman build --format docker --isolation chroot --build-arg BASE="$BASE_IMAGE" "
 ctr=$(buildah from "$IMAGE")
 trap 'buildah rm "$ctr" >/dev/null' EXIT
 
-say "relay --help inside the image"
-buildah run --isolation chroot "$ctr" -- relay --help >/dev/null
+say "relay --help, relay fc-setup --help, relay doctor --help inside the image"
+for cmd in "" fc-setup doctor; do
+    # shellcheck disable=SC2086  # $cmd is one word or none
+    buildah run --isolation chroot "$ctr" -- relay $cmd --help >/dev/null
+done
 
 say "image configuration"
 buildah inspect --type container --format '{{.OCIv1.Config.User}}' "$ctr" | grep -qx '10001:20'
@@ -66,6 +75,30 @@ case "$hc" in *relay.healthcheck*) ;; *) echo "image-test: no HEALTHCHECK" >&2; 
 say "forwarding smoke test inside the image"
 buildah copy "$ctr" deploy/image-smoke.py /tmp/image-smoke.py >/dev/null
 buildah run --isolation chroot "$ctr" -- python3 /tmp/image-smoke.py
+
+say "Betaflight: quad-sim --fc betaflight (SITL) on the host"
+QUAD_SIM=.venv/bin/quad-sim
+SITL=$(make -s betaflight-sitl 2>/dev/null || true)
+if [ ! -x "$QUAD_SIM" ] || [ ! -x "$SITL" ]; then
+    why="no $QUAD_SIM or no SITL build ($SITL): make .venv/.installed-test betaflight-sitl"
+    if [ -n "${CI:-}" ]; then echo "image-test: $why" >&2; exit 1; fi
+    say "SKIPPED the Betaflight image test: $why"
+else
+    simdir=$(mktemp -d)
+    "$QUAD_SIM" --fc betaflight --sitl "$SITL" --seed 1 >"$simdir/out" 2>"$simdir/log" &
+    sim=$!
+    trap 'kill "$sim" 2>/dev/null || true; wait "$sim" 2>/dev/null || true; rm -rf "$simdir"; buildah rm "$ctr" >/dev/null' EXIT
+    # quad-sim waits for the machine-wide SITL lock (/tmp/quadlink-sitl.lock), then boots it
+    for _ in $(seq 600); do
+        grep -q '^ready socket://' "$simdir/out" && break
+        kill -0 "$sim" 2>/dev/null || { tail -20 "$simdir/log"; exit 1; }
+        sleep 0.5
+    done
+    grep -q '^ready socket://127.0.0.1:5761' "$simdir/out" || { tail -20 "$simdir/log"; exit 1; }
+    say "Betaflight smoke test inside the image"
+    buildah copy "$ctr" deploy/image-bf-smoke.py /tmp/image-bf-smoke.py >/dev/null
+    buildah run --isolation chroot "$ctr" -- python3 /tmp/image-bf-smoke.py 127.0.0.1:5761
+fi
 
 podman image prune -f >/dev/null 2>&1 || true  # layers of earlier builds
 say "done"
