@@ -19,6 +19,7 @@ import pytest
 from groundstation.cli import build_parser as groundstation_parser
 from onboard.cli import _parser as quad_sim_parser
 from onboard.cli import main as quad_sim_main
+from reflector.cli import build_parser as reflector_parser
 from relay.cli import build_parser as relay_parser
 from relay.cli import main as relay_main
 from shared.helptext import EXAMPLES_HEADING, commands
@@ -28,6 +29,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "groundstation": groundstation_parser,
     "relay": relay_parser,
     "quad-sim": quad_sim_parser,
+    "quadlink-reflector": reflector_parser,
 }
 SUBCOMMANDS = {"relay": {"fc-setup", "doctor"}, "quad-sim": {"estimate"}}
 

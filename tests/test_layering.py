@@ -62,7 +62,7 @@ def _lint(tree: Path) -> subprocess.CompletedProcess[str]:
 
 
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
-    for name in ("shared", "relay", "onboard", "groundstation"):
+    for name in ("shared", "relay", "onboard", "groundstation", "reflector"):
         (tmp_path / name).mkdir()
         (tmp_path / name / "__init__.py").write_text("")
     for rel, text in files.items():
@@ -78,6 +78,7 @@ GOOD = {
     "relay/betaflight.py": "from shared.checker import CAPACITY\n",
     "groundstation/preflight.py": "from onboard.sim import CAPACITY\n",
     "groundstation/sim.py": "import onboard.betaflight_sitl\n",
+    "reflector/core.py": "import shared.checker\n",
 }
 
 
@@ -107,6 +108,14 @@ def test_a_bad_import_fails_its_contract_and_is_named(tmp_path: Path) -> None:
     assert "relay imports only shared" in result.stdout
     assert "BROKEN" in result.stdout
     assert "relay.betaflight -> onboard.sim (l.3)" in result.stdout
+
+
+def test_the_reflector_reaching_into_the_relay_fails(tmp_path: Path) -> None:
+    bad = dict(GOOD)
+    bad["reflector/core.py"] = "import shared.checker\nfrom relay.betaflight import CAPACITY\n"
+    result = _lint(_tree(tmp_path, bad))
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "reflector.core -> relay.betaflight (l.2)" in result.stdout
 
 
 def test_groundstation_beyond_its_simulator_modules_fails(tmp_path: Path) -> None:
