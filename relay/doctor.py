@@ -51,8 +51,6 @@ from pathlib import Path
 from relay.betaflight import MIN_API
 from relay.config import RelayConfig
 from relay.fc_setup import SetupError, SetupOptions, msp_connection, verify
-from relay.msp import MspCmd, arming_disable_names, parse_status_ex
-from relay.msp_client import MspClient, MspClientError
 from relay.rc_map import channels
 from relay.serial_link import SerialLink
 from shared.envelope import (
@@ -74,6 +72,8 @@ from shared.messages import (
     from_frame,
     to_frame,
 )
+from shared.msp import MspCmd, arming_disable_names, parse_status_ex
+from shared.msp_client import MspClient, MspClientError
 from shared.stream import StreamDecoder
 
 UDEV_NAME = "/dev/quadlink-fc"
