@@ -15,8 +15,9 @@
 #   3. an image assembled with buildah (`buildah from scratch`, the root as one layer, the
 #      amd64 image's configuration: user 10001:20, environment, HEALTHCHECK, entrypoint),
 #      committed as localhost/quadlink-relay:<arch>;
-#   4. checks on the committed image (buildah mount): every native extension (*.so) and
-#      the interpreter are ELF for the image's machine; `relay --version` and
+#   4. checks on the committed image (buildah mount): every ELF file (native extensions,
+#      the interpreter, libraries) is for the image's machine; `relay --version`,
+#      `relay doctor` (it imports the Betaflight backend and fc-setup) and
 #      deploy/image-smoke.py (the amd64 image's forwarding smoke test) with the image's
 #      relay under `qemu-<arch>-static -L ROOT ROOT/usr/bin/python3.11`.
 #
@@ -87,14 +88,17 @@ fi
 
 # ---------------------------------------------------------------- 2. the relay's wheels
 say "the relay's wheels for manylinux2014_$MACHINE"
-"$PYTHON" -m pip wheel --quiet --no-deps --wheel-dir "$work/dist" . \
+# what the Dockerfile copies, and nothing else: the relay's wheel has shared and relay only
+mkdir -p "$work/src"
+cp -r pyproject.toml README.md shared relay "$work/src/"
+find "$work/src" -name __pycache__ -prune -exec rm -rf {} +
+"$PYTHON" -m pip wheel --quiet --no-deps --wheel-dir "$work/dist" "$work/src" \
     >"$work/wheel.log" 2>&1 || { tail -20 "$work/wheel.log"; exit 1; }
 "$PYTHON" -m pip install --quiet --no-compile --target "$work/layer/$SITE" \
     --platform "manylinux2014_$MACHINE" --python-version "$PY" --implementation cp \
     --abi "cp${PY/./}" --only-binary=:all: "$work"/dist/quadlink-*.whl \
     >"$work/pip.log" 2>&1 || { tail -20 "$work/pip.log"; exit 1; }
-# The relay only: the ground station and the simulated controller stay out (as in amd64).
-rm -rf "$work/layer/$SITE/groundstation" "$work/layer/$SITE/onboard" "$work/layer/$SITE/bin"
+rm -rf "$work/layer/$SITE/bin"  # console scripts with the host's interpreter: ours below
 mkdir -p "$work/layer/usr/local/bin"
 cat >"$work/layer/usr/local/bin/relay" <<EOF
 #!/usr/bin/python$PY
@@ -141,6 +145,10 @@ say "ELF machine of every ELF file in the image (native extensions, interpreter,
 run=("$QEMU" -L "$mnt" "$mnt/usr/bin/python$PY")
 say "relay --version under $QEMU"
 "${run[@]}" "$mnt/usr/local/bin/relay" --version
+say "relay doctor under $QEMU (imports the Betaflight backend; no controller: exit 1)"
+out=$("${run[@]}" "$mnt/usr/local/bin/relay" doctor --fc betaflight --serial /nonexistent \
+    --insecure --listen 127.0.0.1:0) && { echo "$out"; echo "image-foreign: doctor passed?" >&2; exit 1; }
+grep -q '^FAIL  serial: /nonexistent does not exist' <<<"$out" || { echo "$out"; exit 1; }
 say "forwarding smoke test, the image's relay under $QEMU"
 QUADLINK_SMOKE_PYTHON="${run[*]}" QUADLINK_SMOKE_TIMEOUT_S=60 PYTHONPATH="$mnt/$SITE" \
     "$PYTHON" deploy/image-smoke.py
