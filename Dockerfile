@@ -1,5 +1,9 @@
-# The relay image for the Raspberry Pi (linux/arm64 and linux/arm/v7; amd64 works too).
-# Core install only (pydantic, aiohttp, pyserial-asyncio): no pygame, no matplotlib.
+# The relay image (shared/ and relay/ only: the Betaflight backend, fc-setup and doctor
+# included). Core install only (pydantic, aiohttp, pyserial-asyncio): no pygame, no
+# matplotlib. Built and tried in CI for amd64 (deploy/image-test.sh, with a Betaflight SITL
+# session). On a Pi (arm64, armv7) it builds natively with podman; the Pi's arm64 image is
+# also made on an amd64 machine without an engine or binfmt_misc by deploy/image-foreign.sh
+# (CI builds and tries arm64; armhf/armv7 works by the same script, tried by hand only).
 # The serial device and the key are passed in at run time; see docs/DEPLOY.md:
 #   podman run -d --name quadlink-relay --device /dev/quadlink-fc \
 #     -v /etc/quadlink/relay.key:/run/secrets/quadlink-relay.key:ro \

@@ -19,6 +19,7 @@ from typing import NoReturn, cast
 
 from reflector.core import Addr, PairSpec, Reflector, Side
 from reflector.errors import ReflectorError
+from shared.defaults import REFLECTOR_GS_PORT, REFLECTOR_RELAY_PORT
 from shared.helptext import HelpTables, document
 from shared.schedule import Periodic
 
@@ -26,14 +27,18 @@ log = logging.getLogger("reflector")
 
 DEFAULT_STATS_S = 60.0
 
+_PAIR = f"pi1:{REFLECTOR_RELAY_PORT}:{REFLECTOR_GS_PORT}"
 HELP = HelpTables(
     examples={
         "": [
-            "quadlink-reflector --pair pi1:14700:14701",
-            "quadlink-reflector --bind 0.0.0.0 --pair pi1:14700:14701 --pair pi2:14702:14703",
-            "quadlink-reflector --bind 127.0.0.1 --pair bench:14700:14701 --stats 5",
-            "quadlink-reflector --pair pi1:14700:14701 --stats 0   # counters only at exit",
-            "quadlink-reflector --pair pi1:14700:14701 --log-level WARNING   # moves only",
+            f"quadlink-reflector --pair {_PAIR}",
+            (
+                f"quadlink-reflector --bind 0.0.0.0 --pair {_PAIR} "
+                f"--pair pi2:{REFLECTOR_GS_PORT + 1}:{REFLECTOR_GS_PORT + 2}"
+            ),
+            f"quadlink-reflector --bind 127.0.0.1 --pair {_PAIR} --stats 5",
+            f"quadlink-reflector --pair {_PAIR} --stats 0   # counters only at exit",
+            f"quadlink-reflector --pair {_PAIR} --log-level WARNING   # moves only",
         ]
     }
 )

@@ -31,6 +31,7 @@ from relay.config import (
     RelayConfig,
     load_config,
 )
+from shared.defaults import REFLECTOR_RELAY_PORT, RELAY_HTTP, RELAY_UDP_PORT
 from shared.envelope import KeyFileError, read_key_file
 from shared.helptext import FirstWordOnly, HelpTables, document, subcommand
 
@@ -45,19 +46,31 @@ _SERIAL = "/dev/quadlink-fc"
 HELP = HelpTables(
     examples={
         "": [
-            f"relay --serial {_SERIAL} --listen 0.0.0.0:14650 --key /etc/quadlink/relay.key",
-            "relay --config /etc/quadlink/relay.toml --http 127.0.0.1:8650",
+            (
+                f"relay --serial {_SERIAL} --listen 0.0.0.0:{RELAY_UDP_PORT} "
+                "--key /etc/quadlink/relay.key"
+            ),
+            f"relay --config /etc/quadlink/relay.toml --http {RELAY_HTTP}",
             "relay --config /etc/quadlink/relay.toml --print-config   # the effective settings",
-            f"relay --serial {_SERIAL} --fc betaflight --listen 0.0.0.0:14650 --key relay.key",
-            "relay --serial /tmp/ttyQUAD --listen 127.0.0.1:14650 --key relay.key  # to quad-sim",
+            (
+                f"relay --serial {_SERIAL} --fc betaflight --listen 0.0.0.0:{RELAY_UDP_PORT} "
+                "--key relay.key"
+            ),
+            (
+                f"relay --serial /tmp/ttyQUAD --listen 127.0.0.1:{RELAY_UDP_PORT} --key relay.key"
+                "  # to quad-sim"
+            ),
         ],
         "doctor": [
             "relay doctor --config /etc/quadlink/relay.toml",
             (
                 "relay doctor --fc betaflight --serial /dev/quadlink-fc "
-                "--listen 0.0.0.0:14650 --key relay.key"
+                f"--listen 0.0.0.0:{RELAY_UDP_PORT} --key relay.key"
             ),
-            "relay doctor --config /etc/quadlink/relay.toml --peer reflector.example.org:14700",
+            (
+                "relay doctor --config /etc/quadlink/relay.toml "
+                f"--peer reflector.example.org:{REFLECTOR_RELAY_PORT}"
+            ),
         ],
         "fc-setup": [
             "relay fc-setup --serial /dev/ttyACM0",

@@ -24,3 +24,18 @@ is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 """The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
 failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+
+# Deployment conventions: not protocol facts, but quoted by the docs, the examples, the
+# relay image and the units, so defined once too (tests/test_docs_facts.py keeps the docs,
+# deploy/ and the Dockerfile equal to these).
+RELAY_UDP_PORT = 14650
+"""The relay's UDP port for the ground station (``listen = "0.0.0.0:14650"``)."""
+DIAL_UDP_PORT = 14651
+"""The ground station's port in dial mode (``groundstation ... --listen 0.0.0.0:14651``)."""
+RELAY_HTTP = "127.0.0.1:8650"
+"""The relay's /healthz and /metrics: loopback only (read-only but unauthenticated)."""
+REFLECTOR_RELAY_PORT = 14700
+"""The reflector's first pair: the relay's ``peer`` port (``quadlink-reflector --pair
+pi1:14700:14701``)."""
+REFLECTOR_GS_PORT = 14701
+"""The reflector's first pair: the ground station's ``--relay`` port."""
