@@ -49,8 +49,7 @@ from shared.messages import (
     decode,
     encode,
 )
-from shared.msp import Direction as MspDirection
-from shared.msp import MspDecoder
+from shared.msp import MspDecoder, MspDirection
 
 TIMEOUT_S = 20.0
 """Generous: Betaflight's boot grace (5 s) and a loaded CI machine."""

@@ -54,7 +54,10 @@ PORTS = {
     SITL_MSP_PORT,
     *SITL_UDP_PORTS,
 }
-HOST = r"(?:\d{1,3}(?:\.\d{1,3}){3}|localhost|PI|<pi>|\[[0-9a-fA-F:]+\]|[\w-]+(?:\.[\w-]+)*\.(?:org|com|net|example))"
+HOST = (
+    r"(?:\d{1,3}(?:\.\d{1,3}){3}|localhost|PI|<pi>|\[[0-9a-fA-F:]+\]"
+    r"|[\w-]+(?:\.[\w-]+)*\.(?:org|com|net|example))"
+)
 HOSTPORT = re.compile(rf"(?<![\w.:/-])({HOST}):(\d{{1,5}})\b")
 DOC_NETS = ("192.0.2.", "198.51.100.", "203.0.113.")
 EPHEMERAL = range(32768, 61000)

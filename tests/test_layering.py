@@ -77,7 +77,7 @@ GOOD = {
     "onboard/betaflight_sitl.py": "import shared.checker\n",
     "relay/betaflight.py": "from shared.checker import CAPACITY\n",
     "groundstation/preflight.py": "from onboard.sim import CAPACITY\n",
-    "groundstation/sim.py": "import onboard.betaflight_sitl\n",
+    "groundstation/simstack.py": "import onboard.betaflight_sitl\n",
     "reflector/core.py": "import shared.checker\n",
 }
 

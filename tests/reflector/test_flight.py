@@ -13,7 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from groundstation.sim import SimStack, free_udp_port
+from groundstation.simstack import SimStack, free_udp_port
 from shared.envelope import write_key_file
 from tests.groundstation.helpers import run_gs, start_gs, until_stderr, write_table
 from tests.relay.bf_stack import RELAY, run
