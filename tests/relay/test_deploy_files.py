@@ -89,4 +89,5 @@ def test_udev_rule_names_the_device() -> None:
     assert 'GROUP="dialout"' in rules[0]
     # Betaflight's STM32 virtual COM port; the AT32 line is there, commented out
     assert 'ATTRS{idVendor}=="0483", ATTRS{idProduct}=="5740"' in rules[0]
+    assert 'ENV{ID_MM_DEVICE_IGNORE}="1"' in rules[0]  # ModemManager leaves the port alone
     assert 'ATTRS{idVendor}=="2e3c"' in (DEPLOY / "99-quadlink-fc.rules").read_text()
