@@ -25,6 +25,7 @@ COPY relay/ /src/relay/
 RUN python3 -m venv /opt/quadlink \
     && /opt/quadlink/bin/pip install --no-cache-dir /src \
     && rm -rf /src /opt/quadlink/bin/groundstation /opt/quadlink/bin/quad-sim \
+        /opt/quadlink/bin/quadlink-reflector \
     && useradd --system --uid 10001 --gid dialout --no-create-home \
         --home-dir /var/lib/quadlink-relay --shell /usr/sbin/nologin quadlink \
     && mkdir -p /var/lib/quadlink-relay /etc/quadlink \

@@ -65,9 +65,17 @@ done
 
 say "image configuration"
 buildah inspect --type container --format '{{.OCIv1.Config.User}}' "$ctr" | grep -qx '10001:20'
-if buildah run --isolation chroot "$ctr" -- python3 -c 'import pygame' 2>/dev/null; then
-    echo "image-test: pygame must not be in the image" >&2; exit 1
-fi
+# the relay only: no PC extras, no ground station, no simulator, no reflector
+absent=$(buildah run --isolation chroot "$ctr" -- python3 -c '
+import importlib.util
+print(" ".join(m for m in ("pygame", "matplotlib", "groundstation", "onboard", "reflector")
+               if importlib.util.find_spec(m) is not None))')
+[ -z "$absent" ] || { echo "image-test: must not be in the image: $absent" >&2; exit 1; }
+for script in groundstation quad-sim quadlink-reflector; do
+    if buildah run --isolation chroot "$ctr" -- sh -c "command -v $script" >/dev/null 2>&1; then
+        echo "image-test: $script must not be in the image" >&2; exit 1
+    fi
+done
 hc=$(buildah inspect --type container --format '{{.Docker.Config.Healthcheck.Test}}' "$ctr")
 echo "image-test: HEALTHCHECK $hc"
 case "$hc" in *relay.healthcheck*) ;; *) echo "image-test: no HEALTHCHECK" >&2; exit 1 ;; esac
