@@ -116,7 +116,7 @@ def main() -> None:
         for i in range(a.frames)
     ]
     rc = msp.encode_request(200, bytes(16))
-    att = msp.encode(108, bytes(6), msp.Direction.FROM_FC)
+    att = msp.encode(108, bytes(6), msp.MspDirection.FROM_FC)
     mf = [rc if i % 2 else att for i in range(a.frames)]
     print(f"{a.frames} frames, {a.chunk}-byte reads, best of {a.repeat} (µs per frame)")
     for label, corrupt in (("clean", 0.0), ("10 % corrupted", 0.1)):
