@@ -72,7 +72,7 @@ from shared.messages import (
     from_frame,
     to_frame,
 )
-from shared.msp import MspCmd, arming_disable_names, parse_status_ex
+from shared.msp import MspCmd, MspFailure, arming_disable_names, parse_status_ex
 from shared.msp_client import MspClient, MspClientError
 from shared.stream import StreamDecoder
 
@@ -252,7 +252,7 @@ class Doctor:
                     if await self._identify(client):
                         await self._settings(client)
                         await self._arming(client)
-                except MspClientError as exc:
+                except MspFailure as exc:  # no answer, or an answer too short to use
                     self.add("controller", Level.FAIL, f"MSP: {exc}")
         except SetupError as exc:
             self.add("controller", Level.FAIL, str(exc))

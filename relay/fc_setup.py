@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from relay.betaflight import MIN_API
 from relay.errors import RelayError
 from relay.serial_link import SerialLink
-from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, parse_status_ex
-from shared.msp_client import MspClient, MspClientError
+from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, MspFailure, parse_status_ex
+from shared.msp_client import MspClient
 
 FEATURE_RX_MSP = 1 << 14
 RX_FEATURES = (1 << 0) | (1 << 3) | (1 << 13) | (1 << 25)
@@ -112,7 +112,7 @@ async def fc_setup(url: str, baud: int, opts: SetupOptions, say: Callable[[str],
     async with msp_connection(url, baud) as client:
         try:
             return await _configure(client, opts, say)
-        except MspClientError as exc:
+        except MspFailure as exc:  # no answer, or an answer too short to use
             raise SetupError(str(exc)) from None
 
 
@@ -290,7 +290,7 @@ def mode_range_problems(raw: bytes) -> list[str]:
 
 async def verify(client: MspClient, opts: SetupOptions) -> list[tuple[str, str | None]]:
     """fc-setup's settings as the controller has them now, each ``(what, problem)``
-    (problem None: in place). Reads only; raises :class:`MspClientError`."""
+    (problem None: in place). Reads only; raises :class:`shared.msp.MspFailure`."""
 
     async def req(cmd: MspCmd) -> bytes:
         return await client.request(cmd, b"", REQUEST_TIMEOUT_S)
