@@ -46,7 +46,6 @@ from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
-from onboard.checker import Checker, Event
 from relay.arm_switch import ArmPhase, ArmSwitch, Report
 from relay.rc_map import (
     YAW_MIN_POWER,
@@ -57,6 +56,7 @@ from relay.rc_map import (
     rates_problem,
 )
 from relay.serial_link import SerialLink
+from shared.checker import Checker, Event
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import Cmd, Module, ParamType, Status
 from shared.messages import (
