@@ -14,7 +14,7 @@ SETPOINTs at 10 Hz with one ``--stall`` gap every 5 s (a cellular hiccup).
   tests/relay/scripted_fc.py on a TCP socket (``socket://`` URL, as to the SITL): it
   answers the identification and status requests, acknowledges each MSP_SET_RAW_RC
   and reports itself armed while AUX1 is high. ``--garbage BPS`` adds that many bytes
-  a second of MSP-looking garbage (bad checksums) to its replies (issue 20.6).
+  a second of MSP-looking garbage (bad checksums) to its replies.
   Latency = the first RC frame carrying a setpoint's throttle - its send time;
   cadence = intervals between RC frames (the 50 Hz stream).
 """

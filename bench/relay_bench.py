@@ -19,7 +19,7 @@ flood:   junk datagrams at --junk-rate per second (random bytes, oversize, forge
          tags, replayed HELLOs) plus a session's valid armed SETPOINTs at 10 Hz: every
          valid one must arrive, no failsafe may fire; p99 of the valid.
          --senders N processes share the rate, each sending from --ports source
-         ports in turn (a flood from many ports, as in issue 20.9).
+         ports in turn (a flood from many ports).
 knee:    flood at each of --rates (total, --senders 2 --ports 64), valid setpoints at
          10 Hz: how many arrive, failsafes, the relay's CPU; one line per rate.
 idle:    a 10 Hz SETPOINT stream: the relay's CPU% and RSS (for a Pi's budget).

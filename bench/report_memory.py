@@ -1,4 +1,4 @@
-"""The memory `groundstation report` needs for a large log (issue 20.10: it streams).
+"""The memory `groundstation report` needs for a large log (it streams).
 
     .venv/bin/python bench/report_memory.py [--mb 40]
 

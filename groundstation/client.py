@@ -109,7 +109,7 @@ def hello_diagnosis(relay: str, timeout_s: float, seen: Counter[str]) -> str:
     """The one line for a handshake that got no answer, saying what did arrive while
     it waited (``seen``: the client's rejects in that time): answers to other HELLOs
     (another ground station joining, or a recorded HELLO replayed), datagrams that did
-    not verify, or nothing at all (issue 20.4)."""
+    not verify, or nothing at all."""
     head = f"relay {relay} did not answer HELLO within {timeout_s:g} s"
     other, unverified = seen["unexpected_handshake"], seen["envelope"]
     if other:

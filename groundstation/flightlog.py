@@ -122,7 +122,7 @@ class FlightLog:
         rec: dict[str, Any] = {"t": round(self.now(), 4), "utc": utc_stamp(), "type": type_}
         rec.update({k: _clean(v) for k, v in fields.items()})
         if self._fd is not None:
-            try:  # never write what the reader will not read back (issue 20.8)
+            try:  # never write what the reader will not read back
                 line = json.dumps(rec, separators=(",", ":"), allow_nan=False)
             except ValueError:
                 self._refuse(rec)

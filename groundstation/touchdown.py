@@ -1,4 +1,4 @@
-"""How a flight came down: touchdown speed, height of fall, a disarm in the air (issue 19.3).
+"""How a flight came down: touchdown speed, height of fall, a disarm in the air.
 
 Pure: fed height samples (time, height above the take-off point, vertical speed, and
 whether the controller was armed, when the source knows) in time order, from whichever
@@ -31,7 +31,7 @@ AIR_M = 0.2
 GROUND_M = 0.05
 """Below this height the vehicle is on the ground (the report's lift-off threshold)."""
 HARD_LANDING_M_S = 1.5
-"""A touchdown faster than this is a hard landing (issue 19: the safe bar)."""
+"""A touchdown faster than this is a hard landing (the safe bar)."""
 CRASH_M_S = 3.0
 """A touchdown faster than this is a crash (a fall of ~0.5 m or more)."""
 IMPACT_WINDOW_S = 0.3

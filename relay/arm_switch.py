@@ -17,7 +17,7 @@ Phases (Betaflight arms through a switch, with its own checks)::
     any      --ARM clear--> DISARMED at once (the caller sends an RC frame now)
     REFUSED  --ARM clear--> DISARMED (a new arm request needs a new ARM edge)
 
-What the controller *reports* never moves the switch low (issue 20.1): an MSP_STATUS_EX
+What the controller *reports* never moves the switch low: an MSP_STATUS_EX
 with the ARM bit clear while the relay flies is believed only after DISARM_CONFIRM_POLLS
 consecutive polls (MSP v1 has an 8-bit XOR checksum), and even then it is logged
 (DISARMED, with Betaflight's flags) and shown (``fc_armed`` false), while the switch
@@ -54,7 +54,7 @@ ARM_STATUS_SETTLE_S = 0.15
 """A status read this soon after the switch went high may predate Betaflight seeing it."""
 DISARM_CONFIRM_POLLS = 3
 """Consecutive MSP_STATUS_EX with the ARM bit clear before a disarm the relay did not
-command is believed (0.3 s at 10 Hz polls; issue 20.1)."""
+command is believed (0.3 s at 10 Hz polls)."""
 
 
 class ArmPhase(Enum):

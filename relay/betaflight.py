@@ -298,7 +298,7 @@ class BetaflightBackend:
         self.rates_problem: str | None = "settings not read yet"
         self.unsafe_settings: str | None = None
         """Set when the controller came back armed with settings the relay cannot fly:
-        then it flies level at min(power, failsafe_power) until disarmed (issue 20.2)."""
+        then it flies level at min(power, failsafe_power) until disarmed."""
         self.api: tuple[int, int] | None = None
         self.variant = ""
         self.version = ""
@@ -448,7 +448,7 @@ class BetaflightBackend:
         power, ax, ay = sp.power, sp.angle_x, sp.angle_y
         if sp.failsafe or self.rates is None or self.unsafe_settings is not None:
             # PROTOCOL.md s. 7: the relay applies min(last power, failsafe_power); so it
-            # does without rates it can trust (issue 20.2): centred sticks are level
+            # does without rates it can trust: centred sticks are level
             # whatever the rates curve
             return level_channels(power=min(power, self.failsafe_power), arm_switch=switch)
         yaw: float | None = None
@@ -475,7 +475,7 @@ class BetaflightBackend:
         never gets a backlog. A controller that sends bytes but no acknowledgement
         (garbled or refused replies) does not slow the stream (50 Hz on the clock); one
         that sends nothing at all gets nothing more after the frame in flight: a stalled
-        reader would fly every queued frame after the stall (issue 20.3)."""
+        reader would fly every queued frame after the stall."""
         sent = self._rc_sent_at
         if sent is None:
             return None
@@ -542,7 +542,7 @@ class BetaflightBackend:
             self.client.on_frames(rest)
 
     def _check_answering(self, now: float) -> None:
-        """The controller-not-answering fault (issue 20.6): raised once per episode."""
+        """The controller-not-answering fault: raised once per episode."""
         if self.decoder.bytes_in != self._last_rx_bytes:
             self._last_rx_bytes = self.decoder.bytes_in
             self._last_rx_t = now
@@ -661,7 +661,7 @@ class BetaflightBackend:
     def _settings_read(self, rates: Rates, problem: str | None, before: Rates | None) -> None:
         """What the relay flies with after (re)reading the settings. Armed (a reconnect,
         a controller back from a reboot) with settings it cannot fly: level at
-        min(power, failsafe_power) until the ground station disarms, loudly (issue 20.2);
+        min(power, failsafe_power) until the ground station disarms, loudly;
         with other usable settings: the new ones, said so."""
         self.rates_problem = problem
         self.rates = rates if problem is None else None

@@ -773,8 +773,8 @@ class _SessionSocket:
     """A second UDP socket on the listen port, connected to the current session's
     ground station (SO_REUSEPORT; the kernel delivers a datagram to the connected
     socket whose 4-tuple matches before the unconnected one). The session's datagrams
-    so have their own receive queue, which a flood from other addresses cannot fill
-    (issue 20.9); everything is checked the same way (Relay.on_datagram)."""
+    so have their own receive queue, which a flood from other addresses cannot fill;
+    everything is checked the same way (Relay.on_datagram)."""
 
     def __init__(self, sock: socket.socket, peer: Addr) -> None:
         self.sock: socket.socket | None = sock

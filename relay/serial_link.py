@@ -3,7 +3,7 @@
 * The device may be missing at start, vanish (USB replug, pty closed) and come
   back: :meth:`SerialLink.run` retries every :data:`RETRY_INTERVAL_S` and
   reports the link state through ``on_state``.
-* Outgoing frames wait in a small queue of our own, bounded by age (issue 20.3): a
+* Outgoing frames wait in a small queue of our own, bounded by age: a
   frame older than ``max_age_s`` (the freshness window) is never written, a newer
   SETPOINT replaces the armed ones still queued, a disarm goes first. On a device
   (an fd) bytes go to the OS only while it holds less than
@@ -195,7 +195,7 @@ class SerialLink:
     def send(self, data: bytes, *, setpoint: bool = False, t_in: float | None = None) -> bool:
         """Queue one frame for the serial link; False (and counted) when the link is down.
 
-        What waits is bounded by age (issue 20.3): a frame older than ``max_age_s`` is
+        What waits is bounded by age: a frame older than ``max_age_s`` is
         never written (``stale``), a newer SETPOINT replaces the armed ones still
         queued (``superseded``), and a disarm goes before everything queued (the armed
         setpoints queued before it are dropped: they must never fly after it)."""

@@ -49,7 +49,7 @@ class _Challenge:
 
 
 class Challenges:
-    """Outstanding challenges, and what answering HELLOs may cost (issue 20.4).
+    """Outstanding challenges, and what answering HELLOs may cost.
 
     * A HELLO whose nonce_g has an outstanding challenge gets **that** challenge again
       (same nonce_r): a replayed HELLO takes no slot and issues nothing new.
@@ -199,7 +199,7 @@ class Gate:
         an accepted datagram within ``link_timeout``, and it flies (sent setpoints) or
         the vehicle is not armed. While the vehicle is armed (flying, or in the relay's
         FAILSAFE) a session that never sent a setpoint (requests only) holds nothing:
-        it cannot keep the pilot who was flying from rejoining (issue 20.5)."""
+        it cannot keep the pilot who was flying from rejoining."""
         cur = self.current
         if cur is None or now - cur.last_accepted >= self.link_timeout_s:
             return False

@@ -1,5 +1,5 @@
 """What a measured value can be: the physical ranges telemetry is checked against when
-it is decoded (issue 20.7/20.8, docs/PROTOCOL.md section 4).
+it is decoded (docs/PROTOCOL.md section 4).
 
 A controller that reports a value outside these (1e38 degrees, a NaN, an int16 extreme
 read as 3276.7 degrees) sends a bad frame: the decoder rejects it (``bad_value``) and

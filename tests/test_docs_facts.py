@@ -1,4 +1,4 @@
-"""The ports, addresses and defaults the docs quote are the code's (issue 19 item 5).
+"""The ports, addresses and defaults the docs quote are the code's.
 
 Facts come from the code (``shared.defaults``, ``relay.config.RelayConfig``); the text is
 every ``docs/*.md``, the README, ``deploy/`` (units, udev rule, example TOML, scripts) and

@@ -2,7 +2,7 @@
 
 The project's own contracts, copied verbatim, are run with ``lint-imports`` over a small
 package tree in a temporary directory that has the four packages' names and one deliberate
-bad import (``relay`` -> ``onboard``, the leak of issue 18): the contract fails and its
+bad import (``relay`` -> ``onboard``, the leak the relay image once had): the contract fails and its
 report names the importing module, the imported one and the line.
 """
 

@@ -1,4 +1,4 @@
-"""The flight log writer never writes what its reader refuses (issue 20.8)."""
+"""The flight log writer never writes what its reader refuses."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Reports tell the truth (issue 19.3), with the real `groundstation fly --sim` (relay and
+"""Reports tell the truth, with the real `groundstation fly --sim` (relay and
 quad-sim behind it): a disarm in the air and the fall after it are reported as what they
 are, with the touchdown speed and the height of the fall; a normal flight reports its
 touchdown speed."""

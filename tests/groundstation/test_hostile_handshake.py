@@ -1,5 +1,5 @@
 """A hostile key-holder or a recording on the wire, against the real `groundstation`,
-`relay` and `quad-sim` on loopback (issue 20.4 and 20.5).
+`relay` and `quad-sim` on loopback.
 
 * One recorded, valid HELLO replayed at 2,000/s from 64 source ports does not stop new
   ground stations from joining (a replay costs nothing new: the same nonce_g gets the

@@ -1,4 +1,4 @@
-"""A controller that reports impossible values (issue 20.7, 20.8): the real
+"""A controller that reports impossible values: the real
 `groundstation fly`, `relay` and `quad-sim`, with a pty in the middle that rewrites the
 controller's ATTITUDE_CTRL, IMU_HORIZON and PWM_OUT answers to 1e38 degrees, NaN,
 infinity and motors at 7.

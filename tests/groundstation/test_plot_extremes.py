@@ -1,6 +1,6 @@
 """`groundstation plot` of a log with values no sensor has (1e308, a log from before the
 decoder's range checks or written by something else): drawn without them, and without
-matplotlib's overflow warnings (issue 20.10)."""
+matplotlib's overflow warnings."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The real ``relay --fc betaflight`` against a lying, dying or garbled flight controller
-(issue 20: items 1, 2, 3, 6, 7, 10): the scripted controller of tests/relay/scripted_fc.py
+(items 1, 2, 3, 6, 7, 10): the scripted controller of tests/relay/scripted_fc.py
 on a real TCP socket (``socket://``), a real ground session over UDP, /healthz over HTTP.
 
 Each test arms through the relay (the controller follows AUX1, as Betaflight does),

@@ -1,4 +1,4 @@
-"""The active session's datagrams come first under a flood (issue 20.9), against the real
+"""The active session's datagrams come first under a flood, against the real
 `relay` on a real pty: junk from 64 source ports fills the relay's receive queue while
 the relay is held (SIGSTOP, as a busy Pi would be), yet every valid setpoint of the
 session is forwarded and no failsafe fires: the session has its own queue, read first,

@@ -1,4 +1,4 @@
-"""A controller that stops reading for 3 s (issue 20.3), against the real `relay` on a
+"""A controller that stops reading for 3 s, against the real `relay` on a
 real pty: nothing armed that is older than the freshness window is flown after the
 stall, and a disarm sent during the stall arrives first.
 

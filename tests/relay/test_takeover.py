@@ -1,4 +1,4 @@
-"""A second key-holder during FAILSAFE (issue 20.5), two ground stations against the
+"""A second key-holder during FAILSAFE, two ground stations against the
 real `relay` on a real pty.
 
 Ground station A flies; its link drops (FAILSAFE); B joins and only sends requests.
