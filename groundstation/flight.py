@@ -36,7 +36,7 @@ session logs ``hold`` records (and events) from the relay's hold report and tell
 operator once each hold is over (``link hold 0.7 s, resumed``, :attr:`FlightSession.on_notice`).
 
 The LIST_CHECKER codes are the protocol's; their one definition is
-``shared.ids.CheckerEvent`` (the controller's ``onboard.checker.Event`` is the same class).
+``shared.ids.CheckerEvent`` (the controller's ``shared.checker.Event`` is the same class).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from shared import bf_arming
 from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
+from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -67,6 +68,7 @@ from shared.messages import (
     Setpoint,
     failsafe_setpoint,
 )
+from shared.ranges import motors_in_range
 from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
@@ -610,6 +612,9 @@ class FlightSession:
                         "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
                     )
         elif isinstance(msg, CurrOutputResponse) and len(msg.values) >= 4:
+            if not motors_in_range(msg.values[:4]):
+                self.client.rejects[str(RejectKind.BAD_VALUE)] += 1  # never shown as measured
+                return
             self.motors = msg.values[:4]
             self.flog.write("motors", m=list(msg.values[:4]))
 
@@ -631,7 +636,13 @@ class FlightSession:
 
     def _write_link(self) -> None:
         snap = asdict(self.client.stats.snapshot())
-        self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
+        rejects = self.client.rejects
+        self.flog.write(
+            "link",
+            **snap,
+            unauthenticated=rejects["envelope"],
+            bad_value=rejects[str(RejectKind.BAD_VALUE)],
+        )
 
     def _on_status(self, st: RelayStatus) -> None:
         rec = {**asdict(st), "state": st.state.name}

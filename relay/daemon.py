@@ -118,7 +118,7 @@ REJECT_HANDSHAKE_IN_SESSION = "handshake_in_session"
 REJECT_UNKNOWN_CHALLENGE = "unknown_challenge"
 """A JOIN whose nonce_r is not outstanding (replayed, expired, evicted or forged)."""
 REJECT_CHALLENGE_RATE = "challenge_rate"
-"""A HELLO beyond the 20 challenges a second."""
+"""A HELLO beyond its source address's budget (20 a second) or everybody's (2,000)."""
 
 
 class Relay:
@@ -155,6 +155,8 @@ class Relay:
         """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
         self.udp: socket.socket | None = None
+        self._session_sock: _SessionSocket | None = None
+        """The current session's own socket (see _SessionSocket), None without one."""
         self.listen_addr = ""
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
@@ -187,6 +189,11 @@ class Relay:
             # Room for a burst (best effort: the kernel caps it at net.core.rmem_max).
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            if self.gate is not None and hasattr(socket, "SO_REUSEPORT"):
+                # The session's own socket shares the port (_SessionSocket); a probe
+                # without SO_REUSEPORT first, so a port in use is still refused.
+                bind_addr = _probe_bind(family, bind_addr)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.bind(bind_addr)
         except OSError as exc:
             sock.close()
@@ -302,6 +309,9 @@ class Relay:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self.backend.close()
+        if self._session_sock is not None:
+            self._session_sock.close(self.loop)
+            self._session_sock = None
         if self.udp is not None:
             self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
@@ -330,6 +340,46 @@ class Relay:
                 log.debug("udp receive: %s", exc)
                 return
             self.on_datagram(data, addr)
+
+    def _session_readable(self) -> None:
+        """The session's own socket (connected to its ground station's address): read
+        first and apart from the main socket's queue, so a flood there never costs the
+        session a datagram (the kernel drops from a full queue, whichever it is)."""
+        ss = self._session_sock
+        for _ in range(UDP_BATCH):
+            if ss is None or ss.sock is None:
+                return
+            try:
+                data, addr = ss.sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP port unreachable from the peer
+                log.debug("udp receive (session socket): %s", exc)
+                return
+            self.on_datagram(data, addr)
+            ss = self._session_sock
+
+    def _follow_session(self) -> None:
+        """Keep the session socket connected to where the current session is heard from
+        (a new session, a NAT rebinding); none without a session."""
+        gate = self.gate
+        cur = gate.current if gate is not None else None
+        want = None if cur is None else cur.addr
+        ss = self._session_sock
+        if ss is not None and ss.peer == want:
+            return
+        if ss is not None:
+            ss.close(self.loop)
+            self._session_sock = None
+        if want is None or self.udp is None:
+            return
+        try:
+            self._session_sock = _SessionSocket.open(self.udp, want)
+        except OSError as exc:  # no share of the port: the main socket gets everything
+            log.debug("session socket for %s: %s", _fmt(want), exc)
+            return
+        assert self._session_sock.sock is not None
+        self.loop.add_reader(self._session_sock.sock.fileno(), self._session_readable)
 
     def on_datagram(self, data: bytes, addr: Addr) -> None:
         """One datagram, start to end (the hot path: kept flat and short).
@@ -379,9 +429,15 @@ class Relay:
                 return
             cur.session.accept(counter)
             assert gate is not None
-            gate.heard(addr, now)
+            if addr != cur.addr:
+                gate.heard(addr, now)
+                self._follow_session()  # a NAT rebinding: the session socket follows
+            else:
+                gate.heard(addr, now)
         self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
+            if cur is not None:
+                cur.setpoints += 1
             if self.player is not None and self.player.playing:
                 self._stop_player("a setpoint of the ground station took over")
             if self.wd.setpoint(msg, now) is None:
@@ -390,6 +446,8 @@ class Relay:
                 self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
         else:
             if type(msg) is Heartbeat:
+                if cur is not None:
+                    cur.setpoints += 1  # it supervises a table: it flies
                 self.wd.heartbeat(now)
             else:
                 self.wd.heard(now)
@@ -414,11 +472,11 @@ class Relay:
         gate = self.gate
         assert gate is not None and self._open_k is not None
         now = self.loop.time()
-        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(now):
-            # Beyond 20 challenges a second: dropped before the HMAC, so a flood of
-            # replayed HELLOs costs less than any other junk. Only genuine HELLOs
-            # (checked tags) are ever issued a challenge, so forged ones cannot use
-            # up the rate.
+        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(addr, now):
+            # Beyond this address's budget (or everybody's): dropped before the HMAC,
+            # so a flood of replayed HELLOs costs less than any other junk. Only
+            # genuine HELLOs (checked tags) count towards a budget, so forged ones
+            # cannot use it up (relay.sessions.Challenges).
             self._reject(REJECT_CHALLENGE_RATE)
             return
         try:
@@ -430,7 +488,7 @@ class Relay:
             return
         if isinstance(msg, Hello):
             version = msg.session_version()
-            nonce_r = gate.hello(msg.nonce_g, now, version)
+            nonce_r = gate.hello(msg.nonce_g, now, addr, version)
             if nonce_r is None:
                 self._reject(REJECT_CHALLENGE_RATE)
                 return
@@ -445,7 +503,7 @@ class Relay:
         if self.wd.deadline() <= now:
             self._watchdog_poll()  # a takeover sees the watchdog's state as of now
         old = gate.current
-        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now)
+        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now, vehicle_armed=self.wd.armed)
         if joined is None:
             self._reject(REJECT_UNKNOWN_CHALLENGE)
             return
@@ -454,27 +512,33 @@ class Relay:
         self._send_handshake(reply, frame.seq, addr)
         if not joined:
             self.metrics.joins_busy += 1
+            assert old is not None
             log.info(
-                "JOIN from %s answered BUSY: session %d (%s) is active",
+                "JOIN from %s answered BUSY: session %d (%s) is active, %s",
                 _fmt(addr),
-                old.number if old else 0,
-                _fmt(old.addr) if old else "-",
+                old.number,
+                _fmt(old.addr),
+                f"flying ({old.setpoints} setpoints)" if old.setpoints else "requests only",
             )
             return
         cur = gate.current
         assert cur is not None
+        self._follow_session()
         self.metrics.sessions += 1
         if old is None:
             log.info("session %d (v%d) started by %s", cur.number, cur.version, _fmt(addr))
         else:
+            quiet = now - old.last_accepted
             log.warning(
-                "session %d (v%d) started by %s, replacing session %d (%s, silent for %.2f s)%s",
+                "session %d (v%d) started by %s, replacing session %d (%s, %s)%s",
                 cur.number,
                 cur.version,
                 _fmt(addr),
                 old.number,
                 _fmt(old.addr),
-                now - old.last_accepted,
+                f"silent for {quiet:.2f} s"
+                if quiet >= gate.link_timeout_s
+                else "never sent a setpoint while the vehicle is armed",
                 "; control returns after 3 setpoints" if self.wd.armed else "",
             )
         self.metrics.rx_accepted += 1
@@ -723,8 +787,14 @@ class Relay:
     # ================================================================ watchdog
 
     def _watchdog_poll(self) -> None:
-        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm."""
+        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm.
+
+        What the session's own socket holds is read first: after a stall of the relay
+        (a busy CPU) the loop may run a due timer before it looks at the sockets again,
+        and a setpoint that has arrived must not be judged missing."""
         self._wd_timer = None
+        if self._session_sock is not None:
+            self._session_readable()
         sp = self.wd.poll(self.loop.time())
         if self.wd.state in (RelayState.FAILSAFE, RelayState.LANDED):
             self._stop_player("supervision lost: no heartbeat for the whole hold")
@@ -824,7 +894,20 @@ class Relay:
             "session_version": None
             if self.gate is None or self.gate.current is None
             else self.gate.current.version,
+            "session": self._session_health(),
             **getattr(self.backend, "health", dict)(),
+        }
+
+    def _session_health(self) -> dict[str, object] | None:
+        """Who holds the relay: the current session, where from, whether it flies."""
+        cur = self.gate.current if self.gate is not None else None
+        if cur is None:
+            return None
+        return {
+            "number": cur.number,
+            "from": _fmt(cur.addr),
+            "setpoints": cur.setpoints,
+            "quiet_s": round(self.loop.time() - cur.last_accepted, 3),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:
@@ -846,6 +929,49 @@ class Relay:
             transitions=self.wd.transitions,
         )
         return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+def _probe_bind(family: int, addr: Addr) -> Addr:
+    """Bind a socket without SO_REUSEPORT to ``addr`` (raises OSError when the port is in
+    use, also by another process that set SO_REUSEPORT) and free it; the address it got
+    (port 0: the port the kernel picked)."""
+    with socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as probe:
+        probe.bind(addr)
+        got: Addr = probe.getsockname()
+    return got
+
+
+class _SessionSocket:
+    """A second UDP socket on the listen port, connected to the current session's
+    ground station (SO_REUSEPORT; the kernel delivers a datagram to the connected
+    socket whose 4-tuple matches before the unconnected one). The session's datagrams
+    so have their own receive queue, which a flood from other addresses cannot fill;
+    everything is checked the same way (Relay.on_datagram)."""
+
+    def __init__(self, sock: socket.socket, peer: Addr) -> None:
+        self.sock: socket.socket | None = sock
+        self.peer = peer
+
+    @classmethod
+    def open(cls, main: socket.socket, peer: Addr) -> _SessionSocket:
+        sock = socket.socket(main.family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind(main.getsockname())
+            sock.connect(peer)
+        except (OSError, AttributeError) as exc:
+            sock.close()
+            raise OSError(str(exc)) from None
+        return cls(sock, peer)
+
+    def close(self, loop: asyncio.AbstractEventLoop) -> None:
+        sock, self.sock = self.sock, None
+        if sock is not None:
+            loop.remove_reader(sock.fileno())
+            sock.close()
 
 
 def _why(exc: OSError) -> str:

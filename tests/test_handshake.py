@@ -52,7 +52,7 @@ class Relay:
                 self.dropped += 1
                 return None
             version = msg.session_version(PROTOCOL_V2 if self.v2_only else PROTOCOL_V3)
-            nr = self.gate.hello(msg.nonce_g, now, version)
+            nr = self.gate.hello(msg.nonce_g, now, ("gs", 1), version)
             assert nr is not None
             return Challenge(msg.nonce_g, nr, None if msg.version is None else version)
         assert isinstance(msg, Join)
