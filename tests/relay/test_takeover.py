@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from groundstation.client import LinkClient
-from shared.ids import Module, RelayState
+from shared.ids import PROTOCOL_V2, Module, RelayState
 from shared.messages import RequestMeasurement, Setpoint
 from shared.models import HostPort
 from tests.relay.conftest import running_rig
@@ -77,7 +77,8 @@ async def test_a_session_that_flies_keeps_the_relay_and_both_operators_are_told(
         b = rig.ground
         host, port = rig.relay.listen
         await rig.relay.notify.wait_status("serial=up")
-        async with LinkClient(HostPort(host=host, port=port), rig.key) as a:
+        # a v2 ground station: its silence is FAILSAFE at once (v3 would hold for 3 s)
+        async with LinkClient(HostPort(host=host, port=port), rig.key, version=PROTOCOL_V2) as a:
             await a.check_link(5.0)
             a.keep_session()
             for _ in range(5):
