@@ -129,6 +129,10 @@ class AttitudeCtrl:
         Tunable("vz_kp", 2.0, 0.0, 20.0, "1/s", "descent: m/s^2 per m/s of speed error"),
         Tunable("vz_ki", 1.0, 0.0, 20.0, "1/s^2", "descent: speed error integral gain"),
         Tunable("land_time_s", 0.5, 0.1, 5.0, "s", "touchdown: still, below hover this long"),
+        Tunable("climb_max", 1.5, 0.1, 5.0, "m/s", "vertical modes: fastest climb"),
+        Tunable("sink_max", 1.0, 0.1, 5.0, "m/s", "vertical modes: fastest descent"),
+        Tunable("height_kp", 1.0, 0.1, 5.0, "1/s", "height mode: m/s of climb per m of error"),
+        Tunable("spinup_rate", 0.5, 0.05, 5.0, "1/s", "vertical modes: ground spin-up, power/s"),
     )
 
     def __init__(self) -> None:
@@ -158,6 +162,10 @@ class AttitudeCtrl:
         self.vz_kp = 0.0
         self.vz_ki = 0.0
         self.land_time_s = 0.0
+        self.climb_max = 0.0
+        self.sink_max = 0.0
+        self.height_kp = 0.0
+        self.spinup_rate = 0.0
         set_defaults(self, self.TUNABLES)
         self.vertical = Vertical()
         """Vertical speed/height estimate, hover power, land detector (onboard.vertical)."""
@@ -204,6 +212,10 @@ class AttitudeCtrl:
         v.vz_kp = self.vz_kp
         v.vz_ki = self.vz_ki
         v.land_time_s = self.land_time_s
+        v.climb_max = self.climb_max
+        v.sink_max = self.sink_max
+        v.height_kp = self.height_kp
+        v.spinup_rate = self.spinup_rate
         v.params_changed()
 
     def reset(self) -> None:

@@ -27,7 +27,7 @@ from onboard.configparam import ConfigParam, ParamError
 from onboard.imu_horizon import ImuHorizon
 from onboard.params import Tunable, set_defaults
 from shared.frame import Frame, FrameError, RejectKind
-from shared.ids import Cmd, Module, SetpointFlag, Status, is_relay_level
+from shared.ids import Cmd, Module, SetpointFlag, Status, VerticalMode, is_relay_level
 from shared.messages import (
     ARM_MAX_POWER,
     Ack,
@@ -82,6 +82,9 @@ the vehicle). Gains stay settable in flight (range-checked), as in the seed."""
 ALWAYS_ON = frozenset({Module.I2C, Module.QUATERNION, Module.CONNECTION, Module.CONFIG_PARAM})
 """Modules that can never be disabled (the controller cannot work or talk without them)."""
 _FAILSAFE = int(SetpointFlag.FAILSAFE)
+_HOLD = int(SetpointFlag.HOLD)
+_CLIMB = int(VerticalMode.CLIMB)
+_HEIGHT = int(VerticalMode.HEIGHT)
 NEEDED_TO_ARM = (Module.MPU6050, Module.IMU_HORIZON, Module.ATTITUDE_CTRL, Module.PWM_OUT)
 
 
@@ -244,6 +247,10 @@ class FlightController:
         self.last_sp_t = 0.0
         self.setpoint: tuple[float, float, float, float, int] = (0.0, 0.0, 0.0, 0.0, 0)
         """The setpoint being flown: power, angle_x, angle_y, angle_z, flags."""
+        self.vmode = 0
+        """Its vertical mode (:class:`~shared.ids.VerticalMode`; 0 = power)."""
+        self.vtarget = 0.0
+        """Its climb rate (m/s) or height (m) in a climb / height mode."""
         self._arm_refused = False
         self._gyro_sat = False
         self._accel_sat = False
@@ -282,6 +289,7 @@ class FlightController:
         self._descending = False
         self.pwm.motors = OFF
         self.setpoint = (0.0, 0.0, 0.0, self.setpoint[3], 0)
+        self.vmode = 0
         self.checker.log(
             t,
             Module.CONNECTION if event == Event.WATCHDOG_DISARMED else Module.ATTITUDE_CTRL,
@@ -292,6 +300,10 @@ class FlightController:
     def _arm_blocker(self, sp: Setpoint, t: float) -> str | None:
         if sp.failsafe:
             return "FAILSAFE setpoint"
+        if sp.vertical:
+            return "a climb/height setpoint never arms (arm with power 0 first)"
+        if sp.hold:
+            return "HOLD setpoint"
         if sp.power >= ARM_MAX_POWER:
             return f"power {sp.power:.3f} >= {ARM_MAX_POWER}"
         mpu = self.mpu
@@ -318,6 +330,8 @@ class FlightController:
                 self._disarm(t, Event.DISARMED)
                 return
             self.setpoint = values
+            self.vmode = int(sp.mode)
+            self.vtarget = sp.target
             return
         if not sp.armed:
             self._arm_refused = False
@@ -340,6 +354,7 @@ class FlightController:
         self.att.reset()
         self.att.vertical.on_arm()
         self.setpoint = values
+        self.vmode = 0
         self.checker.log(t, Module.ATTITUDE_CTRL, Event.ARMED)
         log.info("armed")
 
@@ -436,8 +451,14 @@ class FlightController:
                 power = vert.descent_power(power, dt)
             else:  # descent_rate 0: the old fixed-power failsafe (no vertical control)
                 power = min(power, conn.failsafe_power)
-        elif self._descending:
-            self._descending = False
+        else:
+            if self._descending:
+                self._descending = False
+            vmode = self.vmode
+            if vmode or flags & _HOLD:
+                power, sx, sy = self._vertical_power(power, sx, sy, flags, vmode, dt)
+            elif vert.loop_on:
+                vert.stop_loop()
         vert.update(q, accel, dt, True, power)
         if vert.touchdown and self._descending:
             self._disarm(t, Event.LANDED_DISARMED)
@@ -450,6 +471,26 @@ class FlightController:
             out = (idle, idle, idle, idle)
         pwm.motors = out
         return out
+
+    def _vertical_power(
+        self, power: float, sx: float, sy: float, flags: int, vmode: int, dt: float
+    ) -> tuple[float, float, float]:
+        """The collective (and tilt) of a climb / height setpoint or a HOLD.
+
+        HOLD (a v3 relay's link hold): level, climb rate 0 in the air; on the ground the
+        setpoint's power (the last the pilot commanded) as it was. Climb / height: the
+        vertical loop, never above the setpoint's power (its ceiling) nor motor_max.
+        """
+        vert = self.att.vertical
+        pwm = self.pwm
+        if flags & _HOLD:
+            if not vert.airborne:
+                vert.stop_loop()
+                return power, 0.0, 0.0
+            return vert.climb_power(0.0, pwm.motor_max, dt, 0.0), 0.0, 0.0
+        vz_sp = vert.height_rate(self.vtarget) if vmode == _HEIGHT else self.vtarget
+        cap = power if power < pwm.motor_max else pwm.motor_max
+        return vert.climb_power(vz_sp, cap, dt, 0.0), sx, sy
 
     # ------------------------------------------------------------------ connection
 
@@ -471,7 +512,7 @@ class FlightController:
             msg = from_frame(frame)
         except FrameError as exc:
             self.checker.log(t, Module.CONNECTION, Event.BAD_REQUEST)
-            if frame.cmd == Cmd.SETPOINT:
+            if frame.cmd in (Cmd.SETPOINT, Cmd.SETPOINT_V):
                 self.counters["bad_setpoints"] += 1
                 log.warning("bad SETPOINT dropped: %s", exc)
                 return None
@@ -617,6 +658,7 @@ class FlightController:
         self.failsafe = False
         self._descending = False
         self._arm_refused = False
+        self.vmode = 0
         self.checker.clear()
         self.checker.log(t, Module.CONNECTION, Event.RESET)
         log.info("reset")

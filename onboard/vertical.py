@@ -31,6 +31,14 @@ estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
 * **failsafe descent**: a vertical-speed PI around the hover thrust that flies
   ``-descent_rate`` (half of it in the last 3 m of estimated height); the
   firmware caps its power at the FAILSAFE setpoint's.
+* **vertical modes** (SETPOINT_V climb / height, the HOLD flag; docs/ONBOARD.md
+  "Vertical control"): the same vertical-speed PI flies a climb rate, limited to
+  ``climb_max`` up and ``sink_max`` down; a height setpoint is a climb rate
+  ``height_kp × error`` (so a height step flies at the limits, then slows
+  exponentially onto the target); HOLD is climb rate 0. On the ground the
+  collective spins up from idle at ``spinup_rate`` (power per second) and the
+  integrator is held, so nothing leaps off the ground; a climb ≤ 0 or a height
+  at the take-off point keeps the motors idle there.
 
 Plain float attributes, updated once per control period (500 Hz): this runs in
 the lockstep simulator's inner loop.
@@ -94,11 +102,17 @@ MIN_COS_TILT = 0.7
 """Tilt compensation of the collective stops at ~45°."""
 
 
+GROUND_HEIGHT_M = 0.05
+"""A height setpoint at or below this (m above the take-off point) on the ground: stay down."""
+
+
 class Vertical:
-    """Vertical speed/height estimate, hover learner, land detector, descent controller.
+    """Vertical speed/height estimate, hover learner, land detector, descent controller,
+    and the vertical loop of the climb / height / HOLD setpoints.
 
     Parameters (set by ATTITUDE_CTRL's ``params_changed``): ``descent_rate``,
-    ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``.
+    ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``,
+    ``climb_max``, ``sink_max``, ``height_kp``, ``spinup_rate``.
     """
 
     def __init__(self) -> None:
@@ -108,6 +122,10 @@ class Vertical:
         self.vz_kp = 2.0
         self.vz_ki = 1.0
         self.land_time_s = 0.5
+        self.climb_max = 1.5
+        self.sink_max = 1.0
+        self.height_kp = 1.0
+        self.spinup_rate = 0.5
         self.reset()
 
     def reset(self) -> None:
@@ -134,6 +152,10 @@ class Vertical:
         self.cos_tilt = 1.0
         self.touchdown = False
         """Set on the step the land detector declared a touchdown (airborne -> landed)."""
+        self.vz_target = 0.0
+        """The vertical loop's climb rate command (m/s), last step it ran."""
+        self.loop_on = False
+        self._spin = 0.0
 
     def params_changed(self) -> None:
         if not self.learned_s:
@@ -152,6 +174,8 @@ class Vertical:
         h = self.hover
         self._p2 = h * h
         self._fz = 1.0
+        self.loop_on = False
+        self._spin = 0.0
 
     def update(self, q: Quat, accel: Vec3, dt: float, armed: bool, power: float) -> None:
         """One control period: ``accel`` in g (body), ``power`` the collective flown."""
@@ -235,13 +259,18 @@ class Vertical:
 
     def start_descent(self) -> None:
         self._vi = 0.0
+        self.loop_on = False
 
     def descent_power(self, cap: float, dt: float) -> float:
         """The collective of the failsafe descent (at most ``cap``)."""
         rate = self.descent_rate
         if self.height < FINAL_HEIGHT_M:
             rate *= FINAL_RATE_FRACTION  # the last 3 m: half the speed
-        err = -rate - self.vz
+        return self._vz_power(-rate, cap, dt)
+
+    def _vz_power(self, vz_sp: float, cap: float, dt: float) -> float:
+        """The vertical-speed PI about the hover thrust: the collective for ``vz_sp``."""
+        err = vz_sp - self.vz
         vi = self._vi + self.vz_ki * err * dt
         lim = DESCENT_I_LIMIT
         vi = lim if vi > lim else (-lim if vi < -lim else vi)
@@ -264,3 +293,45 @@ class Vertical:
                 vi = self._vi  # at the cap: no integration upwards (anti-windup)
         self._vi = vi
         return p
+
+    def stop_loop(self) -> None:
+        """The setpoint went back to power mode: the vertical loop starts afresh next time."""
+        self.loop_on = False
+
+    def climb_power(self, vz_sp: float, cap: float, dt: float, idle: float) -> float:
+        """The collective that flies climb rate ``vz_sp`` (m/s, up), at most ``cap``.
+
+        Airborne: the vertical-speed PI, ``vz_sp`` limited to -sink_max..climb_max. On the
+        ground: ``idle`` while ``vz_sp`` <= 0 (the motors idle, nothing to descend to);
+        upwards, the collective spins up from ``idle`` at ``spinup_rate`` per second with
+        the integrator held (the vehicle cannot move yet) until the PI asks for less:
+        the vehicle lifts off when the thrust passes its weight, never with a leap.
+        """
+        up = self.climb_max
+        down = -self.sink_max
+        vz_sp = up if vz_sp > up else (down if vz_sp < down else vz_sp)
+        self.vz_target = vz_sp
+        if not self.loop_on:
+            self.loop_on = True
+            self._vi = 0.0
+            self._spin = idle
+        if not self.airborne:
+            self._vi = 0.0
+            if vz_sp <= 0.0:
+                self._spin = idle
+                return idle
+            p = self._vz_power(vz_sp, cap, dt)
+            self._vi = 0.0
+            spin = self._spin + self.spinup_rate * dt
+            if spin < p:
+                p = spin
+            self._spin = p
+            return p
+        self._spin = idle
+        return self._vz_power(vz_sp, cap, dt)
+
+    def height_rate(self, height_sp: float) -> float:
+        """The climb rate a height setpoint asks for (before the climb/sink limits)."""
+        if not self.airborne and height_sp <= GROUND_HEIGHT_M:
+            return 0.0
+        return self.height_kp * (height_sp - self.height)

@@ -370,6 +370,13 @@ class BetaflightBackend:
             log.warning("not a quadlink frame for the controller: %s", exc)
             return False
         if isinstance(msg, Setpoint):
+            if msg.vertical:
+                # Betaflight here holds no height (docs/BETAFLIGHT.md "Vertical modes"): a
+                # climb/height setpoint is dropped, never turned into a throttle
+                self.dropped["vertical_setpoint"] += 1
+                self.checker.log(self._t(), Module.CONNECTION, Event.BAD_REQUEST)
+                log.warning("climb/height setpoint dropped: Betaflight cannot hold height")
+                return False
             self.on_setpoint(msg, t_in)
             return self.link.up
         if not self.link.up:

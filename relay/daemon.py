@@ -288,6 +288,8 @@ class Relay:
                 frame_bytes, counter = cur.session.open(data)  # tag, replay, stale
             frame = decode_frame(frame_bytes)
             msg = from_frame(frame)
+            if type(msg) is Setpoint and msg.hold:  # HOLD is relay -> controller only
+                raise FrameError(RejectKind.BAD_VALUE, "HOLD setpoint from the ground station")
         except FrameError as exc:
             self._reject(exc.kind)
             return

@@ -1,4 +1,4 @@
-"""The one table of numeric identifiers of wire protocol v2.
+"""The one table of numeric identifiers of wire protocol v2 (and its v3 additions).
 
 Every id that appears on the wire is defined here and nowhere else:
 command ids, status codes, module ids, setpoint flags, parameter types,
@@ -33,6 +33,8 @@ class Cmd(IntEnum):
     LIST_CHECKER = 0x0A
     REQUEST_MEASUREMENT = 0x0B
     SETPOINT = 0x10
+    SETPOINT_V = 0x11
+    """Protocol v3: a SETPOINT with a vertical mode (PROTOCOL.md section 8)."""
     RELAY_STATUS = 0x20
     HELLO = 0x21
     CHALLENGE = 0x22
@@ -73,9 +75,23 @@ class SetpointFlag(IntFlag):
     NONE = 0
     ARM = 0x01
     FAILSAFE = 0x02
+    HOLD = 0x04
+    """Protocol v3, relay -> controller only (a link hold): level, hold the height."""
 
 
-SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE | SetpointFlag.HOLD)
+
+
+class VerticalMode(IntEnum):
+    """SETPOINT_V ``mode`` byte (PROTOCOL.md section 8): what ``value`` means.
+
+    POWER is the plain SETPOINT (0x10; never inside a SETPOINT_V frame)."""
+
+    POWER = 0
+    CLIMB = 1
+    """``value`` = vertical speed in m/s, up positive."""
+    HEIGHT = 2
+    """``value`` = height in m above the take-off point (the controller's estimate)."""
 
 
 class ParamType(IntEnum):

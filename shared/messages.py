@@ -20,6 +20,8 @@ Argument layouts (little-endian; f32 = IEEE-754 binary32)::
     LIST_PARAM                  | module u8 | [first u8, default 0] |
     OUTPUT                      | module u8 | count u8 | f32 x count |
     SETPOINT                    | power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |
+    SETPOINT_V (v3)             | power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |
+                                | mode u8 | target f32 |             (decodes to a Setpoint)
     RELAY_STATUS                | state u8 | serial_up u8 | uptime_ms u32 | rx_accepted u32 |
                                 | rx_rejected u32 | serial_tx_frames u32 | serial_rx_frames u32 |
                                 | failsafe_count u32 |
@@ -61,6 +63,7 @@ from shared.ids import (
     RelayState,
     SetpointFlag,
     Status,
+    VerticalMode,
 )
 
 MAX_FLOATS = (MAX_ARGS_LEN - 2) // 4  # 124 f32 values after module and count
@@ -71,6 +74,7 @@ MAX_TILT_DEG = 90.0
 _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
 _SETPOINT = struct.Struct("<ffffB")
+_SETPOINT_V_TAIL = struct.Struct("<Bf")
 _RELAY_STATUS = struct.Struct("<BBIIIIII")
 _CHECKER_ENTRY = struct.Struct("<IBH")
 
@@ -333,14 +337,34 @@ this (PROTOCOL.md 2); at or below it the vehicle counts as idle on the ground (a
 disarms at once, the disarm button works, the land detector counts it as at rest)."""
 
 
+MAX_CLIMB_MPS = 10.0
+"""Largest |climb rate| a SETPOINT_V may carry (m/s); the controller limits it further."""
+MAX_HEIGHT_M = 500.0
+"""Largest height a SETPOINT_V may carry (m above the take-off point; 0 = the take-off
+point itself: a SETPOINT_V height is never below it)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Setpoint(Message):
-    """``| power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |`` (17 bytes).
+    """A setpoint; its vertical ``mode`` decides the frame (PROTOCOL.md sections 2 and 8).
+
+    Power mode (the default), SETPOINT 0x10, v2::
+
+        | power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 |          (17 bytes)
+
+    Climb or height mode, SETPOINT_V 0x11, v3::
+
+        | power f32 | angle_x f32 | angle_y f32 | angle_z f32 | flags u8 | mode u8 | target f32 |
+                                                                                   (22 bytes)
 
     power in 0..1, angles in degrees (|angle_x|, |angle_y| <= 90, angle_z in
-    -180..180), flags = :class:`~shared.ids.SetpointFlag`. Constructing or
-    decoding one with a non-finite or out-of-range value fails: a bad setpoint
-    never reaches a motor. A SETPOINT is never answered.
+    -180..180), flags = :class:`~shared.ids.SetpointFlag`. In a SETPOINT_V ``power`` is
+    the ceiling of the collective the controller's vertical loop may command, ``mode``
+    a :class:`~shared.ids.VerticalMode` other than POWER and ``target`` the climb rate
+    (m/s, up, ``|target| <= MAX_CLIMB_MPS``) or the height (m above the take-off point,
+    0..MAX_HEIGHT_M). A power-mode setpoint has ``target`` 0 and encodes as the v2 frame
+    byte for byte. Constructing or decoding one with a non-finite or out-of-range value
+    fails: a bad setpoint never reaches a motor. A setpoint is never answered.
     """
 
     CMD = Cmd.SETPOINT
@@ -349,9 +373,11 @@ class Setpoint(Message):
     angle_y: float = 0.0
     angle_z: float = 0.0
     flags: int = 0
+    mode: VerticalMode = VerticalMode.POWER
+    target: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("power", "angle_x", "angle_y", "angle_z"):
+        for name in ("power", "angle_x", "angle_y", "angle_z", "target"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"setpoint {name} is not a finite number")
         if not 0.0 <= self.power <= 1.0:
@@ -363,6 +389,21 @@ class Setpoint(Message):
             raise ValueError(f"setpoint angle_z {self.angle_z} outside -180..180")
         if self.flags & ~SETPOINT_FLAGS_MASK or self.flags < 0:
             raise ValueError(f"setpoint flags {self.flags:#x} has reserved bits set")
+        mode = self.mode
+        if mode not in VerticalMode._value2member_map_:
+            raise ValueError(f"setpoint vertical mode {mode} unknown")
+        if mode == VerticalMode.POWER:
+            if self.target != 0.0:
+                raise ValueError("a power-mode setpoint has no target")
+        elif mode == VerticalMode.CLIMB:
+            if abs(self.target) > MAX_CLIMB_MPS:
+                raise ValueError(f"setpoint climb {self.target} m/s beyond ±{MAX_CLIMB_MPS:g}")
+        elif not 0.0 <= self.target <= MAX_HEIGHT_M:
+            raise ValueError(f"setpoint height {self.target} m outside 0..{MAX_HEIGHT_M:g}")
+
+    @property
+    def cmd(self) -> int:
+        return int(Cmd.SETPOINT if self.mode == VerticalMode.POWER else Cmd.SETPOINT_V)
 
     @property
     def armed(self) -> bool:
@@ -372,14 +413,39 @@ class Setpoint(Message):
     def failsafe(self) -> bool:
         return bool(self.flags & SetpointFlag.FAILSAFE)
 
+    @property
+    def hold(self) -> bool:
+        return bool(self.flags & SetpointFlag.HOLD)
+
+    @property
+    def vertical(self) -> bool:
+        """True for a climb or height setpoint (SETPOINT_V)."""
+        return self.mode != VerticalMode.POWER
+
     def encode_args(self) -> bytes:
-        return _SETPOINT.pack(self.power, self.angle_x, self.angle_y, self.angle_z, self.flags)
+        base = _SETPOINT.pack(self.power, self.angle_x, self.angle_y, self.angle_z, self.flags)
+        if self.mode == VerticalMode.POWER:
+            return base
+        return base + _SETPOINT_V_TAIL.pack(int(self.mode), self.target)
 
     @classmethod
     def decode_args(cls, args: bytes) -> Self:
         _expect_len(args, _SETPOINT.size, "SETPOINT")
         try:
             return cls(*_SETPOINT.unpack(args))
+        except ValueError as exc:
+            raise _bad(RejectKind.BAD_VALUE, str(exc)) from None
+
+    @classmethod
+    def decode_v_args(cls, args: bytes) -> Self:
+        """The args of a SETPOINT_V frame (0x11): mode POWER there is a bad value."""
+        _expect_len(args, _SETPOINT.size + _SETPOINT_V_TAIL.size, "SETPOINT_V")
+        mode, target = _SETPOINT_V_TAIL.unpack_from(args, _SETPOINT.size)
+        if mode == VerticalMode.POWER or mode not in VerticalMode._value2member_map_:
+            raise _bad(RejectKind.BAD_VALUE, f"SETPOINT_V: vertical mode {mode}")
+        try:
+            power, ax, ay, az, flags = _SETPOINT.unpack_from(args)
+            return cls(power, ax, ay, az, flags, VerticalMode(mode), target)
         except ValueError as exc:
             raise _bad(RejectKind.BAD_VALUE, str(exc)) from None
 
@@ -795,7 +861,8 @@ REQUESTS: dict[int, type[Message]] = {
         Join,
     )
 }
-"""Request classes by command id."""
+REQUESTS[Cmd.SETPOINT_V] = Setpoint
+"""Request classes by command id (SETPOINT_V, v3, decodes to a :class:`Setpoint` too)."""
 
 RESPONSE_TYPES: dict[int, type[Message]] = {
     Cmd.RESET: Ack,
@@ -851,6 +918,8 @@ def from_frame(frame: Frame) -> Message:
             raise _bad(
                 RejectKind.BAD_STATUS, f"request {frame.cmd:#04x} with status {frame.status}"
             )
+        if frame.cmd == Cmd.SETPOINT_V:
+            return Setpoint.decode_v_args(frame.args)
         return req.decode_args(frame.args)
     base = frame.base_cmd
     if base == Cmd.JOIN:

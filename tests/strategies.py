@@ -1,4 +1,4 @@
-"""Hypothesis strategies for every message of wire protocol v2."""
+"""Hypothesis strategies for every message of wire protocol v2 (and v3's SETPOINT_V)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from shared import messages as m
 from shared.frame import MAX_ARGS_LEN, Frame
-from shared.ids import Cmd, ParamType, RelayState, Status
+from shared.ids import Cmd, ParamType, RelayState, Status, VerticalMode
 
 u8 = st.integers(0, 255)
 u16 = st.integers(0, 0xFFFF)
@@ -21,14 +21,38 @@ def _f32_in(lo: float, hi: float) -> st.SearchStrategy[float]:
     return st.floats(lo, hi, width=32, allow_nan=False, allow_infinity=False)
 
 
-setpoints = st.builds(
+power_setpoints = st.builds(
     m.Setpoint,
     power=_f32_in(0.0, 1.0),
     angle_x=_f32_in(-90.0, 90.0),
     angle_y=_f32_in(-90.0, 90.0),
     angle_z=_f32_in(-180.0, 180.0),
-    flags=st.integers(0, 3),
+    flags=st.integers(0, 7),
 )
+vertical_setpoints = st.one_of(
+    st.builds(
+        m.Setpoint,
+        power=_f32_in(0.0, 1.0),
+        angle_x=_f32_in(-90.0, 90.0),
+        angle_y=_f32_in(-90.0, 90.0),
+        angle_z=_f32_in(-180.0, 180.0),
+        flags=st.integers(0, 7),
+        mode=st.just(VerticalMode.CLIMB),
+        target=_f32_in(-m.MAX_CLIMB_MPS, m.MAX_CLIMB_MPS),
+    ),
+    st.builds(
+        m.Setpoint,
+        power=_f32_in(0.0, 1.0),
+        angle_x=_f32_in(-90.0, 90.0),
+        angle_y=_f32_in(-90.0, 90.0),
+        angle_z=_f32_in(-180.0, 180.0),
+        flags=st.integers(0, 7),
+        mode=st.just(VerticalMode.HEIGHT),
+        target=_f32_in(0.0, m.MAX_HEIGHT_M),
+    ),
+)
+"""SETPOINT_V (0x11, protocol v3): climb and height setpoints."""
+setpoints = st.one_of(power_setpoints, vertical_setpoints)
 
 param_infos = st.one_of(
     st.builds(m.ParamInfo, u8, st.just(ParamType.F32), f32, names),

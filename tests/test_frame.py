@@ -16,7 +16,16 @@ from shared.frame import (
     decode_frame,
     encode_frame,
 )
-from shared.ids import Cmd, Module, ParamType, Status, base_cmd, is_relay_level, is_response
+from shared.ids import (
+    Cmd,
+    Module,
+    ParamType,
+    Status,
+    VerticalMode,
+    base_cmd,
+    is_relay_level,
+    is_response,
+)
 from shared.stream import StreamDecoder
 
 
@@ -76,7 +85,13 @@ def test_id_helpers() -> None:
         (Frame(cmd=Cmd.ENABLE_DEVICE), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.SET_CONFIG, args=b"\x05\x03\x00"), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.SETPOINT, args=bytes(16)), RejectKind.SHORT_ARGS),
-        (Frame(cmd=Cmd.SETPOINT, args=bytes(16) + b"\x04"), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.SETPOINT, args=bytes(16) + b"\x08"), RejectKind.BAD_VALUE),
+        (Frame(cmd=Cmd.SETPOINT, args=bytes(22)), RejectKind.LONG_ARGS),
+        (Frame(cmd=Cmd.SETPOINT_V, args=bytes(17)), RejectKind.SHORT_ARGS),
+        (Frame(cmd=Cmd.SETPOINT_V, args=bytes(23)), RejectKind.LONG_ARGS),
+        (Frame(cmd=Cmd.SETPOINT_V, args=bytes(22)), RejectKind.BAD_VALUE),  # mode 0 = power
+        (Frame(cmd=Cmd.SETPOINT_V, args=bytes(17) + b"\x03" + bytes(4)), RejectKind.BAD_VALUE),
+        (Frame(cmd=0x91), RejectKind.UNKNOWN_CMD),  # SETPOINT_V is never answered
         (Frame(cmd=Cmd.OUTPUT, args=b"\x06\x02" + bytes(4)), RejectKind.SHORT_ARGS),
         (Frame(cmd=Cmd.LIST_PARAM, args=b"\x05\x00\x00"), RejectKind.LONG_ARGS),
         (Frame(cmd=0x85, args=b"\x03\x01"), RejectKind.SHORT_ARGS),
@@ -100,7 +115,7 @@ def test_message_layer_rejects(frame: Frame, kind: RejectKind) -> None:
         {"power": 0.5, "angle_x": 91.0},
         {"power": 0.5, "angle_y": math.inf},
         {"power": 0.5, "angle_z": 181.0},
-        {"power": 0.5, "flags": 4},
+        {"power": 0.5, "flags": 8},
     ],
 )
 def test_bad_setpoints_cannot_be_built_or_decoded(values: dict[str, float]) -> None:
@@ -183,3 +198,46 @@ def test_buffer_stays_bounded() -> None:
     assert dec.buffered <= 3
     dec.feed(bytes.fromhex("57c9b7a5ff01") + bytes(10_000))  # length 511, never valid
     assert dec.buffered < MAX_FRAME_LEN
+
+
+@pytest.mark.parametrize(
+    ("mode", "target"),
+    [
+        (1, math.nan),
+        (1, m.MAX_CLIMB_MPS * 1.01),
+        (1, -m.MAX_CLIMB_MPS * 1.01),
+        (2, -0.5),
+        (2, m.MAX_HEIGHT_M + 1.0),
+        (2, math.inf),
+    ],
+)
+def test_bad_vertical_setpoints_cannot_be_built_or_decoded(mode: int, target: float) -> None:
+    """SETPOINT_V range checks at decode: a bad climb rate or height is a bad frame."""
+    import struct
+
+    with pytest.raises(ValueError):
+        m.Setpoint(0.5, mode=VerticalMode(mode), target=target)
+    args = struct.pack("<ffffBBf", 0.5, 0.0, 0.0, 0.0, 1, mode, target)
+    with pytest.raises(FrameError) as exc:
+        m.from_frame(Frame(cmd=Cmd.SETPOINT_V, args=args))
+    assert exc.value.kind == RejectKind.BAD_VALUE
+
+
+def test_power_setpoint_keeps_the_v2_frame_and_vertical_ones_use_0x11() -> None:
+    sp = m.Setpoint(0.5, 1.0, -2.0, 3.0, 1)
+    assert sp.cmd == Cmd.SETPOINT and len(sp.encode_args()) == 17
+    assert m.encode(sp, 7) == encode_frame(
+        Frame(Cmd.SETPOINT, 7, 0, struct_pack_setpoint(0.5, 1.0, -2.0, 3.0, 1))
+    )
+    v = m.Setpoint(1.0, 0.0, 5.0, 0.0, 1, VerticalMode.HEIGHT, 3.0)
+    assert v.cmd == Cmd.SETPOINT_V and v.vertical and len(v.encode_args()) == 22
+    assert m.decode(m.encode(v)) == v
+    assert m.Setpoint(0.5, flags=4).hold
+    with pytest.raises(ValueError):
+        m.Setpoint(0.5, target=1.0)  # a power-mode setpoint has no target
+
+
+def struct_pack_setpoint(*values: float) -> bytes:
+    import struct
+
+    return struct.pack("<ffffB", *values[:4], int(values[4]))
