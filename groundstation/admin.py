@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from groundstation.client import LinkClient, UnexpectedResponse
+from groundstation.tables import VerticalAbility
 from shared.ids import CheckerEvent, Module, ParamType
 from shared.messages import (
     Ack,
@@ -226,6 +227,17 @@ async def controller_failsafe(client: LinkClient) -> dict[str, float]:
     """The controller's CONNECTION failsafe parameters (one LIST_PARAM read), by name."""
     params = await list_params(client, int(Module.CONNECTION))
     return {p.name: float(p.value) for p in params if p.name in FAILSAFE_PARAMS}
+
+
+async def controller_vertical(client: LinkClient) -> VerticalAbility:
+    """What the controller flies besides powers, from its ATTITUDE_CTRL parameters
+    (docs/PROTOCOL.md section 8): ``climb_max``/``sink_max`` listed = climb and height
+    setpoints; ``descent_rate`` > 0 = it lands itself (the ``land`` row)."""
+    params = {p.name: float(p.value) for p in await list_params(client, int(Module.ATTITUDE_CTRL))}
+    lands = params.get("descent_rate", 0.0) > 0.0
+    if "climb_max" in params and "sink_max" in params:
+        return VerticalAbility(params["climb_max"], params["sink_max"], lands)
+    return VerticalAbility(lands=lands, why_not="the controller cannot hold height (no climb_max)")
 
 
 def failsafe_differences(

@@ -266,6 +266,13 @@ def cmd_check(args: Options) -> int:
 
     result = preflight(table, args.seed)
     print(f"  {result.summary()}")
+    if table.vertical:  # per row: where the vertical rows took it (true height)
+        for r in result.rows:
+            down = ", landed" if r.landed and r.what == "land" else ""
+            print(
+                f"  line {r.line:<4d} {r.what:12s} height {r.start_m:.1f} -> {r.end_m:.1f} m "
+                f"(top {r.top_m:.1f}){down}"
+            )
     problem = result.problem()
     if problem is not None:
         _err(f"{path}: {problem}")
@@ -293,7 +300,9 @@ def cmd_fly(args: Options) -> int:
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
     return asyncio.run(
-        fly_session(args, key, "table", lambda: TablePilot(table), str(path), preflight=pre)
+        fly_session(
+            args, key, "table", lambda: TablePilot(table), str(path), preflight=pre, table=table
+        )
     )
 
 

@@ -379,7 +379,11 @@ class FlightSession:
         except Exception as exc:  # a socket error must not stop the stream
             log.warning("setpoint not sent: %s", exc)
             return
-        self.flog.write("setpoint", seq=seq, **asdict(sp), source=cmd.source, row=cmd.row)
+        fields = asdict(sp)
+        del fields["mode"], fields["target"]
+        if sp.vertical:  # a SETPOINT_V: its mode and target (power-mode records as in v2)
+            fields.update(mode=sp.mode.name.lower(), target=sp.target)
+        self.flog.write("setpoint", seq=seq, **fields, source=cmd.source, row=cmd.row)
         if sp.armed and not self.last_sp.armed:
             self.flog.event("arm_requested", cmd.source)
             if not self.controller_armed and self._arm_t is None:

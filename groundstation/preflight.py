@@ -9,8 +9,12 @@ pilot wants to know before a real flight: how high, does it come back down, how
 hard, how far does it drift.
 
 A flight passes when it ends on the ground (the vehicle is down when the table
-ends: the disarm that follows drops anything still in the air) and no touchdown is
-faster than :data:`MAX_TOUCHDOWN_MPS`.
+ends: the disarm that follows drops anything still in the air), no touchdown is
+faster than :data:`MAX_TOUCHDOWN_MPS`, and a ``land`` row brings the vehicle down
+(the controller disarmed on touchdown) within its duration. Climb and height rows fly
+as SETPOINT_V, a land row as the ground station's landing (the abort's ARM|FAILSAFE
+setpoint; once the controller has disarmed, disarm setpoints), as the table pilot
+flies them. Per row it reports the true height reached (highest, and at the row's end).
 """
 
 from __future__ import annotations
@@ -18,8 +22,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from groundstation.tables import Table
+from groundstation.flight import abort_power, abort_setpoint
+from groundstation.tables import Row, RowKind, Table
 from onboard.sim import Simulation
+from onboard.vertical import FINAL_HEIGHT_M, FINAL_RATE_FRACTION
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
@@ -34,6 +40,32 @@ SETPOINT_HZ = 10.0
 _ARM = int(SetpointFlag.ARM)
 
 
+LAND_MARGIN_S = 2.0
+"""A land row's duration needs this beyond the descent itself (touchdown, disarm)."""
+
+
+def land_time_s(height_m: float, descent_rate: float) -> float:
+    """How long the controller's landing from ``height_m`` takes (descent_rate, half of
+    it in the last FINAL_HEIGHT_M), plus :data:`LAND_MARGIN_S`."""
+    h = max(0.0, height_m)
+    slow = min(h, FINAL_HEIGHT_M)
+    return (h - slow) / descent_rate + slow / (descent_rate * FINAL_RATE_FRACTION) + LAND_MARGIN_S
+
+
+@dataclass(frozen=True, slots=True)
+class RowReport:
+    """What one row did in the simulation (true heights above the take-off point)."""
+
+    line: int
+    what: str
+    """The row's power column (``50 %``, ``climb 0.5``, ``3 m``, ``land``)."""
+    start_m: float
+    top_m: float
+    end_m: float
+    landed: bool
+    """The controller was disarmed (on the ground) when the row ended."""
+
+
 @dataclass(frozen=True, slots=True)
 class PreflightResult:
     max_height_m: float
@@ -45,13 +77,32 @@ class PreflightResult:
     """The fastest arrival on the ground (m/s); after the table for a vehicle left up."""
     left_ground: bool
     ends_on_ground: bool
+    rows: tuple[RowReport, ...] = ()
+    descent_rate: float = 1.0
+    """The simulated controller's descent_rate (m/s), for the land-row message."""
+
+    @property
+    def short_land(self) -> RowReport | None:
+        """A land row that ended with the vehicle still armed (too short)."""
+        return next((r for r in self.rows if r.what == "land" and not r.landed), None)
 
     @property
     def ok(self) -> bool:
-        return self.ends_on_ground and self.touchdown_mps <= MAX_TOUCHDOWN_MPS
+        return (
+            self.ends_on_ground
+            and self.touchdown_mps <= MAX_TOUCHDOWN_MPS
+            and self.short_land is None
+        )
 
     def problem(self) -> str | None:
         """One line saying what is wrong, or None."""
+        short = self.short_land
+        if short is not None:
+            need = land_time_s(short.start_m, self.descent_rate)
+            return (
+                f"line {short.line}: the land row is too short: it starts {short.start_m:.1f} m "
+                f"up and still flies when it ends; give it at least {math.ceil(need):g} s"
+            )
         if not self.ends_on_ground:
             return (
                 f"the table ends {self.final_height_m:.1f} m up: the disarm then drops the "
@@ -78,38 +129,77 @@ def preflight(table: Table, seed: int = 0) -> PreflightResult:
     """Fly ``table`` in lockstep with the default airframe (seed ``seed``)."""
     sim = Simulation(seed=seed)
     world = sim.world
+    fc = sim.fc
     sim.step_until(GYRO_CAL_S)
     rows = table.rows
     heading = rows[0].angle_z if rows else 0.0
     t0 = sim.t
     rows_t = t0 + ARM_TIME_S
+    last = [Setpoint(0.0, 0.0, 0.0, heading, _ARM)]
+    land_power: list[float] = []
+
+    def row_setpoint(r: Row) -> Setpoint:
+        if r.kind != RowKind.LAND:
+            return r.setpoint()
+        if not fc.armed:
+            return DISARM  # the controller disarmed on touchdown: the table pilot ends
+        if not land_power:  # the landing's ceiling, from the hover the controller reports
+            land_power.append(abort_power(last[0].power, fc.att.vertical.hover))
+        return abort_setpoint(last[0], land_power[0])
 
     def command(t: float) -> Setpoint:
         if t < rows_t - 1e-9:
-            return Setpoint(0.0, 0.0, 0.0, heading, _ARM)
+            return last[0]
         i = table.row_at(t - rows_t)
         if i is None:
-            return Setpoint(0.0, 0.0, 0.0, 0.0, 0)
-        r = rows[i]
-        return Setpoint(r.power, r.angle_x, r.angle_y, r.angle_z, _ARM)
+            return DISARM
+        sp = row_setpoint(rows[i])
+        if sp.armed and not sp.failsafe:
+            last[0] = sp
+        return sp
 
     top = 0.0
     left = False
     every = 5  # 100 Hz checks (the plant itself records the fastest touchdown)
-    for _ in sim.run(ARM_TIME_S + table.duration, command, SETPOINT_HZ, every):
+    n = len(rows)
+    start_z = [0.0] * n
+    top_z = [0.0] * n
+    end_z = [0.0] * n
+    landed = [False] * n
+    seen = [False] * n
+    for rec in sim.run(ARM_TIME_S + table.duration, command, SETPOINT_HZ, every):
         z = world.pos[2]
         if z > top:
             top = z
         if not world.on_ground:
             left = True
+        i = table.row_at(rec.t + sim.dt - rows_t)  # the row this period's end belongs to
+        if i is None:
+            continue
+        if not seen[i]:
+            seen[i] = True
+            start_z[i] = top_z[i] = z
+        if z > top_z[i]:
+            top_z[i] = z
+        end_z[i] = z
+        landed[i] = not fc.armed
+    reports = tuple(
+        RowReport(r.line, r.describe(), start_z[i], top_z[i], end_z[i], landed[i])
+        for i, r in enumerate(rows)
+    )
     fastest = world.touchdown_peak
     px, py, z_end = world.pos
     top = max(top, z_end)
     drift = math.hypot(px, py)
     ends_down = world.on_ground
     if not ends_down:  # the ground station's disarm: where does it come down?
-        for _ in sim.run(FALL_S, lambda t: Setpoint(0.0, 0.0, 0.0, 0.0, 0), SETPOINT_HZ, every):
+        for _ in sim.run(FALL_S, lambda t: DISARM, SETPOINT_HZ, every):
             if world.on_ground:
                 fastest = world.touchdown_peak
                 break
-    return PreflightResult(top, z_end, drift, fastest, left, ends_down)
+    return PreflightResult(
+        top, z_end, drift, fastest, left, ends_down, reports, fc.att.descent_rate
+    )
+
+
+DISARM = Setpoint(0.0, 0.0, 0.0, 0.0, 0)

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, RequestTimeout
-from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, FlightSession, Pilot
+from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_USAGE, FlightSession, Pilot
 from groundstation.flightlog import FlightLog, Publisher
 from groundstation.logreader import LogInvalid
 from groundstation.options import (
@@ -37,6 +37,7 @@ from shared.models import HostPort
 
 if TYPE_CHECKING:
     from groundstation.preflight import PreflightResult
+    from groundstation.tables import Table
 
 _err = err
 
@@ -202,6 +203,15 @@ async def _failsafe_settings(args: FlightOptions, link: Link) -> None:
         _err(f"warning: the controller's failsafe differs: {what}; to match: {fix}")
 
 
+async def _vertical_refusals(link: Link, table: Table) -> list[str]:
+    """The table's rows the controller cannot fly (climb/height/land), as error lines."""
+    try:
+        ability = await admin.controller_vertical(link.client)
+    except (ControllerError, RequestTimeout, admin.AdminError) as exc:
+        return [f"{table.path}: cannot read the controller's ATTITUDE_CTRL parameters ({exc})"]
+    return [str(e) for e in table.refusals(ability)]
+
+
 async def fly_session(
     opts: Options,
     key: bytes | None,
@@ -210,8 +220,14 @@ async def fly_session(
     table_name: str | None,
     runner: Callable[[FlightSession], Awaitable[int]] | None = None,
     preflight: PreflightResult | None = None,
+    table: Table | None = None,
 ) -> int:
-    """Everything a flight needs: link, log, dashboard, session, report."""
+    """Everything a flight needs: link, log, dashboard, session, report.
+
+    A ``table`` with climb, height or land rows is checked against what the controller
+    can fly (its ATTITUDE_CTRL parameters) before anything is armed: a row it cannot
+    fly refuses the whole flight (one line per row, exit 2).
+    """
     from groundstation.progress import Progress
 
     link_opts, args = opts.need_link(), opts.need_flight()
@@ -219,6 +235,13 @@ async def fly_session(
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(open_link(link_opts, key, args))
         await _failsafe_settings(args, link)  # before anything is armed
+        if table is not None and table.vertical:
+            refused = await _vertical_refusals(link, table)
+            if refused:
+                for line in refused:
+                    print(line, file=sys.stderr)
+                _err(f"{table.path}: the controller cannot fly this table; nothing was sent")
+                return EXIT_USAGE
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
         label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from groundstation.flight import EXIT_ERROR, Command, controller_word
-from groundstation.tables import Table
+from groundstation.flight import EXIT_ERROR, Command, abort_power, abort_setpoint, controller_word
+from groundstation.tables import RowKind, Table
 from shared.ids import RelayState, SetpointFlag
 from shared.messages import RelayStatus, Setpoint
 
@@ -42,6 +42,11 @@ class TablePilot:
         """The controller logged ARMED (set by the session through :meth:`arm_result`)."""
         self.rows_start: float | None = None
         """Stream time of the first row: the arming time, or later if arming took longer."""
+        self.landed = False
+        """A land row ended with the controller's touchdown: the table is done."""
+        self._last = Setpoint(0.0)
+        self._land_sp: Setpoint | None = None
+        self._session: FlightSession | None = None
 
     @property
     def arm_end_s(self) -> float:
@@ -65,10 +70,13 @@ class TablePilot:
     def arm_result(self, session: FlightSession, confirmed: bool, message: str) -> None:
         if confirmed:
             self.confirmed = True
+            self._session = session  # a land row's ceiling uses its telemetry (hover)
         else:
             session.fail(message, EXIT_ERROR)
 
     def command(self, t: float) -> Command | None:
+        if self.landed:
+            return None  # the controller landed and disarmed: end (disarm setpoints)
         arm = int(SetpointFlag.ARM)
         if self.rows_start is None:
             if t < self.arm_time_s - 1e-9 or not self.confirmed:
@@ -80,9 +88,23 @@ class TablePilot:
             return None
         r = self.table.rows[i]
         self.row = i
-        return Command(Setpoint(r.power, r.angle_x, r.angle_y, r.angle_z, arm), "table", i)
+        if r.kind == RowKind.LAND:
+            # the controller's own landing (PROTOCOL.md 8): the abort's ARM|FAILSAFE
+            # setpoint, level, at descent_rate; it disarms on touchdown, which ends the table
+            if self._land_sp is None:
+                hover = self._session.hover if self._session is not None else None
+                self._land_sp = abort_setpoint(self._last, abort_power(self._last.power, hover))
+            return Command(self._land_sp, "table", i)
+        sp = r.setpoint()
+        self._last = sp
+        return Command(sp, "table", i)
 
     def controller_fault(self, session: FlightSession, disarmed: bool, message: str) -> None:
+        i = self.row
+        if disarmed and i is not None and self.table.rows[i].kind == RowKind.LAND:
+            self.landed = True  # a land row's touchdown: what was asked for, not a fault
+            session.flog.event("landed", f"land row (line {self.table.rows[i].line}): {message}")
+            return
         self.aborted_by_relay = True
         session.start_abort(message)
         if disarmed:
@@ -115,6 +137,7 @@ class TablePilot:
             "next_rows": [
                 [round(r.power_pct, 3), r.angle_x, r.angle_y, r.angle_z, r.duration] for r in nxt
             ],
+            **({"next_kinds": [r.describe() for r in nxt]} if self.table.vertical else {}),
         }
 
     def housekeeping(self, session: FlightSession, t: float) -> None:

@@ -10,6 +10,10 @@ Format (docs/GROUNDSTATION.md, "Tables")::
 * the header row is required; the five names in any order, any case, spaces allowed;
 * ``power`` in percent 0..100 (``%`` optional); ``|angle_x|``, ``|angle_y|`` <= the
   maximum tilt (default 30 deg); ``angle_z`` in -180..180; ``duration`` > 0 s;
+* or, in the power column, a vertical row (docs/OPERATOR.md "Tables"): ``land`` (the
+  controller descends at its descent_rate and disarms on touchdown; level; it ends the
+  table; its duration is the longest the descent may take), ``climb V`` (V m/s, signed)
+  or ``H m`` (a height in metres above the take-off point, go there and hold it);
 * a trailing ``°`` / ``deg`` on angles and ``s`` on durations is accepted (the seed's
   table prints them), nothing else.
 
@@ -26,8 +30,11 @@ import io
 import math
 import re
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 
+from shared.ids import SetpointFlag, VerticalMode
+from shared.messages import MAX_CLIMB_MPS, MAX_HEIGHT_M, Setpoint
 from shared.models import DEFAULT_MAX_TILT_DEG
 
 COLUMNS = ("power", "angle_x", "angle_y", "angle_z", "duration")
@@ -44,6 +51,20 @@ LINE_BREAK_RE = re.compile(r"\r\n|\r|\n")
 """Line breaks as editors count them (str.splitlines also splits on \\x0b, \\x0c, \\u2028 …)."""
 FRACTION_MAX_PCT = 1.0
 """A table whose powers are all <= this (percent) was almost surely written in 0..1."""
+CLIMB_RE = re.compile(r"climb\s+(\S+?)(?:\s*m/s)?", re.IGNORECASE)
+HEIGHT_RE = re.compile(r"(\S+?)\s*m", re.IGNORECASE)
+VERTICAL_POWER = 1.0
+"""The power of a climb/height setpoint (SETPOINT_V): the ceiling of the controller's
+vertical loop; the controller's own limits (motor_max, the climb/sink limits) apply."""
+
+
+class RowKind(Enum):
+    """What a row's power column says."""
+
+    POWER = "power"
+    CLIMB = "climb"
+    HEIGHT = "height"
+    LAND = "land"
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,7 +101,12 @@ class TableInvalid(Exception):
 
 @dataclass(frozen=True, slots=True)
 class Row:
-    """One validated row: power 0..1, angles in degrees, duration in seconds."""
+    """One validated row: power 0..1, angles in degrees, duration in seconds.
+
+    ``kind`` says what the power column held: a power (``power``), ``climb V``
+    (``target`` = V m/s), ``H m`` (``target`` = H m) or ``land``; ``power`` is 0 for the
+    vertical kinds.
+    """
 
     line: int
     power: float
@@ -88,10 +114,54 @@ class Row:
     angle_y: float
     angle_z: float
     duration: float
+    kind: RowKind = RowKind.POWER
+    target: float = 0.0
 
     @property
     def power_pct(self) -> float:
         return self.power * 100.0
+
+    @property
+    def vertical(self) -> bool:
+        """A climb, height or land row (not a power)."""
+        return self.kind != RowKind.POWER
+
+    def describe(self) -> str:
+        """The power column as the operator wrote it, normalised (``50 %``, ``climb 0.5``,
+        ``3 m``, ``land``)."""
+        if self.kind == RowKind.POWER:
+            return f"{self.power_pct:g} %"
+        if self.kind == RowKind.CLIMB:
+            return f"climb {self.target:g}"
+        if self.kind == RowKind.HEIGHT:
+            return f"{self.target:g} m"
+        return "land"
+
+    def setpoint(self) -> Setpoint:
+        """The ARM setpoint of a power, climb or height row (a land row has its own: the
+        ground station's landing, :func:`groundstation.flight.abort_setpoint`)."""
+        arm = int(SetpointFlag.ARM)
+        if self.kind == RowKind.POWER:
+            return Setpoint(self.power, self.angle_x, self.angle_y, self.angle_z, arm)
+        if self.kind == RowKind.LAND:
+            raise ValueError("a land row is flown as the controller's own landing")
+        mode = VerticalMode.CLIMB if self.kind == RowKind.CLIMB else VerticalMode.HEIGHT
+        return Setpoint(
+            VERTICAL_POWER, self.angle_x, self.angle_y, self.angle_z, arm, mode, self.target
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class VerticalAbility:
+    """What the controller flies besides powers (from its ATTITUDE_CTRL parameters:
+    docs/PROTOCOL.md section 8): climb/height rows within ``climb_max`` / ``sink_max``
+    (None: none at all), and ``land`` rows (it lands itself at ``descent_rate``)."""
+
+    climb_max: float | None = None
+    sink_max: float | None = None
+    lands: bool = False
+    why_not: str = "the controller cannot hold height"
+    """The one-line reason for a controller without climb/height modes."""
 
 
 @dataclass(frozen=True)
@@ -138,11 +208,39 @@ class Table:
         return []
 
     def extremes(self) -> dict[str, tuple[float, float]]:
-        """(min, max) per column; power in percent."""
+        """(min, max) per column; power in percent, over the power rows (none: left out)."""
         out: dict[str, tuple[float, float]] = {}
         for col in COLUMNS:
-            vals = [r.power_pct if col == "power" else getattr(r, col) for r in self.rows]
+            rows = [r for r in self.rows if col != "power" or not r.vertical]
+            if not rows:
+                continue
+            vals = [r.power_pct if col == "power" else getattr(r, col) for r in rows]
             out[col] = (min(vals), max(vals))
+        return out
+
+    @property
+    def vertical(self) -> bool:
+        """Any climb, height or land row."""
+        return any(r.vertical for r in self.rows)
+
+    def refusals(self, ability: VerticalAbility) -> list[TableError]:
+        """The rows the controller cannot fly (``FILE:LINE: power: ...``), each once."""
+        out: list[TableError] = []
+        for r in self.rows:
+            if r.kind == RowKind.LAND and not ability.lands:
+                why = "the controller does not land itself (no descent_rate)"
+                out.append(TableError(self.path, r.line, "power", f"land: {why}"))
+            elif r.kind in (RowKind.CLIMB, RowKind.HEIGHT):
+                up, down = ability.climb_max, ability.sink_max
+                if up is None or down is None:
+                    msg = f"{r.describe()}: {ability.why_not}"
+                    out.append(TableError(self.path, r.line, "power", msg))
+                elif r.kind == RowKind.CLIMB and not -down <= r.target <= up:
+                    msg = (
+                        f"climb {r.target:g} m/s beyond the controller's limits "
+                        f"(-{down:g} .. {up:g} m/s: sink_max, climb_max)"
+                    )
+                    out.append(TableError(self.path, r.line, "power", msg))
         return out
 
 
@@ -167,6 +265,35 @@ def _number(text: str, suffixes: tuple[str, ...]) -> float:
     return v
 
 
+def _vertical(cell: str) -> tuple[RowKind, float]:
+    """The power column's vertical forms: ``land``, ``climb V``, ``H m``; else POWER."""
+    text = cell.strip()
+    low = text.lower()
+    if low == "land":
+        return RowKind.LAND, 0.0
+    m = CLIMB_RE.fullmatch(text)
+    if m is not None:
+        try:
+            v = _number(m.group(1), ())
+        except ValueError:
+            raise ValueError(f"climb {m.group(1)!r}: not a number (m/s, e.g. climb -0.5)") from None
+        if abs(v) > MAX_CLIMB_MPS:
+            raise ValueError(f"climb {v:g} m/s beyond ±{MAX_CLIMB_MPS:g} m/s")
+        return RowKind.CLIMB, v
+    if low.startswith("climb"):
+        raise ValueError(f"{text!r}: a climb row is 'climb V' (m/s, signed, e.g. climb -0.5)")
+    m = HEIGHT_RE.fullmatch(text)
+    if m is not None and not low.endswith("/s"):
+        try:
+            h = _number(m.group(1), ())
+        except ValueError:
+            raise ValueError(f"{text!r}: a height row is 'H m' (e.g. 3 m)") from None
+        if not 0.0 <= h <= MAX_HEIGHT_M:
+            raise ValueError(f"{h:g} m outside 0..{MAX_HEIGHT_M:g} m (above the take-off point)")
+        return RowKind.HEIGHT, h
+    return RowKind.POWER, 0.0
+
+
 def parse_table(
     text: str, path: str = "<table>", max_tilt: float = DEFAULT_MAX_TILT_DEG
 ) -> tuple[Table | None, list[TableError]]:
@@ -178,6 +305,8 @@ def parse_table(
 
     header: dict[str, int] | None = None
     rows: list[Row] = []
+    landed_at: int | None = None
+    after_land = False
     lines = split_lines(text)
     for lineno, raw in enumerate(lines, start=1):
         if not raw.strip() or raw.lstrip().startswith("#"):
@@ -214,15 +343,41 @@ def parse_table(
             err(lineno, "row", f"{len(cells)} cells, expected {len(COLUMNS)}")
             continue
         values: dict[str, float] = {}
+        kind = RowKind.POWER
+        target = 0.0
         for col in COLUMNS:
             cell = cells[header[col]]
+            if col == "power":
+                try:
+                    kind, target = _vertical(cell)
+                except ValueError as exc:
+                    err(lineno, col, str(exc))
+                    continue
+                if kind != RowKind.POWER:
+                    values[col] = 0.0
+                    continue
             sufs = {"power": ("%",), "duration": ("s",)}.get(col, ("°", "deg"))
             try:
                 values[col] = _number(cell, sufs)
             except ValueError:
                 err(lineno, col, f"{cell.strip()!r} is not a number")
         bad = False
-        if "power" in values and not 0.0 <= values["power"] <= MAX_POWER_PCT:
+        if kind == RowKind.LAND:
+            for col in ("angle_x", "angle_y"):
+                if values.get(col, 0.0) != 0.0:
+                    err(lineno, col, "a land row is level (the controller levels to land)")
+                    bad = True
+        if landed_at is not None:
+            if not after_land:
+                err(
+                    lineno, "row", f"a land row (line {landed_at}) ends the table: nothing after it"
+                )
+            after_land = True
+            bad = True
+        if kind == RowKind.LAND and landed_at is None:
+            landed_at = lineno
+        in_range = 0.0 <= values.get("power", 0.0) <= MAX_POWER_PCT
+        if kind == RowKind.POWER and not in_range:
             err(lineno, "power", f"{values['power']:g} % outside 0..100")
             bad = True
         for col in ("angle_x", "angle_y"):
@@ -250,6 +405,8 @@ def parse_table(
                 angle_y=values["angle_y"],
                 angle_z=values["angle_z"],
                 duration=values["duration"],
+                kind=kind,
+                target=target,
             )
         )
     if header is None:
