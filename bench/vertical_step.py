@@ -9,8 +9,9 @@ Per seed (default airframe, sensor noise and motor vibration on):
   height estimate and the plant's true height (relative to its value before the step);
 * **hold**: the next ``--hold`` seconds at 3 m: the largest deviation of the estimate
   from 3 m, and how far the true height moved (the estimate's drift: no barometer);
-* **climb rate**: climb +1.0 m/s for 3 s, then -0.5 m/s for 4 s: mean and RMS of the
-  true vertical speed minus the command after the first second of each;
+* **climb rate**: a fresh flight, 5 s at 2 m, then climb +1.0 m/s for 3 s and -0.5 m/s
+  for 4 s: mean and RMS of the true vertical speed minus the command after the first
+  second of each, and the RMS of the estimate's;
 * **attitude**: a 5° step on angle_x while holding height (height mode) against the same
   step at a fixed hover power (power mode, as bench/sim_step.py): rise, overshoot.
 """
@@ -78,15 +79,21 @@ def run_seed(seed: int, hold_s: float) -> dict[str, float]:
         zs.append(r.position[2])
     out["hold_est"] = dev
     out["hold_true_move"] = max(abs(z - z1) for z in zs)
-    # climb rate tracking
+    # climb rate tracking (a fresh flight: 5 s at 2 m first)
+    sim = armed_sim(seed)
+    v = sim.fc.att.vertical
+    for _ in sim.run(5.0, lambda t: height(2.0), every=1000):
+        pass
     for rate, secs in ((1.0, 3.0), (-0.5, 4.0)):
-        errs = []
+        errs, eerrs = [], []
         t0 = sim.t
         for r in sim.run(secs, lambda t, rate=rate: climb(rate), every=5):
             if r.t - t0 >= 1.0:
                 errs.append(sim.world.vel[2] - rate)
-        out[f"climb_{rate:+g}_mean"] = statistics.fmean(errs)
-        out[f"climb_{rate:+g}_rms"] = math.sqrt(statistics.fmean(e * e for e in errs))
+                eerrs.append(v.vz - rate)
+        out[f"climb_{rate:+g}_true_mean"] = statistics.fmean(errs)
+        out[f"climb_{rate:+g}_true_rms"] = math.sqrt(statistics.fmean(e * e for e in errs))
+        out[f"climb_{rate:+g}_est_rms"] = math.sqrt(statistics.fmean(e * e for e in eerrs))
     # attitude: 5 deg step on angle_x, height mode vs power mode
     for label in ("height", "power"):
         sim = armed_sim(seed)

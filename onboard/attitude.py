@@ -131,7 +131,7 @@ class AttitudeCtrl:
         Tunable("land_time_s", 0.5, 0.1, 5.0, "s", "touchdown: still, below hover this long"),
         Tunable("climb_max", 1.5, 0.1, 5.0, "m/s", "vertical modes: fastest climb"),
         Tunable("sink_max", 1.0, 0.1, 5.0, "m/s", "vertical modes: fastest descent"),
-        Tunable("height_kp", 1.0, 0.1, 5.0, "1/s", "height mode: m/s of climb per m of error"),
+        Tunable("height_kp", 0.8, 0.1, 5.0, "1/s", "height mode: m/s of climb per m of error"),
         Tunable("spinup_rate", 0.5, 0.05, 5.0, "1/s", "vertical modes: ground spin-up, power/s"),
     )
 

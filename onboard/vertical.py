@@ -124,7 +124,7 @@ class Vertical:
         self.land_time_s = 0.5
         self.climb_max = 1.5
         self.sink_max = 1.0
-        self.height_kp = 1.0
+        self.height_kp = 0.8
         self.spinup_rate = 0.5
         self.reset()
 
@@ -268,8 +268,13 @@ class Vertical:
             rate *= FINAL_RATE_FRACTION  # the last 3 m: half the speed
         return self._vz_power(-rate, cap, dt)
 
-    def _vz_power(self, vz_sp: float, cap: float, dt: float) -> float:
-        """The vertical-speed PI about the hover thrust: the collective for ``vz_sp``."""
+    def _vz_power(self, vz_sp: float, cap: float, dt: float, hold_i: bool = False) -> float:
+        """The vertical-speed PI about the hover thrust: the collective for ``vz_sp``.
+
+        ``hold_i``: no integration while the acceleration command is at a limit in the
+        direction of the error (the vertical modes; the failsafe descent integrates on, as
+        measured in docs/PERFORMANCE.md).
+        """
         err = vz_sp - self.vz
         vi = self._vi + self.vz_ki * err * dt
         lim = DESCENT_I_LIMIT
@@ -277,8 +282,12 @@ class Vertical:
         a = self.vz_kp * err + vi
         if a > DESCENT_ACC_UP:
             a = DESCENT_ACC_UP
+            if hold_i and err > 0.0:
+                vi = self._vi
         elif a < -DESCENT_ACC_DOWN:
             a = -DESCENT_ACC_DOWN
+            if hold_i and err < 0.0:
+                vi = self._vi
         c = self.cos_tilt
         if c < MIN_COS_TILT:
             c = MIN_COS_TILT
@@ -320,7 +329,7 @@ class Vertical:
             if vz_sp <= 0.0:
                 self._spin = idle
                 return idle
-            p = self._vz_power(vz_sp, cap, dt)
+            p = self._vz_power(vz_sp, cap, dt, True)
             self._vi = 0.0
             spin = self._spin + self.spinup_rate * dt
             if spin < p:
@@ -328,7 +337,7 @@ class Vertical:
             self._spin = p
             return p
         self._spin = idle
-        return self._vz_power(vz_sp, cap, dt)
+        return self._vz_power(vz_sp, cap, dt, True)
 
     def height_rate(self, height_sp: float) -> float:
         """The climb rate a height setpoint asks for (before the climb/sink limits)."""
