@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+from collections.abc import Callable
 
 from onboard.sim import Simulation
 from onboard.steptest import step_metrics
@@ -39,6 +40,10 @@ def height(h: float, ax: float = 0.0) -> Setpoint:
 
 def climb(v: float) -> Setpoint:
     return Setpoint(1.0, 0.0, 0.0, 0.0, ARM, VerticalMode.CLIMB, v)
+
+
+def constant(sp: Setpoint) -> Callable[[float], Setpoint]:
+    return lambda t: sp
 
 
 def armed_sim(seed: int) -> Simulation:
@@ -87,7 +92,7 @@ def run_seed(seed: int, hold_s: float) -> dict[str, float]:
     for rate, secs in ((1.0, 3.0), (-0.5, 4.0)):
         errs, eerrs = [], []
         t0 = sim.t
-        for r in sim.run(secs, lambda t, rate=rate: climb(rate), every=5):
+        for r in sim.run(secs, constant(climb(rate)), every=5):
             if r.t - t0 >= 1.0:
                 errs.append(sim.world.vel[2] - rate)
                 eerrs.append(v.vz - rate)
@@ -97,19 +102,14 @@ def run_seed(seed: int, hold_s: float) -> dict[str, float]:
     # attitude: 5 deg step on angle_x, height mode vs power mode
     for label in ("height", "power"):
         sim = armed_sim(seed)
-        v = sim.fc.att.vertical
         for _ in sim.run(8.0, lambda t: height(2.0), every=1000):
             pass
         p = sim.fc.power
         before = [attitude_angles(sim.world.q)[0]]
         t0 = sim.t
         ts, ys = [], []
-        fn = (
-            (lambda t: height(2.0, 5.0))
-            if label == "height"
-            else (lambda t, p=p: Setpoint(p, 5.0, 0.0, 0.0, ARM))
-        )
-        for r in sim.run(3.0, fn, every=1):
+        step = height(2.0, 5.0) if label == "height" else Setpoint(p, 5.0, 0.0, 0.0, ARM)
+        for r in sim.run(3.0, constant(step), every=1):
             ts.append(r.t - t0)
             ys.append(attitude_angles(r.true_q)[0] - before[0])
         m = step_metrics(ts, ys, 5.0)

@@ -37,7 +37,8 @@ def errors_of(body: str) -> list[str]:
 
 def test_the_power_column_takes_land_climb_and_height() -> None:
     t = table_of(
-        "3 m,0,0,0,5\nClimb -0.5,0,5,0,2\nclimb +1 m/s,0,0,0,1\n2.5m,0,0,10,2\n50%,0,0,0,1\nLAND,0,0,0,8\n"
+        "3 m,0,0,0,5\nClimb -0.5,0,5,0,2\nclimb +1 m/s,0,0,0,1\n"
+        "2.5m,0,0,10,2\n50%,0,0,0,1\nLAND,0,0,0,8\n"
     )
     kinds = [(r.kind, r.target) for r in t.rows]
     assert kinds == [
@@ -98,8 +99,10 @@ def test_a_land_row_ends_the_table() -> None:
 def test_rows_the_controller_cannot_fly_are_named() -> None:
     t = table_of("50,0,0,0,1\n3 m,0,0,0,5\nclimb 2,0,0,0,1\nclimb -0.5,0,0,0,1\nland,0,0,0,8\n")
     assert [str(e) for e in t.refusals(QUAD_SIM)] == [
-        "t.csv:4: power: climb 2 m/s beyond the controller's limits (-1 .. 1.5 m/s: "
-        "sink_max, climb_max)"
+        (
+            "t.csv:4: power: climb 2 m/s beyond the controller's limits (-1 .. 1.5 m/s: "
+            "sink_max, climb_max)"
+        )
     ]
     assert [str(e) for e in t.refusals(BETAFLIGHT)] == [
         "t.csv:3: power: 3 m: the controller cannot hold height (no climb_max)",

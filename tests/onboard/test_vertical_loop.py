@@ -5,6 +5,8 @@ Generous bounds; the tuned numbers are measured by bench/vertical_step.py
 
 from __future__ import annotations
 
+import itertools
+
 from onboard.checker import Event
 from onboard.sim import Simulation
 from shared.frame import Frame
@@ -63,7 +65,7 @@ def test_height_setpoint_spins_up_lifts_off_and_holds_its_height() -> None:
         powers.append(sim.fc.power)
     assert sim.world.on_ground, "no leap off the ground: it spins up first"
     assert max(powers) <= 0.5 * 0.4 + 0.01  # spinup_rate 0.5/s
-    assert all(b >= a for a, b in zip(powers, powers[1:], strict=False))
+    assert all(b >= a for a, b in itertools.pairwise(powers))
     top = 0.0
     for _ in sim.run(8.0, lambda t: height(2.0), every=10):
         top = max(top, v.height)
@@ -78,7 +80,7 @@ def test_climb_rate_is_tracked_and_a_descent_stops_on_the_ground() -> None:
     v = sim.fc.att.vertical
     for _ in sim.run(6.0, lambda t: height(3.0), every=1000):
         pass
-    for rec in sim.run(3.0, lambda t: climb(1.0), every=50):
+    for _rec in sim.run(3.0, lambda t: climb(1.0), every=50):
         pass
     assert abs(v.vz - 1.0) < 0.15 and abs(sim.world.vel[2] - 1.0) < 0.3
     for _ in sim.run(14.0, lambda t: climb(-0.5), every=50):
