@@ -23,7 +23,7 @@ from groundstation.config import CONFIG_ENV, FIELDS, ConfigError, load_config
 from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, EXIT_USAGE
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.options import PROG, VERSION, Options, UsageError, err
-from groundstation.session import check_link, fly_session, print_flight_report
+from groundstation.session import check_link, fly_session, print_flight_report, table_check
 from groundstation.sim import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
@@ -301,7 +301,13 @@ def cmd_fly(args: Options) -> int:
     pre = _preflight(args, table)  # before anything is armed
     return asyncio.run(
         fly_session(
-            args, key, "table", lambda: TablePilot(table), str(path), preflight=pre, table=table
+            args,
+            key,
+            "table",
+            lambda: TablePilot(table),
+            str(path),
+            preflight=pre,
+            vertical=table_check(table) if table.vertical else None,
         )
     )
 

@@ -16,6 +16,14 @@ Mapping file (TOML), one per device layout; see ``groundstation/mappings/*.toml`
     [buttons]       arm = 0  disarm = 1  kill = 3
     [limits]        max_tilt_deg = 20  max_yaw_rate_dps = 90  power_max = 0.8
                     power_rise_per_s = 0.5  power_fall_per_s = 1.0
+    [climb]         enabled = false  max_climb_mps = 1.0  max_sink_mps = 0.7  deadzone = 0.1
+
+``[climb] enabled = true`` (off by default, in no shipped mapping) makes the power axis a
+climb-rate stick for a controller that holds height (docs/GROUNDSTATION.md "Joystick"):
+its whole travel -1..+1 is -max_sink_mps..+max_climb_mps, the centre (± deadzone) holds
+the height; the setpoints are SETPOINT_V climb setpoints with ``power_max`` as the
+ceiling. Arming needs the stick at or below the centre, the disarm button the stick
+fully down (a descent: on the ground it idles the motors).
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared.ids import SetpointFlag
+from shared.ids import SetpointFlag, VerticalMode
 from shared.messages import ARM_MAX_POWER, Setpoint
 from shared.quaternion import wrap_deg
 from shared.settings import read_toml
@@ -97,12 +105,27 @@ class Limits(_Model):
     power_fall_per_s: Annotated[float, Field(gt=0.0)] = 1.0
 
 
+class Climb(_Model):
+    """The optional climb-rate mode of the power axis (off by default)."""
+
+    enabled: bool = False
+    max_climb_mps: Annotated[float, Field(gt=0.0, le=5.0)] = 1.0
+    max_sink_mps: Annotated[float, Field(gt=0.0, le=5.0)] = 0.7
+    deadzone: Annotated[float, Field(ge=0.0, le=0.5)] = 0.1
+    """Around the centre: hold the height."""
+
+
+CLIMB_DISARM_STICK = -0.9
+"""Climb mode: the disarm button needs the power stick at least this far down (-1..+1)."""
+
+
 class Mapping(_Model):
     name: str
     match: list[str] = []
     axes: Axes
     buttons: Buttons
     limits: Limits = Limits()
+    climb: Climb = Climb()
 
     def matches(self, device_name: str) -> bool:
         low = device_name.lower()
@@ -265,6 +288,9 @@ class Sticks:
     yaw_rate: float
     angle_z: float
     armed: bool
+    climb: float | None = None
+    """Climb mode: the commanded climb rate (m/s; None in power mode or while the first
+    setpoints after arming still go out at power 0)."""
 
 
 class StickPilot:
@@ -330,6 +356,14 @@ class StickPilot:
         if button == b.disarm:
             if not self.armed:
                 return Outcome(Action.NONE)
+            if self.mapping.climb.enabled:
+                if self.stick() > CLIMB_DISARM_STICK:
+                    return Outcome(
+                        Action.DISARM_REFUSED, "climb mode: hold the stick fully down (or use kill)"
+                    )
+                self.armed = False
+                self.power = 0.0
+                return Outcome(Action.DISARMED, "disarm button")
             if self.power > DISARM_POWER_MAX or self.target_power() > DISARM_POWER_MAX:
                 return Outcome(Action.DISARM_REFUSED, "lower the power to zero first (or use kill)")
             self.armed = False
@@ -364,7 +398,25 @@ class StickPilot:
         pm = self.mapping.axes.power
         if self.device is None or pm.id not in self.raw:
             return 0.0
+        if self.mapping.climb.enabled:
+            return 0.0 if self.climb_target() <= 0.0 else self.mapping.limits.power_max
         return power_of(self.raw[pm.id], pm) * self.mapping.limits.power_max
+
+    def stick(self) -> float:
+        """The power axis, -1..+1 (inverted as mapped; 0 when unseen or no device)."""
+        pm = self.mapping.axes.power
+        if self.device is None or pm.id not in self.raw:
+            return 0.0
+        v = self.raw[pm.id]
+        if not math.isfinite(v):
+            return 0.0
+        return max(-1.0, min(1.0, -v if pm.invert else v))
+
+    def climb_target(self) -> float:
+        """Climb mode: the climb rate the power stick asks for (m/s, up; centre = 0)."""
+        c = self.mapping.climb
+        v = shape(self.stick(), c.deadzone, 0.0)
+        return v * (c.max_climb_mps if v > 0.0 else c.max_sink_mps)
 
     def centred(self) -> bool:
         return all(self._shaped(n) == 0.0 for n in ("angle_x", "angle_y", "yaw"))
@@ -398,11 +450,15 @@ class StickPilot:
             ay = self._shaped("angle_y") * lim.max_tilt_deg
             yaw = self._shaped("yaw") * lim.max_yaw_rate_dps
             target = self.target_power()
+        climb: float | None = None
         if self.armed:
             if self._armed_t is None:
                 self._armed_t = t
             if t - self._armed_t < ARM_HOLD_S:
                 self.power = 0.0
+            elif self.mapping.climb.enabled:
+                self.power = lim.power_max  # the ceiling; the controller flies the climb
+                climb = self.climb_target()
             else:
                 self.power = slew(
                     self.power, target, dt, lim.power_rise_per_s, lim.power_fall_per_s
@@ -410,11 +466,21 @@ class StickPilot:
             self.heading = wrap_deg(self.heading + yaw * dt)
         else:
             self.power = 0.0
-        return Sticks(self.power, ax, ay, yaw, self.heading, self.armed)
+        return Sticks(self.power, ax, ay, yaw, self.heading, self.armed, climb)
 
     def setpoint(self, s: Sticks) -> Setpoint:
         if not s.armed:
             return Setpoint(0.0, 0.0, 0.0, s.angle_z, 0)
+        if s.climb is not None:
+            return Setpoint(
+                min(1.0, max(0.0, s.power)),
+                s.angle_x,
+                s.angle_y,
+                s.angle_z,
+                int(SetpointFlag.ARM),
+                VerticalMode.CLIMB,
+                s.climb,
+            )
         return Setpoint(
             min(1.0, max(0.0, s.power)), s.angle_x, s.angle_y, s.angle_z, int(SetpointFlag.ARM)
         )

@@ -37,6 +37,7 @@ from groundstation.joystick import (
 from groundstation.options import Options, UsageError
 from groundstation.schedule import Periodic
 from groundstation.session import fly_session
+from groundstation.tables import VerticalAbility
 from shared.extras import require
 from shared.ids import RelayState
 from shared.messages import RelayStatus
@@ -79,7 +80,10 @@ class JoystickPilot:
     def command(self, t: float) -> Command | None:
         s = self.sticks.sticks(t)
         if self.flog is not None:
-            self.flog.write("sticks", **asdict(s))
+            rec = asdict(s)
+            if not self.sticks.mapping.climb.enabled:
+                del rec["climb"]  # power mode: the record as before
+            self.flog.write("sticks", **rec)
         return Command(self.sticks.setpoint(s), "joystick", None)
 
     def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
@@ -270,18 +274,51 @@ async def fly(args: Options, key: bytes | None, mapping: Mapping | None) -> int:
                 "groundstation joystick --keyboard (Ctrl-C quits)"
             )
         b = sticks.mapping.buttons
-        _say(
-            f"joystick: arm = button {b.arm} (power at zero, sticks centred), "
-            f"disarm = {b.disarm}, KILL = {b.kill}; Ctrl-C lands"
-        )
+        if sticks.mapping.climb.enabled:
+            _say(
+                "joystick: climb mode (power stick: climb rate, centre holds the height); "
+                f"arm = button {b.arm} (stick at or below centre, sticks centred), "
+                f"disarm = {b.disarm} (stick fully down), KILL = {b.kill}; Ctrl-C lands"
+            )
+        else:
+            _say(
+                f"joystick: arm = button {b.arm} (power at zero, sticks centred), "
+                f"disarm = {b.disarm}, KILL = {b.kill}; Ctrl-C lands"
+            )
         return await run_with_input(session, inp)
 
     try:
         return await fly_session(
-            args, key, "joystick", lambda: JoystickPilot(sticks), None, runner=runner
+            args,
+            key,
+            "joystick",
+            lambda: JoystickPilot(sticks),
+            None,
+            runner=runner,
+            vertical=climb_check(sticks.mapping) if sticks.mapping.climb.enabled else None,
         )
     finally:
         pg.quit()
+
+
+def climb_check(m: Mapping) -> Callable[[VerticalAbility], list[str]]:
+    """Climb mode needs a controller that holds height, and its limits to cover the stick's."""
+
+    def check(ability: VerticalAbility) -> list[str]:
+        up, down = ability.climb_max, ability.sink_max
+        if up is None or down is None:
+            return [f"mapping {m.name!r}: climb mode: {ability.why_not}"]
+        c = m.climb
+        if c.max_climb_mps > up or c.max_sink_mps > down:
+            msg = (
+                f"mapping {m.name!r}: climb mode: max_climb_mps {c.max_climb_mps:g} / "
+                f"max_sink_mps {c.max_sink_mps:g} beyond the controller's climb_max {up:g} / "
+                f"sink_max {down:g}"
+            )
+            return [msg]
+        return []
+
+    return check
 
 
 async def list_devices(duration_s: float | None = None) -> int:

@@ -37,7 +37,7 @@ from shared.models import HostPort
 
 if TYPE_CHECKING:
     from groundstation.preflight import PreflightResult
-    from groundstation.tables import Table
+    from groundstation.tables import Table, VerticalAbility
 
 _err = err
 
@@ -203,13 +203,22 @@ async def _failsafe_settings(args: FlightOptions, link: Link) -> None:
         _err(f"warning: the controller's failsafe differs: {what}; to match: {fix}")
 
 
-async def _vertical_refusals(link: Link, table: Table) -> list[str]:
-    """The table's rows the controller cannot fly (climb/height/land), as error lines."""
+VerticalCheck = Callable[["VerticalAbility"], list[str]]
+"""What a flight needs of the controller's vertical modes: the error lines (empty = ok)."""
+
+
+async def _vertical_refusals(link: Link, check: VerticalCheck) -> list[str]:
+    """The lines refusing a flight the controller cannot fly (climb/height/land)."""
     try:
         ability = await admin.controller_vertical(link.client)
     except (ControllerError, RequestTimeout, admin.AdminError) as exc:
-        return [f"{table.path}: cannot read the controller's ATTITUDE_CTRL parameters ({exc})"]
-    return [str(e) for e in table.refusals(ability)]
+        return [f"cannot read the controller's ATTITUDE_CTRL parameters ({exc})"]
+    return check(ability)
+
+
+def table_check(table: Table) -> VerticalCheck:
+    """A table's vertical rows against the controller (:meth:`Table.refusals`)."""
+    return lambda ability: [str(e) for e in table.refusals(ability)]
 
 
 async def fly_session(
@@ -220,13 +229,13 @@ async def fly_session(
     table_name: str | None,
     runner: Callable[[FlightSession], Awaitable[int]] | None = None,
     preflight: PreflightResult | None = None,
-    table: Table | None = None,
+    vertical: VerticalCheck | None = None,
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report.
 
-    A ``table`` with climb, height or land rows is checked against what the controller
-    can fly (its ATTITUDE_CTRL parameters) before anything is armed: a row it cannot
-    fly refuses the whole flight (one line per row, exit 2).
+    ``vertical`` (a table with climb, height or land rows, a joystick in climb mode) is
+    checked against what the controller can fly (its ATTITUDE_CTRL parameters) before
+    anything is armed: anything it cannot fly refuses the flight (one line each, exit 2).
     """
     from groundstation.progress import Progress
 
@@ -235,12 +244,13 @@ async def fly_session(
     async with contextlib.AsyncExitStack() as stack:
         link = await stack.enter_async_context(open_link(link_opts, key, args))
         await _failsafe_settings(args, link)  # before anything is armed
-        if table is not None and table.vertical:
-            refused = await _vertical_refusals(link, table)
+        if vertical is not None:
+            refused = await _vertical_refusals(link, vertical)
             if refused:
                 for line in refused:
                     print(line, file=sys.stderr)
-                _err(f"{table.path}: the controller cannot fly this table; nothing was sent")
+                what = table_name or mode
+                _err(f"{what}: the controller cannot fly this; nothing was sent")
                 return EXIT_USAGE
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
