@@ -151,3 +151,35 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     assert max(r["true_angles"][0] for r in truth) > 2.0, "the tilt key never tilted it"
     assert truth[-1]["pos"][2] < 0.05
     assert not _msp_port_open(), "the SITL is still running"
+
+
+@pytest.mark.betaflight_sitl
+@pytest.mark.timeout(400)
+async def test_a_height_table_is_refused_before_anything_spins(tmp_path: Path) -> None:
+    """Betaflight here holds no height (docs/BETAFLIGHT.md "Vertical modes"): a table with
+    height, climb or land rows is refused once the link is up, before any ARM setpoint."""
+    binary = sitl_binary()
+    table = tmp_path / "h.csv"
+    table.write_text("power,angle_x,angle_y,angle_z,duration\n2 m,0,0,0,3\nland,0,0,0,5\n")
+    logs = tmp_path / "flights"
+    rc, out, err = await run_in(
+        tmp_path,
+        "fly",
+        str(table),
+        "--sim",
+        "--fc",
+        "betaflight",
+        "--sitl",
+        str(binary),
+        "--log",
+        str(logs),
+        "--no-plot",
+        timeout_s=360,  # quad-sim may wait for another SITL run's machine-wide lock
+    )
+    assert rc == EXIT_USAGE, out + err
+    assert f"{table}:2: power: 2 m: the controller cannot hold height (no climb_max)" in err
+    assert f"{table}:3: power: land: the controller does not land itself" in err
+    assert "the controller cannot fly this; nothing was sent" in err
+    assert not list(logs.glob("*.jsonl")), "refused before the flight log (nothing armed)"
+    assert not leftovers(tmp_path)
+    assert not _msp_port_open(), "the SITL is still running"
