@@ -102,6 +102,8 @@ MIN_COS_TILT = 0.7
 """Tilt compensation of the collective stops at ~45°."""
 
 
+LIFT_THRUST_FRACTION = 0.8
+"""Above this fraction of the hover thrust a vertical-mode spin-up counts as lifting off."""
 GROUND_HEIGHT_M = 0.05
 """A height setpoint at or below this (m above the take-off point) on the ground: stay down."""
 
@@ -154,8 +156,14 @@ class Vertical:
         """Set on the step the land detector declared a touchdown (airborne -> landed)."""
         self.vz_target = 0.0
         """The vertical loop's climb rate command (m/s), last step it ran."""
+        self.lifting = False
+        """The vertical loop is taking off: its spin-up is past LIFT_THRUST_FRACTION of the
+        hover thrust, so the vehicle may be moving although still counted as landed; the
+        ground leak stops (it would eat the first part of the climb: the estimate then
+        under-reads the speed for the whole flight). Power-mode flights never set it."""
         self.loop_on = False
         self._spin = 0.0
+        self.lifting = False
 
     def params_changed(self) -> None:
         if not self.learned_s:
@@ -176,6 +184,7 @@ class Vertical:
         self._fz = 1.0
         self.loop_on = False
         self._spin = 0.0
+        self.lifting = False
 
     def update(self, q: Quat, accel: Vec3, dt: float, armed: bool, power: float) -> None:
         """One control period: ``accel`` in g (body), ``power`` the collective flown."""
@@ -209,9 +218,10 @@ class Vertical:
         self.height += vz * dt
         self.acc += (a - self.acc) * (dt / ACC_LPF_TAU_S)
         if not self.airborne:
-            k = dt / GROUND_LEAK_TAU_S
-            vz -= vz * k
-            self.height -= self.height * k
+            if not self.lifting:
+                k = dt / GROUND_LEAK_TAU_S
+                vz -= vz * k
+                self.height -= self.height * k
             if vz > LIFTOFF_VZ:
                 self.airborne = True
                 self._land_t = 0.0
@@ -306,6 +316,7 @@ class Vertical:
     def stop_loop(self) -> None:
         """The setpoint went back to power mode: the vertical loop starts afresh next time."""
         self.loop_on = False
+        self.lifting = False
 
     def climb_power(self, vz_sp: float, cap: float, dt: float, idle: float) -> float:
         """The collective that flies climb rate ``vz_sp`` (m/s, up), at most ``cap``.
@@ -328,6 +339,7 @@ class Vertical:
             self._vi = 0.0
             if vz_sp <= 0.0:
                 self._spin = idle
+                self.lifting = False
                 return idle
             p = self._vz_power(vz_sp, cap, dt, True)
             self._vi = 0.0
@@ -335,8 +347,11 @@ class Vertical:
             if spin < p:
                 p = spin
             self._spin = p
+            h = self.hover
+            self.lifting = p * p > LIFT_THRUST_FRACTION * h * h
             return p
         self._spin = idle
+        self.lifting = False
         return self._vz_power(vz_sp, cap, dt, True)
 
     def height_rate(self, height_sp: float) -> float:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from shared.envelope import Direction, generate_key, seal
 from shared.frame import MAGIC_BYTES, Frame, encode_frame
-from shared.ids import Cmd, Module, RelayState, is_relay_level
+from shared.ids import Cmd, Module, RelayState, VerticalMode, is_relay_level
 from shared.messages import (
     CurrOutput,
     Hello,
@@ -52,6 +52,8 @@ async def test_forwarding_is_byte_exact(rig: Rig) -> None:
     frames = [
         rig.ground.send(Setpoint(0.0, 0.0, 0.0, 12.5, 1), seq=1),
         rig.ground.send(RequestMeasurement(Module.MPU6050), seq=2),
+        # protocol v3's SETPOINT_V goes through as a setpoint, byte for byte
+        rig.ground.send(Setpoint(1.0, 5.0, 0.0, 12.5, 1, VerticalMode.HEIGHT, 3.0), seq=5),
         rig.ground.send(SetConfig.f32(Module.ATTITUDE_CTRL, 3, 1.25), seq=3),
         rig.ground.send(ListParam(Module.ATTITUDE_CTRL, 4), seq=4),
         rig.ground.send(CurrOutput(Module.PWM_OUT), seq=65535),
@@ -101,6 +103,8 @@ async def test_every_rejection_is_counted_and_never_on_serial(rig: Rig) -> None:
         (g.sealed(encode_frame(Frame(int(Cmd.RESET), 0, 1))), "bad_status"),
         (g.sealed(encode_frame(Frame(int(Cmd.CURR_OUTPUT)))), "short_args"),
         (g.sealed(power_too_high), "bad_value"),
+        # HOLD is relay -> controller only: from a ground station it is a bad value, as in v2
+        (g.sealed(encode(Setpoint(0.5, flags=0x05))), "bad_value"),
         (g.sealed(encode(MeasurementResponse(2, (1.0,)))), "unexpected_response"),
     ]
     g.send_raw(sealed)  # the only good one
