@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 
+from groundstation.errors import GroundStationError
 from shared.ids import SetpointFlag, VerticalMode
 from shared.messages import MAX_CLIMB_MPS, MAX_HEIGHT_M, Setpoint
 from shared.models import DEFAULT_MAX_TILT_DEG
@@ -91,7 +92,7 @@ def split_lines(text: str) -> list[str]:
     return lines
 
 
-class TableInvalid(Exception):
+class TableInvalid(GroundStationError):
     """A table with at least one error; ``errors`` lists all of them."""
 
     def __init__(self, errors: list[TableError]) -> None:
