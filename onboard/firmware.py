@@ -478,15 +478,19 @@ class FlightController:
         """The collective (and tilt) of a climb / height setpoint or a HOLD.
 
         HOLD (a v3 relay's link hold): level, climb rate 0 in the air; on the ground the
-        setpoint's power (the last the pilot commanded) as it was. Climb / height: the
-        vertical loop, never above the setpoint's power (its ceiling) nor motor_max.
+        collective it was flying (the last power the pilot commanded; after a climb /
+        height setpoint the idle or spin-up power), never above the setpoint's power.
+        Climb / height: the vertical loop, never above the setpoint's power (its ceiling)
+        nor motor_max.
         """
         vert = self.att.vertical
         pwm = self.pwm
         if flags & _HOLD:
             if not vert.airborne:
+                # on the ground: what it was flying, never more (after a SETPOINT_V the
+                # setpoint's power is the loop's ceiling, not a collective to fly)
                 vert.stop_loop()
-                return power, 0.0, 0.0
+                return (power if power < self.power else self.power), 0.0, 0.0
             return vert.climb_power(0.0, pwm.motor_max, dt, 0.0), 0.0, 0.0
         vz_sp = vert.height_rate(self.vtarget) if vmode == _HEIGHT else self.vtarget
         cap = power if power < pwm.motor_max else pwm.motor_max

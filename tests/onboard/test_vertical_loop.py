@@ -114,7 +114,9 @@ def test_hold_levels_and_stops_a_climb_in_the_air() -> None:
 
 def test_hold_on_the_ground_keeps_the_last_power() -> None:
     sim = armed()
-    hold = Setpoint(0.3, 0.0, 0.0, 0.0, ARM | HOLD)
+    for _ in sim.run(1.0, lambda t: Setpoint(0.3, 0.0, 0.0, 0.0, ARM), every=1000):
+        pass
+    hold = Setpoint(0.3, 0.0, 0.0, 0.0, ARM | HOLD)  # the relay's: the last power
     for _ in sim.run(1.0, lambda t: hold, every=1000):
         pass
     assert sim.world.on_ground and sim.fc.power == 0.3
@@ -129,3 +131,23 @@ def test_attitude_tracking_unchanged_while_the_height_loop_runs() -> None:
     ax = sim.fc.att.angles[0]
     assert 4.0 < ax < 6.0, ax
     assert abs(sim.fc.att.vertical.height - 2.0) < 0.3
+
+
+def test_hold_on_the_ground_after_a_vertical_setpoint_never_spins_up() -> None:
+    """The relay's HOLD carries the last setpoint's power: after a SETPOINT_V that is the
+    loop's ceiling (1.0), not a collective: on the ground the controller keeps idling."""
+    sim = armed()
+    for _ in sim.run(1.0, lambda t: climb(-0.5), every=1000):
+        pass
+    hold = Setpoint(1.0, 0.0, 0.0, 0.0, ARM | HOLD)
+    for _ in sim.run(2.0, lambda t: hold, every=50):
+        assert sim.fc.power == 0.0
+    assert sim.world.on_ground
+    sim = armed()
+    for _ in sim.run(0.5, lambda t: height(2.0), every=1000):  # spinning up, still down
+        pass
+    spin = sim.fc.power
+    assert 0.1 < spin < 0.3 and sim.world.on_ground
+    for _ in sim.run(2.0, lambda t: hold, every=50):
+        assert sim.fc.power <= spin
+    assert sim.world.on_ground
