@@ -23,7 +23,8 @@ climb-rate stick for a controller that holds height (docs/GROUNDSTATION.md "Joys
 its whole travel -1..+1 is -max_sink_mps..+max_climb_mps, the centre (± deadzone) holds
 the height; the setpoints are SETPOINT_V climb setpoints with ``power_max`` as the
 ceiling. Arming needs the stick at or below the centre, the disarm button the stick
-fully down (a descent: on the ground it idles the motors).
+fully down (a descent: on the ground it idles the motors) and the controller's land
+detector saying the vehicle is on the ground.
 """
 
 from __future__ import annotations
@@ -309,6 +310,9 @@ class StickPilot:
         """The active device disappeared: never take its (recentred) values again."""
         self._last_t: float | None = None
         self._armed_t: float | None = None
+        self.airborne: bool | None = None
+        """The controller's land detector (telemetry; None: not known yet). Climb mode's
+        disarm button needs it False: the stick alone cannot tell the ground."""
 
     # -------------------------------------------------------------- events
 
@@ -361,6 +365,12 @@ class StickPilot:
                 if self.stick() > CLIMB_DISARM_STICK:
                     return Outcome(
                         Action.DISARM_REFUSED, "climb mode: hold the stick fully down (or use kill)"
+                    )
+                if self.airborne is not False:
+                    return Outcome(
+                        Action.DISARM_REFUSED,
+                        "climb mode: the controller does not report the vehicle on the ground "
+                        "yet (or use kill)",
                     )
                 self.armed = False
                 self.power = 0.0

@@ -87,12 +87,13 @@ class JoystickPilot:
         return Command(self.sticks.setpoint(s), "joystick", None)
 
     def relay_state(self, session: FlightSession, status: RelayStatus, fresh: bool) -> None:
+        self.sticks.airborne = session.airborne  # climb mode's disarm (2 Hz is enough)
         # FAILSAFE: keep sending the sticks; the relay hands control back after 3 setpoints.
         if fresh and status.state == RelayState.LANDED and self.sticks.armed:
             self.sticks.relay_landed()
 
     def housekeeping(self, session: FlightSession, t: float) -> None:
-        pass
+        self.sticks.airborne = session.airborne
 
     def controller_fault(self, session: FlightSession, disarmed: bool, message: str) -> None:
         if disarmed:

@@ -77,6 +77,11 @@ def test_disarm_needs_the_stick_fully_down_kill_always_works() -> None:
     oc = p.button(7, 1)
     assert oc.action == Action.DISARM_REFUSED and "fully down" in oc.detail
     p.axis(7, 1, 1.0)
+    for airborne in (None, True):  # descending, but not known to be down: no drop
+        p.airborne = airborne
+        oc = p.button(7, 1)
+        assert oc.action == Action.DISARM_REFUSED and "on the ground" in oc.detail
+    p.airborne = False
     assert p.button(7, 1).action == Action.DISARMED and not p.armed
     p.axis(7, 1, 0.0)
     assert p.button(7, 0).action == Action.ARMED
