@@ -83,7 +83,6 @@ ALWAYS_ON = frozenset({Module.I2C, Module.QUATERNION, Module.CONNECTION, Module.
 """Modules that can never be disabled (the controller cannot work or talk without them)."""
 _FAILSAFE = int(SetpointFlag.FAILSAFE)
 _HOLD = int(SetpointFlag.HOLD)
-_CLIMB = int(VerticalMode.CLIMB)
 _HEIGHT = int(VerticalMode.HEIGHT)
 NEEDED_TO_ARM = (Module.MPU6050, Module.IMU_HORIZON, Module.ATTITUDE_CTRL, Module.PWM_OUT)
 

@@ -453,6 +453,8 @@ class Setpoint(Message):
         mode = self.mode
         if mode not in VerticalMode._value2member_map_:
             raise ValueError(f"setpoint vertical mode {mode} unknown")
+        if type(mode) is not VerticalMode:
+            object.__setattr__(self, "mode", VerticalMode(mode))  # a plain int given
         if mode == VerticalMode.POWER:
             if self.target != 0.0:
                 raise ValueError("a power-mode setpoint has no target")
