@@ -24,7 +24,10 @@ HELP: dict[str, str] = {
 
 POSITIONALS: dict[tuple[str, str], str] = {
     ("keygen", "keyfile"): "where to write the new key (mode 0600)",
-    ("check", "table"): "setpoint table (CSV: power,angle_x,angle_y,angle_z,duration)",
+    ("check", "table"): (
+        "setpoint table (CSV: power,angle_x,angle_y,angle_z,duration; power: a percent, "
+        "'3 m', 'climb 0.5' or 'land')"
+    ),
     ("fly", "table"): "setpoint table (CSV), validated whole before anything is sent",
     ("param list", "module"): "module name (any case) or id, from `groundstation modules`",
     ("param get", "module"): "module name (any case) or id, from `groundstation modules`",
@@ -46,7 +49,11 @@ EXAMPLES: dict[str, list[str]] = {
         f"groundstation fly tables/hover-test.csv {_LINK}",
     ],
     "keygen": ["groundstation keygen relay.key"],
-    "check": ["groundstation check tables/square.csv", "groundstation check my.csv --max-tilt 10"],
+    "check": [
+        "groundstation check tables/square.csv",
+        "groundstation check my.csv --max-tilt 10",
+        "groundstation check tables/tilts-3m.csv --sim   # heights per row",
+    ],
     "fly": [
         "groundstation fly tables/square.csv --sim",
         f"groundstation fly tables/hover-test.csv {_LINK} --max-tilt 10",
