@@ -475,16 +475,32 @@
     dbg.alert = title;
   }
 
+  // a vertical row's power column (height / climb / land), only in these shapes: the
+  // cell is written as HTML, so anything else from the log shows as a dash
+  const KIND_RE = /^(land|climb [+-]?[0-9]+(\.[0-9]+)?|[0-9]+(\.[0-9]+)? m)$/;
+  const powerCell = (v) => (typeof v === "string" ? (KIND_RE.test(v) ? v : "—") : f0(v, "%"));
+  function spPower(sp) {
+    if (sp.mode === "height") return num(sp.target) ? `${f1(sp.target)} m` : "—";
+    if (sp.mode === "climb") return num(sp.target) ? `climb ${f1(sp.target)}` : "—";
+    if (num(sp.flags) && sp.flags & 2) return "land"; // a table's FAILSAFE row is its land row
+    return sp.power * 100;
+  }
   function renderNextRows(p, sp) {
     const tb = $("tb-next");
     const rows = [];
     if (sp && sp.source === "table") {
-      rows.push(["now", sp.power * 100, sp.angle_x, sp.angle_y, sp.angle_z, null, true]);
+      rows.push(["now", spPower(sp), sp.angle_x, sp.angle_y, sp.angle_z, null, true]);
     }
     if (Array.isArray(p.next_rows)) {
-      p.next_rows.forEach((r, i) => { if (Array.isArray(r)) rows.push([`+${i + 1}`, r[0], r[1], r[2], r[3], r[4], false]); });
+      const kinds = Array.isArray(p.next_kinds) ? p.next_kinds : [];
+      p.next_rows.forEach((r, i) => {
+        if (!Array.isArray(r)) return;
+        const k = kinds[i];
+        const power = typeof k === "string" && !k.endsWith("%") ? k : r[0];
+        rows.push([`+${i + 1}`, power, r[1], r[2], r[3], r[4], false]);
+      });
     }
-    const html = rows.map((r) => `<tr${r[6] ? ' class="current"' : ""}><td>${r[0]}</td><td>${f0(r[1], "%")}</td><td>${f1(r[2])}</td><td>${f1(r[3])}</td><td>${f1(r[4])}</td><td>${r[5] === null ? "" : f1(r[5])}</td></tr>`).join("");
+    const html = rows.map((r) => `<tr${r[6] ? ' class="current"' : ""}><td>${r[0]}</td><td>${powerCell(r[1])}</td><td>${f1(r[2])}</td><td>${f1(r[3])}</td><td>${f1(r[4])}</td><td>${r[5] === null ? "" : f1(r[5])}</td></tr>`).join("");
     if (tb.dataset.html !== html) { tb.innerHTML = html; tb.dataset.html = html; }
   }
 
