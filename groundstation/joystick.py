@@ -290,9 +290,6 @@ class Sticks:
     yaw_rate: float
     angle_z: float
     armed: bool
-    climb: float | None = None
-    """Climb mode: the commanded climb rate (m/s; None in power mode or while the first
-    setpoints after arming still go out at power 0)."""
 
 
 class StickPilot:
@@ -310,6 +307,9 @@ class StickPilot:
         """The active device disappeared: never take its (recentred) values again."""
         self._last_t: float | None = None
         self._armed_t: float | None = None
+        self.climb: float | None = None
+        """Climb mode: the climb rate of the last :meth:`sticks` (m/s; None in power mode or
+        while the first setpoints after arming still go out at power 0)."""
         self.airborne: bool | None = None
         """The controller's land detector (telemetry; None: not known yet). Climb mode's
         disarm button needs it False: the stick alone cannot tell the ground."""
@@ -477,12 +477,13 @@ class StickPilot:
             self.heading = wrap_deg(self.heading + yaw * dt)
         else:
             self.power = 0.0
-        return Sticks(self.power, ax, ay, yaw, self.heading, self.armed, climb)
+        self.climb = climb
+        return Sticks(self.power, ax, ay, yaw, self.heading, self.armed)
 
     def setpoint(self, s: Sticks) -> Setpoint:
         if not s.armed:
             return Setpoint(0.0, 0.0, 0.0, s.angle_z, 0)
-        if s.climb is not None:
+        if self.climb is not None:
             return Setpoint(
                 min(1.0, max(0.0, s.power)),
                 s.angle_x,
@@ -490,7 +491,7 @@ class StickPilot:
                 s.angle_z,
                 int(SetpointFlag.ARM),
                 VerticalMode.CLIMB,
-                s.climb,
+                self.climb,
             )
         return Setpoint(
             min(1.0, max(0.0, s.power)), s.angle_x, s.angle_y, s.angle_z, int(SetpointFlag.ARM)

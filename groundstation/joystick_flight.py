@@ -81,8 +81,8 @@ class JoystickPilot:
         s = self.sticks.sticks(t)
         if self.flog is not None:
             rec = asdict(s)
-            if not self.sticks.mapping.climb.enabled:
-                del rec["climb"]  # power mode: the record as before
+            if self.sticks.mapping.climb.enabled:
+                rec["climb"] = self.sticks.climb  # climb mode only: power-mode records as before
             self.flog.write("sticks", **rec)
         return Command(self.sticks.setpoint(s), "joystick", None)
 
