@@ -48,6 +48,7 @@ from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from shared import bf_arming
 from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
+from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -63,6 +64,7 @@ from shared.messages import (
     Setpoint,
     failsafe_setpoint,
 )
+from shared.ranges import motors_in_range
 from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
@@ -99,6 +101,12 @@ _NOT_ARMED = frozenset(
         CheckerEvent.RESET,
     }
 )
+_DEGRADED: dict[int, str] = {
+    CheckerEvent.FC_NOT_ANSWERING: "the relay got no valid reply from the flight controller",
+    CheckerEvent.FC_SETTINGS_UNSAFE: "the relay flies level at failsafe power",
+}
+"""Faults the relay reports about a Betaflight controller while the flight goes on: each
+is logged (event ``controller_degraded``) and named in the report."""
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
 controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
@@ -456,6 +464,12 @@ class FlightSession:
         if not (self.controller_armed and self.last_sp.armed) or self.phase == Phase.DONE:
             return
         fired, disarmed = controller_faults(entries, self._fault_base)
+        for e in new_entries(entries, self._fault_base):
+            if e.code in _DEGRADED:  # flown on, but said: the report names it
+                name = CheckerEvent(e.code).name
+                msg = f"controller fault {name} at {e.time_ms} ms ({_DEGRADED[e.code]})"
+                log.warning("%s", msg)
+                self.flog.event("controller_degraded", msg)
         if entries:
             self._fault_base = entries[-1]
         if disarmed is not None:
@@ -589,6 +603,9 @@ class FlightSession:
                         "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
                     )
         elif isinstance(msg, CurrOutputResponse) and len(msg.values) >= 4:
+            if not motors_in_range(msg.values[:4]):
+                self.client.rejects[str(RejectKind.BAD_VALUE)] += 1  # never shown as measured
+                return
             self.motors = msg.values[:4]
             self.flog.write("motors", m=list(msg.values[:4]))
 
@@ -610,7 +627,13 @@ class FlightSession:
 
     def _write_link(self) -> None:
         snap = asdict(self.client.stats.snapshot())
-        self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
+        rejects = self.client.rejects
+        self.flog.write(
+            "link",
+            **snap,
+            unauthenticated=rejects["envelope"],
+            bad_value=rejects[str(RejectKind.BAD_VALUE)],
+        )
 
     def _on_status(self, st: RelayStatus) -> None:
         self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})

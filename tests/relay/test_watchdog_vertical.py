@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from relay.serial_link import is_quadlink_disarm
 from relay.watchdog import Watchdog
 from shared.ids import Cmd, RelayState, SetpointFlag, VerticalMode
-from shared.messages import Setpoint
+from shared.messages import Setpoint, encode
 
 from .test_watchdog import ARM, ARM_FS, CFG, fly, run, state
 
@@ -21,3 +22,12 @@ def test_a_climb_setpoint_feeds_the_watchdog_and_its_failsafe_is_a_v2_frame() ->
     # controller's own descent, as a plain SETPOINT
     assert fs == Setpoint(1.0, 0.0, 0.0, 30.0, ARM_FS) and fs.cmd == Cmd.SETPOINT
     assert not fs.vertical and fs.flags & SetpointFlag.FAILSAFE
+
+
+def test_a_setpoint_v_with_arm_clear_is_a_disarm_for_the_serial_queue() -> None:
+    """The serial queue writes a disarm before everything queued: a SETPOINT_V without
+    ARM disarms the controller as a SETPOINT does, so it counts as one."""
+    assert is_quadlink_disarm(encode(Setpoint(0.0)))
+    assert is_quadlink_disarm(encode(Setpoint(1.0, mode=VerticalMode.HEIGHT, target=2.0)))
+    assert not is_quadlink_disarm(encode(Setpoint(1.0, 0, 0, 0, ARM, VerticalMode.CLIMB, 1.0)))
+    assert not is_quadlink_disarm(encode(Setpoint(0.0, flags=ARM)))
