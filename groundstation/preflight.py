@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from groundstation.flight import abort_power, abort_setpoint
 from groundstation.tables import Row, RowKind, Table
 from onboard.sim import Simulation
-from onboard.vertical import FINAL_HEIGHT_M, FINAL_RATE_FRACTION
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
@@ -44,14 +43,6 @@ LAND_MARGIN_S = 2.0
 """A land row's duration needs this beyond the descent itself (touchdown, disarm)."""
 
 
-def land_time_s(height_m: float, descent_rate: float) -> float:
-    """How long the controller's landing from ``height_m`` takes (descent_rate, half of
-    it in the last FINAL_HEIGHT_M), plus :data:`LAND_MARGIN_S`."""
-    h = max(0.0, height_m)
-    slow = min(h, FINAL_HEIGHT_M)
-    return (h - slow) / descent_rate + slow / (descent_rate * FINAL_RATE_FRACTION) + LAND_MARGIN_S
-
-
 @dataclass(frozen=True, slots=True)
 class RowReport:
     """What one row did in the simulation (true heights above the take-off point)."""
@@ -64,6 +55,9 @@ class RowReport:
     end_m: float
     landed: bool
     """The controller was disarmed (on the ground) when the row ended."""
+    need_s: float = 0.0
+    """A land row: how long the controller's landing from ``start_m`` takes (its
+    descent_rate, half of it in the last 3 m) plus :data:`LAND_MARGIN_S`."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,8 +72,6 @@ class PreflightResult:
     left_ground: bool
     ends_on_ground: bool
     rows: tuple[RowReport, ...] = ()
-    descent_rate: float = 1.0
-    """The simulated controller's descent_rate (m/s), for the land-row message."""
 
     @property
     def short_land(self) -> RowReport | None:
@@ -98,7 +90,7 @@ class PreflightResult:
         """One line saying what is wrong, or None."""
         short = self.short_land
         if short is not None:
-            need = land_time_s(short.start_m, self.descent_rate)
+            need = short.need_s
             return (
                 f"line {short.line}: the land row is too short: it starts {short.start_m:.1f} m "
                 f"up and still flies when it ends; give it at least {math.ceil(need):g} s"
@@ -184,7 +176,17 @@ def preflight(table: Table, seed: int = 0) -> PreflightResult:
         end_z[i] = z
         landed[i] = not fc.armed
     reports = tuple(
-        RowReport(r.line, r.describe(), start_z[i], top_z[i], end_z[i], landed[i])
+        RowReport(
+            r.line,
+            r.describe(),
+            start_z[i],
+            top_z[i],
+            end_z[i],
+            landed[i],
+            fc.att.vertical.landing_s(start_z[i]) + LAND_MARGIN_S
+            if r.kind == RowKind.LAND
+            else 0.0,
+        )
         for i, r in enumerate(rows)
     )
     fastest = world.touchdown_peak
@@ -197,9 +199,7 @@ def preflight(table: Table, seed: int = 0) -> PreflightResult:
             if world.on_ground:
                 fastest = world.touchdown_peak
                 break
-    return PreflightResult(
-        top, z_end, drift, fastest, left, ends_down, reports, fc.att.descent_rate
-    )
+    return PreflightResult(top, z_end, drift, fastest, left, ends_down, reports)
 
 
 DISARM = Setpoint(0.0, 0.0, 0.0, 0.0, 0)

@@ -354,6 +354,16 @@ class Vertical:
         self.lifting = False
         return self._vz_power(vz_sp, cap, dt, True)
 
+    def landing_s(self, height_m: float) -> float:
+        """How long the descent from ``height_m`` takes at ``descent_rate`` (half of it in
+        the last FINAL_HEIGHT_M), touchdown confirmation not included."""
+        rate = self.descent_rate
+        if rate <= 0.0:
+            return math.inf
+        h = height_m if height_m > 0.0 else 0.0
+        slow = h if h < FINAL_HEIGHT_M else FINAL_HEIGHT_M
+        return (h - slow) / rate + slow / (rate * FINAL_RATE_FRACTION)
+
     def height_rate(self, height_sp: float) -> float:
         """The climb rate a height setpoint asks for (before the climb/sink limits)."""
         if not self.airborne and height_sp <= GROUND_HEIGHT_M:

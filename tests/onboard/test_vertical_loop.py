@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import itertools
 
-from onboard.checker import Event
 from onboard.sim import Simulation
+from shared.checker import Event
 from shared.frame import Frame
 from shared.ids import Cmd, SetpointFlag, VerticalMode
 from shared.messages import Setpoint, to_frame
