@@ -31,7 +31,7 @@ from groundstation.flight import (
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.mavlink_udp import MavlinkUrl, MavlinkUrlError, parse_mavlink_url
 from groundstation.options import PROG, VERSION, Options, UsageError, err
-from groundstation.session import check_link, fly_session, print_flight_report
+from groundstation.session import check_link, fly_session, print_flight_report, table_check
 from groundstation.simstack import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
@@ -315,6 +315,13 @@ def cmd_check(args: Options) -> int:
 
     result = preflight(table, args.seed)
     print(f"  {result.summary()}")
+    if table.vertical:  # per row: where the vertical rows took it (true height)
+        for r in result.rows:
+            down = ", landed" if r.landed and r.what == "land" else ""
+            print(
+                f"  line {r.line:<4d} {r.what:12s} height {r.start_m:.1f} -> {r.end_m:.1f} m "
+                f"(top {r.top_m:.1f}){down}"
+            )
     problem = result.problem()
     if problem is not None:
         _err(f"{path}: {problem}")
@@ -344,7 +351,9 @@ def cmd_fly(args: Options) -> int:
 
     async def runner(session: FlightSession) -> int:
         client = session.client
-        if not args.stream and (client.version or 0) >= PROTOCOL_V3:
+        # The relay plays power rows; a table with climb, height or land rows is streamed
+        # (its land row is this station's landing, a FAILSAFE setpoint no table may hold).
+        if not args.stream and not table.vertical and (client.version or 0) >= PROTOCOL_V3:
             from groundstation.onboard_pilot import OnboardTablePilot, table_bytes, upload_table
 
             data = table_bytes(table)
@@ -356,7 +365,16 @@ def cmd_fly(args: Options) -> int:
         return await session.run()
 
     return asyncio.run(
-        fly_session(args, key, "table", lambda: TablePilot(table), str(path), runner, preflight=pre)
+        fly_session(
+            args,
+            key,
+            "table",
+            lambda: TablePilot(table),
+            str(path),
+            runner,
+            preflight=pre,
+            vertical=table_check(table) if table.vertical else None,
+        )
     )
 
 

@@ -38,6 +38,8 @@ class Cmd(IntEnum):
     LIST_CHECKER = 0x0A
     REQUEST_MEASUREMENT = 0x0B
     SETPOINT = 0x10
+    SETPOINT_V = 0x11
+    """Protocol v3: a SETPOINT with a vertical mode (PROTOCOL.md section 8)."""
     RELAY_STATUS = 0x20
     HELLO = 0x21
     CHALLENGE = 0x22
@@ -111,6 +113,18 @@ class PlayerState(IntEnum):
     """The last row was played; the player disarmed the vehicle."""
     STOPPED = 5
     """Stopped before its end: a ground-station setpoint took over, or supervision was lost."""
+
+
+class VerticalMode(IntEnum):
+    """SETPOINT_V ``mode`` byte (PROTOCOL.md section 8): what ``value`` means.
+
+    POWER is the plain SETPOINT (0x10; never inside a SETPOINT_V frame)."""
+
+    POWER = 0
+    CLIMB = 1
+    """``value`` = vertical speed in m/s, up positive."""
+    HEIGHT = 2
+    """``value`` = height in m above the take-off point (the controller's estimate)."""
 
 
 class ParamType(IntEnum):

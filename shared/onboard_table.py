@@ -7,8 +7,8 @@ again before it plays a single row::
     table = row x rows          at most MAX_ROWS rows and MAX_TABLE_BYTES bytes
     row   = | duration_ms u32 | cmd u8 | n u8 | args (n bytes) |
 
-A row is a duration and an encoded setpoint command (today 0x10 SETPOINT; any command
-in :data:`PLAYABLE`), so the player never looks inside: it writes that frame at 10 Hz
+A row is a duration and an encoded setpoint command (0x10 SETPOINT or 0x11 SETPOINT_V;
+:data:`PLAYABLE`), so the player never looks inside: it writes that frame at 10 Hz
 for the row's duration. A row must decode as its command and be an ARM setpoint with
 neither FAILSAFE nor HOLD (a table flies; landing and holding are the relay's own).
 """
@@ -25,8 +25,8 @@ from shared.frame import Frame, FrameError, encode_frame
 from shared.ids import Cmd, SetpointFlag
 from shared.messages import REQUESTS, Message, Setpoint
 
-PLAYABLE = frozenset({Cmd.SETPOINT})
-"""Commands a row may carry (the vertical setpoint joins them when it exists)."""
+PLAYABLE = frozenset({Cmd.SETPOINT, Cmd.SETPOINT_V})
+"""Commands a row may carry: a setpoint of either kind."""
 MAX_TABLE_BYTES = 64 * 1024
 MAX_ROWS = 4096
 MAX_ROW_MS = 3_600_000
@@ -57,7 +57,8 @@ class TableRow:
 
 
 def setpoint_row(duration_s: float, sp: Setpoint) -> TableRow:
-    return TableRow(round(duration_s * 1000), int(Cmd.SETPOINT), sp.encode_args())
+    """A row of ``sp`` (its own command: SETPOINT, or SETPOINT_V with a vertical mode)."""
+    return TableRow(round(duration_s * 1000), int(sp.cmd), sp.encode_args())
 
 
 def encode_rows(rows: Iterable[TableRow]) -> bytes:
