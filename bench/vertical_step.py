@@ -1,6 +1,6 @@
 """The controller's vertical loop in lockstep simulation: height step, hold, climb rate, attitude.
 
-    .venv/bin/python bench/vertical_step.py [--seeds 1 2 3] [--hold 60]
+    .venv/bin/python bench/vertical_step.py [--seeds 1 2 3] [--hold 60] [--baro-tau S]
 
 Per seed (default airframe, sensor noise and motor vibration on):
 
@@ -8,12 +8,16 @@ Per seed (default airframe, sensor noise and motor vibration on):
   rise time (10-90 %), overshoot, settling into ±5 % (0.1 m), for the controller's own
   height estimate and the plant's true height (relative to its value before the step);
 * **hold**: the next ``--hold`` seconds at 3 m: the largest deviation of the estimate
-  from 3 m, and how far the true height moved (the estimate's drift: no barometer);
+  from 3 m, of the TRUE height from 3 m above the take-off point, and how far the true
+  height moved from where the step ended;
 * **climb rate**: a fresh flight, 5 s at 2 m, then climb +1.0 m/s for 3 s and -0.5 m/s
   for 4 s: mean and RMS of the true vertical speed minus the command after the first
   second of each, and the RMS of the estimate's;
 * **attitude**: a 5° step on angle_x while holding height (height mode) against the same
   step at a fixed hover power (power mode, as bench/sim_step.py): rise, overshoot.
+
+``--baro-tau S`` sets the barometer fusion's time constant (ATTITUDE_CTRL ``baro_tau_s``;
+0 = the accelerometer alone, the estimate before the barometer).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import math
 import statistics
 from collections.abc import Callable
 
+from onboard.config import SimConfig, load_config
 from onboard.sim import Simulation
 from onboard.steptest import step_metrics
 from shared.ids import SetpointFlag, VerticalMode
@@ -46,8 +51,11 @@ def constant(sp: Setpoint) -> Callable[[float], Setpoint]:
     return lambda t: sp
 
 
+CONFIG: SimConfig = load_config()
+
+
 def armed_sim(seed: int) -> Simulation:
-    sim = Simulation(seed=seed)
+    sim = Simulation(CONFIG, seed=seed)
     sim.step_until(1.0)
     sim.send_setpoint(0.0, flags=ARM)
     for _ in sim.run(1.0, lambda t: Setpoint(0.0, 0, 0, 0, ARM), every=1000):
@@ -79,10 +87,11 @@ def run_seed(seed: int, hold_s: float) -> dict[str, float]:
     z1 = sim.world.pos[2]
     dev = 0.0
     zs: list[float] = []
-    for r in sim.run(hold_s, lambda t: height(target), every=50):
+    for r in sim.run(hold_s, lambda t: height(target), every=10):
         dev = max(dev, abs(v.height - target))
         zs.append(r.position[2])
     out["hold_est"] = dev
+    out["hold_true"] = max(abs(z - target) for z in zs)
     out["hold_true_move"] = max(abs(z - z1) for z in zs)
     # climb rate tracking (a fresh flight: 5 s at 2 m first)
     sim = armed_sim(seed)
@@ -122,7 +131,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--hold", type=float, default=60.0, help="hold time at 3 m (s)")
+    ap.add_argument("--baro-tau", type=float, default=None, help="baro_tau_s (s); 0 = off")
     args = ap.parse_args()
+    if args.baro_tau is not None:
+        global CONFIG
+        CONFIG = CONFIG.model_copy(
+            update={"controller": {"ATTITUDE_CTRL": {"baro_tau_s": args.baro_tau}}}
+        )
     rows = {s: run_seed(s, args.hold) for s in args.seeds}
     keys = list(next(iter(rows.values())))
     print("| measure | " + " | ".join(f"seed {s}" for s in rows) + " |")

@@ -133,6 +133,7 @@ class AttitudeCtrl:
         Tunable("sink_max", 1.0, 0.1, 5.0, "m/s", "vertical modes: fastest descent"),
         Tunable("height_kp", 0.8, 0.1, 5.0, "1/s", "height mode: m/s of climb per m of error"),
         Tunable("spinup_rate", 0.5, 0.05, 5.0, "1/s", "vertical modes: ground spin-up, power/s"),
+        Tunable("baro_tau_s", 3.0, 0.0, 60.0, "s", "barometer fusion time constant; 0 = off"),
     )
 
     def __init__(self) -> None:
@@ -166,6 +167,7 @@ class AttitudeCtrl:
         self.sink_max = 0.0
         self.height_kp = 0.0
         self.spinup_rate = 0.0
+        self.baro_tau_s = 0.0
         set_defaults(self, self.TUNABLES)
         self.vertical = Vertical()
         """Vertical speed/height estimate, hover power, land detector (onboard.vertical)."""
@@ -216,6 +218,7 @@ class AttitudeCtrl:
         v.sink_max = self.sink_max
         v.height_kp = self.height_kp
         v.spinup_rate = self.spinup_rate
+        v.baro_tau_s = self.baro_tau_s
         v.params_changed()
 
     def reset(self) -> None:

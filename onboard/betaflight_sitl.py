@@ -63,6 +63,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from onboard.baro import pressure_pa
 from onboard.config import SimConfig
 from onboard.errors import OnboardError
 from onboard.world import Motors, World
@@ -138,7 +139,6 @@ TRUTH_FLUSH_S = 0.2
 ARMED_MOTOR_MIN = 0.01
 """A motor output above this means armed: Betaflight outputs exactly 0 disarmed and its
 idle (``motor_idle`` 5.5 %) or more armed."""
-STANDARD_PRESSURE_PA = 101325.0
 
 ARMING_DISABLED_CALIBRATING = 1 << 12
 ARMING_BOOT_GRACE = 1 << 9
@@ -201,11 +201,6 @@ def flip(v: Vec3) -> Vec3:
     return (v[0], -v[1], -v[2])
 
 
-def pressure_pa(height_m: float) -> float:
-    """ISA static pressure at ``height_m`` above a sea-level field."""
-    return STANDARD_PRESSURE_PA * math.pow(1.0 - 2.25577e-5 * height_m, 5.25588)
-
-
 def fdm_packet(timestamp: float, world: World, gyro_zero: Vec3 = (0.0, 0.0, 0.0)) -> bytes:
     """The FDM packet of the plant's current state (MPU6050 model output for the IMU).
 
@@ -241,7 +236,9 @@ def fdm_packet(timestamp: float, world: World, gyro_zero: Vec3 = (0.0, 0.0, 0.0)
         px,
         py,
         pz,
-        pressure_pa(world.pos[2]),
+        # the barometer model's latest reading (onboard/baro.py, from the true height), or
+        # without one the ISA pressure of the true height itself
+        world.baro.pa if world.baro is not None else pressure_pa(world.pos[2]),
     )
 
 
@@ -494,7 +491,7 @@ class BetaflightPlant:
     def __init__(self, config: SimConfig, seed: int, truth_log: IO[str] | None = None) -> None:
         self.config = config
         self.dt = 1.0 / config.rates.plant_hz
-        self.world = World(config.plant, config.sensor, self.dt, random.Random(seed))
+        self.world = World(config.plant, config.sensor, self.dt, random.Random(seed), config.baro)
         self.world.q = plant_q_for_heading(config.plant.start_heading_deg)
         self.gyro_zero: Vec3 = self.world.gyro_bias
         """What Betaflight's boot calibration would remove (see :func:`fdm_packet`)."""

@@ -1,4 +1,4 @@
-"""quad-sim configuration: plant, MPU6050 model, loop rates and controller defaults.
+"""quad-sim configuration: plant, MPU6050 and barometer models, loop rates and controller defaults.
 
 Loaded from the TOML shipped in the package (``onboard/default.toml``) or from
 the file given to ``quad-sim --config``, which replaces it (keys it leaves out
@@ -82,11 +82,25 @@ class SensorConfig(BaseModel):
     vib_gyro_dps: NonNeg = 3.0
 
 
+class BaroConfig(BaseModel):
+    """The barometer model (onboard/baro.py; docs/ONBOARD.md "The barometer model")."""
+
+    model_config = _STRICT
+    rate_hz: Annotated[float, Field(ge=0.0, le=200.0)] = 50.0
+    """Output data rate; 0 = no barometer on the vehicle."""
+    noise_pa: NonNeg = 1.2
+    lag_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.03
+    quant_pa: NonNeg = 0.16
+    offset_pa: NonNeg = 50.0
+    drift_pa_per_min: NonNeg = 1.0
+
+
 class SimConfig(BaseModel):
     model_config = _STRICT
     rates: RatesConfig = RatesConfig()
     plant: PlantConfig = PlantConfig()
     sensor: SensorConfig = SensorConfig()
+    baro: BaroConfig = BaroConfig()
     controller: dict[str, dict[str, float]] = {}
     """Overrides of firmware tunables: ``{MODULE_NAME: {param_name: value}}``."""
 

@@ -6,6 +6,8 @@ outside by two calls, in lockstep simulation and in real time alike:
 * :meth:`FlightController.step` at the control rate (500 Hz) with the latest
   MPU6050 sample and the time; it runs IMU_HORIZON, the controller watchdog,
   ATTITUDE_CTRL and PWM_OUT and returns the four motor commands;
+* :meth:`FlightController.on_baro` with every barometer reading (its own rate, 50 Hz),
+  which the vertical estimate fuses;
 * :meth:`FlightController.handle_frame` for every frame that arrived on the
   serial link (the Connection module); it returns the response frame, or None
   (SETPOINT, relay-level commands and responses are never answered).
@@ -25,6 +27,7 @@ from onboard.attitude import AttitudeCtrl
 from onboard.configparam import ConfigParam, ParamError
 from onboard.imu_horizon import ImuHorizon
 from onboard.params import Tunable, set_defaults
+from onboard.vertical import BARO_FAIL_S
 from shared.checker import Checker, Event
 from shared.frame import Frame, FrameError, RejectKind
 from shared.ids import Cmd, Module, SetpointFlag, Status, VerticalMode, is_relay_level
@@ -358,6 +361,18 @@ class FlightController:
         log.info("armed")
 
     # ------------------------------------------------------------------ loop
+
+    def on_baro(self, t: float, pressure_pa: float) -> None:
+        """A barometer reading (Pa) at time ``t``: into the vertical estimate, checked there."""
+        vert = self.att.vertical
+        if vert.baro_sample(t, pressure_pa, self.armed):
+            self.checker.log(t, Module.ATTITUDE_CTRL, Event.BARO_FAILED)
+            log.warning(
+                "barometer rejected for %.1f s (last reading %r Pa): height from the "
+                "accelerometer alone",
+                BARO_FAIL_S,
+                pressure_pa,
+            )
 
     def step(self, t: float, gyro: Vec3, accel: Vec3) -> Motors:
         """One control period: estimator, watchdog, attitude control, motor outputs."""

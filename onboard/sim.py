@@ -1,7 +1,8 @@
 """Lockstep simulation: the flight controller flying the plant in virtual time.
 
-One control period (``1 / control_hz``) is: read the MPU6050's latest sample,
-run :meth:`FlightController.step` at the period's start time, hold its motor
+One control period (``1 / control_hz``) is: read the MPU6050's latest sample (and
+hand the controller the barometer's reading when there is a new one), run
+:meth:`FlightController.step` at the period's start time, hold its motor
 commands for ``plant_hz / control_hz`` plant steps. The real-time runner
 (:mod:`onboard.realtime`) calls exactly these methods, paced by the wall clock.
 
@@ -61,7 +62,7 @@ class Simulation:
         self.seed = seed
         self.rng = random.Random(seed)
         plant_dt = 1.0 / cfg.rates.plant_hz
-        self.world = World(cfg.plant, cfg.sensor, plant_dt, self.rng)
+        self.world = World(cfg.plant, cfg.sensor, plant_dt, self.rng, cfg.baro)
         self.fc = FlightController(
             cfg.rates.control_hz,
             self.world.gyro_range,
@@ -74,6 +75,8 @@ class Simulation:
         """Control periods done; the time is ``k * dt``."""
         self.last_gyro: Vec3 = (0.0, 0.0, 0.0)
         self.last_accel: Vec3 = (0.0, 0.0, 1.0)
+        self._baro_seq = -1
+        """The world's barometer sample the controller got last."""
 
     @property
     def t(self) -> float:
@@ -86,7 +89,13 @@ class Simulation:
         self.last_gyro = gyro
         self.last_accel = accel
         k = self.k
-        motors = self.fc.step(k * self.dt, gyro, accel)
+        t = k * self.dt
+        if world.baro_seq != self._baro_seq:  # a new barometer reading (its own rate)
+            self._baro_seq = world.baro_seq
+            baro = world.baro
+            if baro is not None:
+                self.fc.on_baro(t, baro.pa)
+        motors = self.fc.step(t, gyro, accel)
         world.advance(motors, self.substeps)
         self.k = k + 1
         return motors

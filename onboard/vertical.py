@@ -1,21 +1,32 @@
-"""Vertical state from the MPU6050 alone, hover power, land detector, failsafe descent.
+"""Vertical state from the MPU6050 and the barometer, hover power, land detector, descent.
 
-The controller has no barometer and no GPS: what it knows about its height comes
-from the accelerometer rotated into the world frame through the attitude
-estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
-"Vertical estimate, hover power, landing"):
+The controller has no GPS: what it knows about its height comes from the
+accelerometer rotated into the world frame through the attitude estimate
+(IMU_Horizon's quaternion), for the short term, and from the barometer, for the
+long term. :class:`Vertical` keeps (docs/ONBOARD.md "Vertical estimate, hover
+power, landing" and "Barometer fusion"):
 
-* **vertical speed and height**: ``a = g (f_world_z - 1 - bias)`` integrated
-  twice, with ``bias`` (the accelerometer's world-Z offset) calibrated while the
-  vehicle rests disarmed. There is no absolute reference to leak towards: a
-  leak towards zero would bias exactly the steady descent the failsafe flies
-  (at 1 m/s and a 10 s leak the estimate would read ~0 after 30 s and the
-  vehicle fall at twice the rate), so the integrator runs free in the air and
-  is reset on the ground (landed: speed and height 0). The bias is the mean of
-  ``|f| - 1 g`` at rest (disarmed, or armed with the motors idle on the
-  ground). Its drift comes from the attitude error times the horizontal
-  acceleration and from what the sensor reads in flight beyond the at-rest
-  offset: measured in docs/PERFORMANCE.md.
+* **vertical speed and height**: ``a = g (f_world_z - 1 - bias) + acc_corr``
+  integrated twice, with ``bias`` (the accelerometer's world-Z offset) calibrated
+  while the vehicle rests disarmed. The bias is the mean of ``|f| - 1 g`` at rest
+  (disarmed, or armed with the motors idle on the ground). What the sensor reads in
+  flight beyond that offset (~0.1 mg, 2 m a minute of height) is corrected by the
+  barometer: a third-order complementary filter (:meth:`Vertical.baro_sample`, at
+  the barometer's rate) pulls height, speed and the in-flight correction
+  ``acc_corr`` towards the barometer's height with the time constant
+  ``baro_tau_s`` (gains ``3/τ``, ``3/τ²``, ``1/τ³``: three real poles at ``-1/τ``;
+  a constant accelerometer offset leaves no height error). Heights are relative to
+  the barometer's reading on the ground (``baro_ref``, followed while landed or
+  disarmed). On the ground the estimate is reset as before (landed: speed and
+  height 0). Without a barometer (``baro_tau_s`` 0, none fitted, or one rejected as
+  failed) the integrator runs free in the air, as before: a leak towards zero would
+  bias exactly the steady descent the failsafe flies.
+* **barometer checks**: a reading that is not finite or outside 30-110 kPa, one
+  repeated exactly ``BARO_STUCK_N`` times (a live sensor's noise always moves its
+  last digits), or, in the air, more than ``BARO_GATE_M`` from the estimate is
+  rejected; rejections for ``BARO_FAIL_S`` in a row mark the barometer failed: the
+  estimate is the accelerometer's alone (with the correction learned so far) until
+  it has been healthy for ``BARO_RECOVER_S`` while disarmed.
 * **hover power**, learned in flight as ArduPilot learns MOT_THST_HOVER (a slow
   filter while level and not climbing fast), with the accelerometer's thrust
   reading taken into account: the thrust along body Z is ∝ power² (ESC linear
@@ -48,6 +59,7 @@ from __future__ import annotations
 
 import math
 
+from onboard.baro import altitude_m
 from shared.messages import ARM_MAX_POWER
 from shared.quaternion import Quat, Vec3
 
@@ -86,6 +98,23 @@ and not while a touchdown is being confirmed (the ground carries part of the wei
 HOVER_MIN = 0.1
 HOVER_MAX = 0.9
 """The learned hover power is kept inside these bounds."""
+BARO_MIN_PA = 30000.0
+BARO_MAX_PA = 110000.0
+"""A barometer reading outside these (Pa; 9 km up .. below the Dead Sea) is rejected."""
+BARO_STUCK_N = 25
+"""The same reading this many times in a row (0.5 s at 50 Hz) is a stuck sensor (its
+noise, ~8 output steps RMS at the default resolution, repeats one value 25 times in a
+row with a chance of ~1e-34)."""
+BARO_GATE_M = 1.0
+"""In the air a barometer height further than this from the estimate is rejected (m)."""
+BARO_FAIL_S = 1.0
+"""Rejected readings for this long in a row: the barometer is failed (s)."""
+BARO_RECOVER_S = 2.0
+"""A failed barometer is used again after this long of healthy readings, disarmed (s)."""
+BARO_REF_TAU_S = 1.0
+"""On the ground (landed or disarmed) the barometer's reference follows it with this (s)."""
+BARO_MAX_GAP_S = 0.2
+"""A barometer sample later than this after the previous one corrects nothing (s)."""
 DESCENT_ACC_DOWN = 3.0
 DESCENT_ACC_UP = 5.0
 """The descent controller's acceleration command limits (m/s², down / up)."""
@@ -114,7 +143,7 @@ class Vertical:
 
     Parameters (set by ATTITUDE_CTRL's ``params_changed``): ``descent_rate``,
     ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``,
-    ``climb_max``, ``sink_max``, ``height_kp``, ``spinup_rate``.
+    ``climb_max``, ``sink_max``, ``height_kp``, ``spinup_rate``, ``baro_tau_s``.
     """
 
     def __init__(self) -> None:
@@ -128,7 +157,10 @@ class Vertical:
         self.sink_max = 1.0
         self.height_kp = 0.8
         self.spinup_rate = 0.5
+        self.baro_tau_s = 3.0
+        self._bk = (0.0, 0.0, 0.0)
         self.reset()
+        self.params_changed()
 
     def reset(self) -> None:
         """Fresh boot (RESET): no calibration, nothing learned; parameters kept."""
@@ -164,8 +196,28 @@ class Vertical:
         self.loop_on = False
         self._spin = 0.0
         self.lifting = False
+        self.acc_corr = 0.0
+        """The barometer fusion's correction of the vertical acceleration (m/s²)."""
+        self.baro_ref: float | None = None
+        """The barometer's height (m, ISA) of the take-off point; None until a reading."""
+        self.baro_height = 0.0
+        """The latest accepted barometer height above ``baro_ref`` (m)."""
+        self.baro_failed = False
+        """The barometer was rejected for BARO_FAIL_S: the accelerometer alone."""
+        self.baro_rejected = 0
+        """Readings rejected since start/RESET."""
+        self._baro_t: float | None = None
+        self._baro_last = math.nan
+        self._baro_same = 0
+        self._baro_bad_s = 0.0
+        self._baro_good_s = 0.0
 
     def params_changed(self) -> None:
+        tau = self.baro_tau_s
+        if tau > 0.0:
+            self._bk = (3.0 / tau, 3.0 / (tau * tau), 1.0 / (tau * tau * tau))
+        else:
+            self._bk = (0.0, 0.0, 0.0)  # accelerometer only
         if not self.learned_s:
             self.hover = self.hover_prior
             self._p2 = self.hover_prior * self.hover_prior
@@ -185,6 +237,67 @@ class Vertical:
         self.loop_on = False
         self._spin = 0.0
         self.lifting = False
+        self.acc_corr = 0.0
+
+    def baro_sample(self, t: float, pressure_pa: float, armed: bool) -> bool:
+        """One barometer reading (Pa) at time ``t`` (s); True when it has just failed.
+
+        In the air (armed, and airborne or lifting off) an accepted reading corrects the
+        estimate (the complementary filter); on the ground it moves ``baro_ref``.
+        """
+        dtb = 0.0 if self._baro_t is None else t - self._baro_t
+        self._baro_t = t
+        if not 0.0 < dtb <= BARO_MAX_GAP_S:
+            dtb = 0.0
+        good = BARO_MIN_PA < pressure_pa < BARO_MAX_PA  # (False for a NaN)
+        if pressure_pa == self._baro_last:
+            self._baro_same += 1
+            if self._baro_same >= BARO_STUCK_N - 1:
+                good = False
+        else:
+            self._baro_same = 0
+        self._baro_last = pressure_pa
+        fusing = armed and (self.airborne or self.lifting) and self.baro_ref is not None
+        e = 0.0
+        alt = 0.0
+        if good:
+            alt = altitude_m(pressure_pa)
+            if fusing:
+                assert self.baro_ref is not None
+                e = alt - self.baro_ref - self.height
+                good = -BARO_GATE_M < e < BARO_GATE_M
+        if not good:
+            self.baro_rejected += 1
+            self._baro_good_s = 0.0
+            self._baro_bad_s += dtb
+            if not self.baro_failed and self._baro_bad_s >= BARO_FAIL_S:
+                self.baro_failed = True
+                return True
+            return False
+        self._baro_bad_s = 0.0
+        if self.baro_failed:
+            if not armed:
+                self._baro_good_s += dtb
+                if self._baro_good_s >= BARO_RECOVER_S:
+                    self.baro_failed = False
+                    self.baro_ref = alt
+            return False
+        if not fusing:
+            ref = self.baro_ref
+            if ref is None:
+                self.baro_ref = alt
+            else:
+                k = dtb / BARO_REF_TAU_S
+                self.baro_ref = ref + (alt - ref) * (k if k < 1.0 else 1.0)
+            self.baro_height = 0.0
+            return False
+        assert self.baro_ref is not None
+        self.baro_height = alt - self.baro_ref
+        k1, k2, k3 = self._bk
+        self.height += k1 * e * dtb
+        self.vz += k2 * e * dtb
+        self.acc_corr += k3 * e * dtb
+        return False
 
     def update(self, q: Quat, accel: Vec3, dt: float, armed: bool, power: float) -> None:
         """One control period: ``accel`` in g (body), ``power`` the collective flown."""
@@ -213,7 +326,7 @@ class Vertical:
             self.acc = 0.0
             self.airborne = False
             return
-        a = (fw - 1.0 - self.bias) * G
+        a = (fw - 1.0 - self.bias) * G + self.acc_corr
         vz = self.vz + a * dt
         self.height += vz * dt
         self.acc += (a - self.acc) * (dt / ACC_LPF_TAU_S)

@@ -1,4 +1,4 @@
-"""The world quad-sim flies in: a 6-DOF quadcopter plant and an MPU6050 model.
+"""The world quad-sim flies in: a 6-DOF quadcopter plant, an MPU6050 and a barometer model.
 
 Frames (the conventions of :mod:`shared.quaternion`): world Z up, gravity along
 -Z; the attitude ``q`` rotates body vectors into the world frame; body X points
@@ -34,6 +34,9 @@ its rotation frequency, amplitude ∝ Ω²), clipping at the full-scale range, t
 a first-order low-pass standing in for the DLPF; the firmware reads the latest
 sample, quantised to ``adc_bits``.
 
+Barometer (:mod:`onboard.baro`): sampled at its own output rate from the true height,
+after the plant steps that reach its sample time; ``baro_seq`` counts its samples.
+
 Written on plain float locals: this is the inner loop of the lockstep
 simulator and must run much faster than real time in pure Python.
 """
@@ -44,7 +47,8 @@ import math
 import random
 from typing import Any
 
-from onboard.config import PlantConfig, SensorConfig
+from onboard.baro import Barometer, fork_rng
+from onboard.config import BaroConfig, PlantConfig, SensorConfig
 from shared.quaternion import Quat, Vec3
 
 Motors = tuple[float, float, float, float]
@@ -68,10 +72,15 @@ def _noise_table() -> list[float]:
 
 
 class World:
-    """Plant + MPU6050 model. ``advance(commands, n)`` then ``read_imu()``."""
+    """Plant + MPU6050 model (+ barometer). ``advance(commands, n)`` then ``read_imu()``."""
 
     def __init__(
-        self, plant: PlantConfig, sensor: SensorConfig, dt: float, rng: random.Random
+        self,
+        plant: PlantConfig,
+        sensor: SensorConfig,
+        dt: float,
+        rng: random.Random,
+        baro: BaroConfig | None = None,
     ) -> None:
         self.plant = plant
         self.sensor = sensor
@@ -133,6 +142,17 @@ class World:
                 dr if rng.random() < 0.5 else -dr,
             )
         self._consts = self._loop_constants()
+        # the barometer last: its generator is forked from rng's state, drawing nothing
+        self.baro: Barometer | None = None
+        """The barometer model (None: the vehicle has none)."""
+        self.baro_seq = 0
+        """Barometer samples so far (a new one when it changes)."""
+        self._baro_due = math.inf
+        """The time of the next sample, less a nanosecond (self.t accumulates rounding)."""
+        if baro is not None and baro.rate_hz > 0.0:
+            self.baro = Barometer(baro, fork_rng(rng))
+            self.baro.sample(0.0, 0.0)
+            self._baro_due = self.baro.period_s - 1e-9
 
     def _loop_constants(self) -> tuple[Any, ...]:
         """The constants of :meth:`advance`'s loop, computed once (the configs are frozen).
@@ -443,10 +463,21 @@ class World:
         self._impact_a = imp_a
         self.spec_force = (fbx, fby, fbz)
         self.t += n * dt
+        if self.t >= self._baro_due:  # (inf without a barometer)
+            self._sample_baro(pz)
         dx, dy, dz = self.gyro_drift
         if dx or dy or dz:  # the offset drifts (held constant within one call)
             span = n * dt
             self.gyro_bias = (gbx + dx * span, gby + dy * span, gbz + dz * span)
+
+    def _sample_baro(self, pz: float) -> None:
+        baro = self.baro
+        assert baro is not None
+        baro.sample(self.t, pz)
+        self.baro_seq += 1
+        period = baro.period_s
+        k = math.floor((self.t + 1e-9) / period) + 1  # on its schedule, even after a long advance
+        self._baro_due = k * period - 1e-9
 
     # ------------------------------------------------------------------ sensor
 

@@ -155,6 +155,9 @@ class CheckerEvent(IntEnum):
     FC_SETTINGS_UNSAFE = 18
     """ATTITUDE_CTRL (relay, Betaflight): the controller came back (reconnect, reboot)
     armed with settings the relay cannot fly: level at min(power, failsafe_power)."""
+    BARO_FAILED = 19
+    """ATTITUDE_CTRL (quad-sim): the barometer's readings were rejected (not finite, out of
+    range, stuck, or far from the estimate) for 1 s: the height is the accelerometer's."""
 
 
 def is_response(cmd_byte: int) -> bool:
