@@ -153,3 +153,20 @@ def test_a_failsafe_descent_on_a_failed_barometer_still_lands_gently() -> None:
     assert not sim.fc.armed and sim.world.on_ground
     assert 0.2 < sim.world.touchdown_peak < 1.0
     assert Event.LANDED_DISARMED in [e[2] for e in sim.fc.checker.entries]
+
+
+def test_a_failed_barometer_is_used_again_after_healthy_readings_on_the_ground() -> None:
+    sim, _ = _hover_then_fault("wild")
+    assert sim.world.baro is not None and sim.fc.att.vertical.baro_failed
+    sim.world.baro.fault = None  # healthy again, still in the air: not used in this flight
+    for _ in sim.run(3.0, lambda t: height(3.0), every=1000):
+        pass
+    assert sim.fc.att.vertical.baro_failed
+    for _ in sim.run(12.0, lambda t: Setpoint(1.0, 0, 0, 0, ARM, VerticalMode.CLIMB, -1.0)):
+        pass
+    assert sim.world.on_ground
+    sim.send_setpoint(0.0)  # disarm
+    for _ in sim.run(3.0, lambda t: Setpoint(0.0), every=1000):
+        pass
+    v = sim.fc.att.vertical
+    assert not v.baro_failed and v.baro_ref is not None
