@@ -86,6 +86,23 @@ def _tilt(text: str) -> float:
     return v
 
 
+def _replay_args(g: argparse._ArgumentGroup) -> None:
+    """``--link TRACE`` and ``--link-start S``: rehearse over a replayed link (docs/LINK.md)."""
+    g.add_argument(
+        "--link",
+        type=Path,
+        metavar="TRACE.csv",
+        help="with --sim: replay this RTT trace (time,rtt_ms) between ground station and relay",
+    )
+    g.add_argument(
+        "--link-start",
+        type=_non_negative,
+        default=0.0,
+        metavar="S",
+        help="with --link: start this many seconds into the trace (0)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="quadlink ground station")
     p.add_argument("--version", action="version", version=f"%(prog)s {VERSION}")
@@ -130,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", type=Path, metavar="FILE", default=argparse.SUPPRESS, help="settings (TOML)"
     )
     g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
+    _replay_args(g)
 
     fly = _Parser(add_help=False)
     g = fly.add_argument_group("flight")
@@ -201,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="keep a simulator and a relay up until Ctrl-C")
     s.add_argument("--listen", type=_hostport, metavar="HOST:PORT", help="the relay's address")
     s.add_argument("--key", type=Path, metavar="KEYFILE", help="key to use (created if missing)")
-    s.add_argument("--seed", type=int, default=1, help="simulator seed")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed (and --link model's)")
+    _replay_args(s.add_argument_group("replayed link"))
 
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)

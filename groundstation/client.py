@@ -17,7 +17,8 @@ Layers, bottom up:
 * :meth:`LinkClient.submit` returns a future with its own timeout (no task per request,
   so a 10 Hz poller can keep several requests in flight: pipelining);
   :meth:`LinkClient.request` awaits one, with retries for idempotent reads;
-* :class:`LinkStats` keeps round-trip times (p50 / p95) and loss over a sliding window.
+* :class:`~groundstation.linkstats.LinkStats` (``client.stats``) keeps round-trip times,
+  losses and silences over the last 30 s (:mod:`groundstation.linkstats`).
 
 Dial mode (:meth:`LinkClient.listening`): for a relay behind a carrier's NAT that sends
 RELAY_STATUS to us from start-up (``relay --peer``). The client binds a fixed local
@@ -36,11 +37,12 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from groundstation.linkstats import LinkStats
 from shared.defaults import LINK_TIMEOUT_S
 from shared.envelope import (
     DEFAULT_MAX_AGE_S,
@@ -91,8 +93,6 @@ REJOIN_AFTER_S = STATUS_STALE_S
 """No RELAY_STATUS for this long (the relay sends 2 per second) = link lost."""
 LISTEN_TIMEOUT_S = 30.0
 """Dial mode: how long to wait for the relay's first authenticated RELAY_STATUS."""
-STATS_WINDOW = 200
-"""Requests kept in the sliding window for rtt percentiles and loss."""
 SEQ_MODULO = 0x10000
 
 
@@ -131,60 +131,6 @@ class ControllerError(Exception):
         super().__init__(f"{name} answered {status.name}")
         self.request = request
         self.status = status
-
-
-def percentile(values: list[float], q: float) -> float | None:
-    """Nearest-rank percentile of ``values`` (None when empty)."""
-    if not values:
-        return None
-    s = sorted(values)
-    k = max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))
-    return s[k]
-
-
-@dataclass(frozen=True, slots=True)
-class LinkSnapshot:
-    rtt_p50_ms: float | None
-    rtt_p95_ms: float | None
-    loss_pct: float
-    requests: int
-    responses: int
-    timeouts: int
-
-
-class LinkStats:
-    """Round trips and losses: totals, and percentiles over the last requests."""
-
-    def __init__(self, window: int = STATS_WINDOW) -> None:
-        self.requests = 0
-        self.responses = 0
-        self.timeouts = 0
-        self._outcomes: deque[float | None] = deque(maxlen=window)  # rtt s, None = lost
-
-    def sent(self) -> None:
-        self.requests += 1
-
-    def answered(self, rtt_s: float) -> None:
-        self.responses += 1
-        self._outcomes.append(rtt_s)
-
-    def lost(self) -> None:
-        self.timeouts += 1
-        self._outcomes.append(None)
-
-    def snapshot(self) -> LinkSnapshot:
-        rtts = [r * 1000.0 for r in self._outcomes if r is not None]
-        n = len(self._outcomes)
-        loss = 100.0 * (n - len(rtts)) / n if n else 0.0
-        p50, p95 = percentile(rtts, 50), percentile(rtts, 95)
-        return LinkSnapshot(
-            rtt_p50_ms=None if p50 is None else round(p50, 2),
-            rtt_p95_ms=None if p95 is None else round(p95, 2),
-            loss_pct=round(loss, 1),
-            requests=self.requests,
-            responses=self.responses,
-            timeouts=self.timeouts,
-        )
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -250,7 +196,7 @@ class LinkClient:
         self._transport: asyncio.DatagramTransport | None = None
         self._pending: dict[tuple[int, int], _Pending] = {}
         self._seq = 0
-        self.stats = LinkStats()
+        self.stats = LinkStats(_now)
         self.rejects: Counter[str] = Counter()
         self.status: RelayStatus | None = None
         self.status_at: float | None = None
@@ -552,6 +498,7 @@ class LinkClient:
             return
         session.accept(counter)
         self._session_heard = _now()
+        self.stats.heard()
         if self.listen is not None and addr is not None and addr != self._addr:
             self._follow(addr)
         if isinstance(msg, RelayStatus):

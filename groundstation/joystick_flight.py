@@ -35,6 +35,7 @@ from groundstation.joystick import (
     mapping_for,
 )
 from groundstation.options import Options, UsageError
+from groundstation.progress import say
 from groundstation.schedule import Periodic
 from groundstation.session import fly_session
 from shared.extras import require
@@ -241,8 +242,7 @@ def load_mapping_arg(path: Path | None, max_tilt: float) -> Mapping | None:
 
 
 def _say(msg: str) -> None:
-    sys.stderr.write(msg + "\n")
-    sys.stderr.flush()
+    say(msg)  # clear of the progress line: never "loss 0%joystick: ..."
 
 
 async def fly(args: Options, key: bytes | None, mapping: Mapping | None) -> int:

@@ -40,6 +40,7 @@ from typing import Any
 from groundstation.flight import FlightSession
 from groundstation.joystick import Action, Mapping, Outcome, StickPilot, mapping_from_dict
 from groundstation.options import Options
+from groundstation.progress import say
 from groundstation.schedule import Periodic
 from groundstation.session import fly_session
 
@@ -261,8 +262,7 @@ def stdin_problem(fd: int | None = None) -> str | None:
 
 
 def _say(msg: str) -> None:
-    sys.stderr.write(msg + "\n")
-    sys.stderr.flush()
+    say(msg)  # clear of the progress line: never "loss 0%joystick: ..."
 
 
 async def fly_keyboard(args: Options, key: bytes | None) -> int:

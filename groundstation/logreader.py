@@ -117,6 +117,25 @@ class _Link(_Record):
     responses: StrictInt | None = None
     timeouts: StrictInt | None = None
     unauthenticated: StrictInt | None = None
+    rtt_p99_ms: OptNum = None
+    rtt_max_ms: OptNum = None
+    longest_gap_s: OptNum = None
+    window_s: OptNum = None
+    all_rtt_p50_ms: OptNum = None
+    all_rtt_p95_ms: OptNum = None
+    all_rtt_p99_ms: OptNum = None
+    all_rtt_max_ms: OptNum = None
+    all_longest_gap_s: OptNum = None
+    long_silences: StrictInt | None = None
+
+
+class _LinkReplay(_Record):
+    """A rehearsal over a replayed link (``--link TRACE``): which trace, from where."""
+
+    trace: StrictStr
+    start_s: Num
+    seconds: OptNum = None
+    seed: StrictInt | None = None
 
 
 class _Progress(_Record):
@@ -158,6 +177,7 @@ MODELS: dict[str, type[_Record]] = {
     "motors": _Motors,
     "relay_status": _RelayStatus,
     "link": _Link,
+    "link_replay": _LinkReplay,
     "progress": _Progress,
     "sticks": _Sticks,
     "event": _Event,

@@ -14,17 +14,20 @@ two stay small; neither imports the other's internals.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import signal
 import sys
 from pathlib import Path
 
+from groundstation.linkreplay import LinkModel, LinkProxy, TraceInvalid, describe, replay_model
 from groundstation.options import Options
 from groundstation.report import analyse
 from groundstation.sim import SimError, SimStack
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 
 EXIT_OK = 0
+EXIT_USAGE = 2
 EXIT_LINK = 3
 NOTHING_PERSISTS = (
     "groundstation: --sim: this simulator lives for this one command, nothing persists "
@@ -68,18 +71,38 @@ def _sim_key(path: Path | None) -> Path | None:
 
 async def run_sim(args: Options) -> int:
     key = _sim_key(args.key)
+    model: LinkModel | None = None
+    if args.link_trace is not None:
+        try:
+            model = replay_model(args.link_trace, args.seed, args.link_start_s)
+        except TraceInvalid as exc:
+            print(f"groundstation sim: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    elif args.link_start_s:
+        print("groundstation sim: --link-start needs --link TRACE", file=sys.stderr)
+        return EXIT_USAGE
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:
-        async with SimStack(
-            seed=args.seed, listen=args.listen, key_file=key, truth_log=False
-        ) as stack:
-            link = f"--relay {stack.relay} --key {stack.key_path}"
+        async with contextlib.AsyncExitStack() as exits:
+            # with --link the relay gets a free port and --listen is the replayed link's
+            relay_at = args.listen if model is None else None
+            stack = await exits.enter_async_context(
+                SimStack(seed=args.seed, listen=relay_at, key_file=key, truth_log=False)
+            )
+            where = stack.relay
+            if model is not None:
+                assert stack.relay is not None
+                host, port = ("127.0.0.1", 0) if args.listen is None else args.listen.pair
+                proxy = LinkProxy(model, stack.relay, host, port)
+                where = (await exits.enter_async_context(proxy)).address
+                print(describe(model), file=sys.stderr)
+            link = f"--relay {where} --key {stack.key_path}"
             print(
                 "groundstation sim: quad-sim and a relay are running on "
-                f"{stack.relay}; Ctrl-C stops them\n"
+                f"{where}; Ctrl-C stops them\n"
                 f"give every other command:  {link}\n"
                 f"  e.g. groundstation param set CONNECTION failsafe_power 0.35 {link}\n"
                 f"       groundstation fly tables/square.csv {link}",

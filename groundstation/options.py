@@ -61,6 +61,10 @@ class LinkOptions:
     """With ``--sim``: the simulated flight controller (None: the project's own)."""
     sitl: Path | None = None
     """With ``--sim --fc betaflight``: the SITL binary (None: ``make betaflight-sitl``'s)."""
+    link_trace: Path | None = None
+    """With ``--sim``: an RTT trace replayed between ground station and relay (docs/LINK.md)."""
+    link_start_s: float = 0.0
+    """With ``--link``: where in the trace the replay starts (s)."""
 
     def modes(self) -> list[str]:
         """The link options given (more than one is a usage error)."""
@@ -115,6 +119,8 @@ class Options:
     dashboard: HostPort | None = None  # replay
     speed: float = 1.0  # replay
     linger_s: float = math.inf  # replay
+    link_trace: Path | None = None  # sim --link
+    link_start_s: float = 0.0  # sim --link-start
 
     @property
     def admin_command(self) -> str:
@@ -153,6 +159,8 @@ class Options:
                 hello_timeout_s=get("hello_timeout", DEFAULT_HELLO_TIMEOUT_S),
                 fc=getattr(ns, "fc", None),
                 sitl=getattr(ns, "sitl", None),
+                link_trace=getattr(ns, "link", None),
+                link_start_s=get("link_start", 0.0),
             )
         if hasattr(ns, "failsafe_power"):  # the flight parent parser
             flight = FlightOptions(
@@ -190,4 +198,6 @@ class Options:
             dashboard=get("dashboard"),
             speed=get("speed", 1.0),
             linger_s=get("linger", math.inf),
+            link_trace=get("link"),
+            link_start_s=get("link_start", 0.0),
         )

@@ -1,17 +1,26 @@
-"""The progress line on stderr: current row, time left, link state.
+"""The progress line on stderr: current row, time left, height, link state and quality.
 
 On a terminal it redraws one line in place (about 5 times a second); otherwise it
 writes a plain line on every row change and phase change, so a log file or CI
-output stays readable.
+output stays readable. Messages for the pilot go through :func:`say`, which clears a
+drawn line first (a message never runs into the line: ``loss 0%joystick: ...``).
+
+The link part: the relay's state (HOLD in a v3 link hold), then the round trip (p50/p95),
+loss and longest silence over the last 30 s (:mod:`groundstation.linkstats`). A manual
+(joystick / keyboard) flight also shows the height and vertical speed (the controller's
+estimate; the simulator's truth with ``--sim``) and the hover hint (the controller's hover
+power estimate: the power to hold for a hover).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 from groundstation.flight import FlightSession, Phase
+from groundstation.linkstats import quality_text
 from groundstation.table_pilot import TablePilot
 
 REDRAW_PERIOD_S = 0.2
@@ -23,9 +32,22 @@ def link_text(session: FlightSession) -> str:
     state = "NO LINK" if st is None or not session.client.link_up else st.state.name
     if st is not None and session.client.link_up and not st.serial_up:
         state += " SERIAL DOWN"
-    snap = session.client.stats.snapshot()
-    rtt = "-" if snap.rtt_p50_ms is None else f"{snap.rtt_p50_ms:.0f}"
-    return f"relay {state} rtt {rtt} ms loss {snap.loss_pct:.0f}%"
+    return f"relay {state} {quality_text(session.client.stats.snapshot())}"
+
+
+Truth = Callable[[], "tuple[float, float] | None"]
+"""The simulator's newest true (height m, vertical speed m/s), or None."""
+
+
+def height_text(session: FlightSession, truth: Truth | None = None) -> str:
+    """``h 4.8 m vz +0.2 m/s (truth) hover 50%``: what a pilot flying by hand needs."""
+    got = truth() if truth is not None else None
+    src = " (truth)" if got is not None else ""
+    if got is None:
+        got = session.vertical
+    hv = "h - vz -" if got is None else f"h {got[0]:5.1f} m vz {got[1]:+4.1f} m/s{src}"
+    hover = "-" if session.hover is None else f"{session.hover * 100:.0f}%"
+    return f"{hv} hover {hover}"
 
 
 class Progress:
@@ -35,6 +57,16 @@ class Progress:
         self._last_draw = 0.0
         self._last_key: tuple[object, ...] | None = None
         self._drawn = False
+        self.truth: Truth | None = None
+        """With ``--sim``: the simulator's truth (height, vz) for the manual flight's line."""
+
+    def say(self, msg: str) -> None:
+        """A message for the pilot on its own line (the progress line is drawn again after)."""
+        if self.tty and self._drawn:
+            self.stream.write("\r\x1b[K")
+            self._last_draw = 0.0
+        self.stream.write(msg + "\n")
+        self.stream.flush()
 
     def update(self, session: FlightSession) -> None:
         pilot = session.pilot
@@ -62,12 +94,14 @@ class Progress:
             head = f"{where} {phase}"
             if isinstance(pilot, TablePilot):
                 head = f"[{bar}] {head} {left:5.1f} s left"
+            else:
+                head = f"{head}  {height_text(session, self.truth)}"
             line = (
                 f"\r{head}  "
                 f"P {sp.power * 100:3.0f}% X {sp.angle_x:+5.1f} Y {sp.angle_y:+5.1f}  "
                 f"{link_text(session)}"
             )
-            self.stream.write(line[:200] + "\x1b[K")
+            self.stream.write(line[:240] + "\x1b[K")
             self.stream.flush()
             self._drawn = True
         else:
@@ -81,3 +115,25 @@ class Progress:
         if self.tty and self._drawn:
             self.stream.write("\n")
             self.stream.flush()
+
+
+_current: Progress | None = None
+
+
+def current() -> Progress | None:
+    """The progress line of the flight running now (None between flights)."""
+    return _current
+
+
+def set_current(progress: Progress | None) -> None:
+    global _current
+    _current = progress
+
+
+def say(msg: str) -> None:
+    """A message for the pilot on stderr, clear of the progress line when one is drawn."""
+    if _current is not None:
+        _current.say(msg)
+        return
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from groundstation.linkreport import hold_summary, link_lines
+from groundstation.linkstats import Hold, HoldTracker
 from groundstation.logreader import read_log
 from shared.quaternion import normalize, tilt_deg, tilt_error_deg, wrap_deg
 
@@ -87,6 +89,8 @@ class FlightReport:
     max_power: float | None = None
     """Highest power the table or the sticks commanded while armed (0..1)."""
     link: dict[str, Any] = field(default_factory=dict)
+    holds: list[Hold] = field(default_factory=list)
+    """Link holds (relay state HOLD, protocol v3): groundstation.linkreport."""
     failsafes: int = 0
     picture: Path | None = None
     truth: Path | None = None
@@ -122,6 +126,7 @@ class FlightReport:
             "final_height_m": self.final_height_m,
             "left_ground": self.left_ground,
             "link": self.link,
+            "link_holds": hold_summary(self.holds),
             "failsafes": self.failsafes,
             "picture": None if self.picture is None else str(self.picture),
             "truth_log": None if self.truth is None else str(self.truth),
@@ -206,17 +211,7 @@ class FlightReport:
         return out
 
     def link_lines(self) -> list[str]:
-        lk = self.link
-        if not lk:
-            return [f"  link: no statistics logged; relay failsafes {self.failsafes}"]
-        return [
-            (
-                f"  link: rtt p50 {_f(lk.get('rtt_p50_ms'), ' ms')} p95 "
-                f"{_f(lk.get('rtt_p95_ms'), ' ms')}, loss {lk.get('loss_pct') or 0:.1f}% "
-                f"({lk.get('responses', 0)}/{lk.get('requests', 0)} answered), "
-                f"relay failsafes {self.failsafes}"
-            )
-        ]
+        return link_lines(self.link, self.holds, self.failsafes)
 
     def file_lines(self) -> list[str]:
         out = [f"  log: {self.log}"]
@@ -249,6 +244,7 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
     tilt_att = 0.0
     have_att = False
     armed_at: float | None = None
+    holds = HoldTracker()
     for rec in read_log(log):
         typ, t = rec["type"], rec["t"]
         rep.duration_s = max(rep.duration_s, t)
@@ -270,6 +266,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 for a in AXES:
                     e = float(rec[a]) - float(sp[a])
                     rep.tracking[a].add(wrap_deg(e) if a == "angle_z" else e)
+        elif typ == "relay_status":
+            holds.state(t, rec["state"])
         elif typ == "link":
             rep.link = {k: v for k, v in rec.items() if k not in ("t", "utc", "type")}
         elif typ == "end":
@@ -293,6 +291,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             if isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h):
                 rep.max_height_m = max(rep.max_height_m or 0.0, float(h))
                 rep.final_height_m, rep.height_source = float(h), "telemetry"
+    holds.finish(rep.duration_s)
+    rep.holds = holds.holds
     if have_att:
         rep.max_tilt_deg, rep.max_tilt_source = tilt_att, "measured, ATTITUDE_CTRL"
     if rep.truth is not None:

@@ -21,6 +21,7 @@ from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, RequestTimeout
 from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, FlightSession, Pilot
 from groundstation.flightlog import FlightLog, Publisher
+from groundstation.linkreplay import LinkProxy, TraceInvalid, describe, replay_model
 from groundstation.logreader import LogInvalid
 from groundstation.options import (
     VERSION,
@@ -46,6 +47,8 @@ class Link:
     client: LinkClient
     sim: SimStack | None
     relay: HostPort
+    proxy: LinkProxy | None = None
+    """``--link TRACE``: the replayed link between the client and the simulator's relay."""
 
 
 def check_link(args: LinkOptions) -> bytes | None:
@@ -57,6 +60,15 @@ def check_link(args: LinkOptions) -> bytes | None:
         raise UsageError("--fc chooses the simulated flight controller: it needs --sim")
     if args.sitl is not None and args.fc != "betaflight":
         raise UsageError("--sitl needs --sim --fc betaflight")
+    if args.link_trace is not None:
+        if not args.sim:
+            raise UsageError("--link replays a trace in front of the simulator: it needs --sim")
+        try:
+            replay_model(args.link_trace, args.seed, args.link_start_s)
+        except TraceInvalid as exc:
+            raise UsageError(str(exc)) from None
+    elif args.link_start_s:
+        raise UsageError("--link-start needs --link TRACE")
     if args.sim:
         if args.key is not None:
             raise UsageError("--sim starts its own relay and key: leave out --key")
@@ -82,6 +94,7 @@ async def open_link(
     """
     async with contextlib.AsyncExitStack() as stack:
         sim: SimStack | None = None
+        proxy: LinkProxy | None = None
         if args.sim:
             relay_args: list[str] = []
             if flight is not None:  # the same on both sides
@@ -108,6 +121,11 @@ async def open_link(
             )
             assert sim.relay is not None and sim.key_path is not None
             relay, key = sim.relay, read_key_file(sim.key_path)
+            if args.link_trace is not None:
+                model = replay_model(args.link_trace, args.seed, args.link_start_s)
+                proxy = await stack.enter_async_context(LinkProxy(model, relay))
+                print(describe(model), file=sys.stderr)
+                relay = proxy.address
             client = LinkClient(relay, key)
         elif args.listen is not None:
             assert key is not None
@@ -127,7 +145,7 @@ async def open_link(
             print(f"relay dialled in from {relay}", file=sys.stderr)
         await client.check_link(args.hello_timeout_s)
         client.keep_session()  # a relay restart mid-command: join again by itself
-        yield Link(client, sim, relay)
+        yield Link(client, sim, relay, proxy)
 
 
 async def _dashboard(spec: HostPort | None, stack: contextlib.AsyncExitStack) -> Publisher | None:
@@ -212,7 +230,7 @@ async def fly_session(
     preflight: PreflightResult | None = None,
 ) -> int:
     """Everything a flight needs: link, log, dashboard, session, report."""
-    from groundstation.progress import Progress
+    from groundstation.progress import Progress, set_current
 
     link_opts, args = opts.need_link(), opts.need_flight()
 
@@ -239,10 +257,18 @@ async def fly_session(
             flog.close()
             _err(f"{flog.path}: cannot write the flight log: {flog.failure}; not arming")
             return EXIT_ERROR
+        if link.proxy is not None:
+            m = link.proxy.model
+            flog.write(
+                "link_replay", trace=str(link_opts.link_trace), start_s=m.start_s, seed=m.seed
+            )
         link.client.on_relay_moved = lambda old, new: flog.event("relay_moved", f"{old} -> {new}")
         if preflight is not None:
             flog.event("preflight", ("ok: " if preflight.ok else "FAILED: ") + preflight.summary())
+            # before the flight, where the pilot reads it (not under the report after it)
+            print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
         progress = Progress()
+        set_current(progress)
         pilot = make_pilot()
         session = FlightSession(
             link.client,
@@ -260,6 +286,7 @@ async def fly_session(
             from groundstation.truthfeed import TRUTH_POLL_S, TruthFeed
 
             feed = TruthFeed(link.sim.truth_log, flog)
+            progress.truth = lambda: feed.latest
             ticker = Periodic(TRUTH_POLL_S, lambda k: feed.poll())
             feed_task = asyncio.create_task(ticker.run(), name="truth feed")
         try:
@@ -275,6 +302,7 @@ async def fly_session(
                     await feed_task
             remove()
             progress.finish()
+            set_current(None)
             session.end_record()
             flog.close()
         truth = flog.path.with_name(flog.path.stem + "-truth.jsonl")
@@ -287,8 +315,6 @@ async def fly_session(
         # the log stopped early (a full disk): no `end` record, the session knows the result
         outcome=(session.result, code) if flog.failure is not None else None,
     )
-    if preflight is not None:
-        print(f"preflight {'ok' if preflight.ok else 'FAILED'}: {preflight.summary()}")
     if flog.failure_text is not None:
         _err(flog.failure_text)
     if session.error_message is not None:

@@ -31,6 +31,8 @@ class TruthFeed:
         self._offset = 0
         self._partial = b""
         self.records = 0
+        self.latest: tuple[float, float] | None = None
+        """The newest true (height m, vertical speed m/s) read (the pilot's screen)."""
 
     def poll(self) -> bool:
         """Read the new lines; write a ``truth`` record from the newest. Always True (a
@@ -51,6 +53,7 @@ class TruthFeed:
             except (ValueError, KeyError, TypeError, IndexError):
                 continue
             self.flog.write("truth", height=z, vz=vz, sim_t=sim_t)
+            self.latest = (z, vz)
             self.records += 1
             break
         return True

@@ -15,9 +15,7 @@ from groundstation.client import (
     ControllerError,
     LinkClient,
     LinkError,
-    LinkStats,
     RequestTimeout,
-    percentile,
 )
 from groundstation.schedule import Periodic
 from shared.envelope import (
@@ -136,20 +134,6 @@ def test_datagram_fuzz_never_raises(data: bytes) -> None:
     c._on_datagram(seal(KEY, Direction.DOWNLINK, data, 5 + len(data)))
     c._on_datagram(seal_handshake(KEY, Direction.DOWNLINK, data))
     assert sum(c.rejects.values()) >= 3 and c.status is None and c.session is None
-
-
-def test_stats_and_percentile() -> None:
-    assert percentile([], 50) is None
-    assert percentile([1.0, 2.0, 3.0], 50) == 2.0
-    s = LinkStats(window=4)
-    for r in (0.001, 0.002, None, 0.004, 0.003):
-        s.sent()
-        if r is None:
-            s.lost()
-        else:
-            s.answered(r)
-    snap = s.snapshot()
-    assert snap.loss_pct == 25.0 and snap.requests == 5 and snap.timeouts == 1
 
 
 async def test_periodic_skips_instead_of_bursting() -> None:

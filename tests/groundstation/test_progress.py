@@ -8,6 +8,7 @@ from types import SimpleNamespace
 from typing import Any
 
 from groundstation.flight import DISARM, Phase
+from groundstation.linkstats import LinkSnapshot
 from groundstation.progress import Progress
 from groundstation.table_pilot import TablePilot
 from groundstation.tables import parse_table
@@ -17,13 +18,14 @@ def _table_session(**state: Any) -> tuple[TablePilot, Any]:
     table, errors = parse_table("power,angle_x,angle_y,angle_z,duration\n40,0,0,0,2\n")
     assert table is not None and not errors
     pilot = TablePilot(table)
-    snap = SimpleNamespace(rtt_p50_ms=2.0, loss_pct=0.0)
+    snap = LinkSnapshot(rtt_p50_ms=2.0, rtt_p95_ms=3.0, loss_pct=0.0, requests=1, responses=1,
+                        timeouts=0, longest_gap_s=0.4)  # fmt: skip
     client = SimpleNamespace(
         status=None, link_up=False, stats=SimpleNamespace(snapshot=lambda: snap)
     )
     session = SimpleNamespace(
         pilot=pilot, t=0.0, phase=Phase.FLYING, client=client, controller_armed=False,
-        airborne=None, last_sp=None,
+        airborne=None, last_sp=None, vertical=None, hover=None,
     )  # fmt: skip
     for k, v in state.items():
         setattr(session, k, v)
@@ -68,6 +70,24 @@ def test_the_terminal_line_counts_down_a_table_but_not_a_manual_flight() -> None
     session.pilot = SimpleNamespace(status_word=lambda s: "waiting for a device")
     out = io.StringIO()
     Progress(out, tty=True).update(session)
-    assert out.getvalue().startswith("\rmanual waiting for a device  P   0% X  +0.0"), (
-        out.getvalue()
-    )
+    assert out.getvalue().startswith(
+        "\rmanual waiting for a device  h - vz - hover -  P   0% X  +0.0"
+    ), out.getvalue()
+
+
+def test_a_manual_flight_shows_height_vz_hover_and_the_links_quality() -> None:
+    _, session = _table_session(controller_armed=True, airborne=True, last_sp=DISARM)
+    session.pilot = SimpleNamespace(status_word=lambda s: "airborne")
+    session.vertical, session.hover = (4.83, 0.21), 0.5
+    out = io.StringIO()
+    progress = Progress(out, tty=True)
+    progress.update(session)
+    line = out.getvalue()
+    assert "h   4.8 m vz +0.2 m/s hover 50%" in line, line
+    assert "rtt 2/3 ms loss 0% gap 0.4 s" in line, line
+    progress.truth = lambda: (5.0, -0.1)
+    progress.say("joystick: arming")  # a message clears the drawn line first
+    progress.update(session)
+    text = out.getvalue()
+    assert "\r\x1b[Kjoystick: arming\n" in text
+    assert "h   5.0 m vz -0.1 m/s (truth)" in text.rsplit("\n", 1)[1]
