@@ -208,6 +208,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("errors", parents=[link, js], help="the controller's checker log")
     sub.add_parser("reset", parents=[link, js], help="reset the controller")
 
+    s = sub.add_parser(
+        "link-test", parents=[link], help="measure the link at 10 Hz: RTT, loss, holds verdict"
+    )
+    s.add_argument(
+        "--seconds", type=_positive, default=60.0, metavar="S", help="how long to probe (60)"
+    )
+    s.add_argument(
+        "--record", type=Path, metavar="TRACE.csv", help="write the probes as a time,rtt_ms trace"
+    )
+
     s = sub.add_parser("plot", help="draw a flight log as a PNG")
     s.add_argument("logfile", type=Path)
     s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
@@ -341,6 +351,10 @@ def cmd_admin(args: Options) -> int:
     return asyncio.run(run_admin(args, key))
 
 
+def cmd_link_test(args: Options) -> int:
+    return asyncio.run(operator_cli.run_link_test(args, check_link(args.need_link())))
+
+
 def cmd_plot(args: Options) -> int:
     from groundstation.plot import plot_log
 
@@ -374,6 +388,7 @@ COMMANDS: dict[str, Callable[[Options], int]] = {
     "param": cmd_admin,
     "errors": cmd_admin,
     "reset": cmd_admin,
+    "link-test": cmd_link_test,
     "plot": cmd_plot,
     "replay": cmd_replay,
     "report": operator_cli.cmd_report,

@@ -51,11 +51,13 @@ EXAMPLES: dict[str, list[str]] = {
         "groundstation fly tables/square.csv --sim",
         f"groundstation fly tables/hover-test.csv {_LINK} --max-tilt 10",
         "groundstation fly tables/square.csv --sim --dashboard 127.0.0.1:8765",
+        "groundstation fly tables/square.csv --sim --link lte.csv --link-start 600  # replayed 4G",
     ],
     "joystick": [
         "groundstation joystick --list-devices",
         "groundstation joystick --sim",
         "groundstation joystick --keyboard --sim",
+        "groundstation joystick --keyboard --sim --link trace.csv   # over a replayed link",
         f"groundstation joystick {_LINK} --max-tilt 10",
     ],
     "modules": ["groundstation modules --sim", f"groundstation modules {_LINK} --json"],
@@ -83,6 +85,12 @@ EXAMPLES: dict[str, list[str]] = {
     "sim": [
         "groundstation sim            # prints the --relay ... --key ... to use",
         "groundstation sim --listen 127.0.0.1:14650 --key sim.key",
+        "groundstation sim --link trace.csv --link-start 120   # behind a replayed 4G link",
+    ],
+    "link-test": [
+        f"groundstation link-test {_LINK} --seconds 60",
+        f"groundstation link-test {_LINK} --seconds 300 --record field.csv",
+        "groundstation link-test --sim --link field.csv --seconds 30   # check the replay",
     ],
 }
 

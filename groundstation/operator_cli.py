@@ -21,9 +21,10 @@ import sys
 from pathlib import Path
 
 from groundstation.linkreplay import LinkModel, LinkProxy, TraceInvalid, describe, replay_model
-from groundstation.options import Options
+from groundstation.options import Options, UsageError
 from groundstation.report import analyse
 from groundstation.sim import SimError, SimStack
+from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 
 EXIT_OK = 0
@@ -127,3 +128,23 @@ async def run_sim(args: Options) -> int:
 
 def cmd_sim(args: Options) -> int:
     return asyncio.run(run_sim(args))
+
+
+async def run_link_test(args: Options, key: bytes | None) -> int:
+    """``groundstation link-test``: open the link (``--relay``/``--listen``/``--sim``), probe."""
+    from groundstation.linktest import measure, summarise, verdict, write_record
+    from groundstation.session import open_link
+
+    seconds, record = args.seconds, args.record
+    if record is not None and not record.parent.is_dir():
+        raise UsageError(f"--record {record}: no such folder {record.parent}")
+    async with open_link(args.need_link(), key) as link:
+        print(f"link-test: probing {link.relay} for {seconds:g} s ...", file=sys.stderr)
+        probes = await measure(link.client, seconds)
+    for line in summarise(probes):
+        print(line)
+    print(verdict(probes, seconds).text(LINK_TIMEOUT_S, HOLD_TIMEOUT_S))
+    if record is not None:
+        write_record(record, probes)
+        print(f"recorded {len(probes)} probes to {record} (replay it: --sim --link {record})")
+    return EXIT_OK

@@ -119,6 +119,8 @@ class Options:
     dashboard: HostPort | None = None  # replay
     speed: float = 1.0  # replay
     linger_s: float = math.inf  # replay
+    seconds: float = 60.0  # link-test
+    record: Path | None = None  # link-test
     link_trace: Path | None = None  # sim --link
     link_start_s: float = 0.0  # sim --link-start
 
@@ -198,6 +200,8 @@ class Options:
             dashboard=get("dashboard"),
             speed=get("speed", 1.0),
             linger_s=get("linger", math.inf),
+            seconds=get("seconds", 60.0),
+            record=get("record"),
             link_trace=get("link"),
             link_start_s=get("link_start", 0.0),
         )

@@ -24,3 +24,6 @@ is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 """The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
 failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+HOLD_TIMEOUT_S = 3.0
+"""``hold_timeout`` (protocol v3, two-stage link loss): how long the relay holds (stage 1,
+level, hold height) after ``link_timeout`` before it lands (stage 2, today's FAILSAFE)."""
