@@ -3,16 +3,19 @@
 Panels: setpoint vs measured angle for X, Y and Z; power and the four motors;
 height and vertical speed (the controller's estimate; after a ``--sim`` flight
 also the simulator's truth from the ``LOG-truth.jsonl`` beside the log, aligned
-at the controller's ARMED time); link round trip (p50/p95) and loss. Failsafe
-spans (event "failsafe" to "control_back" / "landed" / end) are shaded orange,
-abort spans ("abort" to end) red, in every panel.
+on the log's ``truth`` records, else at the controller's ARMED time); link round trip
+(p50/p95), loss and the longest silence (30 s window). Failsafe spans (event "failsafe"
+to "control_back" / "landed" / end) are shaded orange, abort spans ("abort" to end) red,
+in every panel.
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import re
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +23,8 @@ from groundstation.logreader import read_log
 from shared.extras import require
 
 FAILSAFE_END = frozenset({"control_back", "landed"})
+ALIGN_WINDOW_S = 2.0
+"""Truth records within this much simulator time of a sample align it (see _aligner)."""
 
 
 def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...]:
@@ -47,25 +52,61 @@ def spans(records: list[dict[str, Any]]) -> tuple[list[tuple[float, float]], ...
     return fs, ab
 
 
+def truth_offsets(records: list[dict[str, Any]]) -> list[tuple[float, float]]:
+    """(simulator time, simulator time - flight time) of each ``truth`` record, by sim time.
+
+    A ``truth`` record is the truth log's newest line when the ground station read it
+    (every 0.2 s): its flight ``t`` is at most one read period after its ``sim_t``.
+    """
+    out: list[tuple[float, float]] = []
+    for r in records:
+        st, t = r.get("sim_t"), r.get("t")
+        if r.get("type") == "truth" and isinstance(st, int | float) and isinstance(t, int | float):
+            out.append((float(st), float(st) - float(t)))
+    out.sort()
+    return out
+
+
+def _aligner(records: list[dict[str, Any]]) -> Callable[[float], float] | None:
+    """Simulator time -> flight time, or None when the log cannot line them up.
+
+    From the ``truth`` records (the simulator's clock as the ground station read it, both
+    backends; the least-delayed read within ALIGN_WINDOW_S of a sample wins, so a plant
+    that slipped its clock mid-flight stays aligned), else from the "armed" event's
+    ``ARMED at N ms`` (the project's controller only: its checker counts the truth log's
+    clock; Betaflight's ARMED entries count the relay's, which drew the truth ~1.4 s late).
+    """
+    offs = truth_offsets(records)
+    if offs:
+        keys = [k for k, _ in offs]
+
+        def from_truth(sim_t: float) -> float:
+            lo = bisect.bisect_left(keys, sim_t - ALIGN_WINDOW_S)
+            hi = bisect.bisect_right(keys, sim_t + ALIGN_WINDOW_S)
+            near = offs[lo:hi] or [offs[min(lo, len(offs) - 1)]]
+            return sim_t - max(o for _, o in near)
+
+        return from_truth
+    for r in records:
+        m = re.search(r"ARMED at (\d+) ms", str(r.get("detail", "")))
+        if r.get("type") == "event" and r.get("name") == "armed" and m:
+            offset = int(m.group(1)) / 1000.0 - float(r.get("t", 0.0))
+            return lambda sim_t: sim_t - offset
+    return None
+
+
 def truth_height(
     log: Path, records: list[dict[str, Any]]
 ) -> tuple[list[float], list[float], list[float]] | None:
     """(flight t, true z, true vz) from the truth log beside ``log``, or None.
 
-    The truth log counts the controller's time; the flight log's "armed" event names
-    the controller's ARMED time (``ARMED at N ms``), which aligns them (to the 10 Hz
-    poll that noticed it).
+    The truth log counts the simulator's time; :func:`_aligner` maps it to flight time.
     """
     truth = log.with_name(log.stem + "-truth.jsonl")
     if not truth.exists():
         return None
-    offset: float | None = None
-    for r in records:
-        m = re.search(r"ARMED at (\d+) ms", str(r.get("detail", "")))
-        if r.get("type") == "event" and r.get("name") == "armed" and m:
-            offset = int(m.group(1)) / 1000.0 - float(r.get("t", 0.0))
-            break
-    if offset is None:
+    align = _aligner(records)
+    if align is None:
         return None
     ts: list[float] = []
     zs: list[float] = []
@@ -77,7 +118,7 @@ def truth_height(
                 t, z, vz = float(rec["t"]), float(rec["pos"][2]), float(rec["vel"][2])
             except (ValueError, KeyError, TypeError, IndexError):
                 continue
-            ts.append(t - offset)
+            ts.append(align(t))
             zs.append(z)
             vs.append(vz)
     return ts, zs, vs
@@ -148,7 +189,9 @@ def plot_log(log: Path, out: Path | None = None) -> Path:
     ax = axes[5]
     ax.plot(*xy("link", "rtt_p50_ms"), label="rtt p50", color="tab:green")
     ax.plot(*xy("link", "rtt_p95_ms"), label="rtt p95", color="tab:olive")
-    ax.set_ylabel("round trip (ms)")
+    gx, gy = xy("link", "longest_gap_s")
+    ax.plot(gx, [g * 1000.0 for g in gy], label="longest silence", color="tab:purple", lw=0.8)
+    ax.set_ylabel("round trip / silence (ms)")
     ax2 = ax.twinx()
     ax2.plot(*xy("link", "loss_pct"), label="loss", color="tab:red", ls="--")
     ax2.set_ylabel("loss (%)")

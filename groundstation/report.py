@@ -82,6 +82,8 @@ class FlightReport:
     max_tilt_source: str = ""
     est_err_mean_deg: float | None = None
     est_err_max_deg: float | None = None
+    est_note: str | None = None
+    """Why there is no estimator error line (Betaflight SITL has no estimate of its own)."""
     max_height_m: float | None = None
     final_height_m: float | None = None
     """The last height logged (the truth log's or telemetry's): on the ground at the end?"""
@@ -122,6 +124,7 @@ class FlightReport:
             "max_tilt_deg": self.max_tilt_deg,
             "estimator_error_mean_deg": self.est_err_mean_deg,
             "estimator_error_max_deg": self.est_err_max_deg,
+            "estimator_note": self.est_note,
             "max_height_m": self.max_height_m,
             "final_height_m": self.final_height_m,
             "left_ground": self.left_ground,
@@ -203,7 +206,9 @@ class FlightReport:
         out = []
         if self.max_tilt_deg is not None:
             out.append(f"  max tilt: {_f(self.max_tilt_deg)} ({self.max_tilt_source})")
-        if self.est_err_mean_deg is not None:
+        if self.est_note is not None:
+            out.append(f"  estimator error: {self.est_note}")
+        elif self.est_err_mean_deg is not None:
             out.append(
                 "  estimator error (tilt, truth vs estimate, heading ignored): mean "
                 f"{_f(self.est_err_mean_deg)}  max {_f(self.est_err_max_deg)}"
@@ -327,6 +332,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
     height: float | None = None
     last: float | None = None
+    betaflight = False
     with truth.open(encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
@@ -335,6 +341,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
                 continue
             if not isinstance(rec, dict):
                 continue
+            betaflight = betaflight or rec.get("fc") == "betaflight"
             pos = rec.get("position", rec.get("pos"))
             if isinstance(pos, list) and len(pos) == 3 and (z := _num(pos[2])) is not None:
                 height, last = max(height if height is not None else 0.0, z), z
@@ -349,6 +356,12 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     if height is not None:
         rep.max_height_m, rep.height_source = height, "simulator truth log"
         rep.final_height_m = last
+    if betaflight:  # its est_q is the simulator's own attitude: the error would read 0.00°
+        rep.est_note = (
+            "not measured: Betaflight SITL takes its attitude from the simulator "
+            "(no estimator of its own to compare)"
+        )
     if n:
-        rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
+        if not betaflight:
+            rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

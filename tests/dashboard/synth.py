@@ -93,6 +93,7 @@ def tick_records(k: int, rate_hz: float = RATE_HZ, state: str = "LINKED") -> lis
                 "rtt_p50_ms": 40.0 + 5 * math.sin(t),
                 "rtt_p95_ms": 70.0 + 10 * math.sin(t),
                 "loss_pct": 1.0 + math.sin(t / 3) ** 2,
+                "longest_gap_s": 0.2 + 0.1 * math.sin(t / 5) ** 2,
                 "requests": 3 * k,
                 "responses": 3 * k,
                 "timeouts": 0,

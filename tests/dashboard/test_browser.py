@@ -95,6 +95,12 @@ async def test_page_updates_live_shows_failsafe_banner_and_survives_reload(
     assert await page.get_attribute("body", "data-relay-state") == "LINKED"
     assert (await page.text_content("#serial")) == "serial up"
     assert "ms" in (await page.text_content("#st-rtt") or "")
+    # The link's quality over the last 30 s: rtt p50/p95, loss, the longest silence.
+    assert " s" in (await page.text_content("#st-gap") or "")
+    assert "gap 0." in (await page.text_content("#link-summary") or "")
+    # Every chart's title fits its chart at a laptop's width (none cut short).
+    titles = (await _dash(page))["titles"]
+    assert len(titles) == 7 and all(v["shown"] == v["title"] for v in titles.values()), titles
     assert (await page.text_content("#tb-row") or "").startswith("row ")
     assert await page.locator("#tb-next tr").count() >= 2
     assert await page.locator("#banner").is_hidden()

@@ -21,7 +21,7 @@
   const dbg = {
     connected: false, connects: 0, reconnectAttempts: 0, messages: 0, snapshots: 0,
     batches: 0, records: 0, byType: {}, lastT: null, relayState: null, alert: null,
-    attitude: null, chartDraws: 0, bannerShown: 0, errors: 0,
+    attitude: null, chartDraws: 0, bannerShown: 0, errors: 0, titles: {},
   };
   window.__dash = dbg;
 
@@ -132,7 +132,12 @@
       g.clearRect(0, 0, w, h);
       // legend layout first (it may wrap on a narrow chart), then the plot area below it
       g.font = "600 12px system-ui, sans-serif";
-      const titleW = g.measureText(this.title).width;
+      // the title always fits its chart: cut with an ellipsis where the canvas is narrow
+      let title = this.title;
+      while (title.length > 1 && g.measureText(title).width > w - 12) title = title.slice(0, -2) + "…";
+      this.shownTitle = title;
+      dbg.titles[this.canvas.id] = { title: this.title, shown: title };
+      const titleW = g.measureText(title).width;
       g.font = "11px ui-monospace, monospace";
       const items = [];
       let lx = 6 + titleW + 10, ly = 5;
@@ -202,7 +207,7 @@
       g.setLineDash([]);
       // title + legend with current values
       g.textAlign = "left"; g.textBaseline = "top"; g.font = "600 12px system-ui, sans-serif";
-      g.fillStyle = "#e6edf3"; g.fillText(this.title, 6, 4);
+      g.fillStyle = "#e6edf3"; g.fillText(this.shownTitle, 6, 4);
       g.font = "11px ui-monospace, monospace";
       for (const [s, text, x, y] of items) {
         g.fillStyle = s.color; g.fillRect(x, y + 4, 10, 3);
@@ -230,18 +235,19 @@
     power: new Series("power", "#e6edf3", { width: 2.2, dash: [6, 3] }),
     m: MOTOR_COLORS.map((c, i) => new Series(`m${i + 1}`, c, { width: 1.4 })),
     rtt50: new Series("p50", "#39c5ff", { width: 2 }), rtt95: new Series("p95", "#d29922", { width: 1.5 }),
+    gap: new Series("silence", "#bc8cff", { width: 1.2 }),
     loss: new Series("loss", "#f85149", { width: 2 }),
-    hEst: new Series("height est", "#39c5ff", { width: 2 }), vzEst: new Series("v speed est", "#d29922", { width: 1.5 }),
-    hTrue: new Series("height truth (sim)", "#39c5ff", { width: 1.2, dash: [2, 3] }), vzTrue: new Series("v speed truth (sim)", "#d29922", { width: 1.0, dash: [2, 3] }),
+    hEst: new Series("h est", "#39c5ff", { width: 2 }), vzEst: new Series("vz est", "#d29922", { width: 1.5 }),
+    hTrue: new Series("h truth", "#39c5ff", { width: 1.2, dash: [2, 3] }), vzTrue: new Series("vz truth", "#d29922", { width: 1.0, dash: [2, 3] }),
   };
   const charts = [
     new Chart($("chart-x"), "angle X", "°", [S.spX, S.mX], { minSpan: 10 }),
     new Chart($("chart-y"), "angle Y", "°", [S.spY, S.mY], { minSpan: 10 }),
     new Chart($("chart-z"), "heading Z", "°", [S.spZ, S.mZ], { minSpan: 20 }),
     new Chart($("chart-power"), "power & motors", "%", [S.power, ...S.m], { min: 0, max: 1, minSpan: 1, scale: 100, digits: 0 }),
-    new Chart($("chart-rtt"), "link rtt", " ms", [S.rtt50, S.rtt95], { min: 0, minSpan: 50, digits: 0 }),
+    new Chart($("chart-rtt"), "link rtt, silence (30 s)", " ms", [S.rtt50, S.rtt95, S.gap], { min: 0, minSpan: 50, digits: 0 }),
     new Chart($("chart-loss"), "link loss", " %", [S.loss], { min: 0, max: 5, minSpan: 5, digits: 1 }),
-    new Chart($("chart-height"), "height m, vert. speed m/s (estimate; dotted: sim truth)", "", [S.hEst, S.vzEst, S.hTrue, S.vzTrue], { minSpan: 2, digits: 1 }),
+    new Chart($("chart-height"), "height m, vz m/s", "", [S.hEst, S.vzEst, S.hTrue, S.vzTrue], { minSpan: 2, digits: 1 }),
   ];
 
   // ------------------------------------------------------------------ state
@@ -310,9 +316,11 @@
       case "link":
         st.link = r;
         S.rtt50.push(t, r.rtt_p50_ms); S.rtt95.push(t, r.rtt_p95_ms); S.loss.push(t, r.loss_pct);
+        S.gap.push(t, num(r.longest_gap_s) ? r.longest_gap_s * 1000 : null);
         mark(4, 5);
         break;
       case "relay_status":
+        if (r.state === "HOLD" && (!st.relay || st.relay.state !== "HOLD")) st.holds = (st.holds || 0) + 1;
         st.relay = r; st.relayAt = Date.now();
         break;
       case "progress":
@@ -400,7 +408,7 @@
     const r = st.relay;
     const stale = r && Date.now() - st.relayAt > STATUS_STALE_MS && !(st.end);
     const rs = r && typeof r.state === "string" ? r.state : null;
-    const stateCls = { LINKED: "ok", WAITING: "warn", FAILSAFE: "bad", LANDED: "bad" }[rs] || "";
+    const stateCls = { LINKED: "ok", WAITING: "warn", HOLD: "warn", FAILSAFE: "bad", LANDED: "bad" }[rs] || "";
     setPill($("relay-state"), rs ? `relay ${rs}` : "relay —", stateCls + (stale ? " stale" : ""));
     setPill($("serial"), r ? (r.serial_up ? "serial up" : "serial DOWN") : "serial —", r ? (r.serial_up ? "ok" : "bad") : "");
     setText("st-state", rs || "—");
@@ -416,8 +424,13 @@
     setText("st-rtt", l ? `${f0(l.rtt_p50_ms)} / ${f0(l.rtt_p95_ms)} ms` : "—");
     setText("st-loss", l ? f1(l.loss_pct, " %") : "—");
     setText("st-req", l ? `${int(l.requests)} / ${int(l.responses)} / ${int(l.timeouts)}` : "—");
-    const lossCls = l && num(l.loss_pct) ? (l.loss_pct >= 20 ? "bad" : l.loss_pct >= 2 ? "warn" : "ok") : "";
-    setPill($("link-summary"), l ? `rtt ${f0(l.rtt_p50_ms, " ms")} · loss ${f1(l.loss_pct, " %")}` : "rtt — · loss —", lossCls);
+    const gap = l && num(l.longest_gap_s) ? l.longest_gap_s : null;
+    setText("st-gap", gap === null ? "—" : `${gap.toFixed(2)} s`);
+    setText("st-holds", String(st.holds || 0));
+    let lossCls = l && num(l.loss_pct) ? (l.loss_pct >= 20 ? "bad" : l.loss_pct >= 2 ? "warn" : "ok") : "";
+    if (gap !== null && gap >= 0.5 && lossCls === "ok") lossCls = "warn";  // >= link_timeout: a hold
+    const gapText = gap === null ? "" : ` · gap ${gap.toFixed(1)} s`;
+    setPill($("link-summary"), l ? `rtt ${f0(l.rtt_p50_ms)}/${f0(l.rtt_p95_ms, " ms")} · loss ${f1(l.loss_pct, " %")}${gapText}` : "rtt — · loss —", lossCls);
 
     // flight
     const s0 = st.start;
