@@ -181,6 +181,8 @@ async def test_a_short_table_over_a_spiky_trace_completes(tmp_path: Path) -> Non
     )  # fmt: skip
     assert r.rc == 0, r.err
     assert "replayed link: spiky.csv from 0 s" in r.err
+    # the preflight's line comes before the flight (issue 19), not under its report
+    assert r.out.index("preflight ") < r.out.index("flight report:"), r.out
     (log,) = [p for p in logs.glob("*.jsonl") if not p.stem.endswith("-truth")]
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     (replay,) = [x for x in recs if x["type"] == "link_replay"]
