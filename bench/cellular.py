@@ -1,6 +1,6 @@
 """A 100 s table flown over a replayed cellular link, window after window of a trace.
 
-    .venv/bin/python bench/cellular.py ../shared/data/lte/lab-2025-03-18-lte-rtt.csv
+    .venv/bin/python bench/cellular.py tests/data/lte/lab-2025-03-18-lte-rtt.csv
         [--table tables/hover-tilts-100s.csv] [--windows N] [--seed 1] [--json out.json]
 
 Real time, real programs: each window is ``groundstation fly TABLE --sim --link TRACE
@@ -88,7 +88,7 @@ def _gaps(times: list[float]) -> dict[str, float | int | None]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
-        "trace", type=Path, help="RTT trace (time,rtt_ms), e.g. ../shared/data/lte/*.csv"
+        "trace", type=Path, help="RTT trace (time,rtt_ms), e.g. tests/data/lte/*.csv"
     )
     ap.add_argument("--table", type=Path, default=Path("tables/hover-tilts-100s.csv"))
     ap.add_argument("--windows", type=int, help="how many windows (default: the whole trace)")

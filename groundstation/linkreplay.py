@@ -4,7 +4,7 @@
 :class:`LinkProxy` between the ground station and the simulator's relay; docs/LINK.md
 describes the model and its limits. Three layers:
 
-* :func:`load_trace` reads a trace in the format of ``../shared/data/lte/`` (CSV
+* :func:`load_trace` reads a trace in the format of ``tests/data/lte/`` (CSV
   ``time,rtt_ms``; ``time`` is ``HH:MM:SS`` or ``HH:MM:SS.fff``; an empty ``rtt_ms`` is a
   lost probe), what ``groundstation link-test --record`` writes. A bad file is a
   :class:`TraceInvalid` whose message is one ``FILE:LINE: message`` line.

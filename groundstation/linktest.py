@@ -13,7 +13,7 @@ records each one's round trip, or that none came within :data:`PROBE_TIMEOUT_S`.
   ``link_timeout`` apart; each such gap is a hold of ``gap - link_timeout`` seconds, and a
   landing when the hold would have lasted ``hold_timeout``.
 
-``--record FILE`` writes the probes in the trace format of ``../shared/data/lte/`` (CSV
+``--record FILE`` writes the probes in the trace format of ``tests/data/lte/`` (CSV
 ``time,rtt_ms``, empty = lost; ``time`` as ``HH:MM:SS.fff`` UTC), which ``--link FILE``
 replays. :func:`verdict` and :func:`summarise` are pure (tests feed them virtual probes).
 """

@@ -23,8 +23,8 @@ from groundstation.linktest import Probe, verdict
 from shared.models import HostPort
 from tests.groundstation.helpers import run_gs, write_table
 
-LTE = Path("/work/shared/data/lte/lab-2025-03-18-lte-rtt.csv")
-"""The development trace (issue 17); the test that reads it is skipped where it is not."""
+LTE = Path(__file__).resolve().parents[1] / "data" / "lte" / "lab-2025-03-18-lte-rtt.csv"
+"""The development trace (tests/data/lte/README.md)."""
 
 
 def trace(rows: list[tuple[str, str]]) -> Trace:
@@ -54,8 +54,6 @@ def test_a_bad_trace_is_one_line_naming_file_and_line(body: str, where: str, wha
 
 
 def test_the_development_trace_loads_with_its_readme_figures() -> None:
-    if not LTE.exists():
-        pytest.skip(f"{LTE} is not on this machine")
     tr = load_trace(LTE)
     assert len(tr.offsets) == 1777 and tr.min_rtt_ms == pytest.approx(54, abs=0.5)
     assert tr.period_s == 1.0 and tr.lost_fraction() == 0.0
@@ -181,7 +179,7 @@ async def test_a_short_table_over_a_spiky_trace_completes(tmp_path: Path) -> Non
     )  # fmt: skip
     assert r.rc == 0, r.err
     assert "replayed link: spiky.csv from 0 s" in r.err
-    # the preflight's line comes before the flight (issue 19), not under its report
+    # the preflight's line comes before the flight , not under its report
     assert r.out.index("preflight ") < r.out.index("flight report:"), r.out
     (log,) = [p for p in logs.glob("*.jsonl") if not p.stem.endswith("-truth")]
     recs = [json.loads(line) for line in log.read_text().splitlines()]
