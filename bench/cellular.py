@@ -87,9 +87,7 @@ def _gaps(times: list[float]) -> dict[str, float | int | None]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument(
-        "trace", type=Path, help="RTT trace (time,rtt_ms), e.g. tests/data/lte/*.csv"
-    )
+    ap.add_argument("trace", type=Path, help="RTT trace (time,rtt_ms), e.g. tests/data/lte/*.csv")
     ap.add_argument("--table", type=Path, default=Path("tables/hover-tilts-100s.csv"))
     ap.add_argument("--windows", type=int, help="how many windows (default: the whole trace)")
     ap.add_argument("--seed", type=int, default=1)
