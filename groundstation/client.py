@@ -42,6 +42,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from groundstation.errors import GroundStationError
 from groundstation.linkstats import LinkStats
 from shared.defaults import LINK_TIMEOUT_S
 from shared.envelope import (
@@ -104,7 +105,28 @@ def _now() -> float:
         return time.monotonic()
 
 
-class LinkError(Exception):
+def hello_diagnosis(relay: str, timeout_s: float, seen: Counter[str]) -> str:
+    """The one line for a handshake that got no answer, saying what did arrive while
+    it waited (``seen``: the client's rejects in that time): answers to other HELLOs
+    (another ground station joining, or a recorded HELLO replayed), datagrams that did
+    not verify, or nothing at all."""
+    head = f"relay {relay} did not answer HELLO within {timeout_s:g} s"
+    other, unverified = seen["unexpected_handshake"], seen["envelope"]
+    if other:
+        return (
+            f"{head}: it is answering other HELLOs ({other} handshake answer(s) for nonces "
+            "this ground station did not send: another ground station joining, or a "
+            "recorded HELLO replayed); try again"
+        )
+    if unverified:
+        return (
+            f"{head}: {unverified} datagram(s) came back that did not verify "
+            "(same key on both sides?)"
+        )
+    return f"{head}: nothing came back (is it running? same key on both sides? UDP port open?)"
+
+
+class LinkError(GroundStationError):
     """The relay cannot be reached or refuses; the message is one line for the user."""
 
 
@@ -112,18 +134,18 @@ class RelayBusy(LinkError):
     """Another ground station's session controls the relay (JOIN answered BUSY)."""
 
 
-class RequestTimeout(Exception):
+class RequestTimeout(GroundStationError):
     """No response to a request within its timeout (after all retries)."""
 
 
-class UnexpectedResponse(Exception):
+class UnexpectedResponse(GroundStationError):
     """An OK answer of another class than the request's declared response type."""
 
 
 R = TypeVar("R", bound=Message)
 
 
-class ControllerError(Exception):
+class ControllerError(GroundStationError):
     """The controller (or relay) answered with a non-OK status."""
 
     def __init__(self, request: int, status: Status) -> None:
@@ -207,6 +229,8 @@ class LinkClient:
         """When a datagram of the current session was last accepted (loop clock)."""
         self._keeper: asyncio.Task[None] | None = None
         self.rejoins = 0
+        self.held_out = False
+        """A rejoin was answered BUSY: another ground station holds the relay."""
 
     @classmethod
     def listening(cls, local: HostPort, key: bytes) -> LinkClient:
@@ -349,16 +373,25 @@ class LinkClient:
         if _now() - self._session_heard < REJOIN_AFTER_S:
             return True
         before = self.sessions
+        quiet_since = self._session_heard  # the join below moves it to now
         try:
-            await self._join_once(HELLO_RETRY_S)
+            answer = await self._join_once(HELLO_RETRY_S)
         except LinkError:
             return True
+        if answer is not None and answer.busy and not self.held_out:
+            self.held_out = True
+            log.warning(
+                "the relay %s answered BUSY: another ground station holds it (it joined "
+                "while this ground station's link was down, and flies); retrying",
+                self.relay,
+            )
         if self.sessions != before:
+            self.held_out = False
             self.rejoins += 1
             log.warning(
                 "nothing heard in session %d for %.1f s: joined the relay %s again (session %d)",
                 before,
-                _now() - self._session_heard,
+                _now() - quiet_since,
                 self.relay,
                 self.sessions,
             )
@@ -374,6 +407,7 @@ class LinkClient:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         busy_since: float | None = None
+        rejects_before = Counter(self.rejects)
         while True:
             now = loop.time()
             if busy_since is not None and now - busy_since >= BUSY_RETRY_FOR_S:
@@ -384,10 +418,9 @@ class LinkClient:
                 )
             left = deadline - now if busy_since is None else busy_since + BUSY_RETRY_FOR_S - now
             if left <= 0:
-                raise LinkError(
-                    f"relay {self.relay} did not answer HELLO within {timeout_s:g} s "
-                    "(is it running? same key on both sides? UDP port open?)"
-                )
+                seen = Counter(self.rejects)
+                seen.subtract(rejects_before)
+                raise LinkError(hello_diagnosis(str(self.relay), timeout_s, seen))
             answer = await self._join_once(min(HELLO_RETRY_S, left))
             if answer is None:
                 continue

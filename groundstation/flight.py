@@ -32,13 +32,12 @@ and handed to the pilot through :meth:`Pilot.relay_state` (a table aborts for go
 controller has run its own watchdog meanwhile, PROTOCOL.md section 7).
 
 The LIST_CHECKER codes are the protocol's; their one definition is
-``shared.ids.CheckerEvent`` (the controller's ``onboard.checker.Event`` is the same class).
+``shared.ids.CheckerEvent`` (the controller's ``shared.checker.Event`` is the same class).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -47,9 +46,9 @@ from typing import Any, Protocol
 
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
-from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
 from shared import bf_arming
-from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S
+from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
+from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
     ARM_MAX_POWER,
@@ -65,6 +64,8 @@ from shared.messages import (
     Setpoint,
     failsafe_setpoint,
 )
+from shared.ranges import motors_in_range
+from shared.schedule import Periodic
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,9 @@ without a vertical-speed estimate, or with descent_rate 0)."""
 DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
 """The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
 ABORT_HOVER_MARGIN = 1.1
+TASK_RESTARTS = 3
+"""How often a crashed helper loop of a flight (telemetry, housekeeping) is started again;
+the first crash aborts the flight (FlightSession.task_failed)."""
 ABORT_MAX_POWER = 0.9
 IDLE_POWER = ARM_MAX_POWER
 """At or below this power the vehicle is on the ground: an abort disarms at once."""
@@ -97,6 +101,12 @@ _NOT_ARMED = frozenset(
         CheckerEvent.RESET,
     }
 )
+_DEGRADED: dict[int, str] = {
+    CheckerEvent.FC_NOT_ANSWERING: "the relay got no valid reply from the flight controller",
+    CheckerEvent.FC_SETTINGS_UNSAFE: "the relay flies level at failsafe power",
+}
+"""Faults the relay reports about a Betaflight controller while the flight goes on: each
+is logged (event ``controller_degraded``) and named in the report."""
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
 controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
@@ -450,6 +460,12 @@ class FlightSession:
         if not (self.controller_armed and self.last_sp.armed) or self.phase == Phase.DONE:
             return
         fired, disarmed = controller_faults(entries, self._fault_base)
+        for e in new_entries(entries, self._fault_base):
+            if e.code in _DEGRADED:  # flown on, but said: the report names it
+                name = CheckerEvent(e.code).name
+                msg = f"controller fault {name} at {e.time_ms} ms ({_DEGRADED[e.code]})"
+                log.warning("%s", msg)
+                self.flog.event("controller_degraded", msg)
         if entries:
             self._fault_base = entries[-1]
         if disarmed is not None:
@@ -583,6 +599,9 @@ class FlightSession:
                         "vertical", height=v[6], vz=v[7], hover=v[8], airborne=v[9] >= 0.5
                     )
         elif isinstance(msg, CurrOutputResponse) and len(msg.values) >= 4:
+            if not motors_in_range(msg.values[:4]):
+                self.client.rejects[str(RejectKind.BAD_VALUE)] += 1  # never shown as measured
+                return
             self.motors = msg.values[:4]
             self.flog.write("motors", m=list(msg.values[:4]))
 
@@ -604,7 +623,13 @@ class FlightSession:
 
     def _write_link(self) -> None:
         snap = asdict(self.client.stats.snapshot())
-        self.flog.write("link", **snap, unauthenticated=self.client.rejects["envelope"])
+        rejects = self.client.rejects
+        self.flog.write(
+            "link",
+            **snap,
+            unauthenticated=rejects["envelope"],
+            bad_value=rejects[str(RejectKind.BAD_VALUE)],
+        )
 
     def _on_status(self, st: RelayStatus) -> None:
         self.flog.write("relay_status", **{**asdict(st), "state": st.state.name})
@@ -630,24 +655,68 @@ class FlightSession:
 
     # ------------------------------------------------------------------ run
 
+    def task_failed(self, name: str, exc: BaseException) -> None:
+        """A task of the flight crashed: abort the safe way (level, land) and say why.
+
+        The setpoint stream goes on: the abort's FAILSAFE setpoints make the controller
+        land itself and disarm on touchdown (or the disarm follows at once on the ground).
+        """
+        why = f"the {name} task failed: {type(exc).__name__}: {exc}"
+        log.error("%s", why, exc_info=exc)
+        self.flog.write("error", message=why)
+        if self.phase == Phase.FLYING:
+            self.start_abort(why)
+            if self.abort_reason is None:  # disarmed: a plain end, but not a clean one
+                self.abort_reason = why
+                self.result = "aborted"
+                self.exit_code = EXIT_ABORTED
+
+    async def _supervised(self, loop: Periodic, start: float, name: str) -> None:
+        """Run one of the flight's helper loops; a crash aborts the flight (:meth:`task_failed`).
+
+        The loop is then started again on its schedule (the abort needs the telemetry to
+        see the touchdown), at most TASK_RESTARTS times; after that it stays down and the
+        abort ends by the controller's own disarm and the failsafe-duration backstop.
+        """
+        for _ in range(TASK_RESTARTS + 1):
+            try:
+                await loop.run(start)
+                return
+            except Exception as exc:
+                self.task_failed(name, exc)
+        log.error("the %s task failed %d times: not restarted", name, TASK_RESTARTS + 1)
+
     async def run(self) -> int:
-        """Fly until the pilot is done or the abort finished; returns the exit code."""
+        """Fly until the pilot is done or the abort finished; returns the exit code.
+
+        Structured: the telemetry poller and the housekeeping loop are tasks of one
+        :class:`asyncio.TaskGroup` around the setpoint stream. A helper that crashes aborts
+        the flight at once (:meth:`task_failed`); when the stream ends, they are cancelled,
+        and nothing of the flight outlives this call. An exception of the stream itself
+        propagates (its setpoints stop: the relay's watchdog lands the vehicle).
+        """
         await self.read_checker_baseline()
         self.client.status_callbacks.append(self._on_status)
         loop = asyncio.get_running_loop()
         start = self._start = loop.time()
-        tasks = [
-            asyncio.create_task(self.poller.run(start), name="telemetry"),
-            asyncio.create_task(self.house.run(start), name="housekeeping"),
-        ]
         try:
-            await self.streamer.run(start)
+            async with asyncio.TaskGroup() as tg:
+                helpers = [
+                    tg.create_task(
+                        self._supervised(self.poller, start, "telemetry"), name="telemetry"
+                    ),
+                    tg.create_task(
+                        self._supervised(self.house, start, "housekeeping"), name="housekeeping"
+                    ),
+                ]
+                try:
+                    await self.streamer.run(start)
+                finally:
+                    for task in helpers:
+                        task.cancel()
+        except BaseExceptionGroup as group:
+            raise group.exceptions[0] from None  # the stream's own error (helpers never raise)
         finally:
-            for task in tasks:
-                task.cancel()
-            for task in tasks:
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
             await self.client.drain(TELEMETRY_TIMEOUT_S)  # the last answers, for the log
             self._write_link()
             self.client.status_callbacks.remove(self._on_status)

@@ -2,10 +2,10 @@
 
 Built from a flight log's last ``link`` record (:class:`groundstation.linkstats.LinkSnapshot`
 as written once a second: whole-flight RTT percentiles, totals, the longest silence) and its
-``relay_status`` records: a *link hold* is a run of statuses in state ``HOLD`` (stage 1 of
-protocol v3's two-stage link loss, docs/LINK.md), timed from its first HOLD status to the
-first status that is not HOLD (so to within the relay's status period, 0.5 s). A v2 relay
-never holds: its report shows 0 holds and the relay failsafes.
+holds: the ``hold`` records (the relay's own hold report, once each hold is over: v3) or,
+in a log without them, the runs of ``relay_status`` in state ``HOLD`` (stage 1 of protocol
+v3's two-stage link loss, docs/LINK.md), timed from the first HOLD status to the first that
+is not (to within the status period, 0.5 s). A v2 relay never holds: ``link holds: none``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def hold_summary(holds: list[Hold]) -> dict[str, Any]:
 def link_lines(link: Mapping[str, Any], holds: list[Hold], failsafes: int) -> list[str]:
     """The report's link lines."""
     if not link:
-        return [f"  link: no statistics logged; relay failsafes {failsafes}"]
+        return [f"  link: no statistics logged; relay failsafes {failsafes}", _holds_line(holds)]
     whole = "all_rtt_p50_ms" in link
     pre = "all_" if whole else ""  # older logs: only the window's figures
     rtt = f"rtt p50 {_ms(link.get(pre + 'rtt_p50_ms'))} p95 {_ms(link.get(pre + 'rtt_p95_ms'))}"
@@ -58,12 +58,15 @@ def link_lines(link: Mapping[str, Any], holds: list[Hold], failsafes: int) -> li
             f"  link silences: longest {gap:.2f} s, {n} of 0.5 s or more (nothing heard from"
             " the relay)"
         )
-    s = hold_summary(holds)
-    if s["count"]:
-        out.append(
-            f"  link holds: {s['count']}, longest {s['longest_s']:.1f} s, total "
-            f"{s['total_s']:.1f} s; resumed {s['resumed']}, landed {s['landed']}"
-        )
-    else:
-        out.append("  link holds: none")
+    out.append(_holds_line(holds))
     return out
+
+
+def _holds_line(holds: list[Hold]) -> str:
+    s = hold_summary(holds)
+    if not s["count"]:
+        return "  link holds: none"
+    return (
+        f"  link holds: {s['count']}, longest {s['longest_s']:.1f} s, total "
+        f"{s['total_s']:.1f} s; resumed {s['resumed']}, landed {s['landed']}"
+    )

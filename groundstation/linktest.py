@@ -29,10 +29,10 @@ from pathlib import Path
 from groundstation.client import LinkClient, LinkError, RequestTimeout
 from groundstation.linkreplay import HEADER, format_time
 from groundstation.linkstats import percentile
-from groundstation.schedule import SETPOINT_PERIOD_S, Periodic
-from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S
+from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S, SETPOINT_PERIOD_S
 from shared.ids import Module
 from shared.messages import Message, RequestMeasurement
+from shared.schedule import Periodic
 
 PROBE_TIMEOUT_S = 3.0
 """A probe without an answer for this long is lost (longer round trips are not measured)."""

@@ -24,10 +24,12 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, BinaryIO
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr
 from pydantic import ValidationError as _ValidationError
+
+from groundstation.errors import GroundStationError
 
 MAX_LOG_BYTES = 512 * 1024 * 1024
 """A flight log is ~1 MB per 10 minutes; half a GiB is far beyond any real flight."""
@@ -38,7 +40,7 @@ MAX_FLIGHT_S = 7 * 24 * 3600.0
 """``t`` beyond a week is not a flight: refused rather than waited for."""
 
 
-class LogInvalid(Exception):
+class LogInvalid(GroundStationError):
     """Not a (valid) flight log; ``str()`` is the one line to print."""
 
     def __init__(self, path: Path, line: int | None, message: str) -> None:
@@ -129,6 +131,14 @@ class _Link(_Record):
     long_silences: StrictInt | None = None
 
 
+class _Hold(_Record):
+    """A v3 link hold that is over, as the relay reported it (the session writes it)."""
+
+    count: StrictInt | None = None
+    hold_s: Num
+    resumed: StrictBool
+
+
 class _LinkReplay(_Record):
     """A rehearsal over a replayed link (``--link TRACE``): which trace, from where."""
 
@@ -178,6 +188,7 @@ MODELS: dict[str, type[_Record]] = {
     "relay_status": _RelayStatus,
     "link": _Link,
     "link_replay": _LinkReplay,
+    "hold": _Hold,
     "progress": _Progress,
     "sticks": _Sticks,
     "event": _Event,
@@ -273,25 +284,43 @@ def iter_log(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
     if size > MAX_LOG_BYTES:
         raise LogInvalid(path, None, f"larger than {MAX_LOG_BYTES // 2**20} MiB: not a flight log")
     try:
-        data = path.read_bytes()
+        f = path.open("rb")
     except OSError as exc:
         raise LogInvalid(path, None, exc.strerror or str(exc)) from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise LogInvalid(path, line, "not UTF-8 text: not a flight log") from None
-    lines = text.split("\n")
-    torn_last = not text.endswith("\n")
+    with f:
+        yield from _records(path, f)
+
+
+_LINE_LIMIT_BYTES = 4 * MAX_LINE_CHARS + 2
+"""One line read at most this many bytes (UTF-8: up to 4 per character, CR LF)."""
+
+
+def _records(path: Path, f: BinaryIO) -> Iterator[tuple[int, dict[str, Any]]]:
+    """The file line by line (memory bounded by one line, whatever the log's size)."""
     seen = 0
-    for lineno, raw in enumerate(lines, start=1):
-        body = raw.removesuffix("\r")
+    lineno = 0
+    while True:
+        try:
+            raw = f.readline(_LINE_LIMIT_BYTES)
+        except OSError as exc:
+            raise LogInvalid(path, lineno + 1, exc.strerror or str(exc)) from None
+        if not raw:
+            break
+        lineno += 1
+        torn = not raw.endswith(b"\n")
+        if torn and len(raw) == _LINE_LIMIT_BYTES:
+            raise LogInvalid(path, lineno, f"line longer than {MAX_LINE_CHARS} characters")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise LogInvalid(path, lineno, "not UTF-8 text: not a flight log") from None
+        body = text.removesuffix("\n").removesuffix("\r")
         if not body.strip():
             continue
         try:
             rec = parse_record(body)
         except ValueError as exc:
-            if torn_last and lineno == len(lines) and seen and str(exc).startswith("not JSON"):
+            if torn and seen and str(exc).startswith("not JSON"):
                 return  # the torn last line a killed writer leaves
             hint = "" if seen else f": not a flight log{_what_it_is(path, body)}"
             raise LogInvalid(path, lineno, f"{exc}{hint}") from None

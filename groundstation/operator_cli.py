@@ -23,7 +23,7 @@ from pathlib import Path
 from groundstation.linkreplay import LinkModel, LinkProxy, TraceInvalid, describe, replay_model
 from groundstation.options import Options, UsageError
 from groundstation.report import analyse
-from groundstation.sim import SimError, SimStack
+from groundstation.simstack import SimError, SimStack
 from shared.defaults import HOLD_TIMEOUT_S, LINK_TIMEOUT_S
 from shared.envelope import KeyFileError, read_key_file, write_key_file
 

@@ -1,6 +1,9 @@
 """The relay itself: UDP <-> serial forwarding, watchdog driver, status, readiness.
 
-One event loop, every task owned by :class:`Relay` and cancelled on shutdown.
+One event loop; every task is a child of the one :class:`asyncio.TaskGroup` of
+:meth:`Relay.serve` and is cancelled on shutdown; a task that crashes is logged by name and
+shuts the relay down (exit status 1: the controller's own watchdog then lands an armed
+vehicle, PROTOCOL.md 7).
 Uplink path of a datagram (cheapest checks first, so junk costs little)::
 
     counter field 0 -> handshake (k = K): HELLO -> CHALLENGE; JOIN -> OK (new session) or BUSY
@@ -26,7 +29,7 @@ import os
 import socket
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 from aiohttp import web
@@ -91,7 +94,7 @@ REJECT_HANDSHAKE_IN_SESSION = "handshake_in_session"
 REJECT_UNKNOWN_CHALLENGE = "unknown_challenge"
 """A JOIN whose nonce_r is not outstanding (replayed, expired, evicted or forged)."""
 REJECT_CHALLENGE_RATE = "challenge_rate"
-"""A HELLO beyond the 20 challenges a second."""
+"""A HELLO beyond its source address's budget (20 a second) or everybody's (2,000)."""
 
 
 class Relay:
@@ -111,22 +114,26 @@ class Relay:
             WatchdogConfig(cfg.link_timeout, cfg.failsafe_power, cfg.failsafe_duration),
             self.started,
         )
-        self.serial = make_backend(  # the controller side (relay.backend)
+        self.backend = make_backend(  # the controller side (relay.backend): serial or MSP
             cfg,
             on_frames=self._on_serial_frames,
             on_state=self._on_serial_state,
             on_written=self._on_written,
         )
-        self.metrics.serial_rx_rejected = self.serial.decoder.rejects
-        self.metrics.serial_tx_dropped = self.serial.dropped
+        self.metrics.serial_rx_rejected = self.backend.decoder.rejects
+        self.metrics.serial_tx_dropped = self.backend.dropped
         self.reply_addr: Addr | None = None
         """--insecure only: where the last datagram came from (no sessions)."""
         self.peer: Addr | None = None
         self.udp: socket.socket | None = None
+        self._session_sock: _SessionSocket | None = None
+        """The current session's own socket (see _SessionSocket), None without one."""
         self.listen_addr = ""
         self.http_addr = ""
         self._runner: web.AppRunner | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._group: asyncio.TaskGroup | None = None
+        """The task group of :meth:`serve` that owns every task."""
         self._wd_timer: asyncio.TimerHandle | None = None
         self.stop = asyncio.Event()
         self.failed = False
@@ -148,6 +155,11 @@ class Relay:
             # Room for a burst (best effort: the kernel caps it at net.core.rmem_max).
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            if self.gate is not None and hasattr(socket, "SO_REUSEPORT"):
+                # The session's own socket shares the port (_SessionSocket); a probe
+                # without SO_REUSEPORT first, so a port in use is still refused.
+                bind_addr = _probe_bind(family, bind_addr)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             sock.bind(bind_addr)
         except OSError as exc:
             sock.close()
@@ -186,7 +198,7 @@ class Relay:
         if self.http_addr:
             ready.append(f"QUADLINK_HTTP={self.http_addr}")
         self.notifier.send(*ready)
-        self._spawn(self.serial.run(), "serial")
+        self._spawn(self.backend.run(), "serial")
         self._spawn(self._status_loop(), "status")
         period = watchdog_period_s()
         if period is not None:
@@ -209,7 +221,9 @@ class Relay:
             raise OSError(f"{setting}: cannot resolve {host}")
         return list(infos)
 
-    def _spawn(self, coro: Awaitable[None], name: str) -> None:
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        """A task of :meth:`serve`'s group; one that crashes is logged and stops the relay."""
+
         async def guarded() -> None:
             try:
                 await coro
@@ -220,7 +234,31 @@ class Relay:
                 self.failed = True
                 self.stop.set()
 
-        self._tasks.append(asyncio.create_task(guarded(), name=name))
+        if self._group is None:
+            coro.close()
+            raise RuntimeError("Relay tasks run inside Relay.serve()")
+        self._tasks.append(self._group.create_task(guarded(), name=name))
+
+    async def serve(self) -> None:
+        """Start (raises OSError), run until :attr:`stop` is set, shut down.
+
+        Every task is a child of one :class:`asyncio.TaskGroup`: when ``stop`` is set they
+        are cancelled, and none outlives this call.
+        """
+        try:
+            async with asyncio.TaskGroup() as group:
+                self._group = group
+                try:
+                    await self.start()
+                    await self.stop.wait()
+                finally:
+                    for task in self._tasks:
+                        task.cancel()
+        except BaseExceptionGroup as errors:
+            raise errors.exceptions[0] from None  # start()'s OSError (tasks never raise)
+        finally:
+            self._group = None
+            await self.shutdown()
 
     async def shutdown(self) -> None:
         """STOPPING=1, cancel every task, close serial and sockets."""
@@ -231,7 +269,10 @@ class Relay:
         for t in self._tasks:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        self.serial.close()
+        self.backend.close()
+        if self._session_sock is not None:
+            self._session_sock.close(self.loop)
+            self._session_sock = None
         if self.udp is not None:
             self.loop.remove_reader(self.udp.fileno())
             self.udp.close()
@@ -260,6 +301,46 @@ class Relay:
                 log.debug("udp receive: %s", exc)
                 return
             self.on_datagram(data, addr)
+
+    def _session_readable(self) -> None:
+        """The session's own socket (connected to its ground station's address): read
+        first and apart from the main socket's queue, so a flood there never costs the
+        session a datagram (the kernel drops from a full queue, whichever it is)."""
+        ss = self._session_sock
+        for _ in range(UDP_BATCH):
+            if ss is None or ss.sock is None:
+                return
+            try:
+                data, addr = ss.sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ICMP port unreachable from the peer
+                log.debug("udp receive (session socket): %s", exc)
+                return
+            self.on_datagram(data, addr)
+            ss = self._session_sock
+
+    def _follow_session(self) -> None:
+        """Keep the session socket connected to where the current session is heard from
+        (a new session, a NAT rebinding); none without a session."""
+        gate = self.gate
+        cur = gate.current if gate is not None else None
+        want = None if cur is None else cur.addr
+        ss = self._session_sock
+        if ss is not None and ss.peer == want:
+            return
+        if ss is not None:
+            ss.close(self.loop)
+            self._session_sock = None
+        if want is None or self.udp is None:
+            return
+        try:
+            self._session_sock = _SessionSocket.open(self.udp, want)
+        except OSError as exc:  # no share of the port: the main socket gets everything
+            log.debug("session socket for %s: %s", _fmt(want), exc)
+            return
+        assert self._session_sock.sock is not None
+        self.loop.add_reader(self._session_sock.sock.fileno(), self._session_readable)
 
     def on_datagram(self, data: bytes, addr: Addr) -> None:
         """One datagram, start to end (the hot path: kept flat and short).
@@ -303,13 +384,19 @@ class Relay:
                 return
             cur.session.accept(counter)
             assert gate is not None
-            gate.heard(addr, now)
+            if addr != cur.addr:
+                gate.heard(addr, now)
+                self._follow_session()  # a NAT rebinding: the session socket follows
+            else:
+                gate.heard(addr, now)
         self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
+            if cur is not None:
+                cur.setpoints += 1
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
-                self.serial.send(frame_bytes, setpoint=True, t_in=t_in)
+                self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
         else:
             self.wd.heard(now)
             if is_relay_level(frame.cmd):
@@ -322,7 +409,7 @@ class Relay:
                     out[((frame.cmd | RESPONSE_BIT) & 0xFF, frame.seq)] = now
                     if len(out) > MAX_OUTSTANDING_REQUESTS:
                         del out[next(iter(out))]
-                self.serial.send(frame_bytes, t_in=t_in)
+                self.backend.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
 
@@ -331,11 +418,11 @@ class Relay:
         gate = self.gate
         assert gate is not None and self._open_k is not None
         now = self.loop.time()
-        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(now):
-            # Beyond 20 challenges a second: dropped before the HMAC, so a flood of
-            # replayed HELLOs costs less than any other junk. Only genuine HELLOs
-            # (checked tags) are ever issued a challenge, so forged ones cannot use
-            # up the rate.
+        if data[6] == Cmd.HELLO and not gate.challenges.can_issue(addr, now):
+            # Beyond this address's budget (or everybody's): dropped before the HMAC,
+            # so a flood of replayed HELLOs costs less than any other junk. Only
+            # genuine HELLOs (checked tags) count towards a budget, so forged ones
+            # cannot use it up (relay.sessions.Challenges).
             self._reject(REJECT_CHALLENGE_RATE)
             return
         try:
@@ -346,7 +433,7 @@ class Relay:
             self._reject(exc.kind)
             return
         if isinstance(msg, Hello):
-            nonce_r = gate.hello(msg.nonce_g, now)
+            nonce_r = gate.hello(msg.nonce_g, now, addr)
             if nonce_r is None:
                 self._reject(REJECT_CHALLENGE_RATE)
                 return
@@ -359,7 +446,7 @@ class Relay:
         if self.wd.deadline() <= now:
             self._watchdog_poll()  # a takeover sees the watchdog's state as of now
         old = gate.current
-        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now)
+        joined = gate.join(msg.nonce_g, msg.nonce_r, addr, now, vehicle_armed=self.wd.armed)
         if joined is None:
             self._reject(REJECT_UNKNOWN_CHALLENGE)
             return
@@ -368,26 +455,32 @@ class Relay:
         self._send_handshake(reply, frame.seq, addr)
         if not joined:
             self.metrics.joins_busy += 1
+            assert old is not None
             log.info(
-                "JOIN from %s answered BUSY: session %d (%s) is active",
+                "JOIN from %s answered BUSY: session %d (%s) is active, %s",
                 _fmt(addr),
-                old.number if old else 0,
-                _fmt(old.addr) if old else "-",
+                old.number,
+                _fmt(old.addr),
+                f"flying ({old.setpoints} setpoints)" if old.setpoints else "requests only",
             )
             return
         cur = gate.current
         assert cur is not None
+        self._follow_session()
         self.metrics.sessions += 1
         if old is None:
             log.info("session %d started by %s", cur.number, _fmt(addr))
         else:
+            quiet = now - old.last_accepted
             log.warning(
-                "session %d started by %s, replacing session %d (%s, silent for %.2f s)%s",
+                "session %d started by %s, replacing session %d (%s, %s)%s",
                 cur.number,
                 _fmt(addr),
                 old.number,
                 _fmt(old.addr),
-                now - old.last_accepted,
+                f"silent for {quiet:.2f} s"
+                if quiet >= gate.link_timeout_s
+                else "never sent a setpoint while the vehicle is armed",
                 "; control returns after 3 setpoints" if self.wd.armed else "",
             )
         self.metrics.rx_accepted += 1
@@ -468,7 +561,7 @@ class Relay:
             log.debug("udp send to %s: %s", addr, exc)
 
     def _on_serial_state(self, up: bool) -> None:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         self.notifier.send(f"STATUS={self._status_text(up)}")
 
     # ================================================================ status
@@ -477,7 +570,7 @@ class Relay:
         m = self.metrics
         return RelayStatus(
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_ms=int((self.loop.time() - self.started) * 1000) & U32,
             rx_accepted=m.rx_accepted & U32,
             rx_rejected=m.rx_rejected_total & U32,
@@ -517,7 +610,7 @@ class Relay:
         return out
 
     def _status_text(self, up: bool | None = None) -> str:
-        up = self.serial.up if up is None else up
+        up = self.backend.up if up is None else up
         return (
             f"{self.wd.state.name} serial={'up' if up else 'down'} "
             f"accepted={self.metrics.rx_accepted} rejected={self.metrics.rx_rejected_total}"
@@ -538,13 +631,19 @@ class Relay:
     # ================================================================ watchdog
 
     def _watchdog_poll(self) -> None:
-        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm."""
+        """Timer callback at the watchdog's deadline: poll, write what it says, re-arm.
+
+        What the session's own socket holds is read first: after a stall of the relay
+        (a busy CPU) the loop may run a due timer before it looks at the sockets again,
+        and a setpoint that has arrived must not be judged missing."""
         self._wd_timer = None
+        if self._session_sock is not None:
+            self._session_readable()
         sp = self.wd.poll(self.loop.time())
         self._take_events()
         if sp is not None:
             self.metrics.failsafe_frames += 1
-            self.serial.send(encode(sp), setpoint=True)
+            self.backend.send(encode(sp), setpoint=True)
         self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
@@ -613,8 +712,8 @@ class Relay:
     def health(self) -> dict[str, object]:
         m = self.metrics
         return {
-            "status": "ok" if self.serial.up else "serial_down",
-            "serial_up": self.serial.up,
+            "status": "ok" if self.backend.up else "serial_down",
+            "serial_up": self.backend.up,
             "serial": self.cfg.serial,
             "state": self.wd.state.name,
             "uptime_s": round(self.loop.time() - self.started, 3),
@@ -623,27 +722,84 @@ class Relay:
             "serial_tx_frames": m.serial_tx_frames,
             "serial_rx_frames": m.serial_rx_frames,
             "failsafe_count": self.wd.failsafe_count,
-            **getattr(self.serial, "health", dict)(),
+            "session": self._session_health(),
+            **getattr(self.backend, "health", dict)(),
+        }
+
+    def _session_health(self) -> dict[str, object] | None:
+        """Who holds the relay: the current session, where from, whether it flies."""
+        cur = self.gate.current if self.gate is not None else None
+        if cur is None:
+            return None
+        return {
+            "number": cur.number,
+            "from": _fmt(cur.addr),
+            "setpoints": cur.setpoints,
+            "quiet_s": round(self.loop.time() - cur.last_accepted, 3),
         }
 
     async def _healthz(self, request: web.Request) -> web.Response:
+        h = self.health()  # a backend may say why it is not ok (fc_not_answering)
         return web.Response(
-            text=json.dumps(self.health()) + "\n",
-            status=200 if self.serial.up else 503,
+            text=json.dumps(h) + "\n",
+            status=200 if h["status"] == "ok" else 503,
             content_type="application/json",
         )
 
     async def _metrics(self, request: web.Request) -> web.Response:
-        self.metrics.serial_opens = self.serial.opens
+        self.metrics.serial_opens = self.backend.opens
         text = render(
             self.metrics,
             state=self.wd.state,
-            serial_up=self.serial.up,
+            serial_up=self.backend.up,
             uptime_s=self.loop.time() - self.started,
             failsafe_count=self.wd.failsafe_count,
             transitions=self.wd.transitions,
         )
         return web.Response(text=text, content_type="text/plain", charset="utf-8")
+
+
+def _probe_bind(family: int, addr: Addr) -> Addr:
+    """Bind a socket without SO_REUSEPORT to ``addr`` (raises OSError when the port is in
+    use, also by another process that set SO_REUSEPORT) and free it; the address it got
+    (port 0: the port the kernel picked)."""
+    with socket.socket(family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as probe:
+        probe.bind(addr)
+        got: Addr = probe.getsockname()
+    return got
+
+
+class _SessionSocket:
+    """A second UDP socket on the listen port, connected to the current session's
+    ground station (SO_REUSEPORT; the kernel delivers a datagram to the connected
+    socket whose 4-tuple matches before the unconnected one). The session's datagrams
+    so have their own receive queue, which a flood from other addresses cannot fill;
+    everything is checked the same way (Relay.on_datagram)."""
+
+    def __init__(self, sock: socket.socket, peer: Addr) -> None:
+        self.sock: socket.socket | None = sock
+        self.peer = peer
+
+    @classmethod
+    def open(cls, main: socket.socket, peer: Addr) -> _SessionSocket:
+        sock = socket.socket(main.family, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind(main.getsockname())
+            sock.connect(peer)
+        except (OSError, AttributeError) as exc:
+            sock.close()
+            raise OSError(str(exc)) from None
+        return cls(sock, peer)
+
+    def close(self, loop: asyncio.AbstractEventLoop) -> None:
+        sock, self.sock = self.sock, None
+        if sock is not None:
+            loop.remove_reader(sock.fileno())
+            sock.close()
 
 
 def _why(exc: OSError) -> str:
@@ -673,9 +829,7 @@ async def run_relay(
     relay = Relay(cfg, key, notifier)
     install_signals(relay.stop)
     try:
-        await relay.start()
-        await relay.stop.wait()
+        await relay.serve()
     finally:
-        await relay.shutdown()
         notifier.close()
     return 1 if relay.failed else 0

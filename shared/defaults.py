@@ -24,6 +24,27 @@ is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 """The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
 failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+SETPOINT_RATE_HZ = 10.0
+"""The ground station's SETPOINT rate, and the relay's own while it writes failsafe
+setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
+SETPOINT_PERIOD_S = 1.0 / SETPOINT_RATE_HZ
 HOLD_TIMEOUT_S = 3.0
-"""``hold_timeout`` (protocol v3, two-stage link loss): how long the relay holds (stage 1,
-level, hold height) after ``link_timeout`` before it lands (stage 2, today's FAILSAFE)."""
+"""``hold_timeout`` (v3 sessions, PROTOCOL.md 8): a link hold (stage 1, entered after
+``link_timeout`` without a setpoint) that lasts this long becomes FAILSAFE (stage 2). Long
+enough for the 2-3 s outages of a cellular link, short enough that a vehicle out of
+control of its pilot holds no longer than Betaflight's own guard plus a margin."""
+
+# Deployment conventions: not protocol facts, but quoted by the docs, the examples, the
+# relay image and the units, so defined once too (tests/test_docs_facts.py keeps the docs,
+# deploy/ and the Dockerfile equal to these).
+RELAY_UDP_PORT = 14650
+"""The relay's UDP port for the ground station (``listen = "0.0.0.0:14650"``)."""
+DIAL_UDP_PORT = 14651
+"""The ground station's port in dial mode (``groundstation ... --listen 0.0.0.0:14651``)."""
+RELAY_HTTP = "127.0.0.1:8650"
+"""The relay's /healthz and /metrics: loopback only (read-only but unauthenticated)."""
+REFLECTOR_RELAY_PORT = 14700
+"""The reflector's first pair: the relay's ``peer`` port (``quadlink-reflector --pair
+pi1:14700:14701``)."""
+REFLECTOR_GS_PORT = 14701
+"""The reflector's first pair: the ground station's ``--relay`` port."""

@@ -5,16 +5,19 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from shared.errors import SharedError
+
 EXTRA_OF: dict[str, str] = {
     "pygame": "pc",
     "matplotlib": "pc",
     "imufusion": "bench",
     "ahrs": "bench",
     "numpy": "bench",
+    "pymavlink": "mavlink",
 }
 
 
-class MissingExtra(Exception):
+class MissingExtra(SharedError):
     """An optional dependency is not installed; the message says what to install."""
 
 

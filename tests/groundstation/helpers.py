@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
 import sys
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +45,26 @@ async def run_gs(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -
     return Result(proc.returncode, out.decode(), err.decode())
 
 
+async def run_module(module: str, *args: str, timeout_s: float = 20.0) -> Result:
+    """``python -m MODULE ARGS`` to its end (killed after ``timeout_s``)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        module,
+        *args,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), timeout_s)
+    except TimeoutError:
+        proc.kill()
+        await proc.wait()
+        raise
+    assert proc.returncode is not None
+    return Result(proc.returncode, out.decode(), err.decode())
+
+
 def write_table(path: Path, body: str) -> Path:
     path.write_text("power,angle_x,angle_y,angle_z,duration\n" + body, encoding="utf-8")
     return path
@@ -59,3 +82,37 @@ async def until_stderr(proc: asyncio.subprocess.Process, needle: str, timeout_s:
             seen.append(line)
             if needle in line:
                 return "".join(seen)
+
+
+@contextlib.asynccontextmanager
+async def keyboard_gs(
+    tmp_path: Path, *extra: str
+) -> AsyncIterator[tuple[asyncio.subprocess.Process, int]]:
+    """``groundstation joystick --keyboard --sim EXTRA`` with its stdin on a real pty, its
+    log under ``tmp_path/logs``; yields the process and the pty's master (write keys to it).
+    After: the pty closed, the process killed if it still runs."""
+    master, slave = os.openpty()
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            GS,
+            "joystick",
+            "--keyboard",
+            "--sim",
+            *extra,
+            "--log",
+            str(tmp_path / "logs"),
+            "--no-plot",
+            stdin=slave,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+            env=dict(os.environ, TMPDIR=str(tmp_path)),
+        )
+    finally:
+        os.close(slave)
+    try:
+        yield proc, master
+    finally:
+        os.close(master)
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
