@@ -11,7 +11,9 @@ without impairment is the reference. Per window: whether the flight completed (o
 and why), link holds (relay state HOLD: protocol v3 relays only), stage-2 events (relay
 FAILSAFE), the gaps between setpoints as they left the replayed link towards the relay
 (p50 / p95 / p99 / max, and how many reached link_timeout), and the attitude tracking error
-(rms over angle_x and angle_y) against the reference flight. About 110 s per window.
+(rms over angle_x and angle_y) against the reference flight. Holds and stage-2 events are
+counted by the relay's own counters in its statuses (``hold_count``, ``failsafe_count``): one
+shorter than the status period shows in no status's state. About 110 s per window.
 """
 
 from __future__ import annotations
@@ -62,7 +64,28 @@ def _fly(argv: list[str], logdir: Path) -> tuple[int, dict[str, Any], str]:
     if not new:
         return code, {}, out.getvalue()
     rep = analyse(new[-1], new[-1].with_name(new[-1].stem + "-truth.jsonl"))
-    return code, rep.as_dict() | {"_holds": rep.holds}, out.getvalue()
+    counts = _relay_counts(new[-1])
+    return code, rep.as_dict() | {"_holds": rep.holds} | counts, out.getvalue()
+
+
+def _relay_counts(log: Path) -> dict[str, int]:
+    """Stage-2 events and holds by the relay's own counters (RELAY_STATUS failsafe_count,
+    v3 hold_count): a FAILSAFE or a hold shorter than the status period (0.5 s) never shows
+    as a state in a status, but it counts."""
+    fs: list[int] = []
+    hc: list[int] = []
+    for line in log.read_text(encoding="utf-8").splitlines():
+        rec = json.loads(line)
+        if rec.get("type") != "relay_status":
+            continue
+        if isinstance(rec.get("failsafe_count"), int):
+            fs.append(rec["failsafe_count"])
+        if isinstance(rec.get("hold_count"), int):
+            hc.append(rec["hold_count"])
+    return {
+        "relay_failsafes": max(fs) - min(fs) if fs else 0,
+        "relay_holds": max(hc) - min(hc) if hc else 0,
+    }
 
 
 def _rms(rep: dict[str, Any]) -> float | None:
@@ -92,6 +115,8 @@ def main() -> int:
     ap.add_argument("--windows", type=int, help="how many windows (default: the whole trace)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="write every number here too")
+    ap.add_argument("--only", type=int, nargs="+", metavar="K", help="fly only these windows")
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the flight logs here")
     args = ap.parse_args()
     trace = load_trace(args.trace)  # TraceInvalid: FILE:LINE
     n = args.windows or max(1, math.floor(trace.duration_s / FLIGHT_S))
@@ -100,7 +125,8 @@ def main() -> int:
     session_mod.LinkProxy = ObservedProxy  # type: ignore[attr-defined]  # notes setpoints
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="cellular-") as tmp:
-        logdir = Path(tmp)
+        logdir = args.keep if args.keep is not None else Path(tmp)
+        logdir.mkdir(parents=True, exist_ok=True)
         base = ["fly", str(args.table), "--sim", "--seed", str(args.seed)]
         base += ["--log", str(logdir), "--no-plot"]
         code, ref, _ = _fly(base, logdir)
@@ -112,6 +138,8 @@ def main() -> int:
             flush=True,
         )
         for k, start in enumerate(starts):
+            if args.only is not None and k not in args.only:
+                continue
             ObservedProxy.deliveries = []
             argv = [*base, "--link", str(args.trace), "--link-start", str(start)]
             code, rep, text = _fly(argv, logdir)
@@ -127,9 +155,9 @@ def main() -> int:
                 "exit": code,
                 "result": rep.get("result", "?"),
                 "why": why,
-                "holds": len(rep.get("_holds", [])),
+                "holds": max(len(rep.get("_holds", [])), rep.get("relay_holds", 0)),
                 "hold_longest_s": max((h.duration_s for h in rep.get("_holds", [])), default=0.0),
-                "stage2": rep.get("failsafes", 0),
+                "stage2": max(rep.get("failsafes", 0), rep.get("relay_failsafes", 0)),
                 "setpoint_gaps": gaps,
                 "rms_deg": _rms(rep),
                 "link": rep.get("link", {}),

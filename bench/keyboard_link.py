@@ -4,12 +4,13 @@
         [--seconds 60] [--link-start S] [--seed 1]
 
 Runs ``groundstation joystick --keyboard --sim --link TRACE`` with its stdin on a real pty
-and types what a pilot would: ``t`` (arm), power up to just above the hover (50 % for the
-simulated X525) to lift off, back to the hover, a few small tilts, then Ctrl-C (land) after
-``--seconds`` armed. The flight log says the rest: whether the relay went to FAILSAFE or the
+and types what a pilot would: ``t`` (arm), then ``w``/``s`` to hold about 3 m (one or two
+2.5 % steps around the 50 % hover of the simulated X525, on the simulator's truth height
+as the flight log has it), a small tilt every 3 s, then Ctrl-C (land) after ``--seconds``
+armed. The flight log says the rest: whether the relay went to FAILSAFE or the
 ground station aborted before the pilot's Ctrl-C, the link holds, the longest silence and the
-round trips. Open loop (the keys are timed, not flown on the height): the vehicle may drift
-up or settle back on the ground within the minute; the check is the link, not the piloting.
+round trips. The pilot reads a height up to ~1.2 s old (the log is flushed once a second), so
+it bobs a few metres about 3 m: the check is the link, not the piloting.
 """
 
 from __future__ import annotations
@@ -27,8 +28,21 @@ from typing import Any
 from groundstation.report import analyse
 
 GS = str(Path(sys.executable).parent / "groundstation")
-POWER_STEP = 0.025
-"""One ``w`` press (keyboard.POWER_STEPS: 32 presses to 0.8)."""
+HOVER_PRESSES = 20
+"""``w`` presses to the hover: 20 x 2.5 % = 50 % (keyboard.POWER_STEPS: 32 presses to 0.8)."""
+HOLD_M = 3.0
+
+
+def _truth(logs: Path) -> tuple[float, float]:
+    """The newest ``truth`` record (height, vz) in the flight log being written."""
+    found = [p for p in logs.glob("*.jsonl") if not p.stem.endswith("-truth")]
+    if not found:
+        return 0.0, 0.0
+    for line in reversed(found[0].read_text(encoding="utf-8").splitlines()):
+        if '"type":"truth"' in line.replace(" ", ""):
+            rec = json.loads(line)
+            return float(rec["height"]), float(rec["vz"])
+    return 0.0, 0.0
 
 
 async def _expect(stream: asyncio.StreamReader, needle: str, timeout_s: float) -> None:
@@ -57,23 +71,29 @@ async def fly(trace: Path, seconds: float, start: float, seed: int, tmp: Path) -
         os.write(master, text.encode())
 
     try:
-        await _expect(proc.stderr, "keyboard:", 60.0)
+        await _expect(proc.stderr, "not armed", 60.0)  # the keys are read from here on
         keys("t")
         await _expect(proc.stderr, "controller armed", 10.0)
         loop = asyncio.get_running_loop()
         armed_at = loop.time()
-        keys("w" * 22)  # 55 %: lift off
-        await asyncio.sleep(2.0)
-        keys("s" * 2)  # 50 %: the hover
+        level = 0  # presses above zero power
         k = 0
         while loop.time() - armed_at < seconds:
-            await asyncio.sleep(3.0)
-            keys("ijkl"[k % 4])  # a small tilt each 3 s, it recentres by itself
+            h, vz = _truth(logs)  # the simulator's truth, as the flight log has it (<= 1.2 s old)
+            # a pilot holding about 3 m: one step (2.5 %) above or below the hover
+            err = (HOLD_M - h) - vz
+            want = HOVER_PRESSES + (2 if err > 2 else 1 if err > 0.5 else -1 if err < -0.5 else 0)
+            if want != level:
+                keys(("w" if want > level else "s") * abs(want - level))
+                level = want
+            if k % 6 == 5:
+                keys("ijkl"[(k // 6) % 4])  # a small tilt every 3 s; it recentres by itself
             k += 1
+            await asyncio.sleep(0.5)
         proc.send_signal(signal.SIGINT)  # the pilot's Ctrl-C: land
-        async with asyncio.timeout(60):
-            _, err = await proc.communicate()
-        errs = err.decode(errors="replace").splitlines()
+        async with asyncio.timeout(180):  # the controller lands itself at 1 m/s
+            _, stderr = await proc.communicate()
+        errs = stderr.decode(errors="replace").splitlines()
     finally:
         os.close(master)
         if proc.returncode is None:
@@ -115,9 +135,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--link-start", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the flight log here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="kbd-link-") as tmp:
-        res = asyncio.run(fly(args.trace, args.seconds, args.link_start, args.seed, Path(tmp)))
+        where = args.keep if args.keep is not None else Path(tmp)
+        res = asyncio.run(fly(args.trace, args.seconds, args.link_start, args.seed, where))
     for k, v in res.items():
         print(f"{k}: {v}")
     ok = not res["before_ctrl_c"] and res["ctrl_c_at_s"] is not None
