@@ -71,7 +71,10 @@ async def test_table_flight_with_sim_end_to_end(tmp_path: Path) -> None:
     rc, out, err = await run_in(tmp_path, "fly", str(table), "--sim", "--log", str(logs))
     assert rc == 0, err
     # what happened first, in words: 30-40 % is below the simulated hover power
-    assert out.startswith("flight report: completed (exit 0): armed but never left the ground")
+    # the preflight's line first (before the flight), then the report
+    first, report = out.split("\n", 1)
+    assert first.startswith("preflight ok: simulated: never leaves the ground"), out
+    assert report.startswith("flight report: completed (exit 0): armed but never left the ground")
     assert "tracking: not shown (the vehicle did not fly)" in out
     # and the progress line said so while it played: never "flying" on the ground
     assert "  on the ground  " in err and "  flying  " not in err and "airborne" not in err

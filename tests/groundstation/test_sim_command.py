@@ -49,7 +49,9 @@ async def test_sim_keeps_params_between_commands_and_stops_on_ctrl_c(tmp_path: P
         r = await run_gs("fly", str(table), *link, "--log", str(tmp_path / "logs"), "--no-plot")
         assert r.rc == 0, r.err
         # the report against a real relay, from the log: what happened first
-        assert r.out.startswith(
+        preflight, report = r.out.split("\n", 1)  # the preflight's line comes first
+        assert preflight.startswith("preflight ok: "), r.out
+        assert report.startswith(
             "flight report: completed (exit 0): armed but never left the ground"
             " (highest power 30 %)"
         ), r.out
