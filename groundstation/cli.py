@@ -24,7 +24,7 @@ from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, E
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.mavlink_udp import MavlinkUrl, MavlinkUrlError, parse_mavlink_url
 from groundstation.options import PROG, VERSION, Options, UsageError, err
-from groundstation.session import check_link, fly_session, print_flight_report
+from groundstation.session import check_link, fly_session, print_flight_report, table_check
 from groundstation.simstack import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
@@ -331,6 +331,13 @@ def cmd_check(args: Options) -> int:
 
     result = preflight(table, args.seed)
     print(f"  {result.summary()}")
+    if table.vertical:  # per row: where the vertical rows took it (true height)
+        for r in result.rows:
+            down = ", landed" if r.landed and r.what == "land" else ""
+            print(
+                f"  line {r.line:<4d} {r.what:12s} height {r.start_m:.1f} -> {r.end_m:.1f} m "
+                f"(top {r.top_m:.1f}){down}"
+            )
     problem = result.problem()
     if problem is not None:
         _err(f"{path}: {problem}")
@@ -358,7 +365,15 @@ def cmd_fly(args: Options) -> int:
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
     return asyncio.run(
-        fly_session(args, key, "table", lambda: TablePilot(table), str(path), preflight=pre)
+        fly_session(
+            args,
+            key,
+            "table",
+            lambda: TablePilot(table),
+            str(path),
+            preflight=pre,
+            vertical=table_check(table) if table.vertical else None,
+        )
     )
 
 

@@ -31,6 +31,14 @@ estimate (IMU_Horizon's quaternion). :class:`Vertical` keeps (docs/ONBOARD.md
 * **failsafe descent**: a vertical-speed PI around the hover thrust that flies
   ``-descent_rate`` (half of it in the last 3 m of estimated height); the
   firmware caps its power at the FAILSAFE setpoint's.
+* **vertical modes** (SETPOINT_V climb / height, the HOLD flag; docs/ONBOARD.md
+  "Vertical control"): the same vertical-speed PI flies a climb rate, limited to
+  ``climb_max`` up and ``sink_max`` down; a height setpoint is a climb rate
+  ``height_kp × error`` (so a height step flies at the limits, then slows
+  exponentially onto the target); HOLD is climb rate 0. On the ground the
+  collective spins up from idle at ``spinup_rate`` (power per second) and the
+  integrator is held, so nothing leaps off the ground; a climb ≤ 0 or a height
+  at the take-off point keeps the motors idle there.
 
 Plain float attributes, updated once per control period (500 Hz): this runs in
 the lockstep simulator's inner loop.
@@ -94,11 +102,19 @@ MIN_COS_TILT = 0.7
 """Tilt compensation of the collective stops at ~45°."""
 
 
+LIFT_THRUST_FRACTION = 0.8
+"""Above this fraction of the hover thrust a vertical-mode spin-up counts as lifting off."""
+GROUND_HEIGHT_M = 0.05
+"""A height setpoint at or below this (m above the take-off point) on the ground: stay down."""
+
+
 class Vertical:
-    """Vertical speed/height estimate, hover learner, land detector, descent controller.
+    """Vertical speed/height estimate, hover learner, land detector, descent controller,
+    and the vertical loop of the climb / height / HOLD setpoints.
 
     Parameters (set by ATTITUDE_CTRL's ``params_changed``): ``descent_rate``,
-    ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``.
+    ``hover_prior``, ``hover_tau_s``, ``vz_kp``, ``vz_ki``, ``land_time_s``,
+    ``climb_max``, ``sink_max``, ``height_kp``, ``spinup_rate``.
     """
 
     def __init__(self) -> None:
@@ -108,6 +124,10 @@ class Vertical:
         self.vz_kp = 2.0
         self.vz_ki = 1.0
         self.land_time_s = 0.5
+        self.climb_max = 1.5
+        self.sink_max = 1.0
+        self.height_kp = 0.8
+        self.spinup_rate = 0.5
         self.reset()
 
     def reset(self) -> None:
@@ -134,6 +154,16 @@ class Vertical:
         self.cos_tilt = 1.0
         self.touchdown = False
         """Set on the step the land detector declared a touchdown (airborne -> landed)."""
+        self.vz_target = 0.0
+        """The vertical loop's climb rate command (m/s), last step it ran."""
+        self.lifting = False
+        """The vertical loop is taking off: its spin-up is past LIFT_THRUST_FRACTION of the
+        hover thrust, so the vehicle may be moving although still counted as landed; the
+        ground leak stops (it would eat the first part of the climb: the estimate then
+        under-reads the speed for the whole flight). Power-mode flights never set it."""
+        self.loop_on = False
+        self._spin = 0.0
+        self.lifting = False
 
     def params_changed(self) -> None:
         if not self.learned_s:
@@ -152,6 +182,9 @@ class Vertical:
         h = self.hover
         self._p2 = h * h
         self._fz = 1.0
+        self.loop_on = False
+        self._spin = 0.0
+        self.lifting = False
 
     def update(self, q: Quat, accel: Vec3, dt: float, armed: bool, power: float) -> None:
         """One control period: ``accel`` in g (body), ``power`` the collective flown."""
@@ -185,9 +218,10 @@ class Vertical:
         self.height += vz * dt
         self.acc += (a - self.acc) * (dt / ACC_LPF_TAU_S)
         if not self.airborne:
-            k = dt / GROUND_LEAK_TAU_S
-            vz -= vz * k
-            self.height -= self.height * k
+            if not self.lifting:
+                k = dt / GROUND_LEAK_TAU_S
+                vz -= vz * k
+                self.height -= self.height * k
             if vz > LIFTOFF_VZ:
                 self.airborne = True
                 self._land_t = 0.0
@@ -235,21 +269,35 @@ class Vertical:
 
     def start_descent(self) -> None:
         self._vi = 0.0
+        self.loop_on = False
 
     def descent_power(self, cap: float, dt: float) -> float:
         """The collective of the failsafe descent (at most ``cap``)."""
         rate = self.descent_rate
         if self.height < FINAL_HEIGHT_M:
             rate *= FINAL_RATE_FRACTION  # the last 3 m: half the speed
-        err = -rate - self.vz
+        return self._vz_power(-rate, cap, dt)
+
+    def _vz_power(self, vz_sp: float, cap: float, dt: float, hold_i: bool = False) -> float:
+        """The vertical-speed PI about the hover thrust: the collective for ``vz_sp``.
+
+        ``hold_i``: no integration while the acceleration command is at a limit in the
+        direction of the error (the vertical modes; the failsafe descent integrates on, as
+        measured in docs/PERFORMANCE.md).
+        """
+        err = vz_sp - self.vz
         vi = self._vi + self.vz_ki * err * dt
         lim = DESCENT_I_LIMIT
         vi = lim if vi > lim else (-lim if vi < -lim else vi)
         a = self.vz_kp * err + vi
         if a > DESCENT_ACC_UP:
             a = DESCENT_ACC_UP
+            if hold_i and err > 0.0:
+                vi = self._vi
         elif a < -DESCENT_ACC_DOWN:
             a = -DESCENT_ACC_DOWN
+            if hold_i and err < 0.0:
+                vi = self._vi
         c = self.cos_tilt
         if c < MIN_COS_TILT:
             c = MIN_COS_TILT
@@ -264,3 +312,60 @@ class Vertical:
                 vi = self._vi  # at the cap: no integration upwards (anti-windup)
         self._vi = vi
         return p
+
+    def stop_loop(self) -> None:
+        """The setpoint went back to power mode: the vertical loop starts afresh next time."""
+        self.loop_on = False
+        self.lifting = False
+
+    def climb_power(self, vz_sp: float, cap: float, dt: float, idle: float) -> float:
+        """The collective that flies climb rate ``vz_sp`` (m/s, up), at most ``cap``.
+
+        Airborne: the vertical-speed PI, ``vz_sp`` limited to -sink_max..climb_max. On the
+        ground: ``idle`` while ``vz_sp`` <= 0 (the motors idle, nothing to descend to);
+        upwards, the collective spins up from ``idle`` at ``spinup_rate`` per second with
+        the integrator held (the vehicle cannot move yet) until the PI asks for less:
+        the vehicle lifts off when the thrust passes its weight, never with a leap.
+        """
+        up = self.climb_max
+        down = -self.sink_max
+        vz_sp = up if vz_sp > up else (down if vz_sp < down else vz_sp)
+        self.vz_target = vz_sp
+        if not self.loop_on:
+            self.loop_on = True
+            self._vi = 0.0
+            self._spin = idle
+        if not self.airborne:
+            self._vi = 0.0
+            if vz_sp <= 0.0:
+                self._spin = idle
+                self.lifting = False
+                return idle
+            p = self._vz_power(vz_sp, cap, dt, True)
+            self._vi = 0.0
+            spin = self._spin + self.spinup_rate * dt
+            if spin < p:
+                p = spin
+            self._spin = p
+            h = self.hover
+            self.lifting = p * p > LIFT_THRUST_FRACTION * h * h
+            return p
+        self._spin = idle
+        self.lifting = False
+        return self._vz_power(vz_sp, cap, dt, True)
+
+    def landing_s(self, height_m: float) -> float:
+        """How long the descent from ``height_m`` takes at ``descent_rate`` (half of it in
+        the last FINAL_HEIGHT_M), touchdown confirmation not included."""
+        rate = self.descent_rate
+        if rate <= 0.0:
+            return math.inf
+        h = height_m if height_m > 0.0 else 0.0
+        slow = h if h < FINAL_HEIGHT_M else FINAL_HEIGHT_M
+        return (h - slow) / rate + slow / (rate * FINAL_RATE_FRACTION)
+
+    def height_rate(self, height_sp: float) -> float:
+        """The climb rate a height setpoint asks for (before the climb/sink limits)."""
+        if not self.airborne and height_sp <= GROUND_HEIGHT_M:
+            return 0.0
+        return self.height_kp * (height_sp - self.height)
