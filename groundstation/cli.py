@@ -88,6 +88,23 @@ def _tilt(text: str) -> float:
     return v
 
 
+def _replay_args(g: argparse._ArgumentGroup) -> None:
+    """``--link TRACE`` and ``--link-start S``: rehearse over a replayed link (docs/LINK.md)."""
+    g.add_argument(
+        "--link",
+        type=Path,
+        metavar="TRACE.csv",
+        help="with --sim: replay this RTT trace (time,rtt_ms) between ground station and relay",
+    )
+    g.add_argument(
+        "--link-start",
+        type=_non_negative,
+        default=0.0,
+        metavar="S",
+        help="with --link: start this many seconds into the trace (0)",
+    )
+
+
 def _mavlink_url(text: str) -> MavlinkUrl:
     try:
         return parse_mavlink_url(text)
@@ -149,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", type=Path, metavar="FILE", default=argparse.SUPPRESS, help="settings (TOML)"
     )
     g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
+    _replay_args(g)
 
     fly = _Parser(add_help=False)
     g = fly.add_argument_group("flight")
@@ -226,6 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("errors", parents=[link, js], help="the controller's checker log")
     sub.add_parser("reset", parents=[link, js], help="reset the controller")
 
+    s = sub.add_parser(
+        "link-test", parents=[link], help="measure the link at 10 Hz: RTT, loss, holds verdict"
+    )
+    s.add_argument(
+        "--seconds", type=_positive, default=60.0, metavar="S", help="how long to probe (60)"
+    )
+    s.add_argument(
+        "--record", type=Path, metavar="TRACE.csv", help="write the probes as a time,rtt_ms trace"
+    )
+
     s = sub.add_parser("plot", help="draw a flight log as a PNG")
     s.add_argument("logfile", type=Path)
     s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
@@ -237,7 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="keep a simulator and a relay up until Ctrl-C")
     s.add_argument("--listen", type=_hostport, metavar="HOST:PORT", help="the relay's address")
     s.add_argument("--key", type=Path, metavar="KEYFILE", help="key to use (created if missing)")
-    s.add_argument("--seed", type=int, default=1, help="simulator seed")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed (and --link model's)")
+    _replay_args(s.add_argument_group("replayed link"))
 
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
@@ -383,6 +412,10 @@ def cmd_admin(args: Options) -> int:
     return asyncio.run(run_admin(args, key))
 
 
+def cmd_link_test(args: Options) -> int:
+    return asyncio.run(operator_cli.run_link_test(args, check_link(args.need_link())))
+
+
 def cmd_plot(args: Options) -> int:
     from groundstation.plot import plot_log
 
@@ -417,6 +450,7 @@ COMMANDS: dict[str, Callable[[Options], int]] = {
     "param": cmd_admin,
     "errors": cmd_admin,
     "reset": cmd_admin,
+    "link-test": cmd_link_test,
     "plot": cmd_plot,
     "replay": cmd_replay,
     "report": operator_cli.cmd_report,

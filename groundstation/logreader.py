@@ -119,6 +119,33 @@ class _Link(_Record):
     responses: StrictInt | None = None
     timeouts: StrictInt | None = None
     unauthenticated: StrictInt | None = None
+    rtt_p99_ms: OptNum = None
+    rtt_max_ms: OptNum = None
+    longest_gap_s: OptNum = None
+    window_s: OptNum = None
+    all_rtt_p50_ms: OptNum = None
+    all_rtt_p95_ms: OptNum = None
+    all_rtt_p99_ms: OptNum = None
+    all_rtt_max_ms: OptNum = None
+    all_longest_gap_s: OptNum = None
+    long_silences: StrictInt | None = None
+
+
+class _Hold(_Record):
+    """A v3 link hold that is over, as the relay reported it (the session writes it)."""
+
+    count: StrictInt | None = None
+    hold_s: Num
+    resumed: StrictBool
+
+
+class _LinkReplay(_Record):
+    """A rehearsal over a replayed link (``--link TRACE``): which trace, from where."""
+
+    trace: StrictStr
+    start_s: Num
+    seconds: OptNum = None
+    seed: StrictInt | None = None
 
 
 class _Progress(_Record):
@@ -160,6 +187,8 @@ MODELS: dict[str, type[_Record]] = {
     "motors": _Motors,
     "relay_status": _RelayStatus,
     "link": _Link,
+    "link_replay": _LinkReplay,
+    "hold": _Hold,
     "progress": _Progress,
     "sticks": _Sticks,
     "event": _Event,

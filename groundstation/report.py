@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from groundstation.linkreport import hold_summary, link_lines
+from groundstation.linkstats import Hold, HoldTracker
 from groundstation.logreader import iter_log
 from groundstation.touchdown import Descent, Landing
 from shared.quaternion import normalize, tilt_deg, tilt_error_deg, wrap_deg
@@ -87,6 +89,8 @@ class FlightReport:
     max_tilt_source: str = ""
     est_err_mean_deg: float | None = None
     est_err_max_deg: float | None = None
+    est_note: str | None = None
+    """Why there is no estimator error line (Betaflight SITL has no estimate of its own)."""
     max_height_m: float | None = None
     final_height_m: float | None = None
     """The last height logged (the truth log's or telemetry's): on the ground at the end?"""
@@ -94,6 +98,8 @@ class FlightReport:
     max_power: float | None = None
     """Highest power the table or the sticks commanded while armed (0..1)."""
     link: dict[str, Any] = field(default_factory=dict)
+    holds: list[Hold] = field(default_factory=list)
+    """Link holds (relay state HOLD, protocol v3): groundstation.linkreport."""
     failsafes: int = 0
     picture: Path | None = None
     truth: Path | None = None
@@ -128,10 +134,12 @@ class FlightReport:
             "max_tilt_deg": self.max_tilt_deg,
             "estimator_error_mean_deg": self.est_err_mean_deg,
             "estimator_error_max_deg": self.est_err_max_deg,
+            "estimator_note": self.est_note,
             "max_height_m": self.max_height_m,
             "final_height_m": self.final_height_m,
             "left_ground": self.left_ground,
             "link": self.link,
+            "link_holds": hold_summary(self.holds),
             "failsafes": self.failsafes,
             "controller_faults": self.faults,
             "touchdown": None if self.landing is None else self._landing_dict(self.landing),
@@ -274,7 +282,9 @@ class FlightReport:
         out = []
         if self.max_tilt_deg is not None:
             out.append(f"  max tilt: {_f(self.max_tilt_deg)} ({self.max_tilt_source})")
-        if self.est_err_mean_deg is not None:
+        if self.est_note is not None:
+            out.append(f"  estimator error: {self.est_note}")
+        elif self.est_err_mean_deg is not None:
             out.append(
                 "  estimator error (tilt, truth vs estimate, heading ignored): mean "
                 f"{_f(self.est_err_mean_deg)}  max {_f(self.est_err_max_deg)}"
@@ -282,17 +292,7 @@ class FlightReport:
         return out
 
     def link_lines(self) -> list[str]:
-        lk = self.link
-        if not lk:
-            return [f"  link: no statistics logged; relay failsafes {self.failsafes}"]
-        return [
-            (
-                f"  link: rtt p50 {_f(lk.get('rtt_p50_ms'), ' ms')} p95 "
-                f"{_f(lk.get('rtt_p95_ms'), ' ms')}, loss {lk.get('loss_pct') or 0:.1f}% "
-                f"({lk.get('responses', 0)}/{lk.get('requests', 0)} answered), "
-                f"relay failsafes {self.failsafes}"
-            )
-        ]
+        return link_lines(self.link, self.holds, self.failsafes)
 
     def file_lines(self) -> list[str]:
         out = [f"  log: {self.log}"]
@@ -343,6 +343,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
     tilt_att = 0.0
     have_att = False
     armed_at: float | None = None
+    holds = HoldTracker()
+    reported: list[Hold] = []
     by_truth = Descent("simulator truth, flight log")
     by_estimate = Descent("controller's vertical estimate")
     for _, rec in iter_log(log):  # streamed: memory does not grow with the log
@@ -369,6 +371,12 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 for a in AXES:
                     e = float(rec[a]) - float(sp[a])
                     rep.tracking[a].add(wrap_deg(e) if a == "angle_z" else e)
+        elif typ == "relay_status":
+            holds.state(t, rec["state"])
+        elif typ == "hold" and isinstance(hs := rec.get("hold_s"), int | float):
+            # the relay's own report of a hold that is over (v3): exact, not 0.5 s steps
+            ended = "LINKED" if rec.get("resumed") else "FAILSAFE"
+            reported.append(Hold(max(0.0, t - float(hs)), float(hs), ended))
         elif typ == "truth" and _num(rec.get("height")) is not None:
             by_truth.sample(t, float(rec["height"]), _num(rec.get("vz")) or 0.0)
         elif typ == "vertical" and _num(rec.get("height")) is not None:
@@ -398,6 +406,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
             if isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h):
                 rep.max_height_m = max(rep.max_height_m or 0.0, float(h))
                 rep.final_height_m, rep.height_source = float(h), "telemetry"
+    holds.finish(rep.duration_s)
+    rep.holds = reported or holds.holds
     if have_att and tilt_att <= MAX_TILT_DEG:
         rep.max_tilt_deg, rep.max_tilt_source = tilt_att, "measured, ATTITUDE_CTRL"
     elif have_att:  # a log from before the decoder's range checks (shared.ranges)
@@ -439,6 +449,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
     height: float | None = None
     last: float | None = None
+    betaflight = False
     descent = Descent("simulator truth log")
     prev: tuple[float, float] | None = None
     with truth.open(encoding="utf-8", errors="replace") as f:
@@ -449,6 +460,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
                 continue
             if not isinstance(rec, dict):
                 continue
+            betaflight = betaflight or rec.get("fc") == "betaflight"
             pos = rec.get("position", rec.get("pos"))
             if isinstance(pos, list) and len(pos) == 3 and (z := _num(pos[2])) is not None:
                 height, last = max(height if height is not None else 0.0, z), z
@@ -471,8 +483,14 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     if height is not None:
         rep.max_height_m, rep.height_source = height, "simulator truth log"
         rep.final_height_m = last
+    if betaflight:  # its est_q is the simulator's own attitude: the error would read 0.00°
+        rep.est_note = (
+            "not measured: Betaflight SITL takes its attitude from the simulator "
+            "(no estimator of its own to compare)"
+        )
     if descent.samples:
         rep.landing = descent.result()
     if n:
-        rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
+        if not betaflight:
+            rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

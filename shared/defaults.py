@@ -28,6 +28,11 @@ SETPOINT_RATE_HZ = 10.0
 """The ground station's SETPOINT rate, and the relay's own while it writes failsafe
 setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
 SETPOINT_PERIOD_S = 1.0 / SETPOINT_RATE_HZ
+HOLD_TIMEOUT_S = 3.0
+"""``hold_timeout`` (v3 sessions, PROTOCOL.md 8): a link hold (stage 1, entered after
+``link_timeout`` without a setpoint) that lasts this long becomes FAILSAFE (stage 2). Long
+enough for the 2-3 s outages of a cellular link, short enough that a vehicle out of
+control of its pilot holds no longer than Betaflight's own guard plus a margin."""
 
 # Deployment conventions: not protocol facts, but quoted by the docs, the examples, the
 # relay image and the units, so defined once too (tests/test_docs_facts.py keeps the docs,
