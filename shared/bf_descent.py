@@ -1,0 +1,328 @@
+"""The relay's landing of a Betaflight vehicle: hover learner, descent controller, touchdown.
+
+Betaflight in ANGLE mode holds attitude, not height: a failsafe or an abort at a fixed
+throttle either falls (below hover) or climbs away (above it). The relay's Betaflight
+backend (``relay/betaflight.py``) therefore flies the descent itself from what
+Betaflight reports over MSP, polled at 10 Hz (docs/BETAFLIGHT.md "Abort, link loss and
+the end of a table"):
+
+* :class:`HoverLearner`, while the pilot flies: the hover throttle from the throttle the
+  relay sends, corrected by the accelerometer's body-Z reading (thrust ∝ throttle², so
+  ``hover = throttle / sqrt(f_z)``: right while accelerating too), only while level,
+  airborne and not climbing or sinking fast; as the project's controller learns it
+  (``onboard/vertical.py``).
+* :class:`DescentController`: a vertical-speed PI around the learned hover thrust on
+  Betaflight's barometric vario (``MSP_ALTITUDE``), flying ``-descent_rate`` (half of it
+  in the last ``final_height_m`` above the take-off point), at most ``ceiling`` throttle
+  and at least ``min_throttle``.
+* :class:`TouchdownDetector`: the vehicle is down when, for ``land_time_s``, the vario
+  is near 0, the descent controller asks for less than hover thrust (it would sink if it
+  were flying), the gyro is still and the accelerometer reads 1 g, having descended (or
+  being within ``near_ground_m`` of the take-off height). An impact (a sample beyond
+  ``impact_g``) shortens the wait to ``impact_land_time_s``.
+* :func:`descent_problem`: why no controlled descent can be had (no barometer: no
+  altitude and no vario), to refuse the arm before take-off.
+
+Pure: no I/O, no clock of its own; every method takes ``now`` (seconds, any monotonic
+origin) and the unit tests run it in virtual time (``tests/test_bf_descent.py``).
+Throttle is Betaflight's throttle channel as a fraction, ``(µs - 1000) / 1000``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+G = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class DescentConfig:
+    """The landing's settings (docs/BETAFLIGHT.md "What the relay does on the way down")."""
+
+    descent_rate_mps: float = 0.8
+    """Target sink rate (m/s), half of it in the final stage: 0.8 so that the overshoot
+    the vario's lag leaves keeps the sink at or near 1 m/s (tests/test_bf_descent.py)."""
+    final_height_m: float = 3.0
+    final_rate_fraction: float = 0.5
+    rate_slew_mps2: float = 0.7
+    """The target sink rate moves towards the stage's rate at this (m/s²), from the
+    vertical speed at the start (no step the vario's lag would overshoot)."""
+    vario_lead_s: float = 0.3
+    """Betaflight's vario lags the vertical speed by about this (its PT2 filters): the
+    controller adds this times the vertical acceleration from the accelerometer."""
+    vz_kp: float = 2.0
+    """Acceleration command per m/s of vertical-speed error (1/s). Betaflight's vario
+    lags by about 0.3 s (two PT2 filters, 3 Hz on the altitude, 1 Hz on its derivative):
+    a crossover near 1.5 rad/s keeps 25° of that lag."""
+    vz_ki: float = 1.5
+    i_limit: float = 3.0
+    i_err_mps: float = 0.5
+    """Integrator limit (m/s²): covers a hover estimate 15 % off."""
+    acc_down: float = 1.5
+    acc_down_climbing: float = 4.0
+    """Acceleration command limits (m/s²): down while sinking or level (a gentle start:
+    the vario's lag would otherwise overshoot the rate), down while still climbing (stop
+    the climb fast), up."""
+    acc_up: float = 4.0
+    min_throttle: float = 0.08
+    """Rotors keep turning until the touchdown is confirmed."""
+    ceiling_factor: float = 1.6
+    ceiling_max: float = 0.9
+    """The descent never asks for more than ceiling_factor x hover (and never above this)."""
+    hover_tau_s: float = 2.0
+    hover_min: float = 0.1
+    hover_max: float = 0.8
+    learn_max_tilt_deg: float = 10.0
+    learn_max_vz_mps: float = 1.5
+    learn_min_height_m: float = 0.5
+    """Hover learning needs the vehicle this far above the take-off point (off the ground)."""
+    land_time_s: float = 1.0
+    impact_land_time_s: float = 0.4
+    land_vz_mps: float = 0.25
+    land_thrust_drop: float = 0.12
+    """Down only once the commanded thrust fell by this fraction of the hover thrust while
+    the vario stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
+    drop would show as a sink within a few tenths of a second, on the ground nothing
+    moves. It is what tells a touchdown from a hover on a wrong hover estimate."""
+    still_gyro_dps: float = 25.0
+    still_acc_g: float = 0.3
+    impact_g: float = 2.0
+    descended_vz_mps: float = 0.3
+    near_ground_m: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One poll of what Betaflight reports (MSP_ATTITUDE, MSP_RAW_IMU, MSP_ALTITUDE)."""
+
+    throttle: float
+    """The throttle the relay sent (0..1)."""
+    roll_deg: float
+    pitch_deg: float
+    gyro_dps: tuple[float, float, float]
+    acc: tuple[float, float, float]
+    """Accelerometer, Betaflight's raw MSP units (body frame, Z up at rest)."""
+    altitude_m: float | None
+    """Height above the take-off point (Betaflight zeroes it on arming); None: no baro."""
+    vario_mps: float | None
+    """Vertical speed (m/s, up); None: no baro."""
+
+
+def descent_problem(has_baro: bool) -> str | None:
+    """Why the relay cannot land this vehicle at a controlled rate, or None."""
+    if not has_baro:
+        return (
+            "no barometer: Betaflight reports no altitude or vario (MSP_ALTITUDE), so an "
+            "abort or a link loss could not descend at a controlled rate"
+        )
+    return None
+
+
+def tilt_cos(roll_deg: float, pitch_deg: float) -> float:
+    return math.cos(math.radians(roll_deg)) * math.cos(math.radians(pitch_deg))
+
+
+class AccScale:
+    """1 g in the accelerometer's raw units, the mean magnitude at rest (disarmed).
+
+    MSP_RAW_IMU's scale depends on the board (512 per g on most, 256 in SITL)."""
+
+    def __init__(self) -> None:
+        self.one_g: float | None = None
+        self._n = 0
+
+    def rest(self, acc: tuple[float, float, float]) -> None:
+        m = math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
+        if m <= 0.0:
+            return
+        if self.one_g is not None and abs(m / self.one_g - 1.0) > 0.05:
+            return  # moved: not at rest
+        self._n = min(self._n + 1, 50)
+        self.one_g = m if self.one_g is None else self.one_g + (m - self.one_g) / self._n
+
+    def g(self, acc: tuple[float, float, float]) -> tuple[float, float, float] | None:
+        if self.one_g is None:
+            return None
+        k = 1.0 / self.one_g
+        return (acc[0] * k, acc[1] * k, acc[2] * k)
+
+
+class HoverLearner:
+    """The hover throttle, learned while the pilot flies (a slow filter, as ArduPilot's
+    MOT_THST_HOVER): ``throttle² / f_z`` is the hover throttle² (thrust ∝ throttle²)."""
+
+    def __init__(self, cfg: DescentConfig) -> None:
+        self.cfg = cfg
+        self.hover: float | None = None
+        self.learned_s = 0.0
+        self._p2 = 0.0
+        self._fz = 1.0
+        self._t: float | None = None
+
+    def update(self, now: float, s: Sample, acc_g: tuple[float, float, float] | None) -> None:
+        c = self.cfg
+        dt = 0.0 if self._t is None else now - self._t
+        self._t = now
+        if not 0.0 < dt < 1.0 or acc_g is None:
+            return
+        if s.altitude_m is None or s.vario_mps is None or s.altitude_m < c.learn_min_height_m:
+            return
+        if tilt_cos(s.roll_deg, s.pitch_deg) < math.cos(math.radians(c.learn_max_tilt_deg)):
+            return
+        if abs(s.vario_mps) > c.learn_max_vz_mps or s.throttle <= c.min_throttle:
+            return
+        fz = acc_g[2]
+        if not 0.3 < fz < 3.0:
+            return
+        k = min(1.0, dt / c.hover_tau_s)
+        if self.learned_s == 0.0:
+            self._p2, self._fz = s.throttle * s.throttle, fz
+        else:
+            self._p2 += (s.throttle * s.throttle - self._p2) * k
+            self._fz += (fz - self._fz) * k
+        self.learned_s += dt
+        h = math.sqrt(self._p2 / self._fz)
+        self.hover = min(c.hover_max, max(c.hover_min, h))
+
+
+class DescentController:
+    """Vertical-speed PI around the hover thrust, on Betaflight's vario (see module doc)."""
+
+    def __init__(self, cfg: DescentConfig, hover: float) -> None:
+        self.cfg = cfg
+        self.hover = hover
+        self.ceiling = min(cfg.ceiling_max, hover * cfg.ceiling_factor)
+        self.throttle = hover
+        self.target_mps = -cfg.descent_rate_mps
+        self._vi = 0.0
+        self._t: float | None = None
+        self._t0: float | None = None
+
+    def thrust_fraction(self) -> float:
+        """The commanded thrust over the hover thrust (below 1: it would sink)."""
+        return (self.throttle / self.hover) ** 2
+
+    def update(
+        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None = None
+    ) -> float:
+        """The throttle to fly until the next sample (``acc_g``: the accelerometer in g)."""
+        c = self.cfg
+        dt = 0.0 if self._t is None else min(0.5, max(0.0, now - self._t))
+        self._t = now
+        if s.vario_mps is None:
+            return self.throttle  # no measurement this poll: hold
+        rate = c.descent_rate_mps
+        if s.altitude_m is not None and s.altitude_m < c.final_height_m:
+            rate *= c.final_rate_fraction
+        if self._t0 is None:
+            self._t0 = now
+            self.target_mps = max(-rate, min(0.0, s.vario_mps))
+        step = c.rate_slew_mps2 * dt
+        self.target_mps = max(self.target_mps - step, min(self.target_mps + step, -rate))
+        vz = s.vario_mps
+        if acc_g is not None:
+            az = (acc_g[2] * tilt_cos(s.roll_deg, s.pitch_deg) - 1.0) * G
+            vz += c.vario_lead_s * max(-G, min(G, az))
+        err = self.target_mps - vz
+        # the integrator sees at most ±i_err_mps: stopping a fast climb must not wind it
+        ei = max(-c.i_err_mps, min(c.i_err_mps, err))
+        vi = max(-c.i_limit, min(c.i_limit, self._vi + c.vz_ki * ei * dt))
+        # the limits shape the P part only: the integrator is the correction of the hover
+        # estimate and stays whole (a hover 15 % off is corrected at any speed error)
+        down = c.acc_down_climbing if s.vario_mps > c.descended_vz_mps else c.acc_down
+        a = max(-down, min(c.acc_up, c.vz_kp * err)) + vi
+        ct = max(0.7, tilt_cos(s.roll_deg, s.pitch_deg))
+        thrust = self.hover * self.hover * (1.0 + a / G) / ct
+        p = math.sqrt(thrust) if thrust > 0.0 else 0.0
+        p = max(c.min_throttle, p)
+        if p >= self.ceiling:
+            p = self.ceiling
+            if err > 0.0:
+                vi = self._vi  # at the ceiling: no integration upwards
+        elif p <= c.min_throttle and err < 0.0:
+            vi = self._vi  # at the floor (on the ground): no integration downwards
+        self._vi = vi
+        self.throttle = p
+        return p
+
+
+class TouchdownDetector:
+    """Down when still for land_time_s with the thrust run down (see the module doc);
+    ``touchdown_t`` is when the stillness began (the estimate of the moment of touchdown)."""
+
+    def __init__(self, cfg: DescentConfig) -> None:
+        self.cfg = cfg
+        self.descended = False
+        self.down = False
+        self.still_since: float | None = None
+        self._thrust_top = 0.0
+        self.impact = False
+        self.touchdown_t: float | None = None
+
+    def update(
+        self,
+        now: float,
+        s: Sample,
+        acc_g: tuple[float, float, float] | None,
+        thrust: float,
+    ) -> bool:
+        """``thrust``: the commanded thrust over the hover thrust, (throttle / hover)²."""
+        c = self.cfg
+        if self.down:
+            return True
+        if s.vario_mps is not None and s.vario_mps < -c.descended_vz_mps:
+            self.descended = True
+        near = s.altitude_m is not None and s.altitude_m < c.near_ground_m
+        mag = None if acc_g is None else math.sqrt(sum(a * a for a in acc_g))
+        if mag is not None and mag > c.impact_g:
+            self.impact = True
+        still = (
+            (self.descended or near)
+            and s.vario_mps is not None
+            and abs(s.vario_mps) < c.land_vz_mps
+            and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
+            and mag is not None
+            and abs(mag - 1.0) < c.still_acc_g
+        )
+        if not still:
+            self.still_since = None
+            return False
+        if self.still_since is None:
+            self.still_since = now
+            self._thrust_top = thrust
+        self._thrust_top = max(self._thrust_top, thrust)
+        wait = c.impact_land_time_s if self.impact else c.land_time_s
+        if now - self.still_since >= wait and thrust <= self._thrust_top - c.land_thrust_drop:
+            self.down = True
+            self.touchdown_t = self.still_since
+        return self.down
+
+
+class Landing:
+    """One landing: a descent controller and a touchdown detector fed the same samples."""
+
+    def __init__(self, cfg: DescentConfig, hover: float, now: float) -> None:
+        self.cfg = cfg
+        self.started_t = now
+        self.controller = DescentController(cfg, hover)
+        self.detector = TouchdownDetector(cfg)
+
+    @property
+    def throttle(self) -> float:
+        return 0.0 if self.detector.down else self.controller.throttle
+
+    def update(self, now: float, s: Sample, acc_g: tuple[float, float, float] | None) -> bool:
+        """Feed one sample; True once the vehicle is down (disarm now)."""
+        if self.detector.down:
+            return True
+        frac = self.controller.thrust_fraction()
+        self.controller.update(now, s, acc_g)
+        return self.detector.update(now, s, acc_g, frac)
+
+
+def hover_prior(learned: float | None, last_throttle: float, cfg: DescentConfig) -> float:
+    """The hover throttle a landing starts from: the learned one, else the pilot's last
+    throttle (a pilot who flies is near hover), bounded."""
+    h = learned if learned is not None else last_throttle
+    return min(cfg.hover_max, max(cfg.hover_min, h))

@@ -1,0 +1,255 @@
+"""shared.bf_descent in virtual time: a point-mass vehicle with Betaflight's baro filters.
+
+The plant: thrust = weight x (throttle / true hover)², linear drag, an inelastic ground
+at 0; Betaflight's altitude is the height through a 3 Hz PT2, its vario the derivative
+through a 1 Hz PT2 with a 0.1 m/s deadband (``flight/position.c``); the relay samples
+that at 10 Hz, as its polls do.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from shared.bf_descent import (
+    AccScale,
+    DescentConfig,
+    HoverLearner,
+    Landing,
+    Sample,
+    TouchdownDetector,
+    descent_problem,
+    hover_prior,
+)
+
+G = 9.80665
+DT = 0.001
+POLL_S = 0.1
+ONE_G = 256.0
+
+
+class Pt2:
+    def __init__(self, hz: float, dt: float) -> None:
+        rc = 1.0 / (2 * math.pi * hz * 1.553774)  # Betaflight's pt2FilterGain cutoff correction
+        self.k = dt / (rc + dt)
+        self.s1 = 0.0
+        self.s2 = 0.0
+
+    def apply(self, x: float) -> float:
+        self.s1 += (x - self.s1) * self.k
+        self.s2 += (self.s1 - self.s2) * self.k
+        return self.s2
+
+
+class Vehicle:
+    """Point mass + Betaflight's altitude/vario filters (100 Hz altitude task)."""
+
+    def __init__(self, hover: float, z: float = 0.0, drag: float = 0.08) -> None:
+        self.hover = hover
+        self.z = z
+        self.vz = 0.0
+        self.drag = drag
+        self.t = 0.0
+        self.alt_f = Pt2(3.0, 0.01)
+        self.der_f = Pt2(1.0, 0.01)
+        for _ in range(300):
+            self.alt_f.apply(z)
+        self.prev = self.alt_f.s2
+        self.alt = z
+        self.vario = 0.0
+        self.impact = 0.0
+        self.touchdown_v: float | None = None
+        self.touchdown_t: float | None = None
+        self._k = 0
+
+    def step(self, throttle: float, n: int) -> None:
+        for _ in range(n):
+            a = G * ((throttle / self.hover) ** 2 - 1.0) - self.drag * self.vz
+            on_ground = self.z <= 0.0 and a <= 0.0 and self.vz <= 0.0
+            if on_ground:
+                self.vz = 0.0
+                self.z = 0.0
+            else:
+                self.vz += a * DT
+                self.z += self.vz * DT
+                if self.z < 0.0:
+                    if self.touchdown_v is None:
+                        self.touchdown_v, self.touchdown_t = -self.vz, self.t
+                    self.impact = -self.vz / 0.02 / G  # landing gear: 20 ms to stop
+                    self.z, self.vz = 0.0, 0.0
+            self.t += DT
+            self._k += 1
+            if self._k % 10 == 0:
+                alt = self.alt_f.apply(self.z)
+                der = self.der_f.apply((alt - self.prev) * 100.0)
+                self.prev = alt
+                self.alt = alt
+                v = round(der * 100.0)
+                self.vario = 0.0 if abs(v) <= 10 else v / 100.0
+
+    def sample(self, throttle: float) -> Sample:
+        fz = 1.0 + (self.impact if self.impact > 0 else 0.0)
+        if self.z > 0.0 or self.impact:
+            fz = (throttle / self.hover) ** 2 + self.impact
+        self.impact = 0.0
+        return Sample(
+            throttle=throttle,
+            roll_deg=0.0,
+            pitch_deg=0.0,
+            gyro_dps=(0.5, -0.3, 0.2),
+            acc=(0.0, 0.0, fz * ONE_G),
+            altitude_m=self.alt,
+            vario_mps=self.vario,
+        )
+
+
+def scale() -> AccScale:
+    s = AccScale()
+    for _ in range(10):
+        s.rest((1.0, -2.0, ONE_G))
+    return s
+
+
+def learn(vehicle: Vehicle, throttle_of: object, seconds: float) -> HoverLearner:
+    cfg = DescentConfig()
+    learner = HoverLearner(cfg)
+    acc = scale()
+    t = 0.0
+    thr = 0.0
+    while t < seconds:
+        thr = throttle_of(t, vehicle)  # type: ignore[operator]
+        vehicle.step(thr, round(POLL_S / DT))
+        t += POLL_S
+        s = vehicle.sample(thr)
+        learner.update(t, s, acc.g(s.acc))
+    return learner
+
+
+def hold_height(target: float) -> object:
+    def f(t: float, v: Vehicle) -> float:
+        return v.hover * math.sqrt(max(0.2, 1.0 + 0.4 * (target - v.z) - 0.8 * v.vz))
+
+    return f
+
+
+def land(
+    vehicle: Vehicle, hover: float, limit_s: float = 60.0, max_sink: float = 1.1
+) -> tuple[float, float]:
+    """Fly a landing; (touchdown speed, seconds from the touchdown to the disarm)."""
+    cfg = DescentConfig()
+    acc = scale()
+    landing = Landing(cfg, hover, 0.0)
+    t = 0.0
+    fastest_descent = 0.0
+    while t < limit_s:
+        vehicle.step(landing.throttle, round(POLL_S / DT))
+        t += POLL_S
+        fastest_descent = max(fastest_descent, -vehicle.vz)
+        s = vehicle.sample(landing.throttle)
+        if landing.update(t, s, acc.g(s.acc)):
+            assert vehicle.z == 0.0 and vehicle.vz == 0.0, "disarmed in the air"
+            assert fastest_descent <= max_sink, fastest_descent
+            if vehicle.touchdown_t is None:  # it never left the ground
+                return 0.0, t
+            assert vehicle.touchdown_v is not None
+            return vehicle.touchdown_v, t - vehicle.touchdown_t
+    raise AssertionError(f"no touchdown in {limit_s} s (z {vehicle.z:.2f} m)")
+
+
+def test_hover_is_learned_in_a_hover_and_in_a_climb() -> None:
+    learner = learn(Vehicle(0.364), hold_height(5.0), 20.0)
+    assert learner.hover == pytest.approx(0.364, abs=0.01)
+
+    climb = learn(Vehicle(0.42), lambda t, v: 0.45, 3.0)  # accelerating upwards
+    assert climb.hover is not None
+    assert climb.hover == pytest.approx(0.42, abs=0.02)
+
+
+def test_nothing_is_learned_on_the_ground_or_tilted() -> None:
+    learner = learn(Vehicle(0.364), lambda t, v: 0.2, 5.0)
+    assert learner.hover is None
+    cfg = DescentConfig()
+    tilted = HoverLearner(cfg)
+    s = Sample(0.4, 20.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 3.0, 0.0)
+    for k in range(30):
+        tilted.update(k * 0.1, s, (0.0, 0.0, 1.0))
+    assert tilted.hover is None
+
+
+@pytest.mark.parametrize(
+    ("height", "true_hover", "assumed"),
+    [(3.0, 0.364, 0.364), (10.0, 0.364, 0.364), (10.0, 0.364, 0.38), (6.0, 0.40, 0.38)],
+)
+def test_landing_from_a_hover_is_gentle_and_disarms_within_3_s(
+    height: float, true_hover: float, assumed: float
+) -> None:
+    v = Vehicle(true_hover, z=height)
+    speed, after = land(v, assumed)
+    assert speed <= 1.0
+    assert 0.0 < after <= 3.0
+
+
+def test_a_prior_12_percent_low_still_touches_down_gently() -> None:
+    v = Vehicle(0.364, z=8.0)
+    speed, after = land(v, 0.32, max_sink=2.0)  # nothing learned, the pilot was low
+    assert speed <= 1.0
+    assert after <= 3.0
+
+
+def test_landing_while_climbing_fast() -> None:
+    v = Vehicle(0.364, z=5.0)
+    v.step(0.5, 1000)  # climbing at several m/s when the abort comes
+    assert v.vz > 3.0
+    speed, after = land(v, 0.364, max_sink=1.5)  # stopping the climb overshoots a little
+    assert speed <= 1.0
+    assert after <= 3.0
+
+
+def test_on_the_ground_it_disarms_quickly() -> None:
+    v = Vehicle(0.364, z=0.0)
+    speed, after = land(v, 0.364, limit_s=3.0)
+    assert speed < 0.1
+    assert after <= 2.5
+
+
+def test_a_hover_is_never_a_touchdown() -> None:
+    cfg = DescentConfig()
+    det = TouchdownDetector(cfg)
+    det.descended = True
+    s = Sample(0.364, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 5.0, 0.0)
+    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 1.0) for k in range(100))
+
+
+def test_a_spinning_vehicle_is_not_still() -> None:
+    det = TouchdownDetector(DescentConfig())
+    s = Sample(0.1, 0.0, 0.0, (0, 0, 90.0), (0, 0, ONE_G), 0.0, 0.0)
+    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 0.5) for k in range(50))
+
+
+def test_an_impact_shortens_the_wait() -> None:
+    det = TouchdownDetector(DescentConfig())
+    hit = Sample(0.3, 0.0, 0.0, (0, 0, 0), (0, 0, 4 * ONE_G), 0.0, 0.0)
+    rest = Sample(0.2, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 0.0, 0.0)
+    det.update(0.0, hit, (0.0, 0.0, 4.0), 1.0)
+    assert det.impact
+    t = 0.1
+    while not det.update(t, rest, (0.0, 0.0, 1.0), 1.0 - t):  # the thrust runs down
+        t += 0.1
+        assert t < 2.0
+    assert t <= 0.1 + DescentConfig().impact_land_time_s + 1e-9
+
+
+def test_acc_scale_and_prior_and_problem() -> None:
+    s = scale()
+    assert s.one_g == pytest.approx(math.sqrt(1 + 4 + ONE_G**2))
+    s.rest((0.0, 0.0, 2 * ONE_G))  # a knock: not rest
+    assert s.one_g == pytest.approx(math.sqrt(1 + 4 + ONE_G**2))
+    assert AccScale().g((0.0, 0.0, 1.0)) is None
+    cfg = DescentConfig()
+    assert hover_prior(None, 0.37, cfg) == 0.37
+    assert hover_prior(0.35, 0.9, cfg) == 0.35
+    assert hover_prior(None, 0.0, cfg) == cfg.hover_min
+    assert descent_problem(True) is None
+    problem = descent_problem(False)
+    assert problem is not None and "barometer" in problem
