@@ -11,17 +11,23 @@ the end of a table"):
   ``hover = throttle / sqrt(f_z)``: right while accelerating too), only while level,
   airborne and not climbing or sinking fast; as the project's controller learns it
   (``onboard/vertical.py``).
-* :class:`DescentController`: a vertical-speed PI around the learned hover thrust on
-  Betaflight's barometric vario (``MSP_ALTITUDE``), flying ``-descent_rate`` (half of it
-  in the last ``final_height_m`` above the take-off point), at most ``ceiling`` throttle
-  and at least ``min_throttle``.
-* :class:`TouchdownDetector`: the vehicle is down when, for ``land_time_s``, the vario
-  is near 0, the descent controller asks for less than hover thrust (it would sink if it
-  were flying), the gyro is still and the accelerometer reads 1 g, having descended (or
-  being within ``near_ground_m`` of the take-off height). An impact (a sample beyond
-  ``impact_g``) shortens the wait to ``impact_land_time_s``.
+* :class:`VerticalSpeed`: the vertical speed from Betaflight's barometric altitude
+  (``MSP_ALTITUDE``): the least-squares slope of the last ``vz_window_s`` of samples
+  (by their arrival times), led by ``vz_lead_s`` times the vertical acceleration from
+  the accelerometer (the window's and the baro filter's lag). Betaflight's own vario in
+  the same reply is not used: in SITL it read about twice the true speed and lagged by
+  about 0.5 s (docs/BETAFLIGHT.md "What the relay does on the way down").
+* :class:`DescentController`: a vertical-speed PI around the learned hover thrust,
+  flying ``-descent_rate`` (half of it in the last ``final_height_m`` above the take-off
+  point), at most ``ceiling`` throttle and at least ``min_throttle``.
+* :class:`TouchdownDetector`: the vehicle is down when, for ``land_time_s``, the vertical
+  speed is near 0, the gyro still and the accelerometer at 1 g, and meanwhile the
+  descent controller ran the thrust down by ``land_thrust_drop`` (a flying vehicle would
+  have sunk), having descended (or being within ``near_ground_m`` of the take-off
+  height). An impact (a sample beyond ``impact_g``) shortens the wait.
+* :class:`BfVertical`: the three fed from one stream of polls (what the backend uses).
 * :func:`descent_problem`: why no controlled descent can be had (no barometer: no
-  altitude and no vario), to refuse the arm before take-off.
+  altitude), to refuse the arm before take-off.
 
 Pure: no I/O, no clock of its own; every method takes ``now`` (seconds, any monotonic
 origin) and the unit tests run it in virtual time (``tests/test_bf_descent.py``).
@@ -42,19 +48,18 @@ class DescentConfig:
 
     descent_rate_mps: float = 0.8
     """Target sink rate (m/s), half of it in the final stage: 0.8 so that the overshoot
-    the vario's lag leaves keeps the sink at or near 1 m/s (tests/test_bf_descent.py)."""
+    the estimate's lag leaves keeps the sink at or near 1 m/s (tests/test_bf_descent.py)."""
     final_height_m: float = 3.0
     final_rate_fraction: float = 0.5
     rate_slew_mps2: float = 0.7
     """The target sink rate moves towards the stage's rate at this (m/s²), from the
-    vertical speed at the start (no step the vario's lag would overshoot)."""
-    vario_lead_s: float = 0.3
-    """Betaflight's vario lags the vertical speed by about this (its PT2 filters): the
-    controller adds this times the vertical acceleration from the accelerometer."""
+    vertical speed at the start (no step the estimate's lag would overshoot)."""
+    vz_window_s: float = 0.5
+    vz_lead_s: float = 0.4
+    """The altitude slope over vz_window_s lags by half of it, Betaflight's altitude filter
+    (a 3 Hz PT2) by about 0.15 s: the estimate adds vz_lead_s x the vertical acceleration."""
     vz_kp: float = 2.0
-    """Acceleration command per m/s of vertical-speed error (1/s). Betaflight's vario
-    lags by about 0.3 s (two PT2 filters, 3 Hz on the altitude, 1 Hz on its derivative):
-    a crossover near 1.5 rad/s keeps 25° of that lag."""
+    """Acceleration command per m/s of vertical-speed error (1/s)."""
     vz_ki: float = 1.5
     i_limit: float = 3.0
     i_err_mps: float = 0.5
@@ -62,7 +67,7 @@ class DescentConfig:
     acc_down: float = 1.5
     acc_down_climbing: float = 4.0
     """Acceleration command limits (m/s²): down while sinking or level (a gentle start:
-    the vario's lag would otherwise overshoot the rate), down while still climbing (stop
+    the estimate's lag would otherwise overshoot the rate), down while still climbing (stop
     the climb fast), up."""
     acc_up: float = 4.0
     min_throttle: float = 0.08
@@ -82,7 +87,7 @@ class DescentConfig:
     land_vz_mps: float = 0.25
     land_thrust_drop: float = 0.12
     """Down only once the commanded thrust fell by this fraction of the hover thrust while
-    the vario stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
+    the vertical speed stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
     drop would show as a sink within a few tenths of a second, on the ground nothing
     moves. It is what tells a touchdown from a hover on a wrong hover estimate."""
     still_gyro_dps: float = 25.0
@@ -105,15 +110,13 @@ class Sample:
     """Accelerometer, Betaflight's raw MSP units (body frame, Z up at rest)."""
     altitude_m: float | None
     """Height above the take-off point (Betaflight zeroes it on arming); None: no baro."""
-    vario_mps: float | None
-    """Vertical speed (m/s, up); None: no baro."""
 
 
 def descent_problem(has_baro: bool) -> str | None:
     """Why the relay cannot land this vehicle at a controlled rate, or None."""
     if not has_baro:
         return (
-            "no barometer: Betaflight reports no altitude or vario (MSP_ALTITUDE), so an "
+            "no barometer: Betaflight reports no altitude (MSP_ALTITUDE), so an "
             "abort or a link loss could not descend at a controlled rate"
         )
     return None
@@ -148,6 +151,44 @@ class AccScale:
         return (acc[0] * k, acc[1] * k, acc[2] * k)
 
 
+class VerticalSpeed:
+    """Vertical speed (m/s, up) from the altitude samples and the accelerometer."""
+
+    def __init__(self, cfg: DescentConfig) -> None:
+        self.cfg = cfg
+        self._samples: list[tuple[float, float]] = []
+        self.vz: float | None = None
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self.vz = None
+
+    def update(
+        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None
+    ) -> float | None:
+        c = self.cfg
+        if s.altitude_m is None:
+            self.vz = None
+            return None
+        pts = self._samples
+        pts.append((now, s.altitude_m))
+        while pts and pts[0][0] < now - c.vz_window_s - 1e-9:
+            pts.pop(0)
+        if len(pts) < 3 or pts[-1][0] - pts[0][0] < 0.5 * c.vz_window_s:
+            self.vz = None
+            return None
+        n = len(pts)
+        mt = sum(t for t, _ in pts) / n
+        mz = sum(z for _, z in pts) / n
+        stt = sum((t - mt) ** 2 for t, _ in pts)
+        vz = sum((t - mt) * (z - mz) for t, z in pts) / stt
+        if acc_g is not None:
+            az = (acc_g[2] * tilt_cos(s.roll_deg, s.pitch_deg) - 1.0) * G
+            vz += c.vz_lead_s * max(-G, min(G, az))
+        self.vz = vz
+        return vz
+
+
 class HoverLearner:
     """The hover throttle, learned while the pilot flies (a slow filter, as ArduPilot's
     MOT_THST_HOVER): ``throttle² / f_z`` is the hover throttle² (thrust ∝ throttle²)."""
@@ -160,17 +201,19 @@ class HoverLearner:
         self._fz = 1.0
         self._t: float | None = None
 
-    def update(self, now: float, s: Sample, acc_g: tuple[float, float, float] | None) -> None:
+    def update(
+        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None, vz: float | None
+    ) -> None:
         c = self.cfg
         dt = 0.0 if self._t is None else now - self._t
         self._t = now
         if not 0.0 < dt < 1.0 or acc_g is None:
             return
-        if s.altitude_m is None or s.vario_mps is None or s.altitude_m < c.learn_min_height_m:
+        if s.altitude_m is None or vz is None or s.altitude_m < c.learn_min_height_m:
             return
         if tilt_cos(s.roll_deg, s.pitch_deg) < math.cos(math.radians(c.learn_max_tilt_deg)):
             return
-        if abs(s.vario_mps) > c.learn_max_vz_mps or s.throttle <= c.min_throttle:
+        if abs(vz) > c.learn_max_vz_mps or s.throttle <= c.min_throttle:
             return
         fz = acc_g[2]
         if not 0.3 < fz < 3.0:
@@ -187,7 +230,7 @@ class HoverLearner:
 
 
 class DescentController:
-    """Vertical-speed PI around the hover thrust, on Betaflight's vario (see module doc)."""
+    """Vertical-speed PI around the hover thrust (see the module doc)."""
 
     def __init__(self, cfg: DescentConfig, hover: float) -> None:
         self.cfg = cfg
@@ -203,34 +246,28 @@ class DescentController:
         """The commanded thrust over the hover thrust (below 1: it would sink)."""
         return (self.throttle / self.hover) ** 2
 
-    def update(
-        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None = None
-    ) -> float:
-        """The throttle to fly until the next sample (``acc_g``: the accelerometer in g)."""
+    def update(self, now: float, s: Sample, vz: float | None) -> float:
+        """The throttle to fly until the next sample (``vz``: :class:`VerticalSpeed`'s)."""
         c = self.cfg
         dt = 0.0 if self._t is None else min(0.5, max(0.0, now - self._t))
         self._t = now
-        if s.vario_mps is None:
-            return self.throttle  # no measurement this poll: hold
+        if vz is None:
+            return self.throttle  # no estimate this poll: hold
         rate = c.descent_rate_mps
         if s.altitude_m is not None and s.altitude_m < c.final_height_m:
             rate *= c.final_rate_fraction
         if self._t0 is None:
             self._t0 = now
-            self.target_mps = max(-rate, min(0.0, s.vario_mps))
+            self.target_mps = max(-rate, min(0.0, vz))
         step = c.rate_slew_mps2 * dt
         self.target_mps = max(self.target_mps - step, min(self.target_mps + step, -rate))
-        vz = s.vario_mps
-        if acc_g is not None:
-            az = (acc_g[2] * tilt_cos(s.roll_deg, s.pitch_deg) - 1.0) * G
-            vz += c.vario_lead_s * max(-G, min(G, az))
         err = self.target_mps - vz
         # the integrator sees at most ±i_err_mps: stopping a fast climb must not wind it
         ei = max(-c.i_err_mps, min(c.i_err_mps, err))
         vi = max(-c.i_limit, min(c.i_limit, self._vi + c.vz_ki * ei * dt))
         # the limits shape the P part only: the integrator is the correction of the hover
         # estimate and stays whole (a hover 15 % off is corrected at any speed error)
-        down = c.acc_down_climbing if s.vario_mps > c.descended_vz_mps else c.acc_down
+        down = c.acc_down_climbing if vz > c.descended_vz_mps else c.acc_down
         a = max(-down, min(c.acc_up, c.vz_kp * err)) + vi
         ct = max(0.7, tilt_cos(s.roll_deg, s.pitch_deg))
         thrust = self.hover * self.hover * (1.0 + a / G) / ct
@@ -265,13 +302,14 @@ class TouchdownDetector:
         now: float,
         s: Sample,
         acc_g: tuple[float, float, float] | None,
+        vz: float | None,
         thrust: float,
     ) -> bool:
         """``thrust``: the commanded thrust over the hover thrust, (throttle / hover)²."""
         c = self.cfg
         if self.down:
             return True
-        if s.vario_mps is not None and s.vario_mps < -c.descended_vz_mps:
+        if vz is not None and vz < -c.descended_vz_mps:
             self.descended = True
         near = s.altitude_m is not None and s.altitude_m < c.near_ground_m
         mag = None if acc_g is None else math.sqrt(sum(a * a for a in acc_g))
@@ -279,8 +317,8 @@ class TouchdownDetector:
             self.impact = True
         still = (
             (self.descended or near)
-            and s.vario_mps is not None
-            and abs(s.vario_mps) < c.land_vz_mps
+            and vz is not None
+            and abs(vz) < c.land_vz_mps
             and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
             and mag is not None
             and abs(mag - 1.0) < c.still_acc_g
@@ -312,13 +350,60 @@ class Landing:
     def throttle(self) -> float:
         return 0.0 if self.detector.down else self.controller.throttle
 
-    def update(self, now: float, s: Sample, acc_g: tuple[float, float, float] | None) -> bool:
+    def update(
+        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None, vz: float | None
+    ) -> bool:
         """Feed one sample; True once the vehicle is down (disarm now)."""
         if self.detector.down:
             return True
         frac = self.controller.thrust_fraction()
-        self.controller.update(now, s, acc_g)
-        return self.detector.update(now, s, acc_g, frac)
+        self.controller.update(now, s, vz)
+        return self.detector.update(now, s, acc_g, vz, frac)
+
+
+class BfVertical:
+    """What the backend keeps per controller: 1 g, vertical speed, hover, the landing.
+
+    ``sample(now, s, armed)`` on every poll; ``start_landing(now)`` when the relay must
+    bring the vehicle down (abort, link loss, end of a table); then ``landing.throttle``
+    is the throttle to send and ``landing.detector.down`` says: disarm."""
+
+    def __init__(self, cfg: DescentConfig | None = None) -> None:
+        self.cfg = cfg or DescentConfig()
+        self.scale = AccScale()
+        self.speed = VerticalSpeed(self.cfg)
+        self.learner = HoverLearner(self.cfg)
+        self.landing: Landing | None = None
+        self.last_throttle = 0.0
+        self.vz: float | None = None
+        self.altitude_m: float | None = None
+
+    def sample(self, now: float, s: Sample, armed: bool) -> bool:
+        """One poll. True when a landing in progress has just touched down (disarm)."""
+        if not armed:
+            self.scale.rest(s.acc)
+            self.speed.reset()
+            self.landing = None
+            self.vz = None
+            return False
+        acc_g = self.scale.g(s.acc)
+        self.altitude_m = s.altitude_m
+        self.vz = self.speed.update(now, s, acc_g)
+        if self.landing is None:
+            self.last_throttle = s.throttle
+            self.learner.update(now, s, acc_g, self.vz)
+            return False
+        was = self.landing.detector.down
+        return self.landing.update(now, s, acc_g, self.vz) and not was
+
+    def start_landing(self, now: float) -> Landing:
+        if self.landing is None:
+            hover = hover_prior(self.learner.hover, self.last_throttle, self.cfg)
+            self.landing = Landing(self.cfg, hover, now)
+        return self.landing
+
+    def end_landing(self) -> None:
+        self.landing = None
 
 
 def hover_prior(learned: float | None, last_throttle: float, cfg: DescentConfig) -> float:

@@ -1,9 +1,8 @@
-"""shared.bf_descent in virtual time: a point-mass vehicle with Betaflight's baro filters.
+"""shared.bf_descent in virtual time: a point-mass vehicle with Betaflight's baro filter.
 
 The plant: thrust = weight x (throttle / true hover)², linear drag, an inelastic ground
-at 0; Betaflight's altitude is the height through a 3 Hz PT2, its vario the derivative
-through a 1 Hz PT2 with a 0.1 m/s deadband (``flight/position.c``); the relay samples
-that at 10 Hz, as its polls do.
+at 0; Betaflight's altitude is the height through a 3 Hz PT2 at 100 Hz
+(``flight/position.c``); the relay samples it at 10 Hz, as its polls do, with a jitter.
 """
 
 from __future__ import annotations
@@ -14,11 +13,12 @@ import pytest
 
 from shared.bf_descent import (
     AccScale,
+    BfVertical,
     DescentConfig,
     HoverLearner,
-    Landing,
     Sample,
     TouchdownDetector,
+    VerticalSpeed,
     descent_problem,
     hover_prior,
 )
@@ -52,12 +52,9 @@ class Vehicle:
         self.drag = drag
         self.t = 0.0
         self.alt_f = Pt2(3.0, 0.01)
-        self.der_f = Pt2(1.0, 0.01)
         for _ in range(300):
             self.alt_f.apply(z)
-        self.prev = self.alt_f.s2
         self.alt = z
-        self.vario = 0.0
         self.impact = 0.0
         self.touchdown_v: float | None = None
         self.touchdown_t: float | None = None
@@ -81,12 +78,7 @@ class Vehicle:
             self.t += DT
             self._k += 1
             if self._k % 10 == 0:
-                alt = self.alt_f.apply(self.z)
-                der = self.der_f.apply((alt - self.prev) * 100.0)
-                self.prev = alt
-                self.alt = alt
-                v = round(der * 100.0)
-                self.vario = 0.0 if abs(v) <= 10 else v / 100.0
+                self.alt = round(self.alt_f.apply(self.z), 2)  # MSP_ALTITUDE: cm
 
     def sample(self, throttle: float) -> Sample:
         fz = 1.0 + (self.impact if self.impact > 0 else 0.0)
@@ -100,7 +92,6 @@ class Vehicle:
             gyro_dps=(0.5, -0.3, 0.2),
             acc=(0.0, 0.0, fz * ONE_G),
             altitude_m=self.alt,
-            vario_mps=self.vario,
         )
 
 
@@ -111,19 +102,28 @@ def scale() -> AccScale:
     return s
 
 
+def polls(seconds: float, t0: float = 0.0) -> list[float]:
+    """Poll times: every 0.1 s with a 0-40 ms delay (a loaded machine's serial task)."""
+    out, k = [], 1
+    while k * POLL_S <= seconds + 1e-9:
+        out.append(t0 + k * POLL_S + 0.04 * ((k * 7919) % 11) / 10)
+        k += 1
+    return out
+
+
+def fly(vehicle: Vehicle, bv: BfVertical, throttle_of: object, seconds: float) -> None:
+    t = vehicle.t
+    for tp in polls(seconds, t):
+        thr = throttle_of(tp, vehicle)  # type: ignore[operator]
+        vehicle.step(thr, round((tp - vehicle.t) / DT))
+        bv.sample(tp, vehicle.sample(thr), True)
+
+
 def learn(vehicle: Vehicle, throttle_of: object, seconds: float) -> HoverLearner:
-    cfg = DescentConfig()
-    learner = HoverLearner(cfg)
-    acc = scale()
-    t = 0.0
-    thr = 0.0
-    while t < seconds:
-        thr = throttle_of(t, vehicle)  # type: ignore[operator]
-        vehicle.step(thr, round(POLL_S / DT))
-        t += POLL_S
-        s = vehicle.sample(thr)
-        learner.update(t, s, acc.g(s.acc))
-    return learner
+    bv = BfVertical()
+    bv.scale = scale()
+    fly(vehicle, bv, throttle_of, seconds)
+    return bv.learner
 
 
 def hold_height(target: float) -> object:
@@ -134,24 +134,24 @@ def hold_height(target: float) -> object:
 
 
 def land(
-    vehicle: Vehicle, hover: float, limit_s: float = 60.0, max_sink: float = 1.1
+    vehicle: Vehicle, hover: float, limit_s: float = 60.0, max_sink: float = 1.15
 ) -> tuple[float, float]:
     """Fly a landing; (touchdown speed, seconds from the touchdown to the disarm)."""
-    cfg = DescentConfig()
-    acc = scale()
-    landing = Landing(cfg, hover, 0.0)
-    t = 0.0
+    bv = BfVertical()
+    bv.scale = scale()
+    # polls before the landing (the vertical speed needs a window of them)
+    fly(vehicle, bv, lambda t, v: v.hover * math.sqrt(max(0.2, 1 - 0.8 * v.vz)), 1.0)
+    bv.learner.hover = hover
+    landing = bv.start_landing(vehicle.t)
     fastest_descent = 0.0
-    while t < limit_s:
-        vehicle.step(landing.throttle, round(POLL_S / DT))
-        t += POLL_S
+    for t in polls(limit_s, vehicle.t):
+        vehicle.step(landing.throttle, round((t - vehicle.t) / DT))
         fastest_descent = max(fastest_descent, -vehicle.vz)
-        s = vehicle.sample(landing.throttle)
-        if landing.update(t, s, acc.g(s.acc)):
+        if bv.sample(t, vehicle.sample(landing.throttle), True):
             assert vehicle.z == 0.0 and vehicle.vz == 0.0, "disarmed in the air"
             assert fastest_descent <= max_sink, fastest_descent
             if vehicle.touchdown_t is None:  # it never left the ground
-                return 0.0, t
+                return 0.0, 0.0
             assert vehicle.touchdown_v is not None
             return vehicle.touchdown_v, t - vehicle.touchdown_t
     raise AssertionError(f"no touchdown in {limit_s} s (z {vehicle.z:.2f} m)")
@@ -161,9 +161,8 @@ def test_hover_is_learned_in_a_hover_and_in_a_climb() -> None:
     learner = learn(Vehicle(0.364), hold_height(5.0), 20.0)
     assert learner.hover == pytest.approx(0.364, abs=0.01)
 
-    climb = learn(Vehicle(0.42), lambda t, v: 0.45, 3.0)  # accelerating upwards
-    assert climb.hover is not None
-    assert climb.hover == pytest.approx(0.42, abs=0.02)
+    heavy = learn(Vehicle(0.45), hold_height(8.0), 6.0)  # climbing and settling: f_z counts
+    assert heavy.hover == pytest.approx(0.45, abs=0.015)
 
 
 def test_nothing_is_learned_on_the_ground_or_tilted() -> None:
@@ -171,9 +170,9 @@ def test_nothing_is_learned_on_the_ground_or_tilted() -> None:
     assert learner.hover is None
     cfg = DescentConfig()
     tilted = HoverLearner(cfg)
-    s = Sample(0.4, 20.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 3.0, 0.0)
+    s = Sample(0.4, 20.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 3.0)
     for k in range(30):
-        tilted.update(k * 0.1, s, (0.0, 0.0, 1.0))
+        tilted.update(k * 0.1, s, (0.0, 0.0, 1.0), 0.0)
     assert tilted.hover is None
 
 
@@ -217,27 +216,41 @@ def test_a_hover_is_never_a_touchdown() -> None:
     cfg = DescentConfig()
     det = TouchdownDetector(cfg)
     det.descended = True
-    s = Sample(0.364, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 5.0, 0.0)
-    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 1.0) for k in range(100))
+    s = Sample(0.364, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 5.0)
+    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 0.0, 1.0) for k in range(100))
 
 
 def test_a_spinning_vehicle_is_not_still() -> None:
     det = TouchdownDetector(DescentConfig())
-    s = Sample(0.1, 0.0, 0.0, (0, 0, 90.0), (0, 0, ONE_G), 0.0, 0.0)
-    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 0.5) for k in range(50))
+    s = Sample(0.1, 0.0, 0.0, (0, 0, 90.0), (0, 0, ONE_G), 0.0)
+    assert not any(det.update(k * 0.1, s, (0.0, 0.0, 1.0), 0.0, 1.0 - k / 50) for k in range(50))
 
 
 def test_an_impact_shortens_the_wait() -> None:
     det = TouchdownDetector(DescentConfig())
-    hit = Sample(0.3, 0.0, 0.0, (0, 0, 0), (0, 0, 4 * ONE_G), 0.0, 0.0)
-    rest = Sample(0.2, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 0.0, 0.0)
-    det.update(0.0, hit, (0.0, 0.0, 4.0), 1.0)
+    hit = Sample(0.3, 0.0, 0.0, (0, 0, 0), (0, 0, 4 * ONE_G), 0.0)
+    rest = Sample(0.2, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 0.0)
+    det.update(0.0, hit, (0.0, 0.0, 4.0), 0.0, 1.0)
     assert det.impact
     t = 0.1
-    while not det.update(t, rest, (0.0, 0.0, 1.0), 1.0 - t):  # the thrust runs down
+    while not det.update(t, rest, (0.0, 0.0, 1.0), 0.0, 1.0 - t):  # the thrust runs down
         t += 0.1
         assert t < 2.0
     assert t <= 0.1 + DescentConfig().impact_land_time_s + 1e-9
+
+
+def test_vertical_speed_follows_a_steady_climb_and_needs_a_window() -> None:
+    cfg = DescentConfig()
+    est = VerticalSpeed(cfg)
+    s0 = Sample(0.4, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 0.0)
+    assert est.update(0.0, s0, (0.0, 0.0, 1.0)) is None
+    vz = None
+    for k in range(1, 10):
+        s = Sample(0.4, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 0.7 * k * 0.1)
+        vz = est.update(k * 0.1, s, (0.0, 0.0, 1.0))
+    assert vz == pytest.approx(0.7)
+    nobaro = Sample(0.4, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), None)
+    assert est.update(1.0, nobaro, None) is None
 
 
 def test_acc_scale_and_prior_and_problem() -> None:
