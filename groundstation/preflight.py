@@ -1,30 +1,41 @@
 """Preflight simulation: fly a table in the lockstep simulator before anything is armed.
 
-``groundstation check TABLE --sim`` and every ``fly`` run :func:`preflight`: the
-project's controller and plant (:class:`onboard.sim.Simulation`, virtual time, a
-minute of flight in about a second) flown the way :class:`~groundstation.table_pilot.
-TablePilot` flies it: the start-up gyro calibration, 1 s armed at power 0, each row
-at 10 Hz for its duration, then the ground station's disarm. It answers what a
-pilot wants to know before a real flight: how high, does it come back down, how
-hard, how far does it drift.
+``groundstation check TABLE --sim`` and every ``fly`` run :func:`preflight` with the
+flight model of the vehicle that flies (``groundstation/airframe.py``: the project's
+controller and plant, or Betaflight's ANGLE mode on the 5-inch ``quad-sim --fc
+betaflight`` flies, or an airframe file). The project's controller:
+:class:`onboard.sim.Simulation` (virtual time, a minute of flight in about a second)
+flown the way :class:`~groundstation.table_pilot.TablePilot` flies it: the start-up
+gyro calibration, 1 s armed at power 0, each row at 10 Hz for its duration, then the
+ground station's disarm. It answers what a pilot wants to know before a real flight:
+how high, does it come back down, how hard, how far does it drift.
 
 A flight passes when it ends on the ground (the vehicle is down when the table
-ends: the disarm that follows drops anything still in the air) and no touchdown is
-faster than :data:`MAX_TOUCHDOWN_MPS`.
+ends: the disarm that follows drops anything still in the air; on Betaflight the
+relay lands it first, and the model flies that landing), no touchdown is faster than
+:data:`MAX_TOUCHDOWN_MPS`, and it never climbs above :data:`MAX_HEIGHT_M`: such a
+table is refused before anything spins (``fly`` and ``check`` exit 1).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from groundstation.tables import Table
 from onboard.sim import Simulation
 from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
+if TYPE_CHECKING:
+    from groundstation.airframe import FlightModel
+
 MAX_TOUCHDOWN_MPS = 1.5
 """A touchdown faster than this fails the preflight (docs/GROUNDSTATION.md ``check --sim``)."""
+MAX_HEIGHT_M = 120.0
+"""A table that climbs higher than this (the usual legal ceiling, 120 m above ground) is
+refused: its powers are above the vehicle's hover (an X525 table on a 5-inch)."""
 ARM_TIME_S = 1.0
 GYRO_CAL_S = 1.0
 """The controller refuses to arm during its start-up gyro calibration."""
@@ -45,13 +56,30 @@ class PreflightResult:
     """The fastest arrival on the ground (m/s); after the table for a vehicle left up."""
     left_ground: bool
     ends_on_ground: bool
+    """Down when the flight ends (on Betaflight: the relay landed it after the table)."""
+    landed_by_relay: bool = False
+    """Betaflight: the table ended in the air and the relay's landing brought it down."""
+    model: str = ""
+    """The flight model / airframe flown (``groundstation/airframe.py``)."""
+
+    @property
+    def climbs_away(self) -> bool:
+        return self.max_height_m > MAX_HEIGHT_M
 
     @property
     def ok(self) -> bool:
-        return self.ends_on_ground and self.touchdown_mps <= MAX_TOUCHDOWN_MPS
+        return (
+            self.ends_on_ground and self.touchdown_mps <= MAX_TOUCHDOWN_MPS and not self.climbs_away
+        )
 
     def problem(self) -> str | None:
         """One line saying what is wrong, or None."""
+        if self.climbs_away:
+            return (
+                f"climbs away: {self.max_height_m:.0f} m up (more than {MAX_HEIGHT_M:g} m) "
+                f"on {self.model or 'this vehicle'}: the powers are above its hover; "
+                "refused before anything spins"
+            )
         if not self.ends_on_ground:
             return (
                 f"the table ends {self.final_height_m:.1f} m up: the disarm then drops the "
@@ -68,13 +96,21 @@ class PreflightResult:
     def summary(self) -> str:
         if not self.left_ground:
             return "simulated: never leaves the ground (power stays below hover)"
+        landed = ", landed by the relay after the table" if self.landed_by_relay else ""
         return (
             f"simulated: highest {self.max_height_m:.1f} m, final {self.final_height_m:.1f} m, "
-            f"drift {self.drift_m:.1f} m, touchdown {self.touchdown_mps:.2f} m/s"
+            f"drift {self.drift_m:.1f} m, touchdown {self.touchdown_mps:.2f} m/s{landed}"
         )
 
 
-def preflight(table: Table, seed: int = 0) -> PreflightResult:
+def preflight(table: Table, seed: int = 0, model: FlightModel | None = None) -> PreflightResult:
+    """Fly ``table`` in lockstep in ``model`` (default: the project's controller, X525)."""
+    if model is None:
+        return fly_quadlink(table, seed)
+    return model.fly(table, seed)
+
+
+def fly_quadlink(table: Table, seed: int = 0) -> PreflightResult:
     """Fly ``table`` in lockstep with the default airframe (seed ``seed``)."""
     sim = Simulation(seed=seed)
     world = sim.world
@@ -112,4 +148,6 @@ def preflight(table: Table, seed: int = 0) -> PreflightResult:
             if world.on_ground:
                 fastest = world.touchdown_peak
                 break
-    return PreflightResult(top, z_end, drift, fastest, left, ends_down)
+    return PreflightResult(
+        top, z_end, drift, fastest, left, ends_down, model="quad-sim X525 (project controller)"
+    )
