@@ -31,6 +31,7 @@ from shared.extras import MissingExtra
 from shared.models import HostPort, parse_hostport
 
 if TYPE_CHECKING:
+    from groundstation.airframe import FlightModel
     from groundstation.preflight import PreflightResult
 
 __all__ = ["UsageError", "apply_config", "build_parser", "main", "print_flight_report"]
@@ -159,9 +160,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim", action="store_true", help="also fly it in the simulator (lockstep, seconds)"
     )
     s.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
+    s.add_argument(
+        "--fc",
+        choices=("quadlink", "betaflight"),
+        help="with --sim: the vehicle of the flight: the project's controller on the X525"
+        " (default) or Betaflight on the 5-inch quad-sim --fc betaflight flies",
+    )
+    s.add_argument(
+        "--airframe",
+        type=Path,
+        metavar="FILE",
+        help="with --sim: a Betaflight airframe (TOML: mass, hover throttle or thrust curve)",
+    )
 
     s = sub.add_parser("fly", parents=[link, fly], help="fly a setpoint table")
     s.add_argument("table", type=Path)
+    s.add_argument(
+        "--airframe",
+        type=Path,
+        metavar="FILE",
+        help="the Betaflight airframe the preflight flies (TOML; default: the vehicle of --fc)",
+    )
 
     s = sub.add_parser("joystick", parents=[link, fly], help="fly from a gamepad")
     s.add_argument("--mapping", type=Path, metavar="FILE", help="device mapping (TOML)")
@@ -261,11 +280,13 @@ def cmd_check(args: Options) -> int:
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
     if not args.sim:
+        if args.fc is not None or args.airframe is not None:
+            raise UsageError("--fc and --airframe need --sim (they choose the simulated vehicle)")
         return EXIT_OK
     from groundstation.preflight import preflight
 
-    result = preflight(table, args.seed)
-    print(f"  {result.summary()}")
+    result = preflight(table, args.seed, _flight_model(args.fc, args.airframe))
+    print(f"  {result.model}: {result.summary()}")
     problem = result.problem()
     if problem is not None:
         _err(f"{path}: {problem}")
@@ -273,14 +294,26 @@ def cmd_check(args: Options) -> int:
     return EXIT_OK
 
 
+def _flight_model(fc: str | None, airframe: Path | None) -> FlightModel:
+    """The preflight's flight model: the airframe file's, else the vehicle of ``fc``."""
+    from groundstation.airframe import AirframeError, load_airframe, model_for
+
+    try:
+        frame = load_airframe(airframe) if airframe is not None else None
+    except AirframeError as exc:
+        raise UsageError(str(exc)) from None  # one line naming the file and key, exit 2
+    return model_for("betaflight" if fc == "betaflight" else "quadlink", frame)
+
+
 def _preflight(args: Options, table: Table) -> PreflightResult:
     """The preflight simulation before a table flight; one warning line when it fails."""
     from groundstation.preflight import preflight
 
     link = args.need_link()
-    result = preflight(table, link.seed if link.sim else 1)
+    model = _flight_model(link.fc, args.airframe)
+    result = preflight(table, link.seed if link.sim else 1, model)
     problem = result.problem()
-    if problem is not None:
+    if problem is not None and not result.climbs_away:
         _err(f"warning: preflight: {args.table}: {problem}")
     return result
 
@@ -292,6 +325,9 @@ def cmd_fly(args: Options) -> int:
     table = _load(path, args.need_flight().max_tilt_deg)  # the whole table, before anything is sent
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
+    if pre.climbs_away:
+        _err(f"{path}: preflight: {pre.problem()}; not flying")
+        return EXIT_ABORTED
     return asyncio.run(
         fly_session(args, key, "table", lambda: TablePilot(table), str(path), preflight=pre)
     )

@@ -295,6 +295,14 @@ class FlightSession:
         """The controller's hover power estimate, last telemetry."""
         self.airborne: bool | None = None
         """The controller's land detector, last telemetry (None: it reports none)."""
+        self.no_land_detector = False
+        """ATTITUDE_CTRL telemetry came without a land detector: a Betaflight controller,
+        whose relay lands it (docs/BETAFLIGHT.md): a table that ends in the air is
+        landed, not disarmed."""
+        self.landing_reason: str | None = None
+        """Set while the ABORT phase is the landing at the end of a table (not an abort)."""
+        self.landed = False
+        """The abort / landing ended with the controller's (or relay's) disarm on touchdown."""
         self._abort_power = 0.0
         self._abort_base: CheckerEntry | None = None
         self.quat: tuple[float, ...] | None = None
@@ -335,6 +343,12 @@ class FlightSession:
         """First call: abort (level + descend); second: disarm at once."""
         if self.phase == Phase.FLYING:
             self.start_abort(reason)
+        elif self.phase == Phase.ABORT and self.landing_reason is not None:
+            self.landing_reason = None  # the landing after the table becomes an abort
+            self.result = "aborted"
+            self.exit_code = EXIT_ABORTED
+            self.abort_reason = reason
+            self.flog.event("abort", reason)
         elif self.phase == Phase.ABORT:
             self.flog.event("abort_disarm", reason)
             self.result = "aborted"
@@ -354,6 +368,17 @@ class FlightSession:
         if self.last_sp.power <= IDLE_POWER:
             self._start_disarm()  # on the ground: nothing to descend from
             return
+        self.phase = Phase.ABORT
+        self._abort_t = max(self._t, self._clock())
+        self._abort_base = self.checker_newest
+        self._abort_power = abort_power(self.last_sp.power, self.hover)
+
+    def start_landing(self, reason: str) -> None:
+        """The table ended with the vehicle perhaps in the air, on a controller whose
+        relay lands it (Betaflight): the abort's procedure (level, descend, wait for the
+        relay's touchdown disarm), the flight's result unchanged."""
+        self.landing_reason = reason
+        self.flog.event("landing", reason)
         self.phase = Phase.ABORT
         self._abort_t = max(self._t, self._clock())
         self._abort_base = self.checker_newest
@@ -427,6 +452,7 @@ class FlightSession:
                 self.flog.event(
                     "controller_disarmed", f"{CheckerEvent(e.code).name} at {e.time_ms} ms: landed"
                 )
+                self.landed = True
                 self._start_disarm()
             return
         if self._arm_t is None:
@@ -485,6 +511,16 @@ class FlightSession:
             return
         fut.add_done_callback(self._telemetry_done)
 
+    def _relay_lands(self) -> bool:
+        """At the end of a table: does the relay land the vehicle (Betaflight, armed, not
+        at idle power) instead of the ground station disarming it where it is?"""
+        return (
+            self.no_land_detector
+            and self.controller_armed
+            and self.last_sp.armed
+            and self.last_sp.power > IDLE_POWER
+        )
+
     def _hold_at_zero(self, cmd: Command) -> Command:
         """An ARM setpoint before the controller confirmed arming: power 0, level."""
         sp = cmd.setpoint
@@ -501,7 +537,9 @@ class FlightSession:
             self._arm_timeout()
         if self.phase == Phase.FLYING:
             cmd = self.pilot.command(self._t)
-            if cmd is None:
+            if cmd is None and self._relay_lands():
+                self.start_landing("end of the table")
+            elif cmd is None:
                 self._start_disarm()
             else:
                 cmd = self._hold_at_zero(cmd)
@@ -575,6 +613,7 @@ class FlightSession:
                     rate_y=v[4],
                     rate_z=v[5],
                 )
+                self.no_land_detector = len(v) < 10
                 if len(v) >= 10:  # height, vertical speed, hover power, airborne
                     self.vertical = (v[6], v[7])
                     self.hover = v[8]

@@ -98,6 +98,8 @@ class Options:
     max_tilt_deg: float = DEFAULT_MAX_TILT_DEG  # check
     sim: bool = False  # check --sim; the link's own is link.sim
     seed: int = 1  # check --sim, sim
+    fc: str | None = None  # check --sim (fly's is link.fc)
+    airframe: Path | None = None  # check --sim, fly: the airframe file of the preflight
     listen: HostPort | None = None  # sim (the relay's address)
     key: Path | None = None  # sim (created if missing)
     keyfile: Path | None = None  # keygen
@@ -173,6 +175,8 @@ class Options:
             max_tilt_deg=get("max_tilt", DEFAULT_MAX_TILT_DEG),
             sim=bool(get("sim", False)),
             seed=get("seed", 1),
+            fc=get("fc"),
+            airframe=get("airframe"),
             listen=get("listen"),
             key=get("key"),
             keyfile=get("keyfile"),

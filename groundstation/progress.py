@@ -18,6 +18,17 @@ REDRAW_PERIOD_S = 0.2
 BAR_WIDTH = 24
 
 
+def abort_text(session: FlightSession) -> str | None:
+    """What the pilot reads while the abort / landing runs, and once it has ended."""
+    if session.phase == Phase.ABORT:
+        after_table = getattr(session, "landing_reason", None) is not None
+        what = "landing after the table" if after_table else "abort: landing"
+        return f"{what}, disarms on touchdown (Ctrl-C again: disarm now, it drops)"
+    if session.phase in (Phase.DISARM, Phase.DONE) and getattr(session, "landed", False):
+        return "landed, disarmed"
+    return None
+
+
 def link_text(session: FlightSession) -> str:
     st = session.client.status
     state = "NO LINK" if st is None or not session.client.link_up else st.state.name
@@ -60,7 +71,9 @@ class Progress:
             sp = session.last_sp
             # a manual flight has no end to count down to: no bar, no time left
             head = f"{where} {phase}"
-            if isinstance(pilot, TablePilot):
+            if (abort := abort_text(session)) is not None:
+                head = f"{where} {abort}"  # never a countdown that says nothing
+            elif isinstance(pilot, TablePilot):
                 head = f"[{bar}] {head} {left:5.1f} s left"
             line = (
                 f"\r{head}  "
@@ -71,10 +84,12 @@ class Progress:
             self.stream.flush()
             self._drawn = True
         else:
-            key = (row, phase)
+            abort = abort_text(session)
+            key = (row, phase, abort)
             if key != self._last_key:
                 self._last_key = key
-                self.stream.write(f"t={t:6.1f} s  {where}  {phase}  {link_text(session)}\n")
+                what = phase if abort is None else abort
+                self.stream.write(f"t={t:6.1f} s  {where}  {what}  {link_text(session)}\n")
                 self.stream.flush()
 
     def finish(self) -> None:

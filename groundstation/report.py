@@ -59,6 +59,10 @@ def _f(v: float | None, unit: str = "°") -> str:
     return "-" if v is None else f"{v:.2f}{unit}"
 
 
+GROUND_M = 0.005
+"""The simulators' ground is z = 0: a truth record at or below this is on the ground."""
+
+
 @dataclass
 class FlightReport:
     log: Path
@@ -74,6 +78,10 @@ class FlightReport:
     arm_failure: str | None = None
     abort_reason: str | None = None
     relay_landed: bool = False
+    landed_disarmed: bool = False
+    """The controller (or the Betaflight relay's landing) disarmed on touchdown."""
+    touchdown_mps: float | None = None
+    """The fastest arrival on the ground (m/s), from the simulator's truth log."""
     errors: list[str] = field(default_factory=list)
     tracking: dict[str, AxisError] = field(default_factory=lambda: {a: AxisError() for a in AXES})
     max_tilt_deg: float | None = None
@@ -121,6 +129,7 @@ class FlightReport:
             "max_height_m": self.max_height_m,
             "final_height_m": self.final_height_m,
             "left_ground": self.left_ground,
+            "touchdown_mps": self.touchdown_mps,
             "link": self.link,
             "failsafes": self.failsafes,
             "picture": None if self.picture is None else str(self.picture),
@@ -132,11 +141,15 @@ class FlightReport:
     def _ending(self) -> str:
         what = "the table" if self.mode == "table" else "the session"
         if self.result == "completed":
+            if self.landed_disarmed:
+                return f"completed {what}, then landed by the relay and disarmed on touchdown"
             return f"completed {what}" + (" and disarmed" if self.armed else "")
         if self.result == "aborted":
             why = f" ({self.abort_reason})" if self.abort_reason else ""
             if self.relay_landed:
                 return f"aborted{why}: the relay landed and disarmed it"
+            if self.landed_disarmed:
+                return f"aborted{why}: levelled, landed, disarmed on touchdown"
             # on the ground the controller has nothing to land: it disarms at once
             how = "on the ground" if self.left_ground is False else "levelled, descended"
             return f"aborted{why}: {how}, disarmed"
@@ -184,7 +197,10 @@ class FlightReport:
     def height_lines(self) -> list[str]:
         if self.max_height_m is None:
             return []
-        return [f"  max height: {_f(self.max_height_m, ' m')} ({self.height_source})"]
+        out = [f"  max height: {_f(self.max_height_m, ' m')} ({self.height_source})"]
+        if self.touchdown_mps is not None:
+            out.append(f"  touchdown: {self.touchdown_mps:.2f} m/s (simulator truth log)")
+        return out
 
     def tracking_lines(self) -> list[str]:
         if self.left_ground is False:
@@ -286,6 +302,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 rep.failsafes += 1
             elif name == "landed":
                 rep.relay_landed = True
+            elif name == "controller_disarmed" and "LANDED_DISARMED" in str(rec.get("detail")):
+                rep.landed_disarmed = True
             elif name in ("abort", "kill") and rep.abort_reason is None:
                 rep.abort_reason = rec.get("detail") or name
         for hf in HEIGHT_FIELDS:  # height telemetry, when the log has it
@@ -327,6 +345,8 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     n, total, worst, tilt = 0, 0.0, 0.0, 0.0
     height: float | None = None
     last: float | None = None
+    touchdown: float | None = None
+    prev_vz: float | None = None
     with truth.open(encoding="utf-8", errors="replace") as f:
         for line in f:
             try:
@@ -337,7 +357,12 @@ def _truth(rep: FlightReport, truth: Path) -> None:
                 continue
             pos = rec.get("position", rec.get("pos"))
             if isinstance(pos, list) and len(pos) == 3 and (z := _num(pos[2])) is not None:
+                vel = rec.get("vel")
+                vz = _num(vel[2]) if isinstance(vel, list) and len(vel) == 3 else None
+                if last is not None and last > GROUND_M >= z and prev_vz is not None:
+                    touchdown = max(touchdown or 0.0, -prev_vz)  # the last record in the air
                 height, last = max(height if height is not None else 0.0, z), z
+                prev_vz = vz
             tq, eq = _quat(rec.get("true_q")), _quat(rec.get("est_q"))
             if tq is None or eq is None:
                 continue
@@ -349,6 +374,7 @@ def _truth(rep: FlightReport, truth: Path) -> None:
     if height is not None:
         rep.max_height_m, rep.height_source = height, "simulator truth log"
         rep.final_height_m = last
+        rep.touchdown_mps = touchdown
     if n:
         rep.est_err_mean_deg, rep.est_err_max_deg = total / n, worst
         rep.max_tilt_deg, rep.max_tilt_source = tilt, "true attitude, simulator truth log"

@@ -89,6 +89,8 @@ class ArmSwitch:
         self.sp: Setpoint | None = None
         self.blocker: str | None = "settings not read yet"
         """Why an arm is refused before it starts (settings, identification); None: none."""
+        self.blocker_code: int | None = None
+        """A LIST_CHECKER code logged after that ARM_REFUSED (e.g. ``bf_arming.NO_BARO_CODE``)."""
         self.fc_armed: bool | None = None
         """What the controller reports, confirmed (None: not known since the link came up)."""
         self.last_refusal = ""
@@ -232,6 +234,8 @@ class ArmSwitch:
             why = self.blocker
         if why is not None:
             self._refuse(why, now)
+            if why is self.blocker and self.blocker_code is not None:
+                self.events.append((now, self.blocker_code))
             return
         log.info("arming: switch low for %d frames, then high", ARM_LOW_FRAMES)
         self._set_phase(ArmPhase.ARM_LOW, now)

@@ -57,6 +57,8 @@ from relay.rc_map import (
     rates_problem,
 )
 from relay.serial_link import SerialLink
+from shared.bf_arming import NO_BARO_CODE
+from shared.bf_descent import BfVertical, Landing, Sample, descent_problem
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import Cmd, Module, ParamType, Status
 from shared.messages import (
@@ -103,6 +105,8 @@ from shared.msp import (
     encode_multiple,
     encode_rc,
     euler_to_quat,
+    parse_acc,
+    parse_altitude,
     parse_analog,
     parse_attitude,
     parse_gyro_dps,
@@ -122,12 +126,20 @@ RC_PERIOD_S = 1.0 / RC_RATE_HZ
 POLL_RATE_HZ = 10.0
 """Telemetry polls per second: one MSP_MULTIPLE_MSP each (at most: a slow reply delays
 the next), so the poller never has more than one request in flight."""
-POLL_CMDS = (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR, MspCmd.ANALOG, MspCmd.RAW_IMU)
+POLL_CMDS = (
+    MspCmd.ATTITUDE,
+    MspCmd.STATUS_EX,
+    MspCmd.MOTOR,
+    MspCmd.ANALOG,
+    MspCmd.RAW_IMU,
+    MspCmd.ALTITUDE,
+)
 """What each poll asks for, in one MSP_MULTIPLE_MSP (Betaflight answers them in one
-reply of about 80 bytes): the attitude for the heading loop, STATUS_EX for arming, the
-rest for telemetry. Betaflight handles one MSP command per run of its serial task (this
-SITL: about 45 a second), so every command a poll does not take is left to the RC
-stream (docs/BETAFLIGHT.md "3. Run the relay")."""
+reply of about 90 bytes): the attitude for the heading loop, STATUS_EX for arming,
+RAW_IMU and ALTITUDE for the landing (hover learner, descent, touchdown:
+``shared.bf_descent``), the rest for telemetry. Betaflight handles one MSP command
+per run of its serial task (this SITL: about 45 a second), so every command a poll does
+not take is left to the RC stream (docs/BETAFLIGHT.md "3. Run the relay")."""
 RC_ACK_TIMEOUT_S = 0.1
 """An RC frame not acknowledged within this is given up (the next tick may send again)."""
 ACKS_LOST_S = 0.5
@@ -218,6 +230,11 @@ class Telemetry:
     attitude_t: float = -math.inf
     gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gyro_t: float = -math.inf
+    acc: tuple[int, int, int] = (0, 0, 0)
+    altitude_m: float | None = None
+    altitude_t: float = -math.inf
+    has_baro: bool | None = None
+    """MSP_STATUS_EX's sensors: a barometer (None: not known yet)."""
     motors: tuple[int, ...] = ()
     motors_t: float = -math.inf
     analog: Analog | None = None
@@ -225,7 +242,9 @@ class Telemetry:
 
     def clear(self) -> None:
         self.attitude, self.motors, self.analog = None, (), None
+        self.altitude_m = None
         self.attitude_t = self.gyro_t = self.motors_t = self.analog_t = -math.inf
+        self.altitude_t = -math.inf
 
     @staticmethod
     def fresh(t: float, now: float) -> bool:
@@ -318,6 +337,12 @@ class BetaflightBackend:
         self.not_answering_total = 0
         self._last_probe_t = -math.inf
         self.rc_last: tuple[int, ...] = ()
+        self.vertical = BfVertical()
+        """Hover learner, descent and touchdown (shared.bf_descent), fed by the polls."""
+        self.landed = False
+        """The relay landed and disarmed the vehicle: ARM setpoints are ignored until one
+        with ARM clear (the ground station's end of the abort) comes."""
+        self._settings_blocker: str | None = "settings not read yet"
         self.stats: Counter[str] = Counter()
         self._tg: asyncio.TaskGroup | None = None
         self._conn = asyncio.Event()
@@ -425,6 +450,13 @@ class BetaflightBackend:
         now = self.clock()
         was = self.arm.phase
         self._sp_t_in = t_in
+        if self.landed:
+            if sp.armed:
+                return  # landed and disarmed by the relay: no re-arm without a disarm first
+            self.landed = False
+        if not sp.failsafe and self.vertical.landing is not None:
+            self.vertical.end_landing()  # the ground station has control again
+            log.warning("landing ended: the ground station has control again")
         urgent = self.arm.setpoint(sp, now)
         if self.arm.phase == ArmPhase.DISARMED and was != ArmPhase.DISARMED:
             self.unsafe_settings = None  # disarmed: the next arm checks the settings again
@@ -446,10 +478,14 @@ class BetaflightBackend:
                 rates=None,
             )
         power, ax, ay = sp.power, sp.angle_x, sp.angle_y
+        if sp.failsafe and (landing := self._landing(now)) is not None:
+            # the relay lands it: level, a controlled descent, a disarm on touchdown
+            # (shared.bf_descent; docs/BETAFLIGHT.md "Abort, link loss and the end of a table")
+            return level_channels(power=landing.throttle, arm_switch=switch)
         if sp.failsafe or self.rates is None or self.unsafe_settings is not None:
             # PROTOCOL.md s. 7: the relay applies min(last power, failsafe_power); so it
-            # does without rates it can trust (issue 20.2): centred sticks are level
-            # whatever the rates curve
+            # does without rates it can trust (issue 20.2), or without a barometer:
+            # centred sticks are level whatever the rates curve
             return level_channels(power=min(power, self.failsafe_power), arm_switch=switch)
         yaw: float | None = None
         att = self.telemetry.attitude
@@ -467,6 +503,25 @@ class BetaflightBackend:
             arm_switch=switch,
             rates=self.rates,
         )
+
+    def _landing(self, now: float) -> Landing | None:
+        """The relay's landing (started on the first FAILSAFE frame), or None without a
+        fresh altitude (then the fixed failsafe power, as before)."""
+        v = self.vertical
+        if v.landing is not None:
+            return v.landing
+        tel = self.telemetry
+        if tel.altitude_m is None or not Telemetry.fresh(tel.altitude_t, now):
+            return None
+        landing = v.start_landing(now)
+        log.warning(
+            "FAILSAFE: landing at %.1f m/s from %.1f m (hover throttle %.3f, %s)",
+            v.cfg.descent_rate_mps,
+            tel.altitude_m,
+            landing.controller.hover,
+            "learned" if v.learner.hover is not None else "the last throttle: nothing learned",
+        )
+        return landing
 
     def _rc_hold(self, now: float) -> str | None:
         """Why this tick sends no RC frame (None: it sends). Paced by the controller's
@@ -665,9 +720,10 @@ class BetaflightBackend:
         with other usable settings: the new ones, said so."""
         self.rates_problem = problem
         self.rates = rates if problem is None else None
-        self.arm.blocker = (
+        self._settings_blocker = (
             None if problem is None else f"settings: {problem} (run `relay fc-setup`)"
         )
+        self._update_blocker()
         flying = self.arm.phase in (ArmPhase.ARMED, ArmPhase.ARM_HIGH)
         now = self.clock()
         if flying and problem is not None and self.unsafe_settings is None:
@@ -682,6 +738,15 @@ class BetaflightBackend:
         elif flying and before is not None and self.rates is not None and self.rates != before:
             log.warning("controller settings changed while armed: flying with the new rates")
             self.checker.log(now - self.t0, Module.CONFIG_PARAM, Event.CONFIG_CHANGED)
+
+    def _update_blocker(self) -> None:
+        """What blocks an arm: unusable settings first, then no controlled descent (no
+        barometer: ARM_REFUSED followed by the relay's NO_BARO entry)."""
+        descent = descent_problem(self.telemetry.has_baro is not False)
+        self.arm.blocker = self._settings_blocker or descent
+        self.arm.blocker_code = (
+            NO_BARO_CODE if self._settings_blocker is None and descent is not None else None
+        )
 
     async def _read_rates(self) -> tuple[Rates, str | None]:
         rates = parse_rates(
@@ -711,13 +776,52 @@ class BetaflightBackend:
                     tel.analog, tel.analog_t = parse_analog(data), now
                 elif cmd == MspCmd.RAW_IMU:
                     tel.gyro_dps, tel.gyro_t = parse_gyro_dps(data), now
+                    tel.acc = parse_acc(data)
+                elif cmd == MspCmd.ALTITUDE and tel.has_baro:
+                    tel.altitude_m, tel.altitude_t = parse_altitude(data), now
             except MspPayloadError as exc:
                 self.stats["bad_replies"] += 1
                 self.decoder.rejects[Reject.BAD_PAYLOAD] += 1
                 log.debug("poll: %s", exc)
+        self._vertical_sample(now)
+
+    def _vertical_sample(self, now: float) -> None:
+        """Feed this poll to the landing's estimator; disarm on a touchdown."""
+        tel = self.telemetry
+        att = tel.attitude
+        if att is None or not Telemetry.fresh(tel.gyro_t, now):
+            return
+        flying = self.arm.flying and self.arm.fc_armed is True
+        throttle = (self.rc_last[2] - 1000) / 1000.0 if flying and len(self.rc_last) > 2 else 0.0
+        altitude = tel.altitude_m if Telemetry.fresh(tel.altitude_t, now) else None
+        s = Sample(throttle, att.roll_deg, att.pitch_deg, tel.gyro_dps, tel.acc, altitude)
+        if self.vertical.sample(now, s, flying):
+            self._touchdown(now)
+
+    def _touchdown(self, now: float) -> None:
+        """The landing is down: disarm at once, say so (LANDED_DISARMED)."""
+        landing = self.vertical.landing
+        t_down = landing.detector.touchdown_t if landing is not None else None
+        still = now - t_down if t_down is not None else 0.0
+        log.warning(
+            "landing: touchdown (still for %.1f s at %s m): disarming",
+            still,
+            "?" if self.telemetry.altitude_m is None else f"{self.telemetry.altitude_m:.1f}",
+        )
+        self.landed = True
+        self.vertical.end_landing()
+        self.arm.setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, 0), now)
+        self.checker.log(now - self.t0, Module.ATTITUDE_CTRL, Event.LANDED_DISARMED)
+        self._drain_events()
+        self._send_rc(now, urgent=True)
 
     def _on_status(self, data: bytes, now: float) -> None:
         st = parse_status_ex(data)
+        if self.telemetry.has_baro != st.has_baro:
+            self.telemetry.has_baro = st.has_baro
+            if not st.has_baro:
+                log.warning("Betaflight reports no barometer: %s", descent_problem(False))
+            self._update_blocker()
         if self.arm_bit is None:
             return
         armed = bool(st.mode_flags >> self.arm_bit & 1)

@@ -11,6 +11,8 @@ ATTITUDE_CTRL, same ``time_ms``, code::
 
     0x0100 + i    flag i of ARMING_DISABLE_NAMES (Betaflight 4.6's order, bit i)
     0x0140 + bit  a flag this table does not name (a newer firmware), by its bit
+    0x0160        NO_BARO: the relay's own refusal, no barometer, so no controlled
+                  descent on an abort or a link loss (``shared.bf_descent``)
 
 The project's own codes (``onboard.checker.Event``) stay below 0x0100. Pure data and
 functions, no I/O.
@@ -103,6 +105,15 @@ def flag_codes(flags: int, count: int = len(ARMING_DISABLE_NAMES)) -> list[int]:
     return out
 
 
+NO_BARO_CODE = FLAG_CODE_END
+"""The relay's own arming block (not a Betaflight flag): no barometer (module doc)."""
+RELAY_BLOCKS = {NO_BARO_CODE: "NO_BARO"}
+HINTS["NO_BARO"] = (
+    "no barometer: the relay could not land the vehicle at a controlled rate on an abort"
+    " or a link loss, so it does not arm it"
+)
+
+
 def is_flag_code(code: int) -> bool:
     return FLAG_CODE_BASE <= code < FLAG_CODE_END
 
@@ -113,7 +124,7 @@ def flag_name(code: int) -> str | None:
         return ARMING_DISABLE_NAMES[code - FLAG_CODE_BASE]
     if UNKNOWN_FLAG_CODE_BASE <= code < FLAG_CODE_END:
         return f"FLAG{code - UNKNOWN_FLAG_CODE_BASE}"
-    return None
+    return RELAY_BLOCKS.get(code)
 
 
 def event_name(code: int) -> str | None:

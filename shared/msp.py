@@ -195,6 +195,7 @@ class MspCmd(enum.IntEnum):
     MOTOR = 104
     RC = 105
     ATTITUDE = 108
+    ALTITUDE = 109
     ANALOG = 110
     RC_TUNING = 111
     PID = 112
@@ -319,6 +320,27 @@ def parse_u16s(p: bytes, what: str) -> tuple[int, ...]:
     return struct.unpack(f"<{len(p) // 2}H", p)
 
 
+def parse_acc(p: bytes) -> tuple[int, int, int]:
+    """The accelerometer from MSP_RAW_IMU, raw units (body frame, +Z up at rest; 1 g is
+    512 on most boards, 256 in SITL): ``| acc 3 x i16 | gyro 3 x i16 | mag ... |``."""
+    a = struct.unpack_from("<3h", _need(p, 6, "MSP_RAW_IMU"), 0)
+    return (a[0], a[1], a[2])
+
+
+ALTITUDE_LIMIT_CM = 1_000_000
+"""10 km: an MSP_ALTITUDE beyond it is not a measurement."""
+
+
+def parse_altitude(p: bytes) -> float:
+    """MSP_ALTITUDE's estimated altitude (m above the arming point while armed):
+    ``| altitude i32 (cm) | vario i16 (cm/s) |``. The vario is not used (in SITL it read
+    about twice the true vertical speed, docs/BETAFLIGHT.md); out of range is an error."""
+    (cm,) = struct.unpack_from("<i", _need(p, 6, "MSP_ALTITUDE"), 0)
+    if abs(cm) > ALTITUDE_LIMIT_CM:
+        raise MspPayloadError(f"MSP_ALTITUDE out of range: {cm} cm")
+    return float(cm) / 100.0
+
+
 def parse_gyro_dps(p: bytes) -> tuple[float, float, float]:
     """Betaflight's gyro rates from MSP_RAW_IMU: roll, pitch, yaw (deg/s, yaw positive
     counter-clockwise as quadlink's heading): ``| acc 3 x i16 | gyro 3 x i16 | mag ... |``."""
@@ -344,6 +366,16 @@ class StatusEx:
     arming_disable_flags: int
     arming_flag_count: int
     reboot_required: bool
+    sensors: int = 0
+    """Detected sensors, bit 0 ACC, 1 BARO, 2 MAG, 3 GPS, 4 RANGEFINDER, 5 GYRO."""
+
+    @property
+    def has_baro(self) -> bool:
+        return bool(self.sensors & SENSOR_BARO)
+
+
+SENSOR_BARO = 1 << 1
+"""MSP_STATUS_EX ``sensors``: a barometer (the altitude MSP_ALTITUDE reports)."""
 
 
 def parse_status_ex(p: bytes) -> StatusEx:
@@ -356,7 +388,8 @@ def parse_status_ex(p: bytes) -> StatusEx:
     count = p[off]
     flags = int.from_bytes(p[off + 1 : off + 5], "little")
     reboot = len(p) > off + 5 and bool(p[off + 5] & 1)
-    return StatusEx(modes, flags, count, reboot)
+    sensors = int.from_bytes(p[4:6], "little")
+    return StatusEx(modes, flags, count, reboot, sensors)
 
 
 def parse_multiple(p: bytes, cmds: tuple[int, ...]) -> dict[int, bytes]:
