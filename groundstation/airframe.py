@@ -71,6 +71,11 @@ LAND_LIMIT_S = 300.0
 FALL_S = 10.0
 ONE_G_RAW = 256.0
 """Accelerometer units per g of the modelled MSP_RAW_IMU (SITL's)."""
+SITL_MOTOR_OFFSET = 0.002
+"""Betaflight 4.6 SITL's motor outputs are its throttle channel + about 0.2 % (measured on
+the truth log: 30 % -> 0.303, 36.4 % -> 0.366, 42 % -> 0.422): the 5-inch hovers at
+36.2 % throttle, not at the plant's 36.4 % motor command. Open-loop tables around hover
+are that sensitive (docs/PERFORMANCE.md "Preflight against Betaflight SITL")."""
 
 
 class AirframeError(GroundStationError):
@@ -182,7 +187,7 @@ def betaflight_sim_airframe() -> Airframe:
     return Airframe(
         "quad-sim 5-inch (quad-sim --fc betaflight)",
         p.mass_kg,
-        p.hover_command,
+        p.hover_command - SITL_MOTOR_OFFSET,
         2.0,
         None,
         p.linear_drag,

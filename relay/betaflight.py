@@ -478,7 +478,7 @@ class BetaflightBackend:
                 rates=None,
             )
         power, ax, ay = sp.power, sp.angle_x, sp.angle_y
-        if sp.failsafe and (landing := self._landing(now)) is not None:
+        if sp.failsafe and (landing := self._landing(now, sp.power)) is not None:
             # the relay lands it: level, a controlled descent, a disarm on touchdown
             # (shared.bf_descent; docs/BETAFLIGHT.md "Abort, link loss and the end of a table")
             return level_channels(power=landing.throttle, arm_switch=switch)
@@ -504,7 +504,7 @@ class BetaflightBackend:
             rates=self.rates,
         )
 
-    def _landing(self, now: float) -> Landing | None:
+    def _landing(self, now: float, last_power: float) -> Landing | None:
         """The relay's landing (started on the first FAILSAFE frame), or None without a
         fresh altitude (then the fixed failsafe power, as before)."""
         v = self.vertical
@@ -513,7 +513,7 @@ class BetaflightBackend:
         tel = self.telemetry
         if tel.altitude_m is None or not Telemetry.fresh(tel.altitude_t, now):
             return None
-        landing = v.start_landing(now)
+        landing = v.start_landing(now, last_power)
         log.warning(
             "FAILSAFE: landing at %.1f m/s from %.1f m (hover throttle %.3f, %s)",
             v.cfg.descent_rate_mps,

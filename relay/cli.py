@@ -113,8 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--failsafe-duration",
         metavar="S",
         help=(
-            f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g}; "
-            f"{BETAFLIGHT_FAILSAFE_DURATION_S:g} with --fc betaflight)"
+            f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g}: "
+            "a backstop, the landing disarms on touchdown)"
         ),
     )
     p.add_argument(

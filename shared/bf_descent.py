@@ -396,9 +396,13 @@ class BfVertical:
         was = self.landing.detector.down
         return self.landing.update(now, s, acc_g, self.vz) and not was
 
-    def start_landing(self, now: float) -> Landing:
+    def start_landing(self, now: float, last_power: float | None = None) -> Landing:
+        """Start (or keep) the landing; ``last_power``: the pilot's last power (the
+        FAILSAFE setpoint's), the hover prior when nothing was learned (else the last
+        throttle polled)."""
         if self.landing is None:
-            hover = hover_prior(self.learner.hover, self.last_throttle, self.cfg)
+            last = self.last_throttle if last_power is None else last_power
+            hover = hover_prior(self.learner.hover, last, self.cfg)
             self.landing = Landing(self.cfg, hover, now)
         return self.landing
 

@@ -22,5 +22,7 @@ QUADLINK_FAILSAFE_DURATION_S = 120.0
 lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
 is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
-"""The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
-failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+"""``relay fc-setup``'s default ``failsafe_landing_time``: Betaflight's own failsafe (a dead
+relay, a pulled cable) descends at the fixed ``failsafe_throttle`` for this long, then
+disarms. The relay itself (``--fc betaflight``) lands the vehicle at a controlled rate
+and disarms on touchdown, so its ``failsafe_duration`` is the 120 s backstop too."""

@@ -10,14 +10,15 @@ import os
 import signal
 import socket
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from groundstation.flight import EXIT_LINK, EXIT_OK, EXIT_USAGE
+from groundstation.flight import EXIT_ABORTED, EXIT_LINK, EXIT_OK, EXIT_USAGE
 from tests.betaflight import sitl_binary
 
 from .helpers import GS, until_stderr
-from .test_sim import leftovers, run_in
+from .test_sim import leftovers, run_in, sim_env
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -150,4 +151,91 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     assert max(r["pos"][2] for r in truth) > 0.3, "never took off"
     assert max(r["true_angles"][0] for r in truth) > 2.0, "the tilt key never tilted it"
     assert truth[-1]["pos"][2] < 0.05
+    assert not _msp_port_open(), "the SITL is still running"
+
+
+TOUCHDOWN_MAX_MPS = 1.5
+DISARM_AFTER_TOUCHDOWN_S = 3.0
+"""The issue's bounds for an abort on Betaflight (issue 19.1)."""
+
+
+def _truth_records(tmp_path: Path) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    for p in tmp_path.glob("quadlink-sim-*/truth.jsonl"):
+        for ln in p.read_text().splitlines():
+            try:
+                out.append(json.loads(ln))
+            except ValueError:
+                continue  # a line being written
+    return out
+
+
+@pytest.mark.betaflight_sitl
+@pytest.mark.timeout(500)
+async def test_one_ctrl_c_in_a_hover_lands_and_disarms(tmp_path: Path) -> None:
+    """``fly --sim --fc betaflight``: climb to a hover at 3-10 m, one Ctrl-C: the relay
+    lands the vehicle at a controlled rate (touchdown <= 1.5 m/s on the plant's truth)
+    and disarms it within 3 s of the touchdown; the report gives the touchdown speed."""
+    binary = sitl_binary()
+    logs = tmp_path / "flights"
+    proc = await asyncio.create_subprocess_exec(
+        GS,
+        "fly",
+        str(DATA / "betaflight-hover-high.csv"),
+        "--sim",
+        "--fc",
+        "betaflight",
+        "--sitl",
+        str(binary),
+        "--log",
+        str(logs),
+        "--no-plot",
+        env=sim_env(tmp_path),
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        # the hover: above 3 m for a second and no longer climbing or sinking fast
+        # (quad-sim may first wait minutes for another SITL run's machine-wide lock)
+        high_since: float | None = None
+        at_abort: dict[str, Any] | None = None
+        async with asyncio.timeout(400):
+            while at_abort is None:
+                await asyncio.sleep(0.2)
+                assert proc.returncode is None, "the flight ended before the hover"
+                truth = _truth_records(tmp_path)
+                if not truth:
+                    continue
+                r = truth[-1]
+                z, vz = r["pos"][2], r["vel"][2]
+                if z >= 3.0 and high_since is None:
+                    high_since = r["mono"]
+                if high_since is not None and r["mono"] - high_since >= 1.0 and abs(vz) < 1.0:
+                    at_abort = r
+        proc.send_signal(signal.SIGINT)
+        out_b, err_b = await asyncio.wait_for(proc.communicate(), 90)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    out, err = out_b.decode(), err_b.decode()
+    assert proc.returncode == EXIT_ABORTED, out + err
+    z_abort = at_abort["pos"][2]
+    assert 3.0 <= z_abort <= 10.0, at_abort
+    truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
+    after = [r for r in truth if r["mono"] >= at_abort["mono"]]
+    down = next(i for i, r in enumerate(after) if r["pos"][2] <= 0.005)
+    touchdown = -after[down - 1]["vel"][2]
+    t_down = after[down]["mono"]
+    off = next(r for r in after[down:] if not r["armed"])
+    fastest = max(-r["vel"][2] for r in after[:down])
+    print(
+        f"abort at {z_abort:.1f} m: fastest descent {fastest:.2f} m/s, touchdown "
+        f"{touchdown:.2f} m/s, disarmed {off['mono'] - t_down:.2f} s after it"
+    )
+    assert touchdown <= TOUCHDOWN_MAX_MPS, touchdown
+    assert off["mono"] - t_down <= DISARM_AFTER_TOUCHDOWN_S, (off, after[down])
+    assert all(not r["armed"] and r["pos"][2] < 0.05 for r in truth[-5:])
+    assert "touchdown:" in out and "landed, disarmed on touchdown" in out, out
+    assert not leftovers(tmp_path)
     assert not _msp_port_open(), "the SITL is still running"

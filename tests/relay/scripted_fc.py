@@ -38,9 +38,14 @@ def pid_advanced(angle_limit: int = 45) -> bytes:
     return bytes(p)
 
 
-def status_ex(armed: bool, flags: int = 0) -> bytes:
+SITL_SENSORS = 0b100011
+"""MSP_STATUS_EX sensors of the SITL (measured): ACC, BARO, GYRO."""
+
+
+def status_ex(armed: bool, flags: int = 0, sensors: int = SITL_SENSORS) -> bytes:
     """MSP_STATUS_EX of Betaflight 4.6 (25 bytes): ARM is box 0 (bit 0), 29 flags."""
     st = bytearray(25)
+    struct.pack_into("<H", st, 4, sensors)
     struct.pack_into("<I", st, 6, int(armed))
     st[16] = 29
     struct.pack_into("<I", st, 17, flags)
@@ -60,6 +65,7 @@ def betaflight_46() -> dict[int, bytes]:
         MspCmd.MOTOR: struct.pack("<4H", 1000, 1000, 1000, 1000),
         MspCmd.ANALOG: bytes(9),
         MspCmd.RAW_IMU: bytes(18),
+        MspCmd.ALTITUDE: bytes(6),
     }
 
 
@@ -73,6 +79,8 @@ class ScriptedFc:
         self.status_armed: bool | None = None
         """Report this instead of :attr:`armed` (None: the truth)."""
         self.arming_flags = 0
+        self.sensors = SITL_SENSORS
+        """MSP_STATUS_EX's sensors (clear bit 1: a board without a barometer)."""
         self.cmds: Counter[int] = Counter()
         self.rc: list[tuple[float, tuple[int, ...]]] = []
         """(perf_counter, channels) of every MSP_SET_RAW_RC read."""
@@ -99,7 +107,7 @@ class ScriptedFc:
 
     def status(self) -> bytes:
         armed = self.armed if self.status_armed is None else self.status_armed
-        return status_ex(armed, self.arming_flags)
+        return status_ex(armed, self.arming_flags, self.sensors)
 
     def payload(self, cmd: int, payload: bytes) -> bytes | None:
         """The normal reply's payload (None: ``$M!``)."""

@@ -226,7 +226,7 @@ async def _wait_truth(s: Stack, pred: Any, within: float) -> dict[str, Any]:
 async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarms(
     stacks: StartStack,
 ) -> None:
-    failsafe_s = 3.0
+    failsafe_s = 30.0  # the backstop: the relay lands it and disarms on touchdown first
     s = await stacks("--failsafe-duration", str(failsafe_s))
     gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
     # airborne, tilted 5 deg
@@ -250,7 +250,7 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         f" {h['rc_ticks_unacked']} ticks skipped in {h['uptime_s']:.1f} s"
     )
     # kill the ground station: the relay levels it at link_timeout, Betaflight
-    # follows; disarmed after failsafe_duration
+    # follows; the relay lands it (shared.bf_descent) and disarms it on touchdown
     t_kill = loop.time()
     gs.kill()
     await gs.wait()
@@ -258,8 +258,8 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     truth = s.truth()
     before = [r for r in truth if t_kill - 0.3 <= r["mono"] < t_kill]
     assert before and all(r["true_angles"][1] > 3.0 for r in before), before[-1:]
-    fs_us = 1000 + round(1000 * 0.3)  # the relay's failsafe_power (default 0.3)
-    t_level_rc = next(t for t, ch in s.proxy.rc if t > t_kill and ch[:3] == (1500, 1500, fs_us))
+    # the level frame: sticks centred, the landing's throttle (from the learned hover)
+    t_level_rc = next(t for t, ch in s.proxy.rc if t > t_kill and ch[:2] == (1500, 1500))
     level = next(
         r
         for r in truth
@@ -287,15 +287,20 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
     h = await s.health()
     assert h["state"] == "FAILSAFE", h
-    await _wait_truth(s, lambda r: not r["armed"], failsafe_s + 3.0)
-    off = next(r for r in s.truth() if r["mono"] > t_kill and not r["armed"])
-    # link_timeout (0.5 s) after the last setpoint, then failsafe_duration
-    assert failsafe_s <= off["mono"] - t_kill <= failsafe_s + 0.5 + 0.5, off["mono"] - t_kill
-    # the relay's LANDED comes with its disarm; Betaflight's status is polled at 10 Hz
+    await _wait_truth(s, lambda r: not r["armed"], 20.0)
+    truth = s.truth()
+    off = next(r for r in truth if r["mono"] > t_kill and not r["armed"])
+    down = next(r for r in truth if r["mono"] > t_kill and r["pos"][2] <= 0.005)
+    print(
+        f"dead ground station: touched down +{down['mono'] - t_kill:.2f} s, disarmed"
+        f" {off['mono'] - down['mono']:.2f} s after the touchdown"
+    )
+    assert off["mono"] < t_kill + failsafe_s, "the relay's landing never disarmed"
+    assert off["pos"][2] < 0.05, off  # on the ground, not in the air
+    assert 0.0 <= off["mono"] - down["mono"] <= 3.0, (down, off)
+    # the relay's touchdown disarm; Betaflight's status is polled at 10 Hz
     await s.wait_health(
-        lambda h: h["state"] == "LANDED" and h["fc_armed"] is False,
-        3,
-        "never LANDED with Betaflight reporting itself disarmed",
+        lambda h: h["fc_armed"] is False, 3, "Betaflight never reported itself disarmed"
     )
 
 

@@ -301,7 +301,7 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
                 await asyncio.sleep(0)
 
     arm = int(SetpointFlag.ARM)
-    level_us = (1500, 1500, 1300)  # roll, pitch centred; throttle at failsafe_power
+    level_us = (1500, 1500)  # roll, pitch centred (the throttle: the relay's landing's)
     try:
         await until(lambda: bf.rates_problem is None)
         bf.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, arm))
@@ -311,7 +311,7 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         await until(lambda: bf.rc_acks == bf.rc_frames and bf.rc_last[0] != 1500)
         n = bf.rc_frames
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
-        assert bf.rc_frames == n + 1 and bf.rc_last[:3] == level_us
+        assert bf.rc_frames == n + 1 and bf.rc_last[:2] == level_us
         # back to flying; then a frame in flight whose acknowledgement is held back
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm))
         fc.hold_acks = True
@@ -319,7 +319,7 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         n = bf.rc_frames
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
         assert bf.rc_frames == n + 1, "the level frame waited for an acknowledgement"
-        assert bf.rc_last[:3] == level_us
+        assert bf.rc_last[:2] == level_us
         # still in FAILSAFE: the next frames are paced by the acknowledgements again
         bf.on_setpoint(Setpoint(0.5, 5.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
         assert bf.rc_frames == n + 1, "a repeated FAILSAFE setpoint jumped the pacing"
@@ -327,6 +327,46 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
         # polls: one MSP_MULTIPLE_MSP each, never the single telemetry commands
         assert fc.cmds[MspCmd.MULTIPLE_MSP] >= 1
         assert not any(fc.cmds[c] for c in (MspCmd.ATTITUDE, MspCmd.STATUS_EX, MspCmd.MOTOR))
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        bf.close()
+        await fc.close()
+
+
+async def test_a_board_without_a_barometer_is_not_armed() -> None:
+    """No barometer (MSP_STATUS_EX sensors): no controlled descent on an abort or a link
+    loss, so the relay refuses the arm, with its own NO_BARO entry after ARM_REFUSED
+    (the ground station names it: shared.bf_arming.HINTS)."""
+    from relay.arm_switch import ArmPhase
+    from relay.betaflight import BetaflightBackend
+    from shared.bf_arming import NO_BARO_CODE, flag_name
+    from shared.ids import CheckerEvent, SetpointFlag
+    from shared.messages import Setpoint
+
+    fc = ScriptedFc()
+    fc.sensors = 0b100001  # ACC and GYRO only
+    url = await fc.start()
+    bf = BetaflightBackend(
+        url,
+        115200,
+        failsafe_power=0.3,
+        failsafe_duration=120.0,
+        on_frames=lambda _f: None,
+        on_state=lambda _up: None,
+        on_written=lambda _t: None,
+    )
+    task = asyncio.create_task(bf.run())
+    try:
+        async with asyncio.timeout(5):
+            while bf.telemetry.has_baro is not False:  # noqa: ASYNC110
+                await asyncio.sleep(0.01)
+        bf.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, int(SetpointFlag.ARM)))
+        assert bf.phase == ArmPhase.REFUSED
+        codes = [e[2] for e in bf.checker.entries]
+        assert codes[-2:] == [int(CheckerEvent.ARM_REFUSED), NO_BARO_CODE], codes
+        assert flag_name(NO_BARO_CODE) == "NO_BARO"
+        assert "barometer" in bf.arm.last_refusal
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
