@@ -65,8 +65,13 @@ def sitl_flight(table: Path, workdir: Path) -> dict[str, Any]:
         timeout=900,
         env=dict(os.environ, TMPDIR=str(workdir)),
     )
-    flight = next(p for p in logs.glob("*.jsonl") if not p.name.endswith("-truth.jsonl"))
-    truth = _records(next(logs.glob("*-truth.jsonl")))
+    flights = [p for p in logs.glob("*.jsonl") if not p.name.endswith("-truth.jsonl")]
+    truths = list(logs.glob("*-truth.jsonl"))
+    if not flights or not truths:
+        tail = " | ".join(r.stderr.strip().splitlines()[-3:])
+        return {"rc": r.returncode, "error": f"no flight/truth log (exit {r.returncode}): {tail}"}
+    flight = flights[0]
+    truth = _records(truths[0])
     log = _records(flight)
     # the end of the table on the ground station's clock -> the plant's (truth records
     # the ground station logged carry both)
@@ -115,16 +120,30 @@ def main() -> int:
         )
         if pre.climbs_away:
             continue
+        runs = []
         for k in range(args.runs):
             with tempfile.TemporaryDirectory(prefix="pf-vs-sitl-") as d:
                 s = sitl_flight(path, Path(d))
-            dh = pre.max_height_m - s["top"]
-            ok = abs(dh) <= 1.0 or abs(dh) <= 0.2 * s["top"]
+            if "error" in s:
+                print(f"{'':28s} {'SITL' + str(k + 1):6s} {s['error']}")
+                continue
+            runs.append(s)
             print(
                 f"{'':28s} {'SITL' + str(k + 1):6s} {s['top']:9.2f} {s['drift']:8.2f}"
-                f" {s['touchdown']:13.2f}  height {dh:+.2f} m ({100 * dh / s['top']:+.0f} %)"
-                f" {'within' if ok else 'OUTSIDE'} ±20 % / ±1 m"
-                f"{', landed by the relay' if s['landed'] else ''}, exit {s['rc']}"
+                f" {s['touchdown']:13.2f}  {'landed by the relay, ' if s['landed'] else ''}"
+                f"exit {s['rc']}"
+            )
+        if runs:
+            top = sum(s["top"] for s in runs) / len(runs)
+            drift = sum(s["drift"] for s in runs) / len(runs)
+            td = sum(s["touchdown"] for s in runs) / len(runs)
+            dh = pre.max_height_m - top
+            ok = abs(dh) <= 1.0 or abs(dh) <= 0.2 * top
+            lo, hi = min(s["top"] for s in runs), max(s["top"] for s in runs)
+            print(
+                f"{'':28s} {'mean':6s} {top:9.2f} {drift:8.2f} {td:13.2f}  model height"
+                f" {dh:+.2f} m ({100 * dh / top:+.0f} %) {'within' if ok else 'OUTSIDE'}"
+                f" ±20 % / ±1 m; SITL runs {lo:.2f}..{hi:.2f} m"
             )
     return 0
 

@@ -156,7 +156,8 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
 
 TOUCHDOWN_MAX_MPS = 1.5
 DISARM_AFTER_TOUCHDOWN_S = 3.0
-"""The issue's bounds for an abort on Betaflight (issue 19.1)."""
+"""The bounds for an abort on Betaflight (docs/BETAFLIGHT.md "Abort, link loss and the
+end of a table")."""
 
 
 def _truth_records(tmp_path: Path) -> list[dict[str, Any]]:
