@@ -37,12 +37,12 @@ import time
 import tty
 from pathlib import Path
 
+from shared.defaults import SETPOINT_PERIOD_S
 from shared.messages import Setpoint, encode
 from shared.stream import StreamDecoder
 from tests.relay.scripted_fc import ScriptedFc
 
 RELAY = str(Path(sys.executable).parent / "relay")
-SETPOINT_PERIOD_S = 0.1
 
 
 def pct(values: list[float], q: float) -> float:

@@ -24,9 +24,10 @@ from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_LINK, EXIT_OK, E
 from groundstation.logreader import LogInvalid, read_log
 from groundstation.options import PROG, VERSION, Options, UsageError, err
 from groundstation.session import check_link, fly_session, print_flight_report
-from groundstation.sim import SimError
+from groundstation.simstack import SimError
 from groundstation.tables import Table, TableInvalid, load_table
 from shared.envelope import KeyFileError, write_key_file
+from shared.errors import QuadlinkError
 from shared.extras import MissingExtra
 from shared.models import HostPort, parse_hostport
 
@@ -313,9 +314,16 @@ def _preflight(args: Options, table: Table) -> PreflightResult:
     model = _flight_model(link.fc, args.airframe)
     result = preflight(table, link.seed if link.sim else 1, model)
     problem = result.problem()
-    if problem is not None and not result.climbs_away:
+    if problem is not None and not (result.climbs_away and _model_is_the_vehicle(args)):
         _err(f"warning: preflight: {args.table}: {problem}")
     return result
+
+
+def _model_is_the_vehicle(args: Options) -> bool:
+    """The preflight flew the vehicle that flies: ``--sim`` (the simulated one) or an
+    ``--airframe`` file. Otherwise (a real relay, the default X525 model) it only warns:
+    a real vehicle's hover differs from the X525's."""
+    return args.need_link().sim or args.airframe is not None
 
 
 def cmd_fly(args: Options) -> int:
@@ -325,7 +333,7 @@ def cmd_fly(args: Options) -> int:
     table = _load(path, args.need_flight().max_tilt_deg)  # the whole table, before anything is sent
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
-    if pre.climbs_away:
+    if pre.climbs_away and _model_is_the_vehicle(args):
         _err(f"{path}: preflight: {pre.problem()}; not flying")
         return EXIT_ABORTED
     return asyncio.run(
@@ -461,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         _err("interrupted")
         return 130
+    except QuadlinkError as exc:  # any other error of the project: its one line
+        _err(str(exc))
+        return EXIT_ERROR
     except OSError as exc:
         _err(f"{exc}")
         return EXIT_ERROR

@@ -26,3 +26,7 @@ BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
 relay, a pulled cable) descends at the fixed ``failsafe_throttle`` for this long, then
 disarms. The relay itself (``--fc betaflight``) lands the vehicle at a controlled rate
 and disarms on touchdown, so its ``failsafe_duration`` is the 120 s backstop too."""
+SETPOINT_RATE_HZ = 10.0
+"""The ground station's SETPOINT rate, and the relay's own while it writes failsafe
+setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
+SETPOINT_PERIOD_S = 1.0 / SETPOINT_RATE_HZ

@@ -17,7 +17,7 @@ import pytest
 from groundstation.flight import EXIT_ABORTED, EXIT_LINK, EXIT_OK, EXIT_USAGE
 from tests.betaflight import sitl_binary
 
-from .helpers import GS, until_stderr
+from .helpers import GS, keyboard_gs, until_stderr
 from .test_sim import leftovers, run_in, sim_env
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -29,8 +29,12 @@ def _msp_port_open() -> bool:
         return s.connect_ex(("127.0.0.1", 5761)) == 0
 
 
-async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> None:
-    rc, out, err = await run_in(
+async def fly_betaflight_short(
+    tmp_path: Path, sitl: Path, *extra: str, timeout_s: float = 60.0
+) -> tuple[int, str, str]:
+    """``fly tests/data/betaflight-short.csv --sim --fc betaflight --sitl SITL``, logs in
+    ``tmp_path/flights``."""
+    return await run_in(
         tmp_path,
         "fly",
         str(DATA / "betaflight-short.csv"),
@@ -38,10 +42,16 @@ async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> No
         "--fc",
         "betaflight",
         "--sitl",
-        str(tmp_path / "no-such-sitl"),
+        str(sitl),
         "--log",
         str(tmp_path / "flights"),
+        *extra,
+        timeout_s=timeout_s,
     )
+
+
+async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> None:
+    rc, out, err = await fly_betaflight_short(tmp_path, tmp_path / "no-such-sitl")
     lines = [ln for ln in err.splitlines() if not ln.startswith("simulator:")]
     assert rc == EXIT_LINK, (out, err)
     assert len(lines) == 1 and "make betaflight-sitl" in lines[0], err
@@ -66,20 +76,8 @@ async def test_fc_and_sitl_need_sim(tmp_path: Path, args: tuple[str, ...], messa
 async def test_fly_sim_betaflight_takes_off_lands_and_stops_everything(tmp_path: Path) -> None:
     binary = sitl_binary()
     logs = tmp_path / "flights"
-    rc, out, err = await run_in(
-        tmp_path,
-        "fly",
-        str(DATA / "betaflight-short.csv"),
-        "--sim",
-        "--fc",
-        "betaflight",
-        "--sitl",
-        str(binary),
-        "--log",
-        str(logs),
-        "--no-plot",
-        timeout_s=360,  # quad-sim may wait for another SITL run's machine-wide lock
-    )
+    # quad-sim may wait for another SITL run's machine-wide lock
+    rc, out, err = await fly_betaflight_short(tmp_path, binary, "--no-plot", timeout_s=360)
     assert rc == EXIT_OK, out + err
     assert "flight report: completed" in out, out
     truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
@@ -99,26 +97,10 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
     Betaflight SITL flying the plant."""
     binary = sitl_binary()
     logs = tmp_path / "logs"
-    master, slave = os.openpty()
-    proc = await asyncio.create_subprocess_exec(
-        GS,
-        "joystick",
-        "--keyboard",
-        "--sim",
-        "--fc",
-        "betaflight",
-        "--sitl",
-        str(binary),
-        "--log",
-        str(logs),
-        "--no-plot",
-        stdin=slave,
-        stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE,
-        env=dict(os.environ, TMPDIR=str(tmp_path)),
-    )
-    os.close(slave)
-    try:
+    async with keyboard_gs(tmp_path, "--fc", "betaflight", "--sitl", str(binary)) as (
+        proc,
+        master,
+    ):
         await until_stderr(proc, "not armed", 360)  # quad-sim may wait for the SITL lock
         os.write(master, b"t")
         await until_stderr(proc, "controller armed", 10)
@@ -137,11 +119,6 @@ async def test_joystick_keyboard_sim_betaflight_arms_flies_and_disarms(tmp_path:
         await until_stderr(proc, "not armed", 10)
         proc.send_signal(signal.SIGINT)
         out, err = await asyncio.wait_for(proc.communicate(), 60)
-    finally:
-        os.close(master)
-        if proc.returncode is None:
-            proc.kill()
-            await proc.wait()
     assert proc.returncode == EXIT_OK, err.decode()
     assert out.decode().startswith("flight report: completed"), out.decode()
     truth = [json.loads(ln) for p in logs.glob("*-truth.jsonl") for ln in p.open()]
