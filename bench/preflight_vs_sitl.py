@@ -8,7 +8,10 @@ and a real flight, ``groundstation fly TABLE --sim --fc betaflight`` (quad-sim +
 4.6 SITL + relay, real time: minutes; it waits for the machine-wide SITL lock). Compared
 on the simulator's truth log: the highest height, the horizontal drift when the table
 ends (the relay then lands a vehicle still in the air: ``landed`` in the table) and the
-fastest touchdown. The issue's bound on heights: within ±20 % or ±1 m.
+fastest touchdown. The bound on heights: within ±20 % or ±1 m of the SITL runs' mean;
+and each SITL run within the preflight's band (the highest height with the hover 1 % off
+either way, ±1 m): open-loop rows near hover integrate a 1 % throttle difference into
+metres.
 
 A table the preflight refuses (climbs away) is not flown: ``fly`` refuses it too.
 """
@@ -111,7 +114,10 @@ def main() -> int:
     for name in args.tables:
         path = ROOT / name
         pre = preflight(load_table(path), 0, model)
-        note = "landed by the relay" if pre.landed_by_relay else ""
+        band = pre.height_range_m or (pre.max_height_m, pre.max_height_m)
+        note = f"band {band[0]:.1f}-{band[1]:.1f} m (hover ±1 %)"
+        if pre.landed_by_relay:
+            note += ", landed by the relay"
         if pre.climbs_away:
             note = "REFUSED (climbs away): not flown"
         print(
@@ -128,10 +134,11 @@ def main() -> int:
                 print(f"{'':28s} {'SITL' + str(k + 1):6s} {s['error']}")
                 continue
             runs.append(s)
+            inside = band[0] - 1.0 <= s["top"] <= band[1] + 1.0
             print(
                 f"{'':28s} {'SITL' + str(k + 1):6s} {s['top']:9.2f} {s['drift']:8.2f}"
-                f" {s['touchdown']:13.2f}  {'landed by the relay, ' if s['landed'] else ''}"
-                f"exit {s['rc']}"
+                f" {s['touchdown']:13.2f}  {'in' if inside else 'OUTSIDE'} the band"
+                f"{', landed by the relay' if s['landed'] else ''}, exit {s['rc']}"
             )
         if runs:
             top = sum(s["top"] for s in runs) / len(runs)

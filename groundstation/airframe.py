@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal, Protocol
 
@@ -69,6 +69,11 @@ YAW_MIN_POWER = 0.1
 LAND_LIMIT_S = 300.0
 """The relay's landing in the model gives up after this (then: the disarm drops it)."""
 FALL_S = 10.0
+HOVER_BAND = 0.01
+"""The preflight also flies the table with the hover throttle 1 % lower and higher: about
+the spread of Betaflight SITL's motor output around its throttle between runs (0.2 to
+0.6 %, twice that in thrust), which open-loop rows near hover integrate into metres
+(docs/PERFORMANCE.md "Preflight against Betaflight SITL")."""
 ONE_G_RAW = 256.0
 """Accelerometer units per g of the modelled MSP_RAW_IMU (SITL's)."""
 SITL_MOTOR_OFFSET = 0.002
@@ -227,10 +232,21 @@ class AngleModeModel:
         self.name = airframe.name
 
     def fly(self, table: Table, seed: int = 0) -> PreflightResult:
+        """The table on the airframe, and again with its hover throttle HOVER_BAND off
+        either way: the band of highest heights an open-loop table really has."""
+        del seed  # deterministic: no sensor noise in this model
+        nominal = self._fly(table, self.airframe)
+        h = self.airframe.hover_throttle
+        tops = [
+            self._fly(table, replace(self.airframe, hover_throttle=h * (1.0 + d))).max_height_m
+            for d in (-HOVER_BAND, HOVER_BAND)
+        ]
+        return replace(nominal, height_range_m=(min(tops), max(tops)))
+
+    def _fly(self, table: Table, airframe: Airframe) -> PreflightResult:
         from groundstation.preflight import PreflightResult
 
-        del seed  # deterministic: no sensor noise in this model
-        st = _AngleState(self.airframe)
+        st = _AngleState(airframe)
         rows = table.rows
         st.heading = rows[0].angle_z if rows else 0.0
         st.rest(ARM_TIME_S)  # armed at power 0 (idle) for the arming second

@@ -61,6 +61,9 @@ class PreflightResult:
     """Betaflight: the table ended in the air and the relay's landing brought it down."""
     model: str = ""
     """The flight model / airframe flown (``groundstation/airframe.py``)."""
+    height_range_m: tuple[float, float] | None = None
+    """The highest height with the hover 1 % off either way (the Betaflight model: an
+    open-loop table's height is that uncertain); None: not computed."""
 
     @property
     def climbs_away(self) -> bool:
@@ -97,8 +100,13 @@ class PreflightResult:
         if not self.left_ground:
             return "simulated: never leaves the ground (power stays below hover)"
         landed = ", landed by the relay after the table" if self.landed_by_relay else ""
+        band = ""
+        if self.height_range_m is not None:
+            lo, hi = self.height_range_m
+            band = f" ({lo:.1f}-{hi:.1f} m with the hover 1 % off)"
         return (
-            f"simulated: highest {self.max_height_m:.1f} m, final {self.final_height_m:.1f} m, "
+            f"simulated: highest {self.max_height_m:.1f} m{band}, "
+            f"final {self.final_height_m:.1f} m, "
             f"drift {self.drift_m:.1f} m, touchdown {self.touchdown_mps:.2f} m/s{landed}"
         )
 
