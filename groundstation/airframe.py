@@ -76,11 +76,12 @@ the spread of Betaflight SITL's motor output around its throttle between runs (0
 (docs/PERFORMANCE.md "Preflight against Betaflight SITL")."""
 ONE_G_RAW = 256.0
 """Accelerometer units per g of the modelled MSP_RAW_IMU (SITL's)."""
-SITL_MOTOR_OFFSET = 0.002
-"""Betaflight 4.6 SITL's motor outputs are its throttle channel + about 0.2 % (measured on
-the truth log: 30 % -> 0.303, 36.4 % -> 0.366, 42 % -> 0.422): the 5-inch hovers at
-36.2 % throttle, not at the plant's 36.4 % motor command. Open-loop tables around hover
-are that sensitive (docs/PERFORMANCE.md "Preflight against Betaflight SITL")."""
+SITL_MOTOR_OFFSET = 0.0025
+"""Betaflight 4.6 SITL's motor outputs are its throttle channel + 0.2 to 0.6 % (measured
+on the truth log: 30 % -> 0.303, 36.4 % -> 0.366-0.37, 42 % -> 0.422); 0.25 % fits the
+highest heights of 20 SITL flights of three tables best (docs/PERFORMANCE.md "Preflight
+against Betaflight SITL"): the 5-inch hovers at 36.15 % throttle, not at the plant's
+36.4 % motor command. Open-loop tables around hover are that sensitive."""
 
 
 class AirframeError(GroundStationError):

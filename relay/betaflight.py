@@ -506,13 +506,14 @@ class BetaflightBackend:
 
     def _landing(self, now: float, last_power: float) -> Landing | None:
         """The relay's landing (started on the first FAILSAFE frame), or None without a
-        fresh altitude (then the fixed failsafe power, as before)."""
+        fresh altitude (then the fixed failsafe power, as before; a landing whose
+        altitude goes stale falls back to it until the altitude comes back)."""
         v = self.vertical
-        if v.landing is not None:
-            return v.landing
         tel = self.telemetry
         if tel.altitude_m is None or not Telemetry.fresh(tel.altitude_t, now):
             return None
+        if v.landing is not None:
+            return v.landing
         landing = v.start_landing(now, last_power)
         log.warning(
             "FAILSAFE: landing at %.1f m/s from %.1f m (hover throttle %.3f, %s)",
