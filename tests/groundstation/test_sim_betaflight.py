@@ -52,7 +52,13 @@ async def fly_betaflight_short(
 
 async def test_a_missing_sitl_is_one_line_naming_the_build(tmp_path: Path) -> None:
     rc, out, err = await fly_betaflight_short(tmp_path, tmp_path / "no-such-sitl")
-    lines = [ln for ln in err.splitlines() if not ln.startswith("simulator:")]
+    # the preflight's warning comes first (this table's last row lands at ~1.9 m/s on the
+    # 5-inch, in the model as in SITL: docs/PERFORMANCE.md), then the one error line
+    lines = [
+        ln
+        for ln in err.splitlines()
+        if not ln.startswith(("simulator:", "groundstation: warning: preflight:"))
+    ]
     assert rc == EXIT_LINK, (out, err)
     assert len(lines) == 1 and "make betaflight-sitl" in lines[0], err
     assert str(tmp_path / "no-such-sitl") in lines[0]
