@@ -14,7 +14,7 @@ SETPOINTs at 10 Hz with one ``--stall`` gap every 5 s (a cellular hiccup).
   tests/relay/scripted_fc.py on a TCP socket (``socket://`` URL, as to the SITL): it
   answers the identification and status requests, acknowledges each MSP_SET_RAW_RC
   and reports itself armed while AUX1 is high. ``--garbage BPS`` adds that many bytes
-  a second of MSP-looking garbage (bad checksums) to its replies (issue 20.6).
+  a second of MSP-looking garbage (bad checksums) to its replies.
   Latency = the first RC frame carrying a setpoint's throttle - its send time;
   cadence = intervals between RC frames (the 50 Hz stream).
 """
@@ -36,6 +36,8 @@ import tempfile
 import time
 import tty
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.relay.scripted_fc
 
 from shared.defaults import SETPOINT_PERIOD_S
 from shared.messages import Setpoint, encode

@@ -46,7 +46,6 @@ from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
-from onboard.checker import Checker, Event
 from relay.arm_switch import ArmPhase, ArmSwitch, Report
 from relay.rc_map import (
     YAW_MIN_POWER,
@@ -59,6 +58,7 @@ from relay.rc_map import (
 from relay.serial_link import SerialLink
 from shared.bf_arming import NO_BARO_CODE
 from shared.bf_descent import BfVertical, Landing, Sample, descent_problem
+from shared.checker import Checker, Event
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import Cmd, Module, ParamType, Status
 from shared.messages import (
@@ -317,7 +317,7 @@ class BetaflightBackend:
         self.rates_problem: str | None = "settings not read yet"
         self.unsafe_settings: str | None = None
         """Set when the controller came back armed with settings the relay cannot fly:
-        then it flies level at min(power, failsafe_power) until disarmed (issue 20.2)."""
+        then it flies level at min(power, failsafe_power) until disarmed."""
         self.api: tuple[int, int] | None = None
         self.variant = ""
         self.version = ""
@@ -484,8 +484,8 @@ class BetaflightBackend:
             return level_channels(power=landing.throttle, arm_switch=switch)
         if sp.failsafe or self.rates is None or self.unsafe_settings is not None:
             # PROTOCOL.md s. 7: the relay applies min(last power, failsafe_power); so it
-            # does without rates it can trust (issue 20.2), or without a barometer:
-            # centred sticks are level whatever the rates curve
+            # does without rates it can trust, or without a fresh altitude: centred
+            # sticks are level whatever the rates curve
             return level_channels(power=min(power, self.failsafe_power), arm_switch=switch)
         yaw: float | None = None
         att = self.telemetry.attitude
@@ -531,7 +531,7 @@ class BetaflightBackend:
         never gets a backlog. A controller that sends bytes but no acknowledgement
         (garbled or refused replies) does not slow the stream (50 Hz on the clock); one
         that sends nothing at all gets nothing more after the frame in flight: a stalled
-        reader would fly every queued frame after the stall (issue 20.3)."""
+        reader would fly every queued frame after the stall."""
         sent = self._rc_sent_at
         if sent is None:
             return None
@@ -598,7 +598,7 @@ class BetaflightBackend:
             self.client.on_frames(rest)
 
     def _check_answering(self, now: float) -> None:
-        """The controller-not-answering fault (issue 20.6): raised once per episode."""
+        """The controller-not-answering fault: raised once per episode."""
         if self.decoder.bytes_in != self._last_rx_bytes:
             self._last_rx_bytes = self.decoder.bytes_in
             self._last_rx_t = now
@@ -717,7 +717,7 @@ class BetaflightBackend:
     def _settings_read(self, rates: Rates, problem: str | None, before: Rates | None) -> None:
         """What the relay flies with after (re)reading the settings. Armed (a reconnect,
         a controller back from a reboot) with settings it cannot fly: level at
-        min(power, failsafe_power) until the ground station disarms, loudly (issue 20.2);
+        min(power, failsafe_power) until the ground station disarms, loudly;
         with other usable settings: the new ones, said so."""
         self.rates_problem = problem
         self.rates = rates if problem is None else None
@@ -913,8 +913,10 @@ class BetaflightBackend:
         if msg.module == Module.ATTITUDE_CTRL:
             if msg.param >= len(BF_PARAMS):
                 return ErrorResponse(frame.cmd, Status.UNKNOWN_PARAM)
-            if self.arm.fc_armed is not False:
-                return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)  # never in flight
+            fresh = self.arm.fresh_report(self.clock(), STALE_S)
+            if fresh is None or fresh.armed or self.arm.fc_armed is not False:
+                # never in flight, nor on a status too old to say it is not
+                return ErrorResponse(frame.cmd, Status.NOT_ALLOWED)
             self._spawn(frame, self._set_param(frame, msg))
             return None
         if msg.module == Module.CONNECTION:

@@ -14,7 +14,7 @@ ATTITUDE_CTRL, same ``time_ms``, code::
     0x0160        NO_BARO: the relay's own refusal, no barometer, so no controlled
                   descent on an abort or a link loss (``shared.bf_descent``)
 
-The project's own codes (``onboard.checker.Event``) stay below 0x0100. Pure data and
+The project's own codes (``shared.checker.Event``) stay below 0x0100. Pure data and
 functions, no I/O.
 """
 

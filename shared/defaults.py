@@ -22,11 +22,26 @@ QUADLINK_FAILSAFE_DURATION_S = 120.0
 lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
 is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
-"""``relay fc-setup``'s default ``failsafe_landing_time``: Betaflight's own failsafe (a dead
-relay, a pulled cable) descends at the fixed ``failsafe_throttle`` for this long, then
-disarms. The relay itself (``--fc betaflight``) lands the vehicle at a controlled rate
-and disarms on touchdown, so its ``failsafe_duration`` is the 120 s backstop too."""
+"""The default for ``--fc betaflight``, the same value as ``relay fc-setup``'s
+``failsafe_landing_time`` (``relay doctor`` checks the two agree): the relay's own
+landing (``shared.bf_descent``) disarms on touchdown, this disarms after it whatever the
+height, so set it longer than your highest height / 0.8 m/s (PROTOCOL.md 7)."""
 SETPOINT_RATE_HZ = 10.0
 """The ground station's SETPOINT rate, and the relay's own while it writes failsafe
 setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
 SETPOINT_PERIOD_S = 1.0 / SETPOINT_RATE_HZ
+
+# Deployment conventions: not protocol facts, but quoted by the docs, the examples, the
+# relay image and the units, so defined once too (tests/test_docs_facts.py keeps the docs,
+# deploy/ and the Dockerfile equal to these).
+RELAY_UDP_PORT = 14650
+"""The relay's UDP port for the ground station (``listen = "0.0.0.0:14650"``)."""
+DIAL_UDP_PORT = 14651
+"""The ground station's port in dial mode (``groundstation ... --listen 0.0.0.0:14651``)."""
+RELAY_HTTP = "127.0.0.1:8650"
+"""The relay's /healthz and /metrics: loopback only (read-only but unauthenticated)."""
+REFLECTOR_RELAY_PORT = 14700
+"""The reflector's first pair: the relay's ``peer`` port (``quadlink-reflector --pair
+pi1:14700:14701``)."""
+REFLECTOR_GS_PORT = 14701
+"""The reflector's first pair: the ground station's ``--relay`` port."""

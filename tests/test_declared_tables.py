@@ -10,7 +10,7 @@ from groundstation.admin_commands import ADMIN_COMMANDS
 from groundstation.cli import build_parser
 from groundstation.options import Options
 from onboard import firmware
-from onboard.checker import Event
+from shared.checker import Event
 from shared.ids import RELAY_CMD_FIRST, RESPONSE_BIT, CheckerEvent, Cmd
 from shared.messages import REQUESTS, RESPONSE_TYPES, Ack, Message, Setpoint, response_type
 
@@ -31,6 +31,12 @@ def test_the_controller_serves_every_request_from_its_table() -> None:
     served = set(firmware._HANDLERS) | set(firmware._MODULE_HANDLERS)
     assert served == set(_controller_requests())
     assert not set(firmware._HANDLERS) & set(firmware._MODULE_HANDLERS)
+
+
+def test_the_betaflight_backend_answers_every_request_from_its_table() -> None:
+    from relay import betaflight
+
+    assert set(betaflight._HANDLERS) == set(_controller_requests())
 
 
 def test_admin_table_matches_the_parser() -> None:
