@@ -236,6 +236,25 @@ class AngleModeModel:
         """The table on the airframe, and again with its hover throttle HOVER_BAND off
         either way: the band of highest heights an open-loop table really has."""
         del seed  # deterministic: no sensor noise in this model
+        from groundstation.preflight import PreflightResult
+        from groundstation.tables import RowKind
+
+        vertical = [r for r in table.rows if r.kind != RowKind.POWER]
+        if vertical:  # Betaflight in ANGLE mode holds no height: the relay refuses these
+            r = vertical[0]
+            return PreflightResult(
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                False,
+                True,
+                model=self.name,
+                model_problem=(
+                    f"line {r.line}: {r.kind.value} rows need a controller that holds height;"
+                    " Betaflight flies power rows only (docs/BETAFLIGHT.md)"
+                ),
+            )
         nominal = self._fly(table, self.airframe)
         h = self.airframe.hover_throttle
         tops = [

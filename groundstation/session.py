@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 from groundstation import admin
 from groundstation.client import ControllerError, LinkClient, RequestTimeout
-from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, FlightSession, Pilot
+from groundstation.flight import EXIT_ABORTED, EXIT_ERROR, EXIT_USAGE, FlightSession, Pilot
 from groundstation.flightlog import FlightLog, Publisher
 from groundstation.logreader import LogInvalid
 from groundstation.options import (
@@ -38,6 +38,7 @@ from shared.models import HostPort
 if TYPE_CHECKING:
     from groundstation.mavlink import MavlinkEndpoint
     from groundstation.preflight import PreflightResult
+    from groundstation.tables import Table, VerticalAbility
 
 _err = err
 
@@ -216,6 +217,24 @@ async def _failsafe_settings(args: FlightOptions, link: Link) -> None:
         _err(f"warning: the controller's failsafe differs: {what}; to match: {fix}")
 
 
+VerticalCheck = Callable[["VerticalAbility"], list[str]]
+"""What a flight needs of the controller's vertical modes: the error lines (empty = ok)."""
+
+
+async def _vertical_refusals(link: Link, check: VerticalCheck) -> list[str]:
+    """The lines refusing a flight the controller cannot fly (climb/height/land)."""
+    try:
+        ability = await admin.controller_vertical(link.client)
+    except (ControllerError, RequestTimeout, admin.AdminError) as exc:
+        return [f"cannot read the controller's ATTITUDE_CTRL parameters ({exc})"]
+    return check(ability)
+
+
+def table_check(table: Table) -> VerticalCheck:
+    """A table's vertical rows against the controller (:meth:`Table.refusals`)."""
+    return lambda ability: [str(e) for e in table.refusals(ability)]
+
+
 async def fly_session(
     opts: Options,
     key: bytes | None,
@@ -224,8 +243,14 @@ async def fly_session(
     table_name: str | None,
     runner: Callable[[FlightSession], Awaitable[int]] | None = None,
     preflight: PreflightResult | None = None,
+    vertical: VerticalCheck | None = None,
 ) -> int:
-    """Everything a flight needs: link, log, dashboard, session, report."""
+    """Everything a flight needs: link, log, dashboard, session, report.
+
+    ``vertical`` (a table with climb, height or land rows, a joystick in climb mode) is
+    checked against what the controller can fly (its ATTITUDE_CTRL parameters) before
+    anything is armed: anything it cannot fly refuses the flight (one line each, exit 2).
+    """
     from groundstation.progress import Progress
 
     link_opts, args = opts.need_link(), opts.need_flight()
@@ -234,6 +259,14 @@ async def fly_session(
         mav = await _mavlink(args, stack)  # its socket before anything starts
         link = await stack.enter_async_context(open_link(link_opts, key, args))
         await _failsafe_settings(args, link)  # before anything is armed
+        if vertical is not None:
+            refused = await _vertical_refusals(link, vertical)
+            if refused:
+                for line in refused:
+                    print(line, file=sys.stderr)
+                what = table_name or mode
+                _err(f"{what}: the controller cannot fly this; nothing was sent")
+                return EXIT_USAGE
         baseline = link.client.status
         dash = await _dashboard(args.dashboard, stack)
         label = Path(table_name).stem if table_name else mode  # 20261216-171534-square.jsonl

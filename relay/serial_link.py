@@ -97,17 +97,18 @@ class _Out:
 
 
 SETPOINT_FRAME_BYTES = 12 + 17
+SETPOINT_V_FRAME_BYTES = 12 + 22
 _SETPOINT_FLAGS_AT = 10 + 16
 
 
 def is_quadlink_disarm(data: bytes) -> bool:
-    """A quadlink SETPOINT frame with ARM clear (flags byte at offset 26, see
-    docs/PROTOCOL.md sections 1 and 2)."""
+    """A quadlink SETPOINT (or v3 SETPOINT_V) frame with ARM clear (flags byte at offset
+    26 in both, see docs/PROTOCOL.md sections 1, 2 and 8)."""
+    n, cmd = len(data), data[6] if len(data) > 6 else -1
     return (
-        len(data) == SETPOINT_FRAME_BYTES
-        and data[6] == Cmd.SETPOINT
-        and not data[_SETPOINT_FLAGS_AT] & SetpointFlag.ARM
-    )
+        (n == SETPOINT_FRAME_BYTES and cmd == Cmd.SETPOINT)
+        or (n == SETPOINT_V_FRAME_BYTES and cmd == Cmd.SETPOINT_V)
+    ) and not data[_SETPOINT_FLAGS_AT] & SetpointFlag.ARM
 
 
 def _os_queued(fd: int) -> int:
