@@ -81,6 +81,9 @@ class FlightReport:
     arm_failure: str | None = None
     abort_reason: str | None = None
     relay_landed: bool = False
+    landed_disarmed: bool = False
+    """The controller (or, on Betaflight, the relay's landing) disarmed on touchdown
+    (LANDED_DISARMED ended the abort or the landing after the table)."""
     faults: list[str] = field(default_factory=list)
     """Controller faults the flight went on through (``controller_degraded`` events)."""
     errors: list[str] = field(default_factory=list)
@@ -173,6 +176,8 @@ class FlightReport:
             out = f"completed {what}"
             if in_air:
                 out += f"; {in_air}"
+            elif self.landed_disarmed:
+                out += ", then landed by the relay and disarmed on touchdown"
             elif self.armed:
                 out += " and disarmed"
             if self.faults:
@@ -194,6 +199,8 @@ class FlightReport:
                 return f"aborted{why}: levelled and descending, no touchdown in the log"
             if not ld.gentle:
                 return f"aborted{why}: levelled and descended, but {ld.words()}; disarmed"
+            if self.landed_disarmed:
+                return f"aborted{why}: levelled, landed, disarmed on touchdown"
             return f"aborted{why}: levelled, descended, disarmed"
         if self.result == "error":
             why = f": {self.errors[-1]}" if self.errors else ""
@@ -397,6 +404,8 @@ def analyse(log: Path, truth: Path | None = None) -> FlightReport:
                 rep.failsafes += 1
             elif name == "landed":
                 rep.relay_landed = True
+            elif name == "controller_disarmed" and "LANDED_DISARMED" in str(rec.get("detail")):
+                rep.landed_disarmed = True
             elif name == "controller_degraded":
                 rep.faults.append(str(rec.get("detail") or name))
             elif name in ("abort", "kill") and rep.abort_reason is None:
