@@ -126,8 +126,10 @@ def test_start_heading_is_the_vehicle_heading() -> None:
 
 
 def test_pressure_is_isa() -> None:
-    assert bs.pressure_pa(0.0) == 101325.0
-    assert bs.pressure_pa(100.0) == pytest.approx(100129.4, abs=0.5)
+    from onboard.baro import pressure_pa
+
+    assert pressure_pa(0.0) == 101325.0
+    assert pressure_pa(100.0) == pytest.approx(100129.4, abs=0.5)
 
 
 def test_motor_packet_order() -> None:
