@@ -41,6 +41,7 @@ from shared.ids import PROTOCOL_V3
 from shared.models import HostPort, parse_hostport
 
 if TYPE_CHECKING:
+    from groundstation.airframe import FlightModel
     from groundstation.preflight import PreflightResult
 
 __all__ = ["UsageError", "apply_config", "build_parser", "main", "print_flight_report"]
@@ -94,6 +95,23 @@ def _tilt(text: str) -> float:
     if v > 90:
         raise argparse.ArgumentTypeError(f"{text} deg: maximum tilt is at most 90")
     return v
+
+
+def _replay_args(g: argparse._ArgumentGroup) -> None:
+    """``--link TRACE`` and ``--link-start S``: rehearse over a replayed link (docs/LINK.md)."""
+    g.add_argument(
+        "--link",
+        type=Path,
+        metavar="TRACE.csv",
+        help="with --sim: replay this RTT trace (time,rtt_ms) between ground station and relay",
+    )
+    g.add_argument(
+        "--link-start",
+        type=_non_negative,
+        default=0.0,
+        metavar="S",
+        help="with --link: start this many seconds into the trace (0)",
+    )
 
 
 def _mavlink_url(text: str) -> MavlinkUrl:
@@ -157,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", type=Path, metavar="FILE", default=argparse.SUPPRESS, help="settings (TOML)"
     )
     g.add_argument("--hello-timeout", type=_positive, help="seconds to wait for the relay (3)")
+    _replay_args(g)
 
     fly = _Parser(add_help=False)
     g = fly.add_argument_group("flight")
@@ -197,9 +216,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--sim", action="store_true", help="also fly it in the simulator (lockstep, seconds)"
     )
     s.add_argument("--seed", type=int, default=1, help="simulator seed (with --sim)")
+    s.add_argument(
+        "--fc",
+        choices=("quadlink", "betaflight"),
+        help="with --sim: the vehicle of the flight: the project's controller on the X525"
+        " (default) or Betaflight on the 5-inch quad-sim --fc betaflight flies",
+    )
+    s.add_argument(
+        "--airframe",
+        type=Path,
+        metavar="FILE",
+        help="with --sim: a Betaflight airframe (TOML: mass, hover throttle or thrust curve)",
+    )
 
     s = sub.add_parser("fly", parents=[link, fly, mav], help="fly a setpoint table")
     s.add_argument("table", type=Path)
+    s.add_argument(
+        "--airframe",
+        type=Path,
+        metavar="FILE",
+        help="the Betaflight airframe the preflight flies (TOML; default: the vehicle of --fc)",
+    )
     s.add_argument(
         "--stream",
         action="store_true",
@@ -239,6 +276,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("errors", parents=[link, js], help="the controller's checker log")
     sub.add_parser("reset", parents=[link, js], help="reset the controller")
 
+    s = sub.add_parser(
+        "link-test", parents=[link], help="measure the link at 10 Hz: RTT, loss, holds verdict"
+    )
+    s.add_argument(
+        "--seconds", type=_positive, default=60.0, metavar="S", help="how long to probe (60)"
+    )
+    s.add_argument(
+        "--record", type=Path, metavar="TRACE.csv", help="write the probes as a time,rtt_ms trace"
+    )
+
     s = sub.add_parser("plot", help="draw a flight log as a PNG")
     s.add_argument("logfile", type=Path)
     s.add_argument("--out", type=Path, help="PNG path (default: LOG with .png)")
@@ -250,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="keep a simulator and a relay up until Ctrl-C")
     s.add_argument("--listen", type=_hostport, metavar="HOST:PORT", help="the relay's address")
     s.add_argument("--key", type=Path, metavar="KEYFILE", help="key to use (created if missing)")
-    s.add_argument("--seed", type=int, default=1, help="simulator seed")
+    s.add_argument("--seed", type=int, default=1, help="simulator seed (and --link model's)")
+    _replay_args(s.add_argument_group("replayed link"))
 
     s = sub.add_parser("replay", help="play a flight log back through the dashboard")
     s.add_argument("logfile", type=Path)
@@ -310,11 +358,13 @@ def cmd_check(args: Options) -> int:
         unit = {"power": " %", "duration": " s"}.get(col, " deg")
         print(f"  {col:9s} {lo:g} .. {hi:g}{unit}")
     if not args.sim:
+        if args.fc is not None or args.airframe is not None:
+            raise UsageError("--fc and --airframe need --sim (they choose the simulated vehicle)")
         return EXIT_OK
     from groundstation.preflight import preflight
 
-    result = preflight(table, args.seed)
-    print(f"  {result.summary()}")
+    result = preflight(table, args.seed, _flight_model(args.fc, args.airframe))
+    print(f"  {result.model}: {result.summary()}")
     if table.vertical:  # per row: where the vertical rows took it (true height)
         for r in result.rows:
             down = ", landed" if r.landed and r.what == "land" else ""
@@ -329,16 +379,35 @@ def cmd_check(args: Options) -> int:
     return EXIT_OK
 
 
+def _flight_model(fc: str | None, airframe: Path | None) -> FlightModel:
+    """The preflight's flight model: the airframe file's, else the vehicle of ``fc``."""
+    from groundstation.airframe import AirframeError, load_airframe, model_for
+
+    try:
+        frame = load_airframe(airframe) if airframe is not None else None
+    except AirframeError as exc:
+        raise UsageError(str(exc)) from None  # one line naming the file and key, exit 2
+    return model_for("betaflight" if fc == "betaflight" else "quadlink", frame)
+
+
 def _preflight(args: Options, table: Table) -> PreflightResult:
     """The preflight simulation before a table flight; one warning line when it fails."""
     from groundstation.preflight import preflight
 
     link = args.need_link()
-    result = preflight(table, link.seed if link.sim else 1)
+    model = _flight_model(link.fc, args.airframe)
+    result = preflight(table, link.seed if link.sim else 1, model)
     problem = result.problem()
-    if problem is not None:
+    if problem is not None and not (result.climbs_away and _model_is_the_vehicle(args)):
         _err(f"warning: preflight: {args.table}: {problem}")
     return result
+
+
+def _model_is_the_vehicle(args: Options) -> bool:
+    """The preflight flew the vehicle that flies: ``--sim`` (the simulated one) or an
+    ``--airframe`` file. Otherwise (a real relay, the default X525 model) it only warns:
+    a real vehicle's hover differs from the X525's."""
+    return args.need_link().sim or args.airframe is not None
 
 
 def cmd_fly(args: Options) -> int:
@@ -348,6 +417,9 @@ def cmd_fly(args: Options) -> int:
     table = _load(path, args.need_flight().max_tilt_deg)  # the whole table, before anything is sent
     key = check_link(args.need_link())
     pre = _preflight(args, table)  # before anything is armed
+    if pre.climbs_away and _model_is_the_vehicle(args):
+        _err(f"{path}: preflight: {pre.problem()}; not flying")
+        return EXIT_ABORTED
 
     async def runner(session: FlightSession) -> int:
         client = session.client
@@ -413,6 +485,10 @@ def cmd_admin(args: Options) -> int:
     return asyncio.run(run_admin(args, key))
 
 
+def cmd_link_test(args: Options) -> int:
+    return asyncio.run(operator_cli.run_link_test(args, check_link(args.need_link())))
+
+
 def cmd_plot(args: Options) -> int:
     from groundstation.plot import plot_log
 
@@ -447,6 +523,7 @@ COMMANDS: dict[str, Callable[[Options], int]] = {
     "param": cmd_admin,
     "errors": cmd_admin,
     "reset": cmd_admin,
+    "link-test": cmd_link_test,
     "plot": cmd_plot,
     "replay": cmd_replay,
     "report": operator_cli.cmd_report,

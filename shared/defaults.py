@@ -22,8 +22,10 @@ QUADLINK_FAILSAFE_DURATION_S = 120.0
 lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
 is only the backstop for one that never comes down."""
 BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
-"""The default for ``--fc betaflight``: Betaflight cannot land itself, so the relay's
-failsafe descent at ``failsafe_power`` is short and ends in a disarm (PROTOCOL.md 7)."""
+"""The default for ``--fc betaflight``, the same value as ``relay fc-setup``'s
+``failsafe_landing_time`` (``relay doctor`` checks the two agree): the relay's own
+landing (``shared.bf_descent``) disarms on touchdown, this disarms after it whatever the
+height, so set it longer than your highest height / 0.8 m/s (PROTOCOL.md 7)."""
 SETPOINT_RATE_HZ = 10.0
 """The ground station's SETPOINT rate, and the relay's own while it writes failsafe
 setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""
