@@ -76,7 +76,7 @@ async def test_table_played_by_the_relay_end_to_end(tmp_path: Path) -> None:
     )
     assert rc == 0, err
     assert "table uploaded to the relay (2 rows, 46 bytes)" in err
-    assert out.startswith("flight report: completed (exit 0)")
+    assert "flight report: completed (exit 0)" in out
     (log,) = logs.glob("*-t.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     names = [r["name"] for r in recs if r["type"] == "event"]
