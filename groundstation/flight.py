@@ -47,7 +47,7 @@ from typing import Any, Protocol
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from shared import bf_arming
-from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
+from shared.defaults import FAILSAFE_DURATION_S, FAILSAFE_POWER, SETPOINT_PERIOD_S
 from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
@@ -76,7 +76,7 @@ HOUSEKEEPING_PERIOD_S = 1.0
 DEFAULT_FAILSAFE_POWER = FAILSAFE_POWER
 """The controller's fixed failsafe power (CONNECTION failsafe_power; used by a controller
 without a vertical-speed estimate, or with descent_rate 0)."""
-DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
+DEFAULT_FAILSAFE_DURATION_S = FAILSAFE_DURATION_S
 """The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
 ABORT_HOVER_MARGIN = 1.1
 TASK_RESTARTS = 3

@@ -59,6 +59,7 @@ from relay.serial_link import SerialLink
 from shared.bf_arming import NO_BARO_CODE
 from shared.bf_descent import BfVertical, Landing, Sample, descent_problem
 from shared.checker import Checker, Event
+from shared.defaults import BETAFLIGHT_LANDING_TIME_S
 from shared.frame import Frame, FrameError, decode_frame
 from shared.ids import Cmd, Module, ParamType, Status
 from shared.messages import (
@@ -342,6 +343,8 @@ class BetaflightBackend:
         self.landed = False
         """The relay landed and disarmed the vehicle: ARM setpoints are ignored until one
         with ARM clear (the ground station's end of the abort) comes."""
+        self._blind_since: float | None = None
+        """When the current FAILSAFE without a fresh altitude began (None: not in one)."""
         self._settings_blocker: str | None = "settings not read yet"
         self.stats: Counter[str] = Counter()
         self._tg: asyncio.TaskGroup | None = None
@@ -793,8 +796,41 @@ class BetaflightBackend:
                 log.debug("poll: %s", exc)
         self._vertical_sample(now)
 
+    def _blind_landing(self, now: float) -> None:
+        """A FAILSAFE without a fresh altitude descends at the fixed failsafe power
+        (:meth:`current_channels`) and, like Betaflight's own AUTO-LAND, is disarmed after
+        BETAFLIGHT_LANDING_TIME_S of that: no touchdown can be seen without the altitude, and
+        the relay's failsafe_duration (120 s) is only the backstop of a landing it sees."""
+        sp = self.arm.sp
+        tel = self.telemetry
+        blind = (
+            sp is not None
+            and sp.failsafe
+            and self.arm.flying
+            and not (tel.altitude_m is not None and Telemetry.fresh(tel.altitude_t, now))
+        )
+        if not blind:
+            self._blind_since = None
+            return
+        if self._blind_since is None:
+            self._blind_since = now
+            log.warning("FAILSAFE without a fresh altitude: level at the failsafe power")
+        elif now - self._blind_since >= BETAFLIGHT_LANDING_TIME_S:
+            log.warning(
+                "FAILSAFE without altitude for %.0f s (Betaflight's own landing time): disarming",
+                now - self._blind_since,
+            )
+            self._blind_since = None
+            self.landed = True
+            self.vertical.end_landing()
+            self.arm.setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, 0), now)
+            self.checker.log(now - self.t0, Module.CONNECTION, Event.WATCHDOG_DISARMED)
+            self._drain_events()
+            self._send_rc(now, urgent=True)
+
     def _vertical_sample(self, now: float) -> None:
         """Feed this poll to the landing's estimator; disarm on a touchdown."""
+        self._blind_landing(now)
         tel = self.telemetry
         att = tel.attitude
         if att is None or not Telemetry.fresh(tel.gyro_t, now):

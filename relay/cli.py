@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from relay.config import (
-    BETAFLIGHT_FAILSAFE_DURATION_S,
     DEFAULT_BAUD,
     DEFAULT_FAILSAFE_DURATION_S,
     DEFAULT_FAILSAFE_POWER,
@@ -31,7 +30,12 @@ from relay.config import (
     RelayConfig,
     load_config,
 )
-from shared.defaults import REFLECTOR_RELAY_PORT, RELAY_HTTP, RELAY_UDP_PORT
+from shared.defaults import (
+    BETAFLIGHT_LANDING_TIME_S,
+    REFLECTOR_RELAY_PORT,
+    RELAY_HTTP,
+    RELAY_UDP_PORT,
+)
 from shared.envelope import KeyFileError, read_key_file
 from shared.helptext import FirstWordOnly, HelpTables, document, subcommand
 
@@ -174,8 +178,8 @@ def _relay_arguments(p: argparse.ArgumentParser) -> None:
         "--failsafe-duration",
         metavar="S",
         help=(
-            f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g}; "
-            f"{BETAFLIGHT_FAILSAFE_DURATION_S:g} with --fc betaflight)"
+            f"FAILSAFE time before disarm, seconds (default {DEFAULT_FAILSAFE_DURATION_S:g}: "
+            "the backstop, the landing disarms on touchdown)"
         ),
     )
     p.add_argument(
@@ -226,8 +230,11 @@ def _setup_arguments(p: argparse.ArgumentParser) -> None:
         "--failsafe-duration",
         metavar="S",
         type=float,
-        default=BETAFLIGHT_FAILSAFE_DURATION_S,
-        help="Betaflight's landing time before it disarms, seconds (default %(default)g)",
+        default=BETAFLIGHT_LANDING_TIME_S,
+        help=(
+            "Betaflight's own failsafe landing time (no RC at all: the relay dead) before "
+            "it disarms, seconds (default %(default)g)"
+        ),
     )
 
 

@@ -25,13 +25,12 @@ ENV_PREFIX = "QUADLINK_RELAY_"
 DEFAULT_BAUD = 115200
 DEFAULT_LINK_TIMEOUT_S = defaults.LINK_TIMEOUT_S
 DEFAULT_FAILSAFE_POWER = defaults.FAILSAFE_POWER
-DEFAULT_FAILSAFE_DURATION_S = defaults.QUADLINK_FAILSAFE_DURATION_S
+DEFAULT_FAILSAFE_DURATION_S = defaults.FAILSAFE_DURATION_S
 """The default for the project's own controller (``--fc quadlink``)."""
 DEFAULT_MAX_AGE_S = defaults.MAX_AGE_S
 STATE_DIR_DEPRECATED = (
     "state_dir is deprecated and ignored: protocol v2 sessions keep no replay state on disk"
 )
-BETAFLIGHT_FAILSAFE_DURATION_S = defaults.BETAFLIGHT_FAILSAFE_DURATION_S
 FC_KINDS = ("quadlink", "betaflight")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
@@ -63,7 +62,7 @@ class RelayConfig(BaseModel):
     link_timeout: Annotated[float, Field(gt=0, le=60)] = DEFAULT_LINK_TIMEOUT_S
     failsafe_power: Annotated[float, Field(ge=0, le=1)] = DEFAULT_FAILSAFE_POWER
     failsafe_duration: Annotated[float, Field(ge=0, le=600)] = DEFAULT_FAILSAFE_DURATION_S
-    """Filled in per ``fc`` when not given (see :func:`default_failsafe_duration`)."""
+    """The backstop of a landing with either controller (``shared.defaults``)."""
     fc: Literal["quadlink", "betaflight"] = "quadlink"
     """The flight controller behind ``serial``: this project's protocol, or Betaflight's MSP."""
     http: HostPort | None = None
@@ -85,16 +84,6 @@ class RelayConfig(BaseModel):
         if up not in LOG_LEVELS:
             raise ValueError(f"must be one of {', '.join(LOG_LEVELS)}")
         return up
-
-    @model_validator(mode="before")
-    @classmethod
-    def _fc_defaults(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("failsafe_duration") is None:
-            data = dict(data)
-            data.pop("failsafe_duration", None)
-            if data.get("fc") == "betaflight":
-                data["failsafe_duration"] = BETAFLIGHT_FAILSAFE_DURATION_S
-        return data
 
     @model_validator(mode="after")
     def _key_needed(self) -> RelayConfig:

@@ -284,12 +284,10 @@ class Doctor:
         return True
 
     async def _settings(self, client: MspClient) -> None:
-        opts = SetupOptions(self.cfg.failsafe_power, self.cfg.failsafe_duration)
-        fix = (
-            f"run relay fc-setup --serial {self.cfg.serial}"
-            f" --failsafe-power {opts.failsafe_power:g}"
-            f" --failsafe-duration {opts.failsafe_duration_s:g}"
-        )
+        # Betaflight's own landing time (a dead relay) is fc-setup's to choose: any is fine
+        opts = SetupOptions(self.cfg.failsafe_power, None)
+        power = opts.failsafe_power
+        fix = f"run relay fc-setup --serial {self.cfg.serial} --failsafe-power {power:g}"
         for what, problem in await verify(client, opts):
             if problem is None:
                 self.add("fc-setup", Level.OK, what)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from relay.betaflight import MIN_API
 from relay.errors import RelayError
 from relay.serial_link import SerialLink
+from shared.defaults import BETAFLIGHT_LANDING_TIME_S, FAILSAFE_POWER
 from shared.msp import BOX_ANGLE, BOX_ARM, MspCmd, MspDecoder, MspFailure, parse_status_ex
 from shared.msp_client import MspClient
 
@@ -74,8 +75,9 @@ class SetupError(RelayError):
 
 @dataclass(frozen=True, slots=True)
 class SetupOptions:
-    failsafe_power: float = 0.3
-    failsafe_duration_s: float = 10.0
+    failsafe_power: float = FAILSAFE_POWER
+    failsafe_duration_s: float | None = BETAFLIGHT_LANDING_TIME_S
+    """Betaflight's own landing time (s); None: keep (and, checking, accept) what it has."""
 
 
 @contextlib.asynccontextmanager
@@ -264,7 +266,8 @@ def want_failsafe(fs: bytes, opts: SetupOptions) -> bytes:
     and landing time (the rest kept)."""
     out = bytearray(fs)
     out[0] = FAILSAFE_DELAY_DS
-    out[1] = max(1, min(250, round(opts.failsafe_duration_s)))
+    if opts.failsafe_duration_s is not None:
+        out[1] = max(1, min(250, round(opts.failsafe_duration_s)))
     struct.pack_into("<H", out, 2, round(1000 + 1000 * opts.failsafe_power))
     out[7] = FAILSAFE_PROCEDURE_AUTO_LAND
     return bytes(out)

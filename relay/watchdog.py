@@ -32,9 +32,9 @@ from collections import Counter
 from dataclasses import dataclass
 
 from shared.defaults import (
+    FAILSAFE_DURATION_S,
     FAILSAFE_POWER,
     LINK_TIMEOUT_S,
-    QUADLINK_FAILSAFE_DURATION_S,
     SETPOINT_PERIOD_S,
 )
 from shared.ids import RelayState, SetpointFlag
@@ -49,7 +49,7 @@ RECOVER_COUNT = 3
 class WatchdogConfig:
     link_timeout_s: float = LINK_TIMEOUT_S
     failsafe_power: float = FAILSAFE_POWER
-    failsafe_duration_s: float = QUADLINK_FAILSAFE_DURATION_S
+    failsafe_duration_s: float = FAILSAFE_DURATION_S
     period_s: float = FAILSAFE_PERIOD_S
     recover_count: int = RECOVER_COUNT
 

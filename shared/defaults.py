@@ -17,15 +17,18 @@ estimate, and the ceiling of the relay's own failsafe descent on Betaflight."""
 MAX_AGE_S = 1.0
 """``max_age``: a session datagram older than this (relative to the freshest seen) is
 stale and dropped (PROTOCOL.md 5)."""
-QUADLINK_FAILSAFE_DURATION_S = 120.0
-"""FAILSAFE time before the relay disarms, for the project's controller (PROTOCOL.md 7): it
-lands itself and disarms on touchdown (30 s from 30 m at 1 m/s), so the relay's disarm
-is only the backstop for one that never comes down."""
-BETAFLIGHT_FAILSAFE_DURATION_S = 10.0
-"""The default for ``--fc betaflight``, the same value as ``relay fc-setup``'s
-``failsafe_landing_time`` (``relay doctor`` checks the two agree): the relay's own
-landing (``shared.bf_descent``) disarms on touchdown, this disarms after it whatever the
-height, so set it longer than your highest height / 0.8 m/s (PROTOCOL.md 7)."""
+FAILSAFE_DURATION_S = 120.0
+"""FAILSAFE time before the relay disarms, with either controller (PROTOCOL.md 7): the
+project's controller lands itself at its descent rate and disarms on touchdown; on
+Betaflight the relay lands the vehicle (``shared.bf_descent``, 0.8 m/s) and disarms on
+the touchdown it detects. Either way the relay's disarm is only the backstop for a
+vehicle that never comes down (100 m at 1 m/s: 100 s), never the end of a landing."""
+BETAFLIGHT_LANDING_TIME_S = 10.0
+"""Betaflight's own failsafe landing time (``failsafe_landing_time``, set by ``relay
+fc-setup --failsafe-duration``): when no RC arrives at all (the relay dead, the cable
+pulled), Betaflight's AUTO-LAND descends at its failsafe throttle this long, then
+disarms. Not the relay's ``failsafe_duration``: with the relay alive, RC keeps coming and
+the relay itself lands the vehicle."""
 SETPOINT_RATE_HZ = 10.0
 """The ground station's SETPOINT rate, and the relay's own while it writes failsafe
 setpoints (PROTOCOL.md 7, the seed's section 5.2: silence means the link is lost)."""

@@ -104,11 +104,10 @@ def test_the_example_settings_are_the_codes_defaults() -> None:
     assert cfg["http"] == defaults.RELAY_HTTP
     for name in ("link_timeout", "failsafe_power", "max_age", "baud"):
         assert cfg[name] == fields[name].default, name
-    # the per-controller default is the code's: left out, and both values named right
+    # the backstop is the code's: left out, and named right
     assert "failsafe_duration" not in cfg
-    q, b = defaults.QUADLINK_FAILSAFE_DURATION_S, defaults.BETAFLIGHT_FAILSAFE_DURATION_S
-    assert f"{q:g} s for the project's controller" in toml_text
-    assert f"{b:g} s for Betaflight" in toml_text
+    assert f"# failsafe_duration = {defaults.FAILSAFE_DURATION_S}" in toml_text
+    assert f"--failsafe-duration`, {defaults.BETAFLIGHT_LANDING_TIME_S:g} s" in toml_text
 
 
 def test_relay_md_settings_table_gives_the_codes_defaults() -> None:
@@ -127,8 +126,7 @@ def test_relay_md_settings_table_gives_the_codes_defaults() -> None:
     documented = {n for n, _ in rows}
     assert documented == set(fields), set(fields) ^ documented
     line = next(ln for ln in text.splitlines() if ln.startswith("| `failsafe_duration`"))
-    assert f"{defaults.QUADLINK_FAILSAFE_DURATION_S:g} with `--fc quadlink`" in line
-    assert f"{defaults.BETAFLIGHT_FAILSAFE_DURATION_S:g} with `--fc betaflight`" in line
+    assert f"{defaults.FAILSAFE_DURATION_S:g} (`shared/defaults.py`, either `fc`)" in line
 
 
 @pytest.mark.parametrize("name", ["Dockerfile", "deploy/image-foreign.sh"])
@@ -141,8 +139,8 @@ def test_the_images_environment_is_the_conventions(name: str) -> None:
 
 FACTS = {
     "failsafe_duration": {
-        defaults.QUADLINK_FAILSAFE_DURATION_S,
-        defaults.BETAFLIGHT_FAILSAFE_DURATION_S,
+        defaults.FAILSAFE_DURATION_S,
+        defaults.BETAFLIGHT_LANDING_TIME_S,
     },
     "failsafe_power": {defaults.FAILSAFE_POWER},
     "link_timeout": {defaults.LINK_TIMEOUT_S},
@@ -152,7 +150,7 @@ FACTS = {
 
 @pytest.mark.parametrize("setting", sorted(FACTS))
 def test_a_default_the_docs_give_is_the_codes(setting: str) -> None:
-    """``failsafe_duration`` ... default 10 s / ``link_timeout`` (default 0.5 s) ..."""
+    """``failsafe_duration`` ... default 120 s / ``link_timeout`` (default 0.5 s) ..."""
     words = setting.replace("_", "[_ -]")
     pattern = re.compile(
         rf"{words}`?\)?[^.\n|`]{{0,40}}?\bdefaults?\b[^0-9\n|`]{{0,12}}(\d+(?:\.\d+)?)", re.I

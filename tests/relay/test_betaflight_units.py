@@ -423,3 +423,55 @@ async def test_a_board_without_a_barometer_is_not_armed() -> None:
         await asyncio.gather(task, return_exceptions=True)
         bf.close()
         await fc.close()
+
+
+async def test_a_failsafe_without_altitude_disarms_after_betaflights_landing_time(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """No fresh altitude (the barometer stopped answering): the relay cannot see a
+    touchdown, so its FAILSAFE flies level at the failsafe power and, like Betaflight's
+    own AUTO-LAND, disarms after BETAFLIGHT_LANDING_TIME_S (0.6 s here), not after the
+    120 s backstop of a landing it can see."""
+    import relay.betaflight as rb
+    from relay.arm_switch import ArmPhase
+    from shared.ids import SetpointFlag
+    from shared.messages import Setpoint
+
+    monkeypatch.setattr(rb, "BETAFLIGHT_LANDING_TIME_S", 0.6)
+    fc = ScriptedFc()
+    url = await fc.start()
+    bf = rb.BetaflightBackend(
+        url,
+        115200,
+        failsafe_power=0.3,
+        failsafe_duration=120.0,
+        on_frames=lambda _f: None,
+        on_state=lambda _up: None,
+        on_written=lambda _t: None,
+    )
+    task = asyncio.create_task(bf.run())
+
+    async def until(pred: Callable[[], bool], within: float = 5.0) -> None:
+        async with asyncio.timeout(within):
+            while not pred():  # noqa: ASYNC110
+                await asyncio.sleep(0.01)
+
+    arm = int(SetpointFlag.ARM)
+    try:
+        await until(lambda: bf.rates_problem is None)
+        bf.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, arm))
+        await until(lambda: bf.phase == ArmPhase.ARMED)
+        bf.on_setpoint(Setpoint(0.5, 0.0, 0.0, 0.0, arm))
+        del fc.answers[MspCmd.ALTITUDE]  # the barometer stops answering
+        await asyncio.sleep(0.7)  # the last altitude is stale (> 0.5 s)
+        t0 = asyncio.get_running_loop().time()
+        bf.on_setpoint(Setpoint(0.5, 0.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
+        await until(lambda: bf.landed, within=3.0)
+        assert asyncio.get_running_loop().time() - t0 >= 0.55
+        assert bf.phase != ArmPhase.ARMED
+        await until(lambda: not fc.armed)  # the switch low reached the controller
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        bf.close()
+        await fc.close()

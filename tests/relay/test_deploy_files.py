@@ -30,7 +30,7 @@ def test_example_toml_is_valid_and_safe() -> None:
     assert cfg["insecure"] is False
     assert cfg["link_timeout"] == 0.5 and cfg["failsafe_power"] == 0.3
     assert cfg["fc"] == "betaflight"  # the vehicle of docs/DEPLOY.md
-    assert cfg["failsafe_duration"] == 10.0  # Betaflight's default: left to follow fc
+    assert cfg["failsafe_duration"] == 120.0  # the backstop, either controller
     assert cfg["http"]["host"] == "127.0.0.1"  # unauthenticated: loopback by default
 
 
