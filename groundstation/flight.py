@@ -104,9 +104,10 @@ _NOT_ARMED = frozenset(
 _DEGRADED: dict[int, str] = {
     CheckerEvent.FC_NOT_ANSWERING: "the relay got no valid reply from the flight controller",
     CheckerEvent.FC_SETTINGS_UNSAFE: "the relay flies level at failsafe power",
+    CheckerEvent.BARO_FAILED: "the barometer failed: the height is the accelerometer's alone",
 }
-"""Faults the relay reports about a Betaflight controller while the flight goes on: each
-is logged (event ``controller_degraded``) and named in the report."""
+"""Faults the controller or the relay reports while the flight goes on: each is logged
+(event ``controller_degraded``) and named in the report."""
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
 controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
