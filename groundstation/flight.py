@@ -51,7 +51,7 @@ from typing import Any, Protocol
 from groundstation.client import LinkClient, RequestTimeout
 from groundstation.flightlog import FlightLog
 from shared import bf_arming
-from shared.defaults import FAILSAFE_POWER, QUADLINK_FAILSAFE_DURATION_S, SETPOINT_PERIOD_S
+from shared.defaults import FAILSAFE_DURATION_S, FAILSAFE_POWER, SETPOINT_PERIOD_S
 from shared.frame import RejectKind
 from shared.ids import CheckerEvent, Module, RelayState
 from shared.messages import (
@@ -80,7 +80,7 @@ HOUSEKEEPING_PERIOD_S = 1.0
 DEFAULT_FAILSAFE_POWER = FAILSAFE_POWER
 """The controller's fixed failsafe power (CONNECTION failsafe_power; used by a controller
 without a vertical-speed estimate, or with descent_rate 0)."""
-DEFAULT_FAILSAFE_DURATION_S = QUADLINK_FAILSAFE_DURATION_S
+DEFAULT_FAILSAFE_DURATION_S = FAILSAFE_DURATION_S
 """The abort's backstop: the controller disarms itself on touchdown (PROTOCOL.md 7)."""
 ABORT_HOVER_MARGIN = 1.1
 TASK_RESTARTS = 3
@@ -108,9 +108,10 @@ _NOT_ARMED = frozenset(
 _DEGRADED: dict[int, str] = {
     CheckerEvent.FC_NOT_ANSWERING: "the relay got no valid reply from the flight controller",
     CheckerEvent.FC_SETTINGS_UNSAFE: "the relay flies level at failsafe power",
+    CheckerEvent.BARO_FAILED: "the barometer failed: the height is the accelerometer's alone",
 }
-"""Faults the relay reports about a Betaflight controller while the flight goes on: each
-is logged (event ``controller_degraded``) and named in the report."""
+"""Faults the controller or the relay reports while the flight goes on: each is logged
+(event ``controller_degraded``) and named in the report."""
 FAULT_POLL_TICKS = 5
 """While armed, LIST_CHECKER rides along with every 5th telemetry poll (2 Hz): a
 controller that ran its own watchdog or disarmed itself is noticed within ~0.5 s."""
