@@ -15,7 +15,7 @@ from typing import TypeVar
 from groundstation.client import LinkClient, UnexpectedResponse
 from groundstation.errors import GroundStationError
 from groundstation.tables import VerticalAbility
-from shared.ids import CheckerEvent, Module, ParamType
+from shared.ids import PROTOCOL_V3, CheckerEvent, Module, ParamType
 from shared.messages import (
     Ack,
     CheckerEntry,
@@ -236,6 +236,11 @@ async def controller_vertical(client: LinkClient) -> VerticalAbility:
     setpoints; ``descent_rate`` > 0 = it lands itself (the ``land`` row)."""
     params = {p.name: float(p.value) for p in await list_params(client, int(Module.ATTITUDE_CTRL))}
     lands = params.get("descent_rate", 0.0) > 0.0
+    if (client.version or 0) < PROTOCOL_V3:  # SETPOINT_V is a v3 command (a v2 relay drops it)
+        why = "climb and height need a protocol v3 session " + (
+            "(this relay's is v2)" if client.version else "(none: --insecure)"
+        )
+        return VerticalAbility(lands=lands, why_not=why)
     if "climb_max" in params and "sink_max" in params:
         return VerticalAbility(params["climb_max"], params["sink_max"], lands)
     return VerticalAbility(lands=lands, why_not="the controller cannot hold height (no climb_max)")

@@ -54,11 +54,10 @@ from shared.httplog import http_logger
 from shared.ids import (
     PROTOCOL_V3,
     RESPONSE_BIT,
-    V3_RELAY_CMDS,
+    V3_CMDS,
     Cmd,
     PlayerState,
     RelayState,
-    SetpointFlag,
     Status,
     is_relay_level,
 )
@@ -103,7 +102,6 @@ U32 = 0xFFFFFFFF
 Addr = tuple[Any, ...]
 
 _HANDSHAKE_MSGS = (Hello, Join)
-_HOLD = int(SetpointFlag.HOLD)
 MAX_OUTSTANDING_REQUESTS = 256
 """Requests of the current session awaiting the controller's answer, at most (oldest go)."""
 
@@ -416,10 +414,7 @@ class Relay:
         if frame.cmd & RESPONSE_BIT:
             self._reject(REJECT_RESPONSE)
             return
-        if type(msg) is Setpoint and msg.flags & _HOLD:
-            self._reject(RejectKind.BAD_VALUE)  # HOLD is the relay's own (PROTOCOL.md 8)
-            return
-        if frame.cmd in V3_RELAY_CMDS and (cur is None or cur.version < PROTOCOL_V3):
+        if frame.cmd in V3_CMDS and (cur is None or cur.version < PROTOCOL_V3):
             self._reject(RejectKind.UNKNOWN_CMD)  # what a v2 relay does with them
             return
         now = self.loop.time()

@@ -99,6 +99,10 @@ SETPOINT_FLAGS_MASK = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE | SetpointFla
 V3_RELAY_CMDS = frozenset({0x24, 0x25, 0x26, 0x27})
 """Relay-level commands of version 3: in a v2 session they are unknown (``unknown_cmd``)."""
 
+V3_CMDS = V3_RELAY_CMDS | {int(Cmd.SETPOINT_V)}
+"""Every command a v2 session does not have (the relay counts them ``unknown_cmd`` there,
+as a v2 relay does): the relay-level ones and SETPOINT_V (0x11)."""
+
 
 class PlayerState(IntEnum):
     """The relay's table player, in a v3 RELAY_STATUS (PROTOCOL.md 8)."""
