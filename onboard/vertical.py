@@ -34,7 +34,11 @@ power, landing" and "Barometer fusion"):
   body-Z specific force in g: correct while accelerating too. Until it has
   learned, the estimate is the ``hover_prior`` parameter.
 * **land detector** (Betaflight/ArduPilot style): landed until the estimate
-  shows the vehicle moving up (liftoff), then airborne until, for
+  shows the vehicle moving up, the barometer shows it above the ground
+  (``LIFTOFF_BARO_M``: a climb too slow for the leaky speed estimate) or the
+  collective thrust reaches ``LAND_THRUST_FRACTION`` of the hover thrust (near
+  hover power a vehicle is never counted as landed, ArduPilot's rule), then
+  airborne until, for
   ``land_time_s``, the collective is below hover, the vertical speed near 0 and
   the acceleration small (the touchdown's impact is in the accelerometer, so the
   integrated speed stops with the vehicle). The attitude integrators are held at
@@ -77,9 +81,17 @@ ACC_LPF_TAU_S = 0.1
 GROUND_LEAK_TAU_S = 0.5
 """While landed the speed/height integrators leak to 0 with this time constant (s)."""
 LIFTOFF_VZ = 0.15
-"""Landed -> airborne when the estimated vertical speed exceeds this (m/s, up)."""
+"""Landed -> airborne when the estimated vertical speed exceeds this (m/s, up) ..."""
+LIFTOFF_BARO_M = 0.3
+"""... or the barometer's height above the ground reference, low-passed
+LIFTOFF_BARO_TAU_S, exceeds this (m; its noise there is ~0.015 m RMS, its drift
+~0.08 m a minute) ..."""
+LIFTOFF_BARO_TAU_S = 0.5
+"""... (the low-pass of that barometer height, s) ..."""
 LAND_THRUST_FRACTION = 0.9
-"""Touchdown needs the collective thrust below this fraction of the hover thrust."""
+"""... or the collective thrust reaches this fraction of the hover thrust: near hover
+power a vehicle is never counted as landed (ArduPilot's rule: landed needs the
+throttle well below hover). Touchdown needs the collective thrust below it."""
 LAND_VZ = 0.3
 """... and the estimated vertical speed within ±this (m/s) ..."""
 LAND_ACC = 1.0
@@ -174,6 +186,13 @@ class Vertical:
         self.acc = 0.0
         """Vertical acceleration (m/s², low-passed ACC_LPF_TAU_S)."""
         self.airborne = False
+        """The land detector: not landed (LIFTOFF_VZ, LIFTOFF_BARO_M or the thrust at
+        LAND_THRUST_FRACTION of hover), until a touchdown."""
+        self.moved = False
+        """Airborne and seen off the ground (vertical speed above LIFTOFF_VZ or height
+        above LIFTOFF_BARO_M) since the liftoff: hover learning needs it (a vehicle at
+        hover power still on the ground reads 1 g whatever its thrust)."""
+        self._rest = True
         self.hover = self.hover_prior
         """Hover power estimate (0..1)."""
         self.learned_s = 0.0
@@ -228,6 +247,8 @@ class Vertical:
         self.height = 0.0
         self.acc = 0.0
         self.airborne = False
+        self.moved = False
+        self._rest = True
         self._land_t = 0.0
         self._impact_s = 0.0
         self._vi = 0.0
@@ -243,7 +264,11 @@ class Vertical:
         """One barometer reading (Pa) at time ``t`` (s); True when it has just failed.
 
         In the air (armed, and airborne or lifting off) an accepted reading corrects the
-        estimate (the complementary filter); on the ground it moves ``baro_ref``.
+        estimate (the complementary filter); at rest (disarmed, or armed with the motors
+        idle on the ground; or ``baro_tau_s`` 0) it moves ``baro_ref``; armed on the
+        ground above idle the reference stays and the low-passed height above it
+        (``baro_height``) is the land detector's (:meth:`update`: LIFTOFF_BARO_M), so a
+        slow climb is noticed.
         """
         dtb = 0.0 if self._baro_t is None else t - self._baro_t
         self._baro_t = t
@@ -286,10 +311,15 @@ class Vertical:
             ref = self.baro_ref
             if ref is None:
                 self.baro_ref = alt
-            else:
+                self.baro_height = 0.0
+            elif self._rest or not armed or not self._bk[0]:
                 k = dtb / BARO_REF_TAU_S
                 self.baro_ref = ref + (alt - ref) * (k if k < 1.0 else 1.0)
-            self.baro_height = 0.0
+                self.baro_height = 0.0
+            else:  # on the ground above idle: watch for a climb
+                k = dtb / LIFTOFF_BARO_TAU_S
+                bh = self.baro_height
+                self.baro_height = bh + (alt - ref - bh) * (k if k < 1.0 else 1.0)
             return False
         assert self.baro_ref is not None
         self.baro_height = alt - self.baro_ref
@@ -309,7 +339,9 @@ class Vertical:
         ax, ay, az = accel
         fw = 2.0 * (x * z - w * y) * ax + 2.0 * (y * z + w * x) * ay + czz * az
         self.touchdown = False
-        if not armed or (power < IDLE_POWER and not self.airborne):
+        rest = not armed or (power < IDLE_POWER and not self.airborne)
+        self._rest = rest
+        if rest:
             # at rest (disarmed, or armed on the ground with the motors idle): the specific
             # force is 1 g up, so its magnitude (not fw: that would carry the attitude
             # estimate's start-up levelling error) is 1 g + the world-Z offset
@@ -330,17 +362,37 @@ class Vertical:
         vz = self.vz + a * dt
         self.height += vz * dt
         self.acc += (a - self.acc) * (dt / ACC_LPF_TAU_S)
+        h = self.hover
+        thrust_up = power * power >= LAND_THRUST_FRACTION * h * h
         if not self.airborne:
             if not self.lifting:
                 k = dt / GROUND_LEAK_TAU_S
                 vz -= vz * k
                 self.height -= self.height * k
-            if vz > LIFTOFF_VZ:
+            bh = self.baro_height
+            if vz > LIFTOFF_VZ or bh > LIFTOFF_BARO_M or thrust_up:
+                # liftoff: moving up, or the barometer has seen a climb (the leak hides a
+                # slow one from the integrated speed), or the thrust is near hover
                 self.airborne = True
                 self._land_t = 0.0
+                if bh > LIFTOFF_BARO_M:
+                    self.height = bh
+                    self.moved = True
+                    if not thrust_up and power * power > LIFT_THRUST_FRACTION * h * h:
+                        # it climbed at this power, near the hover estimate: the hover
+                        # power is at most that (else the touchdown test, below hover by
+                        # it, fires in the air before hover learning has caught up)
+                        self.hover = power
+                        self._p2 = power * power
+                        self._fz = 1.0
+                elif vz > LIFTOFF_VZ:
+                    self.moved = True
+                self.baro_height = 0.0
             self.vz = vz
             return
         self.vz = vz
+        if not self.moved and (vz > LIFTOFF_VZ or self.height > LIFTOFF_BARO_M):
+            self.moved = True
         # hover learning: power²/f_z is the hover power² (thrust ∝ power²)
         acc = self.acc
         if (
@@ -349,6 +401,7 @@ class Vertical:
             and -HOVER_LEARN_ACC < acc < HOVER_LEARN_ACC
             and power > IDLE_POWER
             and not self._land_t
+            and self.moved
         ):
             k = dt / self.hover_tau_s
             self._p2 += (power * power - self._p2) * k
@@ -373,10 +426,15 @@ class Vertical:
             self._land_t += dt
             if self._land_t >= self.land_time_s:
                 self.airborne = False
+                self.moved = False
                 self.touchdown = True
                 self.vz = 0.0
                 self.height = 0.0
                 self._vi = 0.0
+                if self.baro_ref is not None:
+                    # heights are now above the touchdown point: so is the reference
+                    self.baro_ref += self.baro_height
+                self.baro_height = 0.0
         else:
             self._land_t = 0.0
 

@@ -8,6 +8,7 @@ import math
 import pytest
 
 from onboard import steptest
+from onboard.config import load_config
 from onboard.sim import Simulation
 from shared.checker import Event
 from shared.ids import SetpointFlag
@@ -147,3 +148,86 @@ def test_descent_rate_is_a_parameter_and_0_is_the_fixed_power_failsafe() -> None
     climb_to(sim, 3.0)
     for _ in sim.run(0.5, lambda t: Setpoint(0.55, 0, 0, 0, ARM | FS)):
         assert sim.fc.power == pytest.approx(0.3)  # min(0.55, failsafe_power)
+
+
+def _abort(sim: Simulation, limit_s: float = 30.0) -> tuple[float, float, float | None, float]:
+    """An abort (FAILSAFE at 0.55) until disarmed (at most ``limit_s``): the true height at the
+    disarm, the touchdown's peak speed, when the vehicle touched down, when it disarmed."""
+    w = sim.world
+    w.touchdown_peak = 0.0
+    t0 = sim.t
+    t_down = None if not w.on_ground else t0
+    for r in sim.run(limit_s, lambda t: Setpoint(0.55, 0, 0, 0, ARM | FS), every=5):
+        if t_down is None and w.on_ground:
+            t_down = r.t
+        if not sim.fc.armed:
+            break
+    assert not sim.fc.armed, "the abort never disarmed"
+    return w.pos[2], w.touchdown_peak, t_down, sim.t - t0
+
+
+@pytest.mark.parametrize("power", [0.5, 0.505])
+def test_at_hover_power_a_slow_climb_is_airborne_and_an_abort_lands(power: float) -> None:
+    """The keyboard flight's bug: 50 s at hover power (the X525 hovers at 50 %) climbs so
+    slowly that the vertical speed alone never shows a liftoff (the ground leak ate it):
+    the controller said "landed" at ~1.7 m and the abort disarmed in the air. The thrust
+    at hover (LAND_THRUST_FRACTION) counts as airborne: it descends. (50.5 % climbs on
+    to ~80 m at 2 m/s: the abort lands from there.)"""
+    for seed in (1, 2):
+        sim = armed(seed)
+        v = sim.fc.att.vertical
+        for _ in sim.run(50.0, lambda t: Setpoint(power, 0, 0, 0, ARM), every=500):
+            pass
+        assert v.airborne
+        h = sim.world.pos[2]
+        assert h > 0.5  # the scenario: it did climb
+        assert abs(v.height - h) < 0.5  # and the controller knows it
+        h_disarm, peak, t_down, _ = _abort(sim, 120.0)
+        assert h_disarm < 0.2 and t_down is not None  # never disarmed in the air
+        assert peak < 1.0  # a gentle touchdown
+
+
+def test_a_slow_climb_below_the_thrust_rule_is_seen_by_the_barometer() -> None:
+    """A hover prior 6 % high (not yet learned): the true hover power, 50 %, is below
+    LAND_THRUST_FRACTION of it, yet climbs; the leak hides that from the speed, the
+    barometer does not (LIFTOFF_BARO_M); the hover estimate drops to the power it climbed
+    at, so the touchdown test does not fire in the air; the abort lands."""
+    for seed in (1, 2):
+        sim = armed(seed)
+        v = sim.fc.att.vertical
+        v.hover = v.hover_prior = 0.53
+        v.on_arm()
+        lifted = None
+        for _ in sim.run(50.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM), every=10):
+            if lifted is None and v.airborne:
+                lifted = sim.world.pos[2]
+            if lifted is not None:
+                assert v.airborne  # no touchdown in the air
+        assert lifted is not None and lifted < 0.5
+        assert abs(v.height - sim.world.pos[2]) < 0.3
+        h_disarm, peak, t_down, _ = _abort(sim)
+        assert h_disarm < 0.2 and t_down is not None and peak < 1.0
+
+
+def test_on_the_ground_an_abort_still_disarms_promptly() -> None:
+    """Below hover on the ground (0.4), and a heavier vehicle (hover ~0.55) at 50 % (the
+    prior 0.5: counted as airborne, so it descends and its touchdown is detected; the
+    hover known: landed): the abort disarms within seconds, never a 120 s wait."""
+    sim = armed(2)
+    for _ in sim.run(5.0, lambda t: Setpoint(0.4, 0, 0, 0, ARM), every=100):
+        pass
+    h_disarm, _, _, took = _abort(sim)
+    assert h_disarm < 0.05 and took < 0.1  # landed: disarmed at once
+    cfg = load_config()
+    heavy = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"mass_kg": 1.2})})
+    for prior in (0.5, heavy.plant.hover_command):
+        sim = Simulation(heavy, seed=3)
+        sim.step_until(1.0)
+        v = sim.fc.att.vertical
+        v.hover = v.hover_prior = prior
+        sim.send_setpoint(0.0, flags=ARM)
+        for _ in sim.run(20.0, lambda t: Setpoint(0.5, 0, 0, 0, ARM), every=100):
+            pass
+        assert sim.world.on_ground
+        h_disarm, _, _, took = _abort(sim)
+        assert h_disarm < 0.05 and took < 3.0, (prior, took)
