@@ -14,6 +14,13 @@ Two digests:
   float arithmetic is IEEE and deterministic, but ``sin``/``cos``/``exp`` come from the
   platform's libm and may differ in the last bit on another machine; 9 digits leave 7
   digits of room for that).
+
+The reference changed once on purpose (engineer "landdet", 2026-12-22): the land
+detector counts a collective at LAND_THRUST_FRACTION of the hover thrust as airborne,
+so this scenario's step to 0.55 is airborne at t = 1.2 s instead of at the estimated
+speed's liftoff (the true liftoff is at 1.27 s): the attitude integrators and the
+estimator's in-flight weighting start 70 ms earlier. With that one rule switched off the
+old digest is reproduced exactly (docs/PERFORMANCE.md "Lockstep speed").
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ from shared.ids import SetpointFlag
 from shared.messages import Setpoint
 
 ARM = int(SetpointFlag.ARM)
-ROUNDED_DIGEST = "eff407345a96ee824f75d1a63dc5eb90bca774159e338d78f61827f44e05ad5b"
+ROUNDED_DIGEST = "b41593efb3259485791d52734f84c030ee4ab0e49d095af9506a1b2ea18f1763"
 
 
 def setpoint(t: float) -> Setpoint | None:
