@@ -78,6 +78,8 @@ GOOD = {
     "relay/betaflight.py": "from shared.checker import CAPACITY\n",
     "groundstation/preflight.py": "from onboard.sim import CAPACITY\n",
     "groundstation/simstack.py": "import onboard.betaflight_sitl\n",
+    "onboard/config.py": "import shared.checker\n",
+    "groundstation/airframe.py": "import onboard.betaflight_sitl\nimport onboard.config\n",
     "reflector/core.py": "import shared.checker\n",
 }
 

@@ -52,7 +52,7 @@ async def test_two_ctrl_c_at_1_2_m_is_a_disarm_in_the_air_and_a_hard_landing(
             proc.kill()
             await proc.wait()
     report = out.decode()
-    first = report.splitlines()[0]
+    first = next(line for line in report.splitlines() if line.startswith("flight report:"))
     assert "disarmed in the air at" in first, report
     assert "landed" not in first and "levelled, descended, disarmed" not in first, report
     m = re.search(

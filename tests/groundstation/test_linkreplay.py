@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ from groundstation.linkreplay import (
 )
 from groundstation.linktest import Probe, verdict
 from shared.models import HostPort
-from tests.groundstation.helpers import run_gs, write_table
+from tests.groundstation.helpers import Result, run_gs, write_table
 
 LTE = Path(__file__).resolve().parents[1] / "data" / "lte" / "lab-2025-03-18-lte-rtt.csv"
 """The development trace (tests/data/lte/README.md)."""
@@ -164,25 +166,35 @@ async def test_the_proxy_delays_and_drops_on_real_udp_as_modelled() -> None:
         echo.close()
 
 
-async def test_a_short_table_over_a_spiky_trace_completes(tmp_path: Path) -> None:
-    # spikes of 300-450 ms every few seconds: today's relay rides through gaps under 0.5 s
-    rows = "".join(
-        f"10:00:{s:02d},{400 if s % 4 == 2 else 300 if s % 4 == 0 else 60}\n" for s in range(40)
-    )
-    spiky = tmp_path / "spiky.csv"
-    spiky.write_text("time,rtt_ms\n" + rows, encoding="utf-8")
-    table = write_table(tmp_path / "t.csv", "30,0,0,0,2\n40,0,3,0,2\n")
+async def _fly_over(
+    tmp_path: Path, name: str, rtt_ms: Callable[[int], str], seconds: int, table_body: str
+) -> tuple[Result, list[dict[str, Any]]]:
+    """``fly TABLE --sim --link`` over a trace of ``seconds`` probes (``rtt_ms(s)`` each,
+    "" for a lost one); the result and the flight log's records."""
+    rows = "".join(f"10:{s // 60:02d}:{s % 60:02d},{rtt_ms(s)}\n" for s in range(seconds))
+    link = tmp_path / name
+    link.write_text("time,rtt_ms\n" + rows, encoding="utf-8")
+    table = write_table(tmp_path / "t.csv", table_body)
     logs = tmp_path / "logs"
     r = await run_gs(
-        "fly", str(table), "--sim", "--link", str(spiky), "--log", str(logs), "--no-plot",
-        timeout_s=90,
+        "fly", str(table), "--sim", "--link", str(link), "--log", str(logs), "--no-plot",
+        timeout_s=120,
+    )  # fmt: skip
+    logs_found = [p for p in logs.glob("*.jsonl") if not p.stem.endswith("-truth")]
+    assert len(logs_found) == 1, r.out + r.err
+    return r, [json.loads(line) for line in logs_found[0].read_text().splitlines()]
+
+
+async def test_a_short_table_over_a_spiky_trace_completes(tmp_path: Path) -> None:
+    # spikes of 300-450 ms every few seconds: today's relay rides through gaps under 0.5 s
+    r, recs = await _fly_over(
+        tmp_path, "spiky.csv", lambda s: "400" if s % 4 == 2 else "300" if s % 4 == 0 else "60",
+        40, "30,0,0,0,2\n40,0,3,0,2\n",
     )  # fmt: skip
     assert r.rc == 0, r.err
     assert "replayed link: spiky.csv from 0 s" in r.err
     # the preflight's line comes before the flight , not under its report
     assert r.out.index("preflight ") < r.out.index("flight report:"), r.out
-    (log,) = [p for p in logs.glob("*.jsonl") if not p.stem.endswith("-truth")]
-    recs = [json.loads(line) for line in log.read_text().splitlines()]
     (replay,) = [x for x in recs if x["type"] == "link_replay"]
     assert replay["start_s"] == 0 and replay["trace"].endswith("spiky.csv")
     link = [x for x in recs if x["type"] == "link"][-1]
@@ -203,3 +215,36 @@ async def test_bad_link_options_are_refused_before_anything_starts(tmp_path: Pat
     assert r.rc == 2 and "--link replays a trace in front of the simulator" in r.err, r.err
     r = await run_gs("sim", "--link", str(bad))
     assert r.rc == 2 and f"{bad}:3:" in r.err, r.err
+
+
+async def test_a_table_over_stalls_of_up_to_a_second_holds_and_completes(tmp_path: Path) -> None:
+    """v3 over a harsh stretch (a 0.9 s stall every 3 s once in the air, each in a random
+    direction): a height table (streamed from this station) is held through the stalls of
+    its setpoints and completes, with holds and no stage 2. (A stall while arming, on the
+    ground at power 0, is FAILSAFE at once: nothing to hold.)"""
+    r, recs = await _fly_over(
+        tmp_path, "harsh.csv", lambda s: "900" if s % 3 == 1 and s > 5 else "60", 60,
+        "1.5 m,0,0,0,8\n1.5 m,3,0,0,4\n1.5 m,0,0,0,4\nland,0,0,0,12\n",
+    )  # fmt: skip
+    assert r.rc == 0, r.out + r.err
+    names = [x["name"] for x in recs if x["type"] == "event"]
+    assert "failsafe" not in names and "abort" not in names, names
+    holds = [x for x in recs if x["type"] == "hold"]
+    assert holds and all(h["resumed"] for h in holds), r.out
+    assert "link holds: none" not in r.out and "landed 0" in r.out, r.out
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed"
+
+
+async def test_a_five_second_outage_lands_gently(tmp_path: Path) -> None:
+    """Into a 5 s outage at 2 m (lost probes: nothing crosses either way): the relay holds,
+    then lands the vehicle (stage 2); the ground station aborts, and the touchdown is
+    gentle, never a fall."""
+    r, recs = await _fly_over(
+        tmp_path, "outage.csv", lambda s: "" if 10 <= s < 15 else "60", 60,
+        "2 m,0,0,0,30\nland,0,0,0,15\n",
+    )  # fmt: skip
+    assert r.rc == 1, r.out + r.err
+    assert "disarmed in the air" not in r.out, r.out
+    speed = re.search(r"touchdown: (\d+\.\d+) m/s", r.out)
+    assert speed and float(speed.group(1)) <= 1.5, r.out
+    assert recs[-1]["type"] == "end" and recs[-1]["result"] == "aborted"

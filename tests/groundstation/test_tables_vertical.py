@@ -153,7 +153,7 @@ async def test_fly_sim_flies_a_height_table_through_the_relay_and_lands(tmp_path
         tmp_path, "fly", str(table), "--sim", "--log", str(logs), "--no-plot", timeout_s=100
     )
     assert rc == 0, out + err
-    assert out.startswith("flight report: completed (exit 0): took off"), out
+    assert "\nflight report: completed (exit 0): took off" in out, out  # after the preflight
     (log,) = logs.glob("*-h.jsonl")
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     sps = [r for r in recs if r["type"] == "setpoint" and r.get("source") == "table"]

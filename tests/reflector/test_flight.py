@@ -82,7 +82,12 @@ async def test_a_flight_with_both_ends_dialling_out_through_the_reflector(tmp_pa
         (log,) = logs.glob("*-t.jsonl")
         recs = [json.loads(line) for line in log.read_text().splitlines()]
         assert recs[-1]["type"] == "end" and recs[-1]["result"] == "completed", recs[-1]
-        assert len([x for x in recs if x["type"] == "setpoint"]) == 20 + 5
+        sources = [x["source"] for x in recs if x["type"] == "setpoint"]
+        # the table's 10 rows (played on the relay) and the 5 disarms exactly; arming
+        # for 1 s at least (until the controller confirms: a tick or two more over the
+        # reflector's extra hop)
+        assert sources.count("onboard") == 10 and sources.count("disarm") == 5, " ".join(sources)
+        assert 10 <= sources.count("arm") <= 30, " ".join(sources)
         assert "LINKED" in {x["state"] for x in recs if x["type"] == "relay_status"}
         assert {"attitude", "motors"} <= {x["type"] for x in recs}
     finally:

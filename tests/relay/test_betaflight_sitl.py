@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 from groundstation.admin import checker_event_name
+from shared.defaults import HOLD_TIMEOUT_S
 from shared.envelope import read_key_file
 from shared.ids import SetpointFlag
 from shared.messages import ListChecker, ListCheckerResponse, Setpoint, from_frame
@@ -224,8 +225,9 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
         f"RC to Betaflight: {h['rc_frames']} frames, {h['rc_acks']} acks,"
         f" {h['rc_ticks_unacked']} ticks skipped in {h['uptime_s']:.1f} s"
     )
-    # kill the ground station: the relay levels it at link_timeout, Betaflight
-    # follows; the relay lands it (shared.bf_descent) and disarms it on touchdown
+    # kill the ground station: the relay levels it at link_timeout (a hold, at the last
+    # throttle), Betaflight follows; after hold_timeout the relay lands it
+    # (shared.bf_descent) and disarms it on touchdown
     t_kill = loop.time()
     gs.kill()
     await gs.wait()
@@ -260,8 +262,13 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     assert swing < MAX_FAILSAFE_SWING_DEG, (swing, f"{len(stalls)} plant stalls", stalls[-5:])
     after = [r for r in truth if r["mono"] >= t_kill]
     assert all(r["armed"] for r in after[: int(50 * 1.5)]), "disarmed too early"
+    # a v3 ground station: the first 3 s are a hold (level, the last throttle), then the
+    # relay's landing (stage 2)
     h = await s.health()
-    assert h["state"] == "FAILSAFE", h
+    assert h["state"] == "HOLD", h
+    await s.wait_health(
+        lambda h: h["state"] == "FAILSAFE", HOLD_TIMEOUT_S + 1.0, "the hold never became FAILSAFE"
+    )
     await _wait_truth(s, lambda r: not r["armed"], 20.0)
     truth = s.truth()
     off = next(r for r in truth if r["mono"] > t_kill and not r["armed"])

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from shared.envelope import Direction, generate_key, seal
 from shared.frame import MAGIC_BYTES, Frame, encode_frame
-from shared.ids import Cmd, Module, RelayState, VerticalMode, is_relay_level
+from shared.ids import Cmd, Module, RelayState, is_relay_level
 from shared.messages import (
     CurrOutput,
     Hello,
@@ -52,8 +52,6 @@ async def test_forwarding_is_byte_exact(rig: Rig) -> None:
     frames = [
         rig.ground.send(Setpoint(0.0, 0.0, 0.0, 12.5, 1), seq=1),
         rig.ground.send(RequestMeasurement(Module.MPU6050), seq=2),
-        # protocol v3's SETPOINT_V goes through as a setpoint, byte for byte
-        rig.ground.send(Setpoint(1.0, 5.0, 0.0, 12.5, 1, VerticalMode.HEIGHT, 3.0), seq=5),
         rig.ground.send(SetConfig.f32(Module.ATTITUDE_CTRL, 3, 1.25), seq=3),
         rig.ground.send(ListParam(Module.ATTITUDE_CTRL, 4), seq=4),
         rig.ground.send(CurrOutput(Module.PWM_OUT), seq=65535),

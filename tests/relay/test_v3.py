@@ -20,6 +20,7 @@ from shared.ids import (
     RelayState,
     SetpointFlag,
     Status,
+    VerticalMode,
 )
 from shared.messages import (
     Ack,
@@ -44,6 +45,7 @@ from tests.relay.test_sessions import _rejected
 ARM = int(SetpointFlag.ARM)
 ARM_HOLD = int(SetpointFlag.ARM | SetpointFlag.HOLD)
 ARM_FS = int(SetpointFlag.ARM | SetpointFlag.FAILSAFE)
+HEIGHT_SP = Setpoint(1.0, 5.0, 0.0, 12.5, ARM, VerticalMode.HEIGHT, 3.0)
 
 
 def _challenges(g: Ground) -> list[Challenge]:
@@ -77,6 +79,10 @@ async def test_negotiation_v2_and_v3_with_the_real_relay(rig: Rig) -> None:
     await v2.next_status()
     assert not [f for _, f in v2.frames() if f.base_cmd == Cmd.TABLE_LOAD]
     assert await _rejected(rig, "unknown_cmd") == 1
+    v2.send(HEIGHT_SP, seq=9)  # SETPOINT_V is v3's too: unknown in v2, never flown
+    await v2.next_status()
+    assert 9 not in [f.seq for _, f in rig.pty.frames]
+    assert await _rejected(rig, "unknown_cmd") == 2
     v3 = await Ground.open(rig.key, rig.relay.listen, version=PROTOCOL_V3)
     try:
         await _join(v3, rig)
@@ -99,6 +105,14 @@ async def v3_rig(tmp_path: Path, *extra: str) -> AsyncIterator[tuple[Rig, Ground
             yield rig, g
         finally:
             g.close()
+
+
+async def test_setpoint_v_is_forwarded_byte_for_byte_in_a_v3_session(tmp_path: Path) -> None:
+    async with v3_rig(tmp_path) as (rig, g):
+        want = g.send(HEIGHT_SP, seq=5)
+        async with asyncio.timeout(5):  # the frame exactly, among what else the relay writes
+            while want not in bytes(rig.pty.raw):
+                await rig.pty.wait_bytes(len(rig.pty.raw) + 1)
 
 
 def _own(pty_frames: list[tuple[float, Frame]], flags: int) -> list[tuple[float, Setpoint]]:
