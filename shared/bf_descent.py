@@ -90,6 +90,11 @@ class DescentConfig:
     the vertical speed stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
     drop would show as a sink within a few tenths of a second, on the ground nothing
     moves. It is what tells a touchdown from a hover on a wrong hover estimate."""
+    ground_rundown_mps2_per_s: float = 1.5
+    """Once still for impact_land_time_s, the integrator also runs down at this rate (m/s²
+    per s): on the ground the thrust then falls by land_thrust_drop within about 0.7 s of
+    the stillness (the PI alone, against a speed error of a quarter m/s, took 2-4 s); in
+    the air the same drop is a sink that ends the stillness (and the run-down) at once."""
     still_gyro_dps: float = 25.0
     still_acc_g: float = 0.3
     impact_g: float = 2.0
@@ -246,13 +251,16 @@ class DescentController:
         """The commanded thrust over the hover thrust (below 1: it would sink)."""
         return (self.throttle / self.hover) ** 2
 
-    def update(self, now: float, s: Sample, vz: float | None) -> float:
-        """The throttle to fly until the next sample (``vz``: :class:`VerticalSpeed`'s)."""
+    def update(self, now: float, s: Sample, vz: float | None, still_s: float = 0.0) -> float:
+        """The throttle to fly until the next sample (``vz``: :class:`VerticalSpeed`'s;
+        ``still_s``: how long the touchdown detector has seen the vehicle still)."""
         c = self.cfg
         dt = 0.0 if self._t is None else min(0.5, max(0.0, now - self._t))
         self._t = now
         if vz is None:
             return self.throttle  # no estimate this poll: hold
+        if still_s >= c.impact_land_time_s:  # still: run the thrust down (see the config)
+            self._vi = max(-c.i_limit, self._vi - c.ground_rundown_mps2_per_s * dt)
         rate = c.descent_rate_mps
         if s.altitude_m is not None and s.altitude_m < c.final_height_m:
             rate *= c.final_rate_fraction
@@ -357,7 +365,8 @@ class Landing:
         if self.detector.down:
             return True
         frac = self.controller.thrust_fraction()
-        self.controller.update(now, s, vz)
+        since = self.detector.still_since
+        self.controller.update(now, s, vz, 0.0 if since is None else now - since)
         return self.detector.update(now, s, acc_g, vz, frac)
 
 
