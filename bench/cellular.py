@@ -10,10 +10,12 @@ the windows' starts spread over the whole trace; one more flight of the same tab
 without impairment is the reference. Per window: whether the flight completed (or aborted,
 and why), link holds (relay state HOLD: protocol v3 relays only), stage-2 events (relay
 FAILSAFE), the gaps between setpoints as they left the replayed link towards the relay
-(p50 / p95 / p99 / max, and how many reached link_timeout), and the attitude tracking error
-(rms over angle_x and angle_y) against the reference flight. Holds and stage-2 events are
-counted by the relay's own counters in its statuses (``hold_count``, ``failsafe_count``): one
-shorter than the status period shows in no status's state. About 110 s per window.
+(p50 / p95 / p99 / max, and how many reached link_timeout; with a table played on the
+relay, v3, the gaps between its HEARTBEATs, the supervision the relay holds on), and the
+attitude tracking error (rms over angle_x and angle_y) against the reference flight.
+Holds and stage-2 events are counted by the relay's own counters in its statuses
+(``hold_count``, ``failsafe_count``): one shorter than the status period shows in no
+status's state. About 110 s per window.
 """
 
 from __future__ import annotations
@@ -36,10 +38,13 @@ from groundstation.linkstats import percentile
 from groundstation.report import analyse
 from shared.defaults import LINK_TIMEOUT_S
 from shared.envelope import ENVELOPE_OVERHEAD_BYTES
-from shared.messages import Setpoint, encode
+from shared.frame import FrameError, decode_frame
+from shared.ids import Cmd
 
-SETPOINT_BYTES = len(encode(Setpoint(0.5, 0.0, 0.0, 0.0, 1), 1)) + ENVELOPE_OVERHEAD_BYTES
-"""An uplink datagram of this size is a SETPOINT (requests are shorter)."""
+OBSERVED = frozenset({Cmd.SETPOINT, Cmd.SETPOINT_V, Cmd.HEARTBEAT})
+"""Uplink commands whose gaps are measured: the setpoints, or with a table played on the
+relay (v3) its supervision, the HEARTBEATs (a sealed datagram is the frame's bytes, then
+the envelope's counter and tag)."""
 FLIGHT_S = 105.0
 """The table (100 s), its arming second and the set-up: the trace a window uses."""
 
@@ -50,9 +55,16 @@ class ObservedProxy(LinkProxy):
     deliveries: ClassVar[list[float]] = []
 
     def _forward(self, direction: Direction, data: bytes) -> None:
-        if direction == Direction.UP and len(data) == SETPOINT_BYTES:
+        if direction == Direction.UP and _cmd(data) in OBSERVED:
             ObservedProxy.deliveries.append(self.model_time())
         super()._forward(direction, data)
+
+
+def _cmd(datagram: bytes) -> int | None:
+    try:
+        return decode_frame(datagram[:-ENVELOPE_OVERHEAD_BYTES]).cmd
+    except FrameError:
+        return None
 
 
 def _fly(argv: list[str], logdir: Path) -> tuple[int, dict[str, Any], str]:

@@ -229,7 +229,13 @@ async def test_one_ctrl_c_in_a_hover_lands_and_disarms(tmp_path: Path) -> None:
                 if high_since is not None and r["mono"] - high_since >= 1.0 and abs(vz) < 1.0:
                     at_abort = r
         proc.send_signal(signal.SIGINT)
-        out_b, err_b = await asyncio.wait_for(proc.communicate(), 90)
+        done = asyncio.ensure_future(proc.communicate())
+        finished, _ = await asyncio.wait([done], timeout=90)
+        if not finished:  # never disarmed: the second Ctrl-C disarms; say what it saw
+            proc.send_signal(signal.SIGINT)
+            out_b, err_b = await asyncio.wait_for(done, 30)
+            raise AssertionError("no disarm 90 s after the Ctrl-C:\n" + (out_b + err_b).decode())
+        out_b, err_b = done.result()
     finally:
         if proc.returncode is None:
             proc.kill()
