@@ -95,6 +95,14 @@ class DescentConfig:
     per s): on the ground the thrust then falls by land_thrust_drop within about 0.7 s of
     the stillness (the PI alone, against a speed error of a quarter m/s, took 2-4 s); in
     the air the same drop is a sink that ends the stillness (and the run-down) at once."""
+    ground_thrust: float = 0.76
+    ground_time_s: float = 2.0
+    ground_span_m: float = 0.3
+    """The barometer's rule, beside the stillness: with the commanded thrust at most
+    ground_thrust of the hover thrust for ground_time_s (in the air that is a fall of
+    ~5 m), the altitude within ground_span_m all that time and the gyro still, the
+    vehicle is down, whatever the accelerometer says (its vibration at low throttle can
+    keep the speed estimate's lead term, and so the stillness, from settling)."""
     still_gyro_dps: float = 25.0
     still_acc_g: float = 0.3
     impact_g: float = 2.0
@@ -304,6 +312,8 @@ class TouchdownDetector:
         self._thrust_top = 0.0
         self.impact = False
         self.touchdown_t: float | None = None
+        self._low: tuple[float, float, float] | None = None
+        """(since, lowest, highest altitude) while the thrust is at most ground_thrust."""
 
     def update(
         self,
@@ -323,6 +333,10 @@ class TouchdownDetector:
         mag = None if acc_g is None else math.sqrt(sum(a * a for a in acc_g))
         if mag is not None and mag > c.impact_g:
             self.impact = True
+        if self._on_the_ground(now, s, thrust):
+            self.down = True
+            self.touchdown_t = self._low[0] if self._low is not None else now
+            return True
         still = (
             (self.descended or near)
             and vz is not None
@@ -343,6 +357,29 @@ class TouchdownDetector:
             self.down = True
             self.touchdown_t = self.still_since
         return self.down
+
+    def _on_the_ground(self, now: float, s: Sample, thrust: float) -> bool:
+        """The barometer's rule (DescentConfig.ground_thrust)."""
+        c = self.cfg
+        alt = s.altitude_m
+        if (
+            alt is None
+            or thrust > c.ground_thrust
+            or not (self.descended or alt < c.near_ground_m)
+            or max(abs(g) for g in s.gyro_dps) >= c.still_gyro_dps
+        ):
+            self._low = None
+            return False
+        if self._low is None:
+            self._low = (now, alt, alt)
+            return False
+        since, lo, hi = self._low
+        lo, hi = min(lo, alt), max(hi, alt)
+        if hi - lo >= c.ground_span_m:  # it moves: start again from here
+            self._low = (now, alt, alt)
+            return False
+        self._low = (since, lo, hi)
+        return now - since >= c.ground_time_s
 
 
 class Landing:

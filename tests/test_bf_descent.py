@@ -266,3 +266,30 @@ def test_acc_scale_and_prior_and_problem() -> None:
     assert descent_problem(True) is None
     problem = descent_problem(False)
     assert problem is not None and "barometer" in problem
+
+
+def test_a_shaking_accelerometer_on_the_ground_still_ends_in_a_disarm() -> None:
+    """Vibration at low throttle keeps the speed estimate's lead term (and so the
+    stillness) from settling; the barometer's rule sees the thrust far below hover and
+    the altitude not moving for ground_time_s: down."""
+    cfg = DescentConfig()
+    det = TouchdownDetector(cfg)
+    det.descended = True
+    t, k = 0.0, 0
+    while True:
+        shake = 0.4 if k % 2 else -0.4  # ±0.4 g: never still by the accelerometer
+        s = Sample(0.25, 0.0, 0.0, (1.0, -2.0, 1.0), (0, 0, (1 + shake) * ONE_G), 0.02 * (k % 3))
+        if det.update(t, s, (0.0, 0.0, 1.0 + shake), 0.6 * shake, 0.5):
+            break
+        t, k = t + 0.1, k + 1
+        assert t < cfg.ground_time_s + 0.5
+    assert t >= cfg.ground_time_s - 1e-9 and det.touchdown_t == 0.0
+
+
+def test_the_barometer_rule_never_fires_in_a_descent() -> None:
+    """Low thrust in the air is a fall: the altitude moves, the rule starts again."""
+    det = TouchdownDetector(DescentConfig())
+    det.descended = True
+    for k in range(100):
+        s = Sample(0.25, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 20.0 - 0.4 * k * 0.1)
+        assert not det.update(k * 0.1, s, (0.0, 0.0, 1.0), -0.4, 0.6)
