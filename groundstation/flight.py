@@ -348,6 +348,8 @@ class FlightSession:
         """Where one-line notices for the operator go (the CLI prints them)."""
         self._holds_seen: int | None = None
         """The relay's hold count as last reported (v3), None before its first report."""
+        self._failsafes_seen: int | None = None
+        """The relay's failsafe count as last reported, None before its first report."""
         self.holds: list[float] = []
         """Durations (s) of the link holds ridden through in this flight."""
 
@@ -697,13 +699,23 @@ class FlightSession:
         fresh = st.failsafe_count > self._baseline_failsafes or self._seen_linked
         prev = self._last_state
         self._last_state = st.state
+        fs_seen, self._failsafes_seen = self._failsafes_seen, st.failsafe_count
+        # a FAILSAFE this station never saw as a state (it began and ended in a silence)
+        unseen_fs = (
+            fs_seen is not None
+            and st.failsafe_count > fs_seen
+            and st.state != RelayState.FAILSAFE
+            and prev != RelayState.FAILSAFE
+        )
         if not st.serial_up and self._serial_up and self.last_sp.armed:
             self._serial_up = False
             self.flog.event("serial_down", "relay: serial link to the controller down while armed")
         elif st.serial_up and not self._serial_up:
             self._serial_up = True
             self.flog.event("serial_back", "relay: serial link to the controller up again")
-        self._watch_holds(st, prev)
+        self._watch_holds(st, prev, landed=unseen_fs)
+        if unseen_fs:
+            self.flog.event("failsafe", f"relay failsafe #{st.failsafe_count} (during a silence)")
         if st.state != prev and fresh:
             if st.state == RelayState.FAILSAFE:
                 self.flog.event("failsafe", f"relay failsafe #{st.failsafe_count}")
@@ -713,9 +725,10 @@ class FlightSession:
                 self.flog.event("control_back", "relay handed control back")
         self.pilot.relay_state(self, st, fresh)
 
-    def _watch_holds(self, st: RelayStatus, prev: RelayState | None) -> None:
+    def _watch_holds(self, st: RelayStatus, prev: RelayState | None, landed: bool) -> None:
         """v3: the relay's holds, from its hold report: logged, and said once each is over
-        (one shorter than the status period shows only as a higher count)."""
+        (one shorter than the status period shows only as a higher count); ``landed``: the
+        relay's failsafe count rose meanwhile, so the hold ended in stage 2, not resumed."""
         h = st.hold
         if h is None:
             return
@@ -727,8 +740,11 @@ class FlightSession:
         ended = st.state == RelayState.LINKED and (prev == RelayState.HOLD or h.hold_count > seen)
         if ended:
             self.holds.append(h.hold_ms / 1000.0)
-            msg = f"link hold {h.hold_ms / 1000.0:.1f} s, resumed"
-            self.flog.write("hold", count=h.hold_count, hold_s=h.hold_ms / 1000.0, resumed=True)
+            how = "then the relay's FAILSAFE (it landed the vehicle)" if landed else "resumed"
+            msg = f"link hold {h.hold_ms / 1000.0:.1f} s, {how}"
+            self.flog.write(
+                "hold", count=h.hold_count, hold_s=h.hold_ms / 1000.0, resumed=not landed
+            )
             self.flog.event("hold_end", msg)
             if self.on_notice is not None:
                 self.on_notice(msg)

@@ -248,3 +248,7 @@ async def test_a_five_second_outage_lands_gently(tmp_path: Path) -> None:
     speed = re.search(r"touchdown: (\d+\.\d+) m/s", r.out)
     assert speed and float(speed.group(1)) <= 1.5, r.out
     assert recs[-1]["type"] == "end" and recs[-1]["result"] == "aborted"
+    # the relay's stage 2 began in the silence: counted, and its hold did not "resume"
+    names = [x["name"] for x in recs if x["type"] == "event"]
+    assert "failsafe" in names and "relay failsafes 1" in r.out, r.out
+    assert all(not h["resumed"] for h in recs if h["type"] == "hold"), r.out
