@@ -133,6 +133,24 @@ def _tracking(
     return out
 
 
+async def _param_command(s: Stack, *args: str) -> str:
+    """``groundstation param ARGS`` once the relay has a fresh status of a disarmed
+    Betaflight (what the relay needs to answer: NOT_ALLOWED otherwise). Right after a
+    reconnect the SITL's slow MSP task can still miss one exchange (the relay then
+    answers NOT_ALLOWED, correctly, after an MSP reply missed its 0.25 s): asked again,
+    up to six times."""
+    out = ""
+    for attempt in range(6):
+        if attempt:
+            await asyncio.sleep(0.5)
+        await s.wait_health(lambda h: h["fc_armed"] is False, 10, "no fresh status")
+        rc, out = await s.gs("param", *args)
+        if rc == 0:
+            return out
+        assert "NOT_ALLOWED" in out, out
+    raise AssertionError(out + s.relay.log()[-3000:])
+
+
 async def test_fc_setup_reconnect_and_a_table_flight(stacks: StartStack) -> None:
     s = await stacks()
     # fc-setup on a factory-default SITL: every change printed, and it is now armable
@@ -149,11 +167,10 @@ async def test_fc_setup_reconnect_and_a_table_flight(stacks: StartStack) -> None
     )
     assert s.proxy.connections == before + 1
     # the parameter set over MSP: read, and the yaw tuning of the 600 mm airframe
-    rc, out_text = await s.gs("param", "list", "ATTITUDE_CTRL")
-    assert rc == 0 and "angle_limit" in out_text and "yaw_p" in out_text, out_text
+    out_text = await _param_command(s, "list", "ATTITUDE_CTRL")
+    assert "angle_limit" in out_text and "yaw_p" in out_text, out_text
     for name, value in YAW_TUNING:
-        rc, out_text = await s.gs("param", "set", "ATTITUDE_CTRL", name, str(value))
-        assert rc == 0, out_text
+        await _param_command(s, "set", "ATTITUDE_CTRL", name, str(value))
     gs = await s.fly(DATA / "betaflight-flight.csv")
     out, _ = await asyncio.wait_for(gs.communicate(), 90)
     assert gs.returncode == 0, out.decode(errors="replace") + s.relay.log()
