@@ -841,6 +841,17 @@ class BetaflightBackend:
         s = Sample(throttle, att.roll_deg, att.pitch_deg, tel.gyro_dps, tel.acc, altitude)
         if self.vertical.sample(now, s, flying):
             self._touchdown(now)
+        landing = self.vertical.landing
+        if landing is not None and log.isEnabledFor(logging.DEBUG):
+            d = landing.detector
+            log.debug(
+                "landing: alt %s vz %s acc %s thr %.3f still %s",
+                altitude,
+                self.vertical.vz,
+                s.acc,
+                landing.throttle,
+                d.still_since,
+            )
 
     def _touchdown(self, now: float) -> None:
         """The landing is down: disarm at once, say so (LANDED_DISARMED)."""

@@ -21,10 +21,13 @@ the end of a table"):
   flying ``-descent_rate`` (half of it in the last ``final_height_m`` above the take-off
   point), at most ``ceiling`` throttle and at least ``min_throttle``.
 * :class:`TouchdownDetector`: the vehicle is down when, for ``land_time_s``, the vertical
-  speed is near 0, the gyro still and the accelerometer at 1 g, and meanwhile the
-  descent controller ran the thrust down by ``land_thrust_drop`` (a flying vehicle would
-  have sunk), having descended (or being within ``near_ground_m`` of the take-off
-  height). An impact (a sample beyond ``impact_g``) shortens the wait.
+  speed is near 0 (the altitude's slope or the lead-corrected speed: each is blind to one
+  sensor's noise), the gyro still and the accelerometer at 1 g, and meanwhile the
+  descent controller ran the thrust down by ``land_thrust_drop`` and kept it there for
+  ``land_dropped_s`` (a flying vehicle would have sunk), having descended (or being
+  within ``near_ground_m`` of the take-off height). An impact (a sample beyond
+  ``impact_g``) or a ground contact (``contact_excess_g``, which also caps the thrust
+  below hover: no hop) shortens the wait; the barometer's rule stands beside it.
 * :class:`BfVertical`: the three fed from one stream of polls (what the backend uses).
 * :func:`descent_problem`: why no controlled descent can be had (no barometer: no
   altitude), to refuse the arm before take-off.
@@ -58,6 +61,10 @@ class DescentConfig:
     vz_lead_s: float = 0.4
     """The altitude slope over vz_window_s lags by half of it, Betaflight's altitude filter
     (a 3 Hz PT2) by about 0.15 s: the estimate adds vz_lead_s x the vertical acceleration."""
+    vz_acc_tau_s: float = 0.3
+    """The vertical acceleration of the lead term is low-passed with this time constant:
+    the accelerometer at 10 Hz polls reads vibration (0.8-1.2 g from poll to poll in SITL
+    at hover power), which the lead would otherwise turn into ±0.6 m/s of speed."""
     vz_kp: float = 2.0
     """Acceleration command per m/s of vertical-speed error (1/s)."""
     vz_ki: float = 1.5
@@ -85,11 +92,18 @@ class DescentConfig:
     land_time_s: float = 1.0
     impact_land_time_s: float = 0.4
     land_vz_mps: float = 0.25
+    still_slope_mps: float = 0.12
+    """Still: the altitude's slope (no lead) within this (m/s): half the final stage's
+    0.4 m/s target sink with margin, above the slope of a barometer at rest (cm steps)."""
     land_thrust_drop: float = 0.12
     """Down only once the commanded thrust fell by this fraction of the hover thrust while
     the vertical speed stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
     drop would show as a sink within a few tenths of a second, on the ground nothing
     moves. It is what tells a touchdown from a hover on a wrong hover estimate."""
+    land_dropped_s: float = 0.3
+    """... and the thrust stayed that low for this long, still: a vehicle in the air at the
+    bottom of a slow swing is still for a moment while the thrust falls, but a lasting
+    drop shows as a sink (tests/test_bf_descent.py, the vibrating accelerometer)."""
     ground_rundown_mps2_per_s: float = 1.5
     """Once still for impact_land_time_s, the integrator also runs down at this rate (m/s²
     per s): on the ground the thrust then falls by land_thrust_drop within about 0.7 s of
@@ -103,6 +117,16 @@ class DescentConfig:
     ~5 m), the altitude within ground_span_m all that time and the gyro still, the
     vehicle is down, whatever the accelerometer says (its vibration at low throttle can
     keep the speed estimate's lead term, and so the stillness, from settling)."""
+    contact_excess_g: float = 0.35
+    contact_hold_s: float = 0.6
+    """Ground contact: a sample whose specific force exceeds what the commanded thrust
+    explains by contact_excess_g (the ground pushing back; or beyond impact_g) while
+    sinking, after the descent or near the take-off height. From then on the thrust stays
+    at most 1 - land_thrust_drop of the hover thrust (a vehicle on its legs cannot sink
+    further, and the altitude slope, lagging by a quarter second, would otherwise read a
+    sink and ask for more than hover: a hop, seen in SITL after a 0.9 m/s touchdown);
+    released when, after contact_hold_s (the slope's window and more), the vehicle still
+    sinks faster than descended_vz_mps: it was in the air after all."""
     still_gyro_dps: float = 25.0
     still_acc_g: float = 0.3
     impact_g: float = 2.0
@@ -171,33 +195,49 @@ class VerticalSpeed:
         self.cfg = cfg
         self._samples: list[tuple[float, float]] = []
         self.vz: float | None = None
+        self.slope: float | None = None
+        """The altitude's slope alone (no lead): what the stillness is judged by."""
+        self._az: tuple[float, float] | None = None
+        """(time, low-passed vertical acceleration in m/s²)"""
 
     def reset(self) -> None:
         self._samples.clear()
-        self.vz = None
+        self.vz = self.slope = None
+        self._az = None
+
+    def _filtered_az(self, now: float, az: float) -> float:
+        if self._az is None:
+            self._az = (now, az)
+            return az
+        t, f = self._az
+        k = min(1.0, max(0.0, now - t) / self.cfg.vz_acc_tau_s)
+        f += (az - f) * k
+        self._az = (now, f)
+        return f
 
     def update(
         self, now: float, s: Sample, acc_g: tuple[float, float, float] | None
     ) -> float | None:
         c = self.cfg
         if s.altitude_m is None:
-            self.vz = None
+            self.vz = self.slope = None
             return None
         pts = self._samples
         pts.append((now, s.altitude_m))
         while pts and pts[0][0] < now - c.vz_window_s - 1e-9:
             pts.pop(0)
         if len(pts) < 3 or pts[-1][0] - pts[0][0] < 0.5 * c.vz_window_s:
-            self.vz = None
+            self.vz = self.slope = None
             return None
         n = len(pts)
         mt = sum(t for t, _ in pts) / n
         mz = sum(z for _, z in pts) / n
         stt = sum((t - mt) ** 2 for t, _ in pts)
         vz = sum((t - mt) * (z - mz) for t, z in pts) / stt
+        self.slope = vz
         if acc_g is not None:
             az = (acc_g[2] * tilt_cos(s.roll_deg, s.pitch_deg) - 1.0) * G
-            vz += c.vz_lead_s * max(-G, min(G, az))
+            vz += c.vz_lead_s * self._filtered_az(now, max(-G, min(G, az)))
         self.vz = vz
         return vz
 
@@ -259,15 +299,29 @@ class DescentController:
         """The commanded thrust over the hover thrust (below 1: it would sink)."""
         return (self.throttle / self.hover) ** 2
 
-    def update(self, now: float, s: Sample, vz: float | None, still_s: float = 0.0) -> float:
+    def contact_throttle(self) -> float:
+        """The most a vehicle in ground contact is given (``contact_excess_g``)."""
+        return self.hover * math.sqrt(1.0 - self.cfg.land_thrust_drop)
+
+    def update(
+        self,
+        now: float,
+        s: Sample,
+        vz: float | None,
+        rundown: bool = False,
+        contact: bool = False,
+    ) -> float:
         """The throttle to fly until the next sample (``vz``: :class:`VerticalSpeed`'s;
-        ``still_s``: how long the touchdown detector has seen the vehicle still)."""
+        ``rundown``: the touchdown detector says it does not sink (run the thrust down);
+        ``contact``: the detector has seen ground contact)."""
         c = self.cfg
         dt = 0.0 if self._t is None else min(0.5, max(0.0, now - self._t))
         self._t = now
+        if contact and self.throttle > self.contact_throttle():
+            self.throttle = self.contact_throttle()  # at once, estimate or not
         if vz is None:
             return self.throttle  # no estimate this poll: hold
-        if still_s >= c.impact_land_time_s:  # still: run the thrust down (see the config)
+        if rundown:  # it does not sink: run the thrust down (see the config)
             self._vi = max(-c.i_limit, self._vi - c.ground_rundown_mps2_per_s * dt)
         rate = c.descent_rate_mps
         if s.altitude_m is not None and s.altitude_m < c.final_height_m:
@@ -295,6 +349,9 @@ class DescentController:
                 vi = self._vi  # at the ceiling: no integration upwards
         elif p <= c.min_throttle and err < 0.0:
             vi = self._vi  # at the floor (on the ground): no integration downwards
+        if contact and p >= self.contact_throttle():
+            p = self.contact_throttle()
+            vi = min(vi, self._vi)  # on its legs: no integration upwards
         self._vi = vi
         self.throttle = p
         return p
@@ -314,6 +371,12 @@ class TouchdownDetector:
         self.touchdown_t: float | None = None
         self._low: tuple[float, float, float] | None = None
         """(since, lowest, highest altitude) while the thrust is at most ground_thrust."""
+        self.contact_t: float | None = None
+        """When ground contact was seen (DescentConfig.contact_excess_g), None: not now."""
+        self._contact_top = 0.0
+        self._vz_before: float | None = None
+        self._dropped_since: float | None = None
+        self._not_falling = False
 
     def update(
         self,
@@ -322,41 +385,101 @@ class TouchdownDetector:
         acc_g: tuple[float, float, float] | None,
         vz: float | None,
         thrust: float,
+        slope: float | None = None,
     ) -> bool:
-        """``thrust``: the commanded thrust over the hover thrust, (throttle / hover)²."""
+        """``thrust``: the commanded thrust over the hover thrust, (throttle / hover)²;
+        ``slope``: the altitude's slope without the acceleration's lead (default ``vz``),
+        what the stillness and a contact's release are judged by: the lead's vibration
+        (±0.5 m/s at 10 Hz polls even filtered) broke the stillness again and again on
+        the ground; the slope's lag is covered by the thrust-drop condition."""
         c = self.cfg
         if self.down:
             return True
         if vz is not None and vz < -c.descended_vz_mps:
             self.descended = True
+        if slope is None:
+            slope = vz
         near = s.altitude_m is not None and s.altitude_m < c.near_ground_m
         mag = None if acc_g is None else math.sqrt(sum(a * a for a in acc_g))
         if mag is not None and mag > c.impact_g:
             self.impact = True
+        self._contact(now, near, mag, vz, slope, thrust)
+        self._not_falling = (
+            (self.descended or near)
+            and slope is not None
+            and slope > -c.still_slope_mps
+            and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
+        )
         if self._on_the_ground(now, s, thrust):
             self.down = True
             self.touchdown_t = self._low[0] if self._low is not None else now
             return True
         still = (
             (self.descended or near)
+            and slope is not None
             and vz is not None
-            and abs(vz) < c.land_vz_mps
+            and (abs(slope) < c.still_slope_mps or abs(vz) < c.land_vz_mps)
             and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
             and mag is not None
             and abs(mag - 1.0) < c.still_acc_g
         )
         if not still:
-            self.still_since = None
+            self.still_since = self._dropped_since = None
             return False
         if self.still_since is None:
             self.still_since = now
             self._thrust_top = thrust
-        self._thrust_top = max(self._thrust_top, thrust)
+        # the thrust before a contact counts: the contact's cap is already part of the drop
+        self._thrust_top = max(self._thrust_top, thrust, self._contact_top)
+        if thrust > self._thrust_top - c.land_thrust_drop:
+            self._dropped_since = None
+        elif self._dropped_since is None:
+            self._dropped_since = now
         wait = c.impact_land_time_s if self.impact else c.land_time_s
-        if now - self.still_since >= wait and thrust <= self._thrust_top - c.land_thrust_drop:
+        if (
+            now - self.still_since >= wait
+            and self._dropped_since is not None
+            and now - self._dropped_since >= c.land_dropped_s
+        ):
             self.down = True
             self.touchdown_t = self.still_since
         return self.down
+
+    def not_sinking(self, now: float) -> bool:
+        """Run the thrust down (DescentConfig.ground_rundown_mps2_per_s): still for
+        impact_land_time_s, or, after the descent, the altitude's slope above
+        -still_slope_mps (not sinking, by the barometer alone: the lead's vibration cannot
+        hide it) with the gyro still. In the air that drop is a sink, which ends it."""
+        c = self.cfg
+        if self.still_since is not None and now - self.still_since >= c.impact_land_time_s:
+            return True
+        return self._not_falling
+
+    def _contact(
+        self,
+        now: float,
+        near: bool,
+        mag: float | None,
+        vz: float | None,
+        slope: float | None,
+        thrust: float,
+    ) -> None:
+        """Ground contact seen or released (DescentConfig.contact_excess_g)."""
+        c = self.cfg
+        before, self._vz_before = self._vz_before, vz
+        if self.contact_t is not None:
+            held = now - self.contact_t >= c.contact_hold_s
+            if held and slope is not None and slope < -c.descended_vz_mps:
+                self.contact_t = None  # still sinking: it was in the air
+                self.impact = False
+            return
+        if mag is None or not (self.descended or near):
+            return
+        sinking = before is not None and before < -c.descended_vz_mps
+        if sinking and (mag > c.impact_g or mag - thrust > c.contact_excess_g):
+            self.contact_t = now
+            self.impact = True
+            self._contact_top = thrust
 
     def _on_the_ground(self, now: float, s: Sample, thrust: float) -> bool:
         """The barometer's rule (DescentConfig.ground_thrust)."""
@@ -396,15 +519,22 @@ class Landing:
         return 0.0 if self.detector.down else self.controller.throttle
 
     def update(
-        self, now: float, s: Sample, acc_g: tuple[float, float, float] | None, vz: float | None
+        self,
+        now: float,
+        s: Sample,
+        acc_g: tuple[float, float, float] | None,
+        vz: float | None,
+        slope: float | None = None,
     ) -> bool:
         """Feed one sample; True once the vehicle is down (disarm now)."""
         if self.detector.down:
             return True
         frac = self.controller.thrust_fraction()
-        since = self.detector.still_since
-        self.controller.update(now, s, vz, 0.0 if since is None else now - since)
-        return self.detector.update(now, s, acc_g, vz, frac)
+        # the detector sees this sample first: a contact caps this poll's throttle already
+        down = self.detector.update(now, s, acc_g, vz, frac, slope)
+        contact = self.detector.contact_t is not None
+        self.controller.update(now, s, vz, self.detector.not_sinking(now), contact)
+        return down
 
 
 class BfVertical:
@@ -440,7 +570,7 @@ class BfVertical:
             self.learner.update(now, s, acc_g, self.vz)
             return False
         was = self.landing.detector.down
-        return self.landing.update(now, s, acc_g, self.vz) and not was
+        return self.landing.update(now, s, acc_g, self.vz, self.speed.slope) and not was
 
     def start_landing(self, now: float, last_power: float | None = None) -> Landing:
         """Start (or keep) the landing; ``last_power``: the pilot's last power (the

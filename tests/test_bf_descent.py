@@ -8,6 +8,7 @@ at 0; Betaflight's altitude is the height through a 3 Hz PT2 at 100 Hz
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 
@@ -16,6 +17,7 @@ from shared.bf_descent import (
     BfVertical,
     DescentConfig,
     HoverLearner,
+    Landing,
     Sample,
     TouchdownDetector,
     VerticalSpeed,
@@ -27,6 +29,7 @@ G = 9.80665
 DT = 0.001
 POLL_S = 0.1
 ONE_G = 256.0
+MAX_HOP_M = 0.01
 
 
 class Pt2:
@@ -45,8 +48,20 @@ class Pt2:
 class Vehicle:
     """Point mass + Betaflight's altitude/vario filters (100 Hz altitude task)."""
 
-    def __init__(self, hover: float, z: float = 0.0, drag: float = 0.08) -> None:
+    def __init__(
+        self,
+        hover: float,
+        z: float = 0.0,
+        drag: float = 0.08,
+        acc_noise_g: float = 0.0,
+        baro_noise_m: float = 0.0,
+    ) -> None:
         self.hover = hover
+        self.acc_noise_g = acc_noise_g
+        self.baro_noise_m = baro_noise_m
+        """The pressure's noise as height, before Betaflight's filter: uniform."""
+        """The accelerometer's vibration, as SITL's after Betaflight's filter: uniform."""
+        self._rng = random.Random(7)
         self.z = z
         self.vz = 0.0
         self.drag = drag
@@ -58,6 +73,8 @@ class Vehicle:
         self.impact = 0.0
         self.touchdown_v: float | None = None
         self.touchdown_t: float | None = None
+        self.hop_m = 0.0
+        """The highest the vehicle rose again after its first touchdown (a hop)."""
         self._k = 0
 
     def step(self, throttle: float, n: int) -> None:
@@ -70,6 +87,8 @@ class Vehicle:
             else:
                 self.vz += a * DT
                 self.z += self.vz * DT
+                if self.touchdown_t is not None:
+                    self.hop_m = max(self.hop_m, self.z)
                 if self.z < 0.0:
                     if self.touchdown_v is None:
                         self.touchdown_v, self.touchdown_t = -self.vz, self.t
@@ -78,13 +97,17 @@ class Vehicle:
             self.t += DT
             self._k += 1
             if self._k % 10 == 0:
-                self.alt = round(self.alt_f.apply(self.z), 2)  # MSP_ALTITUDE: cm
+                noise = (
+                    self.baro_noise_m * self._rng.uniform(-1.0, 1.0) if self.baro_noise_m else 0.0
+                )
+                self.alt = round(self.alt_f.apply(self.z + noise), 2)  # MSP_ALTITUDE: cm
 
     def sample(self, throttle: float) -> Sample:
         fz = 1.0 + (self.impact if self.impact > 0 else 0.0)
         if self.z > 0.0 or self.impact:
             fz = (throttle / self.hover) ** 2 + self.impact
         self.impact = 0.0
+        fz += self.acc_noise_g * self._rng.uniform(-1.0, 1.0)
         return Sample(
             throttle=throttle,
             roll_deg=0.0,
@@ -150,6 +173,9 @@ def land(
         if bv.sample(t, vehicle.sample(landing.throttle), True):
             assert vehicle.z == 0.0 and vehicle.vz == 0.0, "disarmed in the air"
             assert fastest_descent <= max_sink, fastest_descent
+            assert vehicle.hop_m <= MAX_HOP_M, (
+                f"it hopped {vehicle.hop_m:.3f} m after touching down"
+            )
             if vehicle.touchdown_t is None:  # it never left the ground
                 return 0.0, 0.0
             assert vehicle.touchdown_v is not None
@@ -236,7 +262,8 @@ def test_an_impact_shortens_the_wait() -> None:
     while not det.update(t, rest, (0.0, 0.0, 1.0), 0.0, 1.0 - t):  # the thrust runs down
         t += 0.1
         assert t < 2.0
-    assert t <= 0.1 + DescentConfig().impact_land_time_s + 1e-9
+    cfg = DescentConfig()  # the wait, then the thrust's drop held for land_dropped_s
+    assert t <= 0.1 + cfg.impact_land_time_s + cfg.land_dropped_s + 0.1 + 1e-9
 
 
 def test_vertical_speed_follows_a_steady_climb_and_needs_a_window() -> None:
@@ -293,3 +320,74 @@ def test_the_barometer_rule_never_fires_in_a_descent() -> None:
     for k in range(100):
         s = Sample(0.25, 0.0, 0.0, (0, 0, 0), (0, 0, ONE_G), 20.0 - 0.4 * k * 0.1)
         assert not det.update(k * 0.1, s, (0.0, 0.0, 1.0), -0.4, 0.6)
+
+
+def test_ground_contact_caps_the_thrust_while_the_altitude_slope_lags() -> None:
+    """A 0.9 m/s touchdown (as in SITL): the specific force jumps beyond what the thrust
+    explains; the slope of the altitude still reads a sink for a quarter second, which
+    alone would ask for more than hover (a hop). From the contact on the throttle stays at
+    most 1 - land_thrust_drop of the hover thrust; the touchdown follows."""
+    cfg = DescentConfig()
+    hover = 0.362
+    landing = Landing(cfg, hover, 0.0)
+    landing.detector.descended = True
+    alt, t = 0.5, 0.0
+    for _ in range(5):  # sinking at 0.9 m/s, thrust a little above hover (braking)
+        t += 0.1
+        alt -= 0.09
+        s = Sample(landing.throttle, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, 1.1 * ONE_G), alt)
+        landing.update(t, s, (0.0, 0.0, 1.1), -0.9)
+    assert landing.detector.contact_t is None and landing.throttle > hover
+    t += 0.1
+    hit = Sample(landing.throttle, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, 1.7 * ONE_G), 0.0)
+    landing.update(t, hit, (0.0, 0.0, 1.7), 1.9)  # the lead term's jump at the impact
+    assert landing.detector.contact_t == t
+    cap = hover * math.sqrt(1.0 - cfg.land_thrust_drop)
+    lagging = [-0.6, -0.55, -0.5, -0.35, -0.2, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    rest = Sample(0.0, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, ONE_G), 0.0)
+    t_contact = t
+    for vz in lagging:
+        assert landing.throttle <= cap + 1e-12
+        t += 0.1
+        if landing.update(t, rest, (0.0, 0.0, 1.0), vz):
+            break
+    assert landing.detector.down and t - t_contact <= 1.3
+
+
+def test_a_contact_that_keeps_sinking_was_in_the_air() -> None:
+    """A false contact (a gust's push while sinking): after contact_hold_s the vehicle
+    still sinks, the cap is released and the descent controller brakes again."""
+    cfg = DescentConfig()
+    det = TouchdownDetector(cfg)
+    det.descended = True
+    s = Sample(0.36, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, ONE_G), 2.0)
+    det.update(0.0, s, (0.0, 0.0, 1.0), -0.5, 1.0)
+    det.update(0.1, s, (0.0, 0.0, 1.5), -0.5, 1.0)
+    assert det.contact_t == 0.1
+    t = 0.1
+    while det.contact_t is not None:
+        t += 0.1
+        det.update(t, s, (0.0, 0.0, 1.0), -0.9, 0.88)
+        assert t < 0.1 + cfg.contact_hold_s + 0.15
+    assert not det.impact and not det.down
+
+
+@pytest.mark.parametrize(
+    ("acc_noise_g", "baro_noise_m", "max_after_s", "max_sink"),
+    [(0.2, 0.0, 2.5, 1.3), (0.15, 0.3, 2.5, 1.3), (0.25, 0.3, 8.0, 1.5)],
+)
+@pytest.mark.parametrize("height", [2.0, 4.0, 10.0])
+def test_a_vibrating_accelerometer_and_a_wandering_barometer_land_without_a_hop(
+    height: float, acc_noise_g: float, baro_noise_m: float, max_after_s: float, max_sink: float
+) -> None:
+    """SITL's accelerometer at hover power reads ±0.15 g from poll to poll and its
+    barometer wanders ±0.1 m on the ground (baro_noise 0.3 before the 3 Hz filter): the
+    speed estimate's lead must not turn the vibration into a sink the controller brakes
+    with more than hover on the ground (a hop), neither noise may keep the stillness from
+    settling, and no noise may make a swing in the air a touchdown (``land`` checks)."""
+    for seed in range(5):
+        v = Vehicle(0.364, z=height, acc_noise_g=acc_noise_g, baro_noise_m=baro_noise_m)
+        v._rng.seed(seed)
+        speed, after = land(v, 0.362, max_sink=max_sink)  # the noise: a rougher descent
+        assert speed <= 1.0
+        assert after <= max_after_s, (seed, after)

@@ -220,7 +220,7 @@ async def test_stall_keeps_throttle_and_a_dead_ground_station_levels_then_disarm
     stacks: StartStack,
 ) -> None:
     failsafe_s = 30.0  # the backstop: the relay lands it and disarms on touchdown first
-    s = await stacks("--failsafe-duration", str(failsafe_s))
+    s = await stacks("--failsafe-duration", str(failsafe_s), "--log-level", "DEBUG")
     gs = await s.fly(DATA / "betaflight-hover-tilt.csv")
     # airborne, tilted 5 deg
     await _wait_truth(s, lambda r: r["pos"][2] > 0.5 and r["armed"], 30)
