@@ -447,6 +447,20 @@ class Setpoint(Message):
     target: float = 0.0
 
     def __post_init__(self) -> None:
+        # the relay's hot path: an ordinary power-mode setpoint passes one chained test
+        # (a NaN fails every comparison, an infinity the ranges); anything else is checked
+        # field by field below, for the message
+        if (
+            0.0 <= self.power <= 1.0
+            and -MAX_TILT_DEG <= self.angle_x <= MAX_TILT_DEG
+            and -MAX_TILT_DEG <= self.angle_y <= MAX_TILT_DEG
+            and -180.0 <= self.angle_z <= 180.0
+            and self.flags >= 0
+            and not self.flags & ~SETPOINT_FLAGS_MASK
+            and self.mode is VerticalMode.POWER
+            and self.target == 0.0
+        ):
+            return
         for name in ("power", "angle_x", "angle_y", "angle_z", "target"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"setpoint {name} is not a finite number")
