@@ -18,7 +18,7 @@ import signal
 import socket
 import struct
 import sys
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import IO
 
@@ -271,23 +271,48 @@ async def test_attitude_signs_read_back_over_msp() -> None:
 
 
 class _Pilot:
-    """RC over MSP at 50 Hz on an absolute schedule, and a height hold on Betaflight's baro."""
+    """RC over MSP at 50 Hz on an absolute schedule, and a height hold on the true height.
+
+    The hold is the test's scaffolding, not what is tested (Betaflight's attitude loop is):
+    it reads the plant's own height and vertical speed from the truth log (flushed every
+    0.2 s), as a pilot watching the vehicle would. On Betaflight's barometer (MSP_ALTITUDE
+    at 25 Hz, differentiated: its vario stays 0 in this build) the hold became a limit
+    cycle between its throttle limits once the plant's barometer model added noise.
+    """
 
     RC_PERIOD_S = 0.02
     HOVER_US = 1364  # the 5-inch preset hovers at 36.4 % motor output
-    # near hover 1 us of throttle is 0.054 m/s^2: w_n = 1.8 rad/s, damping ratio 0.75
-    KP_US_PER_M = 60.0
-    KD_US_PER_MPS = 50.0
+    # near hover 1 us of throttle is 0.054 m/s^2: w_n = 1.2 rad/s, damping ratio 0.8
+    KP_US_PER_M = 25.0
+    KD_US_PER_MPS = 35.0
 
-    def __init__(self, msp: MspClient) -> None:
+    def __init__(self, msp: MspClient, truth: Path) -> None:
         self.msp = msp
+        self.truth = truth
         # raw channel order AETR: roll, pitch, throttle, yaw, AUX1 (arm), AUX2 (angle)
         self.rc = [1500, 1500, 1000, 1500, 1000, 1800, 1500, 1500]
         self.height_sp: float | None = None
         self.height = 0.0
         self.vario = 0.0
-        self._last: tuple[float, float] | None = None
         self.history: list[tuple[float, float, float, int]] = []
+        self._offset = 0
+        self._partial = b""
+
+    def _read_truth(self) -> None:
+        """The newest complete truth record's height and vertical speed (a small regular
+        file, read where it was left)."""
+        with self.truth.open("rb") as f:
+            f.seek(self._offset)
+            data = f.read()
+        self._offset += len(data)
+        lines = (self._partial + data).split(b"\n")
+        self._partial = lines.pop()
+        for line in reversed(lines):
+            if line.strip():
+                r = json.loads(line)
+                self.height, self.vario = float(r["pos"][2]), float(r["vel"][2])
+                self.history.append((round(r["mono"], 2), self.height, self.vario, self.rc[2]))
+                return
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -296,24 +321,26 @@ class _Pilot:
         while True:
             k += 1
             await asyncio.sleep(max(0.0, start + k * self.RC_PERIOD_S - loop.time()))
-            if self.height_sp is not None:
-                sp = self.height_sp  # the test may change it while MSP is awaited
-                if k % 2 == 0:
-                    # MSP_ALTITUDE at 25 Hz: i32 cm from Betaflight's baro (the plant's ISA
-                    # pressure); its i16 vario stays 0 in this build, so differentiate
-                    alt = struct.unpack("<i", (await self.msp.request(109))[:4])[0] / 100.0
-                    now = loop.time()
-                    if self._last is not None and now > self._last[0]:
-                        v = (alt - self._last[1]) / (now - self._last[0])
-                        self.vario += 0.3 * (v - self.vario)
-                    self._last = (now, alt)
-                    self.height = alt
-                    self.history.append((round(now, 2), alt, round(self.vario, 2), self.rc[2]))
+            sp = self.height_sp
+            if k % 5 == 0 and self.truth.exists():
+                self._read_truth()
+            if sp is not None:
                 err = sp - self.height
                 thr = self.HOVER_US + self.KP_US_PER_M * err - self.KD_US_PER_MPS * self.vario
-                if self.height_sp is not None:  # not handed back to the test meanwhile
-                    self.rc[2] = round(min(1500.0, max(1250.0, thr)))
+                self.rc[2] = round(min(1500.0, max(1250.0, thr)))
             await self.msp.set_raw_rc(self.rc)
+
+
+async def _settle(pilot: _Pilot, cond: Callable[[], bool], limit_s: float) -> None:
+    """Until ``cond`` and a vertical speed under 0.3 m/s have held for 0.5 s (the
+    pilot's altitude, 25 Hz), within ``limit_s``."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + limit_s
+    held = 0
+    while held < 5:
+        assert loop.time() < end, ("not settled", pilot.history[-400::8])
+        await asyncio.sleep(0.1)
+        held = held + 1 if cond() and abs(pilot.vario) < 0.3 else 0
 
 
 def _text(path: Path) -> str:
@@ -390,7 +417,7 @@ async def test_betaflight_flies_the_plant(tmp_path: Path) -> None:
         tuning = bytearray(await msp.request(MSP_RC_TUNING))
         tuning[0] = tuning[12] = 67  # roll/pitch rc_rate = srate: angle linear in the stick
         await msp.request(MSP_SET_RC_TUNING, bytes(tuning))
-        pilot = _Pilot(msp)
+        pilot = _Pilot(msp, truth)
         rc_task = asyncio.create_task(pilot.run())
         try:
             await _wait_status(msp, "armable", 20.0)  # boot grace 5 s, calibration
@@ -418,10 +445,17 @@ async def test_betaflight_flies_the_plant(tmp_path: Path) -> None:
             pilot.rc[3] = 1500
             marks["yaw_end"] = loop.time()
             await asyncio.sleep(1.0)
-            for _ in range(40):  # descend at 0.5 m/s to below the ground
-                pilot.height_sp = (pilot.height_sp or 0.0) - 0.05
+            # down at 0.5 m/s to a 0.3 m hover, then below hover power until the barometer
+            # has read the ground for 0.5 s, then cut. (Height setpoints below the ground
+            # made this PD pilot brake a fast approach at its 1500 ceiling and climb away
+            # to 5 m; a fixed-time descent left it 2-3 m up.)
+            while (pilot.height_sp or 0.0) > 0.3:
+                pilot.height_sp = max(0.3, (pilot.height_sp or 0.0) - 0.05)
                 await asyncio.sleep(0.1)
+            await _settle(pilot, lambda: abs(pilot.height - 0.3) < 0.2, 20.0)
             pilot.height_sp = None
+            pilot.rc[2] = pilot.HOVER_US - 60  # ~0.9 of the hover thrust: a gentle sink
+            await _settle(pilot, lambda: pilot.height < 0.1, 20.0)
             pilot.rc[2] = 1000
             await asyncio.sleep(0.5)
             pilot.rc[4] = 1000
