@@ -18,8 +18,12 @@ import struct
 import time
 from collections import Counter
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from shared.msp import MspCmd, MspDecoder, MspDirection, MspFrame, encode
+
+if TYPE_CHECKING:
+    from relay.betaflight import BetaflightBackend
 
 KNOWN = frozenset(int(c) for c in MspCmd)
 
@@ -159,3 +163,27 @@ class ScriptedFc:
         for w in self.held:
             w.write(encode(MspCmd.SET_RAW_RC, b"", MspDirection.FROM_FC))
         self.held.clear()
+
+
+def backend(url: str, failsafe_duration: float = 10.0) -> BetaflightBackend:
+    """The relay's Betaflight backend on ``url`` (a :class:`ScriptedFc`'s), with the
+    relay's failsafe power and callbacks that do nothing (the unit tests watch its state)."""
+    from relay.betaflight import BetaflightBackend
+
+    return BetaflightBackend(
+        url,
+        115200,
+        failsafe_power=0.3,
+        failsafe_duration=failsafe_duration,
+        on_frames=lambda _f: None,
+        on_state=lambda _up: None,
+        on_written=lambda _t: None,
+    )
+
+
+async def until(pred: Callable[[], bool], within: float = 5.0, step_s: float = 0.0) -> None:
+    """``pred`` re-checked every ``step_s`` (0: on every turn of the loop, so a check sees
+    the backend's state right after the callback that changed it, before any RC tick)."""
+    async with asyncio.timeout(within):
+        while not pred():  # noqa: ASYNC110
+            await asyncio.sleep(step_s)

@@ -9,7 +9,6 @@ import contextlib
 import math
 import re
 import struct
-from collections.abc import Callable
 
 import pytest
 from hypothesis import given
@@ -35,7 +34,7 @@ from shared.msp import (
 )
 from shared.msp_client import MspClient, MspError, MspLinkDown, MspTimeout
 from shared.quaternion import attitude_angles
-from tests.relay.scripted_fc import ScriptedFc
+from tests.relay.scripted_fc import ScriptedFc, backend, until
 
 LINEAR = Rates(45.0, (67, 67, 20), (67, 67, 20))
 DEFAULT_BF = Rates(60.0, (7, 7, 7), (67, 67, 67))
@@ -276,29 +275,13 @@ async def test_polls_are_one_command_and_the_level_frame_does_not_wait() -> None
     setpoint, its watchdog) goes out at once, on an idle link and with an RC frame
     unacknowledged (never on a later RC tick or after an acknowledgement)."""
     from relay.arm_switch import ArmPhase
-    from relay.betaflight import BetaflightBackend
     from shared.ids import SetpointFlag
     from shared.messages import Setpoint
 
     fc = ScriptedFc()
     url = await fc.start()
-    bf = BetaflightBackend(
-        url,
-        115200,
-        failsafe_power=0.3,
-        failsafe_duration=10.0,
-        on_frames=lambda _f: None,
-        on_state=lambda _up: None,
-        on_written=lambda _t: None,
-    )
+    bf = backend(url)
     task = asyncio.create_task(bf.run())
-
-    async def until(pred: Callable[[], bool], within: float = 5.0) -> None:
-        """The backend's state, re-checked on every turn of the loop: the checks below
-        must see it right after the callback that changed it, before any RC tick."""
-        async with asyncio.timeout(within):
-            while not pred():  # noqa: ASYNC110
-                await asyncio.sleep(0)
 
     arm = int(SetpointFlag.ARM)
     level_us = (1500, 1500)  # roll, pitch centred (the throttle: the relay's landing's)
@@ -344,19 +327,10 @@ async def test_a_crashed_task_ends_the_backend_and_says_which(
 ) -> None:
     """A task that dies (here the poller, with a bug) ends run() with its error, the log
     names the task; the RC stream stops with it (Betaflight's own failsafe lands)."""
-    from relay.betaflight import BetaflightBackend
 
     fc = ScriptedFc()
     url = await fc.start()
-    bf = BetaflightBackend(
-        url,
-        115200,
-        failsafe_power=0.3,
-        failsafe_duration=10.0,
-        on_frames=lambda _f: None,
-        on_state=lambda _up: None,
-        on_written=lambda _t: None,
-    )
+    bf = backend(url)
 
     async def broken() -> None:
         raise RuntimeError("a bug in the poller")
@@ -395,7 +369,6 @@ async def test_a_board_without_a_barometer_is_not_armed() -> None:
     loss, so the relay refuses the arm, with its own NO_BARO entry after ARM_REFUSED
     (the ground station names it: shared.bf_arming.HINTS)."""
     from relay.arm_switch import ArmPhase
-    from relay.betaflight import BetaflightBackend
     from shared.bf_arming import NO_BARO_CODE, flag_name
     from shared.ids import CheckerEvent, SetpointFlag
     from shared.messages import Setpoint
@@ -403,15 +376,7 @@ async def test_a_board_without_a_barometer_is_not_armed() -> None:
     fc = ScriptedFc()
     fc.sensors = 0b100001  # ACC and GYRO only
     url = await fc.start()
-    bf = BetaflightBackend(
-        url,
-        115200,
-        failsafe_power=0.3,
-        failsafe_duration=120.0,
-        on_frames=lambda _f: None,
-        on_state=lambda _up: None,
-        on_written=lambda _t: None,
-    )
+    bf = backend(url, failsafe_duration=120.0)
     task = asyncio.create_task(bf.run())
     try:
         async with asyncio.timeout(5):
@@ -445,36 +410,23 @@ async def test_a_failsafe_without_altitude_disarms_after_betaflights_landing_tim
     monkeypatch.setattr(rb, "BETAFLIGHT_LANDING_TIME_S", 0.6)
     fc = ScriptedFc()
     url = await fc.start()
-    bf = rb.BetaflightBackend(
-        url,
-        115200,
-        failsafe_power=0.3,
-        failsafe_duration=120.0,
-        on_frames=lambda _f: None,
-        on_state=lambda _up: None,
-        on_written=lambda _t: None,
-    )
+    bf = backend(url, failsafe_duration=120.0)
     task = asyncio.create_task(bf.run())
-
-    async def until(pred: Callable[[], bool], within: float = 5.0) -> None:
-        async with asyncio.timeout(within):
-            while not pred():  # noqa: ASYNC110
-                await asyncio.sleep(0.01)
 
     arm = int(SetpointFlag.ARM)
     try:
-        await until(lambda: bf.rates_problem is None)
+        await until(lambda: bf.rates_problem is None, step_s=0.01)
         bf.on_setpoint(Setpoint(0.0, 0.0, 0.0, 0.0, arm))
-        await until(lambda: bf.phase == ArmPhase.ARMED)
+        await until(lambda: bf.phase == ArmPhase.ARMED, step_s=0.01)
         bf.on_setpoint(Setpoint(0.5, 0.0, 0.0, 0.0, arm))
         del fc.answers[MspCmd.ALTITUDE]  # the barometer stops answering
         await asyncio.sleep(0.7)  # the last altitude is stale (> 0.5 s)
         t0 = asyncio.get_running_loop().time()
         bf.on_setpoint(Setpoint(0.5, 0.0, 0.0, 0.0, arm | int(SetpointFlag.FAILSAFE)))
-        await until(lambda: bf.landed, within=3.0)
+        await until(lambda: bf.landed, within=3.0, step_s=0.01)
         assert asyncio.get_running_loop().time() - t0 >= 0.55
         assert bf.phase != ArmPhase.ARMED
-        await until(lambda: not fc.armed)  # the switch low reached the controller
+        await until(lambda: not fc.armed, step_s=0.01)  # the switch low reached the controller
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)

@@ -5,13 +5,11 @@ modes"), against a controller on a real TCP socket that answers as Betaflight 4.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 
 from relay.arm_switch import ArmPhase
-from relay.betaflight import BetaflightBackend
 from shared.ids import CheckerEvent, SetpointFlag, VerticalMode
 from shared.messages import Setpoint, encode
-from tests.relay.scripted_fc import ScriptedFc
+from tests.relay.scripted_fc import ScriptedFc, backend, until
 
 ARM = int(SetpointFlag.ARM)
 
@@ -19,21 +17,8 @@ ARM = int(SetpointFlag.ARM)
 async def test_a_vertical_setpoint_is_dropped_never_flown() -> None:
     fc = ScriptedFc()
     url = await fc.start()
-    bf = BetaflightBackend(
-        url,
-        115200,
-        failsafe_power=0.3,
-        failsafe_duration=10.0,
-        on_frames=lambda _f: None,
-        on_state=lambda _up: None,
-        on_written=lambda _t: None,
-    )
+    bf = backend(url)
     task = asyncio.create_task(bf.run())
-
-    async def until(pred: Callable[[], bool], within: float = 5.0) -> None:
-        async with asyncio.timeout(within):
-            while not pred():  # noqa: ASYNC110
-                await asyncio.sleep(0)
 
     try:
         await until(lambda: bf.rates_problem is None and bf.link.up)
