@@ -23,9 +23,10 @@ the end of a table"):
 * :class:`TouchdownDetector`: the vehicle is down when, for ``land_time_s``, the vertical
   speed is near 0 (the altitude's slope or the lead-corrected speed: each is blind to one
   sensor's noise), the gyro still and the accelerometer at 1 g, and meanwhile the
-  descent controller ran the thrust down by ``land_thrust_drop`` and kept it there for
-  ``land_dropped_s`` (a flying vehicle would have sunk), having descended (or being
-  within ``near_ground_m`` of the take-off height). An impact (a sample beyond
+  descent controller ran the thrust down to ``land_thrust_max`` of the hover thrust while
+  the accelerometer kept reading 1 g on average (the ground carries the rest; in the air
+  the specific force is the thrust), having descended (or being within ``near_ground_m``
+  of the take-off height). An impact (a sample beyond
   ``impact_g``) or a ground contact (``contact_excess_g``, which also caps the thrust
   below hover: no hop) shortens the wait; the barometer's rule stands beside it.
 * :class:`BfVertical`: the three fed from one stream of polls (what the backend uses).
@@ -95,20 +96,23 @@ class DescentConfig:
     still_slope_mps: float = 0.12
     """Still: the altitude's slope (no lead) within this (m/s): half the final stage's
     0.4 m/s target sink with margin, above the slope of a barometer at rest (cm steps)."""
-    land_thrust_drop: float = 0.12
-    """Down only once the commanded thrust fell by this fraction of the hover thrust while
-    the vertical speed stayed near 0 (ArduPilot's "throttle at the lower limit"): in the air that
-    drop would show as a sink within a few tenths of a second, on the ground nothing
-    moves. It is what tells a touchdown from a hover on a wrong hover estimate."""
-    land_dropped_s: float = 0.3
-    """... and the thrust stayed that low for this long, still: a vehicle in the air at the
-    bottom of a slow swing is still for a moment while the thrust falls, but a lasting
-    drop shows as a sink (tests/test_bf_descent.py, the vibrating accelerometer)."""
-    ground_rundown_mps2_per_s: float = 1.5
-    """Once still for impact_land_time_s, the integrator also runs down at this rate (m/s²
-    per s): on the ground the thrust then falls by land_thrust_drop within about 0.7 s of
-    the stillness (the PI alone, against a speed error of a quarter m/s, took 2-4 s); in
-    the air the same drop is a sink that ends the stillness (and the run-down) at once."""
+    land_thrust_max: float = 0.65
+    land_acc_mean_g: float = 0.9
+    """Down only once the commanded thrust is at most land_thrust_max of the hover thrust
+    while, over the stillness, the accelerometer read at least land_acc_mean_g on
+    average (ArduPilot's "throttle at the lower limit"). In the air the specific force is
+    the thrust: 0.65 of hover reads 0.65 g and a fall at once; on the ground the legs
+    carry the rest and it reads 1 g. (A drop of 12 % from the thrust at the start of the
+    stillness was the rule before: at the top of a swing after braking a sink the thrust
+    falls back from the braking by more than that in the air, and a CI run disarmed a
+    vehicle 1 m up: tests/test_bf_descent.py, the swing after braking.)"""
+    contact_thrust: float = 0.88
+    """The most a vehicle in ground contact is given (of the hover thrust)."""
+    ground_rundown_mps2_per_s: float = 3.0
+    """While it does not sink (TouchdownDetector.not_sinking), the integrator also runs
+    down at this rate (m/s² per s): on the ground the thrust then reaches land_thrust_max
+    within about a second (the PI alone, against a speed error of a quarter m/s, took
+    2-4 s for a smaller drop); in the air the same drop is a sink that ends it at once."""
     ground_thrust: float = 0.76
     ground_time_s: float = 2.0
     ground_span_m: float = 0.3
@@ -122,7 +126,7 @@ class DescentConfig:
     """Ground contact: a sample whose specific force exceeds what the commanded thrust
     explains by contact_excess_g (the ground pushing back; or beyond impact_g) while
     sinking, after the descent or near the take-off height. From then on the thrust stays
-    at most 1 - land_thrust_drop of the hover thrust (a vehicle on its legs cannot sink
+    at most contact_thrust of the hover thrust (a vehicle on its legs cannot sink
     further, and the altitude slope, lagging by a quarter second, would otherwise read a
     sink and ask for more than hover: a hop, seen in SITL after a 0.9 m/s touchdown);
     released when, after contact_hold_s (the slope's window and more), the vehicle still
@@ -301,7 +305,7 @@ class DescentController:
 
     def contact_throttle(self) -> float:
         """The most a vehicle in ground contact is given (``contact_excess_g``)."""
-        return self.hover * math.sqrt(1.0 - self.cfg.land_thrust_drop)
+        return self.hover * math.sqrt(self.cfg.contact_thrust)
 
     def update(
         self,
@@ -366,16 +370,16 @@ class TouchdownDetector:
         self.descended = False
         self.down = False
         self.still_since: float | None = None
-        self._thrust_top = 0.0
+        self._acc_sum = 0.0
+        self._acc_n = 0
+        """The accelerometer's magnitude (g) summed over the stillness."""
         self.impact = False
         self.touchdown_t: float | None = None
         self._low: tuple[float, float, float] | None = None
         """(since, lowest, highest altitude) while the thrust is at most ground_thrust."""
         self.contact_t: float | None = None
         """When ground contact was seen (DescentConfig.contact_excess_g), None: not now."""
-        self._contact_top = 0.0
         self._vz_before: float | None = None
-        self._dropped_since: float | None = None
         self._not_falling = False
 
     def update(
@@ -424,22 +428,19 @@ class TouchdownDetector:
             and abs(mag - 1.0) < c.still_acc_g
         )
         if not still:
-            self.still_since = self._dropped_since = None
+            self.still_since = None
             return False
+        assert mag is not None
         if self.still_since is None:
             self.still_since = now
-            self._thrust_top = thrust
-        # the thrust before a contact counts: the contact's cap is already part of the drop
-        self._thrust_top = max(self._thrust_top, thrust, self._contact_top)
-        if thrust > self._thrust_top - c.land_thrust_drop:
-            self._dropped_since = None
-        elif self._dropped_since is None:
-            self._dropped_since = now
+            self._acc_sum, self._acc_n = 0.0, 0
+        self._acc_sum += mag
+        self._acc_n += 1
         wait = c.impact_land_time_s if self.impact else c.land_time_s
         if (
             now - self.still_since >= wait
-            and self._dropped_since is not None
-            and now - self._dropped_since >= c.land_dropped_s
+            and thrust <= c.land_thrust_max
+            and self._acc_sum / self._acc_n >= c.land_acc_mean_g
         ):
             self.down = True
             self.touchdown_t = self.still_since
@@ -447,13 +448,13 @@ class TouchdownDetector:
 
     def not_sinking(self, now: float) -> bool:
         """Run the thrust down (DescentConfig.ground_rundown_mps2_per_s): still for
-        impact_land_time_s, or, after the descent, the altitude's slope above
+        impact_land_time_s, or, after a ground contact, the altitude's slope above
         -still_slope_mps (not sinking, by the barometer alone: the lead's vibration cannot
         hide it) with the gyro still. In the air that drop is a sink, which ends it."""
         c = self.cfg
         if self.still_since is not None and now - self.still_since >= c.impact_land_time_s:
             return True
-        return self._not_falling
+        return self._not_falling and self.contact_t is not None
 
     def _contact(
         self,
@@ -479,7 +480,6 @@ class TouchdownDetector:
         if sinking and (mag > c.impact_g or mag - thrust > c.contact_excess_g):
             self.contact_t = now
             self.impact = True
-            self._contact_top = thrust
 
     def _on_the_ground(self, now: float, s: Sample, thrust: float) -> bool:
         """The barometer's rule (DescentConfig.ground_thrust)."""

@@ -262,8 +262,8 @@ def test_an_impact_shortens_the_wait() -> None:
     while not det.update(t, rest, (0.0, 0.0, 1.0), 0.0, 1.0 - t):  # the thrust runs down
         t += 0.1
         assert t < 2.0
-    cfg = DescentConfig()  # the wait, then the thrust's drop held for land_dropped_s
-    assert t <= 0.1 + cfg.impact_land_time_s + cfg.land_dropped_s + 0.1 + 1e-9
+    cfg = DescentConfig()  # the wait, then the thrust run down to land_thrust_max
+    assert t <= 0.1 + max(cfg.impact_land_time_s, 1.0 - cfg.land_thrust_max) + 0.1 + 1e-9
 
 
 def test_vertical_speed_follows_a_steady_climb_and_needs_a_window() -> None:
@@ -326,7 +326,7 @@ def test_ground_contact_caps_the_thrust_while_the_altitude_slope_lags() -> None:
     """A 0.9 m/s touchdown (as in SITL): the specific force jumps beyond what the thrust
     explains; the slope of the altitude still reads a sink for a quarter second, which
     alone would ask for more than hover (a hop). From the contact on the throttle stays at
-    most 1 - land_thrust_drop of the hover thrust; the touchdown follows."""
+    most contact_thrust of the hover thrust; the touchdown follows."""
     cfg = DescentConfig()
     hover = 0.362
     landing = Landing(cfg, hover, 0.0)
@@ -342,8 +342,8 @@ def test_ground_contact_caps_the_thrust_while_the_altitude_slope_lags() -> None:
     hit = Sample(landing.throttle, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, 1.7 * ONE_G), 0.0)
     landing.update(t, hit, (0.0, 0.0, 1.7), 1.9)  # the lead term's jump at the impact
     assert landing.detector.contact_t == t
-    cap = hover * math.sqrt(1.0 - cfg.land_thrust_drop)
-    lagging = [-0.6, -0.55, -0.5, -0.35, -0.2, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    cap = hover * math.sqrt(cfg.contact_thrust)
+    lagging = [-0.6, -0.55, -0.5, -0.35, -0.2, -0.1] + [0.0] * 14
     rest = Sample(0.0, 0.0, 0.0, (1.0, 0.0, 0.0), (0, 0, ONE_G), 0.0)
     t_contact = t
     for vz in lagging:
@@ -351,7 +351,7 @@ def test_ground_contact_caps_the_thrust_while_the_altitude_slope_lags() -> None:
         t += 0.1
         if landing.update(t, rest, (0.0, 0.0, 1.0), vz):
             break
-    assert landing.detector.down and t - t_contact <= 1.3
+    assert landing.detector.down and t - t_contact <= 2.0
 
 
 def test_a_contact_that_keeps_sinking_was_in_the_air() -> None:
@@ -374,7 +374,7 @@ def test_a_contact_that_keeps_sinking_was_in_the_air() -> None:
 
 @pytest.mark.parametrize(
     ("acc_noise_g", "baro_noise_m", "max_after_s", "max_sink"),
-    [(0.2, 0.0, 2.5, 1.3), (0.15, 0.3, 2.5, 1.3), (0.25, 0.3, 8.0, 1.5)],
+    [(0.2, 0.0, 2.5, 1.3), (0.15, 0.3, 3.0, 1.3), (0.25, 0.3, 8.0, 1.5)],
 )
 @pytest.mark.parametrize("height", [2.0, 4.0, 10.0])
 def test_a_vibrating_accelerometer_and_a_wandering_barometer_land_without_a_hop(
@@ -391,3 +391,24 @@ def test_a_vibrating_accelerometer_and_a_wandering_barometer_land_without_a_hop(
         speed, after = land(v, 0.362, max_sink=max_sink)  # the noise: a rougher descent
         assert speed <= 1.0
         assert after <= max_after_s, (seed, after)
+
+
+def test_the_top_of_a_swing_after_braking_is_not_a_touchdown() -> None:
+    """CI, SITL: a landing braked a 1 m/s sink at 1.3 m, the vehicle stopped near 1.0 m
+    and rose 10 cm; the thrust fell back from the braking (115 % of hover) to 84 % while
+    the speed read near 0 for a second, and the old rule (a 12 % drop from the streak's
+    top) disarmed it 1 m up. In the air that thrust shows in the accelerometer (the
+    specific force is the thrust), on the ground it does not (the legs carry the rest)."""
+    cfg = DescentConfig()
+    det = TouchdownDetector(cfg)
+    det.descended = True
+    t = 0.0
+    for k in range(12):  # 1.2 s: thrust from 1.15 to 0.84 of hover, the vehicle in the air
+        frac = 1.15 - 0.31 * k / 11
+        s = Sample(0.35, 0.0, 0.0, (3.0, 1.0, 0.0), (0, 0, frac * ONE_G), 1.0 + 0.01 * (k % 3))
+        assert not det.update(t, s, (0.0, 0.0, frac), 0.02 * (k % 3) - 0.02, frac), k
+        t += 0.1
+    for k in range(10):  # and then the same thrust, held: it sinks (and is never down)
+        s = Sample(0.33, 0.0, 0.0, (3.0, 1.0, 0.0), (0, 0, 0.84 * ONE_G), 1.0 - 0.05 * k)
+        assert not det.update(t, s, (0.0, 0.0, 0.84), -0.1 * k, 0.84)
+        t += 0.1
