@@ -381,6 +381,7 @@ class TouchdownDetector:
         """When ground contact was seen (DescentConfig.contact_excess_g), None: not now."""
         self._vz_before: float | None = None
         self._not_falling = False
+        self._near = False
 
     def update(
         self,
@@ -408,6 +409,7 @@ class TouchdownDetector:
         if mag is not None and mag > c.impact_g:
             self.impact = True
         self._contact(now, near, mag, vz, slope, thrust)
+        self._near = near
         self._not_falling = (
             (self.descended or near)
             and slope is not None
@@ -448,13 +450,15 @@ class TouchdownDetector:
 
     def not_sinking(self, now: float) -> bool:
         """Run the thrust down (DescentConfig.ground_rundown_mps2_per_s): still for
-        impact_land_time_s, or, after a ground contact, the altitude's slope above
-        -still_slope_mps (not sinking, by the barometer alone: the lead's vibration cannot
-        hide it) with the gyro still. In the air that drop is a sink, which ends it."""
+        impact_land_time_s, or, after a ground contact or within near_ground_m of the
+        take-off height, the altitude's slope above -still_slope_mps (not sinking, by the
+        barometer alone: the lead's vibration cannot hide it) with the gyro still (a soft
+        touchdown at hover thrust floats on the ground otherwise). In the air that drop is
+        a sink, which ends it."""
         c = self.cfg
         if self.still_since is not None and now - self.still_since >= c.impact_land_time_s:
             return True
-        return self._not_falling and self.contact_t is not None
+        return self._not_falling and (self.contact_t is not None or self._near)
 
     def _contact(
         self,

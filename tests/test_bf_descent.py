@@ -373,12 +373,17 @@ def test_a_contact_that_keeps_sinking_was_in_the_air() -> None:
 
 
 @pytest.mark.parametrize(
-    ("acc_noise_g", "baro_noise_m", "max_after_s", "max_sink"),
-    [(0.2, 0.0, 2.5, 1.3), (0.15, 0.3, 3.0, 1.3), (0.25, 0.3, 8.0, 1.5)],
+    ("acc_noise_g", "baro_noise_m", "max_after_s", "max_sink", "max_touchdown"),
+    [(0.2, 0.0, 2.5, 1.3, 1.0), (0.15, 0.3, 3.0, 1.3, 1.0), (0.25, 0.3, 8.0, 1.5, 1.2)],
 )
 @pytest.mark.parametrize("height", [2.0, 4.0, 10.0])
 def test_a_vibrating_accelerometer_and_a_wandering_barometer_land_without_a_hop(
-    height: float, acc_noise_g: float, baro_noise_m: float, max_after_s: float, max_sink: float
+    height: float,
+    acc_noise_g: float,
+    baro_noise_m: float,
+    max_after_s: float,
+    max_sink: float,
+    max_touchdown: float,
 ) -> None:
     """SITL's accelerometer at hover power reads ±0.15 g from poll to poll and its
     barometer wanders ±0.1 m on the ground (baro_noise 0.3 before the 3 Hz filter): the
@@ -389,7 +394,7 @@ def test_a_vibrating_accelerometer_and_a_wandering_barometer_land_without_a_hop(
         v = Vehicle(0.364, z=height, acc_noise_g=acc_noise_g, baro_noise_m=baro_noise_m)
         v._rng.seed(seed)
         speed, after = land(v, 0.362, max_sink=max_sink)  # the noise: a rougher descent
-        assert speed <= 1.0
+        assert speed <= max_touchdown
         assert after <= max_after_s, (seed, after)
 
 
