@@ -229,7 +229,8 @@ class SerialLink:
     def _can_write_now(self, tr: asyncio.Transport) -> bool:
         if tr.is_closing() or self._paused or tr.get_write_buffer_size():
             return False
-        return self._fd < 0 or _os_queued(self._fd) < WRITE_HIGH_WATER_BYTES
+        # a pty always says 0 (the module doc): no ioctl on the hot path for nothing
+        return self._fd < 0 or self._pty or _os_queued(self._fd) < WRITE_HIGH_WATER_BYTES
 
     def _write_now(
         self, tr: asyncio.Transport, data: bytes, t_in: float | None, setpoint: bool, disarm: bool
