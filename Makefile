@@ -43,7 +43,7 @@ pytest: $(STAMP_TEST)
 ifeq ($(strip $(PYTEST_ARGS)),)
 	@if chrt --idle 0 true 2>/dev/null; then idle="chrt --idle 0"; else idle="nice -n 19"; fi; \
 	$$idle $(BIN)/pytest -m hypothesis -p no:cov -p no:cacheprovider -q --timeout 1800 > $(FUZZ_LOG) 2>&1 & fuzz=$$!; \
-	$(BIN)/pytest -m "not hypothesis" $(COV_ARGS); rc=$$?; \
+	$(BIN)/pytest -m "not hypothesis" --durations=30 $(COV_ARGS); rc=$$?; \
 	wait $$fuzz; frc=$$?; \
 	echo "== the fuzz tests (pytest -m hypothesis), run beside the others, exit $$frc:"; \
 	cat $(FUZZ_LOG); \
