@@ -418,30 +418,23 @@ class Relay:
             self._reject(RejectKind.UNKNOWN_CMD)  # what a v2 relay does with them
             return
         now = self.loop.time()
-        if cur is None:
-            self.reply_addr = addr  # --insecure
-        else:
-            if isinstance(msg, _HANDSHAKE_MSGS):
-                self._reject(REJECT_HANDSHAKE_IN_SESSION)
-                return
-            cur.session.accept(counter)
-            assert gate is not None
-            if addr != cur.addr:
-                gate.heard(addr, now)
-                self._follow_session()  # a NAT rebinding: the session socket follows
-            else:
-                gate.heard(addr, now)
-        self.metrics.rx_accepted += 1
         if type(msg) is Setpoint:
-            if cur is not None:
-                cur.setpoints += 1
+            # the write first, the bookkeeping after it (nothing else runs in between):
+            # measured, every line before the write is latency (docs/PERFORMANCE.md)
             if self.player is not None and self.player.playing:
                 self._stop_player("a setpoint of the ground station took over")
             if self.wd.setpoint(msg, now) is None:
                 self.metrics.setpoints_held += 1
             else:
                 self.backend.send(frame_bytes, setpoint=True, t_in=t_in)
+            self._accepted(cur, counter, addr, now)
+            if cur is not None:
+                cur.setpoints += 1
         else:
+            if cur is not None and isinstance(msg, _HANDSHAKE_MSGS):
+                self._reject(REJECT_HANDSHAKE_IN_SESSION)
+                return
+            self._accepted(cur, counter, addr, now)
             if type(msg) is Heartbeat:
                 if cur is not None:
                     cur.setpoints += 1  # it supervises a table: it flies
@@ -463,6 +456,20 @@ class Relay:
                 self.backend.send(frame_bytes, t_in=t_in)
         self._take_events()
         self._arm_watchdog()
+
+    def _accepted(self, cur: RelaySession | None, counter: int, addr: Addr, now: float) -> None:
+        """An accepted datagram's bookkeeping: its counter used, its address heard (a NAT
+        rebinding: the session socket follows), counted; --insecure: replies go there."""
+        self.metrics.rx_accepted += 1
+        if cur is None:
+            self.reply_addr = addr
+            return
+        cur.session.accept(counter)
+        gate = self.gate
+        assert gate is not None
+        gate.heard(addr, now)
+        if addr != cur.addr:
+            self._follow_session()
 
     def _on_handshake(self, data: bytes, addr: Addr) -> None:
         """A datagram with counter 0: HELLO or JOIN sealed with K (PROTOCOL.md section 5)."""

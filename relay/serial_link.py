@@ -99,6 +99,7 @@ class _Out:
 SETPOINT_FRAME_BYTES = 12 + 17
 SETPOINT_V_FRAME_BYTES = 12 + 22
 _SETPOINT_FLAGS_AT = 10 + 16
+_ARM_BIT = int(SetpointFlag.ARM)
 
 
 def is_quadlink_disarm(data: bytes) -> bool:
@@ -108,7 +109,7 @@ def is_quadlink_disarm(data: bytes) -> bool:
     return (
         (n == SETPOINT_FRAME_BYTES and cmd == Cmd.SETPOINT)
         or (n == SETPOINT_V_FRAME_BYTES and cmd == Cmd.SETPOINT_V)
-    ) and not data[_SETPOINT_FLAGS_AT] & SetpointFlag.ARM
+    ) and not data[_SETPOINT_FLAGS_AT] & _ARM_BIT
 
 
 def _os_queued(fd: int) -> int:
@@ -204,10 +205,10 @@ class SerialLink:
         if tr is None:
             self.dropped["serial_down"] += 1
             return False
-        disarm = setpoint and self._is_disarm(data)
         if not self._queue and not self._pending and self._can_write_now(tr):
-            self._write_now(tr, data, t_in, setpoint, disarm)
+            self._write_now(tr, data, t_in, setpoint)
             return True
+        disarm = setpoint and self._is_disarm(data)
         item = _Out(data, setpoint, disarm, t_in, time.perf_counter() if t_in is None else t_in)
         q = self._queue
         if setpoint:
@@ -233,7 +234,7 @@ class SerialLink:
         return self._fd < 0 or self._pty or _os_queued(self._fd) < WRITE_HIGH_WATER_BYTES
 
     def _write_now(
-        self, tr: asyncio.Transport, data: bytes, t_in: float | None, setpoint: bool, disarm: bool
+        self, tr: asyncio.Transport, data: bytes, t_in: float | None, setpoint: bool
     ) -> None:
         """Nothing queued or buffered: write to the (non-blocking) fd at once, not one
         loop turn later. A remainder the device did not take waits in ``_pending``
@@ -252,7 +253,13 @@ class SerialLink:
             tr.write(data)
             self._on_written(t_in)
             return
-        n = self._write_fd(data)
+        try:  # _write_fd, inlined: each call before the write is latency
+            n = os.write(self._fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self._fd = -1  # the transport's own write reports the error
+            n = 0
         if n == len(data):
             if self._pty:
                 os.sched_yield()
@@ -260,6 +267,7 @@ class SerialLink:
         elif n == 0 and self._fd >= 0:
             # The device takes nothing now: the frame waits in the queue, aged.
             born = time.perf_counter() if t_in is None else t_in
+            disarm = setpoint and self._is_disarm(data)
             self._queue.appendleft(_Out(data, setpoint, disarm, t_in, born))
             self._want_writable()
         elif self._fd >= 0:

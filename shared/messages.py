@@ -414,6 +414,11 @@ MAX_HEIGHT_M = 500.0
 point itself: a SETPOINT_V height is never below it)."""
 
 
+_ARM_BIT = int(SetpointFlag.ARM)
+_FAILSAFE_BIT = int(SetpointFlag.FAILSAFE)
+_HOLD_BIT = int(SetpointFlag.HOLD)
+
+
 @dataclass(frozen=True, slots=True)
 class Setpoint(Message):
     """A setpoint; its vertical ``mode`` decides the frame (PROTOCOL.md sections 2 and 8).
@@ -491,17 +496,18 @@ class Setpoint(Message):
     def cmd(self) -> int:
         return int(Cmd.SETPOINT if self.mode == VerticalMode.POWER else Cmd.SETPOINT_V)
 
+    # plain ints: an IntFlag's ``&`` costs a microsecond, on the relay's hot path
     @property
     def armed(self) -> bool:
-        return bool(self.flags & SetpointFlag.ARM)
+        return bool(self.flags & _ARM_BIT)
 
     @property
     def failsafe(self) -> bool:
-        return bool(self.flags & SetpointFlag.FAILSAFE)
+        return bool(self.flags & _FAILSAFE_BIT)
 
     @property
     def hold(self) -> bool:
-        return bool(self.flags & SetpointFlag.HOLD)
+        return bool(self.flags & _HOLD_BIT)
 
     @property
     def vertical(self) -> bool:
