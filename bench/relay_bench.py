@@ -1,6 +1,6 @@
 """Relay benchmarks (docs/PERFORMANCE.md, "Relay"). One command per scenario:
 
-    .venv/bin/python bench/relay_bench.py latency [--samples 500]
+    .venv/bin/python bench/relay_bench.py latency [--samples 500] [--baseline CHECKOUT]
     .venv/bin/python bench/relay_bench.py flood   [--seconds 10 --junk-rate 20000]
                                                   [--senders 1 --ports 1]
     .venv/bin/python bench/relay_bench.py knee    [--seconds 5 --rates 20000,...]
@@ -14,7 +14,9 @@ latency: added latency UDP in -> bytes out of a pty, for the real `relay` (datag
          p50/p99 and the ratios. Also measured, to show where the time goes: `relay
          --insecure` (no envelope), an asyncio forwarder (add_reader -> os.write),
          a plain CPython epoll forwarder, and pty-direct (the bench writes into
-         the pty itself: the floor of the measurement).
+         the pty itself: the floor of the measurement). --baseline CHECKOUT adds
+         the relay of another checkout (sealed and --insecure, its packages first on
+         PYTHONPATH), interleaved with the rest: before/after in one run.
 flood:   junk datagrams at --junk-rate per second (random bytes, oversize, forged
          tags, replayed HELLOs) plus a session's valid armed SETPOINTs at 10 Hz: every
          valid one must arrive, no failsafe may fire; p99 of the valid.
@@ -73,6 +75,7 @@ STARTUP_TIMEOUT_S = 10.0
 SAMPLE_TIMEOUT_S = 2.0
 WARMUP_SAMPLES = 20
 """Samples per target dropped at the start of a latency run."""
+BASELINE = "relay@baseline"
 LATENCY_TARGETS = (
     "relay",
     "relay-insecure",
@@ -109,15 +112,22 @@ class PtyReader:
 
 
 async def start_relay(
-    tmp: Path, serial: str, key_path: Path | None, *extra: str, log_name: str = "relay.log"
+    tmp: Path,
+    serial: str,
+    key_path: Path | None,
+    *extra: str,
+    log_name: str = "relay.log",
+    code: Path | None = None,
 ) -> tuple[asyncio.subprocess.Process, int]:
     """The real `relay`, started as the relay tests start it (``tests/relay/helpers.py``
     ``RelayProc``: NOTIFY_SOCKET, READY, its log ``tmp/log_name``), once its serial side
-    is up."""
+    is up. ``code``: another checkout whose packages it runs (PYTHONPATH, ahead of this
+    one's editable install: a baseline in the same run)."""
     args = ["--serial", serial, "--listen", "127.0.0.1:0"]
     args += ["--key", str(key_path)] if key_path else ["--insecure"]
     args += ["--log-level", "WARNING", *extra]
-    relay = await RelayProc.start(tmp, *args, log_name=log_name)
+    env = None if code is None else {"PYTHONPATH": str(code)}
+    relay = await RelayProc.start(tmp, *args, env=env, log_name=log_name)
     try:
         await relay.notify.wait_status("serial=up", within=STARTUP_TIMEOUT_S)
     finally:
@@ -260,11 +270,15 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
     key = write_key_file(key_path)
     targets: dict[str, tuple[PtyReader, Arrivals, int, bool]] = {}
     procs = []
+    names = list(LATENCY_TARGETS)
+    if args.baseline is not None:
+        names += [BASELINE, BASELINE + "-insecure"]
+    sessions: dict[str, Session] = {}
     try:
-        for name in LATENCY_TARGETS:
+        for name in names:
             arr = Arrivals()
             pty = PtyReader(arr)
-            sealed = name == "relay"
+            sealed = name in ("relay", BASELINE)
             if name == "socat":
                 proc, port = await start_socat(pty.path)
             elif name == "asyncio-forwarder":
@@ -276,8 +290,9 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             else:
                 link = tmp / f"{name}.pty"
                 link.symlink_to(pty.path)
+                code = args.baseline if name.startswith(BASELINE) else None
                 proc, port = await start_relay(
-                    tmp, str(link), key_path if sealed else None, log_name=f"{name}.log"
+                    tmp, str(link), key_path if sealed else None, log_name=f"{name}.log", code=code
                 )
             if proc is not None:
                 procs.append(proc)
@@ -295,9 +310,10 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
                         await asyncio.wait_for(s_arr.event.wait(), 0.05)
                     s_arr.event.clear()
             s_arr.by_seq.clear()
-        session = await join(sock, key, targets["relay"][2])
+        for name in targets:
+            if targets[name][3]:
+                sessions[name] = await join(sock, key, targets[name][2])
         lat: dict[str, list[float]] = {k: [] for k in targets}
-        names = list(targets)
         rnd = random.Random(4)
         loop = asyncio.get_running_loop()
         # Every sample has its own slot on an absolute grid, ``interval / len(targets)``
@@ -316,7 +332,7 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
                 pty, arr, port, sealed = targets[name]
                 seq = i & 0xFFFF
                 frame = encode(Setpoint(0.0, 0.0, 0.0, float(i % 180), 0), seq)
-                data = session.seal(frame) if sealed else frame
+                data = sessions[name].seal(frame) if sealed else frame
                 t0 = time.perf_counter()
                 if port:
                     sock.sendto(data, ("127.0.0.1", port))
@@ -342,7 +358,7 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
             "mean_us": round(statistics.fmean(v) * 1e6, 1),
         }
     base = lat["socat"]
-    for name in LATENCY_TARGETS:
+    for name in names:
         if name != "socat":
             out[f"{name}/socat"] = {
                 "p50": round(pct(lat[name], 50) / pct(base, 50), 2),
@@ -353,6 +369,13 @@ async def bench_latency(args: argparse.Namespace) -> dict[str, object]:
     net = {n: pct(lat[n], 50) - floor for n in ("relay", "socat")}
     out["p50_net_of_pty_direct_us"] = {n: round(v * 1e6, 1) for n, v in net.items()}
     out["relay/socat_p50_net"] = round(net["relay"] / net["socat"], 2) if net["socat"] > 0 else None
+    if args.baseline is not None:
+        out["baseline"] = str(args.baseline)
+        for mine, old in (("relay", BASELINE), ("relay-insecure", BASELINE + "-insecure")):
+            out[f"{mine}/{old}"] = {
+                "p50": round(pct(lat[mine], 50) / pct(lat[old], 50), 3),
+                "p99": round(pct(lat[mine], 99) / pct(lat[old], 99), 3),
+            }
     return out
 
 
@@ -539,6 +562,13 @@ def main(argv: list[str] | None = None) -> int:
     lat = sub.add_parser("latency")
     lat.add_argument("--samples", type=int, default=500)
     lat.add_argument("--interval", type=float, default=0.01, help="seconds between samples")
+    lat.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="CHECKOUT",
+        help="also measure the relay of another checkout (e.g. a git worktree of an older"
+        " commit), sealed and --insecure, interleaved with this one's in the same run",
+    )
     fl = sub.add_parser("flood")
     fl.add_argument("--seconds", type=float, default=10.0)
     fl.add_argument("--junk-rate", type=int, default=20000)
