@@ -200,7 +200,8 @@ class VerticalSpeed:
         self._samples: list[tuple[float, float]] = []
         self.vz: float | None = None
         self.slope: float | None = None
-        """The altitude's slope alone (no lead): what the stillness is judged by."""
+        """The altitude's slope alone (no lead): one of the stillness's two speeds, and
+        what the run-down and a contact's release are judged by."""
         self._az: tuple[float, float] | None = None
         """(time, low-passed vertical acceleration in m/s²)"""
 
@@ -304,7 +305,7 @@ class DescentController:
         return (self.throttle / self.hover) ** 2
 
     def contact_throttle(self) -> float:
-        """The most a vehicle in ground contact is given (``contact_excess_g``)."""
+        """The most a vehicle in ground contact is given (``contact_thrust``)."""
         return self.hover * math.sqrt(self.cfg.contact_thrust)
 
     def update(
@@ -394,9 +395,10 @@ class TouchdownDetector:
     ) -> bool:
         """``thrust``: the commanded thrust over the hover thrust, (throttle / hover)²;
         ``slope``: the altitude's slope without the acceleration's lead (default ``vz``),
-        what the stillness and a contact's release are judged by: the lead's vibration
-        (±0.5 m/s at 10 Hz polls even filtered) broke the stillness again and again on
-        the ground; the slope's lag is covered by the thrust-drop condition."""
+        one of the stillness's two speeds (the lead's vibration, ±0.5 m/s at 10 Hz polls
+        even filtered, broke the stillness again and again on the ground) and what a
+        contact's release is judged by; the slope's lag is covered by the thrust and
+        accelerometer condition of the touchdown (DescentConfig.land_thrust_max)."""
         c = self.cfg
         if self.down:
             return True
