@@ -17,6 +17,7 @@ and over an asyncio stream (quad-sim's SITL probe, :func:`request_over_stream`) 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -127,13 +128,24 @@ async def request_over_stream(
     client = MspClient(write)
 
     async def pump() -> None:
-        while data := await reader.read(4096):
-            client.on_frames(decoder.feed(data))
+        with contextlib.suppress(OSError):  # a reset connection is a closed one
+            while data := await reader.read(4096):
+                client.on_frames(decoder.feed(data))
         client.link_lost()
 
+    # the failure is raised after the task group, as itself: inside it, it would come out
+    # wrapped in an ExceptionGroup, which an ``except MspClientError`` does not catch
+    # (quad-sim's boot retry missed a silent SITL that way in CI)
+    failure: MspClientError | None = None
+    reply = b""
     async with asyncio.TaskGroup() as tg:
         reading = tg.create_task(pump())
         try:
-            return await client.request(cmd, payload, timeout)
+            reply = await client.request(cmd, payload, timeout)
+        except MspClientError as exc:
+            failure = exc
         finally:
             reading.cancel()
+    if failure is not None:
+        raise failure
+    return reply

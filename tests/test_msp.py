@@ -5,6 +5,7 @@ Budgets (CI): 5k + 1k + 10k + 5k generated inputs.
 
 from __future__ import annotations
 
+import contextlib
 import random
 
 import pytest
@@ -12,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.msp import (
+    MspCmd,
     MspDecoder,
     MspDirection,
     MspFrame,
@@ -150,3 +152,34 @@ def test_corrupted_frames_never_hide_the_good_ones(fs: list[MspFrame], seed: int
         return
     it = iter(got)
     assert all(any(g == f for g in it) for f in intact)
+
+
+async def test_a_silent_or_closed_peer_is_an_msp_client_error_not_a_group() -> None:
+    """request_over_stream (quad-sim's SITL probe) raises MspTimeout / MspLinkDown as
+    themselves: inside its task group they came out as an ExceptionGroup, which the boot
+    retry's ``except MspClientError`` never caught (a CI run's SITL that accepted TCP and
+    said nothing ended the test instead of being booted again)."""
+    import asyncio
+
+    from shared.msp_client import MspLinkDown, MspTimeout, request_over_stream
+
+    async def silent(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        await r.read()  # never answers; ends when the client closes
+        w.close()
+
+    async def closing(r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        w.close()
+
+    for handler, want in ((silent, MspTimeout), (closing, MspLinkDown)):
+        server = await asyncio.start_server(handler, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            with pytest.raises(want):
+                await request_over_stream(reader, writer, MspCmd.FC_VARIANT, timeout=0.2)
+        finally:
+            writer.close()
+            with contextlib.suppress(OSError):
+                await writer.wait_closed()
+            server.close()
+            await server.wait_closed()
