@@ -253,13 +253,7 @@ class SerialLink:
             tr.write(data)
             self._on_written(t_in)
             return
-        try:  # _write_fd, inlined: each call before the write is latency
-            n = os.write(self._fd, data)
-        except BlockingIOError:
-            n = 0
-        except OSError:
-            self._fd = -1  # the transport's own write reports the error
-            n = 0
+        n = self._write_fd(data)
         if n == len(data):
             if self._pty:
                 os.sched_yield()
