@@ -381,8 +381,8 @@ class TouchdownDetector:
         self.contact_t: float | None = None
         """When ground contact was seen (DescentConfig.contact_excess_g), None: not now."""
         self._vz_before: float | None = None
-        self._not_falling = False
-        self._near = False
+        self._rundown = False
+        """This sample: not sinking by the barometer, after a contact or near the ground."""
 
     def update(
         self,
@@ -411,23 +411,20 @@ class TouchdownDetector:
         if mag is not None and mag > c.impact_g:
             self.impact = True
         self._contact(now, near, mag, vz, slope, thrust)
-        self._near = near
-        self._not_falling = (
-            (self.descended or near)
-            and slope is not None
-            and slope > -c.still_slope_mps
-            and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
-        )
+        settling = self.descended or near
+        gyro_still = max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
+        not_falling = slope is not None and slope > -c.still_slope_mps and gyro_still
+        self._rundown = not_falling and (self.contact_t is not None or near)
         if self._on_the_ground(now, s, thrust):
             self.down = True
             self.touchdown_t = self._low[0] if self._low is not None else now
             return True
         still = (
-            (self.descended or near)
+            settling
             and slope is not None
             and vz is not None
             and (abs(slope) < c.still_slope_mps or abs(vz) < c.land_vz_mps)
-            and max(abs(g) for g in s.gyro_dps) < c.still_gyro_dps
+            and gyro_still
             and mag is not None
             and abs(mag - 1.0) < c.still_acc_g
         )
@@ -460,7 +457,7 @@ class TouchdownDetector:
         c = self.cfg
         if self.still_since is not None and now - self.still_since >= c.impact_land_time_s:
             return True
-        return self._not_falling and (self.contact_t is not None or self._near)
+        return self._rundown
 
     def _contact(
         self,
