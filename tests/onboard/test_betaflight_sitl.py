@@ -333,7 +333,7 @@ class _Pilot:
 
 async def _settle(pilot: _Pilot, cond: Callable[[], bool], limit_s: float) -> None:
     """Until ``cond`` and a vertical speed under 0.3 m/s have held for 0.5 s (the
-    pilot's altitude, 25 Hz), within ``limit_s``."""
+    pilot's true height, read at 10 Hz), within ``limit_s``."""
     loop = asyncio.get_running_loop()
     end = loop.time() + limit_s
     held = 0
